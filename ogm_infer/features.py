@@ -1,0 +1,91 @@
+"""Motion features of the paper's extended architectures, shared by training and the runtime.
+
+Both functions take two consecutive grids already in a common frame, occupancy probabilities in
+[0, 1] (observed grids are 0/1, fed-back predictions are floats), and return a ``(2, H, W)``
+float32 array. At the first step of a sequence there is no previous grid: use
+:func:`zero_features`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+KINDS = ("none", "farneback", "diff")
+
+
+@dataclass(frozen=True)
+class FarnebackParams:
+    """Arguments of ``cv2.calcOpticalFlowFarneback`` (OpenCV's names), fixed at training time.
+
+    The grids are converted with ``uint8(round(255 * p))`` first. The flow is returned in cells
+    per frame, channel 0 along columns (+u, towards the right of the car), channel 1 along rows
+    (+v, towards the car).
+    """
+
+    pyr_scale: float = 0.5
+    levels: int = 3
+    winsize: int = 15
+    iterations: int = 3
+    poly_n: int = 5
+    poly_sigma: float = 1.2
+    flags: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "FarnebackParams":
+        return cls(pyr_scale=float(d["pyr_scale"]), levels=int(d["levels"]),
+                   winsize=int(d["winsize"]), iterations=int(d["iterations"]),
+                   poly_n=int(d["poly_n"]), poly_sigma=float(d["poly_sigma"]),
+                   flags=int(d["flags"]))
+
+
+def _check_pair(prev: np.ndarray, curr: np.ndarray) -> None:
+    if prev.shape != curr.shape or prev.ndim != 2:
+        raise ValueError(f"features need two (H, W) grids of one shape, got {prev.shape} and {curr.shape}")
+
+
+def two_channel_difference(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
+    """Channel 0: positive part of ``curr - prev`` (cells becoming occupied); channel 1: magnitude
+    of its negative part (cells becoming free)."""
+    _check_pair(prev, curr)
+    d = curr.astype(np.float32) - prev.astype(np.float32)
+    return np.stack([np.maximum(d, 0.0), np.maximum(-d, 0.0)])
+
+
+def to_uint8(grid: np.ndarray) -> np.ndarray:
+    return np.rint(np.clip(grid, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def farneback_flow(prev: np.ndarray, curr: np.ndarray,
+                   params: FarnebackParams = FarnebackParams()) -> np.ndarray:
+    """Dense Farneback optical flow from ``prev`` to ``curr``, ``(2, H, W)`` cells per frame."""
+    _check_pair(prev, curr)
+    flow = cv2.calcOpticalFlowFarneback(
+        to_uint8(prev), to_uint8(curr), None, params.pyr_scale, params.levels, params.winsize,
+        params.iterations, params.poly_n, params.poly_sigma, params.flags)
+    return np.ascontiguousarray(flow.transpose(2, 0, 1), dtype=np.float32)
+
+
+def zero_features(shape: tuple[int, int]) -> np.ndarray:
+    return np.zeros((2, *shape), dtype=np.float32)
+
+
+def motion_features(kind: str, prev: np.ndarray | None, curr: np.ndarray,
+                    farneback: FarnebackParams = FarnebackParams()) -> np.ndarray | None:
+    """The features a model configured with ``kind`` ("none", "farneback", "diff") needs at a step
+    whose previous input grid is ``prev`` (None at the first step) and current input is ``curr``."""
+    if kind == "none":
+        return None
+    if prev is None:
+        return zero_features(curr.shape)
+    if kind == "diff":
+        return two_channel_difference(prev, curr)
+    if kind == "farneback":
+        return farneback_flow(prev, curr, farneback)
+    raise ValueError(f"unknown motion feature kind {kind!r}; expected one of {KINDS}")

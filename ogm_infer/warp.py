@@ -1,0 +1,59 @@
+"""Egomotion compensation: resample a grid from the frame it was built in into another frame.
+
+Each grid is warped once, directly from its own frame into the target frame (never re-warped
+through intermediate frames), so interpolation error does not accumulate. The transform is built
+from :mod:`ogm_infer.geometry` alone, which puts the rotation centre at the sensor (the middle of
+the grid's bottom edge for the default spec), not at the image centre.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .geometry import GridSpec, Pose2D, relative_transform
+
+NEAREST = cv2.INTER_NEAREST
+BILINEAR = cv2.INTER_LINEAR
+
+
+def pixel_map(spec: GridSpec, src_pose: Pose2D, dst_pose: Pose2D) -> np.ndarray:
+    """2x3 affine taking a destination pixel (u, v) to the source pixel it samples.
+
+    The destination is the frame of ``dst_pose``; the source grid was built at ``src_pose``.
+    """
+    T_src_dst = relative_transform(src_pose, dst_pose)
+    M = spec.pixel_from_metric() @ T_src_dst @ spec.metric_from_pixel()
+    return M[:2].astype(np.float64)
+
+
+def warp_to_frame(grid: np.ndarray, spec: GridSpec, src_pose: Pose2D, dst_pose: Pose2D,
+                  interpolation: int = NEAREST, border_value: float = 0.0) -> np.ndarray:
+    """Resample ``grid`` (``(H, W)`` or ``(C, H, W)``) built at ``src_pose`` into ``dst_pose``'s frame.
+
+    Use ``NEAREST`` for occupancy and visibility masks and ``BILINEAR`` for probabilities and
+    recurrent state. Cells that map outside the source grid get ``border_value`` (0: for
+    visibility that means unknown).
+    """
+    M = pixel_map(spec, src_pose, dst_pose)
+    if grid.ndim == 3:
+        return np.stack([warp_to_frame(g, spec, src_pose, dst_pose, interpolation, border_value)
+                         for g in grid])
+    if grid.shape != spec.shape:
+        raise ValueError(f"grid shape {grid.shape} does not match GridSpec {spec.shape}")
+    src = grid
+    if grid.dtype == bool:
+        src = grid.view(np.uint8)
+    out = cv2.warpAffine(src, M, (spec.cols, spec.rows),
+                         flags=interpolation | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=float(border_value))
+    return out.astype(bool) if grid.dtype == bool else out
+
+
+def warp_sequence(grids: np.ndarray, spec: GridSpec, poses: list[Pose2D], dst_pose: Pose2D,
+                  interpolation: int = NEAREST, border_value: float = 0.0) -> np.ndarray:
+    """Warp a ``(T, H, W)`` stack, grid ``t`` built at ``poses[t]``, into ``dst_pose``'s frame."""
+    if len(poses) != len(grids):
+        raise ValueError(f"{len(grids)} grids but {len(poses)} poses")
+    return np.stack([warp_to_frame(g, spec, p, dst_pose, interpolation, border_value)
+                     for g, p in zip(grids, poses)])

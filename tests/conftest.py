@@ -1,0 +1,29 @@
+"""Shared fixtures. The real KITTI sample is located here and nowhere else."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+KITTI_DATE = "2011_09_26"
+KITTI_DRIVE = "0013"
+
+
+def _kitti_root() -> Path:
+    env = os.environ.get("OGM_KITTI_ROOT")
+    return Path(env) if env else REPO.parent / "shared" / "data" / "kitti_raw"
+
+
+@pytest.fixture(scope="session")
+def kitti_root() -> Path:
+    """Root of the real KITTI raw sample (``<root>/2011_09_26/2011_09_26_drive_0013_sync``).
+
+    The tests need it: a missing sample is an error, not a skip."""
+    root = _kitti_root()
+    drive = root / KITTI_DATE / f"{KITTI_DATE}_drive_{KITTI_DRIVE}_sync"
+    if not drive.is_dir():
+        pytest.fail(f"KITTI sample not found at {drive} (set OGM_KITTI_ROOT to its kitti_raw folder)")
+    return root
