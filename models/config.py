@@ -1,0 +1,116 @@
+"""Model configuration: which of the paper's twelve networks, and how wide.
+
+The defaults are the paper's sizes (Sec. 4): 256 x 256 grids, an encoder of two conv + max-pool
+layers down to 64 x 64 x 32, a Core RNN of four ConvLSTM layers. Widths are configurable so that
+tiny models run in tests and reduced-scale models train on a laptop CPU; the grid always shrinks
+by 4 in the encoder, so recurrent state is ``(grid_rows / 4, grid_cols / 4)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from ogm_infer.features import KINDS as FEATURE_KINDS
+
+MODEL_KINDS = ("ed", "ed_di", "diff1", "diff2")
+DOWNSAMPLE = 4  # two conv + max-pool layers of stride 2
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range or of the wrong kind."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """One network of Table 1.
+
+    ``kind`` picks the architecture (ED, ED-Di, Diff.1, Diff.2), ``features`` the motion features
+    (``none`` = Base, ``farneback`` = Ext1, ``diff`` = Ext2). ``encoder_channels`` are the widths
+    of the two conv + pool layers (the second is the encoder's output width; the motion-feature
+    encoder has the same widths), ``core_channels`` the width of each of the ``core_layers``
+    ConvLSTM layers, ``classifier_channels`` the hidden width of the Diff classifier (two convs
+    for Diff.1, one full-resolution ConvLSTM for Diff.2).
+    """
+
+    kind: str = "diff2"
+    features: str = "diff"
+    grid_rows: int = 256
+    grid_cols: int = 256
+    encoder_channels: tuple[int, int] = (16, 32)
+    core_channels: int = 32
+    core_layers: int = 4
+    kernel_size: int = 3
+    classifier_channels: int = 16
+    classifier_kernel: int = 3
+    tau_i: int = 10
+    tau_p: int = 10
+
+    def __post_init__(self) -> None:
+        # Accept lists (from JSON) for the tuple field while staying frozen.
+        object.__setattr__(self, "encoder_channels", tuple(int(c) for c in self.encoder_channels))
+        if self.kind not in MODEL_KINDS:
+            raise ConfigError(f"model kind {self.kind!r} unknown; expected one of {MODEL_KINDS}")
+        if self.features not in FEATURE_KINDS:
+            raise ConfigError(f"features {self.features!r} unknown; expected one of {FEATURE_KINDS}")
+        for name in ("grid_rows", "grid_cols"):
+            v = getattr(self, name)
+            if v <= 0 or v % DOWNSAMPLE:
+                raise ConfigError(f"{name} must be a positive multiple of {DOWNSAMPLE}, got {v}")
+        if len(self.encoder_channels) != 2 or min(self.encoder_channels) <= 0:
+            raise ConfigError(f"encoder_channels must be two positive widths, got {self.encoder_channels}")
+        for name in ("core_channels", "core_layers", "classifier_channels", "tau_i", "tau_p"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("kernel_size", "classifier_kernel"):
+            v = getattr(self, name)
+            if v <= 0 or v % 2 == 0:
+                raise ConfigError(f"{name} must be a positive odd number, got {v}")
+
+    @property
+    def is_diff(self) -> bool:
+        return self.kind in ("diff1", "diff2")
+
+    @property
+    def uses_features(self) -> bool:
+        return self.features != "none"
+
+    @property
+    def feeds_back(self) -> bool:
+        """Eq. 8 (own prediction fed back) for every configuration except ED / ED-Di Base, which
+        get blank grids in the prediction phase (eq. 7)."""
+        return self.is_diff or self.uses_features
+
+    @property
+    def dilations(self) -> tuple[int, ...]:
+        """Dilation of Core RNN layer k (0-based): k + 1 for ED-Di, 1 otherwise."""
+        if self.kind == "ed_di":
+            return tuple(range(1, self.core_layers + 1))
+        return (1,) * self.core_layers
+
+    @property
+    def state_shape(self) -> tuple[int, int]:
+        return (self.grid_rows // DOWNSAMPLE, self.grid_cols // DOWNSAMPLE)
+
+    @property
+    def name(self) -> str:
+        """The paper's name, e.g. ``Diff.2 Ext2``."""
+        model = {"ed": "ED", "ed_di": "ED-Di", "diff1": "Diff.1", "diff2": "Diff.2"}[self.kind]
+        cfg = {"none": "Base", "farneback": "Ext1", "diff": "Ext2"}[self.features]
+        return f"{model} {cfg}"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["encoder_channels"] = list(self.encoder_channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown ModelConfig keys {sorted(unknown)}")
+        try:
+            return cls(**d)
+        except TypeError as e:  # wrong value types surface here
+            raise ConfigError(f"bad ModelConfig {d}: {e}") from e

@@ -1,0 +1,120 @@
+"""The sequence runner: loops a model's step modules over a segment (docs/ARCHITECTURE.md,
+"Sequence timing").
+
+For grids ``(N, T, H, W)`` (frames 1..T) the rollout makes ``T - 1`` steps. Step ``k`` (1-based)
+takes input ``x_k`` and outputs the prediction of frame ``k + 1``:
+
+* ``k <= tau_i`` (init-phase): ``x_k`` is the observed grid ``grids[:, k - 1]``;
+* ``k > tau_i`` (prediction phase): ``x_k`` is the model's own previous probability
+  ``sigmoid(logit_{k-1})`` (eq. 8), or a blank grid for ED / ED-Di Base (eq. 7).
+
+Observed frames after ``tau_i`` are never read (they are the targets).
+
+Motion features at step ``k`` are ``motion_features(kind, x_{k-1}, x_k)`` from
+:mod:`ogm_infer.features` (the runtime's own function), zero at ``k = 1``, computed on numpy from
+whatever grids the model was given, observed or fed back (Farneback on ``uint8(255 p)``).
+
+Gradients and the feedback (decision): by default the gradient *does* flow through the
+fed-back probability grid into earlier steps, so a prediction is trained also as the input of
+the next steps, as it is used at run time. Motion features are computed outside autograd and
+enter as constants (OpenCV's Farneback has no gradient; the two-channel difference uses the same
+numpy function so that training and the runtime share one implementation). ``detach_feedback=
+True`` cuts the gradient at the fed-back grid instead (truncated BPTT through the input path;
+the recurrent state still carries gradients across all steps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ogm_infer.features import FarnebackParams, motion_features
+
+from .config import DOWNSAMPLE
+
+if TYPE_CHECKING:
+    from .nets import OGMNet
+
+
+class RolloutError(ValueError):
+    """The grids do not fit the model or the timing."""
+
+
+@dataclass
+class RolloutOutput:
+    """Per-step outputs, index ``j = k - 1`` holds step ``k``, i.e. the prediction of frame
+    ``j + 2``: ``logits``/``probs`` ``(N, T - 1, H, W)`` for frames 2..T; ``compensation``
+    likewise for Diff models, else None; ``inputs`` the grid ``x_k`` each step was given;
+    ``final_state`` the state after the last step, per step module."""
+
+    logits: Tensor
+    probs: Tensor
+    compensation: Tensor | None
+    inputs: Tensor
+    final_state: dict[str, tuple[Tensor, ...]]
+
+
+def step_features(kind: str, prev: np.ndarray | None, curr: np.ndarray,
+                  farneback: FarnebackParams) -> np.ndarray | None:
+    """Motion features for a batch: ``prev`` / ``curr`` ``(N, H, W)`` -> ``(N, 2, H, W)``."""
+    if kind == "none":
+        return None
+    return np.stack([motion_features(kind, None if prev is None else prev[i], curr[i], farneback)
+                     for i in range(curr.shape[0])])
+
+
+def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
+            farneback: FarnebackParams = FarnebackParams(),
+            detach_feedback: bool = False) -> RolloutOutput:
+    """Run ``model`` over ``grids`` (``(N, T, H, W)`` float, observed frames 1..T) for ``T - 1``
+    steps with ``tau_i`` observed inputs (default: the model config's)."""
+    cfg = model.config
+    tau_i = cfg.tau_i if tau_i is None else int(tau_i)
+    if grids.ndim != 4:
+        raise RolloutError(f"grids must be (N, T, H, W), got shape {tuple(grids.shape)}")
+    n, t, h, w = grids.shape
+    if not 1 <= tau_i <= t - 1:
+        raise RolloutError(f"tau_i must be in 1..T-1 = 1..{t - 1}, got {tau_i}")
+    if h % DOWNSAMPLE or w % DOWNSAMPLE:
+        raise RolloutError(f"grid sides must be multiples of {DOWNSAMPLE}, got {h}x{w}")
+    if not grids.is_floating_point():
+        raise RolloutError(f"grids must be floating point, got {grids.dtype}")
+
+    state = model.init_state(n, grids.device, grids.dtype, (h, w))
+    logits: list[Tensor] = []
+    comps: list[Tensor] = []
+    inputs: list[Tensor] = []
+    prev_np: np.ndarray | None = None
+    x = grids[:, 0]
+    for j in range(t - 1):  # step k = j + 1
+        if j < tau_i:
+            x = grids[:, j]
+        elif cfg.feeds_back:
+            x = torch.sigmoid(logits[-1][:, 0])
+            if detach_feedback:
+                x = x.detach()
+        else:
+            x = torch.zeros_like(grids[:, 0])
+        curr_np = x.detach().cpu().numpy()
+        feats_np = step_features(cfg.features, prev_np, curr_np, farneback)
+        feats = None if feats_np is None else torch.from_numpy(feats_np).to(grids.device, grids.dtype)
+        prev_np = curr_np
+        out = model.step(x[:, None], feats, state)
+        state = out.state
+        inputs.append(x)
+        logits.append(out.logit)
+        if out.compensation is not None:
+            comps.append(out.compensation[:, 0])
+
+    logit_t = torch.cat(logits, dim=1)
+    return RolloutOutput(
+        logits=logit_t,
+        probs=torch.sigmoid(logit_t),
+        compensation=torch.stack(comps, dim=1) if comps else None,
+        inputs=torch.stack(inputs, dim=1),
+        final_state=state,
+    )

@@ -1,0 +1,163 @@
+"""The twelve networks: build, forward/backward, state contract, sequence timing."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from ogm_infer.features import FarnebackParams, motion_features
+from ogm_models.config import ConfigError, ModelConfig
+from ogm_models.nets import build_model
+from ogm_models.rollout import RolloutError, rollout
+
+KINDS = ("ed", "ed_di", "diff1", "diff2")
+FEATURES = ("none", "farneback", "diff")
+ALL = list(itertools.product(KINDS, FEATURES))
+
+
+def tiny(kind: str, features: str, **kw) -> ModelConfig:
+    return ModelConfig(kind=kind, features=features, grid_rows=32, grid_cols=32,
+                       encoder_channels=(4, 8), core_channels=8, classifier_channels=4,
+                       tau_i=3, tau_p=3, **kw)
+
+
+def moving_box(n: int = 2, t: int = 6, size: int = 32) -> torch.Tensor:
+    g = torch.zeros(n, t, size, size)
+    for i in range(n):
+        for k in range(t):
+            r = 4 + 2 * k + i
+            g[i, k, r:r + 5, 10:16] = 1.0
+    return g
+
+
+@pytest.mark.parametrize("kind,features", ALL)
+def test_forward_backward_and_state_shapes(kind, features):
+    torch.manual_seed(0)
+    cfg = tiny(kind, features)
+    model = build_model(cfg)
+    grids = moving_box()
+    out = model(grids)
+    assert out.logits.shape == (2, 5, 32, 32)
+    assert out.probs.shape == (2, 5, 32, 32)
+    assert torch.all((out.probs >= 0) & (out.probs <= 1))
+    if cfg.is_diff:
+        assert out.compensation.shape == (2, 5, 32, 32)
+        assert out.compensation.abs().max() <= 1.0
+    else:
+        assert out.compensation is None
+    out.logits.square().mean().backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    assert any(p.grad.abs().sum() > 0 for p in model.parameters())
+
+    for name, step in model.step_modules().items():
+        state = step.init_state(2, grid_shape=(32, 32))
+        assert len(state) == len(step.state_names())
+        assert [tuple(s.shape[1:]) for s in state] == list(step.state_shapes(32, 32))
+        assert tuple(s.shape for s in out.final_state[name]) == tuple(s.shape for s in state)
+        assert step.input_names()[0] == "grid"
+        assert ("features" in step.input_names()) == (name != "classifier" and cfg.uses_features)
+        assert step.output_names()[1:] == tuple(f"new_{n}" for n in step.state_names())
+
+
+def test_state_names_and_resolution():
+    ed = build_model(tiny("ed_di", "diff"))
+    assert ed.net.state_names() == ("h_0", "c_0", "h_1", "c_1", "h_2", "c_2", "h_3", "c_3")
+    assert ed.net.state_shapes(32, 32)[0] == (8, 8, 8)  # grid / 4
+    assert [c.conv.dilation[0] for c in ed.net.core.cells] == [1, 2, 3, 4]
+    assert [c.conv.dilation[0] for c in build_model(tiny("ed", "diff")).net.core.cells] == [1, 1, 1, 1]
+    d2 = build_model(tiny("diff2", "none"))
+    assert d2.classifier.state_names() == ("h_0", "c_0")
+    assert d2.classifier.state_shapes(32, 32) == ((4, 32, 32),) * 2  # full resolution
+    assert d2.diff_learner.output_names()[0] == "compensation"
+    assert build_model(tiny("diff1", "none")).classifier.state_names() == ()
+
+
+def test_paper_default_sizes():
+    m = build_model(ModelConfig(kind="ed", features="farneback"))
+    x = torch.zeros(1, 1, 256, 256)
+    assert m.net.encoder(x).shape == (1, 32, 64, 64)
+    assert m.net.feature_encoder(torch.zeros(1, 2, 256, 256)).shape == (1, 32, 64, 64)
+
+
+@pytest.mark.parametrize("kind,features", [("ed", "none"), ("ed_di", "farneback"), ("diff2", "diff")])
+def test_sequence_timing(kind, features):
+    torch.manual_seed(1)
+    cfg = tiny(kind, features)
+    model = build_model(cfg)
+    grids = moving_box()
+    with torch.no_grad():
+        out = model(grids)
+        assert torch.equal(out.inputs[:, :3], grids[:, :3])
+        if cfg.feeds_back:
+            assert torch.allclose(out.inputs[:, 3:], out.probs[:, 2:4])
+        else:
+            assert torch.count_nonzero(out.inputs[:, 3:]) == 0
+        # Frames after tau_i are targets only: changing them changes nothing.
+        other = grids.clone()
+        other[:, 3:] = torch.rand_like(other[:, 3:])
+        assert torch.equal(model(other).logits, out.logits)
+
+        # The same steps by hand, features from ogm_infer on the grids actually given.
+        state = model.init_state(2, grid_shape=(32, 32))
+        prev = None
+        for j in range(5):
+            x = out.inputs[:, j]
+            f = None
+            if cfg.uses_features:
+                f = torch.from_numpy(np.stack([
+                    motion_features(features, None if prev is None else prev[i], x[i].numpy(),
+                                    FarnebackParams()) for i in range(2)]))
+                if j == 0:
+                    assert torch.count_nonzero(f) == 0
+            prev = x.numpy()
+            res = model.step(x[:, None], f, state)
+            state = res.state
+            assert torch.allclose(res.logit[:, 0], out.logits[:, j], atol=1e-6)
+
+
+def test_feedback_gradient_decision():
+    model = build_model(tiny("diff1", "diff"))
+    grids = moving_box()
+    assert model(grids).inputs[:, 3].requires_grad
+    assert not model(grids, detach_feedback=True).inputs[:, 3].requires_grad
+
+
+def test_fully_convolutional_on_other_sizes():
+    model = build_model(tiny("diff2", "farneback"))
+    out = model(torch.zeros(1, 5, 48, 40), tau_i=2)
+    assert out.probs.shape == (1, 4, 48, 40)
+    assert out.final_state["diff_learner"][0].shape == (1, 8, 12, 10)
+
+
+def test_bad_inputs():
+    model = build_model(tiny("ed", "none"))
+    with pytest.raises(RolloutError, match="multiples of 4"):
+        model(torch.zeros(1, 5, 30, 32))
+    with pytest.raises(RolloutError, match="tau_i"):
+        model(torch.zeros(1, 3, 32, 32), tau_i=3)
+    with pytest.raises(RolloutError, match="floating"):
+        rollout(model, torch.zeros(1, 5, 32, 32, dtype=torch.uint8))
+    with pytest.raises(ConfigError, match="kind"):
+        ModelConfig(kind="lstm")
+    with pytest.raises(ConfigError, match="multiple of 4"):
+        ModelConfig(grid_rows=30)
+    with pytest.raises(ConfigError, match="odd"):
+        ModelConfig(kernel_size=4)
+    with pytest.raises(ConfigError, match="unknown"):
+        ModelConfig.from_dict({"kind": "ed", "widths": 3})
+
+
+def test_config_round_trip_and_names():
+    cfg = tiny("diff2", "farneback")
+    d = cfg.to_dict()
+    assert ModelConfig.from_dict(d) == cfg
+    import json
+    assert ModelConfig.from_dict(json.loads(json.dumps(d))) == cfg
+    assert cfg.name == "Diff.2 Ext1"
+    assert not ModelConfig(kind="ed_di", features="none").feeds_back
+    assert ModelConfig(kind="ed", features="diff").feeds_back
+    assert ModelConfig(kind="diff1", features="none").feeds_back
