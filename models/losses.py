@@ -1,0 +1,178 @@
+"""Training cost (paper Sec. 3, "Training Cost"), with MS-SSIM written out.
+
+* **Class-balanced cross-entropy**, per predicted frame: with ``occ = visible * target`` and
+  ``free = visible * (1 - target)``,
+  ``ce = 0.5 * (sum(occ * bce) / max(1, sum(occ)) + sum(free * bce) / max(1, sum(free)))``,
+  i.e. the mean of the per-class means over visible cells (the visibility matrix multiplies the
+  pixel-wise cost, and the normalisation by the number of occupied and free cells stops the
+  majority class of free cells from dominating). ``bce`` is the binary cross-entropy of the
+  logit, identical to the 2-class softmax cross-entropy of the paper's decoder.
+* Diff models add ``l2_weight * mean(compensation ** 2)`` (a mean, not a sum, so the weight does
+  not depend on the grid size) and ``msssim_weight * (1 - MS-SSIM(grid + compensation, target))``
+  over the whole grid, where ``grid`` is the input of that step.
+
+MS-SSIM (Wang, Simoncelli, Bovik 2003): Gaussian window (11 cells, sigma 1.5, "valid"
+convolution), ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2`` with data range ``L = 1``, contrast-
+structure terms at scales 1..M-1 and the full SSIM at scale M, 2x2 average pooling between
+scales, the standard exponents (0.0448, 0.2856, 0.3001, 0.2363, 0.1333). Five scales with an
+11-cell window need each side at least 11 * 2^4 = 176 cells after flooring; for smaller crops
+use fewer scales: ``msssim_scales=None`` picks the most that fit (at most 5) and the first M
+exponents are renormalised to sum to 1. Per-scale terms are clamped at a small positive value
+before the fractional powers, since the unclamped sum ``grid + compensation`` can give negative
+contrast-structure terms, whose fractional power is undefined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .config import ConfigError
+
+MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+_POW_FLOOR = 1e-6
+
+
+def gaussian_window(size: int, sigma: float, dtype: torch.dtype = torch.float32,
+                    device: torch.device | str | None = None) -> Tensor:
+    """Normalised 2-D Gaussian, ``(1, 1, size, size)``."""
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2.0
+    g = torch.exp(-(x ** 2) / (2.0 * sigma ** 2))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :])[None, None]
+
+
+def ssim_terms(x: Tensor, y: Tensor, window: Tensor, data_range: float = 1.0) -> tuple[Tensor, Tensor]:
+    """Mean SSIM and mean contrast-structure over the valid windows, per image: ``(N,)`` each
+    for ``(N, 1, H, W)`` inputs."""
+    c1 = (0.01 * data_range) ** 2
+    c2 = (0.03 * data_range) ** 2
+    mu_x = F.conv2d(x, window)
+    mu_y = F.conv2d(y, window)
+    sxx = F.conv2d(x * x, window) - mu_x ** 2
+    syy = F.conv2d(y * y, window) - mu_y ** 2
+    sxy = F.conv2d(x * y, window) - mu_x * mu_y
+    cs = (2.0 * sxy + c2) / (sxx + syy + c2)
+    lum = (2.0 * mu_x * mu_y + c1) / (mu_x ** 2 + mu_y ** 2 + c1)
+    return (lum * cs).mean(dim=(1, 2, 3)), cs.mean(dim=(1, 2, 3))
+
+
+def max_scales(rows: int, cols: int, window: int = 11, limit: int = 5) -> int:
+    """The most MS-SSIM scales (at most ``limit``) whose coarsest image still holds a window."""
+    s = 0
+    while s < limit and min(rows, cols) >= window:
+        s += 1
+        rows, cols = rows // 2, cols // 2
+    return s
+
+
+def ssim(x: Tensor, y: Tensor, window: int = 11, sigma: float = 1.5,
+         data_range: float = 1.0) -> Tensor:
+    """Mean SSIM per image, ``(N,)`` for ``(N, 1, H, W)``."""
+    return ms_ssim(x, y, scales=1, window=window, sigma=sigma, data_range=data_range)
+
+
+def ms_ssim(x: Tensor, y: Tensor, scales: int | None = 5, window: int = 11, sigma: float = 1.5,
+            data_range: float = 1.0) -> Tensor:
+    """Multi-scale SSIM per image, ``(N,)`` for ``(N, 1, H, W)`` (see the module docstring)."""
+    if x.shape != y.shape or x.ndim != 4 or x.shape[1] != 1:
+        raise ValueError(f"ms_ssim needs two (N, 1, H, W) tensors of one shape, got "
+                         f"{tuple(x.shape)} and {tuple(y.shape)}")
+    rows, cols = x.shape[-2:]
+    fit = max_scales(rows, cols, window)
+    if scales is None:
+        scales = fit
+    if not 1 <= scales <= len(MS_SSIM_WEIGHTS):
+        raise ValueError(f"MS-SSIM scales must be 1..{len(MS_SSIM_WEIGHTS)}, got {scales}")
+    if scales > fit:
+        raise ValueError(f"{scales}-scale MS-SSIM with a {window}-cell window needs sides of at "
+                         f"least {window * 2 ** (scales - 1)}, got {rows}x{cols} (use at most "
+                         f"{fit} scales)")
+    w = torch.tensor(MS_SSIM_WEIGHTS[:scales], dtype=x.dtype, device=x.device)
+    w = w / w.sum()
+    win = gaussian_window(window, sigma, x.dtype, x.device)
+    result = torch.ones(x.shape[0], dtype=x.dtype, device=x.device)
+    for s in range(scales):
+        full, cs = ssim_terms(x, y, win, data_range)
+        term = full if s == scales - 1 else cs
+        result = result * term.clamp(min=_POW_FLOOR) ** w[s]
+        if s < scales - 1:
+            x = F.avg_pool2d(x, 2)
+            y = F.avg_pool2d(y, 2)
+    return result
+
+
+def balanced_bce(logits: Tensor, target: Tensor, visible: Tensor) -> Tensor:
+    """Class-balanced, visibility-masked BCE averaged over frames (``(..., H, W)`` inputs)."""
+    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    occ = visible * target
+    free = visible * (1.0 - target)
+    occ_term = (bce * occ).sum(dim=(-2, -1)) / occ.sum(dim=(-2, -1)).clamp(min=1.0)
+    free_term = (bce * free).sum(dim=(-2, -1)) / free.sum(dim=(-2, -1)).clamp(min=1.0)
+    return (0.5 * (occ_term + free_term)).mean()
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the Diff models' extra terms; ``msssim_scales=None`` = as many as fit."""
+
+    l2_weight: float = 0.1
+    msssim_weight: float = 1.0
+    msssim_scales: int | None = None
+    msssim_window: int = 11
+
+    def __post_init__(self) -> None:
+        if self.l2_weight < 0 or self.msssim_weight < 0:
+            raise ConfigError(f"loss weights must be non-negative, got {self}")
+        if self.msssim_scales is not None and not 1 <= self.msssim_scales <= 5:
+            raise ConfigError(f"msssim_scales must be 1..5 or null, got {self.msssim_scales}")
+        if self.msssim_window <= 0 or self.msssim_window % 2 == 0:
+            raise ConfigError(f"msssim_window must be a positive odd number, got {self.msssim_window}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "LossConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown LossConfig keys {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass
+class LossTerms:
+    total: Tensor
+    ce: Tensor
+    l2: Tensor | None
+    msssim: Tensor | None   # the MS-SSIM value (the cost term is 1 - msssim)
+
+    def as_floats(self) -> dict[str, float]:
+        return {k: float(v.detach()) for k, v in (("loss", self.total), ("ce", self.ce),
+                                                   ("l2", self.l2), ("msssim", self.msssim))
+                if v is not None}
+
+
+def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | None = None,
+             compensation: Tensor | None = None, config: LossConfig = LossConfig()) -> LossTerms:
+    """The paper's cost for one rollout: ``logits``, ``target``, ``visible`` (and for Diff
+    models ``inputs``, ``compensation``) all ``(N, S, H, W)``, step ``j`` predicting
+    ``target[:, j]``."""
+    if not (logits.shape == target.shape == visible.shape):
+        raise ValueError(f"logits {tuple(logits.shape)}, target {tuple(target.shape)} and visible "
+                         f"{tuple(visible.shape)} must have one shape")
+    ce = balanced_bce(logits, target, visible)
+    if compensation is None:
+        return LossTerms(ce, ce, None, None)
+    if inputs is None or inputs.shape != compensation.shape or compensation.shape != target.shape:
+        raise ValueError("Diff losses need inputs and compensation shaped like the target")
+    l2 = compensation.square().mean()
+    n, s, h, w = target.shape
+    value = ms_ssim((inputs + compensation).reshape(n * s, 1, h, w), target.reshape(n * s, 1, h, w),
+                    scales=config.msssim_scales, window=config.msssim_window).mean()
+    total = ce + config.l2_weight * l2 + config.msssim_weight * (1.0 - value)
+    return LossTerms(total, ce, l2, value)
