@@ -1,0 +1,312 @@
+"""One lidar scan to an occupancy grid and its visibility mask, in that scan's sensor frame.
+
+Steps (every knob is a field of :class:`PreprocessConfig`; grid layout from
+:mod:`ogm_infer.geometry`):
+
+1. **Crop.** Points inside the rectangle spanned by the grid and the sensor, widened by
+   ``ground_margin`` so that ground blocks at the grid's edges have neighbours and obstacles a
+   little beyond the far edge still end rays; points nearer than ``blind_radius`` (the car's own
+   body and the ring the lowest beam cannot reach) or farther than ``max_range`` are dropped.
+2. **Local ground.** A flat height threshold fails on real streets: on the KITTI sample the road
+   climbs to the left and a flat plane at ``-sensor_height`` turns the far ground into rings of
+   "obstacles". Instead the ground height is estimated per square block of ``ground_block_size``
+   metres as the lowest return in it, then made robust: blocks without returns take their nearest
+   measured neighbour's value, a median filter over blocks removes single-block outliers (a stray
+   return below the road, a block seen only on a car's flank), and no block may rise more than
+   ``ground_max_step`` above its lowest neighbour, repeated ``ground_step_passes`` times (blocks
+   covered by a vehicle or a hedge that hides the road under it). Each point's ground is the
+   bilinear interpolation of the block map at its position, so slopes do not step at block edges.
+   ``ground_method="flat"`` is the naive ground plane at ``-sensor_height``, kept for comparison.
+3. **Occupancy.** Points between ``height_min`` and ``height_max`` above their local ground are
+   obstacles; a cell with at least ``min_points_per_cell`` of them is occupied.
+4. **Visibility by ray casting.** Azimuth is split into ``azimuth_bins`` bins around the sensor.
+   Per bin, the range of the first obstacle return (after a min-filter over
+   ``ray_dilation_bins`` neighbouring bins, so that a thin pole or a sparsely sampled flank still
+   blocks the rays beside it) ends the ray: cells up to it are free, cells behind it unknown. In a
+   bin without obstacle returns, cells are free up to the farthest ground return and unknown
+   beyond. A cell that holds obstacle returns was observed and is visible even when a nearer hit
+   in its bin (or a dilated neighbour's) shadows its centre. The blind ring and cells beyond
+   ``max_range`` are unknown.
+5. **Camera field of view.** As in the paper, a constant occlusion pattern: cells whose centre
+   lies outside the front camera's horizontal field of view (``fov_center_deg`` +-
+   ``fov_width_deg / 2``, azimuth counter-clockwise from the sensor's +x) are unknown and their
+   occupancy is removed.
+
+The per-cell polar coordinates and masks depend only on the ``GridSpec`` and the configuration,
+so :class:`GridBuilder` computes them once; :func:`scan_to_grid` is a convenience wrapper for a
+single scan.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .geometry import GridSpec
+
+GROUND_METHODS = ("blocks", "flat")
+
+
+class InvalidScan(ValueError):
+    """A scan that is not a finite ``(N, 4)`` float32 array of x, y, z, reflectance."""
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """Every knob of scan -> grid. Defaults are KITTI's (Velodyne HDL-64E on the roof, camera 2).
+
+    Lengths in metres in the sensor frame, angles in degrees. Written into the dataset manifest
+    and every exported graph's metadata; the runtime refuses a model whose configuration differs.
+    """
+
+    sensor_height: float = 1.73         # lidar above the road; the flat ground plane's depth
+    ground_method: str = "blocks"       # "blocks" (local ground, see module doc) or "flat"
+    ground_block_size: float = 1.0
+    ground_margin: float = 6.0          # ground blocks (and obstacles) kept beyond the grid edges
+    ground_median_size: int = 3         # median filter over blocks, 1 = off (OpenCV allows 3, 5)
+    ground_max_step: float = 0.3        # a block's ground may rise this much above its lowest neighbour
+    ground_step_passes: int = 2
+    height_min: float = 0.25            # obstacle band above local ground: kerbs stay ground ...
+    height_max: float = 2.5             # ... tree canopies and overhangs above a car are ignored
+    min_points_per_cell: int = 1
+    blind_radius: float = 3.5           # HDL-64E's lowest beam meets the road about 3.7 m out
+    max_range: float = 80.0
+    fov_center_deg: float = -0.49       # KITTI cam 2 on the sample (KittiCalib.camera_fov)
+    fov_width_deg: float = 81.43
+    azimuth_bins: int = 1440            # 0.25 deg: about one cell wide at 45 m
+    ray_dilation_bins: int = 1
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.ground_method not in GROUND_METHODS:
+            problems.append(f"ground_method must be one of {GROUND_METHODS}, got {self.ground_method!r}")
+        for name in ("sensor_height", "ground_block_size", "ground_max_step", "max_range",
+                     "fov_width_deg"):
+            if not getattr(self, name) > 0:
+                problems.append(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("ground_margin", "blind_radius", "height_min", "ground_step_passes",
+                     "ray_dilation_bins"):
+            if not getattr(self, name) >= 0:
+                problems.append(f"{name} must be non-negative, got {getattr(self, name)}")
+        if self.ground_median_size not in (1, 3, 5):
+            problems.append(f"ground_median_size must be 1, 3 or 5, got {self.ground_median_size}")
+        if not self.height_max > self.height_min:
+            problems.append(f"height_max ({self.height_max}) must exceed height_min ({self.height_min})")
+        if not self.max_range > self.blind_radius:
+            problems.append(f"max_range ({self.max_range}) must exceed blind_radius ({self.blind_radius})")
+        if self.fov_width_deg > 360:
+            problems.append(f"fov_width_deg must be at most 360, got {self.fov_width_deg}")
+        if self.min_points_per_cell < 1:
+            problems.append(f"min_points_per_cell must be at least 1, got {self.min_points_per_cell}")
+        if self.azimuth_bins < 8:
+            problems.append(f"azimuth_bins must be at least 8, got {self.azimuth_bins}")
+        if not all(math.isfinite(float(getattr(self, f.name))) for f in fields(self)
+                   if f.type != "str"):
+            problems.append("every numeric field must be finite")
+        if problems:
+            raise ValueError("invalid PreprocessConfig: " + "; ".join(problems))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "PreprocessConfig":
+        """Inverse of :meth:`to_dict`. Missing keys take the defaults; unknown keys are an error,
+        because a configuration this code does not understand cannot be reproduced."""
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise ValueError(f"unknown PreprocessConfig keys: {unknown}")
+        casts = {"float": float, "int": int, "str": str}
+        kwargs = {}
+        for name, value in d.items():
+            cast = casts[known[name].type]
+            if cast is int and isinstance(value, float) and not value.is_integer():
+                raise ValueError(f"PreprocessConfig.{name} must be an integer, got {value}")
+            kwargs[name] = cast(value)
+        return cls(**kwargs)
+
+
+@dataclass
+class GridFrame:
+    """One scan's grid in its own sensor frame: ``occupied`` and ``visible``, ``(H, W)`` bool.
+
+    ``occupied`` is only ever true where ``visible`` is; unknown cells are not occupied."""
+
+    occupied: np.ndarray
+    visible: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("occupied", "visible"):
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.dtype != bool or a.ndim != 2:
+                raise ValueError(f"GridFrame.{name} must be a 2-D bool array, got "
+                                 f"{getattr(a, 'dtype', type(a))} {getattr(a, 'shape', '')}")
+        if self.occupied.shape != self.visible.shape:
+            raise ValueError(f"GridFrame occupied {self.occupied.shape} and visible "
+                             f"{self.visible.shape} differ in shape")
+
+    def input_grid(self) -> np.ndarray:
+        """The model's input encoding: ``float32(occupied & visible)`` (unknown encoded as free)."""
+        return (self.occupied & self.visible).astype(np.float32)
+
+
+def validate_scan(points: Any) -> np.ndarray:
+    """Return ``points`` if it is a finite ``(N, 4)`` float32 array, else raise :class:`InvalidScan`."""
+    if not isinstance(points, np.ndarray):
+        raise InvalidScan(f"a scan must be a numpy array, got {type(points).__name__}")
+    if points.ndim != 2 or points.shape[1] != 4:
+        raise InvalidScan(f"a scan must have shape (N, 4) (x, y, z, reflectance), got {points.shape}")
+    if points.dtype != np.float32:
+        raise InvalidScan(f"a scan must be float32, got {points.dtype} (use points.astype(np.float32))")
+    if not np.isfinite(points).all():
+        bad = int((~np.isfinite(points)).any(axis=1).sum())
+        raise InvalidScan(f"a scan must be finite: {bad} of {len(points)} points hold NaN or inf")
+    return points
+
+
+class GridBuilder:
+    """Scan -> :class:`GridFrame` for one ``GridSpec`` and configuration; reuse it across scans.
+
+    Points are binned once into a *raster*: the grid's own cells, extended by the ground margin
+    (and to the sensor, if the grid does not contain it). Ground blocks, the per-cell ground
+    height and occupancy all live on that raster, so each point needs one cell index."""
+
+    def __init__(self, spec: GridSpec, config: PreprocessConfig | None = None) -> None:
+        self.spec = spec
+        self.config = config = config if config is not None else PreprocessConfig()
+        r = spec.resolution
+        self._bin_scale = config.azimuth_bins / (2.0 * math.pi)
+
+        xc, yc = spec.cell_centers()
+        cell_range = np.hypot(xc, yc)
+        cell_az = np.arctan2(yc, xc)
+        self._cell_range = cell_range.astype(np.float32).ravel()
+        self._cell_bin = self._azimuth_bin(cell_az).ravel()
+        off_axis = np.abs((cell_az - math.radians(config.fov_center_deg) + math.pi)
+                          % (2.0 * math.pi) - math.pi)
+        in_fov = off_axis <= math.radians(config.fov_width_deg) / 2.0
+        self._observable = (in_fov & (cell_range >= config.blind_radius)
+                            & (cell_range <= config.max_range))
+
+        # Raster padding in cells: the margin, plus whatever reaches the sensor (x = y = 0).
+        m = math.ceil(config.ground_margin / r - 1e-9)
+        self._pad_top = m + max(0, math.ceil(-spec.x_max / r))
+        self._pad_left = m + max(0, math.ceil(-spec.y_max / r))
+        pad_bottom = m + max(0, math.ceil(spec.x_min / r))
+        pad_right = m + max(0, math.ceil(spec.y_min / r))
+        self._raster = (self._pad_top + spec.rows + pad_bottom, self._pad_left + spec.cols + pad_right)
+        self._hi_x = spec.x_max + self._pad_top * r
+        self._hi_y = spec.y_max + self._pad_left * r
+        # The crop is a hair inside the raster so that float32 rounding cannot index past it.
+        eps = 1e-3 * r
+        self._crop = (self._hi_x - self._raster[0] * r + eps, self._hi_x - eps,
+                      self._hi_y - self._raster[1] * r + eps, self._hi_y - eps)
+
+        # Ground blocks tile the raster from its far/left corner; each raster cell belongs to the
+        # block holding its centre and samples the block map bilinearly (block centres at integers).
+        b = config.ground_block_size
+        self._blocks = (max(2, math.ceil(self._raster[0] * r / b - 1e-9)),
+                        max(2, math.ceil(self._raster[1] * r / b - 1e-9)))
+        u = (np.arange(self._raster[0]) + 0.5) * (r / b)
+        v = (np.arange(self._raster[1]) + 0.5) * (r / b)
+        bu = np.minimum(u.astype(np.int64), self._blocks[0] - 1)
+        bv = np.minimum(v.astype(np.int64), self._blocks[1] - 1)
+        self._block_of_cell = (bu[:, None] * self._blocks[1] + bv[None, :]).astype(np.intp).ravel()
+        map_v, map_u = np.meshgrid((v - 0.5).astype(np.float32), (u - 0.5).astype(np.float32))
+        self._block_map = (map_v, map_u)
+
+    def _azimuth_bin(self, az: np.ndarray) -> np.ndarray:
+        b = ((az + math.pi) * self._bin_scale).astype(np.intp)
+        # az == pi exactly lands one past the last bin; it is the same direction as bin 0.
+        b[b >= self.config.azimuth_bins] = 0
+        return b
+
+    def __call__(self, points: np.ndarray) -> GridFrame:
+        validate_scan(points)
+        cfg, spec = self.config, self.spec
+        # Contiguous coordinate rows: numpy runs several times faster on them than on columns.
+        x, y, z = np.ascontiguousarray(points[:, :3].T)
+        r2 = x * x + y * y
+        lo_x, hi_x, lo_y, hi_y = self._crop
+        keep = ((x > lo_x) & (x < hi_x) & (y > lo_y) & (y < hi_y)
+                & (r2 >= cfg.blind_radius ** 2) & (r2 <= cfg.max_range ** 2))
+        x, y, z, r2 = x[keep], y[keep], z[keep], r2[keep]
+        inv_r = 1.0 / spec.resolution
+        cell = (((self._hi_x - x) * inv_r).astype(np.intp) * self._raster[1]
+                + ((self._hi_y - y) * inv_r).astype(np.intp))
+
+        above = z - self._ground_height(cell, z)
+        obstacle = (above >= cfg.height_min) & (above <= cfg.height_max)
+        ground = above < cfg.height_min
+
+        occupied = self._occupied_cells(cell[obstacle])
+        reach = self._ray_reach(x[obstacle], y[obstacle], r2[obstacle],
+                                x[ground], y[ground], r2[ground])
+        visible = (self._cell_range <= reach[self._cell_bin]).reshape(spec.shape)
+        visible &= self._observable
+        visible |= occupied
+        return GridFrame(occupied, visible)
+
+    # --- ground -------------------------------------------------------------------------------
+    def _ground_height(self, cell: np.ndarray, z: np.ndarray) -> np.ndarray | float:
+        """Local ground height under each point (``cell``: raster indices)."""
+        cfg = self.config
+        if cfg.ground_method == "flat":
+            return -cfg.sensor_height
+        lowest = np.full(self._blocks[0] * self._blocks[1], np.inf, dtype=np.float32)
+        np.minimum.at(lowest, self._block_of_cell[cell], z)
+        blocks = self._smooth_ground(lowest.reshape(self._blocks))
+        per_cell = cv2.remap(blocks, *self._block_map, interpolation=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+        return per_cell.ravel()[cell]
+
+    def _smooth_ground(self, lowest: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        measured = np.isfinite(lowest)
+        if not measured.any():
+            return np.full(lowest.shape, -cfg.sensor_height, dtype=np.float32)
+        # Each empty block takes the value of its nearest measured block.
+        _, labels = cv2.distanceTransformWithLabels((~measured).view(np.uint8), cv2.DIST_L2, 3,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+        lut = np.zeros(int(labels.max()) + 1, dtype=np.float32)
+        lut[labels[measured]] = lowest[measured]
+        g = lut[labels]
+        if cfg.ground_median_size > 1:
+            g = cv2.medianBlur(g, cfg.ground_median_size)
+        kernel = np.ones((3, 3), np.uint8)
+        step = np.float32(cfg.ground_max_step)
+        for _ in range(cfg.ground_step_passes):
+            g = np.minimum(g, cv2.erode(g, kernel, borderType=cv2.BORDER_REPLICATE) + step)
+        return g
+
+    # --- occupancy and rays -------------------------------------------------------------------
+    def _occupied_cells(self, cell: np.ndarray) -> np.ndarray:
+        spec = self.spec
+        counts = np.bincount(cell, minlength=self._raster[0] * self._raster[1]).reshape(self._raster)
+        counts = counts[self._pad_top:self._pad_top + spec.rows,
+                        self._pad_left:self._pad_left + spec.cols]
+        return (counts >= self.config.min_points_per_cell) & self._observable
+
+    def _ray_reach(self, xo: np.ndarray, yo: np.ndarray, r2o: np.ndarray,
+                   xg: np.ndarray, yg: np.ndarray, r2g: np.ndarray) -> np.ndarray:
+        """Per azimuth bin, the range up to which cells are free."""
+        n = self.config.azimuth_bins
+        first_hit = np.full(n, np.inf, dtype=np.float32)
+        np.minimum.at(first_hit, self._azimuth_bin(np.arctan2(yo, xo)), np.sqrt(r2o))
+        blocked = first_hit.copy()
+        for s in range(1, self.config.ray_dilation_bins + 1):
+            blocked = np.minimum(blocked, np.minimum(np.roll(first_hit, s), np.roll(first_hit, -s)))
+        farthest_ground = np.zeros(n, dtype=np.float32)
+        np.maximum.at(farthest_ground, self._azimuth_bin(np.arctan2(yg, xg)), np.sqrt(r2g))
+        return np.where(np.isfinite(blocked), blocked, farthest_ground)
+
+
+def scan_to_grid(points: np.ndarray, spec: GridSpec, config: PreprocessConfig) -> GridFrame:
+    """One scan to its :class:`GridFrame`. For a stream of scans, build one :class:`GridBuilder`
+    and call it per scan: it keeps the per-cell geometry between calls."""
+    return GridBuilder(spec, config)(points)
