@@ -320,7 +320,12 @@ def build_dataset(drive_dirs: list[Path], out_dir: str | Path, spec: GridSpec,
             with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool:
                 futures = {pool.submit(_run_chunk, c, spec, config, out_dir, length, t0_index): c
                            for c in chunks}
-                for f in as_completed(futures):
-                    records += f.result()
-                    bar.update(len(futures[f].starts))
+                try:
+                    for f in as_completed(futures):
+                        records += f.result()
+                        bar.update(len(futures[f].starts))
+                except BaseException:
+                    # finished segments stay on disk (a re-run skips them); queued work is dropped
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
     return write_manifest(out_dir, header, records)

@@ -7,7 +7,7 @@ import pytest
 from kitti_copy import copy_drive
 from ogm_infer.cli import prepare, render
 from ogm_infer.geometry import GridSpec
-from ogm_infer.kitti import KittiDrive
+from ogm_infer.kitti import KittiDrive, KittiFormatError, SensorGeometry
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_infer.segments import (DatasetError, build_dataset, build_drive_segments,
                                 frames_to_common_frame, read_manifest, read_segment,
@@ -139,6 +139,26 @@ def test_dataset_manifest_and_workers(kitti_root, drive, tmp_path):
     other = PreprocessConfig.from_dict(dict(config.to_dict(), height_min=0.4))
     with pytest.raises(DatasetError, match="built with another preprocess"):
         build_dataset([drive.path], tmp_path / "a", SMALL, other, source, progress=False)
+
+
+def test_bad_scan_stops_the_build_with_its_file_named(kitti_root, tmp_path):
+    drive_dir = copy_drive(kitti_root, tmp_path / "kitti", frames=20)
+    bad = drive_dir / "velodyne_points" / "data" / "0000000007.bin"
+    data = bad.read_bytes()
+    bad.unlink()
+    bad.write_bytes(data[:-4])
+    with pytest.raises(KittiFormatError, match="0000000007.bin: size"):
+        build_dataset([drive_dir], tmp_path / "out", SMALL, PreprocessConfig(), {}, workers=2,
+                      progress=False)
+    assert not (tmp_path / "out" / "manifest.json").exists()
+
+
+def test_fov_mismatch_warns(drive, tmp_path):
+    geometry = SensorGeometry.from_dict(dict(SensorGeometry.from_calib(drive.calib).to_dict(),
+                                             fov_width_deg=120.0))
+    with pytest.warns(UserWarning, match="camera field of view from the calibration"):
+        build_dataset([drive.path], tmp_path, SMALL, PreprocessConfig(), {}, geometry=geometry,
+                      progress=False)
 
 
 def test_read_segment_rejects_bad_files(tmp_path):
