@@ -1,0 +1,42 @@
+# ogm-serve runtime image: onnxruntime, no torch. Build from the repository root:
+#
+#   docker build -t ogm-serve .                                  # python:3.11-slim base
+#   docker build --build-arg BASE=ogm-base:bookworm -t ogm-serve .   # any Debian-like base with python3 + venv
+#
+# pip reads an extra CA bundle from the optional build secret "pipcert" (BuildKit:
+# --secret id=pipcert,src=/path/ca.crt); it is mounted for the install step only and stays out
+# of the image. scripts/docker_check.sh builds and checks the image end to end.
+#
+# Model: the export shipped inside the package (ogm_infer/default_model) when the build context
+# has one; or mount an export directory and point OGM_MODEL_DIR at it:
+#   docker run -v /path/export:/models/m:ro -e OGM_MODEL_DIR=/models/m -p 8000:8000 ogm-serve
+ARG BASE=python:3.11-slim
+
+FROM ${BASE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python3 -m venv /opt/venv
+COPY pyproject.toml README.md /src/
+COPY ogm_infer /src/ogm_infer
+COPY models /src/models
+COPY export /src/export
+COPY service /src/service
+# The lean runtime install of the README: numpy, OpenCV, onnxruntime, FastAPI, uvicorn; no torch.
+RUN --mount=type=secret,id=pipcert \
+    if [ -s /run/secrets/pipcert ]; then export PIP_CERT=/run/secrets/pipcert; fi; \
+    /opt/venv/bin/pip install "/src[serve]" \
+    && ! /opt/venv/bin/python -c "import torch" 2>/dev/null \
+    && /opt/venv/bin/python -c "import ogm_service.app, ogm_infer"
+
+FROM ${BASE}
+COPY --from=build /opt/venv /opt/venv
+RUN useradd --system --uid 10001 --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin ogm
+USER 10001:10001
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    OGM_HOST=0.0.0.0 \
+    OGM_PORT=8000
+EXPOSE 8000
+HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/v2/health/ready' % os.environ.get('OGM_PORT', '8000'), timeout=2)"]
+ENTRYPOINT ["ogm-serve"]

@@ -1,0 +1,126 @@
+"""The models the service offers, and how the service calls the runtime.
+
+Each model is loaded once (one :class:`~ogm_infer.predictor.StreamingPredictor` whose
+onnxruntime sessions every stream of that model shares through ``new_stream``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ogm_infer import predictor as rt
+from ogm_infer.model_dir import resolve_export_dir
+
+from .codec import Scan
+from .settings import ModelSource, ServiceSettings
+
+DEFAULT_NAME = "default"
+
+
+class UnknownModel(KeyError):
+    def __init__(self, name: str, known: list[str]) -> None:
+        super().__init__(name)
+        self.name, self.known = name, known
+
+    def __str__(self) -> str:
+        return f"no model {self.name!r}; this service offers {self.known}"
+
+
+@dataclass
+class ModelEntry:
+    name: str
+    path: Path
+    prototype: rt.StreamingPredictor
+
+    @property
+    def version(self) -> str:
+        """Short digest of the export's files (their sha256 in the manifest)."""
+        files = self.prototype.model.manifest.get("files", {})
+        blob = "".join(f"{k}={files[k]};" for k in sorted(files))
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+    def new_predictor(self, mode: str) -> rt.StreamingPredictor:
+        return self.prototype.new_stream(rt.StreamConfig(mode=mode))
+
+    def kserve_metadata(self) -> dict[str, Any]:
+        m = self.prototype.model.metadata
+        H, W = m.grid_spec.shape
+        outputs = [{"name": "probs", "datatype": "FP32", "shape": [m.tau_p, H, W]},
+                   {"name": "no_evidence", "datatype": "BOOL", "shape": [H, W]},
+                   {"name": "timestamps", "datatype": "FP64", "shape": [m.tau_p]}]
+        if m.is_diff:
+            outputs.append({"name": "compensation", "datatype": "FP32", "shape": [m.tau_p, H, W]})
+        return {
+            "name": self.name, "versions": [self.version], "platform": "onnxruntime_onnx",
+            "inputs": [{"name": "points", "datatype": "FP32", "shape": [-1, 4]},
+                       {"name": "pose", "datatype": "FP64", "shape": [3]},
+                       {"name": "timestamp", "datatype": "FP64", "shape": [1]}],
+            "outputs": outputs,
+            "parameters": {"model_kind": m.model_kind, "features": m.features,
+                           "feedback": m.feedback, "tau_i": m.tau_i, "tau_p": m.tau_p,
+                           "dt": m.dt, "grid_spec": m.grid_spec.to_dict(),
+                           "preprocess": m.preprocess, "modes": list(rt.MODES),
+                           "package_version": m.package_version},
+        }
+
+
+class ModelCatalog:
+    def __init__(self, settings: ServiceSettings) -> None:
+        self._sources = settings.models or (ModelSource(DEFAULT_NAME, ""),)
+        self._threads = settings.threads
+        self._backend = settings.backend
+        self._entries: dict[str, ModelEntry] = {}
+
+    @property
+    def default_name(self) -> str:
+        return self._sources[0].name
+
+    @property
+    def loaded(self) -> bool:
+        return bool(self._entries)
+
+    def load(self) -> None:
+        """Load every model (blocking); again is a no-op. Raises the runtime's
+        ExportFormatError naming a bad directory."""
+        if self._entries:
+            return
+        entries = {}
+        for src in self._sources:
+            path = resolve_export_dir(src.path or None)
+            proto = rt.StreamingPredictor.from_export_dir(str(path), threads=self._threads,
+                                                          backend=self._backend)
+            entries[src.name] = ModelEntry(src.name, path, proto)
+        self._entries = entries
+
+    def names(self) -> list[str]:
+        return [s.name for s in self._sources]
+
+    def get(self, name: str) -> ModelEntry:
+        try:
+            return self._entries[name]
+        except KeyError:
+            raise UnknownModel(name, self.names()) from None
+
+    @staticmethod
+    def execute(predictor: rt.StreamingPredictor, scans: list[Scan]) -> list[Any]:
+        """Push a stream's batch in order (see :mod:`ogm_service.scheduler`): per scan its
+        PushResult, or the StreamError the runtime raised (which left the stream unchanged)."""
+        out: list[Any] = []
+        for s in scans:
+            try:
+                out.append(predictor.push(s.points, s.pose, s.timestamp))
+            except rt.StreamError as e:
+                out.append(e)
+        return out
+
+
+def classify(exc: Exception) -> tuple[int, str]:
+    """HTTP status and metrics reason of an error the runtime raised for one scan."""
+    if isinstance(exc, (rt.NonMonotonicTimestamp, rt.PoseJump)):
+        return 409, type(exc).__name__
+    if isinstance(exc, (rt.StreamError, ValueError)):
+        return 422, type(exc).__name__
+    return 500, "internal"

@@ -1,0 +1,90 @@
+"""``ogm-serve``: run the HTTP service with uvicorn.
+
+Settings come from defaults, then ``OGM_*`` environment variables, then flags. The bearer token is
+read from ``OGM_TOKEN`` or a file (``--token-file``), never from a flag, so that it does not show
+in the process list.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from .settings import MODES, ModelSource, ServiceSettings, SettingsError
+
+log = logging.getLogger("ogm_service")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="ogm-serve", description="Serve occupancy grid forecasts over HTTP (FastAPI + "
+        "uvicorn). Every flag also reads OGM_<NAME> from the environment (flags win).")
+    # Defaults are None so that an absent flag leaves the environment's value in place.
+    p.add_argument("--host", help="bind address (default 127.0.0.1: loopback only)")
+    p.add_argument("--port", type=int, help="TCP port (default 8000)")
+    p.add_argument("--model-dir", action="append", metavar="[NAME=]DIR",
+                   help="export directory of ogm-export; repeat to serve several models, the "
+                        "first is the default (OGM_MODEL_DIR, os.pathsep-separated; default: the "
+                        "model shipped with ogm_infer)")
+    p.add_argument("--mode", dest="default_mode", choices=MODES,
+                   help="default stream mode (default exact)")
+    p.add_argument("--backend", help="runtime backend (default onnxruntime)")
+    p.add_argument("--threads", type=int, help="onnxruntime threads per stream (default 1)")
+    p.add_argument("--workers", type=int, help="inference threads (default 2)")
+    p.add_argument("--max-queue", type=int, help="scans waiting over all streams before 503")
+    p.add_argument("--max-pending-per-stream", type=int,
+                   help="scans waiting on one stream before 429")
+    p.add_argument("--max-streams", type=int, help="open streams at most (default 32)")
+    p.add_argument("--stream-ttl-s", type=float, help="idle seconds before a stream closes")
+    p.add_argument("--max-points", type=int, help="points per scan at most")
+    p.add_argument("--max-body-bytes", type=int, help="push body size limit")
+    p.add_argument("--retry-after-s", type=int, help="Retry-After of 429/503 answers")
+    p.add_argument("--frame-id", help="default sensor frame name in ROS headers")
+    p.add_argument("--token-file", type=Path,
+                   help="file holding the bearer token for every non-health route "
+                        "(or set OGM_TOKEN)")
+    p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"))
+    return p
+
+
+def settings_from(argv: Sequence[str] | None, environ: dict[str, str]) -> ServiceSettings:
+    args = build_parser().parse_args(argv)
+    settings = ServiceSettings.from_env(environ)
+    flags = {k: v for k, v in vars(args).items()
+             if v is not None and k not in ("model_dir", "token_file")}
+    if args.model_dir:
+        flags["models"] = tuple(ModelSource.parse(m) for m in args.model_dir)
+    if args.token_file is not None:
+        try:
+            flags["token"] = args.token_file.read_text().strip()
+        except OSError as e:
+            raise SettingsError(f"--token-file {args.token_file}: {e.strerror}") from None
+    return ServiceSettings.from_dict({**settings.to_dict(), **flags})
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        settings = settings_from(argv, dict(os.environ))
+    except SettingsError as e:
+        print(f"ogm-serve: {e}", file=sys.stderr)
+        return 2
+    import uvicorn
+
+    from .app import create_app
+
+    logging.basicConfig(level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    log.info("settings %s", settings.redacted())
+    # One process: streams and their recurrent state live in memory, so uvicorn workers > 1
+    # would split streams across processes.
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
+                log_level=settings.log_level, access_log=False, timeout_graceful_shutdown=5)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,158 @@
+"""Inference off the event loop, with an overload policy.
+
+* A fixed pool of ``workers`` threads runs the predictors; the event loop only parses, queues and
+  answers. At most ``max_queue`` scans wait over all streams (more: :class:`QueueFull`, answered
+  503 + Retry-After), at most ``max_pending_per_stream`` on one stream (more:
+  :class:`StreamBacklog`, 429 + Retry-After).
+* One stream's scans run one batch at a time, in arrival order, so pushes to a stream are
+  serialised and never interleave.
+* Latest scan wins: when scans pile up on a stream while its previous batch runs, the next batch
+  takes all of them; every scan in it is *observed* (its grid enters the history, and in
+  incremental mode the recurrent state steps through it) but only the newest is *forecast*. The
+  older ones are answered ``superseded`` with no forecast. So a client that outruns the model gets
+  the freshest prediction at the model's pace, and no scan is lost from the history.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from .codec import Scan
+from .metrics import ServiceMetrics
+from .registry import Stream
+
+
+class QueueFull(RuntimeError):
+    """The service-wide inference queue is full."""
+
+
+class StreamBacklog(RuntimeError):
+    """Too many scans wait on one stream."""
+
+
+class StreamClosed(RuntimeError):
+    """The stream was deleted while the scan waited."""
+
+
+@dataclass
+class Outcome:
+    """What happened to one scan: ``status`` is ``forecast``, ``warming_up`` (observed, not
+    enough history for a forecast yet) or ``superseded`` (observed, a newer scan of the same batch
+    was forecast; its own forecast, if computed, is dropped); ``result`` is the runtime's
+    PushResult."""
+
+    status: str
+    result: Any
+    superseded: bool
+    frames_seen: int
+    queue_s: float
+    inference_s: float
+
+
+@dataclass
+class Job:
+    scan: Scan
+    accepted_at: float
+    future: asyncio.Future
+
+
+# ``execute(predictor, scans)`` observes every scan in order; returns one entry per scan: the
+# runtime's PushResult or the exception it raised for that scan (the stream then unchanged).
+Execute = Callable[[Any, list[Scan]], list[Any]]
+
+
+class InferenceScheduler:
+    def __init__(self, workers: int, max_queue: int, max_pending_per_stream: int,
+                 execute: Execute, metrics: ServiceMetrics) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ogm-infer")
+        self.max_queue = max_queue
+        self.max_pending_per_stream = max_pending_per_stream
+        self._execute = execute
+        self._metrics = metrics
+        self.queued = 0
+        self._tasks: set[asyncio.Task] = set()
+
+    async def run_blocking(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run other blocking runtime work (loading a predictor) on the same pool."""
+        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+
+    def submit(self, stream: Stream, scan: Scan) -> asyncio.Future:
+        """Queue a scan on its stream; the future resolves to an :class:`Outcome` or raises the
+        runtime's error for that scan (the stream is then unchanged)."""
+        if self.queued >= self.max_queue:
+            raise QueueFull(f"inference queue full ({self.max_queue} scans waiting)")
+        if len(stream.pending) >= self.max_pending_per_stream:
+            raise StreamBacklog(f"stream {stream.id} has {len(stream.pending)} scans waiting; "
+                                "send slower or wait for the forecasts")
+        loop = asyncio.get_running_loop()
+        job = Job(scan=scan, accepted_at=time.perf_counter(), future=loop.create_future())
+        stream.pending.append(job)
+        self._set_queued(self.queued + 1)
+        if not stream.running:
+            task = loop.create_task(self._drain(stream))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+        return job.future
+
+    def cancel(self, stream: Stream) -> None:
+        """Fail the scans still waiting on a deleted stream (its running batch completes)."""
+        while stream.pending:
+            job = stream.pending.popleft()
+            self._set_queued(self.queued - 1)
+            if not job.future.done():
+                job.future.set_exception(StreamClosed(f"stream {stream.id} was deleted"))
+
+    async def _drain(self, stream: Stream) -> None:
+        loop = asyncio.get_running_loop()
+        while stream.pending and not stream.closed:
+            batch = list(stream.pending)
+            stream.pending.clear()
+            stream.running = batch
+            start = time.perf_counter()
+            for job in batch:
+                self._metrics.queue_wait.observe(start - job.accepted_at)
+            try:
+                results = await loop.run_in_executor(self._pool, self._execute, stream.predictor,
+                                                     [j.scan for j in batch])
+            except BaseException as exc:  # the runtime broke, not the input: fail the batch
+                results = [exc] * len(batch)
+            elapsed = time.perf_counter() - start
+            self._metrics.inference_time.labels(stream.model, stream.mode).observe(elapsed)
+            stream.running = []
+            self._set_queued(self.queued - len(batch))
+            ok = [i for i, r in enumerate(results) if not isinstance(r, BaseException)]
+            newest = ok[-1] if ok else None
+            for i, (job, res) in enumerate(zip(batch, results)):
+                self._settle(stream, job, res, i != newest, start, elapsed)
+
+    def _settle(self, stream: Stream, job: Job, res: Any, superseded: bool, start: float,
+                elapsed: float) -> None:
+        if isinstance(res, BaseException):
+            if not job.future.done():
+                job.future.set_exception(res)
+            return
+        stream.observed_timestamp = job.scan.timestamp
+        stream.frames_seen = res.frames_seen
+        if superseded:
+            status = "superseded"
+            stream.skipped += 1
+        else:
+            status = "forecast" if res.forecast is not None else "warming_up"
+        self._metrics.scans.labels(status).inc()
+        if not job.future.done():
+            job.future.set_result(Outcome(status=status, result=res, superseded=superseded,
+                                          frames_seen=res.frames_seen,
+                                          queue_s=start - job.accepted_at, inference_s=elapsed))
+
+    def _set_queued(self, n: int) -> None:
+        self.queued = n
+        self._metrics.queued_scans.set(n)
+
+    def shutdown(self) -> None:
+        for t in list(self._tasks):
+            t.cancel()
+        self._pool.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,199 @@
+"""Pydantic models of the JSON bodies: they validate the small requests and document every shape
+in the OpenAPI schema (``/openapi.json``). Push bodies are parsed by :mod:`ogm_service.codec`
+(binary, or JSON too large for per-point validation); their models here are for the schema."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class ErrorBody(BaseModel):
+    error: str = Field(description="What was wrong, in words")
+
+
+class Pose(Strict):
+    """The sensor's (Velodyne's) pose in a fixed world frame: ``p_world = R(yaw) p_sensor + (x, y)``
+    (ogm_infer.geometry)."""
+
+    x: float = Field(description="metres")
+    y: float = Field(description="metres")
+    yaw: float = Field(description="radians, counter-clockwise about +z")
+
+
+class CreateStream(Strict):
+    model: str | None = Field(None, description="Model name (GET /v2/models/{name}); default: "
+                              "the service's first model")
+    mode: Literal["exact", "incremental"] | None = Field(
+        None, description="exact: re-run the model over the last tau_I warped grids at every "
+        "scan; incremental: carry the recurrent state from scan to scan (warped)")
+    frame_id: str | None = Field(None, max_length=128,
+                                 description="Name of the sensor frame, for ROS headers")
+
+
+class StreamInfo(BaseModel):
+    stream_id: str
+    model: str
+    mode: str
+    frame_id: str
+    frames_seen: int = Field(description="Scans observed so far (superseded ones included)")
+    scans_superseded: int = Field(description="Scans observed without their own forecast "
+                                  "because a newer scan was waiting (latest scan wins)")
+    last_timestamp: float | None = Field(description="A push must have a later timestamp")
+    pending: int = Field(description="Scans queued or running")
+    created_at: float = Field(description="Unix time")
+    idle_s: float
+    expires_in_s: float = Field(description="Seconds until the idle TTL closes the stream")
+
+
+class JsonScan(Strict):
+    """All-JSON push, for small clients. Binary pushes (application/octet-stream) carry the same
+    header fields with ``num_points`` instead of ``points``, then N x 4 little-endian float32."""
+
+    timestamp: float = Field(description="Seconds, strictly increasing within a stream")
+    pose: Pose
+    points: list[list[float]] = Field(description="N rows of [x, y, z, reflectance] in the "
+                                      "sensor frame (KITTI .bin layout)")
+
+
+class BinaryScanHeader(Strict):
+    timestamp: float
+    pose: Pose
+    num_points: int = Field(ge=0, description="N; exactly N * 16 bytes must follow the header")
+
+
+class Frame(BaseModel):
+    frame_id: str = Field(description="The sensor frame at t0: every grid is expressed in it")
+    t0_pose: Pose = Field(description="Pose of that frame in the world frame")
+    t0_timestamp: float = Field(description="Time of the newest observed scan")
+
+
+class GridGeometry(BaseModel):
+    """ogm_infer.geometry.GridSpec: row 0 = far edge (x_max), column 0 = left edge (y_max)."""
+
+    rows: int
+    cols: int
+    resolution: float
+    x_min: float
+    y_min: float
+
+
+class QuantisedProbs(BaseModel):
+    encoding: Literal["uint8"]
+    scale: float = Field(description="p = value * scale (1/255)")
+    shape: list[int] = Field(description="[tau_p, H, W]")
+    order: Literal["C"]
+    data: str = Field(description="base64 of tau_p*H*W bytes, row-major")
+
+
+class PackedMask(BaseModel):
+    encoding: Literal["packbits"]
+    bitorder: Literal["big"]
+    shape: list[int] = Field(description="[H, W]")
+    order: Literal["C"]
+    data: str = Field(description="base64 of numpy.packbits(mask, bitorder='big'), row-major; "
+                      "true = no evidence (never observed by any scan of the history)")
+
+
+class Forecast(BaseModel):
+    frame: Frame
+    grid: GridGeometry
+    timestamps: list[float] = Field(description="[tau_p] time of each predicted step")
+    probs: QuantisedProbs = Field(description="Occupancy probability per predicted step")
+    no_evidence: PackedMask
+
+
+class Timing(BaseModel):
+    queue_s: float
+    inference_s: float = Field(description="Runtime time of this scan's batch")
+
+
+class PushResponse(BaseModel):
+    """``status``: forecast; warming_up (observed, history too short, forecast null);
+    superseded (observed, a newer scan of this stream was forecast instead, forecast null)."""
+
+    stream_id: str
+    status: Literal["forecast", "warming_up", "superseded"]
+    scan_timestamp: float
+    frames_seen: int
+    reset: bool = Field(description="The runtime dropped the history before this scan")
+    reset_reason: str | None
+    timing: Timing
+    forecast: Forecast | None
+
+
+class RosTime(BaseModel):
+    sec: int
+    nanosec: int
+
+
+class RosHeader(BaseModel):
+    stamp: RosTime = Field(description="t0: the grid's frame is the sensor frame at t0")
+    frame_id: str
+
+
+class RosPoint(BaseModel):
+    x: float
+    y: float
+    z: float
+
+
+class RosQuaternion(BaseModel):
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class RosPose(BaseModel):
+    position: RosPoint
+    orientation: RosQuaternion
+
+
+class RosMapMetaData(BaseModel):
+    map_load_time: RosTime
+    resolution: float
+    width: int = Field(description="Cells along the sensor's +x (= grid rows H)")
+    height: int = Field(description="Cells along the sensor's +y (= grid cols W)")
+    origin: RosPose = Field(description="Corner (x_min, y_min) of the grid in the sensor frame")
+
+
+class RosOccupancyGrid(BaseModel):
+    """nav_msgs/OccupancyGrid: data[r * width + c], int8 0..100, -1 = no evidence."""
+
+    header: RosHeader
+    info: RosMapMetaData
+    data: list[int]
+
+
+class RosForecast(BaseModel):
+    frame: Frame
+    grid: GridGeometry
+    timestamps: list[float]
+    grids: list[RosOccupancyGrid] = Field(description="[tau_p] one grid per predicted step")
+
+
+class RosPushResponse(PushResponse):
+    forecast: RosForecast | None  # type: ignore[assignment]
+
+
+class TensorMeta(BaseModel):
+    name: str
+    datatype: Literal["FP32", "FP64", "BOOL"]
+    shape: list[int]
+
+
+class ModelMetadata(BaseModel):
+    """KServe v2 model metadata, plus the model's geometry and timing."""
+
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[TensorMeta]
+    outputs: list[TensorMeta]
+    parameters: dict
