@@ -101,9 +101,13 @@ def _number(elem: ET.Element, tag: str, path: Path, where: str, kind: type = flo
 
 def _count(elem: ET.Element, items: list[ET.Element], path: Path, where: str) -> None:
     count = elem.find("count")
-    if count is not None and int((count.text or "0").strip()) != len(items):
-        raise TrackletFormatError(f"{path}: {where} <count> says {count.text.strip()} but holds "
-                                  f"{len(items)} items")
+    if count is None:
+        return
+    text = (count.text or "").strip()
+    if not text.isdigit():
+        raise TrackletFormatError(f"{path}: {where} <count> is not a count: {text!r}")
+    if int(text) != len(items):
+        raise TrackletFormatError(f"{path}: {where} <count> says {text} but holds {len(items)} items")
 
 
 def parse_tracklets(path: str | Path) -> list[Tracklet]:

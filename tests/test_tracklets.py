@@ -89,6 +89,7 @@ def test_box_outside_the_grid_is_clipped():
     (lambda s: s.replace("<l>4.200000</l>", "", 1), "tracklet 0 has no <l>"),
     (lambda s: s.replace("<tx>13.250000</tx>", "<tx>abc</tx>"), r"tracklet 0 pose 1 <tx> is not a number"),
     (lambda s: s.replace("</tracklets>", ""), "not well-formed XML"),
+    (lambda s: s.replace("<count>3</count>", "<count>x</count>"), "tracklet 0 <poses> <count> is not a count"),
     (lambda s: s.replace("<h>1.750000</h>", "<h>0</h>"), "tracklet 1 has a non-positive size"),
 ])
 def test_malformed_files(tmp_path, edit, message):
