@@ -1,0 +1,156 @@
+"""``ogm-export CHECKPOINT --out DIR``: step modules -> ONNX graphs + metadata + manifest.
+
+Writes one graph per step module (``net.onnx``, or ``diff_learner.onnx`` and ``classifier.onnx``),
+every tensor with a dynamic batch axis ``N``, the ``ogm.*`` metadata (see
+:mod:`ogm_infer.onnx_model`) in each graph's ``metadata_props``, a copy of the checkpoint (for the
+runtime's torch backend and parity checks) and ``manifest.json`` with the same metadata and the
+files' sha256. Each graph must pass ``onnx.checker`` (full check), strict shape inference and an
+onnxruntime load with every optimisation before the directory is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import onnx
+import onnxruntime as ort
+import torch
+
+from ogm_infer.backends import CHECKPOINT, session_options
+from ogm_infer.onnx_model import MANIFEST, GraphSpec, ModelMetadata, SessionConfig, sha256_file
+from ogm_models.checkpoint import load_checkpoint
+
+from .metadata import ExportError, build_metadata
+from .wrappers import step_wrappers
+
+OPSET = 18
+# A batch of 1 lets the exporter specialise the batch axis to a constant; 2 keeps it symbolic.
+EXAMPLE_BATCH = 2
+
+
+def example_inputs(g: GraphSpec, md: ModelMetadata, batch: int = EXAMPLE_BATCH) -> tuple[torch.Tensor, ...]:
+    h, w = md.grid_spec.shape
+    gen = torch.Generator().manual_seed(0)
+    shapes = {"grid": (1, h, w), "features": (2, h, w), "compensation": (1, h, w)}
+    shapes.update(zip(g.state_names, g.state_shapes))
+    return tuple(torch.rand((batch, *shapes[n]), generator=gen) for n in g.inputs)
+
+
+def _batch_axes(module: torch.nn.Module, n_args: int, batch) -> tuple:
+    """``dynamic_shapes`` shaped like ``forward``'s signature (a ``*state`` parameter takes a
+    nested tuple), axis 0 of every tensor being ``batch``."""
+    spec: list = []
+    for p in inspect.signature(module.forward).parameters.values():
+        if p.kind is inspect.Parameter.VAR_POSITIONAL:
+            spec.append(tuple({0: batch} for _ in range(n_args - len(spec))))
+            break
+        spec.append({0: batch})
+    return tuple(spec)
+
+
+def export_graph(module: torch.nn.Module, g: GraphSpec, md: ModelMetadata, path: Path) -> None:
+    args = example_inputs(g, md)
+    batch = torch.export.Dim("N", min=1, max=4096)
+    # dynamo=True: the torch.export path, the default and the maintained exporter since torch 2.9
+    # (the TorchScript path is deprecated). It gives every output a fully static shape apart from
+    # N, where the TorchScript path leaves symbolic channel dims on the state outputs, and its
+    # dynamic_shapes fail loudly when the batch axis gets specialised instead of silently freezing it.
+    with torch.no_grad():
+        torch.onnx.export(module, args, str(path), input_names=list(g.inputs),
+                          output_names=list(g.outputs), opset_version=OPSET, dynamo=True,
+                          dynamic_shapes=_batch_axes(module, len(args), batch), external_data=False,
+                          verbose=False)
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    for k, v in md.to_props(g.name).items():
+        proto.metadata_props.add(key=k, value=v)
+    onnx.save(proto, str(path))
+    check_graph(path, g)
+
+
+def check_graph(path: Path, g: GraphSpec) -> None:
+    """onnx.checker, strict shape inference, a dynamic N on every tensor, an onnxruntime load."""
+    proto = onnx.load(str(path))
+    onnx.checker.check_model(proto, full_check=True)
+    onnx.shape_inference.infer_shapes(proto, check_type=True, strict_mode=True, data_prop=True)
+    names_in = [i.name for i in proto.graph.input]
+    names_out = [o.name for o in proto.graph.output]
+    if names_in != list(g.inputs) or names_out != list(g.outputs):
+        raise ExportError(f"{path}: graph tensors {names_in} -> {names_out}, expected "
+                          f"{list(g.inputs)} -> {list(g.outputs)}")
+    for v in list(proto.graph.input) + list(proto.graph.output):
+        dim0 = v.type.tensor_type.shape.dim[0]
+        if dim0.dim_param == "" or dim0.HasField("dim_value"):
+            raise ExportError(f"{path}: tensor {v.name} has a fixed batch axis ({dim0})")
+    ort.InferenceSession(str(path), sess_options=session_options(SessionConfig(warmup=False)),
+                         providers=["CPUExecutionProvider"])
+
+
+def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | None = None,
+                      dt: float | None = None, copy_checkpoint: bool = True) -> Path:
+    """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export)."""
+    checkpoint, out = Path(checkpoint), Path(out)
+    ckpt = load_checkpoint(checkpoint)
+    md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt)
+    wrappers = step_wrappers(ckpt.model)
+    if out.exists() and any(out.iterdir()) and not (out / MANIFEST).is_file():
+        raise ExportError(f"{out}: exists and is not an earlier export; refusing to overwrite it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # Written next to the target and renamed into place, so a failed export leaves no half directory.
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
+    tmp.chmod(0o755)  # mkdtemp makes it private; an export is meant to be shared
+    try:
+        for g in md.graphs:
+            export_graph(wrappers[g.name], g, md, tmp / g.file)
+        if copy_checkpoint:
+            shutil.copyfile(checkpoint, tmp / CHECKPOINT)
+        files = sorted(p.name for p in tmp.iterdir())
+        manifest = {
+            "metadata": md.to_dict(),
+            "files": {f: sha256_file(tmp / f) for f in files},
+            "provenance": provenance,
+            "exporter": {"torch": torch.__version__, "onnx": onnx.__version__,
+                         "onnxruntime": ort.__version__, "opset": OPSET, "dynamo": True,
+                         "example_batch": EXAMPLE_BATCH},
+        }
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ogm-export", description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("--out", type=Path, required=True, help="export directory to write")
+    ap.add_argument("--dataset", type=Path, default=None,
+                    help="dataset folder (or manifest.json) the model was trained on, for "
+                         "checkpoints that do not record their preprocessing")
+    ap.add_argument("--dt", type=float, default=None, help="scan period in seconds (default: "
+                    "from the checkpoint or dataset, else 0.1)")
+    ap.add_argument("--no-checkpoint", action="store_true",
+                    help="do not copy the checkpoint (the torch backend then cannot run)")
+    a = ap.parse_args(argv)
+    try:
+        out = export_checkpoint(a.checkpoint, a.out, a.dataset, a.dt, not a.no_checkpoint)
+    except (ExportError, ValueError) as e:
+        print(f"ogm-export: error: {e}", file=sys.stderr)
+        return 2
+    md = ModelMetadata.from_dict(json.loads((out / MANIFEST).read_text())["metadata"])
+    print(f"exported {md.model_kind}/{md.features} ({', '.join(g.file for g in md.graphs)}) "
+          f"to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""The metadata an export carries, assembled from a checkpoint (and its dataset's manifest).
+
+The preprocessing must be the one the model was trained with: it comes from the checkpoint's
+metadata (training copies the dataset manifest's ``grid_spec``, ``preprocess`` and ``farneback``
+into it) or, for a checkpoint written without them, from the dataset manifest named on the
+command line. An export without a recorded preprocessing is refused rather than guessed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import ogm_infer
+from ogm_infer.features import FarnebackParams
+from ogm_infer.geometry import GridSpec
+from ogm_infer.onnx_model import ModelMetadata
+from ogm_infer.scan_to_grid import PreprocessConfig
+from ogm_models.checkpoint import Checkpoint
+
+from .wrappers import graph_specs
+
+# KITTI's Velodyne turns at 10 Hz; used only when neither the checkpoint nor the dataset say.
+DEFAULT_DT = 0.1
+REQUIRED = ("grid_spec", "preprocess", "farneback")
+
+
+class ExportError(ValueError):
+    """A checkpoint that cannot be exported as it is (the message names the file and the gap)."""
+
+
+def _dataset_manifest(path: Path) -> dict[str, Any]:
+    f = path / "manifest.json" if path.is_dir() else path
+    try:
+        return json.loads(f.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ExportError(f"{f}: cannot read the dataset manifest: {e}") from None
+
+
+def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
+                   dt: float | None = None) -> tuple[ModelMetadata, dict[str, Any]]:
+    """The model's :class:`ModelMetadata` and a provenance record for the manifest."""
+    meta = dict(ckpt.metadata)
+    origin = {k: "checkpoint" for k in REQUIRED if k in meta}
+    if dataset is not None:
+        ds = _dataset_manifest(dataset)
+        for k in REQUIRED + ("dt",):
+            if k in ds:
+                if k in meta and meta[k] != ds[k]:
+                    raise ExportError(f"{source}: checkpoint and dataset {dataset} disagree on {k}: "
+                                      f"{meta[k]} vs {ds[k]}")
+                meta[k] = ds[k]
+                origin.setdefault(k, f"dataset {dataset}")
+    missing = [k for k in REQUIRED if k not in meta]
+    if missing:
+        raise ExportError(f"{source}: the checkpoint records no {missing}; pass --dataset with the "
+                          f"manifest of the data it was trained on")
+    cfg = ckpt.config
+    try:
+        spec = GridSpec.from_dict(meta["grid_spec"])
+        preprocess = PreprocessConfig.from_dict(meta["preprocess"])
+        farneback = FarnebackParams.from_dict(meta["farneback"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ExportError(f"{source}: bad preprocessing metadata: {e}") from None
+    if spec.shape != (cfg.grid_rows, cfg.grid_cols):
+        raise ExportError(f"{source}: grid spec {spec.shape} differs from the model's "
+                          f"{cfg.grid_rows}x{cfg.grid_cols}")
+    if dt is None:
+        dt = float(meta.get("dt", DEFAULT_DT))
+        origin["dt"] = "metadata" if "dt" in meta else f"default {DEFAULT_DT} s (KITTI 10 Hz)"
+    else:
+        origin["dt"] = "command line"
+    md = ModelMetadata(
+        model_kind=cfg.kind, features=cfg.features,
+        feedback="prediction" if cfg.feeds_back else "blank",
+        tau_i=cfg.tau_i, tau_p=cfg.tau_p, dt=float(dt), grid_spec=spec,
+        preprocess=preprocess.to_dict(), farneback=farneback,
+        model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
+        package_version=ogm_infer.__version__)
+    return md, {"checkpoint": source, "step": ckpt.step, "origin": origin}

@@ -1,0 +1,92 @@
+"""Parity of an export: PyTorch eager (the training-side rollout) against onnxruntime.
+
+Both sides run the same full rollout over ``T`` grids (``tau_i`` observed, the rest fed back),
+each carrying its own state from step to step, so an error that only shows after state has
+passed through several exported steps is caught. Every step's output and the final states are
+compared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ogm_infer.backends import CHECKPOINT
+from ogm_infer.onnx_model import ExportedModel
+from ogm_infer.step_loop import observe, predict
+from ogm_models.checkpoint import load_checkpoint
+from ogm_models.rollout import rollout
+
+ATOL = 1e-4
+
+
+@dataclass
+class ParityReport:
+    """Largest absolute difference per compared tensor (``probs``, ``compensation``, each final
+    state ``"<graph>/<name>"``) and the number of steps compared."""
+
+    max_abs: dict[str, float]
+    steps: int
+
+    @property
+    def worst(self) -> float:
+        return max(self.max_abs.values())
+
+    def ok(self, atol: float = ATOL) -> bool:
+        return self.worst <= atol
+
+
+def parity(export_dir: str | Path, grids: np.ndarray, threads: int = 1) -> ParityReport:
+    """Roll ``grids`` ``(N, T, H, W)`` through the export's checkpoint in PyTorch and through its
+    graphs in onnxruntime, with ``T - tau_i`` steps of output feedback."""
+    export_dir = Path(export_dir)
+    model = ExportedModel.load(export_dir)
+    tau_i, tau_p = model.metadata.tau_i, model.metadata.tau_p
+    if grids.ndim != 4 or grids.shape[1] != tau_i + tau_p:
+        raise ValueError(f"parity needs (N, tau_i + tau_p = {tau_i + tau_p}, H, W) grids, got {grids.shape}")
+    grids = np.ascontiguousarray(grids, dtype=np.float32)
+    torch.set_num_threads(threads)
+    net = load_checkpoint(export_dir / CHECKPOINT).model.eval()
+    with torch.inference_mode():
+        ref = rollout(net, torch.from_numpy(grids), tau_i, model.metadata.farneback)
+
+    trace: list = []
+    last, last_input = observe(model, grids[:, :tau_i], model.zero_state(len(grids)), trace=trace)
+    pred = predict(model, last, last_input)
+    # trace[-1] is the last init step, whose output is already the forecast's first frame.
+    probs = np.concatenate([np.stack([o.prob for o in trace[:-1]], axis=1), pred.probs], axis=1) \
+        if tau_i > 1 else pred.probs
+    diffs = {"probs": float(np.abs(probs - ref.probs.numpy()).max())}
+    if pred.compensation is not None:
+        comps = np.concatenate([np.stack([o.compensation for o in trace[:-1]], axis=1),
+                                pred.compensation], axis=1) if tau_i > 1 else pred.compensation
+        diffs["compensation"] = float(np.abs(comps - ref.compensation.numpy()).max())
+    for g in model.metadata.graphs:
+        for name, t in zip(g.state_names, ref.final_state[g.name]):
+            key = f"{g.name}/{name}"
+            diffs[key] = float(np.abs(pred.final_state[key] - t.numpy()).max())
+    return ParityReport(diffs, probs.shape[1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ogm_export.parity EXPORT_DIR SEGMENT.npz...``: parity on prepared segments."""
+    ap = argparse.ArgumentParser(prog="python -m ogm_export.parity", description=main.__doc__)
+    ap.add_argument("export_dir", type=Path)
+    ap.add_argument("segments", type=Path, nargs="+", help="ogm-prepare segment files")
+    ap.add_argument("--atol", type=float, default=ATOL)
+    a = ap.parse_args(argv)
+    grids = np.stack([np.load(p)["ogm"].astype(np.float32) for p in a.segments])
+    report = parity(a.export_dir, grids)
+    for k, v in report.max_abs.items():
+        print(f"{k:24s} max |torch - onnxruntime| = {v:.3g}")
+    print(f"{report.steps} steps: {'OK' if report.ok(a.atol) else 'FAIL'} at atol {a.atol}")
+    return 0 if report.ok(a.atol) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,428 @@
+"""Streaming prediction: lidar scans and poses in, forecasts of occupancy grids out.
+
+One :class:`StreamingPredictor` is one stream (one car, one sensor). Streams made with
+:meth:`StreamingPredictor.new_stream` share the loaded model; :func:`push_batch` runs the step
+graphs of many streams in one call per step, their states stacked along the batch axis ``N``.
+
+Per scan the stream builds the grid with the model's own preprocessing (``scan_to_grid`` with the
+``PreprocessConfig`` from the export's metadata), keeps the last ``tau_i`` grids, and:
+
+* ``mode="exact"`` (default, the paper's semantics): warps those grids into the current frame
+  with :func:`ogm_infer.segments.frames_to_common_frame` (the function ``ogm-prepare`` uses) and
+  runs the init-phase from zero state, then ``tau_p - 1`` prediction steps: ``tau_i + tau_p - 1``
+  steps per scan.
+* ``mode="incremental"``: carries the recurrent state from scan to scan, bilinearly warped with
+  the egomotion at the state's own resolution, runs one observed step for the new scan, and the
+  prediction phase on a copy of the state: ``tau_p`` steps per scan. The networks never saw warped
+  state in training; ``reanchor_every`` re-runs the exact init-phase every so many scans.
+
+Until ``tau_i`` scans have been seen the stream is warming up: a :class:`PushResult` without a
+forecast. Bad input raises a typed :class:`StreamError` and leaves the stream as it was; a gap
+longer than ``max_gap_s`` between scans restarts the stream (``PushResult.reset``).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from . import scan_to_grid as s2g
+from .features import FarnebackParams
+from .geometry import GridSpec, Pose2D, to_ros_occupancy, wrap_angle
+from .onnx_model import ExportedModel, SessionConfig, StepOutput
+from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
+from .segments import frames_to_common_frame
+from .step_loop import Prediction, observe, predict, rollout_exact
+from .warp import BILINEAR, warp_to_frame
+
+MODES = ("exact", "incremental")
+
+
+class StreamError(Exception):
+    """Base of every error a stream raises for bad input or bad use; the stream is unchanged."""
+
+
+class InvalidScan(StreamError, s2g.InvalidScan):
+    """Points that are not a finite ``(N, 4)`` float32 array (or an empty one)."""
+
+
+class InvalidGrid(StreamError, ValueError):
+    """A ready-made grid whose type or shape does not fit the model's grid spec."""
+
+
+class InvalidPose(StreamError, ValueError):
+    """A pose that is not a finite ``Pose2D`` (or ``(x, y, yaw)``)."""
+
+
+class InvalidTimestamp(StreamError, ValueError):
+    """A timestamp that is not a finite number of seconds."""
+
+
+class NonMonotonicTimestamp(StreamError, ValueError):
+    """A timestamp not after the stream's last one."""
+
+
+class PoseJump(StreamError, ValueError):
+    """A pose too far from the last one for the time between them."""
+
+
+class BatchError(StreamError, ValueError):
+    """A batch that mixes models or names one stream twice."""
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """Per-stream behaviour. Limits are deliberately loose: they catch broken localisation
+    (a pose teleporting tens of metres), not hard braking."""
+
+    mode: str = "exact"
+    max_gap_s: float = 0.5            # a longer gap between scans restarts the stream
+    max_speed_mps: float = 70.0       # translation allowed per scan: max_speed * gap + slack
+    max_yaw_rate: float = 3.0         # rad/s; rotation allowed: max_yaw_rate * gap + slack
+    jump_slack_m: float = 0.5
+    jump_slack_rad: float = 0.1
+    reanchor_every: int = 0           # incremental: exact init-phase every N scans (0 = never)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        for name in ("max_gap_s", "max_speed_mps", "max_yaw_rate"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.jump_slack_m < 0 or self.jump_slack_rad < 0 or self.reanchor_every < 0:
+            raise ValueError("slacks and reanchor_every must be non-negative")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "StreamConfig":
+        return cls(**d)
+
+
+@dataclass
+class Forecast:
+    """``tau_p`` predicted grids in the ego frame at time ``t0`` (the latest scan).
+
+    ``probs[k]`` is the occupancy probability at ``timestamps[k] = t0_timestamp + (k + 1) dt``
+    with ``dt`` the measured scan period. ``no_evidence`` marks cells never visible in any of the
+    observed grids (outside the field of view, occluded throughout, beyond range): their
+    probabilities are the model's prior, not a measurement (ROS -1).
+    """
+
+    probs: np.ndarray                 # (tau_p, H, W) float32
+    no_evidence: np.ndarray           # (H, W) bool
+    t0_pose: Pose2D
+    t0_timestamp: float
+    timestamps: np.ndarray            # (tau_p,) float64
+    spec: GridSpec
+    compensation: np.ndarray | None   # (tau_p, H, W) for Diff models
+
+    def ros_occupancy(self) -> np.ndarray:
+        """``(tau_p, W, H)`` int8 in ``nav_msgs/OccupancyGrid`` layout, -1 without evidence."""
+        return to_ros_occupancy(self.probs, self.no_evidence, self.spec)
+
+
+@dataclass
+class PushResult:
+    forecast: Forecast | None         # None while warming up
+    frames_seen: int                  # scans accepted since the stream (re)started
+    reset: bool = False               # this scan restarted the stream
+    reason: str | None = None         # why it restarted
+
+    @property
+    def warming_up(self) -> bool:
+        return self.forecast is None
+
+
+@dataclass(frozen=True)
+class _Frame:
+    grid: GridFrame
+    pose: Pose2D
+    timestamp: float
+
+
+@dataclass
+class _Plan:
+    """A validated push, not yet committed."""
+
+    stream: "StreamingPredictor"
+    frames: tuple[_Frame, ...]
+    frames_seen: int
+    reset: bool
+    reason: str | None
+    x: np.ndarray | None = None             # (tau_i or fewer, H, W) inputs in the current frame
+    visible: np.ndarray | None = None       # (same, H, W) visibility in the current frame
+    state: dict[str, np.ndarray] | None = None
+    since_anchor: int = 0
+    result: PushResult | None = None
+
+
+class StreamingPredictor:
+    """One stream over an :class:`ExportedModel` (see the module docstring)."""
+
+    def __init__(self, model: ExportedModel, config: StreamConfig = StreamConfig(),
+                 preprocess: PreprocessConfig | None = None, spec: GridSpec | None = None,
+                 farneback: FarnebackParams | None = None) -> None:
+        model.check_config(spec, preprocess, farneback)
+        self.model = model
+        self.config = config
+        self._builder = GridBuilder(model.spec, model.preprocess)
+        self._lock = threading.Lock()
+        self._frames: tuple[_Frame, ...] = ()
+        self._frames_seen = 0
+        self._state: dict[str, np.ndarray] | None = None  # incremental: after the last scan
+        self._since_anchor = 0
+
+    @classmethod
+    def from_export_dir(cls, path: str | None = None, mode: str = "exact", threads: int = 1,
+                        backend: str = "onnxruntime", config: StreamConfig | None = None,
+                        session: SessionConfig | None = None, **checks: Any) -> "StreamingPredictor":
+        """Load an export directory (None: the shipped default model) and open one stream.
+
+        ``checks`` (``preprocess``, ``spec``, ``farneback``) are the caller's own configuration:
+        it must match the model's metadata or :class:`ConfigMismatch` is raised."""
+        session = session or SessionConfig(intra_op_threads=threads)
+        config = config or StreamConfig(mode=mode)
+        return cls(ExportedModel.load(path, backend=backend, session=session), config, **checks)
+
+    def new_stream(self, config: StreamConfig | None = None) -> "StreamingPredictor":
+        """Another stream over the same loaded model (and its onnxruntime sessions)."""
+        return StreamingPredictor(self.model, config or self.config)
+
+    # --- properties ----------------------------------------------------------------------------
+    @property
+    def spec(self) -> GridSpec:
+        return self.model.spec
+
+    @property
+    def frames_seen(self) -> int:
+        return self._frames_seen
+
+    @property
+    def last_timestamp(self) -> float | None:
+        return self._frames[-1].timestamp if self._frames else None
+
+    # --- pushing -------------------------------------------------------------------------------
+    def push(self, points: np.ndarray, pose: Pose2D, timestamp: float) -> PushResult:
+        """One lidar scan (``(N, 4)`` float32 x, y, z, reflectance in the sensor frame), the
+        sensor's pose in the world frame and the scan's time in seconds."""
+        return _unwrap(push_batch([(self, points, pose, timestamp)])[0])
+
+    def push_grid(self, frame: GridFrame, pose: Pose2D, timestamp: float) -> PushResult:
+        """A ready-made grid (in its own sensor frame) instead of a scan."""
+        return _unwrap(push_batch([(self, frame, pose, timestamp)])[0])
+
+    def reset(self) -> None:
+        with self._lock:
+            self._frames, self._frames_seen, self._state, self._since_anchor = (), 0, None, 0
+
+    # --- internals -----------------------------------------------------------------------------
+    def _plan(self, data: np.ndarray | GridFrame, pose: Any, timestamp: Any) -> _Plan:
+        """Validate one push and build its frame; raises a StreamError, changes nothing."""
+        pose = _check_pose(pose)
+        ts = _check_timestamp(timestamp)
+        reset, reason = False, None
+        frames = self._frames
+        if frames:
+            last = frames[-1]
+            gap = ts - last.timestamp
+            if gap <= 0:
+                raise NonMonotonicTimestamp(f"timestamp {ts!r} is not after the last one "
+                                            f"({last.timestamp!r})")
+            if gap > self.config.max_gap_s:
+                reset = True
+                reason = (f"gap of {gap:.3f} s since the last scan exceeds max_gap_s="
+                          f"{self.config.max_gap_s} s: stream restarted")
+            else:
+                self._check_jump(last, pose, gap)
+        grid = self._grid(data)
+        if reset:
+            frames = ()
+        frames = (frames + (_Frame(grid, pose, ts),))[-self.model.metadata.tau_i:]
+        seen = (0 if reset else self._frames_seen) + 1
+        return _Plan(self, frames, seen, reset, reason,
+                     state=None if reset else self._state,
+                     since_anchor=0 if reset else self._since_anchor)
+
+    def _check_jump(self, last: _Frame, pose: Pose2D, gap: float) -> None:
+        c = self.config
+        dist = math.hypot(pose.x - last.pose.x, pose.y - last.pose.y)
+        dyaw = abs(float(wrap_angle(pose.yaw - last.pose.yaw)))
+        if dist > c.max_speed_mps * gap + c.jump_slack_m:
+            raise PoseJump(f"pose moved {dist:.2f} m in {gap:.3f} s (limit "
+                           f"{c.max_speed_mps} m/s + {c.jump_slack_m} m)")
+        if dyaw > c.max_yaw_rate * gap + c.jump_slack_rad:
+            raise PoseJump(f"pose turned {math.degrees(dyaw):.1f} deg in {gap:.3f} s (limit "
+                           f"{c.max_yaw_rate} rad/s + {c.jump_slack_rad} rad)")
+
+    def _grid(self, data: np.ndarray | GridFrame) -> GridFrame:
+        if isinstance(data, GridFrame):
+            if data.occupied.shape != self.spec.shape:
+                raise InvalidGrid(f"grid shape {data.occupied.shape} does not match the model's "
+                                  f"grid spec {self.spec.shape}")
+            return GridFrame(data.occupied.copy(), data.visible.copy())
+        try:
+            points = s2g.validate_scan(data)
+        except s2g.InvalidScan as e:
+            raise InvalidScan(str(e)) from None
+        if len(points) == 0:
+            raise InvalidScan("a scan must hold at least one point, got an empty array")
+        return self._builder(points)
+
+    def _commit(self, plan: _Plan) -> None:
+        self._frames = plan.frames
+        self._frames_seen = plan.frames_seen
+        self._state = plan.state
+        self._since_anchor = plan.since_anchor
+
+
+def _unwrap(r: "PushResult | StreamError") -> PushResult:
+    if isinstance(r, StreamError):
+        raise r
+    return r
+
+
+def _check_pose(pose: Any) -> Pose2D:
+    if isinstance(pose, Pose2D):
+        return pose
+    try:
+        return Pose2D.from_array(np.asarray(pose, dtype=np.float64))
+    except (ValueError, TypeError) as e:
+        raise InvalidPose(f"pose must be a finite Pose2D or (x, y, yaw): {e}") from None
+
+
+def _check_timestamp(ts: Any) -> float:
+    try:
+        t = float(ts)
+    except (TypeError, ValueError):
+        raise InvalidTimestamp(f"timestamp must be a number of seconds, got {ts!r}") from None
+    if not math.isfinite(t):
+        raise InvalidTimestamp(f"timestamp must be finite, got {t}")
+    return t
+
+
+def state_spec(spec: GridSpec, shape: tuple[int, int]) -> GridSpec:
+    """The grid spec of a state tensor of ``shape``: the same area, coarser cells."""
+    h, w = shape
+    if spec.rows * w != spec.cols * h:
+        raise ValueError(f"state {h}x{w} is not a uniform scaling of the {spec.rows}x{spec.cols} grid")
+    return replace(spec, rows=h, cols=w, resolution=spec.resolution * spec.rows / h)
+
+
+def warp_state(state: dict[str, np.ndarray], spec: GridSpec, src: Pose2D, dst: Pose2D) -> dict[str, np.ndarray]:
+    """Bilinear warp of every ``(1, C, h, w)`` state tensor from ``src``'s frame into ``dst``'s, each
+    at its own resolution; cells from outside the old grid get 0 (the zero state)."""
+    out = {}
+    for k, a in state.items():
+        s = state_spec(spec, a.shape[-2:])
+        out[k] = warp_to_frame(a[0], s, src, dst, BILINEAR, 0.0)[None]
+    return out
+
+
+def _stack(states: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([s[k] for s in states]) for k in states[0]}
+
+
+def _take(out: StepOutput, idx: list[int]) -> StepOutput:
+    return StepOutput(out.prob[idx], None if out.compensation is None else out.compensation[idx],
+                      {k: v[idx] for k, v in out.state.items()})
+
+
+def _forecast(plan: _Plan, pred: Prediction, i: int) -> Forecast:
+    f = plan.frames
+    m = plan.stream.model.metadata
+    t0 = f[-1].timestamp
+    dt = float(np.median(np.diff([x.timestamp for x in f]))) if len(f) > 1 else m.dt
+    return Forecast(probs=pred.probs[i], no_evidence=~plan.visible.any(axis=0), t0_pose=f[-1].pose,
+                    t0_timestamp=t0, timestamps=t0 + dt * np.arange(1, m.tau_p + 1),
+                    spec=plan.stream.spec,
+                    compensation=None if pred.compensation is None else pred.compensation[i])
+
+
+def push_batch(requests: Sequence[tuple[StreamingPredictor, Any, Any, Any]]) -> list[PushResult | StreamError]:
+    """Push one scan (or :class:`GridFrame`) each into several streams of one model, running each
+    step of all of them as one batched call. ``requests`` are ``(stream, points_or_grid, pose,
+    timestamp)``; the result for a bad request is its :class:`StreamError` (that stream is left
+    unchanged, the others go on)."""
+    if not requests:
+        return []
+    streams = [r[0] for r in requests]
+    model = streams[0].model
+    if any(s.model is not model for s in streams):
+        raise BatchError("push_batch needs streams over one loaded model (use new_stream)")
+    if len({id(s) for s in streams}) != len(streams):
+        raise BatchError("push_batch got the same stream twice; push its scans in order instead")
+    order = sorted(range(len(streams)), key=lambda i: id(streams[i]))
+    for i in order:  # a fixed lock order: concurrent batches cannot deadlock
+        streams[i]._lock.acquire()
+    try:
+        return _run_batch(model, requests)
+    finally:
+        for i in order:
+            streams[i]._lock.release()
+
+
+def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]:
+    m = model.metadata
+    results: list[PushResult | StreamError | None] = [None] * len(requests)
+    plans: dict[int, _Plan] = {}
+    for i, (stream, data, pose, ts) in enumerate(requests):
+        try:
+            plans[i] = stream._plan(data, pose, ts)
+        except StreamError as e:
+            results[i] = e
+    for p in plans.values():
+        f = p.frames
+        occ, vis = frames_to_common_frame([x.grid for x in f], [x.pose for x in f], f[-1].pose,
+                                          model.spec)
+        p.x = (occ & vis).astype(np.float32)
+        p.visible = vis
+
+    exact = [i for i, p in plans.items() if len(p.frames) == m.tau_i and (
+        p.stream.config.mode == "exact" or p.state is None
+        or (p.stream.config.reanchor_every and p.since_anchor >= p.stream.config.reanchor_every))]
+    incremental = [i for i, p in plans.items()
+                   if p.stream.config.mode == "incremental" and i not in exact]
+
+    if exact:
+        pred, last, _ = rollout_exact(model, np.stack([plans[i].x for i in exact]))
+        for j, i in enumerate(exact):
+            p = plans[i]
+            if p.stream.config.mode == "incremental":
+                p.state = {k: v[j:j + 1] for k, v in last.state.items()}
+                p.since_anchor = 0
+            p.result = PushResult(_forecast(p, pred, j), p.frames_seen, p.reset, p.reason)
+
+    if incremental:
+        states, prevs = [], []
+        for i in incremental:
+            p = plans[i]
+            if p.state is None:  # first scan of the stream
+                states.append(model.zero_state(1))
+                prevs.append(None)
+            else:
+                states.append(warp_state(p.state, model.spec, p.frames[-2].pose, p.frames[-1].pose))
+                prevs.append(p.x[-2])
+        xs = np.stack([plans[i].x[-1] for i in incremental])
+        last, _ = observe(model, xs[:, None], _stack(states), prevs)
+        ready = [j for j, i in enumerate(incremental) if len(plans[i].frames) == m.tau_i]
+        pred = predict(model, _take(last, ready), xs[ready]) if ready else None
+        for j, i in enumerate(incremental):
+            p = plans[i]
+            p.state = {k: v[j:j + 1].copy() for k, v in last.state.items()}
+            p.since_anchor += 1
+            fc = _forecast(p, pred, ready.index(j)) if j in ready else None
+            p.result = PushResult(fc, p.frames_seen, p.reset, p.reason)
+
+    for i, p in plans.items():
+        if p.result is None:  # exact mode, warming up
+            p.result = PushResult(None, p.frames_seen, p.reset, p.reason)
+        p.stream._commit(p)
+        results[i] = p.result
+    return results  # type: ignore[return-value]
