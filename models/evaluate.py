@@ -1,0 +1,452 @@
+"""``ogm-eval``: score checkpoints and the non-learned baselines on a prepared dataset (Table 2).
+
+    ogm-eval --data /work/data/kitti_segments --checkpoint runs/diff2_ext2/best.pt runs/ed/best.pt \\
+        --baselines --out /work/runs/eval --figures 2 --threads 2
+
+Every predictor runs on the full grids of every segment (batch 1, ``torch.no_grad``): a model
+through :func:`ogm_models.rollout.rollout` with ``tau_i = t0_index + 1`` observed frames, the
+baselines through :mod:`ogm_infer.baselines`. The measures, their pooling and their bootstrap
+intervals are defined in :mod:`ogm_infer.metrics`. Outputs in ``--out``:
+
+* ``report.json``: configuration, dataset, and per predictor the full summary (every region,
+  horizon and measure with its interval, reliability bins, per-frame values) and ``t/f``;
+* ``table.md``: the paper's Table 2 layout (whole OGM / objects only, or dynamic cells when no
+  segment has ``objects`` masks; whole / prediction sequence; %TP, %TN, S100; t/f; Ord.), the
+  same with 95% intervals, and calibration (NLL, Brier, ECE);
+* ``figures/``: for the ``--figures N`` segments with the most dynamic cells in the prediction
+  frames, Figure 6 (``*_sequence.png``) and Figure 7 (``*_last.png``) layouts, plus
+  ``reliability.png`` and ``per_frame.png`` over all segments.
+
+``t/f`` is the wall-clock time of a rollout divided by its output frames (``T - 1 = 19``; motion
+features included, as in the paper), in milliseconds, after one untimed warm-up run, averaged
+over segments with a bootstrap interval; it depends on ``--threads`` and ``--device``.
+``Ord.`` ranks the rows by the sum of the table's twelve TP, TN and S100 values (1 = best),
+the paper's criterion for its shaded rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ogm_infer.baselines import constant_velocity, persistence
+from ogm_infer.features import FarnebackParams
+from ogm_infer.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
+                               bootstrap_mean, evaluate_predictions, summarize)
+from ogm_infer.segments import DatasetError, SegmentRecord, read_segment
+
+from .checkpoint import load_checkpoint
+from .dataset import DatasetInfo, open_dataset, split_records
+from .figures import (PanelSet, last_frame_figure, per_frame_figure, reliability_figure,
+                      sequence_figure)
+from .rollout import rollout
+
+TABLE_MEASURES = ("tp", "tn", "s100")
+REGION_TITLES = {"all": "Whole OGM", "objects": "Objects only", "dynamic": "Dynamic cells"}
+HORIZON_TITLES = {"whole": "whole seq.", "prediction": "prediction seq."}
+# Preprocessing that must agree between a checkpoint and the dataset it is scored on.
+PREPROCESSING_KEYS = ("grid_spec", "preprocess", "farneback")
+
+
+class EvaluationError(ValueError):
+    """The evaluation cannot run as asked (no predictors, mismatched preprocessing, ...)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One ``ogm-eval`` run. ``val_fraction`` restricts scoring to the validation split that
+    ``ogm-train`` computes with the same fraction; None scores every segment."""
+
+    data: str
+    out: str
+    checkpoints: tuple[str, ...] = ()
+    baselines: bool = False
+    figures: int = 0
+    threads: int | None = None
+    device: str = "cpu"
+    limit: int | None = None
+    val_fraction: float | None = None
+    allow_preprocessing_mismatch: bool = False
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "checkpoints", tuple(str(c) for c in self.checkpoints))
+        if not self.checkpoints and not self.baselines:
+            raise EvaluationError("nothing to evaluate: give --checkpoint CKPT ... and/or --baselines")
+        if self.figures < 0 or (self.limit is not None and self.limit <= 0):
+            raise EvaluationError("--figures must be >= 0 and --limit > 0")
+        if self.threads is not None and self.threads <= 0:
+            raise EvaluationError(f"--threads must be positive, got {self.threads}")
+        if self.val_fraction is not None and not 0.0 < self.val_fraction < 1.0:
+            raise EvaluationError(f"--val-fraction must be in (0, 1), got {self.val_fraction}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["checkpoints"] = list(self.checkpoints)
+        d["metrics"] = self.metrics.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EvalConfig":
+        d = dict(d)
+        d["metrics"] = MetricsConfig.from_dict(d.get("metrics", MetricsConfig().to_dict()))
+        d["checkpoints"] = tuple(d.get("checkpoints", ()))
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    probs: np.ndarray                # (T - 1, H, W) float32, frames 2..T
+    compensation: np.ndarray | None  # likewise, Diff models only
+    seconds: float
+
+
+@dataclass
+class Predictor:
+    """A named way of turning a segment's grids ``(T, H, W)`` and ``t0_index`` into a Prediction."""
+
+    name: str
+    model: str
+    cfg: str
+    kind: str                        # "model" or "baseline"
+    run: Callable[[np.ndarray, int], Prediction]
+    source: str | None = None
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, "model": self.model, "cfg": self.cfg, "kind": self.kind,
+                "checkpoint": self.source, "config": self.config}
+
+
+# --- predictors -------------------------------------------------------------------------------
+
+def model_predictor(path: str, info: DatasetInfo, device: torch.device,
+                    allow_mismatch: bool) -> Predictor:
+    ck = load_checkpoint(path, map_location=device)
+    for key in PREPROCESSING_KEYS:
+        trained, scored = ck.metadata.get(key), info.manifest.get(key)
+        if trained is not None and trained != scored and not allow_mismatch:
+            raise EvaluationError(
+                f"checkpoint {path} was trained with {key} {trained}, the dataset {info.root} has "
+                f"{scored}; pass --allow-preprocessing-mismatch to score it anyway")
+    farneback = FarnebackParams.from_dict(ck.metadata.get("farneback", info.manifest["farneback"]))
+    net = ck.model.to(device).eval()
+
+    def run(grids: np.ndarray, t0_index: int) -> Prediction:
+        with torch.no_grad():
+            x = torch.from_numpy(grids[None]).to(device)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            start = time.perf_counter()
+            out = rollout(net, x, tau_i=t0_index + 1, farneback=farneback)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            seconds = time.perf_counter() - start
+        comp = None if out.compensation is None else out.compensation[0].cpu().numpy()
+        return Prediction(out.probs[0].cpu().numpy(), comp, seconds)
+
+    model_name, cfg_name = ck.config.name.split(" ")
+    return Predictor(name=ck.config.name, model=model_name, cfg=cfg_name, kind="model", run=run,
+                     source=str(path), config={"model": ck.config.to_dict(), "step": ck.step})
+
+
+def _baseline(fn: Callable[[np.ndarray, int], np.ndarray]) -> Callable[[np.ndarray, int], Prediction]:
+    def run(grids: np.ndarray, t0_index: int) -> Prediction:
+        start = time.perf_counter()
+        probs = fn(grids[:t0_index + 1], len(grids) - t0_index - 1)
+        return Prediction(probs, None, time.perf_counter() - start)
+    return run
+
+
+def baseline_predictors(farneback: FarnebackParams) -> list[Predictor]:
+    return [
+        Predictor(name="Persistence", model="Persistence", cfg="-", kind="baseline",
+                  run=_baseline(persistence)),
+        Predictor(name="Constant velocity", model="Const. vel.", cfg="Farneback", kind="baseline",
+                  run=_baseline(lambda obs, tau_p: constant_velocity(obs, tau_p, farneback)),
+                  config={"farneback": farneback.to_dict()}),
+    ]
+
+
+def _unique_names(predictors: list[Predictor]) -> None:
+    seen: dict[str, int] = {}
+    for p in predictors:
+        seen[p.name] = seen.get(p.name, 0) + 1
+    for p in predictors:
+        if seen[p.name] > 1 and p.source is not None:
+            p.name = f"{p.name} ({Path(p.source).parent.name}/{Path(p.source).stem})"
+
+
+# --- scoring ----------------------------------------------------------------------------------
+
+def load_checked_segment(info: DatasetInfo, record: SegmentRecord) -> dict[str, np.ndarray]:
+    path = info.root / record.file
+    seg = read_segment(path)
+    T, t0 = seg["ogm"].shape[0], int(seg["t0_index"])
+    if T != info.segment_length or t0 != int(info.manifest.get("t0_index", t0)):
+        raise DatasetError(f"{path}: {T} frames with t0_index {t0}, the manifest says "
+                           f"{info.segment_length} frames with t0_index {info.manifest.get('t0_index')}")
+    return seg
+
+
+def dynamic_cells(counts: SegmentCounts) -> int:
+    """Dynamic cells of the prediction frames: how much a segment moves (picks figure segments)."""
+    sel = counts.horizon_frames("prediction")
+    return int(counts.counts[sel, REGIONS.index("dynamic"), FIELDS.index("cells")].sum())
+
+
+def table_columns(second: str) -> list[tuple[str, str, str]]:
+    return [(r, h, m) for r in ("all", second) for h in HORIZONS for m in TABLE_MEASURES]
+
+
+def order(rows: list[dict[str, Any]], second: str) -> list[int]:
+    """Ord.: 1 for the largest sum of the table's TP, TN and S100 values."""
+    cols = table_columns(second)
+    scores = [sum(v for v in (row["summary"]["regions"][r][h][m]["value"] for r, h, m in cols)
+                  if v is not None) for row in rows]
+    ranked = sorted(range(len(rows)), key=lambda i: -scores[i])
+    out = [0] * len(rows)
+    for rank, i in enumerate(ranked, start=1):
+        out[i] = rank
+    return out
+
+
+def _fmt(v: float | None, digits: int = 2) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _fmt_ci(e: dict[str, float | None], digits: int = 2) -> str:
+    if e["low"] is None:
+        return "–"
+    return f"{e['low']:.{digits}f}–{e['high']:.{digits}f}"
+
+
+def _best(values: list[float | None], larger: bool) -> float | None:
+    defined = [v for v in values if v is not None]
+    if not defined:
+        return None
+    return max(defined) if larger else min(defined)
+
+
+def markdown_report(report: dict[str, Any]) -> str:
+    rows = report["predictors"]
+    second = report["second_region"]
+    cols = table_columns(second)
+    ds = report["dataset"]
+    mc = report["config"]["metrics"]
+    lines = [f"# ogm-eval: {ds['root']}", "",
+             f"{ds['segments']} segments ({ds['segments_with_objects']} with objects masks), "
+             f"target frames 2..{ds['segment_length']} (whole seq.) and "
+             f"{ds['t0_index'] + 2}..{ds['segment_length']} (prediction seq.). "
+             "Counts pooled over frames and segments (ogm_infer.metrics); "
+             f"{100 * mc['confidence']:.0f}% percentile bootstrap over segments, "
+             f"{mc['bootstrap_resamples']} resamples, seed {mc['seed']}. "
+             f"t/f: ms per output frame, {report['timing']['device']}, "
+             f"{report['timing']['threads']} threads.", ""]
+
+    def header(extra: list[str]) -> list[str]:
+        groups = []
+        for r in ("all", second):
+            for h in HORIZONS:
+                groups += [f"{REGION_TITLES[r]}, {HORIZON_TITLES[h]}", "", ""]
+        names = ["TP", "TN", "S100"] * (len(cols) // 3)
+        return [" | ".join(["| Model", "Cfg.", *groups, *extra]) + " |",
+                "|" + "---|" * 2 + "---:|" * (len(cols) + len(extra)),
+                " | ".join(["| ", "", *[f"**{n}**" for n in names], *["" for _ in extra]]) + " |"]
+
+    def cell(row: dict[str, Any], c: tuple[str, str, str]) -> dict[str, float | None]:
+        r, h, m = c
+        return row["summary"]["regions"][r][h][m]
+
+    best = [_best([cell(row, c)["value"] for row in rows], True) for c in cols]
+    best_t = _best([row["ms_per_frame"]["value"] for row in rows if row["kind"] == "model"], False)
+    lines += ["## Accuracy (Table 2 layout)", ""] + header(["t/f (ms)", "Ord."])
+    for row in rows:
+        vals = []
+        for c, b in zip(cols, best):
+            v = cell(row, c)["value"]
+            vals.append(f"**{_fmt(v)}**" if v is not None and v == b and len(rows) > 1 else _fmt(v))
+        t = row["ms_per_frame"]["value"]
+        ts = f"**{_fmt(t, 1)}**" if row["kind"] == "model" and t == best_t and len(rows) > 1 else _fmt(t, 1)
+        lines.append(" | ".join([f"| {row['model']}", row["cfg"], *vals, ts, str(row["order"])]) + " |")
+    lines += ["", f"## {100 * mc['confidence']:.0f}% bootstrap intervals", ""] + header(["t/f (ms)"])
+    for row in rows:
+        lines.append(" | ".join([f"| {row['model']}", row["cfg"],
+                                 *[_fmt_ci(cell(row, c)) for c in cols],
+                                 _fmt_ci(row["ms_per_frame"], 1)]) + " |")
+    if second == "objects":
+        dyn = [(r, h, m) for r in ("dynamic",) for h in HORIZONS for m in TABLE_MEASURES]
+        lines += ["", "## Dynamic cells (label-free: visible in the target and the last observed "
+                  "grid, occupancy changed)", "",
+                  "| Model | Cfg. | " + " | ".join(f"{m.upper() if m != 's100' else 'S100'} "
+                                                 f"({HORIZON_TITLES[h]})" for _, h, m in dyn) + " |",
+                  "|---|---|" + "---:|" * len(dyn)]
+        for row in rows:
+            lines.append(" | ".join([f"| {row['model']}", row["cfg"],
+                                     *[f"{_fmt(cell(row, c)['value'])} ({_fmt_ci(cell(row, c))})"
+                                       for c in dyn]]) + " |")
+    cal = [("all", h, m) for h in HORIZONS for m in ("nll", "brier", "ece")]
+    lines += ["", "## Calibration over visible cells (NLL in nats per cell)", "",
+              "| Model | Cfg. | " + " | ".join(f"{m.upper() if m != 'brier' else 'Brier'} "
+                                             f"({HORIZON_TITLES[h]})" for _, h, m in cal) + " |",
+              "|---|---|" + "---:|" * len(cal)]
+    for row in rows:
+        lines.append(" | ".join([f"| {row['model']}", row["cfg"],
+                                 *[f"{_fmt(cell(row, c)['value'], 4)} ({_fmt_ci(cell(row, c), 4)})"
+                                   for c in cal]]) + " |")
+    if report["figures"]:
+        lines += ["", "## Figures", ""] + [f"* `{f}`" for f in report["figures"]]
+    return "\n".join(lines) + "\n"
+
+
+def _figures(cfg: EvalConfig, info: DatasetInfo, records: list[SegmentRecord],
+             predictors: list[Predictor], picks: list[int], rows: list[dict[str, Any]],
+             out: Path) -> list[str]:
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for i in picks:
+        seg = load_checked_segment(info, records[i])
+        grids = seg["ogm"].astype(np.float32)
+        t0 = int(seg["t0_index"])
+        panels = []
+        for p in predictors:
+            pred = p.run(grids, t0)
+            panels.append(PanelSet(p.name, pred.probs, pred.compensation))
+        stem = Path(records[i].file).stem
+        written.append(sequence_figure(seg, panels, fig_dir / f"{stem}_sequence.png", title=stem))
+        written.append(last_frame_figure(seg, panels, fig_dir / f"{stem}_last.png", title=stem))
+    written.append(reliability_figure(
+        {row["name"]: row["summary"]["regions"]["all"]["prediction"]["reliability"] for row in rows},
+        fig_dir / "reliability.png", title="Reliability, visible cells, prediction frames"))
+    first = rows[0]["summary"]
+    written.append(per_frame_figure({row["name"]: row["summary"]["per_frame"]["all"] for row in rows},
+                                    first["frames"], first["t0_frame"], fig_dir / "per_frame.png",
+                                    title="Whole OGM, pooled over segments"))
+    return [str(p.relative_to(out)) for p in written]
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
+    """Run the evaluation described by ``cfg``; writes and returns the report."""
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+        cv2.setNumThreads(cfg.threads)
+    device = torch.device(cfg.device)
+    info = open_dataset(cfg.data)
+    records = info.records
+    if cfg.val_fraction is not None:
+        records = split_records(records, cfg.val_fraction, info.segment_length)[1]
+    if cfg.limit is not None:
+        records = records[:cfg.limit]
+    if not records:
+        raise EvaluationError(f"no segments to evaluate in {info.root}")
+    predictors = [model_predictor(c, info, device, cfg.allow_preprocessing_mismatch)
+                  for c in cfg.checkpoints]
+    if cfg.baselines:
+        predictors += baseline_predictors(info.farneback)
+    _unique_names(predictors)
+
+    first = load_checked_segment(info, records[0])
+    for p in predictors:  # warm-up: allocator, thread pools, lazy initialisation
+        p.run(first["ogm"].astype(np.float32), int(first["t0_index"]))
+    counts: dict[str, list[SegmentCounts]] = {p.name: [] for p in predictors}
+    ms: dict[str, list[float]] = {p.name: [] for p in predictors}
+    with_objects = 0
+    for record in tqdm(records, desc="ogm-eval", unit="segment", disable=not progress):
+        seg = load_checked_segment(info, record)
+        with_objects += "objects" in seg
+        grids = seg["ogm"].astype(np.float32)
+        t0 = int(seg["t0_index"])
+        for p in predictors:
+            pred = p.run(grids, t0)
+            counts[p.name].append(evaluate_predictions(pred.probs, seg, cfg.metrics))
+            ms[p.name].append(1000.0 * pred.seconds / len(pred.probs))
+
+    rows = []
+    for p in predictors:
+        e: Estimate = bootstrap_mean(ms[p.name], cfg.metrics)
+        rows.append({**p.describe(), "ms_per_frame": e.to_dict(),
+                     "summary": summarize(counts[p.name], cfg.metrics)})
+    second = "objects" if with_objects else "dynamic"
+    for row, rank in zip(rows, order(rows, second)):
+        row["order"] = rank
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    movement = [dynamic_cells(c) for c in counts[predictors[0].name]]
+    picks = sorted(range(len(records)), key=lambda i: -movement[i])[:cfg.figures]
+    report = {
+        "tool": "ogm-eval",
+        "config": cfg.to_dict(),
+        "dataset": {"root": str(info.root), "source": info.manifest.get("source"),
+                    "grid_spec": info.manifest["grid_spec"], "segment_length": info.segment_length,
+                    "t0_index": int(first["t0_index"]), "segments": len(records),
+                    "segments_with_objects": with_objects,
+                    "files": [r.file for r in records]},
+        "second_region": second,
+        "timing": {"device": str(device) if device.type != "cuda" else torch.cuda.get_device_name(device),
+                   "threads": torch.get_num_threads(),
+                   "unit": "ms per output frame of a batch-1 rollout, after one warm-up run"},
+        "predictors": rows,
+        "figures": [],
+    }
+    report["figures"] = _figures(cfg, info, records, predictors, picks, rows, out)
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / "table.md").write_text(markdown_report(report))
+    return report
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ogm-eval", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, help="dataset folder written by ogm-prepare")
+    p.add_argument("--checkpoint", nargs="*", default=[], metavar="CKPT",
+                   help="checkpoints written by ogm-train")
+    p.add_argument("--baselines", action="store_true", help="also score persistence and constant velocity")
+    p.add_argument("--out", required=True, help="folder for report.json, table.md and figures/")
+    p.add_argument("--figures", type=int, default=0, metavar="N",
+                   help="draw Figures 6 and 7 for the N segments with the most dynamic cells")
+    p.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads")
+    p.add_argument("--device", default="cpu", help="torch device for the models (cpu, cuda)")
+    p.add_argument("--limit", type=int, default=None, help="score only the first N segments")
+    p.add_argument("--val-fraction", type=float, default=None,
+                   help="score only the validation split ogm-train makes with this fraction")
+    p.add_argument("--bootstrap", type=int, default=MetricsConfig.bootstrap_resamples,
+                   help="bootstrap resamples")
+    p.add_argument("--seed", type=int, default=MetricsConfig.seed, help="bootstrap seed")
+    p.add_argument("--allow-preprocessing-mismatch", action="store_true",
+                   help="score checkpoints trained with another grid spec / preprocessing")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        cfg = EvalConfig(data=args.data, out=args.out, checkpoints=tuple(args.checkpoint),
+                         baselines=args.baselines, figures=args.figures, threads=args.threads,
+                         device=args.device, limit=args.limit, val_fraction=args.val_fraction,
+                         allow_preprocessing_mismatch=args.allow_preprocessing_mismatch,
+                         metrics=MetricsConfig(bootstrap_resamples=args.bootstrap, seed=args.seed))
+        report = evaluate(cfg, progress=not args.no_progress)
+    except ValueError as e:  # EvaluationError, DatasetError, CheckpointError, MetricsInputError
+        print(f"ogm-eval: error: {e}", file=sys.stderr)
+        return 2
+    print((Path(cfg.out) / "table.md").read_text())
+    print(f"ogm-eval: wrote {Path(cfg.out) / 'report.json'} and {len(report['figures'])} figures")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

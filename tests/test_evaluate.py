@@ -1,0 +1,143 @@
+"""ogm-eval end to end on tiny segments written here, and the figure colour code."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ogm_infer.features import FarnebackParams
+from ogm_infer.geometry import GridSpec
+from ogm_models.figures import (FN_RGB, FP_RGB, TN_RGB, TP_RGB, UNSEEN_PREDICTED_RGB, UNSEEN_RGB,
+                            compensation_image, outcome_image)
+from ogm_models.checkpoint import save_checkpoint
+from ogm_models.config import ModelConfig
+from ogm_models.evaluate import main
+from ogm_models.nets import build_model
+
+T, T0, N = 20, 9, 32
+SPEC = GridSpec.centered(N, N, 0.2)
+
+
+def _write_dataset(root: Path, with_objects: bool) -> Path:
+    """Three segments: a box moving right at 1 and 2 cells per frame, and a static scene."""
+    root.mkdir(parents=True)
+    records = []
+    for i, speed in enumerate((1, 2, 0)):
+        ogm = np.zeros((T, N, N), np.uint8)
+        objects = np.zeros((T, N, N), bool)
+        for k in range(T):
+            c = 2 + speed * k
+            ogm[k, 10:14, c:c + 4] = 1
+            objects[k, 9:15, c - 1:c + 5] = True
+        ogm[:, 25:28, 20:23] = 1
+        visible = np.ones((T, N, N), bool)
+        visible[:, :, :3] = False
+        arrays = {"ogm": ogm * visible, "visible": visible, "poses": np.zeros((T, 3)),
+                  "timestamps": np.arange(T) * 0.1, "t0_index": np.int64(T0)}
+        if with_objects:
+            arrays["objects"] = objects
+        name = f"toy_{i:06d}.npz"
+        np.savez_compressed(root / name, **arrays)
+        records.append({"file": name, "drive": "toy", "start_frame": 20 * i})
+    manifest = {"version": 1, "source": {"kind": "test"}, "grid_spec": SPEC.to_dict(),
+                "preprocess": {"test": True}, "farneback": FarnebackParams().to_dict(),
+                "segment_length": T, "t0_index": T0, "segments": records}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+def _tiny_checkpoint(path: Path, kind: str, features: str, metadata: dict) -> Path:
+    cfg = ModelConfig(kind=kind, features=features, grid_rows=N, grid_cols=N, encoder_channels=(4, 4),
+                      core_channels=4, core_layers=2, classifier_channels=4)
+    return save_checkpoint(path, build_model(cfg), metadata=metadata)
+
+
+def _metadata() -> dict:
+    return {"grid_spec": SPEC.to_dict(), "preprocess": {"test": True},
+            "farneback": FarnebackParams().to_dict()}
+
+
+def test_outcome_and_compensation_colours():
+    prob = np.array([[0.9, 0.9, 0.1, 0.1, 0.6, 0.2]])
+    target = np.array([[1, 0, 1, 0, 1, 1]], bool)
+    visible = np.array([[1, 1, 1, 1, 0, 0]], bool)
+    img = outcome_image(prob, target, visible)
+    assert [tuple(px) for px in img[0]] == [TP_RGB, FP_RGB, FN_RGB, TN_RGB,
+                                           UNSEEN_PREDICTED_RGB, UNSEEN_RGB]
+    comp = compensation_image(np.array([[1.0, -0.5, 0.0]]))
+    assert [tuple(px) for px in comp[0]] == [(0, 255, 0), (128, 0, 0), (0, 0, 0)]
+
+
+def test_ogm_eval_baselines_only_uses_dynamic_cells_without_objects(tmp_path, capsys):
+    data = _write_dataset(tmp_path / "data", with_objects=False)
+    out = tmp_path / "eval"
+    assert main(["--data", str(data), "--baselines", "--out", str(out), "--figures", "1",
+                 "--bootstrap", "50", "--no-progress"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["second_region"] == "dynamic"
+    assert report["dataset"]["segments"] == 3
+    rows = {r["name"]: r for r in report["predictors"]}
+    assert set(rows) == {"Persistence", "Constant velocity"}
+    pers = rows["Persistence"]["summary"]["regions"]
+    cv = rows["Constant velocity"]["summary"]["regions"]
+    # persistence is wrong on every dynamic cell; constant velocity follows the boxes
+    assert pers["dynamic"]["prediction"]["tp"]["value"] == 0.0
+    assert pers["dynamic"]["prediction"]["tn"]["value"] == 0.0
+    assert cv["dynamic"]["prediction"]["tp"]["value"] > 50.0
+    assert cv["all"]["prediction"]["tp"]["value"] > pers["all"]["prediction"]["tp"]["value"]
+    assert sorted(r["order"] for r in report["predictors"]) == [1, 2]
+    assert rows["Constant velocity"]["order"] == 1
+    for r in report["predictors"]:
+        e = r["summary"]["regions"]["all"]["whole"]["s100"]
+        assert e["low"] <= e["value"] <= e["high"]
+        assert r["ms_per_frame"]["value"] > 0
+    table = (out / "table.md").read_text()
+    assert "Dynamic cells, prediction seq." in table and "Objects only" not in table
+    assert "| Persistence | - |" in table and "| Const. vel. | Farneback |" in table
+    figures = report["figures"]
+    # the static scene has no dynamic cells: never the segment picked for the figures
+    assert [f for f in figures if f.endswith("_sequence.png")] == ["figures/toy_000000_sequence.png"]
+    for f in figures:
+        assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "Accuracy (Table 2 layout)" in capsys.readouterr().out
+
+
+def test_ogm_eval_scores_checkpoints_on_objects_masks(tmp_path):
+    data = _write_dataset(tmp_path / "data", with_objects=True)
+    ck1 = _tiny_checkpoint(tmp_path / "diff2" / "best.pt", "diff2", "diff", _metadata())
+    ck2 = _tiny_checkpoint(tmp_path / "ed" / "best.pt", "ed", "none", _metadata())
+    out = tmp_path / "eval"
+    assert main(["--data", str(data), "--checkpoint", str(ck1), str(ck2), "--baselines",
+                 "--out", str(out), "--figures", "1", "--bootstrap", "50", "--threads", "1",
+                 "--no-progress"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["second_region"] == "objects"
+    assert report["dataset"]["segments_with_objects"] == 3
+    names = [r["name"] for r in report["predictors"]]
+    assert names == ["Diff.2 Ext2", "ED Base", "Persistence", "Constant velocity"]
+    for r in report["predictors"]:
+        for region in ("all", "objects", "dynamic"):
+            for horizon in ("whole", "prediction"):
+                s = r["summary"]["regions"][region][horizon]
+                assert s["cells"] > 0
+                assert 0.0 <= s["tn"]["value"] <= 100.0 and 0.0 <= s["s100"]["value"] <= 100.0
+    table = (out / "table.md").read_text()
+    assert "| Diff.2 | Ext2 |" in table and "| ED | Base |" in table
+    assert "Objects only, whole seq." in table and "## Dynamic cells" in table
+    seq = [f for f in report["figures"] if f.endswith("_sequence.png")]
+    assert len(seq) == 1 and (out / seq[0]).stat().st_size > 0
+
+
+def test_ogm_eval_refuses_mismatched_preprocessing_and_empty_runs(tmp_path, capsys):
+    data = _write_dataset(tmp_path / "data", with_objects=False)
+    meta = dict(_metadata(), farneback=FarnebackParams(winsize=9).to_dict())
+    ck = _tiny_checkpoint(tmp_path / "ck.pt", "ed", "farneback", meta)
+    assert main(["--data", str(data), "--checkpoint", str(ck), "--out", str(tmp_path / "e")]) == 2
+    assert "farneback" in capsys.readouterr().err
+    assert main(["--data", str(data), "--out", str(tmp_path / "e")]) == 2
+    assert "nothing to evaluate" in capsys.readouterr().err
+    assert main(["--data", str(tmp_path / "missing"), "--baselines", "--out", str(tmp_path / "e")]) == 2
+    assert "manifest" in capsys.readouterr().err
