@@ -70,7 +70,7 @@ class PreprocessConfig:
     ground_median_size: int = 3         # median filter over blocks, 1 = off (OpenCV allows 3, 5)
     ground_max_step: float = 0.3        # a block's ground may rise this much above its lowest neighbour
     ground_step_passes: int = 2
-    height_min: float = 0.25            # obstacle band above local ground: kerbs stay ground ...
+    height_min: float = 0.25            # obstacle band above local ground: kerbs (<= ~0.2 m) stay ground ...
     height_max: float = 2.5             # ... tree canopies and overhangs above a car are ignored
     min_points_per_cell: int = 1
     blind_radius: float = 3.5           # HDL-64E's lowest beam meets the road about 3.7 m out
@@ -127,7 +127,11 @@ class PreprocessConfig:
             cast = casts[known[name].type]
             if cast is int and isinstance(value, float) and not value.is_integer():
                 raise ValueError(f"PreprocessConfig.{name} must be an integer, got {value}")
-            kwargs[name] = cast(value)
+            try:
+                kwargs[name] = cast(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"PreprocessConfig.{name} must be a {cast.__name__}, "
+                                 f"got {value!r}") from None
         return cls(**kwargs)
 
 
@@ -135,7 +139,7 @@ class PreprocessConfig:
 class GridFrame:
     """One scan's grid in its own sensor frame: ``occupied`` and ``visible``, ``(H, W)`` bool.
 
-    ``occupied`` is only ever true where ``visible`` is; unknown cells are not occupied."""
+    :class:`GridBuilder` marks a cell occupied only where it is also visible."""
 
     occupied: np.ndarray
     visible: np.ndarray
