@@ -68,9 +68,9 @@ class PreprocessConfig:
     ground_block_size: float = 1.0
     ground_margin: float = 6.0          # ground blocks (and obstacles) kept beyond the grid edges
     ground_median_size: int = 3         # median filter over blocks, 1 = off (OpenCV allows 3, 5)
-    ground_max_step: float = 0.3        # a block's ground may rise this much above its lowest neighbour
+    ground_max_step: float = 0.3        # most a block's ground may rise above its lowest neighbour
     ground_step_passes: int = 2
-    height_min: float = 0.25            # obstacle band above local ground: kerbs (<= ~0.2 m) stay ground ...
+    height_min: float = 0.25            # obstacle band above local ground: kerbs stay ground ...
     height_max: float = 2.5             # ... tree canopies and overhangs above a car are ignored
     min_points_per_cell: int = 1
     blind_radius: float = 3.5           # HDL-64E's lowest beam meets the road about 3.7 m out
@@ -83,7 +83,8 @@ class PreprocessConfig:
     def __post_init__(self) -> None:
         problems = []
         if self.ground_method not in GROUND_METHODS:
-            problems.append(f"ground_method must be one of {GROUND_METHODS}, got {self.ground_method!r}")
+            problems.append(f"ground_method must be one of {GROUND_METHODS}, "
+                            f"got {self.ground_method!r}")
         for name in ("sensor_height", "ground_block_size", "ground_max_step", "max_range",
                      "fov_width_deg"):
             if not getattr(self, name) > 0:
@@ -95,13 +96,16 @@ class PreprocessConfig:
         if self.ground_median_size not in (1, 3, 5):
             problems.append(f"ground_median_size must be 1, 3 or 5, got {self.ground_median_size}")
         if not self.height_max > self.height_min:
-            problems.append(f"height_max ({self.height_max}) must exceed height_min ({self.height_min})")
+            problems.append(f"height_max ({self.height_max}) must exceed "
+                            f"height_min ({self.height_min})")
         if not self.max_range > self.blind_radius:
-            problems.append(f"max_range ({self.max_range}) must exceed blind_radius ({self.blind_radius})")
+            problems.append(f"max_range ({self.max_range}) must exceed "
+                            f"blind_radius ({self.blind_radius})")
         if self.fov_width_deg > 360:
             problems.append(f"fov_width_deg must be at most 360, got {self.fov_width_deg}")
         if self.min_points_per_cell < 1:
-            problems.append(f"min_points_per_cell must be at least 1, got {self.min_points_per_cell}")
+            problems.append(f"min_points_per_cell must be at least 1, "
+                            f"got {self.min_points_per_cell}")
         if self.azimuth_bins < 8:
             problems.append(f"azimuth_bins must be at least 8, got {self.azimuth_bins}")
         if not all(math.isfinite(float(getattr(self, f.name))) for f in fields(self)
@@ -160,13 +164,15 @@ class GridFrame:
 
 
 def validate_scan(points: Any) -> np.ndarray:
-    """Return ``points`` if it is a finite ``(N, 4)`` float32 array, else raise :class:`InvalidScan`."""
+    """``points`` if it is a finite ``(N, 4)`` float32 array, else :class:`InvalidScan`."""
     if not isinstance(points, np.ndarray):
         raise InvalidScan(f"a scan must be a numpy array, got {type(points).__name__}")
     if points.ndim != 2 or points.shape[1] != 4:
-        raise InvalidScan(f"a scan must have shape (N, 4) (x, y, z, reflectance), got {points.shape}")
+        raise InvalidScan(f"a scan must have shape (N, 4) (x, y, z, reflectance), "
+                          f"got {points.shape}")
     if points.dtype != np.float32:
-        raise InvalidScan(f"a scan must be float32, got {points.dtype} (use points.astype(np.float32))")
+        raise InvalidScan(f"a scan must be float32, got {points.dtype} "
+                          "(use points.astype(np.float32))")
     if not np.isfinite(points).all():
         bad = int((~np.isfinite(points)).any(axis=1).sum())
         raise InvalidScan(f"a scan must be finite: {bad} of {len(points)} points hold NaN or inf")
@@ -203,7 +209,8 @@ class GridBuilder:
         self._pad_left = m + max(0, math.ceil(-spec.y_max / r))
         pad_bottom = m + max(0, math.ceil(spec.x_min / r))
         pad_right = m + max(0, math.ceil(spec.y_min / r))
-        self._raster = (self._pad_top + spec.rows + pad_bottom, self._pad_left + spec.cols + pad_right)
+        self._raster = (self._pad_top + spec.rows + pad_bottom,
+                        self._pad_left + spec.cols + pad_right)
         self._hi_x = spec.x_max + self._pad_top * r
         self._hi_y = spec.y_max + self._pad_left * r
         # The crop is a hair inside the raster so that float32 rounding cannot index past it.
@@ -291,7 +298,8 @@ class GridBuilder:
     # --- occupancy and rays -------------------------------------------------------------------
     def _occupied_cells(self, cell: np.ndarray) -> np.ndarray:
         spec = self.spec
-        counts = np.bincount(cell, minlength=self._raster[0] * self._raster[1]).reshape(self._raster)
+        counts = np.bincount(cell, minlength=self._raster[0] * self._raster[1])
+        counts = counts.reshape(self._raster)
         counts = counts[self._pad_top:self._pad_top + spec.rows,
                         self._pad_left:self._pad_left + spec.cols]
         return (counts >= self.config.min_points_per_cell) & self._observable

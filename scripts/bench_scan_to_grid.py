@@ -55,11 +55,13 @@ def main() -> None:
     points = np.array([len(p) for p in scans])
     print(f"{drive.name}: {len(scans)} scans, {points.min()}-{points.max()} points, "
           f"{args.repeats} passes, 1 thread")
-    print(f"scan_to_grid per scan: median {np.median(ms):.2f} ms, p95 {np.percentile(ms, 95):.2f} ms, "
-          f"max {ms.max():.2f} ms")
-    # A full 64-beam scan keeps the points behind the car that KITTI's sample dropped; those lie
-    # outside the crop, so time the same scans with a mirrored copy of their front half appended.
-    full = [np.concatenate([p, p[p[:, 0] > 0] * np.array([-1, -1, 1, 1], np.float32)]) for p in scans]
+    print(f"scan_to_grid per scan: median {np.median(ms):.2f} ms, "
+          f"p95 {np.percentile(ms, 95):.2f} ms, max {ms.max():.2f} ms")
+    # A full 64-beam scan keeps the points behind the car that KITTI's sample dropped. Most of
+    # them fall outside the crop but still cost the checks and the crop test, so time the same
+    # scans again with a mirrored copy of their front half appended.
+    mirror = np.array([-1, -1, 1, 1], np.float32)
+    full = [np.concatenate([p, p[p[:, 0] > 0] * mirror]) for p in scans]
     times = []
     for points in full:
         t0 = time.perf_counter()

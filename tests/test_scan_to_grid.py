@@ -225,13 +225,14 @@ def test_real_sample_road_ahead_is_free_and_ground_leaves_no_rings(drive):
     occ_flat = sum(int(f.occupied.sum()) for f in flat) / sum(int(f.visible.sum()) for f in flat)
     vis_local = np.mean([f.visible.mean() for f in local])
     vis_flat = np.mean([f.visible.mean() for f in flat])
-    print(f"\ncorridor 5-30 m ahead, |y| < 1.5 m: free & visible {free:.3f}, occupied {occ_corridor:.4f}")
-    print(f"occupied / visible cells: local ground {occ_local:.4f}, flat threshold {occ_flat:.4f}; "
-          f"visible share: {vis_local:.3f} vs {vis_flat:.3f}")
+    print(f"\ncorridor 5-30 m ahead, |y| < 1.5 m: free & visible {free:.3f}, "
+          f"occupied {occ_corridor:.4f}")
+    print(f"occupied / visible cells: local ground {occ_local:.4f}, "
+          f"flat threshold {occ_flat:.4f}; visible share: {vis_local:.3f} vs {vis_flat:.3f}")
     # In the drive's second half a car drives ahead in the lane: its rear is occupied and its
     # shadow unknown, hence "mostly" free rather than all.
     assert free > 0.75
     assert occ_corridor < 0.03
     assert occ_local < 0.06
     assert occ_flat > 5 * occ_local
-    assert vis_local > 1.5 * vis_flat              # false obstacles also shadow the road behind them
+    assert vis_local > 1.5 * vis_flat     # false obstacles also shadow the road behind them
