@@ -16,6 +16,7 @@ import json
 import shutil
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import onnx
@@ -48,7 +49,8 @@ def _batch_axes(module: torch.nn.Module, n_args: int, batch) -> tuple:
     spec: list = []
     for p in inspect.signature(module.forward).parameters.values():
         if p.kind is inspect.Parameter.VAR_POSITIONAL:
-            spec.append(tuple({0: batch} for _ in range(n_args - len(spec))))
+            if n_args > len(spec):  # torch.export drops an empty *state from the inputs
+                spec.append(tuple({0: batch} for _ in range(n_args - len(spec))))
             break
         spec.append({0: batch})
     return tuple(spec)
@@ -61,7 +63,10 @@ def export_graph(module: torch.nn.Module, g: GraphSpec, md: ModelMetadata, path:
     # (the TorchScript path is deprecated). It gives every output a fully static shape apart from
     # N, where the TorchScript path leaves symbolic channel dims on the state outputs, and its
     # dynamic_shapes fail loudly when the batch axis gets specialised instead of silently freezing it.
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # The exporter's own deprecation chatter (pytree, axis renaming) says nothing about the model.
+        warnings.filterwarnings("ignore", category=FutureWarning)
+        warnings.filterwarnings("ignore", message=".*axis name.*")
         torch.onnx.export(module, args, str(path), input_names=list(g.inputs),
                           output_names=list(g.outputs), opset_version=OPSET, dynamo=True,
                           dynamic_shapes=_batch_axes(module, len(args), batch), external_data=False,

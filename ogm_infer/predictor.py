@@ -86,7 +86,7 @@ class StreamConfig:
     max_yaw_rate: float = 3.0         # rad/s; rotation allowed: max_yaw_rate * gap + slack
     jump_slack_m: float = 0.5
     jump_slack_rad: float = 0.1
-    reanchor_every: int = 0           # incremental: exact init-phase every N scans (0 = never)
+    reanchor_every: int = 0           # incremental: every N-th scan runs the exact init-phase (0 = never)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -386,7 +386,7 @@ def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]
 
     exact = [i for i, p in plans.items() if len(p.frames) == m.tau_i and (
         p.stream.config.mode == "exact" or p.state is None
-        or (p.stream.config.reanchor_every and p.since_anchor >= p.stream.config.reanchor_every))]
+        or (p.stream.config.reanchor_every and p.since_anchor + 1 >= p.stream.config.reanchor_every))]
     incremental = [i for i, p in plans.items()
                    if p.stream.config.mode == "incremental" and i not in exact]
 

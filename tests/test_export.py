@@ -1,0 +1,119 @@
+"""ogm-export: valid graphs with a dynamic batch axis, complete metadata, manifest checksums, the
+runtime's refusal of inconsistent exports and configurations, and PyTorch/onnxruntime parity
+over full rollouts on grids from the real KITTI sample."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import onnx
+import pytest
+from tiny_export import SPEC, tiny_export, write_checkpoint
+
+from ogm_export.export import main as export_main
+from ogm_export.metadata import ExportError
+from ogm_export.parity import ATOL, parity
+from ogm_infer.kitti import KittiDrive
+from ogm_infer.onnx_model import (MANIFEST, ConfigMismatch, ExportedModel, ExportFormatError,
+                                  InvalidModelInput, ModelMetadata)
+from ogm_infer.scan_to_grid import PreprocessConfig
+from ogm_infer.segments import DriveGrids, build_segment
+
+# One configuration of every architecture and every feature kind.
+CONFIGS = [("ed", "none"), ("ed_di", "farneback"), ("diff1", "diff"), ("diff2", "diff")]
+
+
+@pytest.fixture(scope="module")
+def sample_grids(kitti_root):
+    """Two 20-frame segments of the real sample, as ogm-prepare builds them, at the test size."""
+    drive = KittiDrive.open(kitti_root, "2011_09_26", "0013")
+    grids = DriveGrids(drive, SPEC, PreprocessConfig())
+    return np.stack([build_segment(grids, s)["ogm"] for s in (0, 40)]).astype(np.float32)
+
+
+@pytest.mark.parametrize("kind,features", CONFIGS)
+def test_graphs_are_valid_with_dynamic_batch_and_full_metadata(tmp_path_factory, kind, features):
+    d = tiny_export(tmp_path_factory, kind, features)
+    manifest = json.loads((d / MANIFEST).read_text())
+    md = ModelMetadata.from_dict(manifest["metadata"])
+    assert [g.file for g in md.graphs] == (["diff_learner.onnx", "classifier.onnx"]
+                                           if kind.startswith("diff") else ["net.onnx"])
+    for g in md.graphs:
+        proto = onnx.load(str(d / g.file))
+        onnx.checker.check_model(proto, full_check=True)
+        assert max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")) >= 17
+        for v in list(proto.graph.input) + list(proto.graph.output):
+            assert v.type.tensor_type.shape.dim[0].dim_param, f"{g.file}:{v.name} has a fixed batch"
+        props = {p.key: p.value for p in proto.metadata_props}
+        assert props == md.to_props(g.name)
+        for key in ("ogm.preprocess", "ogm.farneback", "ogm.grid_spec", "ogm.unknown_encoding",
+                    "ogm.output_meaning", "ogm.dt", "ogm.tau_i", "ogm.tau_p", "ogm.model_kind"):
+            assert props[key]
+        assert bool(props["ogm.state_shapes"]) == bool(g.state_names)
+        assert PreprocessConfig.from_dict(json.loads(props["ogm.preprocess"])) == PreprocessConfig()
+    assert md.feedback == ("blank" if (kind, features) == ("ed", "none") else "prediction")
+    assert set(manifest["files"]) == {g.file for g in md.graphs} | {"checkpoint.pt"}
+    if kind == "diff2":  # the classifier's ConvLSTM state is at full resolution
+        assert md.graph("classifier").state_shapes == ((4, 64, 64), (4, 64, 64))
+
+
+@pytest.mark.parametrize("kind,features", CONFIGS)
+def test_parity_full_rollout_on_real_grids(tmp_path_factory, sample_grids, kind, features):
+    report = parity(tiny_export(tmp_path_factory, kind, features), sample_grids)
+    assert report.steps == 19
+    expected = {"probs"} | ({"compensation"} if kind.startswith("diff") else set())
+    assert expected <= set(report.max_abs) and len(report.max_abs) > len(expected)
+    assert report.ok(ATOL), report.max_abs
+
+
+def test_any_batch_size_runs_and_rows_are_independent(tmp_path_factory):
+    model = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"))
+    rng = np.random.default_rng(0)
+    x = (rng.random((3, 64, 64)) > 0.8).astype(np.float32)
+    f = rng.random((3, 2, 64, 64)).astype(np.float32)
+    three = model.step(x, f, model.zero_state(3))
+    one = model.step(x[1:2], f[1:2], model.zero_state(1))
+    np.testing.assert_allclose(three.prob[1], one.prob[0], atol=1e-6)
+    with pytest.raises(InvalidModelInput, match="features"):
+        model.step(x, None, model.zero_state(3))
+    with pytest.raises(InvalidModelInput, match="float32"):
+        model.step(x.astype(np.float64), f, model.zero_state(3))
+
+
+def test_runtime_refuses_tampered_or_inconsistent_exports(tmp_path_factory, tmp_path):
+    src = tiny_export(tmp_path_factory, "ed", "none")
+    d = tmp_path / "copy"
+    shutil.copytree(src, d)
+    manifest = json.loads((d / MANIFEST).read_text())
+    manifest["metadata"]["tau_p"] = 5   # manifest now contradicts the graphs
+    (d / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(ExportFormatError, match="differs from the graphs"):
+        ExportedModel.load(d)
+    with open(d / "net.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(ExportFormatError, match="sha256"):
+        ExportedModel.load(d)
+    (d / MANIFEST).unlink()
+    with pytest.raises(ExportFormatError, match="manifest"):
+        ExportedModel.load(d)
+
+
+def test_runtime_refuses_a_contradicting_configuration(tmp_path_factory):
+    model = ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"))
+    model.check_config(SPEC, PreprocessConfig())
+    with pytest.raises(ConfigMismatch, match="height_min"):
+        model.check_config(preprocess=PreprocessConfig(height_min=0.4))
+    with pytest.raises(ConfigMismatch, match="grid spec"):
+        model.check_config(spec=SPEC.centered(64, 64, 0.5))
+
+
+def test_export_refuses_a_checkpoint_without_preprocessing(tmp_path, capsys):
+    ckpt = write_checkpoint(tmp_path / "bare.pt", "ed", "none", metadata={})
+    with pytest.raises(ExportError, match="preprocess"):
+        from ogm_export.export import export_checkpoint
+        export_checkpoint(ckpt, tmp_path / "out")
+    assert export_main([str(ckpt), "--out", str(tmp_path / "out")]) == 2
+    assert "--dataset" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,52 @@
+"""Tiny exported models for the runtime and export tests, built once per test session.
+
+Random-weight networks are enough: the tests check plumbing (shapes, state, parity, timing),
+not accuracy. Each export is cached on disk under the session's temporary directory.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+from ogm_infer.features import FarnebackParams
+from ogm_infer.geometry import GridSpec
+from ogm_infer.scan_to_grid import PreprocessConfig
+
+# 64 x 64 cells of 0.8 m: the paper's 51.2 m x 51.2 m area at a test-friendly size.
+SPEC = GridSpec.centered(64, 64, 0.8)
+
+
+def tiny_config(kind: str, features: str, rows: int = 64):
+    from ogm_models.config import ModelConfig
+    return ModelConfig(kind=kind, features=features, grid_rows=rows, grid_cols=rows,
+                       encoder_channels=(4, 8), core_channels=8, classifier_channels=4)
+
+
+def write_checkpoint(path: Path, kind: str, features: str, spec: GridSpec = SPEC,
+                     metadata: dict | None = None, seed: int = 0) -> Path:
+    import torch
+    from ogm_models.checkpoint import save_checkpoint
+    from ogm_models.nets import build_model
+
+    torch.manual_seed(seed)
+    model = build_model(tiny_config(kind, features, spec.rows))
+    if metadata is None:
+        metadata = {"grid_spec": spec.to_dict(), "preprocess": PreprocessConfig().to_dict(),
+                    "farneback": FarnebackParams().to_dict(), "dt": 0.1}
+    return save_checkpoint(path, model, metadata=metadata)
+
+
+@functools.lru_cache(maxsize=None)
+def _export(base: str, kind: str, features: str) -> Path:
+    from ogm_export.export import export_checkpoint
+
+    root = Path(base) / "tiny_exports"
+    root.mkdir(parents=True, exist_ok=True)
+    ckpt = write_checkpoint(root / f"{kind}_{features}.pt", kind, features)
+    return export_checkpoint(ckpt, root / f"{kind}_{features}")
+
+
+def tiny_export(tmp_path_factory, kind: str = "diff2", features: str = "diff") -> Path:
+    """The export directory of a tiny ``kind``/``features`` model on :data:`SPEC`."""
+    return _export(str(tmp_path_factory.getbasetemp()), kind, features)
