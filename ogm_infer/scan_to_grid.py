@@ -24,7 +24,8 @@ Steps (every knob is a field of :class:`PreprocessConfig`; grid layout from
    ``ray_dilation_bins`` neighbouring bins, so that a thin pole or a sparsely sampled flank still
    blocks the rays beside it) ends the ray: cells up to it are free, cells behind it unknown. In a
    bin without obstacle returns, cells are free up to the farthest ground return and unknown
-   beyond. A cell that holds obstacle returns was observed and is visible even when a nearer hit
+   beyond; returns past the crop (not classified: no ground is estimated there) count like
+   ground returns, since the beam crossed the whole grid to reach them. A cell that holds obstacle returns was observed and is visible even when a nearer hit
    in its bin (or a dilated neighbour's) shadows its centre. The blind ring and cells beyond
    ``max_range`` are unknown.
 5. **Camera field of view.** As in the paper, a constant occlusion pattern: cells whose centre
@@ -244,8 +245,11 @@ class GridBuilder:
         x, y, z = np.ascontiguousarray(points[:, :3].T)
         r2 = x * x + y * y
         lo_x, hi_x, lo_y, hi_y = self._crop
-        keep = ((x > lo_x) & (x < hi_x) & (y > lo_y) & (y < hi_y)
-                & (r2 >= cfg.blind_radius ** 2) & (r2 <= cfg.max_range ** 2))
+        in_range = (r2 >= cfg.blind_radius ** 2) & (r2 <= cfg.max_range ** 2)
+        in_crop = (x > lo_x) & (x < hi_x) & (y > lo_y) & (y < hi_y)
+        keep = in_crop & in_range
+        beyond = in_range & ~in_crop
+        xb, yb, r2b = x[beyond], y[beyond], r2[beyond]
         x, y, z, r2 = x[keep], y[keep], z[keep], r2[keep]
         inv_r = 1.0 / spec.resolution
         cell = (((self._hi_x - x) * inv_r).astype(np.intp) * self._raster[1]
@@ -256,8 +260,9 @@ class GridBuilder:
         ground = above < cfg.height_min
 
         occupied = self._occupied_cells(cell[obstacle])
-        reach = self._ray_reach(x[obstacle], y[obstacle], r2[obstacle],
-                                x[ground], y[ground], r2[ground])
+        free_to = np.concatenate([x[ground], xb]), np.concatenate([y[ground], yb]), \
+            np.concatenate([r2[ground], r2b])
+        reach = self._ray_reach(x[obstacle], y[obstacle], r2[obstacle], *free_to)
         visible = (self._cell_range <= reach[self._cell_bin]).reshape(spec.shape)
         visible &= self._observable
         visible |= occupied
@@ -305,17 +310,18 @@ class GridBuilder:
         return (counts >= self.config.min_points_per_cell) & self._observable
 
     def _ray_reach(self, xo: np.ndarray, yo: np.ndarray, r2o: np.ndarray,
-                   xg: np.ndarray, yg: np.ndarray, r2g: np.ndarray) -> np.ndarray:
-        """Per azimuth bin, the range up to which cells are free."""
+                   xf: np.ndarray, yf: np.ndarray, r2f: np.ndarray) -> np.ndarray:
+        """Per azimuth bin, the range up to which cells are free: the first obstacle return
+        (``o``), or where there is none the farthest other return (``f``)."""
         n = self.config.azimuth_bins
         first_hit = np.full(n, np.inf, dtype=np.float32)
         np.minimum.at(first_hit, self._azimuth_bin(np.arctan2(yo, xo)), np.sqrt(r2o))
         blocked = first_hit.copy()
         for s in range(1, self.config.ray_dilation_bins + 1):
             blocked = np.minimum(blocked, np.minimum(np.roll(first_hit, s), np.roll(first_hit, -s)))
-        farthest_ground = np.zeros(n, dtype=np.float32)
-        np.maximum.at(farthest_ground, self._azimuth_bin(np.arctan2(yg, xg)), np.sqrt(r2g))
-        return np.where(np.isfinite(blocked), blocked, farthest_ground)
+        farthest = np.zeros(n, dtype=np.float32)
+        np.maximum.at(farthest, self._azimuth_bin(np.arctan2(yf, xf)), np.sqrt(r2f))
+        return np.where(np.isfinite(blocked), blocked, farthest)
 
 
 def scan_to_grid(points: np.ndarray, spec: GridSpec, config: PreprocessConfig) -> GridFrame:

@@ -130,6 +130,15 @@ def test_wall_blocks_rays_and_open_ground_is_free():
     assert not short.visible[r_far, c_far] and short.visible[r_near, c_near]
 
 
+def test_returns_beyond_the_grid_free_the_rays_that_reach_them():
+    # Ground seen to 10 m only, and a facade 40 m ahead, past the grid and its ground margin.
+    facade = _box(40.0, 40.4, -3.0, 3.0, -H, 3.0, step=0.1)
+    near_ground = _ground(r_max=10.0)
+    r, c = _cell(SMALL, 20.0, 0.5)
+    assert not GridBuilder(SMALL, ALL_AROUND)(_scan(near_ground)).visible[r, c]
+    assert GridBuilder(SMALL, ALL_AROUND)(_scan(near_ground, facade)).visible[r, c]
+
+
 def test_a_thin_pole_blocks_the_rays_beside_it():
     # A 10 cm pole 10 m ahead spans three 0.25 deg azimuth bins; the bin dilation widens its
     # shadow by one bin on each side.
