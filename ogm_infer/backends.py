@@ -28,6 +28,10 @@ _OPT_LEVELS = {
 }
 
 
+class BackendUnavailable(ImportError):
+    """A backend whose libraries are not installed."""
+
+
 class Backend(Protocol):
     props: dict[str, dict[str, str]]          # metadata_props per graph
     io: dict[str, tuple[list[str], list[str]]]  # (input names, output names) per graph
@@ -80,9 +84,13 @@ class TorchBackend:
     """PyTorch eager on the checkpoint shipped in the export directory (``ogm-export`` copies it)."""
 
     def __init__(self, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> None:
-        import torch  # noqa: PLC0415  (lazy on purpose: the runtime never needs torch)
+        try:  # lazy on purpose: the runtime never needs torch
+            import torch  # noqa: PLC0415
 
-        from ogm_export.wrappers import step_wrappers_from_checkpoint  # noqa: PLC0415
+            from ogm_export.wrappers import step_wrappers_from_checkpoint  # noqa: PLC0415
+        except ImportError as e:
+            raise BackendUnavailable(f"the torch backend needs PyTorch and ogm_export "
+                                     f"(pip install 'ogm-infer[train]'): {e}") from None
 
         ckpt = export_dir / CHECKPOINT
         if not ckpt.is_file():
