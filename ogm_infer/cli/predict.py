@@ -1,0 +1,408 @@
+"""``ogm-predict``: run a model on a drive, score its forecasts and draw them.
+
+    ogm-predict [--drive PATH/<date>_drive_<nnnn>_sync | --kitti-root ROOT --drive 0013 [--date D]]
+                [--model-dir DIR] [--mode exact|incremental] [--out DIR] [--frames N] [--seed S]
+                [--images K] [--gif]
+
+Without a drive a short simulated drive is generated first (seeded, into ``OUT/sim``), so a
+machine without data still gets real predictions. Without ``--model-dir`` the model shipped in
+``ogm_infer/default_model`` runs.
+
+The drive is replayed scan by scan through :class:`~ogm_infer.predictor.StreamingPredictor`, as a
+car would feed it. Each forecast made at ``t0`` whose ``tau_P`` future scans exist in the drive is
+scored against the grids observed later: the ``tau_I + tau_P`` frames around ``t0`` are turned
+into exactly the segment ``ogm-prepare`` would build (:func:`ogm_infer.segments.build_segment`:
+same grid builder, warped into ``t0``'s frame), the forecast is scored on its prediction frames
+with :func:`ogm_infer.metrics.evaluate_predictions`, and so is the persistence baseline of the
+same observed grids. A forecast is not scored when a scan in its window was rejected, the stream
+restarted inside it, or the future scans are not ``dt`` apart (the forecast's own timestamps).
+
+Writes ``OUT/metrics.json`` (:func:`ogm_infer.metrics.summarize` of the model and of persistence:
+pooled measures over the ``tau_P`` steps with bootstrap intervals over forecasts, per-step values;
+latency per scan), ``OUT/forecast_<frame>.png`` for ``--images`` evenly spaced ``t0`` and prints one
+summary line. Forecasts of neighbouring ``t0`` share most of their frames, so the bootstrap
+intervals (which treat forecasts as independent) are narrower than the truth.
+
+No torch: only the exported graphs run (onnxruntime).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ..baselines import persistence
+from ..forecast_images import ForecastImageError, ForecastPicture, write_forecast_images
+from ..kitti import KittiDrive, KittiFormatError, find_drives
+from ..metrics import (REGIONS, MetricsConfig, SegmentCounts, evaluate_predictions, measures,
+                       summarize)
+from ..onnx_model import ConfigMismatch, ExportFormatError
+from ..predictor import Forecast, StreamError, StreamingPredictor
+from ..segments import DriveGrids, build_segment
+
+SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
+# Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
+TIMESTAMP_TOLERANCE = 0.5
+
+
+class PredictError(ValueError):
+    """Arguments that name no drive, a drive too short to score, or an unusable output folder."""
+
+
+@dataclass(frozen=True)
+class PredictConfig:
+    """What one run does, apart from where the drive and the model come from."""
+
+    mode: str = "exact"
+    frames: int | None = None        # replay only the first N scans (simulated: generate N)
+    seed: int = 0                    # simulated drive's seed
+    sim_frames: int = 60             # length of the simulated demo drive without --frames
+    images: int = 3                  # forecast pictures, evenly spaced over the scored t0s
+    gif: bool = False
+    threads: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.frames is not None and self.frames < 1:
+            raise PredictError(f"--frames must be at least 1, got {self.frames}")
+        if self.sim_frames < 1 or self.images < 0 or self.threads < 1:
+            raise PredictError("sim_frames and threads must be positive, images non-negative")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "PredictConfig":
+        return cls(mode=str(d["mode"]), frames=None if d["frames"] is None else int(d["frames"]),
+                   seed=int(d["seed"]), sim_frames=int(d["sim_frames"]), images=int(d["images"]),
+                   gif=bool(d["gif"]), threads=int(d["threads"]), progress=bool(d["progress"]))
+
+
+# --- the drive ------------------------------------------------------------------------------------
+
+def kitti_drive_dir(root: Path, drive: str, date: str | None = None) -> Path:
+    """The ``<date>_drive_<nnnn>_sync`` folder numbered ``drive`` under a KITTI raw root."""
+    try:
+        number = int(drive)
+    except ValueError:
+        raise PredictError(f"--drive with --kitti-root is a drive number such as 0013, got {drive!r}") from None
+    found = [p for p in find_drives(root, date) if p.name.endswith(f"_drive_{number:04d}_sync")]
+    if not found:
+        raise PredictError(f"{root}: no drive {number:04d}" + (f" on {date}" if date else ""))
+    if len(found) > 1:
+        raise PredictError(f"{root}: drive {number:04d} exists on several dates "
+                           f"({', '.join(p.parent.name for p in found)}); pass --date")
+    return found[0]
+
+
+def simulate_drive(out_root: Path, seed: int, frames: int, progress: bool = True) -> Path:
+    """One simulated drive of ``frames`` scans in the KITTI raw layout under ``out_root``."""
+    try:
+        from ..sim.cli import write_drives
+    except ImportError as e:
+        raise PredictError(f"the simulator is not available ({e}); pass --drive") from None
+    drives = write_drives(out_root, drives=1, frames=frames, seed=seed, progress=progress)
+    return Path(drives[0])
+
+
+# --- replay and scoring -------------------------------------------------------------------------
+
+@dataclass
+class ScoredForecast:
+    """A forecast with the segment it was scored against."""
+
+    t0: int                             # drive frame of t0
+    forecast: Forecast
+    segment: dict[str, np.ndarray]
+    baseline: np.ndarray                # (tau_p, H, W) persistence
+    model_counts: SegmentCounts
+    baseline_counts: SegmentCounts
+
+
+@dataclass
+class Replay:
+    """Everything one pass over a drive produced."""
+
+    frames: int = 0
+    forecasts: int = 0
+    scored: list[SegmentCounts] = field(default_factory=list)
+    baseline_scored: list[SegmentCounts] = field(default_factory=list)
+    unscored: dict[str, int] = field(default_factory=dict)
+    rejected: list[dict[str, Any]] = field(default_factory=list)
+    resets: list[dict[str, Any]] = field(default_factory=list)
+    grid_ms: list[float] = field(default_factory=list)      # scans that produced a forecast
+    predict_ms: list[float] = field(default_factory=list)
+    pictures: list[ScoredForecast] = field(default_factory=list)
+
+
+def picture_t0s(num_frames: int, tau_i: int, tau_p: int, count: int) -> set[int]:
+    """``count`` evenly spaced t0 frames among those whose whole window lies in the drive."""
+    first, last = tau_i - 1, num_frames - tau_p - 1
+    if count == 0 or last < first:
+        return set()
+    return {int(round(x)) for x in np.linspace(first, last, min(count, last - first + 1))}
+
+
+def replay(drive: KittiDrive, predictor: StreamingPredictor, num_frames: int,
+           picture_at: set[int] = frozenset(), metrics: MetricsConfig = MetricsConfig(),
+           progress: bool = True) -> Replay:
+    """Feed the first ``num_frames`` scans of ``drive`` into ``predictor`` and score every
+    forecast whose future lies in the drive (see the module docstring)."""
+    md = predictor.model.metadata
+    tau_i, tau_p = md.tau_i, md.tau_p
+    length = tau_i + tau_p
+    # The segment builder's grid cache doubles as the stream's input: each scan is gridded once,
+    # with the model's own preprocessing, and the scored segments see the very same grids.
+    grids = DriveGrids(drive, predictor.spec, predictor.model.preprocess)
+    poses, stamps = grids.poses, drive.timestamps
+    out = Replay(frames=num_frames)
+    pending: dict[int, Forecast] = {}
+    broken: set[int] = set()     # frames rejected, or where the stream restarted
+
+    def skip(reason: str) -> None:
+        out.unscored[reason] = out.unscored.get(reason, 0) + 1
+
+    for j in tqdm(range(num_frames), desc=f"ogm-predict {drive.name}", unit="scan",
+                  disable=not progress):
+        t = time.perf_counter()
+        frame = grids.grids(range(max(0, j - length + 1), j + 1))[-1]
+        grid_ms = 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
+        try:
+            result = predictor.push_grid(frame, poses[j], float(stamps[j]))
+        except StreamError as e:
+            out.rejected.append({"frame": j, "error": type(e).__name__, "message": str(e)})
+            broken.add(j)
+        else:
+            predict_ms = 1e3 * (time.perf_counter() - t)
+            if result.reset:
+                out.resets.append({"frame": j, "reason": result.reason})
+                broken.add(j)
+            if result.forecast is not None:
+                out.forecasts += 1
+                out.grid_ms.append(grid_ms)
+                out.predict_ms.append(predict_ms)
+                pending[j] = result.forecast
+
+        i = j - tau_p  # the forecast whose last target frame just arrived
+        fc = pending.pop(i, None)
+        if fc is None:
+            continue
+        start = i - tau_i + 1
+        if start < 0 or any(k in broken for k in range(start + 1, j + 1)):
+            skip("scan rejected or stream restarted in the window")
+            continue
+        if np.max(np.abs(stamps[i + 1:j + 1] - fc.timestamps)) > TIMESTAMP_TOLERANCE * md.dt:
+            skip("future scans not dt apart")
+            continue
+        segment = build_segment(grids, start, length, tau_i - 1)
+        observed = segment["ogm"][:tau_i].astype(np.float32)
+        baseline = persistence(observed, tau_p)[tau_i - 1:]
+        model_counts = evaluate_predictions(fc.probs, segment, metrics)
+        baseline_counts = evaluate_predictions(baseline, segment, metrics)
+        out.scored.append(model_counts)
+        out.baseline_scored.append(baseline_counts)
+        if i in picture_at:
+            out.pictures.append(ScoredForecast(i, fc, segment, baseline, model_counts,
+                                               baseline_counts))
+    for i in pending:  # forecasts made within tau_p of the end: their future is not in the drive
+        skip("future beyond the end of the drive")
+    return out
+
+
+# --- the report -----------------------------------------------------------------------------------
+
+def _stats(values: Sequence[float]) -> dict[str, float | None]:
+    if not values:
+        return {"median": None, "p95": None, "mean": None, "n": 0}
+    a = np.asarray(values, dtype=np.float64)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "mean": float(a.mean()), "n": int(len(a))}
+
+
+def compare(model: dict[str, Any], baseline: dict[str, Any]) -> dict[str, Any]:
+    """Per region: every measure of the model and of persistence, pooled over the predicted
+    steps (with interval) and per step, plus ``score = %TP + %TN + S100`` (issue 7's criterion)."""
+    out: dict[str, Any] = {}
+    for region in REGIONS:
+        m = model["regions"][region]["prediction"]
+        if m["cells"] == 0:
+            continue
+        b = baseline["regions"][region]["prediction"]
+        entry: dict[str, Any] = {"cells": m["cells"], "occupied_cells": m["occupied_cells"]}
+        for name in SUMMARY_MEASURES:
+            entry[name] = {
+                "model": m[name], "persistence": b[name],
+                "model_per_step": model["per_frame"][region][name],
+                "persistence_per_step": baseline["per_frame"][region][name]}
+        score = {}
+        for who, d in (("model", m), ("persistence", b)):
+            parts = [d[k]["value"] for k in ("tp", "tn", "s100")]
+            score[who] = None if any(p is None for p in parts) else float(sum(parts))
+        entry["score_tp_tn_s100"] = score
+        out[region] = entry
+    return out
+
+
+def report(run: Replay, drive: KittiDrive, source: str, predictor: StreamingPredictor,
+           config: PredictConfig, metrics: MetricsConfig) -> dict[str, Any]:
+    md = predictor.model.metadata
+    doc: dict[str, Any] = {
+        "drive": {"path": str(drive.path), "name": drive.name, "source": source,
+                  "frames_in_drive": drive.num_frames, "frames_replayed": run.frames},
+        "model": {"export_dir": str(predictor.model.export_dir), "kind": md.model_kind,
+                  "features": md.features, "feedback": md.feedback, "tau_i": md.tau_i,
+                  "tau_p": md.tau_p, "dt": md.dt, "grid_spec": md.grid_spec.to_dict()},
+        "config": config.to_dict(),
+        "forecasts": run.forecasts,
+        "scored_forecasts": len(run.scored),
+        "step_horizons_s": [round(md.dt * (k + 1), 6) for k in range(md.tau_p)],
+        "unscored_forecasts": run.unscored,
+        "rejected_scans": run.rejected,
+        "resets": run.resets,
+        "latency_ms": {
+            "what": "per scan that produced a forecast, on this machine: scan_to_grid is the grid "
+                    "builder, predict the stream's push_grid (warp, features, every step graph)",
+            "threads": config.threads,
+            "scan_to_grid": _stats(run.grid_ms), "predict": _stats(run.predict_ms),
+            "total": _stats([a + b for a, b in zip(run.grid_ms, run.predict_ms)])},
+    }
+    if run.scored:
+        model = summarize(run.scored, metrics)
+        baseline = summarize(run.baseline_scored, metrics)
+        doc["comparison"] = compare(model, baseline)
+        doc["model_metrics"] = model
+        doc["persistence_metrics"] = baseline
+    return doc
+
+
+def summary_line(doc: dict[str, Any], out_dir: Path) -> str:
+    lat = doc["latency_ms"]["total"]
+    parts = [f"ogm-predict: {doc['drive']['name']} ({doc['drive']['source']}), "
+             f"{doc['model']['kind']}/{doc['model']['features']} {doc['config']['mode']}: "
+             f"{doc['scored_forecasts']} of {doc['forecasts']} forecasts scored"]
+
+    def fmt(x: float | None) -> str:
+        return "n/a" if x is None else f"{x:.1f}"
+
+    cmp = doc.get("comparison", {})
+    if "all" in cmp:
+        s = cmp["all"]["score_tp_tn_s100"]
+        parts.append(f"all cells TP+TN+S100 model {fmt(s['model'])} vs persistence {fmt(s['persistence'])}")
+    if "dynamic" in cmp:
+        tp = cmp["dynamic"]["tp"]
+        parts.append(f"dynamic %TP model {fmt(tp['model']['value'])} vs persistence "
+                     f"{fmt(tp['persistence']['value'])}")
+    if "objects" in cmp:
+        tp = cmp["objects"]["tp"]
+        parts.append(f"objects %TP model {fmt(tp['model']['value'])} vs persistence "
+                     f"{fmt(tp['persistence']['value'])}")
+    if lat["n"]:
+        parts.append(f"latency median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms per scan")
+    parts.append(f"-> {out_dir}")
+    return "; ".join(parts)
+
+
+def draw(run: Replay, out_dir: Path, gif: bool) -> list[Path]:
+    """The forecast pictures of the chosen t0s."""
+    written = []
+    for p in run.pictures:
+        seg = p.segment
+        tau_i = int(seg["t0_index"]) + 1
+        title = (f"t0 = frame {p.t0}: %TP over visible cells, model {_pooled_tp(p.model_counts):.1f}"
+                 f" / persistence {_pooled_tp(p.baseline_counts):.1f}")
+        pic = ForecastPicture(probs=p.forecast.probs, no_evidence=p.forecast.no_evidence,
+                              observed=seg["ogm"][tau_i - 1].astype(np.float32),
+                              target_occupied=seg["ogm"][tau_i:].astype(bool),
+                              target_visible=seg["visible"][tau_i:], baseline=p.baseline,
+                              compensation=p.forecast.compensation, title=title)
+        written += write_forecast_images(pic, out_dir, f"forecast_{p.t0:06d}", gif=gif)
+    return written
+
+
+def _pooled_tp(c: SegmentCounts) -> float:
+    m = measures(c.counts.sum(axis=0), c.reliability.sum(axis=0))
+    return float(m["tp"][REGIONS.index("all")])
+
+
+# --- command line ---------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ogm-predict", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--drive", help="a <date>_drive_<nnnn>_sync folder, or with --kitti-root the "
+                                   "drive number (e.g. 0013); without it a simulated drive")
+    p.add_argument("--kitti-root", type=Path, help="KITTI raw root holding <date>/<date>_drive_*_sync")
+    p.add_argument("--date", help="with --kitti-root: the date folder, when a number is ambiguous")
+    p.add_argument("--model-dir", type=Path, help="export directory (default: the shipped model)")
+    p.add_argument("--mode", choices=("exact", "incremental"), default="exact",
+                   help="streaming mode (default %(default)s)")
+    p.add_argument("--out", type=Path, default=Path("ogm-predict-out"),
+                   help="output folder (default %(default)s)")
+    p.add_argument("--frames", type=int, help="replay only the first N scans (simulated drive: "
+                                              f"its length, default {PredictConfig.sim_frames})")
+    p.add_argument("--seed", type=int, default=0, help="simulated drive's seed (default %(default)s)")
+    p.add_argument("--images", type=int, default=3, help="forecast pictures (default %(default)s)")
+    p.add_argument("--gif", action="store_true", help="also an animated GIF per picture (Pillow)")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    config = PredictConfig(mode=args.mode, frames=args.frames, seed=args.seed, images=args.images,
+                           gif=args.gif, threads=args.threads, progress=not args.no_progress)
+    out_dir: Path = args.out
+    if out_dir.exists() and not out_dir.is_dir():
+        raise PredictError(f"{out_dir}: --out exists and is not a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # Load the model first: a missing model must fail before minutes of simulation.
+    predictor = StreamingPredictor.from_export_dir(args.model_dir, mode=config.mode,
+                                                   threads=config.threads)
+    if args.kitti_root is not None:
+        if args.drive is None:
+            raise PredictError("--kitti-root needs --drive NUMBER")
+        drive_dir, source = kitti_drive_dir(args.kitti_root, args.drive, args.date), "kitti"
+    elif args.drive is not None:
+        drive_dir, source = Path(args.drive), "kitti"
+    else:
+        frames = config.frames or config.sim_frames
+        drive_dir = simulate_drive(out_dir / "sim", config.seed, frames, config.progress)
+        source = "simulated"
+    drive = KittiDrive(drive_dir)
+    num_frames = min(drive.num_frames, config.frames or drive.num_frames)
+    md = predictor.model.metadata
+    if num_frames < md.tau_i + md.tau_p:
+        raise PredictError(f"{drive.path}: {num_frames} scans; scoring a forecast needs at least "
+                           f"tau_i + tau_p = {md.tau_i + md.tau_p}")
+    metrics = MetricsConfig()
+    result = replay(drive, predictor, num_frames,
+                    picture_t0s(num_frames, md.tau_i, md.tau_p, config.images), metrics,
+                    config.progress)
+    doc = report(result, drive, source, predictor, config, metrics)
+    doc["images"] = [str(p) for p in draw(result, out_dir, config.gif)]
+    (out_dir / "metrics.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    print(summary_line(doc, out_dir))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except (PredictError, KittiFormatError, ExportFormatError, ConfigMismatch,
+            ForecastImageError) as e:
+        print(f"ogm-predict: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

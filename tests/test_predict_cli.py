@@ -1,0 +1,134 @@
+"""ogm-predict: replays a drive through the runtime without torch, scores every forecast against
+the grids observed later (aligned in time and space with what the stream saw), scores persistence
+the same way, writes metrics.json and forecast pictures, and refuses bad arguments clearly."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import cv2
+import numpy as np
+import pytest
+from conftest import KITTI_DATE, KITTI_DRIVE
+from tiny_export import tiny_export
+
+from ogm_infer.cli.predict import main, picture_t0s, replay
+from ogm_infer.forecast_images import (FN_RED, FP_BLUE, TP_GREEN, ForecastImageError,
+                                       ForecastPicture, error_image)
+from ogm_infer.kitti import KittiDrive
+from ogm_infer.predictor import StreamingPredictor
+
+FRAMES = 25  # tau_i + tau_p = 20 scans give one scored forecast; 25 give six
+
+# Run ogm-predict in a fresh interpreter in which importing torch fails.
+NO_TORCH = textwrap.dedent("""
+    import importlib.abc, sys
+    class NoTorch(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name == "torch" or name.startswith("torch."):
+                raise ImportError("ogm-predict must not import torch")
+    sys.meta_path.insert(0, NoTorch())
+    from ogm_infer.cli.predict import main
+    code = main(sys.argv[1:])
+    assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules)
+    sys.exit(code)
+""")
+
+
+def _drive_dir(kitti_root):
+    return kitti_root / KITTI_DATE / f"{KITTI_DATE}_drive_{KITTI_DRIVE}_sync"
+
+
+@pytest.fixture(scope="module")
+def export_dir(tmp_path_factory):
+    return tiny_export(tmp_path_factory, "diff2", "diff")
+
+
+def test_real_drive_without_torch_writes_metrics_and_pictures(export_dir, kitti_root, tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-c", NO_TORCH, "--kitti-root", str(kitti_root), "--drive", KITTI_DRIVE,
+         "--model-dir", str(export_dir), "--out", str(out), "--frames", str(FRAMES),
+         "--images", "2", "--gif", "--no-progress"],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "forecasts scored" in proc.stdout and "persistence" in proc.stdout
+
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["drive"]["source"] == "kitti" and doc["drive"]["frames_replayed"] == FRAMES
+    assert doc["forecasts"] == FRAMES - 10 + 1            # one per scan once tau_i were seen
+    assert doc["scored_forecasts"] == FRAMES - 20 + 1     # those whose 10 future scans exist
+    assert doc["unscored_forecasts"] == {"future beyond the end of the drive": 10}
+    cmp = doc["comparison"]
+    assert {"all", "dynamic"} <= set(cmp) and "objects" not in cmp  # the sample has no labels
+    for region in ("all", "dynamic"):
+        for name in ("tp", "tn", "s100", "nll", "brier"):
+            assert len(cmp[region][name]["model_per_step"]) == 10
+            v = cmp[region][name]["model"]
+            assert v["value"] is not None and v["low"] <= v["value"] <= v["high"]
+    # Persistence repeats the t0 grid, which by definition differs from the target on every
+    # dynamic cell: exactly 0 % TP and TN there, unless the frames were misaligned.
+    dyn = cmp["dynamic"]
+    assert dyn["tp"]["persistence"]["value"] == 0.0 and dyn["tn"]["persistence"]["value"] == 0.0
+    assert dyn["occupied_cells"] > 0
+    # Over all visible cells persistence is good one step ahead and worse ten steps ahead.
+    per_step = cmp["all"]["tp"]["persistence_per_step"]
+    assert per_step[0] > 60.0 and per_step[0] > per_step[-1]
+    lat = doc["latency_ms"]
+    assert lat["total"]["n"] == doc["forecasts"] and 0 < lat["total"]["median"] <= lat["total"]["p95"]
+
+    t0s = sorted(picture_t0s(FRAMES, 10, 10, 2))
+    assert t0s == [9, 14]
+    for t0 in t0s:
+        img = cv2.imread(str(out / f"forecast_{t0:06d}.png"))
+        # 11 columns (t0 input + 10 steps) of 64-cell panels at 3 px per cell; 4 rows for a Diff
+        # model (probability, model errors, persistence errors, compensation) under a title.
+        assert img.shape[1] == 11 * 192 + 10 * 4 and img.shape[0] == 24 + 4 * (192 + 4)
+        assert (out / f"forecast_{t0:06d}.gif").stat().st_size > 0
+
+
+def test_forecasts_are_scored_against_the_frames_they_predict(export_dir, kitti_root):
+    """The scored segment is the stream's own view: its first tau_i grids are the forecast's
+    evidence, its t0 the forecast's frame and its last tau_p timestamps the forecast's."""
+    drive = KittiDrive(_drive_dir(kitti_root))
+    for mode in ("exact", "incremental"):
+        predictor = StreamingPredictor.from_export_dir(export_dir, mode=mode)
+        run = replay(drive, predictor, 22, picture_at={9, 11}, progress=False)
+        assert run.forecasts == 13 and len(run.scored) == 3 == len(run.baseline_scored)
+        assert [p.t0 for p in run.pictures] == [9, 11]
+        for p in run.pictures:
+            seg, fc = p.segment, p.forecast
+            assert int(seg["frames"][int(seg["t0_index"])]) == p.t0
+            np.testing.assert_array_equal(fc.no_evidence, ~seg["visible"][:10].any(axis=0))
+            np.testing.assert_allclose(seg["timestamps"][10:], fc.timestamps, atol=0.02)
+            np.testing.assert_array_equal(p.baseline, np.repeat(seg["ogm"][9:10], 10, axis=0))
+            assert p.model_counts.frames.tolist() == list(range(11, 21))
+
+
+def test_bad_arguments_are_refused_with_a_clear_message(export_dir, kitti_root, tmp_path, capsys):
+    base = ["--model-dir", str(export_dir), "--out", str(tmp_path / "o"), "--no-progress"]
+    assert main(["--kitti-root", str(kitti_root), "--drive", "0099", *base]) == 2
+    assert "no drive 0099" in capsys.readouterr().err
+    assert main(["--drive", str(_drive_dir(kitti_root)), "--frames", "12", *base]) == 2
+    assert "at least tau_i + tau_p = 20" in capsys.readouterr().err
+    assert main(["--drive", str(tmp_path / "nowhere"), *base]) == 2
+    assert "drive folder missing" in capsys.readouterr().err
+    assert main(["--drive", str(_drive_dir(kitti_root)), "--model-dir", str(tmp_path),
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "manifest.json" in capsys.readouterr().err
+
+
+def test_error_colours_follow_figure_6():
+    prob = np.array([[0.9, 0.9, 0.1, 0.1, 0.9]], np.float32)
+    occ = np.array([[1, 0, 1, 0, 1]], bool)
+    vis = np.array([[1, 1, 1, 1, 0]], bool)
+    rgb = error_image(prob, occ, vis)
+    assert [tuple(c) for c in rgb[0, :4]] == [TP_GREEN, FP_BLUE, FN_RED, (0, 0, 0)]
+    assert rgb[0, 4, 0] == rgb[0, 4, 1] == rgb[0, 4, 2] > 0  # not visible: grey, not scored
+    with pytest.raises(ForecastImageError, match="must match probs"):
+        ForecastPicture(probs=np.zeros((2, 4, 4), np.float32), no_evidence=np.zeros((4, 4), bool),
+                        observed=np.zeros((4, 4), np.float32),
+                        baseline=np.zeros((3, 4, 4), np.float32))
