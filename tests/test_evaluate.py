@@ -10,11 +10,12 @@ import pytest
 
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
+from ogm_infer.metrics import MetricsConfig
 from ogm_models.figures import (FN_RGB, FP_RGB, TN_RGB, TP_RGB, UNSEEN_PREDICTED_RGB, UNSEEN_RGB,
                             compensation_image, outcome_image)
 from ogm_models.checkpoint import save_checkpoint
 from ogm_models.config import ModelConfig
-from ogm_models.evaluate import main
+from ogm_models.evaluate import EvalConfig, EvaluationError, main
 from ogm_models.nets import build_model
 
 T, T0, N = 20, 9, 32
@@ -141,3 +142,11 @@ def test_ogm_eval_refuses_mismatched_preprocessing_and_empty_runs(tmp_path, caps
     assert "nothing to evaluate" in capsys.readouterr().err
     assert main(["--data", str(tmp_path / "missing"), "--baselines", "--out", str(tmp_path / "e")]) == 2
     assert "manifest" in capsys.readouterr().err
+
+
+def test_eval_config_round_trip_and_validation():
+    cfg = EvalConfig(data="d", out="o", checkpoints=("a.pt", "b.pt"), baselines=True, figures=2,
+                     threads=1, val_fraction=0.2, metrics=MetricsConfig(bootstrap_resamples=10))
+    assert EvalConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(EvaluationError, match="val-fraction"):
+        EvalConfig(data="d", out="o", baselines=True, val_fraction=1.5)
