@@ -23,6 +23,7 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -34,8 +35,8 @@ from .catalog import ModelCatalog, UnknownModel, classify
 from .metrics import ServiceMetrics
 from .registry import Stream, StreamLimitReached, StreamNotFound, StreamRegistry
 from .scheduler import InferenceScheduler, Outcome, QueueFull, StreamBacklog, StreamClosed
-from .schemas import (CreateStream, ErrorBody, JsonScan, ModelMetadata, PushResponse,
-                      RosPushResponse, StreamInfo)
+from .schemas import (BinaryScanHeader, CreateStream, ErrorBody, JsonScan, ModelMetadata,
+                      PushResponse, RosPushResponse, StreamInfo)
 from .settings import ServiceSettings
 
 HEALTH_PREFIX = "/v2/health/"
@@ -193,7 +194,7 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
 
     push_doc = {
         "requestBody": {"required": True, "content": {
-            codec.JSON: {"schema": JsonScan.model_json_schema(ref_template="#/components/schemas/{model}")},
+            codec.JSON: {"schema": {"$ref": "#/components/schemas/JsonScan"}},
             codec.BINARY: {"schema": {"type": "string", "format": "binary", "description":
                 "JSON header (BinaryScanHeader) of Inference-Header-Content-Length bytes, then "
                 "num_points x 4 little-endian float32 [x, y, z, reflectance] (KITTI .bin)"}}}},
@@ -208,11 +209,12 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
                 "JSON header (PushResponse without probs/no_evidence, plus KServe-style "
                 "'outputs': probs FP32 [tau_p,H,W], no_evidence BOOL [H,W], timestamps FP64 "
                 "[tau_p], compensation FP32 [tau_p,H,W] for Diff models) of "
-                "Inference-Header-Content-Length bytes, then those tensors, raw little-endian"}}}},
-            "406": {"model": ErrorBody, "description": "no acceptable response type"}},
+                "Inference-Header-Content-Length bytes, then those tensors, raw little-endian"}}}}},
     }
 
-    @app.post("/v1/streams/{stream_id}/scans", tags=["streams"], openapi_extra=push_doc)
+    @app.post("/v1/streams/{stream_id}/scans", tags=["streams"], openapi_extra=push_doc,
+              responses={406: {"model": ErrorBody, "description": "no acceptable response type"},
+                         410: {"model": ErrorBody, "description": "stream deleted meanwhile"}})
     async def push_scan(stream_id: str, request: Request) -> Response:
         media = codec.negotiate(request.headers.get("accept"))
         if media is None:
@@ -252,6 +254,21 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
     async def prometheus() -> Response:
         return Response(metrics.render(), media_type=metrics.content_type)
 
+    def openapi() -> dict[str, Any]:
+        # The push route reads its body itself, so FastAPI cannot see the models that document
+        # it: add them (and the models they refer to) to the components.
+        if app.openapi_schema is None:
+            doc = get_openapi(title=app.title, version=app.version, description=app.description,
+                              routes=app.routes)
+            components = doc.setdefault("components", {}).setdefault("schemas", {})
+            for model in (JsonScan, BinaryScanHeader, PushResponse, RosPushResponse):
+                schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                components.update(schema.pop("$defs", {}))
+                components[model.__name__] = schema
+            app.openapi_schema = doc
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     app.add_middleware(_Gate, settings=settings, metrics=metrics)
     return app
 

@@ -75,13 +75,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     import uvicorn
 
     from .app import create_app
+    from .catalog import ModelCatalog
 
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log.info("settings %s", settings.redacted())
+    # Load the models before binding, so that a bad model directory is a clear message and exit
+    # status 2 rather than a failed ASGI startup.
+    catalog = ModelCatalog(settings)
+    try:
+        catalog.load()
+    except (OSError, ValueError) as e:
+        print(f"ogm-serve: cannot load the model: {e}", file=sys.stderr)
+        return 2
     # One process: streams and their recurrent state live in memory, so uvicorn workers > 1
     # would split streams across processes.
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
+    uvicorn.run(create_app(settings, catalog), host=settings.host, port=settings.port,
                 log_level=settings.log_level, access_log=False, timeout_graceful_shutdown=5)
     return 0
 
