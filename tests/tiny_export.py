@@ -1,7 +1,10 @@
 """Tiny exported models for the runtime and export tests, built once per test session.
 
 Random-weight networks are enough: the tests check plumbing (shapes, state, parity, timing),
-not accuracy. Each export is cached on disk under the session's temporary directory.
+not accuracy. At PyTorch's default initialisation a tiny net's output barely depends on its input
+(differences near 1e-5, below the parity tolerance), so the weights are scaled by :data:`GAIN`:
+outputs then move by tenths when the input grids change, and a 1e-4 comparison means something.
+Each export is cached on disk under the session's temporary directory.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from ogm_infer.scan_to_grid import PreprocessConfig
 
 # 64 x 64 cells of 0.8 m: the paper's 51.2 m x 51.2 m area at a test-friendly size.
 SPEC = GridSpec.centered(64, 64, 0.8)
+GAIN = 3.0
 
 
 def tiny_config(kind: str, features: str, rows: int = 64):
@@ -31,6 +35,9 @@ def write_checkpoint(path: Path, kind: str, features: str, spec: GridSpec = SPEC
 
     torch.manual_seed(seed)
     model = build_model(tiny_config(kind, features, spec.rows))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.mul_(GAIN)
     if metadata is None:
         metadata = {"grid_spec": spec.to_dict(), "preprocess": PreprocessConfig().to_dict(),
                     "farneback": FarnebackParams().to_dict(), "dt": 0.1}
