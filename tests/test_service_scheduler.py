@@ -1,0 +1,131 @@
+"""The service's overload policy, deterministically: a real predictor whose first batch is held
+until scans have piled up behind it."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import numpy as np
+import pytest
+
+from conftest import KITTI_DATE, KITTI_DRIVE
+from ogm_infer.kitti import KittiDrive
+from ogm_infer.predictor import StreamingPredictor
+from ogm_service.catalog import ModelCatalog
+from ogm_service.codec import Scan
+from ogm_service.metrics import ServiceMetrics
+from ogm_service.registry import StreamRegistry
+from ogm_service.scheduler import InferenceScheduler, QueueFull, StreamBacklog, StreamClosed
+from tiny_export import tiny_export
+
+
+@pytest.fixture(scope="module")
+def scans(kitti_root) -> list[Scan]:
+    d = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
+    poses = d.poses()
+    return [Scan(d.scan(i)[::8].copy(), poses[i], float(d.timestamps[i])) for i in range(13)]
+
+
+@pytest.fixture(scope="module")
+def prototype(tmp_path_factory) -> StreamingPredictor:
+    return StreamingPredictor.from_export_dir(str(tiny_export(tmp_path_factory)))
+
+
+class Held:
+    """The catalog's real execute, made to wait for ``release`` on its first call."""
+
+    def __init__(self) -> None:
+        self.gate = threading.Event()
+        self.started = threading.Event()
+        self.calls: list[int] = []
+
+    def __call__(self, predictor, batch):
+        self.calls.append(len(batch))
+        self.started.set()
+        self.gate.wait(30)
+        return ModelCatalog.execute(predictor, batch)
+
+
+async def _wait(event: threading.Event) -> None:
+    while not event.is_set():
+        await asyncio.sleep(0.005)
+
+
+def test_latest_scan_wins_and_skipped_scans_are_observed(prototype, scans):
+    held = Held()
+    metrics = ServiceMetrics()
+    sched = InferenceScheduler(workers=1, max_queue=16, max_pending_per_stream=4,
+                               execute=held, metrics=metrics)
+    reg = StreamRegistry(max_streams=4, ttl_s=60)
+
+    async def run():
+        reg.reserve()
+        s = reg.add("tiny", "exact", "velodyne", prototype.new_stream())
+        # Ten scans one at a time: the history fills, forecasts start.
+        held.gate.set()
+        for sc in scans[:10]:
+            out = await sched.submit(s, sc)
+        assert out.status == "forecast" and out.frames_seen == 10
+        # Now hold the next batch and pile four scans up behind it.
+        held.gate.clear()
+        held.started.clear()
+        first = sched.submit(s, scans[10])
+        await _wait(held.started)
+        piled = [sched.submit(s, sc) for sc in scans[11:13]]
+        assert s.last_accepted_timestamp() == scans[12].timestamp
+        assert len(s.pending) == 2 and len(s.running) == 1 and sched.queued == 3
+        sched.max_queue = 3  # three scans accepted and not yet observed: a queue of 3 is full
+        with pytest.raises(QueueFull):
+            sched.submit(s, Scan(scans[12].points, scans[12].pose, scans[12].timestamp + 0.1))
+        sched.max_queue = 16
+        held.gate.set()
+        return s, await first, [await p for p in piled]
+
+    s, first, piled = asyncio.run(run())
+    # The held batch had one scan; the two that piled up behind it ran as one batch, of which
+    # only the newest was forecast; the older one was observed (it is in the history).
+    assert held.calls[-2:] == [1, 2]
+    assert first.status == "forecast"
+    assert [p.status for p in piled] == ["superseded", "forecast"]
+    assert [p.frames_seen for p in piled] == [12, 13]
+    assert s.frames_seen == 13 and s.skipped == 1
+    ref = prototype.new_stream()
+    want = [ref.push(sc.points, sc.pose, sc.timestamp) for sc in scans][-1].forecast
+    got = piled[-1].result.forecast
+    assert np.array_equal(got.probs, want.probs) and np.array_equal(got.no_evidence, want.no_evidence)
+    assert 'ogm_scans_total{outcome="superseded"} 1.0' in metrics.render().decode()
+    sched.shutdown()
+
+
+def test_backlog_per_stream_and_delete_while_waiting(prototype, scans):
+    held = Held()
+    sched = InferenceScheduler(workers=1, max_queue=16, max_pending_per_stream=2,
+                               execute=held, metrics=ServiceMetrics())
+    reg = StreamRegistry(max_streams=4, ttl_s=60)
+
+    async def run():
+        reg.reserve()
+        s = reg.add("tiny", "exact", "velodyne", prototype.new_stream())
+        running = sched.submit(s, scans[0])
+        await _wait(held.started)
+        waiting = [sched.submit(s, sc) for sc in scans[1:3]]
+        with pytest.raises(StreamBacklog):
+            sched.submit(s, scans[3])
+        assert sched.queued == 3
+        # Deleting the stream fails what waits; what runs completes.
+        reg.remove(s.id)
+        sched.cancel(s)
+        held.gate.set()
+        done = await running
+        errors = []
+        for w in waiting:
+            with pytest.raises(StreamClosed):
+                await w
+            errors.append(True)
+        return done, errors, sched.queued
+
+    done, errors, queued = asyncio.run(run())
+    assert done.status == "warming_up" and done.frames_seen == 1
+    assert errors == [True, True] and queued == 0
+    sched.shutdown()
