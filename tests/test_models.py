@@ -18,6 +18,16 @@ FEATURES = ("none", "farneback", "diff")
 ALL = list(itertools.product(KINDS, FEATURES))
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: on shared 2-core machines, OpenMP threads competing with other
+    processes slow these small ops down many times over."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def tiny(kind: str, features: str, **kw) -> ModelConfig:
     return ModelConfig(kind=kind, features=features, grid_rows=32, grid_cols=32,
                        encoder_channels=(4, 8), core_channels=8, classifier_channels=4,

@@ -1,0 +1,126 @@
+"""Segments written by ``ogm-prepare`` as PyTorch datasets (format: ``ogm_infer.segments`` and
+docs/ARCHITECTURE.md).
+
+Training uses random crops (the networks are fully convolutional; a crop side must be a
+multiple of 4, the encoder's downsampling, and the same window is cut from every frame of a
+segment so that motion stays consistent); validation uses full grids. The validation split is
+the last ``val_fraction`` of each drive's segments in time order, and training segments whose
+frames overlap a validation segment of the same drive are dropped, so no frame is in both.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from ogm_infer.features import FarnebackParams
+from ogm_infer.segments import DatasetError, SegmentRecord, read_manifest, read_segment
+
+from .config import DOWNSAMPLE
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What a trained model must remember of its dataset (copied into checkpoints)."""
+
+    root: Path
+    manifest: dict[str, Any]
+
+    @property
+    def records(self) -> list[SegmentRecord]:
+        return [SegmentRecord.from_dict(d) for d in self.manifest.get("segments", [])]
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        spec = self.manifest["grid_spec"]
+        return int(spec["rows"]), int(spec["cols"])
+
+    @property
+    def farneback(self) -> FarnebackParams:
+        return FarnebackParams.from_dict(self.manifest["farneback"])
+
+    @property
+    def segment_length(self) -> int:
+        return int(self.manifest["segment_length"])
+
+    def preprocessing(self) -> dict[str, Any]:
+        """grid_spec, preprocess and farneback: what the exported model and runtime need."""
+        return {k: self.manifest[k] for k in ("grid_spec", "preprocess", "farneback")}
+
+
+def open_dataset(root: str | Path) -> DatasetInfo:
+    root = Path(root)
+    manifest = read_manifest(root)
+    for key in ("grid_spec", "preprocess", "farneback", "segment_length", "segments"):
+        if key not in manifest:
+            raise DatasetError(f"{root / 'manifest.json'}: lacks {key!r}")
+    if not manifest["segments"]:
+        raise DatasetError(f"{root / 'manifest.json'}: lists no segments")
+    return DatasetInfo(root, manifest)
+
+
+def split_records(records: list[SegmentRecord], val_fraction: float,
+                  segment_length: int) -> tuple[list[SegmentRecord], list[SegmentRecord]]:
+    """``(train, val)``: per drive, the last ``val_fraction`` of segments (at least one overall
+    when ``val_fraction > 0`` and there are two or more) go to validation; training segments
+    sharing frames with them are dropped."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    by_drive: dict[str, list[SegmentRecord]] = {}
+    for r in records:
+        by_drive.setdefault(r.drive, []).append(r)
+    for segs in by_drive.values():
+        segs.sort(key=lambda r: r.start_frame)
+    n_val = {d: int(math.floor(val_fraction * len(s) + 0.5)) for d, s in by_drive.items()}
+    if val_fraction > 0 and len(records) >= 2 and sum(n_val.values()) == 0:
+        n_val[max(by_drive, key=lambda d: len(by_drive[d]))] = 1
+    train, val = [], []
+    for d, segs in by_drive.items():
+        v = segs[len(segs) - n_val[d]:] if n_val[d] else []
+        first_val = min((r.start_frame for r in v), default=None)
+        val += v
+        train += [r for r in segs[:len(segs) - n_val[d]]
+                  if first_val is None or r.start_frame + segment_length <= first_val]
+    return train, val
+
+
+class SegmentDataset(Dataset):
+    """Items are dicts of ``grids`` ``(T, H, W)`` float32 (``ogm``, the model input encoding),
+    ``visible`` ``(T, H, W)`` float32 and ``index``. ``crop=(rows, cols)`` cuts one random
+    window per item (torch's RNG, so seeding and DataLoader workers behave as usual)."""
+
+    def __init__(self, root: str | Path, records: list[SegmentRecord],
+                 crop: tuple[int, int] | None = None) -> None:
+        self.root = Path(root)
+        self.records = list(records)
+        if crop is not None:
+            crop = (int(crop[0]), int(crop[1]))
+            if min(crop) <= 0 or crop[0] % DOWNSAMPLE or crop[1] % DOWNSAMPLE:
+                raise ValueError(f"crop sides must be positive multiples of {DOWNSAMPLE}, got {crop}")
+        self.crop = crop
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        path = self.root / self.records[index].file
+        seg = read_segment(path)
+        ogm, visible = seg["ogm"], seg["visible"]
+        if self.crop is not None:
+            rows, cols = ogm.shape[1:]
+            cr, cc = self.crop
+            if cr > rows or cc > cols:
+                raise DatasetError(f"{path}: crop {cr}x{cc} larger than the {rows}x{cols} grid")
+            r0 = int(torch.randint(0, rows - cr + 1, ()))
+            c0 = int(torch.randint(0, cols - cc + 1, ()))
+            ogm = ogm[:, r0:r0 + cr, c0:c0 + cc]
+            visible = visible[:, r0:r0 + cr, c0:c0 + cc]
+        return {"grids": torch.from_numpy(np.ascontiguousarray(ogm, dtype=np.float32)),
+                "visible": torch.from_numpy(np.ascontiguousarray(visible, dtype=np.float32)),
+                "index": index}

@@ -1,0 +1,396 @@
+"""``ogm-train``: train one of the twelve networks on a prepared dataset.
+
+    ogm-train --data /work/data/kitti_segments --out /work/runs/diff2_ext2 \\
+        --kind diff2 --features diff --steps 2000 --crop 64 64 --threads 2
+
+or ``ogm-train --config run.json`` (a :class:`TrainConfig` as JSON; flags given on the command
+line override it). Training runs on random crops, validation on full grids of the validation
+split (``ogm_models.dataset``); ``<out>/latest.pt`` is written at every validation and at the
+end, ``<out>/best.pt`` whenever the validation loss improves, ``<out>/train_log.csv`` gets one
+row per logged step, ``<out>/train_config.json`` the resolved configuration. ``--resume``
+continues from ``<out>/latest.pt`` (weights, optimizer, step; the data order restarts at that
+step's epoch). The model's grid size is taken from the dataset's ``grid_spec``.
+
+Distributed: under ``torchrun`` (``WORLD_SIZE > 1``) each process trains on its
+``DistributedSampler`` shard with DistributedDataParallel (gloo on CPU, nccl on CUDA); the
+batch size is per process, rank 0 writes the log and checkpoints, validation losses are
+averaged over all ranks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+from tqdm import tqdm
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import ConfigError, ModelConfig
+from .dataset import DatasetInfo, SegmentDataset, open_dataset, split_records
+from .losses import LossConfig, LossTerms, ogm_loss
+from .nets import OGMNet, build_model
+
+LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "lr", "samples_per_s",
+              "val_loss", "elapsed_s")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on. ``crop=None`` trains on full grids;
+    ``threads=None`` leaves torch's default thread count."""
+
+    data: str
+    out: str
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    steps: int = 1000
+    batch_size: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    crop: tuple[int, int] | None = (64, 64)
+    val_fraction: float = 0.1
+    val_every: int = 200
+    log_every: int = 10
+    seed: int = 0
+    threads: int | None = None
+    workers: int = 0
+    detach_feedback: bool = False
+
+    def __post_init__(self) -> None:
+        if self.crop is not None:
+            object.__setattr__(self, "crop", (int(self.crop[0]), int(self.crop[1])))
+        for name in ("steps", "batch_size", "val_every", "log_every"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if not self.lr > 0 or self.weight_decay < 0 or self.grad_clip < 0:
+            raise ConfigError(f"need lr > 0, weight_decay >= 0, grad_clip >= 0 (0 = off); got "
+                              f"{self.lr}, {self.weight_decay}, {self.grad_clip}")
+        if self.threads is not None and self.threads <= 0:
+            raise ConfigError(f"threads must be positive, got {self.threads}")
+        if self.workers < 0:
+            raise ConfigError(f"workers must be >= 0, got {self.workers}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        d["loss"] = self.loss.to_dict()
+        d["crop"] = None if self.crop is None else list(self.crop)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown TrainConfig keys {sorted(unknown)}")
+        d = dict(d)
+        if "model" in d:
+            d["model"] = ModelConfig.from_dict(d["model"])
+        if "loss" in d:
+            d["loss"] = LossConfig.from_dict(d["loss"])
+        try:
+            return cls(**d)
+        except TypeError as e:
+            raise ConfigError(f"bad TrainConfig: {e}") from e
+
+
+# --- distributed ---------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed() -> DistInfo:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo(device=torch.device("cuda" if torch.cuda.is_available() else "cpu"))
+    if torch.cuda.is_available():
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        dist.init_process_group("nccl")
+        device = torch.device("cuda", local)
+    else:
+        dist.init_process_group("gloo")
+        device = torch.device("cpu")
+    return DistInfo(rank=dist.get_rank(), world=dist.get_world_size(), device=device)
+
+
+# --- one step / validation -----------------------------------------------------------------------
+
+def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: TrainConfig,
+                 info: DatasetInfo, device: torch.device) -> LossTerms:
+    """Roll the model over a batch and score frames 2..T against the observed grids.
+    ``model`` is an :class:`OGMNet` or its DDP wrapper (whose forward is the rollout)."""
+    grids = batch["grids"].to(device)
+    visible = batch["visible"].to(device)
+    out = model(grids, cfg.model.tau_i, farneback=info.farneback,
+                detach_feedback=cfg.detach_feedback)
+    return ogm_loss(out.logits, grids[:, 1:], visible[:, 1:], inputs=out.inputs,
+                    compensation=out.compensation, config=cfg.loss)
+
+
+@torch.no_grad()
+def validate(model: OGMNet, loader: DataLoader, cfg: TrainConfig, info: DatasetInfo,
+             dist_info: DistInfo) -> float:
+    """Mean total loss per segment over the validation split (all ranks together)."""
+    model.eval()
+    total = torch.zeros(2, dtype=torch.float64)
+    for batch in loader:
+        terms = rollout_loss(model, batch, cfg, info, dist_info.device)
+        n = batch["grids"].shape[0]
+        total += torch.tensor([float(terms.total) * n, n], dtype=torch.float64)
+    model.train()
+    if dist_info.world > 1:
+        dist.all_reduce(total)
+    return float(total[0] / total[1]) if total[1] > 0 else math.nan
+
+
+# --- the run -------------------------------------------------------------------------------------
+
+def _loader(ds: SegmentDataset, cfg: TrainConfig, dist_info: DistInfo, shuffle: bool,
+            generator: torch.Generator) -> tuple[DataLoader, DistributedSampler | None]:
+    sampler: Any
+    if dist_info.world > 1:
+        sampler = DistributedSampler(ds, num_replicas=dist_info.world, rank=dist_info.rank,
+                                     shuffle=shuffle, seed=cfg.seed, drop_last=False)
+    else:
+        sampler = RandomSampler(ds, generator=generator) if shuffle else None
+    loader = DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
+                        drop_last=False)
+    return loader, sampler if isinstance(sampler, DistributedSampler) else None
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Run training; returns a summary (steps, best validation loss, samples per second)."""
+    dist_info = setup_distributed()
+    try:
+        return _train(cfg, dist_info, resume, progress)
+    finally:
+        if dist_info.world > 1:
+            dist.destroy_process_group()
+
+
+def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) -> dict[str, Any]:
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed + dist_info.rank)  # crops differ per rank; DDP syncs the weights
+    info = open_dataset(cfg.data)
+    rows, cols = info.grid_shape
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, grid_rows=rows, grid_cols=cols))
+    if info.segment_length <= cfg.model.tau_i:
+        raise ConfigError(f"segments of {info.segment_length} frames leave no target after "
+                          f"tau_i = {cfg.model.tau_i}")
+    out = Path(cfg.out)
+    train_recs, val_recs = split_records(info.records, cfg.val_fraction, info.segment_length)
+    if not train_recs:
+        raise ConfigError(f"{cfg.data}: no training segments left after the validation split")
+    train_ds = SegmentDataset(info.root, train_recs, cfg.crop)
+    val_ds = SegmentDataset(info.root, val_recs, None)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    train_loader, train_sampler = _loader(train_ds, cfg, dist_info, True, gen)
+    val_loader, _ = _loader(val_ds, cfg, dist_info, False, gen)
+
+    net = build_model(cfg.model).to(dist_info.device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step, best = 0, math.inf
+    if resume and (out / "latest.pt").is_file():
+        ck = load_checkpoint(out / "latest.pt", map_location=dist_info.device)
+        if ck.config != cfg.model:
+            raise ConfigError(f"{out / 'latest.pt'} holds {ck.config}, this run is {cfg.model}")
+        net.load_state_dict(ck.model.state_dict())
+        if ck.optimizer_state is not None:
+            optimizer.load_state_dict(ck.optimizer_state)
+        step = ck.step
+        stored_best = ck.metadata.get("best_val_loss")
+        best = math.inf if stored_best is None else float(stored_best)
+    model: torch.nn.Module = net
+    if dist_info.world > 1:
+        model = DistributedDataParallel(net)
+
+    metadata = {**info.preprocessing(), "dataset": str(info.root), "train_config": cfg.to_dict(),
+                "train_segments": len(train_recs), "val_segments": len(val_recs)}
+    log_file = writer = None
+    if dist_info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
+        log_path = out / "train_log.csv"
+        new_log = not (resume and log_path.is_file())
+        log_file = open(log_path, "w" if new_log else "a", newline="")
+        writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS)
+        if new_log:
+            writer.writeheader()
+
+    def checkpoint(val_loss: float) -> None:
+        nonlocal best
+        if not dist_info.is_main:
+            return
+        improved = val_loss < best
+        if improved:
+            best = val_loss
+        meta = dict(metadata, best_val_loss=None if math.isinf(best) else best,
+                    val_loss=None if math.isnan(val_loss) else val_loss)
+        save_checkpoint(out / "latest.pt", net, optimizer, step, meta)
+        if improved:
+            save_checkpoint(out / "best.pt", net, None, step, meta)
+
+    bar = tqdm(total=cfg.steps, initial=step, disable=not (progress and dist_info.is_main),
+               desc=cfg.model.name, unit="step", dynamic_ncols=True)
+    start = time.perf_counter()
+    window_t, window_n = time.perf_counter(), 0
+    samples_per_s = 0.0
+    steps_per_epoch = max(1, len(train_loader))
+    epoch = step // steps_per_epoch
+    model.train()
+    try:
+        while step < cfg.steps:
+            if train_sampler is not None:
+                train_sampler.set_epoch(epoch)
+            for batch in train_loader:
+                terms = rollout_loss(model, batch, cfg, info, dist_info.device)
+                optimizer.zero_grad(set_to_none=True)
+                terms.total.backward()
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                optimizer.step()
+                step += 1
+                window_n += batch["grids"].shape[0] * dist_info.world
+                val_loss = math.nan
+                done = step >= cfg.steps
+                if step % cfg.val_every == 0 or done:
+                    val_loss = validate(net, val_loader, cfg, info, dist_info) if len(val_ds) else math.nan
+                    checkpoint(val_loss if len(val_ds) else math.nan)
+                if step % cfg.log_every == 0 or done or not math.isnan(val_loss):
+                    now = time.perf_counter()
+                    samples_per_s = window_n / max(now - window_t, 1e-9)
+                    window_t, window_n = now, 0
+                    row = {"step": step, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
+                           "samples_per_s": round(samples_per_s, 3),
+                           "val_loss": "" if math.isnan(val_loss) else val_loss,
+                           "elapsed_s": round(now - start, 2), **terms.as_floats()}
+                    if writer is not None:
+                        writer.writerow({k: row.get(k, "") for k in LOG_FIELDS})
+                        log_file.flush()
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{samples_per_s:.2f}")
+                bar.update(1)
+                if done:
+                    break
+            epoch += 1
+    finally:
+        bar.close()
+        if log_file is not None:
+            log_file.close()
+    return {"steps": step, "best_val_loss": None if math.isinf(best) else best,
+            "samples_per_s": samples_per_s, "out": str(out)}
+
+
+# --- command line --------------------------------------------------------------------------------
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ogm-train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", type=Path, help="TrainConfig JSON; flags override its values")
+    p.add_argument("--data", help="dataset folder written by ogm-prepare (manifest.json)")
+    p.add_argument("--out", help="run folder for checkpoints and logs")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/latest.pt")
+    p.add_argument("--no-progress", action="store_true")
+    m = p.add_argument_group("model")
+    m.add_argument("--kind", choices=("ed", "ed_di", "diff1", "diff2"))
+    m.add_argument("--features", choices=("none", "farneback", "diff"))
+    m.add_argument("--encoder-channels", type=int, nargs=2, metavar=("C1", "C2"))
+    m.add_argument("--core-channels", type=int)
+    m.add_argument("--classifier-channels", type=int)
+    m.add_argument("--tau-i", type=int)
+    lo = p.add_argument_group("loss")
+    lo.add_argument("--l2-weight", type=float)
+    lo.add_argument("--msssim-weight", type=float)
+    lo.add_argument("--msssim-scales", type=int, help="1..5; default: as many as the crop allows")
+    t = p.add_argument_group("training")
+    t.add_argument("--steps", type=int)
+    t.add_argument("--batch-size", type=int, help="per process")
+    t.add_argument("--lr", type=float)
+    t.add_argument("--weight-decay", type=float)
+    t.add_argument("--grad-clip", type=float, help="max gradient norm, 0 = off")
+    t.add_argument("--crop", type=int, nargs="+", metavar="N",
+                   help="crop rows [cols] (multiples of 4); 0 = full grids")
+    t.add_argument("--val-fraction", type=float)
+    t.add_argument("--val-every", type=int)
+    t.add_argument("--log-every", type=int)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--threads", type=int, help="torch.set_num_threads")
+    t.add_argument("--workers", type=int, help="DataLoader worker processes")
+    t.add_argument("--detach-feedback", action="store_true", default=None,
+                   help="cut the gradient at the fed-back grid")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    d: dict[str, Any] = {}
+    if args.config is not None:
+        try:
+            d = json.loads(args.config.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ConfigError(f"cannot read config {args.config}: {e}") from e
+    model = dict(d.get("model", {}))
+    loss = dict(d.get("loss", {}))
+    for arg, key in (("kind", "kind"), ("features", "features"),
+                     ("encoder_channels", "encoder_channels"), ("core_channels", "core_channels"),
+                     ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i")):
+        if getattr(args, arg) is not None:
+            model[key] = getattr(args, arg)
+    for key in ("l2_weight", "msssim_weight", "msssim_scales"):
+        if getattr(args, key) is not None:
+            loss[key] = getattr(args, key)
+    for key in ("data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",
+                "val_fraction", "val_every", "log_every", "seed", "threads", "workers",
+                "detach_feedback"):
+        if getattr(args, key) is not None:
+            d[key] = getattr(args, key)
+    if args.crop is not None:
+        if args.crop == [0]:
+            d["crop"] = None
+        elif len(args.crop) in (1, 2) and min(args.crop) > 0:
+            d["crop"] = args.crop * 2 if len(args.crop) == 1 else args.crop
+        else:
+            raise ConfigError(f"--crop takes rows [cols] > 0 or 0, got {args.crop}")
+    d["model"], d["loss"] = model, loss
+    for key in ("data", "out"):
+        if not d.get(key):
+            raise ConfigError(f"--{key} is required (or '{key}' in --config)")
+    return TrainConfig.from_dict(d)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        summary = train(cfg, resume=args.resume, progress=not args.no_progress)
+    except ValueError as e:  # ConfigError, DatasetError, CheckpointError: bad input, not a crash
+        print(f"ogm-train: error: {e}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

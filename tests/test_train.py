@@ -1,0 +1,221 @@
+"""Dataset, checkpoints, overfitting a moving box, ogm-train (single process and torchrun/gloo)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ogm_infer.segments import SegmentRecord
+from ogm_models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ogm_models.config import ModelConfig
+from ogm_models.dataset import SegmentDataset, open_dataset, split_records
+from ogm_models.losses import ogm_loss
+from ogm_models.nets import build_model
+from ogm_models.train import TrainConfig, main
+
+SIZE, T = 32, 8
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: on shared 2-core machines, OpenMP threads competing with other
+    processes slow these small ops down many times over."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def box_segment(start: int, size: int = SIZE, length: int = T) -> dict[str, np.ndarray]:
+    """A 5x6 box driving down the grid two cells a frame; the left quarter is never visible."""
+    ogm = np.zeros((length, size, size), np.uint8)
+    for k in range(length):
+        r = (start + 2 * k) % (size - 6)
+        ogm[k, r:r + 5, 12:18] = 1
+    visible = np.ones_like(ogm, dtype=bool)
+    visible[:, :, : size // 4] = False
+    ogm &= visible
+    return {"ogm": ogm, "visible": visible, "poses": np.zeros((length, 3)),
+            "timestamps": np.arange(length) * 0.1, "t0_index": np.int64(length // 2 - 1)}
+
+
+def write_box_dataset(root: Path, drives: dict[str, int]) -> Path:
+    """A dataset folder in ogm-prepare's format (manifest + .npz segments)."""
+    root.mkdir(parents=True, exist_ok=True)
+    segments = []
+    for drive, n in drives.items():
+        for i in range(n):
+            name = f"{drive}_{i * T:06d}.npz"
+            np.savez_compressed(root / name, **box_segment(i))
+            segments.append({"file": name, "drive": drive, "start_frame": i * T})
+    manifest = {"version": 1, "source": {"kind": "test boxes"},
+                "grid_spec": {"rows": SIZE, "cols": SIZE, "resolution": 0.2, "x_min": 0.0,
+                              "y_min": -SIZE * 0.1},
+                "preprocess": {"note": "synthetic"},
+                "farneback": {"pyr_scale": 0.5, "levels": 3, "winsize": 15, "iterations": 3,
+                              "poly_n": 5, "poly_sigma": 1.2, "flags": 0},
+                "segment_length": T, "t0_index": T // 2 - 1, "segments": segments}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+def tiny_model(kind="ed", features="diff") -> ModelConfig:
+    return ModelConfig(kind=kind, features=features, grid_rows=SIZE, grid_cols=SIZE,
+                       encoder_channels=(8, 16), core_channels=16, classifier_channels=8,
+                       tau_i=4, tau_p=4)
+
+
+def test_split_keeps_frames_apart():
+    recs = [SegmentRecord(f"a{i}", "a", 10 * i) for i in range(10)]  # stride 10, length 20
+    recs += [SegmentRecord(f"b{i}", "b", 20 * i) for i in range(3)]
+    train, val = split_records(recs, 0.2, segment_length=20)
+    assert [r.file for r in val] == ["a8", "a9", "b2"]
+    assert "a7" not in [r.file for r in train]   # frames 70..89 overlap a8 (80..99)
+    assert "a6" in [r.file for r in train] and "b1" in [r.file for r in train]
+    assert split_records(recs[:2], 0.01, 20)[1] == [recs[1]]  # at least one when asked for any
+    assert split_records(recs, 0.0, 20) == (sorted(recs[:10], key=lambda r: r.start_frame) + recs[10:], [])
+
+
+def test_dataset_items_and_crops(tmp_path):
+    root = write_box_dataset(tmp_path / "ds", {"d": 2})
+    info = open_dataset(root)
+    full = SegmentDataset(root, info.records)[1]
+    assert full["grids"].shape == (T, SIZE, SIZE) and full["grids"].dtype == torch.float32
+    torch.manual_seed(0)
+    crop = SegmentDataset(root, info.records, crop=(12, 16))[1]
+    assert crop["grids"].shape == (T, 12, 16)
+    # One window, the same in every frame and in both arrays.
+    hits = [(r, c) for r in range(SIZE - 11) for c in range(SIZE - 15)
+            if torch.equal(full["grids"][:, r:r + 12, c:c + 16], crop["grids"])
+            and torch.equal(full["visible"][:, r:r + 12, c:c + 16], crop["visible"])]
+    assert hits
+    with pytest.raises(ValueError, match="multiples of 4"):
+        SegmentDataset(root, info.records, crop=(10, 16))
+    with pytest.raises(ValueError, match="larger than"):
+        SegmentDataset(root, info.records, crop=(64, 64))[0]
+
+
+@pytest.mark.parametrize("kind,factor", [("ed", 10.0), ("diff1", 5.0)])
+def test_overfits_a_moving_box(kind, factor):
+    torch.manual_seed(0)
+    seg = box_segment(0)
+    grids = torch.from_numpy(seg["ogm"]).float()[None]
+    visible = torch.from_numpy(seg["visible"]).float()[None]
+    model = build_model(tiny_model(kind, "diff"))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    ce = []
+    for _ in range(150):
+        out = model(grids)
+        terms = ogm_loss(out.logits, grids[:, 1:], visible[:, 1:], out.inputs, out.compensation)
+        opt.zero_grad()
+        terms.total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        ce.append(float(terms.ce.detach()))
+    assert ce[-1] < ce[0] / factor, (ce[0], ce[-1])
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    model = build_model(tiny_model("diff2", "farneback"))
+    opt = torch.optim.Adam(model.parameters())
+    meta = {"grid_spec": {"rows": SIZE}, "note": "x"}
+    path = save_checkpoint(tmp_path / "m.pt", model, opt, step=7, metadata=meta)
+    ck = load_checkpoint(path)
+    assert ck.config == model.config and ck.step == 7 and ck.metadata == meta
+    assert ck.optimizer_state is not None
+    x = torch.rand(1, 6, SIZE, SIZE)
+    with torch.no_grad():
+        assert torch.equal(ck.model(x).logits, model(x).logits)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+    torch.save({"format": 1, "payload": Path("x")}, tmp_path / "evil.pt")  # needs unpickling
+    with pytest.raises(CheckpointError, match="cannot read"):
+        load_checkpoint(tmp_path / "evil.pt")
+    with pytest.raises(CheckpointError, match="JSON"):
+        save_checkpoint(tmp_path / "bad.pt", model, metadata={"p": Path("x")})
+
+
+def _cli_args(root: Path, out: Path, steps: int) -> list[str]:
+    return ["--data", str(root), "--out", str(out), "--kind", "diff2", "--features", "diff",
+            "--encoder-channels", "4", "8", "--core-channels", "8", "--classifier-channels", "4",
+            "--tau-i", "4", "--steps", str(steps), "--batch-size", "2", "--crop", "16",
+            "--val-fraction", "0.25", "--val-every", "3", "--log-every", "1", "--seed", "1",
+            "--threads", "1", "--no-progress"]
+
+
+def test_ogm_train_checkpoints_log_and_resume(tmp_path, capsys):
+    root = write_box_dataset(tmp_path / "ds", {"a": 4, "b": 4})
+    out = tmp_path / "run"
+    assert main(_cli_args(root, out, 4)) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["steps"] == 4 and summary["samples_per_s"] > 0
+    best = load_checkpoint(out / "best.pt")
+    latest = load_checkpoint(out / "latest.pt")
+    assert latest.step == 4 and best.step in (3, 4)
+    assert latest.config.grid_rows == SIZE and latest.config.kind == "diff2"
+    assert latest.metadata["farneback"]["winsize"] == 15
+    assert latest.metadata["grid_spec"]["rows"] == SIZE and "preprocess" in latest.metadata
+    assert latest.metadata["val_segments"] == 2
+    cfg = TrainConfig.from_dict(json.loads((out / "train_config.json").read_text()))
+    assert cfg.crop == (16, 16) and cfg.model.grid_rows == SIZE
+
+    assert main(_cli_args(root, out, 6) + ["--resume"]) == 0
+    assert load_checkpoint(out / "latest.pt").step == 6
+    rows = list(csv.DictReader((out / "train_log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert all(float(r["loss"]) > 0 for r in rows) and rows[2]["val_loss"] != ""
+
+    assert main(["--data", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
+    assert "manifest" in capsys.readouterr().err
+
+
+def test_torchrun_two_gloo_processes(tmp_path):
+    root = write_box_dataset(tmp_path / "ds", {"a": 6})
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "ogm_models.train", *_cli_args(root, out, 3)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert load_checkpoint(out / "latest.pt").step == 3
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["steps"] == 3
+
+
+DDP_SYNC = """
+import torch, torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from ogm_models.config import ModelConfig
+from ogm_models.nets import build_model
+dist.init_process_group("gloo")
+torch.manual_seed(dist.get_rank())  # different weights and data per rank before DDP
+net = build_model(ModelConfig(kind="diff2", features="diff", grid_rows=16, grid_cols=16,
+                              encoder_channels=(4, 8), core_channels=8, classifier_channels=4, tau_i=2))
+ddp = DistributedDataParallel(net)
+opt = torch.optim.SGD(net.parameters(), lr=0.1)
+ddp((torch.rand(2, 4, 16, 16) > 0.7).float()).logits.mean().backward()
+opt.step()
+s = torch.stack([p.detach().sum() for p in net.parameters()])
+both = [torch.zeros_like(s) for _ in range(2)]
+dist.all_gather(both, s)
+assert torch.equal(both[0], both[1]), "ranks diverged: gradients were not averaged"
+dist.destroy_process_group()
+"""
+
+
+def test_ddp_rollout_averages_gradients(tmp_path):
+    script = tmp_path / "ddp_sync.py"
+    script.write_text(DDP_SYNC)
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                           "--nproc_per_node", "2", str(script)],
+                          env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True, text=True,
+                          timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
