@@ -258,6 +258,7 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
     start = time.perf_counter()
     window_t, window_n = time.perf_counter(), 0
     samples_per_s = 0.0
+    total_samples, val_time = 0, 0.0
     steps_per_epoch = max(1, len(train_loader))
     epoch = step // steps_per_epoch
     model.train()
@@ -274,11 +275,16 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
                 optimizer.step()
                 step += 1
                 window_n += batch["grids"].shape[0] * dist_info.world
+                total_samples += batch["grids"].shape[0] * dist_info.world
                 val_loss = math.nan
                 done = step >= cfg.steps
                 if step % cfg.val_every == 0 or done:
+                    val_start = time.perf_counter()
                     val_loss = validate(net, val_loader, cfg, info, dist_info) if len(val_ds) else math.nan
-                    checkpoint(val_loss if len(val_ds) else math.nan)
+                    checkpoint(val_loss)
+                    # Throughput counts training only.
+                    window_t += time.perf_counter() - val_start
+                    val_time += time.perf_counter() - val_start
                 if step % cfg.log_every == 0 or done or not math.isnan(val_loss):
                     now = time.perf_counter()
                     samples_per_s = window_n / max(now - window_t, 1e-9)
@@ -299,8 +305,9 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         bar.close()
         if log_file is not None:
             log_file.close()
+    train_time = time.perf_counter() - start - val_time
     return {"steps": step, "best_val_loss": None if math.isinf(best) else best,
-            "samples_per_s": samples_per_s, "out": str(out)}
+            "samples_per_s": total_samples / max(train_time, 1e-9), "out": str(out)}
 
 
 # --- command line --------------------------------------------------------------------------------
