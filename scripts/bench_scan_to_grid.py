@@ -45,32 +45,36 @@ def main() -> None:
     for points in scans:  # warm-up: page in code and caches
         builder(points)
 
-    times = []
-    for _ in range(args.repeats):
-        for points in scans:
-            t0 = time.perf_counter()
-            builder(points)
-            times.append(time.perf_counter() - t0)
-    ms = 1e3 * np.asarray(times)
+    wall, cpu = _time(builder, scans * args.repeats)
     points = np.array([len(p) for p in scans])
     print(f"{drive.name}: {len(scans)} scans, {points.min()}-{points.max()} points, "
           f"{args.repeats} passes, 1 thread")
-    print(f"scan_to_grid per scan: median {np.median(ms):.2f} ms, "
-          f"p95 {np.percentile(ms, 95):.2f} ms, max {ms.max():.2f} ms")
+    _report("scan_to_grid per scan", wall, cpu)
     # A full 64-beam scan keeps the points behind the car that KITTI's sample dropped. Most of
     # them fall outside the crop but still cost the checks and the crop test, so time the same
     # scans again with a mirrored copy of their front half appended.
     mirror = np.array([-1, -1, 1, 1], np.float32)
     full = [np.concatenate([p, p[p[:, 0] > 0] * mirror]) for p in scans]
-    times = []
-    for points in full:
-        t0 = time.perf_counter()
-        builder(points)
-        times.append(time.perf_counter() - t0)
-    ms = 1e3 * np.asarray(times)
-    print(f"with the rear half filled in ({int(np.median([len(p) for p in full]))} points median): "
-          f"median {np.median(ms):.2f} ms, p95 {np.percentile(ms, 95):.2f} ms")
+    wall, cpu = _time(builder, full)
+    _report(f"with the rear half filled in ({int(np.median([len(p) for p in full]))} points)",
+            wall, cpu)
 
+
+def _time(builder: GridBuilder, scans: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Wall-clock and CPU milliseconds per call. On a shared machine the wall clock also counts
+    time spent waiting for the core; the thread's CPU time does not."""
+    wall, cpu = [], []
+    for points in scans:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        builder(points)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return 1e3 * np.asarray(wall), 1e3 * np.asarray(cpu)
+
+
+def _report(what: str, wall: np.ndarray, cpu: np.ndarray) -> None:
+    print(f"{what}: median {np.median(wall):.2f} ms, p95 {np.percentile(wall, 95):.2f} ms wall; "
+          f"median {np.median(cpu):.2f} ms, p95 {np.percentile(cpu, 95):.2f} ms CPU")
 
 if __name__ == "__main__":
     main()
