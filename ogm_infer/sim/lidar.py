@@ -1,0 +1,318 @@
+"""A Velodyne HDL-64E model and a vectorised ray caster for 2.5-D scenes.
+
+The sensor: 64 lasers in two blocks like KITTI's HDL-64E (32 from +2.0 to -8.33 degrees in
+1/3-degree steps, 32 from -8.83 to -24.33 degrees in 1/2-degree steps, the S2's datasheet values), spinning clockwise
+seen from above at 10 Hz and firing ``columns`` times per turn. The turn starts facing backwards
+and faces forward at the frame's timestamp, as in KITTI, whose scans are not de-skewed: each
+column is cast from the sensor pose at its own firing time (``rolling_shutter``), and its points
+are written in that column's sensor frame.
+
+Ray casting, all in the world frame:
+
+* **Ground.** Per column, the terrain is sampled along the column's horizontal direction; a
+  beam meets the ground at the first sample whose elevation angle seen from the sensor exceeds
+  the beam's, refined linearly between samples. All beams of all columns are resolved with one
+  ``searchsorted`` on the running maximum of those angles.
+* **Boxes and cylinders.** Each shape is culled to the columns its azimuth span covers (padded
+  for the sensor's motion during the turn and for its tilt), then intersected with those columns'
+  rays by the slab method (boxes, upright so the z slab is axis-aligned) or the quadratic
+  (cylinders). Porous shapes (foliage, fences) let each ray through with their porosity.
+
+Returns: range noise (Gaussian), dropout (a constant rate plus a falloff with range that comes
+sooner for dark surfaces and grazing incidence), reflectance from the surface albedo and the
+incidence, quantised to 0.01 like KITTI's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from .primitives import MATERIAL_GROUND, BoxSet, CylinderSet
+from .terrain import Terrain
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    upper_beams: int = 32
+    upper_top_deg: float = 2.0
+    upper_bottom_deg: float = -8.33
+    lower_beams: int = 32
+    lower_top_deg: float = -8.83
+    lower_bottom_deg: float = -24.33
+    columns: int = 2048                 # firings per turn: 0.176 degree azimuth steps
+    rate_hz: float = 10.0
+    max_range: float = 120.0
+    min_range: float = 0.9
+    range_noise: float = 0.02           # metres, 1 sigma (HDL-64E: under 2 cm)
+    dropout: float = 0.05               # returns lost whatever the range
+    reference_albedo: float = 0.8       # the albedo at which returns reach max_range
+    ground_albedo: float = 0.35
+    rolling_shutter: bool = True
+    ground_samples: int = 160
+
+    def __post_init__(self) -> None:
+        if self.upper_beams < 1 or self.lower_beams < 0:
+            raise ValueError("LidarConfig needs at least one upper beam and no negative counts")
+        if not (self.upper_top_deg >= self.upper_bottom_deg > self.lower_top_deg
+                >= self.lower_bottom_deg > -90.0) or self.upper_top_deg >= 90.0:
+            raise ValueError("LidarConfig elevation angles must decrease from the upper block's "
+                             "top to the lower block's bottom, within (-90, 90) degrees")
+        if self.columns < 16:
+            raise ValueError(f"LidarConfig.columns must be at least 16, got {self.columns}")
+        if not self.rate_hz > 0:
+            raise ValueError(f"LidarConfig.rate_hz must be positive, got {self.rate_hz}")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError("LidarConfig needs 0 <= min_range < max_range")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"LidarConfig.dropout must be in [0, 1), got {self.dropout}")
+        if self.range_noise < 0:
+            raise ValueError(f"LidarConfig.range_noise must be non-negative, got {self.range_noise}")
+        if not 0 < self.reference_albedo <= 1 or not 0 < self.ground_albedo <= 1:
+            raise ValueError("LidarConfig albedos must be in (0, 1]")
+        if self.ground_samples < 8:
+            raise ValueError(f"LidarConfig.ground_samples must be at least 8, got {self.ground_samples}")
+
+    @property
+    def beams(self) -> int:
+        return self.upper_beams + self.lower_beams
+
+    def elevations(self) -> np.ndarray:
+        """``(beams,)`` radians, top beam first."""
+        up = np.linspace(self.upper_top_deg, self.upper_bottom_deg, self.upper_beams)
+        low = np.linspace(self.lower_top_deg, self.lower_bottom_deg, self.lower_beams)
+        return np.radians(np.concatenate([up, low]))
+
+    def azimuths(self) -> np.ndarray:
+        """``(columns,)`` sensor-frame azimuths in firing order: from straight back (+pi) through
+        left, forward (0) and right (clockwise seen from above)."""
+        return math.pi - 2.0 * math.pi * (np.arange(self.columns) + 0.5) / self.columns
+
+    def column_times(self) -> np.ndarray:
+        """``(columns,)`` firing time of each column relative to the frame's timestamp, at which
+        the sensor faces forward."""
+        return -self.azimuths() / (2.0 * math.pi) / self.rate_hz
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "LidarConfig":
+        ints = {"upper_beams", "lower_beams", "columns", "ground_samples"}
+        return cls(**{k: (bool(v) if k == "rolling_shutter" else int(v) if k in ints else float(v))
+                      for k, v in d.items()})
+
+
+class Lidar:
+    def __init__(self, cfg: LidarConfig) -> None:
+        self.cfg = cfg
+        el = cfg.elevations()
+        az = cfg.azimuths()
+        self.az = az
+        # Unit ray directions in the sensor frame, (columns, beams, 3).
+        self.dirs = np.stack([np.cos(el)[None] * np.cos(az)[:, None],
+                              np.cos(el)[None] * np.sin(az)[:, None],
+                              np.broadcast_to(np.sin(el)[None], (len(az), len(el)))], -1)
+        # Terrain sample radii: dense near the car where the steep beams land, 2.5 m far out.
+        k = cfg.ground_samples
+        near = np.linspace(1.0, 20.0, k // 3)
+        far = np.geomspace(20.0 + 19.0 / (k // 3), cfg.max_range * 1.05, k - k // 3)
+        self.radii = np.concatenate([near, far])
+
+    def scan(self, poses: np.ndarray, boxes: BoxSet, cylinders: CylinderSet, terrain: Terrain,
+             rng: np.random.Generator) -> np.ndarray:
+        """``(N, 4)`` float32 points of one turn; ``poses (columns, 4, 4)`` is ``T_world_velo``
+        at each column's firing time. Points are ordered by beam (top first), then firing time."""
+        cfg = self.cfg
+        if poses.shape != (cfg.columns, 4, 4):
+            raise ValueError(f"scan needs ({cfg.columns}, 4, 4) column poses, got {poses.shape}")
+        R, o = poses[:, :3, :3], poses[:, :3, 3]
+        d = np.einsum("aij,abj->abi", R, self.dirs)
+        t, cos_inc = self._ground(o, R, d, terrain)
+        albedo = np.full(t.shape, cfg.ground_albedo)
+        material = np.full(t.shape, MATERIAL_GROUND, dtype=np.int8)
+
+        heading = R[:, :2, 0] * np.cos(self.az)[:, None] + R[:, :2, 1] * np.sin(self.az)[:, None]
+        f = -np.unwrap(np.arctan2(heading[:, 1], heading[:, 0]))   # increasing with the column
+        mid = o[cfg.columns // 2]
+        shift = float(np.hypot(*(o[:, :2] - mid[:2]).T).max())
+        for kind, shapes in (("box", boxes), ("cylinder", cylinders)):
+            if not len(shapes):
+                continue
+            lo, hi, near = _azimuth_spans(kind, shapes, mid)
+            keep = near < cfg.max_range
+            pad = np.arcsin(np.clip(shift / np.maximum(near, 0.5), 0.0, 1.0)) + 0.04
+            for i in np.flatnonzero(keep):
+                for j0, j1 in _column_ranges(f, lo[i] - pad[i], hi[i] + pad[i]):
+                    self._cast(kind, shapes, i, o[j0:j1], d[j0:j1], t[j0:j1], albedo[j0:j1],
+                               material[j0:j1], cos_inc[j0:j1], rng)
+
+        if cfg.range_noise > 0:
+            t = t + rng.normal(0.0, cfg.range_noise, t.shape)
+        valid = np.isfinite(t) & (t > cfg.min_range) & (t < cfg.max_range)
+        effective = albedo * (0.6 + 0.4 * cos_inc)
+        reach = cfg.max_range * np.sqrt(np.clip(effective / cfg.reference_albedo, 1e-4, 1.0))
+        with np.errstate(over="ignore", invalid="ignore"):
+            p_return = (1.0 - cfg.dropout) / (1.0 + (t / reach) ** 8)
+        valid &= rng.random(t.shape) < np.nan_to_num(p_return)
+        intensity = np.clip(albedo * (0.4 + 0.6 * cos_inc) + rng.normal(0.0, 0.03, t.shape), 0, 1)
+        intensity = np.round(intensity, 2)
+
+        # Beam-major order like KITTI's files.
+        valid_t, t_t = valid.T, t.T
+        pts = self.dirs.transpose(1, 0, 2)[valid_t] * t_t[valid_t][:, None]
+        out = np.empty((len(pts), 4), dtype=np.float32)
+        out[:, :3] = pts
+        out[:, 3] = intensity.T[valid_t]
+        return out
+
+    # --- ground ---------------------------------------------------------------------------------
+    def _ground(self, o: np.ndarray, R: np.ndarray, d: np.ndarray,
+                terrain: Terrain) -> tuple[np.ndarray, np.ndarray]:
+        """Range to the ground per ray (inf where it is not met within the samples) and the
+        cosine of the incidence angle."""
+        A, B = d.shape[:2]
+        r = self.radii
+        K = len(r)
+        heading = R[:, :2, 0] * np.cos(self.az)[:, None] + R[:, :2, 1] * np.sin(self.az)[:, None]
+        psi = np.arctan2(heading[:, 1], heading[:, 0])
+        px = o[:, 0, None] + r[None] * np.cos(psi)[:, None]
+        py = o[:, 1, None] + r[None] * np.sin(psi)[:, None]
+        h = terrain.height(px, py)
+        phi = np.arctan2(h - o[:, 2, None], r[None])
+        rising = np.maximum.accumulate(phi, axis=1)
+        elev = np.arcsin(np.clip(d[..., 2], -1.0, 1.0))
+        # One searchsorted for all columns: angles lie within (-pi/2, pi/2), so an offset of 4
+        # per column keeps the concatenated running maxima sorted.
+        offset = 4.0 * np.arange(A)
+        idx = np.searchsorted((rising + offset[:, None]).ravel(), (elev + offset[:, None]).ravel())
+        idx = idx.reshape(A, B) - (np.arange(A) * K)[:, None]
+        hit = idx < K
+        k = np.clip(idx, 1, K - 1)
+        rows = np.arange(A)[:, None]
+        r0, r1 = r[k - 1], r[k]
+        h0, h1 = h[rows, k - 1], h[rows, k]
+        slope = (h1 - h0) / (r1 - r0)
+        tan_e = np.tan(elev)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rr = (h0 - r0 * slope - o[:, 2, None]) / (tan_e - slope)
+        rr = np.clip(np.nan_to_num(rr, nan=r1), r0, r1)
+        rr = np.where(idx == 0, r[0], rr)
+        t = np.where(hit, rr / np.cos(elev), np.inf)
+        hx = o[:, 0, None] + t * d[..., 0]
+        hy = o[:, 1, None] + t * d[..., 1]
+        n = terrain.normal(np.where(hit, hx, 0.0), np.where(hit, hy, 0.0))
+        cos_inc = np.abs((n * d).sum(-1))
+        return t, cos_inc
+
+    # --- shapes ---------------------------------------------------------------------------------
+    def _cast(self, kind: str, shapes, i: int, o: np.ndarray, d: np.ndarray, t: np.ndarray,
+              albedo: np.ndarray, material: np.ndarray, cos_inc: np.ndarray,
+              rng: np.random.Generator) -> None:
+        """Intersect shape ``i`` with the rays of a slice of columns; update the slices in place."""
+        if kind == "box":
+            t_new, cos_new = _box_hits(shapes, i, o, d)
+        else:
+            t_new, cos_new = _cylinder_hits(shapes, i, o, d)
+        closer = t_new < t
+        if shapes.porosity[i] > 0 and closer.any():
+            closer[closer] = rng.random(int(closer.sum())) >= shapes.porosity[i]
+        t[closer] = t_new[closer]
+        albedo[closer] = shapes.reflectance[i]
+        material[closer] = shapes.material[i]
+        cos_inc[closer] = cos_new[closer]
+
+
+def _box_hits(b: BoxSet, i: int, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c, s = math.cos(b.yaw[i]), math.sin(b.yaw[i])
+    ox, oy = o[:, 0] - b.cx[i], o[:, 1] - b.cy[i]
+    lx = (c * ox + s * oy)[:, None]
+    ly = (-s * ox + c * oy)[:, None]
+    lz = o[:, 2, None]
+    dx = c * d[..., 0] + s * d[..., 1]
+    dy = -s * d[..., 0] + c * d[..., 1]
+    dz = d[..., 2]
+    hl, hw = b.length[i] / 2.0, b.width[i] / 2.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ix, iy, iz = 1.0 / dx, 1.0 / dy, 1.0 / dz
+        ax, bx = (-hl - lx) * ix, (hl - lx) * ix
+        ay, by = (-hw - ly) * iy, (hw - ly) * iy
+        az, bz = (b.z0[i] - lz) * iz, (b.z1[i] - lz) * iz
+    nx, ny, nz = np.minimum(ax, bx), np.minimum(ay, by), np.minimum(az, bz)
+    t_in = np.maximum(np.maximum(nx, ny), nz)
+    t_out = np.minimum(np.minimum(np.maximum(ax, bx), np.maximum(ay, by)), np.maximum(az, bz))
+    hit = (t_out >= t_in) & (t_in > 0)
+    # The entry face is the slab that was entered last.
+    cos_inc = np.where(t_in == nx, np.abs(dx), np.where(t_in == ny, np.abs(dy), np.abs(dz)))
+    return np.where(hit, t_in, np.inf), cos_inc
+
+
+def _cylinder_hits(cy: CylinderSet, i: int, o: np.ndarray,
+                   d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ox = (o[:, 0] - cy.cx[i])[:, None]
+    oy = (o[:, 1] - cy.cy[i])[:, None]
+    lz = o[:, 2, None]
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+    a = dx * dx + dy * dy
+    bq = 2.0 * (ox * dx + oy * dy)
+    cq = ox * ox + oy * oy - cy.radius[i] ** 2
+    disc = bq * bq - 4.0 * a * cq
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (-bq - sq) / (2.0 * a)
+        t1 = (-bq + sq) / (2.0 * a)
+        az, bz = (cy.z0[i] - lz) / dz, (cy.z1[i] - lz) / dz
+    t_in = np.maximum(t0, np.minimum(az, bz))
+    t_out = np.minimum(t1, np.maximum(az, bz))
+    hit = (disc > 0) & (t_out >= t_in) & (t_in > 0)
+    # Side hits: the radial normal at the entry point; cap hits: the vertical.
+    ex, ey = ox + t_in * dx, oy + t_in * dy
+    side = t_in == t0
+    radial = np.abs(ex * dx + ey * dy) / cy.radius[i]
+    cos_inc = np.where(side, np.clip(np.nan_to_num(radial), 0.0, 1.0), np.abs(dz))
+    return np.where(hit, t_in, np.inf), cos_inc
+
+
+def _azimuth_spans(kind: str, shapes, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World azimuth interval ``[lo, hi]`` each shape covers seen from ``origin`` and the
+    distance to its nearest point (about). A shape around the sensor spans the full turn."""
+    ox, oy = origin[0], origin[1]
+    if kind == "box":
+        pts = shapes.corners()                                     # (n, 4, 2)
+        radius = 0.5 * np.hypot(shapes.length, shapes.width)
+    else:
+        radius = shapes.radius
+        ang = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+        pts = np.stack([shapes.cx[:, None] + radius[:, None] * np.cos(ang) / np.cos(np.pi / 8),
+                        shapes.cy[:, None] + radius[:, None] * np.sin(ang) / np.cos(np.pi / 8)], -1)
+    cx, cy = shapes.cx - ox, shapes.cy - oy
+    centre = np.arctan2(cy, cx)
+    rel = np.arctan2(pts[..., 1] - oy, pts[..., 0] - ox) - centre[:, None]
+    rel = (rel + np.pi) % (2 * np.pi) - np.pi
+    lo, hi = centre + rel.min(1), centre + rel.max(1)
+    dist = np.hypot(cx, cy)
+    near = np.maximum(dist - radius, 0.0)
+    around = dist < radius + 0.5
+    lo = np.where(around, -np.pi, lo)
+    hi = np.where(around, np.pi + 1e-6, hi)
+    return lo, hi, near
+
+
+def _column_ranges(f: np.ndarray, lo: float, hi: float) -> list[tuple[int, int]]:
+    """Column slices whose world azimuth ``psi = -f`` lies in ``[lo, hi]`` modulo 2 pi;
+    ``f`` increases with the column index."""
+    if hi - lo >= 2 * np.pi:
+        return [(0, len(f))]
+    out = []
+    m_lo = math.floor((f[0] + lo) / (2 * np.pi))
+    m_hi = math.ceil((f[-1] + hi) / (2 * np.pi))
+    for m in range(m_lo, m_hi + 1):
+        a, b = -hi + 2 * np.pi * m, -lo + 2 * np.pi * m
+        j0 = int(np.searchsorted(f, a, "left"))
+        j1 = int(np.searchsorted(f, b, "right"))
+        if j1 > j0:
+            out.append((j0, j1))
+    return out
