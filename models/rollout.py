@@ -89,7 +89,6 @@ def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
     comps: list[Tensor] = []
     inputs: list[Tensor] = []
     prev_np: np.ndarray | None = None
-    x = grids[:, 0]
     for j in range(t - 1):  # step k = j + 1
         if j < tau_i:
             x = grids[:, j]
@@ -99,10 +98,12 @@ def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
                 x = x.detach()
         else:
             x = torch.zeros_like(grids[:, 0])
-        curr_np = x.detach().cpu().numpy()
-        feats_np = step_features(cfg.features, prev_np, curr_np, farneback)
-        feats = None if feats_np is None else torch.from_numpy(feats_np).to(grids.device, grids.dtype)
-        prev_np = curr_np
+        feats = None
+        if cfg.uses_features:
+            curr_np = x.detach().cpu().numpy()
+            feats = torch.from_numpy(step_features(cfg.features, prev_np, curr_np, farneback)
+                                     ).to(grids.device, grids.dtype)
+            prev_np = curr_np
         out = model.step(x[:, None], feats, state)
         state = out.state
         inputs.append(x)

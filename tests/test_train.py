@@ -219,3 +219,21 @@ def test_ddp_rollout_averages_gradients(tmp_path):
                           env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True, text=True,
                           timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def test_config_file_and_flag_overrides(tmp_path):
+    from ogm_models.config import ConfigError
+    from ogm_models.train import _parser, config_from_args
+    base = TrainConfig(data="d", out="o", model=tiny_model("ed_di", "farneback"), steps=50, crop=(32, 32))
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps(base.to_dict()))
+    assert config_from_args(_parser().parse_args(["--config", str(path)])) == base
+    cfg = config_from_args(_parser().parse_args(["--config", str(path), "--steps", "7", "--crop", "0",
+                                                 "--features", "diff", "--msssim-scales", "2"]))
+    assert cfg.steps == 7 and cfg.crop is None and cfg.model.features == "diff"
+    assert cfg.model.kind == "ed_di" and cfg.loss.msssim_scales == 2
+    path.write_text(json.dumps({**base.to_dict(), "stpes": 3}))
+    with pytest.raises(ConfigError, match="stpes"):
+        config_from_args(_parser().parse_args(["--config", str(path)]))
+    with pytest.raises(ConfigError, match="--data"):
+        config_from_args(_parser().parse_args(["--out", "o"]))
