@@ -1,0 +1,174 @@
+"""Runtime benchmark: per-step latency (PyTorch eager vs onnxruntime, same threads), per-scan
+latency of both state modes on real KITTI scans (grid building and features included), and
+peak RSS per stream. Prints figures; not a test.
+
+    python scripts/bench_runtime.py [--sizes paper,default] [--threads 2] [--scans 30]
+
+``paper`` is a Diff.2 Ext2 network at the paper's sizes (256 x 256 grid, ``ModelConfig()``
+widths) with random weights (latency does not depend on the weights); ``default`` is the export
+shipped in ``ogm_infer/default_model`` (skipped with a note while none ships). ``--export DIR``
+adds any other export directory. Other processes on the machine move these figures: run it on
+a quiet machine and read medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ogm_infer.kitti import KittiDrive
+from ogm_infer.model_dir import DEFAULT_MODEL_DIR
+from ogm_infer.onnx_model import MANIFEST, ExportedModel, SessionConfig
+from ogm_infer.predictor import StreamConfig, StreamingPredictor
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def paper_export(tmp: Path) -> Path:
+    import torch
+    from ogm_export.export import export_checkpoint
+    from ogm_infer.features import FarnebackParams
+    from ogm_infer.geometry import GridSpec
+    from ogm_infer.scan_to_grid import PreprocessConfig
+    from ogm_models.checkpoint import save_checkpoint
+    from ogm_models.config import ModelConfig
+    from ogm_models.nets import build_model
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp / "paper.pt", build_model(ModelConfig()), metadata={
+        "grid_spec": GridSpec().to_dict(), "preprocess": PreprocessConfig().to_dict(),
+        "farneback": FarnebackParams().to_dict(), "dt": 0.1})
+    return export_checkpoint(ckpt, tmp / "paper")
+
+
+def _stats(ms: list[float]) -> str:
+    a = np.asarray(ms)
+    return f"median {np.median(a):7.1f} ms  p95 {np.percentile(a, 95):7.1f} ms  (n={len(a)})"
+
+
+def step_latency(export_dir: Path, threads: int, reps: int) -> dict[str, float]:
+    """Median ms of one model step at batch 1 (all graphs of the model), per backend."""
+    out = {}
+    for backend in ("torch", "onnxruntime"):
+        m = ExportedModel.load(export_dir, backend=backend,
+                               session=SessionConfig(intra_op_threads=threads))
+        h, w = m.spec.shape
+        rng = np.random.default_rng(0)
+        x = (rng.random((1, h, w)) > 0.9).astype(np.float32)
+        f = None if m.metadata.features == "none" else rng.random((1, 2, h, w)).astype(np.float32)
+        state = m.zero_state(1)
+        for _ in range(3):
+            state = m.step(x, f, state).state
+        times = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            state = m.step(x, f, state).state
+            times.append((time.perf_counter() - t) * 1e3)
+        out[backend] = float(np.median(times))
+    return out
+
+
+def scan_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int, scans: int) -> list[float]:
+    """ms per push of a real scan once the stream is warm (forecast every scan)."""
+    p = StreamingPredictor.from_export_dir(str(export_dir), threads=threads,
+                                           config=StreamConfig(mode=mode))
+    poses, ts = drive.poses(), drive.timestamps
+    tau_i = p.model.metadata.tau_i
+    n = min(drive.num_frames, tau_i + scans)
+    data = [drive.scan(i) for i in range(n)]
+    times = []
+    for i in tqdm(range(n), desc=f"{mode} scans", leave=False):
+        t = time.perf_counter()
+        r = p.push(data[i], poses[i], ts[i])
+        if r.forecast is not None:
+            times.append((time.perf_counter() - t) * 1e3)
+    return times
+
+
+RSS_SCRIPT = """
+import sys
+from ogm_infer.kitti import KittiDrive
+from ogm_infer.predictor import StreamConfig, StreamingPredictor
+
+def status(key):  # VmHWM / VmRSS of this process; ru_maxrss would include the parent's (fork)
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return float(line.split()[1]) / 1024.0
+
+export_dir, root, mode, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+drive = KittiDrive.open(root, "2011_09_26", "0013")
+poses, ts = drive.poses(), drive.timestamps
+scans = [drive.scan(i) for i in range(12)]
+base = StreamingPredictor.from_export_dir(export_dir, threads=1, config=StreamConfig(mode=mode))
+streams = [base] + [base.new_stream() for _ in range(n - 1)]
+rss = []
+for s in streams:
+    for i, scan in enumerate(scans):
+        s.push(scan, poses[i], ts[i])
+    rss.append(status("VmRSS"))
+assert "torch" not in sys.modules
+print(status("VmHWM"), rss[0], (rss[-1] - rss[0]) / max(1, n - 1))
+"""
+
+
+def rss_mb(export_dir: Path, root: Path, mode: str, streams: int) -> tuple[float, float, float]:
+    """(peak RSS, RSS with one warm stream, RSS added per further warm stream), MB, in a fresh
+    runtime-only process."""
+    r = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(export_dir), str(root), mode,
+                        str(streams)], capture_output=True, text=True, check=True)
+    peak, one, per = (float(v) for v in r.stdout.split()[-3:])
+    return peak, one, per
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="paper,default")
+    ap.add_argument("--export", type=Path, action="append", default=[])
+    ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=20, help="timed steps per backend")
+    ap.add_argument("--scans", type=int, default=30, help="timed scans per mode")
+    ap.add_argument("--streams", type=int, default=4, help="streams for the RSS-per-stream figure")
+    a = ap.parse_args(argv)
+
+    drive = KittiDrive.open(a.kitti_root, "2011_09_26", "0013")
+    with tempfile.TemporaryDirectory() as tmp:
+        targets: list[tuple[str, Path]] = []
+        for size in a.sizes.split(","):
+            if size == "paper":
+                targets.append(("paper (Diff.2 Ext2, 256x256, random weights)", paper_export(Path(tmp))))
+            elif size == "default":
+                if (DEFAULT_MODEL_DIR / MANIFEST).is_file():
+                    targets.append(("deployed default", DEFAULT_MODEL_DIR))
+                else:
+                    print(f"note: no shipped default model in {DEFAULT_MODEL_DIR}; skipped")
+            else:
+                ap.error(f"unknown size {size!r}")
+        targets += [(str(d), d) for d in a.export]
+        for name, d in targets:
+            md = ExportedModel.load(d, session=SessionConfig(warmup=False)).metadata
+            cfg = md.model_config
+            print(f"\n== {name}: {md.model_kind}/{md.features} {md.grid_spec.rows}x{md.grid_spec.cols}, "
+                  f"core {cfg.get('core_channels')}x{cfg.get('core_layers')}, "
+                  f"threads {a.threads} (intra-op = torch.set_num_threads)")
+            st = step_latency(d, a.threads, a.steps)
+            print(f"per step, batch 1: PyTorch eager {st['torch']:.1f} ms, onnxruntime "
+                  f"{st['onnxruntime']:.1f} ms (ratio {st['onnxruntime'] / st['torch']:.2f})")
+            for mode in ("exact", "incremental"):
+                print(f"per scan, {mode:11s}: {_stats(scan_latency(d, drive, mode, a.threads, a.scans))}")
+            for mode in ("exact", "incremental"):
+                peak, one, per = rss_mb(d, a.kitti_root, mode, a.streams)
+                print(f"memory, {mode:11s}: RSS with 1 warm stream {one:.0f} MB, +{per:.1f} MB per "
+                      f"further stream, peak {peak:.0f} MB with {a.streams} streams")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
