@@ -70,7 +70,7 @@ class PreprocessConfig:
     ground_margin: float = 6.0          # ground blocks (and obstacles) kept beyond the grid edges
     ground_median_size: int = 3         # median filter over blocks, 1 = off (OpenCV allows 3, 5)
     ground_max_step: float = 0.3        # most a block's ground may rise above its lowest neighbour
-    ground_step_passes: int = 2
+    ground_step_passes: int = 4         # how many blocks into a region seen only from above
     height_min: float = 0.25            # obstacle band above local ground: kerbs stay ground ...
     height_max: float = 2.5             # ... tree canopies and overhangs above a car are ignored
     min_points_per_cell: int = 1

@@ -205,6 +205,22 @@ def test_ground_returns_below_the_road_do_not_punch_holes():
     assert not f.occupied.any()
 
 
+def test_an_obstacle_seen_only_from_above_is_not_taken_for_ground():
+    # A 5 m x 4 m flat-topped box 1.2 m tall (a trailer): the lidar sees its flanks and its top,
+    # never the road under it, so the inner blocks' lowest return is the top. The step limit
+    # keeps their ground near the road around it; without it the top would be "ground".
+    sides = _box(10.0, 15.0, -2.0, 2.0, -H, -H + 1.2)
+    top = np.mgrid[10.0:15.0:0.05, -2.0:2.0:0.05].reshape(2, -1).T
+    top = np.concatenate([top, np.full((len(top), 1), -H + 1.2)], axis=1)
+    hidden = lambda x, y: (x > 10.0) & (np.abs(y / x) < 2.0 / 10.0)  # noqa: E731
+    scan = _scan(_ground(shadow=hidden), sides, top)
+    xc, yc = SMALL.cell_centers()
+    on_top = (xc > 10.2) & (xc < 14.8) & (np.abs(yc) < 1.8)
+    assert GridBuilder(SMALL, ALL_AROUND)(scan).occupied[on_top].all()
+    no_limit = PreprocessConfig(fov_width_deg=360.0, ground_step_passes=0)
+    assert GridBuilder(SMALL, no_limit)(scan).occupied[on_top].mean() < 0.8
+
+
 # --- the real sample -----------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
