@@ -1,0 +1,132 @@
+"""``ogm-prepare synth``: simulated drives in KITTI raw's layout.
+
+    ogm-prepare synth --drives N --frames F --seed S --out ROOT [--workers W] [--config SIM.json]
+    ogm-prepare synth --demo --out ROOT              # 2 drives x 60 frames, about a minute
+    ogm-prepare synth --preset train --out ROOT      # 120 drives x 400 frames: 2400 segments
+
+Drive ``d`` of seed ``S`` is the same whatever else is generated beside it, so a run can be
+split or resumed: drives whose ``synth.json`` already records the same seed and configuration
+are skipped. Afterwards ``ogm-prepare kitti --root ROOT --date <date> --out DATASET`` builds the
+segments, with ``objects`` masks from the tracklets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from .drive import SimConfig, simulate_drive
+
+
+class SynthArgumentError(ValueError):
+    """Arguments of ``ogm-prepare synth`` that cannot describe a run."""
+
+
+@dataclass(frozen=True)
+class Preset:
+    drives: int
+    frames: int
+    note: str
+
+
+PRESETS = {
+    "demo": Preset(2, 60, "a quick look: about a minute on one core"),
+    # 400 frames = 20 non-overlapping 20-frame segments per drive; about 0.25 s per frame on one
+    # core, so roughly 3.5 core-hours (under 2 h with --workers 2).
+    "train": Preset(120, 400, "2400 segments at the default stride"),
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("synth", help="simulated drives in KITTI raw layout",
+                              description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter,
+                              epilog="\n".join(f"preset {k}: {v.drives} drives x {v.frames} frames "
+                                               f"({v.note})" for k, v in PRESETS.items()))
+    p.add_argument("--out", type=Path, required=True, help="root folder (drives go to ROOT/<date>/)")
+    p.add_argument("--drives", type=int, help="number of drives")
+    p.add_argument("--frames", type=int, help="frames per drive (10 Hz)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
+    p.add_argument("--first-drive", type=int, default=1,
+                   help="number of the first drive (default %(default)s); drives are numbered on")
+    p.add_argument("--workers", type=int, default=1, help="processes, one drive each")
+    p.add_argument("--config", type=Path, metavar="JSON",
+                   help="SimConfig as JSON (as recorded in a drive's synth.json 'config')")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--demo", action="store_true", help="shorthand for --preset demo")
+    group.add_argument("--preset", choices=sorted(PRESETS), help="drive and frame counts")
+    p.set_defaults(func=run)
+
+
+def resolve(args: argparse.Namespace) -> tuple[SimConfig, list[int]]:
+    """The configuration and the drive numbers a parsed command asks for."""
+    preset = PRESETS["demo"] if args.demo else PRESETS.get(args.preset) if args.preset else None
+    drives = args.drives if args.drives is not None else preset.drives if preset else None
+    frames = args.frames if args.frames is not None else preset.frames if preset else None
+    if drives is None or frames is None:
+        raise SynthArgumentError("give --drives and --frames, or --demo, or --preset")
+    if drives < 1:
+        raise SynthArgumentError(f"--drives must be at least 1, got {drives}")
+    if frames < 1:
+        raise SynthArgumentError(f"--frames must be at least 1, got {frames}")
+    if args.seed < 0:
+        raise SynthArgumentError(f"--seed must be non-negative, got {args.seed}")
+    if args.workers < 1:
+        raise SynthArgumentError(f"--workers must be at least 1, got {args.workers}")
+    if not 1 <= args.first_drive or args.first_drive + drives - 1 > 9999:
+        raise SynthArgumentError("drive numbers must stay within 1..9999 (KITTI's 4 digits)")
+    base = SimConfig()
+    if args.config is not None:
+        try:
+            base = SimConfig.from_dict({**json.loads(args.config.read_text()), "frames": frames})
+        except FileNotFoundError:
+            raise SynthArgumentError(f"{args.config}: configuration file missing") from None
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise SynthArgumentError(f"{args.config}: not a SimConfig ({e!r})") from None
+    cfg = SimConfig.from_dict({**base.to_dict(), "frames": frames})
+    return cfg, list(range(args.first_drive, args.first_drive + drives))
+
+
+def _done(out: Path, cfg: SimConfig, seed: int, drive: int) -> bool:
+    meta = out / cfg.date / f"{cfg.date}_drive_{drive:04d}_sync" / "synth.json"
+    try:
+        d = json.loads(meta.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return False
+    return d.get("seed") == seed and d.get("config") == cfg.to_dict()
+
+
+def _one(cfg: SimConfig, seed: int, drive: int, out: Path) -> int:
+    simulate_drive(cfg, seed, drive, out)
+    return drive
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg, drives = resolve(args)
+    todo = [d for d in drives if not _done(args.out, cfg, args.seed, d)]
+    skipped = len(drives) - len(todo)
+    with tqdm(total=len(todo) * cfg.frames, desc="synth", unit="frame") as bar:
+        if args.workers == 1 or len(todo) <= 1:
+            for d in todo:
+                simulate_drive(cfg, args.seed, d, args.out, on_frame=lambda _f: bar.update(1))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(min(args.workers, len(todo)), mp_context=ctx) as pool:
+                futures = [pool.submit(_one, cfg, args.seed, d, args.out) for d in todo]
+                try:
+                    for f in as_completed(futures):
+                        f.result()
+                        bar.update(cfg.frames)
+                except BaseException:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
+    print(f"{len(drives)} drive(s) of {cfg.frames} frames in {args.out / cfg.date}"
+          + (f" ({skipped} already there)" if skipped else "")
+          + f"; next: ogm-prepare kitti --root {args.out} --date {cfg.date} --out DATASET")
+    return 0
