@@ -90,6 +90,28 @@ def test_real_drive_without_torch_writes_metrics_and_pictures(export_dir, kitti_
         assert (out / f"forecast_{t0:06d}.gif").stat().st_size > 0
 
 
+def test_without_a_drive_a_seeded_simulated_drive_is_generated_and_reused(export_dir, tmp_path):
+    out = tmp_path / "out"
+    args = [sys.executable, "-c", NO_TORCH, "--model-dir", str(export_dir), "--out", str(out),
+            "--frames", "20", "--seed", "3", "--images", "1", "--no-progress"]
+    first = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert first.returncode == 0, first.stderr
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["drive"]["source"] == "simulated"
+    assert doc["drive"]["path"].startswith(str(out / "sim" / "seed3_20frames"))
+    assert doc["forecasts"] == 11 and doc["scored_forecasts"] == 1
+    # Simulated drives carry tracklets, so object cells are scored too.
+    assert doc["comparison"]["objects"]["cells"] > 0
+    assert (out / "forecast_000009.png").is_file()
+    scans = sorted((out / "sim").rglob("*.bin"))
+    assert len(scans) == 20
+    stamp = scans[0].stat().st_mtime_ns
+    again = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert scans[0].stat().st_mtime_ns == stamp  # the same seed and length: not simulated again
+    assert json.loads((out / "metrics.json").read_text())["comparison"] == doc["comparison"]
+
+
 def test_forecasts_are_scored_against_the_frames_they_predict(export_dir, kitti_root):
     """The scored segment is the stream's own view: its first tau_i grids are the forecast's
     evidence, its t0 the forecast's frame and its last tau_p timestamps the forecast's."""

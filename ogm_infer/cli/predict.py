@@ -4,8 +4,9 @@
                 [--model-dir DIR] [--mode exact|incremental] [--out DIR] [--frames N] [--seed S]
                 [--images K] [--gif]
 
-Without a drive a short simulated drive is generated first (seeded, into ``OUT/sim``), so a
-machine without data still gets real predictions. Without ``--model-dir`` the model shipped in
+Without a drive a short simulated drive is generated first (seeded, into
+``OUT/sim/seed<S>_<F>frames``, reused by a later run with the same seed and length), so a machine
+without data still gets real predictions. Without ``--model-dir`` the model shipped in
 ``ogm_infer/default_model`` runs.
 
 The drive is replayed scan by scan through :class:`~ogm_infer.predictor.StreamingPredictor`, as a
@@ -104,13 +105,23 @@ def kitti_drive_dir(root: Path, drive: str, date: str | None = None) -> Path:
 
 
 def simulate_drive(out_root: Path, seed: int, frames: int, progress: bool = True) -> Path:
-    """One simulated drive of ``frames`` scans in the KITTI raw layout under ``out_root``."""
+    """Drive 1 of ``seed``, ``frames`` scans long, in the KITTI raw layout under
+    ``out_root/seed<S>_<F>frames`` (one folder per seed and length, so no stale scans of another
+    length mix in); reused when its ``synth.json`` records the same seed and configuration."""
+    from ..sim.drive import SimConfig, simulate_drive as simulate
+
+    cfg = SimConfig(frames=frames)
+    root = out_root / f"seed{seed}_{frames}frames"
+    drive_dir = root / cfg.date / f"{cfg.date}_drive_0001_sync"
     try:
-        from ..sim.cli import write_drives
-    except ImportError as e:
-        raise PredictError(f"the simulator is not available ({e}); pass --drive") from None
-    drives = write_drives(out_root, drives=1, frames=frames, seed=seed, progress=progress)
-    return Path(drives[0])
+        meta = json.loads((drive_dir / "synth.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        meta = {}
+    if meta.get("seed") == seed and meta.get("config") == cfg.to_dict():
+        return drive_dir
+    with tqdm(total=frames, desc="simulating a demo drive", unit="scan", disable=not progress) as bar:
+        truth = simulate(cfg, seed, 1, root, on_frame=lambda _f: bar.update(1))
+    return Path(truth.path)
 
 
 # --- replay and scoring -------------------------------------------------------------------------
