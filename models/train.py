@@ -21,13 +21,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -152,7 +151,8 @@ def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: Tr
 @torch.no_grad()
 def validate(model: OGMNet, loader: DataLoader, cfg: TrainConfig, info: DatasetInfo,
              dist_info: DistInfo) -> float:
-    """Mean total loss per segment over the validation split (all ranks together)."""
+    """Mean total loss per segment over the validation split (all ranks together; under DDP the
+    sampler pads the split to a multiple of the world size, so a few segments count twice)."""
     model.eval()
     total = torch.zeros(2, dtype=torch.float64)
     for batch in loader:
@@ -196,7 +196,7 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
     torch.manual_seed(cfg.seed + dist_info.rank)  # crops differ per rank; DDP syncs the weights
     info = open_dataset(cfg.data)
     rows, cols = info.grid_shape
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, grid_rows=rows, grid_cols=cols))
+    cfg = replace(cfg, model=replace(cfg.model, grid_rows=rows, grid_cols=cols))
     if info.segment_length <= cfg.model.tau_i:
         raise ConfigError(f"segments of {info.segment_length} frames leave no target after "
                           f"tau_i = {cfg.model.tau_i}")

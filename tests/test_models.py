@@ -171,3 +171,16 @@ def test_config_round_trip_and_names():
     assert not ModelConfig(kind="ed_di", features="none").feeds_back
     assert ModelConfig(kind="ed", features="diff").feeds_back
     assert ModelConfig(kind="diff1", features="none").feeds_back
+
+
+def test_diff_classifier_sees_unclamped_grid_plus_compensation():
+    torch.manual_seed(2)
+    model = build_model(tiny("diff2", "none"))
+    grid = moving_box(1, 1)[:, :1]
+    state = model.init_state(1, grid_shape=(32, 32))
+    with torch.no_grad():
+        res = model.step(grid, None, state)
+        comp, *_ = model.diff_learner(grid, *state["diff_learner"])
+        logit, *_ = model.classifier(grid + comp, *state["classifier"])
+    assert torch.equal(res.compensation, comp) and torch.equal(res.logit, logit)
+    assert (grid + comp).max() > 1.0 or (grid + comp).min() < 0.0  # not clamped to [0, 1]
