@@ -35,7 +35,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Collection, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -163,7 +163,7 @@ def picture_t0s(num_frames: int, tau_i: int, tau_p: int, count: int) -> set[int]
 
 
 def replay(drive: KittiDrive, predictor: StreamingPredictor, num_frames: int,
-           picture_at: set[int] = frozenset(), metrics: MetricsConfig = MetricsConfig(),
+           picture_at: Collection[int] = (), metrics: MetricsConfig = MetricsConfig(),
            progress: bool = True) -> Replay:
     """Feed the first ``num_frames`` scans of ``drive`` into ``predictor`` and score every
     forecast whose future lies in the drive (see the module docstring)."""
