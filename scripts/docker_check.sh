@@ -180,14 +180,14 @@ for i in range(tau_i):
     want = local.push(*scan)
 doc = r.json()
 assert doc["status"] == "forecast", doc["status"]
-probs = codec.decode_probs(doc["forecast"]["probs"])
+q = codec.decode_quantised(doc["forecast"]["probs"])
 spec = md["parameters"]["grid_spec"]
-assert probs.shape == (tau_p, spec["rows"], spec["cols"]), probs.shape
+assert q.shape == (tau_p, spec["rows"], spec["cols"]), q.shape
 # Same graphs, same inputs; onnxruntime builds may differ by a rounding step of the uint8 form.
-diff = np.abs(codec.quantise(want.forecast.probs).astype(int) - np.rint(probs * 255).astype(int)).max()
+diff = np.abs(codec.quantise(want.forecast.probs).astype(int) - q.astype(int)).max()
 assert diff <= 1, f"container forecast differs from the host runtime's by {diff}/255"
 assert np.array_equal(codec.decode_mask(doc["forecast"]["no_evidence"]), want.forecast.no_evidence)
-print(f"forecast {probs.shape} after {tau_i} KITTI scans, max |container - host| = {diff}/255, "
+print(f"forecast {q.shape} after {tau_i} KITTI scans, max |container - host| = {diff}/255, "
       f"last push {doc['timing']['inference_s'] * 1e3:.0f} ms inference")
 EOF
 

@@ -290,10 +290,15 @@ def decode_binary(body: bytes, header_length: int) -> tuple[dict[str, Any], dict
     return doc, out
 
 
+def decode_quantised(block: dict[str, Any]) -> np.ndarray:
+    """The uint8 values of the compact JSON form's probabilities (clients and tests)."""
+    return np.frombuffer(base64.b64decode(block["data"]), dtype=np.uint8).reshape(block["shape"])
+
+
 def decode_probs(block: dict[str, Any]) -> np.ndarray:
-    """uint8 base64 probabilities of the compact JSON form back to float32 (clients and tests)."""
-    q = np.frombuffer(base64.b64decode(block["data"]), dtype=np.uint8).reshape(block["shape"])
-    return q.astype(np.float32) * np.float32(block["scale"])
+    """The compact JSON form's probabilities as float32, within half a step (1/510) of the
+    runtime's."""
+    return decode_quantised(block).astype(np.float32) * np.float32(block["scale"])
 
 
 def decode_mask(block: dict[str, Any]) -> np.ndarray:

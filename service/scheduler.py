@@ -112,15 +112,15 @@ class InferenceScheduler:
             batch = list(stream.pending)
             stream.pending.clear()
             stream.running = batch
-            start = time.perf_counter()
+            try:
+                start, results, end = await loop.run_in_executor(
+                    self._pool, self._timed, stream.predictor, [j.scan for j in batch])
+            except Exception as exc:  # the runtime broke, not the input: fail the batch
+                start = end = time.perf_counter()
+                results = [exc] * len(batch)
+            elapsed = end - start
             for job in batch:
                 self._metrics.queue_wait.observe(start - job.accepted_at)
-            try:
-                results = await loop.run_in_executor(self._pool, self._execute, stream.predictor,
-                                                     [j.scan for j in batch])
-            except BaseException as exc:  # the runtime broke, not the input: fail the batch
-                results = [exc] * len(batch)
-            elapsed = time.perf_counter() - start
             self._metrics.inference_time.labels(stream.model, stream.mode).observe(elapsed)
             stream.running = []
             self._set_queued(self.queued - len(batch))
@@ -128,6 +128,12 @@ class InferenceScheduler:
             newest = ok[-1] if ok else None
             for i, (job, res) in enumerate(zip(batch, results)):
                 self._settle(stream, job, res, i != newest, start, elapsed)
+
+    def _timed(self, predictor: Any, scans: list[Scan]) -> tuple[float, list[Any], float]:
+        # Timed in the worker thread, so that waiting for a free worker counts as queueing.
+        start = time.perf_counter()
+        results = self._execute(predictor, scans)
+        return start, results, time.perf_counter()
 
     def _settle(self, stream: Stream, job: Job, res: Any, superseded: bool, start: float,
                 elapsed: float) -> None:

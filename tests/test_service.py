@@ -118,7 +118,8 @@ def in_process(export_dir: Path, scans, mode: str = "exact"):
 def assert_same_forecast(doc: dict, fc, frame_id: str = "velodyne") -> None:
     f = doc["forecast"]
     assert doc["status"] == "forecast"
-    assert np.array_equal(codec.decode_probs(f["probs"]), codec.quantise(fc.probs) / np.float32(255))
+    assert np.array_equal(codec.decode_quantised(f["probs"]), codec.quantise(fc.probs))
+    assert np.abs(codec.decode_probs(f["probs"]) - fc.probs).max() <= 0.5 / 255 + 1e-6
     assert np.array_equal(codec.decode_mask(f["no_evidence"]), fc.no_evidence)
     assert f["timestamps"] == [float(t) for t in fc.timestamps]
     assert f["frame"] == {"frame_id": frame_id, "t0_pose": codec.pose_dict(fc.t0_pose),

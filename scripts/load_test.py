@@ -1,0 +1,178 @@
+#!/usr/bin/env python3
+"""Bounded loopback load test of ogm-serve: STREAMS streams x SCANS real KITTI scans each.
+
+Starts ``ogm-serve`` on 127.0.0.1 (a free port), then
+
+1. one stream, scans pushed one after another, against the same scans through the in-process
+   runtime: the per-scan HTTP overhead (parse, queue, encode, transfer);
+2. STREAMS streams pushing concurrently (each waits for its answer before the next scan, as a
+   car's client would): requests per second, latency p50/p95/p99, error counts by status.
+
+Prints its figures; it is a benchmark, not a test. Loopback only.
+
+    python scripts/load_test.py --model-dir DIR [--streams 8 --scans 50 --mode exact]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import numpy as np
+from tqdm import tqdm
+
+from ogm_infer.kitti import KittiDrive
+from ogm_infer.predictor import StreamingPredictor
+from ogm_service import codec
+
+REPO = Path(__file__).resolve().parents[1]
+MAX_STREAMS, MAX_SCANS = 32, 200
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs) * 1e3, q))
+
+
+def start_server(args, port: int, log: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "ogm_service.cli", "--port", str(port), "--mode", args.mode,
+           "--workers", str(args.workers), "--threads", str(args.threads), "--log-level", "warning",
+           "--max-streams", str(args.streams + 1), "--max-pending-per-stream", "4"]
+    if args.model_dir:
+        cmd += ["--model-dir", f"load={args.model_dir}"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
+    proc = subprocess.Popen(cmd, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env, cwd=REPO)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            sys.exit(f"ogm-serve exited:\n{log.read_text()}")
+        try:
+            if httpx.get(url + "/v2/health/ready", timeout=1).status_code == 200:
+                return proc
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    sys.exit(f"ogm-serve not ready after 120 s:\n{log.read_text()}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model-dir", help="export directory (default: the shipped model)")
+    ap.add_argument("--kitti-root", default=os.environ.get(
+        "OGM_KITTI_ROOT", str(REPO.parent / "shared" / "data" / "kitti_raw")))
+    ap.add_argument("--streams", type=int, default=8)
+    ap.add_argument("--scans", type=int, default=50)
+    ap.add_argument("--mode", choices=("exact", "incremental"), default="exact")
+    ap.add_argument("--accept", choices=codec.RESPONSE_TYPES, default=codec.JSON)
+    ap.add_argument("--workers", type=int, default=2, help="server inference threads")
+    ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads per stream")
+    args = ap.parse_args()
+    if not (1 <= args.streams <= MAX_STREAMS and 1 <= args.scans <= MAX_SCANS):
+        sys.exit(f"bounded: at most {MAX_STREAMS} streams x {MAX_SCANS} scans")
+
+    drive = KittiDrive.open(args.kitti_root, "2011_09_26", "0013")
+    if args.scans + args.streams > drive.num_frames:
+        sys.exit(f"the drive has {drive.num_frames} scans")
+    poses = drive.poses()
+    frames = [(drive.scan(i), poses[i], float(drive.timestamps[i]))
+              for i in tqdm(range(args.scans + args.streams), desc="reading KITTI scans")]
+    bodies = [codec.encode_binary_scan(*f) for f in frames]
+
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    with tempfile.TemporaryDirectory() as tmp:
+        proc = start_server(args, port, Path(tmp) / "server.log")
+        try:
+            return run(args, url, frames, bodies)
+        finally:
+            proc.terminate()
+            proc.wait(10)
+
+
+def push_all(url: str, model: str, mode: str, accept: str, bodies) -> list[tuple[float, int, dict | None]]:
+    out = []
+    with httpx.Client(base_url=url, timeout=120) as c:
+        sid = c.post("/v1/streams", json={"model": model, "mode": mode}).json()["stream_id"]
+        for body, headers in bodies:
+            t = time.perf_counter()
+            r = c.post(f"/v1/streams/{sid}/scans", content=body, headers={**headers, "accept": accept})
+            dt = time.perf_counter() - t
+            timing = r.json()["timing"] if r.status_code == 200 and accept != codec.BINARY else None
+            out.append((dt, r.status_code, timing))
+        c.delete(f"/v1/streams/{sid}")
+    return out
+
+
+def run(args, url: str, frames, bodies) -> int:
+    with httpx.Client(base_url=url) as c:
+        model = c.get("/v2").json()["models"][0]
+        md = c.get(f"/v2/models/{model}").json()
+    p = md["parameters"]
+    print(f"model {model}: {p['model_kind']}/{p['features']} {p['grid_spec']['rows']}x"
+          f"{p['grid_spec']['cols']}, tau_i={p['tau_i']} tau_p={p['tau_p']}; mode {args.mode}; "
+          f"server workers={args.workers}, ORT threads/stream={args.threads}; {os.cpu_count()} CPUs")
+
+    # 1. one stream: in-process vs HTTP, the same scans (warm-up scans excluded from both).
+    n = args.scans
+    local = StreamingPredictor.from_export_dir(args.model_dir, mode=args.mode, threads=args.threads)
+    t_local = []
+    for f in tqdm(frames[:n], desc="in-process, 1 stream"):
+        t = time.perf_counter()
+        local.push(*f)
+        t_local.append(time.perf_counter() - t)
+    single = push_all(url, model, args.mode, args.accept, tqdm(bodies[:n], desc="HTTP, 1 stream"))
+    warm = p["tau_i"]
+    if n <= warm:
+        sys.exit(f"--scans must exceed tau_i={warm} to measure forecasts")
+    loc, http = t_local[warm:], [s[0] for s in single[warm:]]
+    print(f"\n1 stream x {n} scans (forecasting scans only, n={len(http)}):")
+    print(f"  in-process push   p50 {pct(loc, 50):7.1f} ms  p95 {pct(loc, 95):7.1f} ms")
+    print(f"  HTTP round trip   p50 {pct(http, 50):7.1f} ms  p95 {pct(http, 95):7.1f} ms")
+    print(f"  HTTP overhead     p50 {pct(http, 50) - pct(loc, 50):7.1f} ms per scan "
+          f"({len(bodies[0][0]) / 1e6:.1f} MB push body, {args.accept} answer)")
+
+    # 2. concurrent streams, each closed-loop over its own window of the drive.
+    jobs = [bodies[k:k + n] for k in range(args.streams)]
+    t = time.perf_counter()
+    with ThreadPoolExecutor(args.streams) as pool:
+        results = list(pool.map(lambda b: push_all(url, model, args.mode, args.accept, b), jobs))
+    wall = time.perf_counter() - t
+    flat = [r for rs in results for r in rs]
+    ok = [r[0] for r in flat if r[1] == 200]
+    codes = Counter(r[1] for r in flat)
+    inf = [r[2]["inference_s"] for r in flat if r[2] is not None]
+    queue = [r[2]["queue_s"] for r in flat if r[2] is not None]
+    print(f"\n{args.streams} streams x {n} scans concurrently ({len(flat)} requests, {wall:.1f} s):")
+    print(f"  throughput        {len(flat) / wall:7.1f} req/s")
+    print(f"  latency           p50 {pct(ok, 50):7.1f} ms  p95 {pct(ok, 95):7.1f} ms  "
+          f"p99 {pct(ok, 99):7.1f} ms")
+    if inf:
+        print(f"  server inference  p50 {pct(inf, 50):7.1f} ms; queue wait p50 "
+              f"{pct(queue, 50):7.1f} ms, p95 {pct(queue, 95):7.1f} ms")
+    print(f"  status codes      {dict(sorted(codes.items()))}  errors {len(flat) - len(ok)}")
+    with httpx.Client(base_url=url) as c:
+        rejected = [line for line in c.get("/metrics").text.splitlines()
+                    if line.startswith("ogm_rejected_requests_total")]
+    print("  rejected (server) " + (", ".join(rejected) if rejected else "none"))
+    return 0 if len(ok) == len(flat) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
