@@ -62,6 +62,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     crop: tuple[int, int] | None = (64, 64)
     val_fraction: float = 0.1
+    # A separate validation dataset (other drives, other seed); when set, val_fraction is unused.
+    val_data: str | None = None
     val_every: int = 200
     log_every: int = 10
     seed: int = 0
@@ -201,11 +203,19 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         raise ConfigError(f"segments of {info.segment_length} frames leave no target after "
                           f"tau_i = {cfg.model.tau_i}")
     out = Path(cfg.out)
-    train_recs, val_recs = split_records(info.records, cfg.val_fraction, info.segment_length)
+    if cfg.val_data is None:
+        train_recs, val_recs = split_records(info.records, cfg.val_fraction, info.segment_length)
+        val_root = info.root
+    else:
+        val_info = open_dataset(cfg.val_data)
+        if val_info.preprocessing() != info.preprocessing():
+            raise ConfigError(f"{cfg.val_data} was prepared with other grid/preprocessing settings "
+                              f"than {cfg.data}")
+        train_recs, val_recs, val_root = info.records, val_info.records, val_info.root
     if not train_recs:
         raise ConfigError(f"{cfg.data}: no training segments left after the validation split")
     train_ds = SegmentDataset(info.root, train_recs, cfg.crop)
-    val_ds = SegmentDataset(info.root, val_recs, None)
+    val_ds = SegmentDataset(val_root, val_recs, None)
     gen = torch.Generator().manual_seed(cfg.seed)
     train_loader, train_sampler = _loader(train_ds, cfg, dist_info, True, gen)
     val_loader, _ = _loader(val_ds, cfg, dist_info, False, gen)
@@ -317,6 +327,8 @@ def _parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, help="TrainConfig JSON; flags override its values")
     p.add_argument("--data", help="dataset folder written by ogm-prepare (manifest.json)")
+    p.add_argument("--val-data", help="separate validation dataset (other drives); overrides "
+                   "--val-fraction")
     p.add_argument("--out", help="run folder for checkpoints and logs")
     p.add_argument("--resume", action="store_true", help="continue from <out>/latest.pt")
     p.add_argument("--no-progress", action="store_true")
@@ -367,7 +379,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     for key in ("l2_weight", "msssim_weight", "msssim_scales"):
         if getattr(args, key) is not None:
             loss[key] = getattr(args, key)
-    for key in ("data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",
+    for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",
                 "val_fraction", "val_every", "log_every", "seed", "threads", "workers",
                 "detach_feedback"):
         if getattr(args, key) is not None:

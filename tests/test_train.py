@@ -177,6 +177,20 @@ def test_ogm_train_checkpoints_log_and_resume(tmp_path, capsys):
     assert "manifest" in capsys.readouterr().err
 
 
+def test_separate_validation_dataset(tmp_path, capsys):
+    train_root = write_box_dataset(tmp_path / "train", {"a": 3})
+    val_root = write_box_dataset(tmp_path / "val", {"v": 2})
+    out = tmp_path / "run"
+    assert main(_cli_args(train_root, out, 3) + ["--val-data", str(val_root)]) == 0
+    meta = load_checkpoint(out / "latest.pt").metadata
+    assert meta["train_segments"] == 3 and meta["val_segments"] == 2
+    manifest = json.loads((val_root / "manifest.json").read_text())
+    manifest["grid_spec"]["resolution"] = 0.4
+    (val_root / "manifest.json").write_text(json.dumps(manifest))
+    assert main(_cli_args(train_root, tmp_path / "run2", 1) + ["--val-data", str(val_root)]) == 2
+    assert "other grid/preprocessing" in capsys.readouterr().err
+
+
 def test_torchrun_two_gloo_processes(tmp_path):
     root = write_box_dataset(tmp_path / "ds", {"a": 6})
     out = tmp_path / "ddp"
