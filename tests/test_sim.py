@@ -1,0 +1,233 @@
+"""The driving-scene simulator: determinism, KITTI round trip, geometry of what the lidar sees."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from ogm_infer.geometry import GridSpec, Pose2D
+from ogm_infer.kitti import KittiDrive
+from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
+from ogm_infer.sim.agents import TrafficConfig
+from ogm_infer.sim.cli import SynthArgumentError, register, resolve
+from ogm_infer.sim.drive import SimConfig, simulate_drive
+from ogm_infer.sim.ego import EGO_BOX_VELO, EgoConfig
+from ogm_infer.sim.lidar import Lidar, LidarConfig
+from ogm_infer.sim.primitives import MATERIAL_WALL, BoxSet, CylinderSet
+from ogm_infer.sim.roads import RoadConfig
+from ogm_infer.sim.scene import SceneConfig
+from ogm_infer.sim.terrain import Terrain, TerrainConfig
+from ogm_infer.tracklets import boxes_to_mask
+from ogm_infer.warp import NEAREST, warp_to_frame
+
+FAST_LIDAR = LidarConfig(columns=1024)
+
+
+def _files(drive: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(drive)): p.read_bytes() for p in sorted(drive.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def traffic_drive(tmp_path_factory):
+    """A short drive with traffic, written and read back."""
+    out = tmp_path_factory.mktemp("sim")
+    cfg = SimConfig(frames=12, lidar=FAST_LIDAR)
+    truth = simulate_drive(cfg, seed=7, drive=1, out_root=out)
+    return cfg, truth, KittiDrive(truth.path)
+
+
+def test_same_seed_same_files_other_seed_other_drive(tmp_path, traffic_drive):
+    cfg, truth, _ = traffic_drive
+    again = simulate_drive(cfg, seed=7, drive=1, out_root=tmp_path / "a")
+    assert _files(again.path) == _files(truth.path)
+    other = simulate_drive(cfg, seed=8, drive=1, out_root=tmp_path / "b")
+    a = np.fromfile(truth.path / "velodyne_points/data/0000000000.bin", dtype=np.float32)
+    b = np.fromfile(other.path / "velodyne_points/data/0000000000.bin", dtype=np.float32)
+    assert a.shape != b.shape or not np.array_equal(a, b)
+
+
+def test_reader_recovers_the_simulated_velodyne_poses(traffic_drive):
+    _, truth, drive = traffic_drive
+    assert drive.num_frames == 12
+    P = drive.poses_matrix()
+    assert np.abs(P[:, :3, 3] - truth.velo_poses[:, :3, 3]).max() < 0.01
+    for got, want in zip(P, truth.velo_poses):
+        cos = (np.trace(got[:3, :3].T @ want[:3, :3]) - 1.0) / 2.0
+        assert math.degrees(math.acos(min(1.0, cos))) < 0.01
+    for got, want in zip(drive.poses(), truth.velo_poses):
+        w = Pose2D.from_matrix4(want)
+        assert abs(math.remainder(got.yaw - w.yaw, 2 * math.pi)) < math.radians(0.01)
+    # Timestamps at 10 Hz; the lidar sits 1.73 m above the road like KITTI's.
+    assert np.allclose(np.diff(drive.timestamps), 0.1, atol=1e-6)
+    x, y, z = truth.velo_poses[0, :3, 3] + truth.origin
+    assert float(z - truth.terrain.height(x, y)) == pytest.approx(1.73, abs=0.01)
+
+
+def test_oxts_velocity_and_gravity_are_consistent_with_the_poses(traffic_drive):
+    _, truth, drive = traffic_drive
+    vf = drive.oxts[:, 8]
+    step = np.linalg.norm(np.diff(truth.imu_poses[:, :2, 3], axis=0), axis=1) / 0.1
+    assert np.allclose(0.5 * (vf[1:] + vf[:-1]), step, atol=0.15)
+    assert np.allclose(drive.oxts[:, 13], 9.81, atol=0.5)          # az: gravity, car upright
+
+
+def test_every_agent_has_a_tracklet_in_the_velodyne_frame(traffic_drive):
+    _, truth, drive = traffic_drive
+    assert drive.tracklets is not None
+    assert len(drive.tracklets) == sum(1 for a in truth.agents if a.present.any())
+    assert len(truth.agents) > 0
+    for tr, agent in zip(drive.tracklets, [a for a in truth.agents if a.present.any()]):
+        assert tr.object_type == agent.label
+        assert (tr.length, tr.width) == pytest.approx((agent.length, agent.width), abs=1e-5)
+        k = tr.first_frame
+        T_velo_world = np.linalg.inv(truth.velo_poses[k])
+        ground = float(truth.terrain.height(agent.x[k], agent.y[k]))
+        p = T_velo_world @ np.append(np.array([agent.x[k], agent.y[k], ground]) - truth.origin, 1.0)
+        assert tr.poses[0, :3] == pytest.approx(p[:3], abs=1e-4)
+
+
+def test_no_points_inside_the_ego_car(traffic_drive):
+    cfg, _, drive = traffic_drive
+    (x0, x1), (y0, y1), (z0, z1) = EGO_BOX_VELO
+    for i in range(drive.num_frames):
+        p = drive.scan(i)
+        assert len(p) > 0.6 * cfg.lidar.columns * cfg.lidar.beams   # a full turn less sky, dropout
+        inside = ((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) & (p[:, 1] < y1)
+                  & (p[:, 2] > z0) & (p[:, 2] < z1))
+        assert not inside.any(), f"frame {i}: {int(inside.sum())} points inside the ego car"
+
+
+def test_moving_agent_box_and_its_occupied_cells_coincide(traffic_drive):
+    _, truth, drive = traffic_drive
+    spec = GridSpec()
+    builder = GridBuilder(spec, PreprocessConfig())
+    ring = np.ones((11, 11), np.uint8)          # 1 m around a box
+    checked = 0
+    for i in range(drive.num_frames):
+        grid = builder(drive.scan(i))
+        boxes = drive.object_boxes(i)
+        for b in boxes:
+            agent_moving = [a for a in truth.agents if a.present.any()][b.track_id].moving
+            if not agent_moving or b.object_type != "Car" or b.occlusion != 0 or b.truncation != 0:
+                continue            # only cars seen whole by the lidar, inside the camera's view
+            fp = b.footprint()
+            if not ((fp[:, 0] > 4.0).all() and (fp[:, 0] < spec.x_max - 1.0).all()
+                    and (np.abs(fp[:, 1]) < spec.y_max - 1.0).all()):
+                continue            # whole box in the grid, clear of the blind ring
+            mask = boxes_to_mask([b], spec)
+            near = cv2.dilate(mask.view(np.uint8), ring).astype(bool)
+            # Cells next to another labelled object are that object's to explain.
+            others = boxes_to_mask([o for o in boxes if o.track_id != b.track_id], spec)
+            others = cv2.dilate(others.view(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            on_box = grid.occupied & cv2.dilate(mask.view(np.uint8),
+                                                np.ones((3, 3), np.uint8)).astype(bool)
+            around = grid.occupied & near & ~others
+            assert on_box.sum() >= 3, f"frame {i}: a visible car with no occupied cells"
+            assert (on_box & ~others).sum() >= 0.9 * around.sum(), \
+                f"frame {i}: occupied cells near the car lie off its box"
+            checked += 1
+    assert checked >= 3, "the drive must show moving cars for this test to mean anything"
+
+
+def test_turning_drive_static_structure_stays_put_after_the_warp(tmp_path):
+    """The rotation test the real sample cannot give: through a 90-degree turn, static
+    structure seen earlier lands on the same cells once warped into the last frame."""
+    cfg = SimConfig(
+        frames=50, lidar=FAST_LIDAR,
+        road=RoadConfig(p_intersection=1.0, p_curve=0.0, p_turn_at_intersection=1.0,
+                        straight_min=10.0, straight_max=10.0, p_parking=0.0),
+        ego=EgoConfig(start_s=95.0, p_stop_at_intersection=0.0, p_start_standing=0.0,
+                      p_traffic_stop=0.0, speed_min_kmh=30.0),
+        traffic=TrafficConfig(oncoming=0, same_direction=0, overtakers=0, cross_per_intersection=0,
+                              cyclists=0, walkers=0, crossers=0),
+        scene=SceneConfig(frontage_weights=(1.0, 0.0, 0.0)))
+    truth = simulate_drive(cfg, seed=3, drive=1, out_root=tmp_path)
+    drive = KittiDrive(truth.path)
+    poses = drive.poses()
+    turned = abs(math.degrees(math.remainder(poses[-1].yaw - poses[0].yaw, 2 * math.pi)))
+    assert turned > 30.0, f"the drive must turn for this test to mean anything ({turned:.1f} deg)"
+    # All around the car (the camera's view would hardly overlap across a 90-degree turn).
+    spec = GridSpec(rows=128, cols=128, resolution=0.4, x_min=-25.6, y_min=-25.6)
+    builder = GridBuilder(spec, PreprocessConfig(fov_width_deg=360.0))
+    last = builder(drive.scan(drive.num_frames - 1))
+    target = cv2.dilate(last.occupied.view(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    for i in (0, 15, 30):
+        g = builder(drive.scan(i))
+        for pose, should_match in ((poses[i], True), (Pose2D(poses[i].x, poses[i].y, poses[-1].yaw), False)):
+            moved = warp_to_frame(g.occupied, spec, pose, poses[-1], NEAREST)
+            seen = moved & last.visible
+            if should_match:
+                assert seen.sum() > 30
+            share = (seen & target).sum() / max(seen.sum(), 1)
+            if should_match:
+                assert share > 0.85, f"frame {i}: only {share:.0%} of warped structure matches"
+            elif abs(math.remainder(poses[i].yaw - poses[-1].yaw, 2 * math.pi)) > math.radians(15):
+                assert share < 0.6, f"frame {i}: the wrong rotation matches too well ({share:.0%})"
+
+
+def test_ray_caster_geometry_wall_left_and_pole_ahead():
+    """A wall 10 m to the left and a pole 20 m ahead on flat ground, sensor 1.73 m up."""
+    cfg = LidarConfig(columns=720, range_noise=0.0, dropout=0.0, rolling_shutter=False)
+    lidar = Lidar(cfg)
+    T = np.eye(4)
+    T[2, 3] = 1.73
+    poses = np.repeat(T[None], cfg.columns, axis=0)
+    wall = BoxSet.of([(0.0, 10.2, 0.0, 30.0, 0.4, 0.0, 3.0, 0.0, 0.4, MATERIAL_WALL)])
+    pole = CylinderSet.of([(20.0, 0.0, 0.2, 0.0, 6.0, 0.0, 0.5, MATERIAL_WALL)])
+    flat = Terrain(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    p = lidar.scan(poses, wall, pole, flat, np.random.default_rng(0))
+    on_wall = (np.abs(p[:, 1] - 10.0) < 0.01) & (np.abs(p[:, 0]) < 15) & (p[:, 2] > -1.7)
+    assert on_wall.sum() > 100
+    assert not ((p[:, 1] > 10.01) & (np.abs(p[:, 0]) < 14) & (p[:, 2] < 1.2)).any()  # shadowed
+    on_pole = np.hypot(p[:, 0] - 20.0, p[:, 1]) < 0.21
+    assert on_pole.sum() > 20 and (p[on_pole, 0] < 20.0).all()   # the near side
+    ground = (p[:, 2] < -1.6) & (p[:, 1] < 9.9) & ~on_pole
+    assert np.allclose(p[ground, 2], -1.73, atol=1e-5)
+    r_ground = np.hypot(p[ground, 0], p[ground, 1])
+    assert r_ground.min() == pytest.approx(1.73 / math.tan(math.radians(24.33)), rel=0.01)
+
+
+def test_bad_arguments_raise(tmp_path):
+    with pytest.raises(ValueError, match="frames"):
+        SimConfig(frames=0)
+    with pytest.raises(ValueError, match="date"):
+        SimConfig(date="26-09-2011")
+    with pytest.raises(ValueError, match="seed"):
+        simulate_drive(SimConfig(frames=1), seed=-1, drive=1, out_root=None)
+    with pytest.raises(ValueError, match="drive"):
+        simulate_drive(SimConfig(frames=1), seed=0, drive=0, out_root=None)
+    with pytest.raises(ValueError, match="columns"):
+        LidarConfig(columns=4)
+    with pytest.raises(ValueError, match="elevation"):
+        LidarConfig(upper_top_deg=-30.0)
+    with pytest.raises(ValueError, match="turn_radius_min"):
+        RoadConfig(turn_radius_min=3.0)
+    with pytest.raises(ValueError, match="max_slope"):
+        TerrainConfig(max_slope=0.5)
+    with pytest.raises(ValueError, match="speed_max_kmh"):
+        EgoConfig(speed_max_kmh=200.0)
+    with pytest.raises(ValueError, match="column poses"):
+        Lidar(LidarConfig(columns=64)).scan(np.zeros((10, 4, 4)), BoxSet.empty(),
+                                            CylinderSet.empty(), Terrain.random(
+                                                np.random.default_rng(0), TerrainConfig()),
+                                            np.random.default_rng(0))
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    for argv, message in ((["synth", "--out", str(tmp_path)], "--drives"),
+                          (["synth", "--out", str(tmp_path), "--drives", "0", "--frames", "5"], "--drives"),
+                          (["synth", "--out", str(tmp_path), "--demo", "--frames", "-1"], "--frames"),
+                          (["synth", "--out", str(tmp_path), "--demo", "--workers", "0"], "--workers"),
+                          (["synth", "--out", str(tmp_path), "--demo", "--config",
+                            str(tmp_path / "missing.json")], "missing")):
+        with pytest.raises(SynthArgumentError, match=message):
+            resolve(parser.parse_args(argv))
+
+
+def test_config_round_trips_through_dict():
+    cfg = SimConfig(frames=33, lidar=FAST_LIDAR, scene=SceneConfig(frontage_weights=(1.0, 2.0, 0.0)))
+    assert SimConfig.from_dict(cfg.to_dict()) == cfg
