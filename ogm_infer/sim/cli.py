@@ -37,8 +37,8 @@ class Preset:
 
 PRESETS = {
     "demo": Preset(2, 60, "a quick look: about a minute on one core"),
-    # 400 frames = 20 non-overlapping 20-frame segments per drive; about 0.25 s per frame on one
-    # core, so roughly 3.5 core-hours (under 2 h with --workers 2).
+    # 400 frames = 20 non-overlapping 20-frame segments per drive; about 0.15 s of CPU per
+    # frame (scripts/bench_sim.py), so roughly 2 core-hours: one hour with --workers 2.
     "train": Preset(120, 400, "2400 segments at the default stride"),
 }
 
