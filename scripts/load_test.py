@@ -3,8 +3,8 @@
 
 Starts ``ogm-serve`` on 127.0.0.1 (a free port), then
 
-1. one stream, scans pushed one after another, against the same scans through the in-process
-   runtime: the per-scan HTTP overhead (parse, queue, encode, transfer);
+1. one stream, scans pushed one after another, each alternately through the in-process runtime
+   and over HTTP: the per-scan HTTP overhead (parse, queue, encode, transfer);
 2. STREAMS streams pushing concurrently (each waits for its answer before the next scan, as a
    car's client would): requests per second, latency p50/p95/p99, error counts by status.
 
@@ -106,16 +106,20 @@ def main() -> int:
             proc.wait(10)
 
 
+def timed_push(c: httpx.Client, sid: str, body: bytes, headers: dict, accept: str
+               ) -> tuple[float, int, dict | None]:
+    """Round trip, status, and the server's own timing block (JSON answers)."""
+    t = time.perf_counter()
+    r = c.post(f"/v1/streams/{sid}/scans", content=body, headers={**headers, "accept": accept})
+    dt = time.perf_counter() - t
+    timing = r.json()["timing"] if r.status_code == 200 and accept != codec.BINARY else None
+    return dt, r.status_code, timing
+
+
 def push_all(url: str, model: str, mode: str, accept: str, bodies) -> list[tuple[float, int, dict | None]]:
-    out = []
     with httpx.Client(base_url=url, timeout=120) as c:
         sid = c.post("/v1/streams", json={"model": model, "mode": mode}).json()["stream_id"]
-        for body, headers in bodies:
-            t = time.perf_counter()
-            r = c.post(f"/v1/streams/{sid}/scans", content=body, headers={**headers, "accept": accept})
-            dt = time.perf_counter() - t
-            timing = r.json()["timing"] if r.status_code == 200 and accept != codec.BINARY else None
-            out.append((dt, r.status_code, timing))
+        out = [timed_push(c, sid, body, headers, accept) for body, headers in bodies]
         c.delete(f"/v1/streams/{sid}")
     return out
 
@@ -129,15 +133,19 @@ def run(args, url: str, frames, bodies) -> int:
           f"{p['grid_spec']['cols']}, tau_i={p['tau_i']} tau_p={p['tau_p']}; mode {args.mode}; "
           f"server workers={args.workers}, ORT threads/stream={args.threads}; {os.cpu_count()} CPUs")
 
-    # 1. one stream: in-process vs HTTP, the same scans (warm-up scans excluded from both).
+    # 1. one stream: in-process and HTTP pushes of the same scan alternate, so that the load of
+    # a shared machine falls on both alike.
     n = args.scans
     local = StreamingPredictor.from_export_dir(args.model_dir, mode=args.mode, threads=args.threads)
-    t_local = []
-    for f in tqdm(frames[:n], desc="in-process, 1 stream"):
-        t = time.perf_counter()
-        local.push(*f)
-        t_local.append(time.perf_counter() - t)
-    single = push_all(url, model, args.mode, args.accept, tqdm(bodies[:n], desc="HTTP, 1 stream"))
+    t_local, single = [], []
+    with httpx.Client(base_url=url, timeout=120) as c:
+        sid = c.post("/v1/streams", json={"model": model, "mode": args.mode}).json()["stream_id"]
+        for f, (body, headers) in tqdm(list(zip(frames[:n], bodies[:n])), desc="1 stream"):
+            t = time.perf_counter()
+            local.push(*f)
+            t_local.append(time.perf_counter() - t)
+            single.append(timed_push(c, sid, body, headers, args.accept))
+        c.delete(f"/v1/streams/{sid}")
     warm = p["tau_i"]
     if n <= warm:
         sys.exit(f"--scans must exceed tau_i={warm} to measure forecasts")
@@ -147,6 +155,12 @@ def run(args, url: str, frames, bodies) -> int:
     print(f"  HTTP round trip   p50 {pct(http, 50):7.1f} ms  p95 {pct(http, 95):7.1f} ms")
     print(f"  HTTP overhead     p50 {pct(http, 50) - pct(loc, 50):7.1f} ms per scan "
           f"({len(bodies[0][0]) / 1e6:.1f} MB push body, {args.accept} answer)")
+    own = [dt - t["queue_s"] - t["inference_s"] for dt, _, t in single[warm:] if t is not None]
+    if own:
+        # The same requests' own server-side runtime time taken out: parsing, queueing, encoding
+        # and transfer only, immune to the machine's load changing between the two runs above.
+        print(f"  of which outside the runtime, same requests: p50 {pct(own, 50):7.1f} ms  "
+              f"p95 {pct(own, 95):7.1f} ms")
 
     # 2. concurrent streams, each closed-loop over its own window of the drive.
     jobs = [bodies[k:k + n] for k in range(args.streams)]
