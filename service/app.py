@@ -223,8 +223,10 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         s = stream(stream_id)
         body = await _read_capped(request, settings.max_body_bytes)
         try:
-            scan = codec.parse_scan(body, request.headers.get("content-type"),
-                                    request.headers.get(codec.HEADER_LENGTH), settings.max_points)
+            # Off the loop: a large JSON body takes a while to parse.
+            scan = await run_in_threadpool(codec.parse_scan, body, request.headers.get("content-type"),
+                                           request.headers.get(codec.HEADER_LENGTH),
+                                           settings.max_points)
         except codec.BodyError as e:
             raise ApiError(e.status, str(e), "bad_body") from None
         if s.closed:
