@@ -52,16 +52,17 @@ TYPES = {
 
 @dataclass(frozen=True)
 class TrafficConfig:
-    """Expected numbers of agents of each kind that come near the ego in one drive; each drive
-    scales them all by a density drawn from ``density_min .. density_max``."""
+    """Expected numbers of agents of each kind that come near the ego, per 100 m of road it
+    drives or sees ahead (cross traffic: per intersection); each drive scales them all by a
+    density drawn from ``density_min .. density_max``."""
 
-    oncoming: float = 5.0
-    same_direction: float = 2.0
-    overtakers: float = 0.6
+    oncoming: float = 3.5
+    same_direction: float = 1.5
+    overtakers: float = 0.4
     cross_per_intersection: float = 3.0
-    cyclists: float = 1.5
-    walkers: float = 8.0
-    crossers: float = 1.5
+    cyclists: float = 1.0
+    walkers: float = 5.0
+    crossers: float = 1.0
     density_min: float = 0.3
     density_max: float = 1.2
     p_van: float = 0.15
@@ -293,7 +294,9 @@ class _Planner:
     def accept(self, a: Agent, check_static: bool = True) -> bool:
         if not self.relevant(a):
             return False
-        ego_offsets = np.linspace(-1.45, 1.45, 3)
+        # The ego does not react to traffic, so nobody may come closer than a few metres to
+        # its front or back (a queue's gap), which keeps it from tailgating or being rammed.
+        ego_offsets = np.linspace(-4.5, 5.5, 8)
         if self._overlaps(a, self.ego_xy[:, 0], self.ego_xy[:, 1], self.ego_yaw, ego_offsets, 1.2,
                           np.ones(len(self.t), bool)):
             return False
@@ -339,6 +342,7 @@ def plan_traffic(rng: np.random.Generator, net: RoadNetwork, static: StaticScene
     density = float(rng.uniform(cfg.density_min, cfg.density_max))
     route = net.route
     s_lo, s_hi = float(p.ego_s[0]), float(p.ego_s[-1])
+    per_100m = (s_hi - s_lo + 100.0) / 100.0
 
     def attempts(expected: float, make) -> None:
         want = int(rng.poisson(expected * density))
@@ -360,7 +364,7 @@ def plan_traffic(rng: np.random.Generator, net: RoadNetwork, static: StaticScene
     def same_direction():
         k = int(rng.integers(route.lanes))
         lane = p.lane(0, k, True)
-        s0 = float(rng.uniform(s_lo + 20.0, s_lo + 150.0))
+        s0 = float(rng.uniform(s_lo + 20.0, s_hi + 150.0))
         return p.follow(p.pick_kind(), lane, s0)
 
     def overtaker():
@@ -445,9 +449,10 @@ def plan_traffic(rng: np.random.Generator, net: RoadNetwork, static: StaticScene
             return p.follow(kind, path, s0, p_stop=0.2)
         return make
 
-    generators = [(cfg.oncoming, oncoming), (cfg.same_direction, same_direction),
-                  (cfg.overtakers, overtaker), (cfg.cyclists, cyclist), (cfg.walkers, walker),
-                  (cfg.crossers, crosser)]
+    generators = [(cfg.oncoming * per_100m, oncoming),
+                  (cfg.same_direction * per_100m, same_direction),
+                  (cfg.overtakers * per_100m, overtaker), (cfg.cyclists * per_100m, cyclist),
+                  (cfg.walkers * per_100m, walker), (cfg.crossers * per_100m, crosser)]
     for node in net.intersections:
         if s_lo - 100 < node.s_route < s_hi + 100:
             generators.append((cfg.cross_per_intersection, cross_traffic(node)))
