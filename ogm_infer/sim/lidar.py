@@ -18,7 +18,8 @@ Ray casting, all in the world frame:
   rays by the slab method (boxes, upright so the z slab is axis-aligned) or the quadratic
   (cylinders). Porous shapes (foliage, fences) let each ray through with their porosity.
 
-Returns: range noise (Gaussian), dropout (a constant rate plus a falloff with range that comes
+Rays the ego car's own body hides (``self_occlusion``: sectors of the lower beams, KITTI's
+car by default) return nothing. Returns: range noise (Gaussian), dropout (a constant rate plus a falloff with range that comes
 sooner for dark surfaces and grazing incidence), reflectance from the surface albedo and the
 incidence, quantised to 0.01 like KITTI's.
 """
@@ -33,6 +34,13 @@ import numpy as np
 
 from .primitives import MATERIAL_GROUND, BoxSet, CylinderSet
 from .terrain import Terrain
+
+
+# Sectors where KITTI's own car hides the ground from the lower beams (the roof, the rack's
+# front cross bar, the antenna mount), read off the real sample's per-beam azimuth coverage:
+# (azimuth from, azimuth to, highest blocked elevation), degrees in the Velodyne frame.
+KITTI_SELF_OCCLUSION = ((-10.0, 10.0, -20.3), (-105.0, -90.0, -15.8), (140.0, 220.0, -19.0),
+                        (-147.0, -138.0, -19.5), (118.0, 127.0, -19.5))
 
 
 @dataclass(frozen=True)
@@ -53,6 +61,7 @@ class LidarConfig:
     ground_albedo: float = 0.35
     rolling_shutter: bool = True
     ground_samples: int = 160
+    self_occlusion: tuple[tuple[float, float, float], ...] = KITTI_SELF_OCCLUSION
 
     def __post_init__(self) -> None:
         if self.upper_beams < 1 or self.lower_beams < 0:
@@ -75,6 +84,10 @@ class LidarConfig:
             raise ValueError("LidarConfig albedos must be in (0, 1]")
         if self.ground_samples < 8:
             raise ValueError(f"LidarConfig.ground_samples must be at least 8, got {self.ground_samples}")
+        for sector in self.self_occlusion:
+            if len(sector) != 3 or not sector[0] < sector[1] <= sector[0] + 360.0:
+                raise ValueError("LidarConfig.self_occlusion holds (azimuth from, azimuth to, "
+                                 f"highest elevation) with from < to <= from + 360, got {sector}")
 
     @property
     def beams(self) -> int:
@@ -96,14 +109,32 @@ class LidarConfig:
         the sensor faces forward."""
         return -self.azimuths() / (2.0 * math.pi) / self.rate_hz
 
+    def blocked(self) -> np.ndarray:
+        """``(columns, beams)`` rays the ego car's own body hides (:attr:`self_occlusion`)."""
+        az = np.degrees(self.azimuths())[:, None]
+        el = np.degrees(self.elevations())[None, :]
+        out = np.zeros((self.columns, self.beams), dtype=bool)
+        for lo, hi, top in self.self_occlusion:
+            inside = ((az - lo) % 360.0) <= (hi - lo)
+            out |= inside & (el <= top)
+        return out
+
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        d["self_occlusion"] = [list(s) for s in self.self_occlusion]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "LidarConfig":
         ints = {"upper_beams", "lower_beams", "columns", "ground_samples"}
-        return cls(**{k: (bool(v) if k == "rolling_shutter" else int(v) if k in ints else float(v))
-                      for k, v in d.items()})
+
+        def cast(k: str, v: Any) -> Any:
+            if k == "rolling_shutter":
+                return bool(v)
+            if k == "self_occlusion":
+                return tuple(tuple(float(x) for x in s) for s in v)
+            return int(v) if k in ints else float(v)
+        return cls(**{k: cast(k, v) for k, v in d.items()})
 
 
 class Lidar:
@@ -121,6 +152,7 @@ class Lidar:
         near = np.linspace(1.0, 20.0, k // 3)
         far = np.geomspace(20.0 + 19.0 / (k // 3), cfg.max_range * 1.05, k - k // 3)
         self.radii = np.concatenate([near, far])
+        self.blocked = cfg.blocked()
 
     def scan(self, poses: np.ndarray, boxes: BoxSet, cylinders: CylinderSet, terrain: Terrain,
              rng: np.random.Generator) -> np.ndarray:
@@ -152,7 +184,7 @@ class Lidar:
 
         if cfg.range_noise > 0:
             t = t + rng.normal(0.0, cfg.range_noise, t.shape)
-        valid = np.isfinite(t) & (t > cfg.min_range) & (t < cfg.max_range)
+        valid = np.isfinite(t) & (t > cfg.min_range) & (t < cfg.max_range) & ~self.blocked
         effective = albedo * (0.6 + 0.4 * cos_inc)
         reach = cfg.max_range * np.sqrt(np.clip(effective / cfg.reference_albedo, 1e-4, 1.0))
         with np.errstate(over="ignore", invalid="ignore"):
