@@ -23,7 +23,8 @@ IMAGE=ogm-serve:check-$$
 CONTAINER=ogm-serve-check-$$
 KITTI_ROOT=${OGM_KITTI_ROOT:-$REPO/../shared/data/kitti_raw}
 CERT=${PIP_CERT:-/etc/ssl/certs/ca-certificates.crt}
-MIRROR=${OGM_DEBIAN_MIRROR:-http://deb.debian.org/debian}
+# The Debian mirror this machine's apt already uses (first URIs of its debian.sources).
+MIRROR=${OGM_DEBIAN_MIRROR:-$(awk '/^URIs:/ {print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || true)}
 WORK=$(mktemp -d /tmp/ogm-docker-check.XXXXXX)
 DOCKERD_PID=""
 T0=$(date +%s)
@@ -83,6 +84,7 @@ fi
 if ! "$DOCKER" image inspect "$BASE_TAG" >/dev/null 2>&1; then
     [ -z "${OGM_DOCKER_BASE:-}" ] || die "base image $BASE_TAG not found"
     say "making base $BASE_TAG with debootstrap (about a minute)"
+    [ -n "$MIRROR" ] || die "no Debian mirror: set OGM_DEBIAN_MIRROR"
     timeout 600 debootstrap --variant=minbase --include=python3,python3-pip,python3-venv,ca-certificates \
         bookworm "$WORK/rootfs" "$MIRROR" >"$WORK/debootstrap.log" 2>&1 \
         || { tail -20 "$WORK/debootstrap.log" >&2; die "debootstrap failed"; }
