@@ -26,7 +26,7 @@ from tqdm import tqdm
 from ogm_infer.kitti import KittiDrive
 from ogm_infer.model_dir import DEFAULT_MODEL_DIR
 from ogm_infer.onnx_model import MANIFEST, ExportedModel, SessionConfig
-from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer.predictor import StreamConfig, StreamingPredictor, push_batch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -75,20 +75,41 @@ def step_latency(export_dir: Path, threads: int, reps: int) -> dict[str, float]:
     return out
 
 
-def scan_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int, scans: int) -> list[float]:
-    """ms per push of a real scan once the stream is warm (forecast every scan)."""
+def scan_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int,
+                 scans: int) -> tuple[list[float], list[float]]:
+    """Wall-clock and process CPU ms per push of a real scan once the stream is warm (forecast
+    every scan). CPU time is what other processes on a shared machine cannot inflate."""
     p = StreamingPredictor.from_export_dir(str(export_dir), threads=threads,
                                            config=StreamConfig(mode=mode))
     poses, ts = drive.poses(), drive.timestamps
     tau_i = p.model.metadata.tau_i
     n = min(drive.num_frames, tau_i + scans)
     data = [drive.scan(i) for i in range(n)]
-    times = []
+    wall, cpu = [], []
     for i in tqdm(range(n), desc=f"{mode} scans", leave=False):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r = p.push(data[i], poses[i], ts[i])
         if r.forecast is not None:
-            times.append((time.perf_counter() - t) * 1e3)
+            wall.append((time.perf_counter() - t) * 1e3)
+            cpu.append((time.process_time() - c) * 1e3)
+    return wall, cpu
+
+
+def batch_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int, streams: int,
+                  scans: int) -> list[float]:
+    """ms per scan and stream when ``streams`` streams push together through push_batch."""
+    base = StreamingPredictor.from_export_dir(str(export_dir), threads=threads,
+                                              config=StreamConfig(mode=mode))
+    group = [base] + [base.new_stream() for _ in range(streams - 1)]
+    poses, ts = drive.poses(), drive.timestamps
+    n = min(drive.num_frames, base.model.metadata.tau_i + scans)
+    data = [drive.scan(i) for i in range(n)]
+    times = []
+    for i in tqdm(range(n), desc=f"{mode} batch of {streams}", leave=False):
+        t = time.perf_counter()
+        res = push_batch([(s, data[i], poses[i], ts[i]) for s in group])
+        if res[0].forecast is not None:
+            times.append((time.perf_counter() - t) * 1e3 / streams)
     return times
 
 
@@ -162,7 +183,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"per step, batch 1: PyTorch eager {st['torch']:.1f} ms, onnxruntime "
                   f"{st['onnxruntime']:.1f} ms (ratio {st['onnxruntime'] / st['torch']:.2f})")
             for mode in ("exact", "incremental"):
-                print(f"per scan, {mode:11s}: {_stats(scan_latency(d, drive, mode, a.threads, a.scans))}")
+                wall, cpu = scan_latency(d, drive, mode, a.threads, a.scans)
+                print(f"per scan, {mode:11s}: {_stats(wall)}; CPU {np.median(cpu):.0f} ms "
+                      f"(all threads)")
+            for mode in ("exact", "incremental"):
+                ms = batch_latency(d, drive, mode, a.threads, a.streams, max(3, a.scans // 3))
+                print(f"per scan and stream, {a.streams} streams in push_batch, {mode}: {_stats(ms)}")
             for mode in ("exact", "incremental"):
                 peak, one, per = rss_mb(d, a.kitti_root, mode, a.streams)
                 print(f"memory, {mode:11s}: RSS with 1 warm stream {one:.0f} MB, +{per:.1f} MB per "
