@@ -56,15 +56,15 @@ class TrafficConfig:
     drives or sees ahead (cross traffic: per intersection); each drive scales them all by a
     density drawn from ``density_min .. density_max``."""
 
-    oncoming: float = 3.5
+    oncoming: float = 3.0
     same_direction: float = 1.5
     overtakers: float = 0.4
     cross_per_intersection: float = 3.0
     cyclists: float = 1.0
     walkers: float = 5.0
     crossers: float = 1.0
-    density_min: float = 0.3
-    density_max: float = 1.2
+    density_min: float = 0.2
+    density_max: float = 1.0
     p_van: float = 0.15
     p_bus: float = 0.06
     relevant_range: float = 80.0

@@ -35,7 +35,7 @@ class SceneConfig:
     sidewalk_max: float = 5.0
     pole_spacing_min: float = 18.0
     pole_spacing_max: float = 40.0
-    parked_occupancy: float = 0.35      # share of parking slots holding a car
+    parked_occupancy: float = 0.3      # share of parking slots holding a car
     corridor: float = 130.0             # structure farther than this from the ego's track is skipped
 
     def __post_init__(self) -> None:
