@@ -244,7 +244,8 @@ class StreamingPredictor:
         grid = self._grid(data)
         if reset:
             frames = ()
-        frames = (frames + (_Frame(grid, pose, ts),))[-self.model.metadata.tau_i:]
+        # Incremental mode needs the previous grid even when tau_i is 1.
+        frames = (frames + (_Frame(grid, pose, ts),))[-max(2, self.model.metadata.tau_i):]
         seen = (0 if reset else self._frames_seen) + 1
         return _Plan(self, frames, seen, reset, reason,
                      state=None if reset else self._state,
@@ -335,11 +336,11 @@ def _take(out: StepOutput, idx: list[int]) -> StepOutput:
 
 
 def _forecast(plan: _Plan, pred: Prediction, i: int) -> Forecast:
-    f = plan.frames
     m = plan.stream.model.metadata
+    f = plan.frames[-m.tau_i:]
     t0 = f[-1].timestamp
     dt = float(np.median(np.diff([x.timestamp for x in f]))) if len(f) > 1 else m.dt
-    return Forecast(probs=pred.probs[i], no_evidence=~plan.visible.any(axis=0), t0_pose=f[-1].pose,
+    return Forecast(probs=pred.probs[i], no_evidence=~plan.visible[-m.tau_i:].any(axis=0), t0_pose=f[-1].pose,
                     t0_timestamp=t0, timestamps=t0 + dt * np.arange(1, m.tau_p + 1),
                     spec=plan.stream.spec,
                     compensation=None if pred.compensation is None else pred.compensation[i])
@@ -384,14 +385,14 @@ def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]
         p.x = (occ & vis).astype(np.float32)
         p.visible = vis
 
-    exact = [i for i, p in plans.items() if len(p.frames) == m.tau_i and (
+    exact = [i for i, p in plans.items() if len(p.frames) >= m.tau_i and (
         p.stream.config.mode == "exact" or p.state is None
         or (p.stream.config.reanchor_every and p.since_anchor + 1 >= p.stream.config.reanchor_every))]
     incremental = [i for i, p in plans.items()
                    if p.stream.config.mode == "incremental" and i not in exact]
 
     if exact:
-        pred, last, _ = rollout_exact(model, np.stack([plans[i].x for i in exact]))
+        pred, last, _ = rollout_exact(model, np.stack([plans[i].x[-m.tau_i:] for i in exact]))
         for j, i in enumerate(exact):
             p = plans[i]
             if p.stream.config.mode == "incremental":
@@ -411,7 +412,7 @@ def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]
                 prevs.append(p.x[-2])
         xs = np.stack([plans[i].x[-1] for i in incremental])
         last, _ = observe(model, xs[:, None], _stack(states), prevs)
-        ready = [j for j, i in enumerate(incremental) if len(plans[i].frames) == m.tau_i]
+        ready = [j for j, i in enumerate(incremental) if len(plans[i].frames) >= m.tau_i]
         pred = predict(model, _take(last, ready), xs[ready]) if ready else None
         for j, i in enumerate(incremental):
             p = plans[i]
