@@ -251,3 +251,21 @@ def test_config_file_and_flag_overrides(tmp_path):
         config_from_args(_parser().parse_args(["--config", str(path)]))
     with pytest.raises(ConfigError, match="--data"):
         config_from_args(_parser().parse_args(["--out", "o"]))
+
+
+def test_ogm_table_trains_each_configuration_once_with_one_budget(tmp_path, capsys):
+    from ogm_models.table import main as table_main
+    root = write_box_dataset(tmp_path / "ds", {"a": 3, "b": 1})
+    out = tmp_path / "table"
+    args = ["--data", str(root), "--out", str(out), "--steps", "2", "--crop", "16", "--tau-i", "4",
+            "--only", "ed_none", "diff2_diff"]
+    assert table_main(args) == 0
+    runs = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert runs == ["diff2_diff", "ed_none"]
+    configs = [load_checkpoint(out / r / "latest.pt") for r in runs]
+    assert [c.step for c in configs] == [2, 2]
+    assert {c.config.core_channels for c in configs} == {16}
+    assert json.loads((out / "budget.json").read_text())["steps"] == 2
+    capsys.readouterr()
+    assert table_main(args) == 0  # resumable: finished runs are skipped
+    assert capsys.readouterr().err.count(": done") == 2
