@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
+import sys
 from pathlib import Path
 
 import cv2
@@ -11,7 +13,7 @@ import numpy as np
 import pytest
 
 from ogm_infer.geometry import GridSpec, Pose2D
-from ogm_infer.kitti import KittiDrive
+from ogm_infer.kitti import KittiDrive, find_drives
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_infer.sim.agents import TrafficConfig
 from ogm_infer.sim.cli import SynthArgumentError, register, resolve
@@ -231,3 +233,27 @@ def test_bad_arguments_raise(tmp_path):
 def test_config_round_trips_through_dict():
     cfg = SimConfig(frames=33, lidar=FAST_LIDAR, scene=SceneConfig(frontage_weights=(1.0, 2.0, 0.0)))
     assert SimConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_realism_figures_on_small_numbers(tmp_path, kitti_root, monkeypatch):
+    """scripts/realism_check.py on a few frames: simulated scans and grids in the real sample's
+    range (the cut of the real sample applied to the simulated scans)."""
+    spec_ = importlib.util.spec_from_file_location(
+        "realism_check", Path(__file__).resolve().parents[1] / "scripts" / "realism_check.py")
+    rc = importlib.util.module_from_spec(spec_)
+    monkeypatch.setitem(sys.modules, "realism_check", rc)    # dataclasses look their module up
+    spec_.loader.exec_module(rc)
+    for d in (1, 2):
+        simulate_drive(SimConfig(frames=4), seed=11, drive=d, out_root=tmp_path)
+    spec, config = GridSpec(), PreprocessConfig()
+    real = rc.collect(find_drives(kitti_root), False, spec, config, max_frames=4)
+    sim = rc.collect(find_drives(tmp_path), True, spec, config, max_frames=None)
+    assert sim.frames == 8 and len(sim.changed) == 6
+    assert 0.7 < np.mean(sim.points) / np.mean(real.points) < 1.3
+    assert 0.3 < np.mean(sim.occupied) / np.mean(real.occupied) < 3.0
+    assert 0.3 < np.mean(sim.visible) / np.mean(real.visible) < 2.0
+    share_real = real.ranges / real.ranges.sum()
+    share_sim = sim.ranges / sim.ranges.sum()
+    assert np.abs(share_sim - share_real).max() < 0.15
+    table = rc.table(real, sim)
+    assert table.startswith("| measure | real KITTI sample | simulated |")
