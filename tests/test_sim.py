@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import math
 import sys
 from pathlib import Path
@@ -12,9 +13,11 @@ import cv2
 import numpy as np
 import pytest
 
+from ogm_infer.cli.prepare import main
 from ogm_infer.geometry import GridSpec, Pose2D
 from ogm_infer.kitti import KittiDrive, find_drives
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
+from ogm_infer.segments import read_manifest, read_segment
 from ogm_infer.sim.agents import TrafficConfig
 from ogm_infer.sim.cli import SynthArgumentError, register, resolve
 from ogm_infer.sim.drive import SimConfig, simulate_drive
@@ -257,3 +260,21 @@ def test_realism_figures_on_small_numbers(tmp_path, kitti_root, monkeypatch):
     assert np.abs(share_sim - share_real).max() < 0.15
     table = rc.table(real, sim)
     assert table.startswith("| measure | real KITTI sample | simulated |")
+
+
+def test_synth_command_builds_segments_and_drops_the_scans(tmp_path):
+    config = tmp_path / "sim.json"
+    config.write_text(json.dumps(SimConfig(lidar=FAST_LIDAR).to_dict()))
+    argv = ["synth", "--drives", "1", "--frames", "20", "--seed", "4", "--out", str(tmp_path / "raw"),
+            "--segments", str(tmp_path / "ds"), "--config", str(config), "--rows", "64",
+            "--cols", "64", "--resolution", "0.4"]
+    assert main(argv) == 0
+    manifest = read_manifest(tmp_path / "ds")
+    assert [s["drive"] for s in manifest["segments"]] == ["2001_01_01_drive_0001"]
+    assert manifest["source"]["seed"] == 4
+    seg = read_segment(tmp_path / "ds" / manifest["segments"][0]["file"])
+    assert seg["ogm"].shape == (20, 64, 64) and seg["objects"].shape == (20, 64, 64)
+    assert not (tmp_path / "raw" / "2001_01_01" / "2001_01_01_drive_0001_sync").exists()
+    assert main(argv) == 0                      # a re-run finds the drive done
+    assert read_manifest(tmp_path / "ds")["segments"] == manifest["segments"]
+    assert main(["synth", "--out", str(tmp_path), "--drives", "0", "--frames", "5"]) == 2

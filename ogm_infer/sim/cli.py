@@ -2,12 +2,15 @@
 
     ogm-prepare synth --drives N --frames F --seed S --out ROOT [--workers W] [--config SIM.json]
     ogm-prepare synth --demo --out ROOT              # 2 drives x 60 frames, about a minute
-    ogm-prepare synth --preset train --out ROOT      # 120 drives x 400 frames: 2400 segments
+    ogm-prepare synth --preset train --out ROOT --segments DATASET   # 2400 segments
 
 Drive ``d`` of seed ``S`` is the same whatever else is generated beside it, so a run can be
 split or resumed: drives whose ``synth.json`` already records the same seed and configuration
 are skipped. Afterwards ``ogm-prepare kitti --root ROOT --date <date> --out DATASET`` builds the
-segments, with ``objects`` masks from the tracklets.
+segments, with ``objects`` masks from the tracklets. With ``--segments DATASET`` that happens
+drive by drive as they finish, and each drive's KITTI files are deleted once its segments are
+written (unless ``--keep-drives``): a training set's raw scans (about 2 MB a frame) would not
+fit on a disk that easily holds its segments (about 50 kB each).
 """
 
 from __future__ import annotations
@@ -15,12 +18,15 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
+from ..cli.prepare import add_grid_arguments, grid_from_args
+from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_manifest
 from .drive import SimConfig, simulate_drive
 
 
@@ -61,6 +67,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     group = p.add_mutually_exclusive_group()
     group.add_argument("--demo", action="store_true", help="shorthand for --preset demo")
     group.add_argument("--preset", choices=sorted(PRESETS), help="drive and frame counts")
+    seg = p.add_argument_group("segments as drives finish (see above)")
+    seg.add_argument("--segments", type=Path, metavar="DATASET",
+                     help="build each finished drive's segments into this dataset folder")
+    seg.add_argument("--stride", type=int, default=SEGMENT_LENGTH,
+                     help="frames between segment starts (default %(default)s)")
+    seg.add_argument("--keep-drives", action="store_true",
+                     help="keep the KITTI files of drives whose segments are written")
+    add_grid_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -81,6 +95,8 @@ def resolve(args: argparse.Namespace) -> tuple[SimConfig, list[int]]:
         raise SynthArgumentError(f"--workers must be at least 1, got {args.workers}")
     if not 1 <= args.first_drive or args.first_drive + drives - 1 > 9999:
         raise SynthArgumentError("drive numbers must stay within 1..9999 (KITTI's 4 digits)")
+    if args.segments is not None and not 1 <= args.stride:
+        raise SynthArgumentError(f"--stride must be at least 1, got {args.stride}")
     base = SimConfig()
     if args.config is not None:
         try:
@@ -93,13 +109,28 @@ def resolve(args: argparse.Namespace) -> tuple[SimConfig, list[int]]:
     return cfg, list(range(args.first_drive, args.first_drive + drives))
 
 
-def _done(out: Path, cfg: SimConfig, seed: int, drive: int) -> bool:
-    meta = out / cfg.date / f"{cfg.date}_drive_{drive:04d}_sync" / "synth.json"
+def _drive_dir(out: Path, cfg: SimConfig, drive: int) -> Path:
+    return out / cfg.date / f"{cfg.date}_drive_{drive:04d}_sync"
+
+
+def _simulated(out: Path, cfg: SimConfig, seed: int, drive: int) -> bool:
+    """The drive's files are there, made with this seed and configuration."""
     try:
-        d = json.loads(meta.read_text())
+        d = json.loads((_drive_dir(out, cfg, drive) / "synth.json").read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return False
     return d.get("seed") == seed and d.get("config") == cfg.to_dict()
+
+
+def _segmented(dataset: Path | None, cfg: SimConfig, seed: int) -> set[str]:
+    """Names of the drives of this seed and configuration the dataset already holds."""
+    if dataset is None or not (dataset / MANIFEST_NAME).exists():
+        return set()
+    manifest = read_manifest(dataset)
+    source = manifest.get("source", {})
+    if source.get("seed") != seed or source.get("config") != cfg.to_dict():
+        return set()
+    return {s["drive"] for s in manifest.get("segments", [])}
 
 
 def _one(cfg: SimConfig, seed: int, drive: int, out: Path) -> int:
@@ -107,26 +138,58 @@ def _one(cfg: SimConfig, seed: int, drive: int, out: Path) -> int:
     return drive
 
 
+class _Segmenter:
+    """Builds a finished drive's segments (in the parent process) and drops its files."""
+
+    def __init__(self, args: argparse.Namespace, cfg: SimConfig) -> None:
+        self.args, self.cfg = args, cfg
+        self.spec, self.config = grid_from_args(args)
+        self.source = {"kind": "synthetic", "generator": "ogm_infer.sim", "root": str(args.out),
+                       "seed": args.seed, "config": cfg.to_dict()}
+
+    def __call__(self, drive: int) -> None:
+        path = _drive_dir(self.args.out, self.cfg, drive)
+        build_dataset([path], self.args.segments, self.spec, self.config, self.source,
+                      stride=self.args.stride, progress=False)
+        if not self.args.keep_drives:
+            shutil.rmtree(path)
+
+
 def run(args: argparse.Namespace) -> int:
-    cfg, drives = resolve(args)
-    todo = [d for d in drives if not _done(args.out, cfg, args.seed, d)]
-    skipped = len(drives) - len(todo)
+    cfg, requested = resolve(args)
+    segmenter = _Segmenter(args, cfg) if args.segments is not None else None
+    have = _segmented(args.segments, cfg, args.seed)
+    drives = [d for d in requested if f"{cfg.date}_drive_{d:04d}" not in have]
+    todo = [d for d in drives if not _simulated(args.out, cfg, args.seed, d)]
+    if segmenter is not None:
+        for d in (d for d in drives if d not in todo):   # simulated before, not yet segmented
+            segmenter(d)
     with tqdm(total=len(todo) * cfg.frames, desc="synth", unit="frame") as bar:
         if args.workers == 1 or len(todo) <= 1:
             for d in todo:
                 simulate_drive(cfg, args.seed, d, args.out, on_frame=lambda _f: bar.update(1))
+                if segmenter is not None:
+                    segmenter(d)
         else:
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(min(args.workers, len(todo)), mp_context=ctx) as pool:
                 futures = [pool.submit(_one, cfg, args.seed, d, args.out) for d in todo]
                 try:
                     for f in as_completed(futures):
-                        f.result()
+                        d = f.result()
+                        if segmenter is not None:
+                            segmenter(d)
                         bar.update(cfg.frames)
                 except BaseException:
                     pool.shutdown(wait=True, cancel_futures=True)
                     raise
-    print(f"{len(drives)} drive(s) of {cfg.frames} frames in {args.out / cfg.date}"
-          + (f" ({skipped} already there)" if skipped else "")
-          + f"; next: ogm-prepare kitti --root {args.out} --date {cfg.date} --out DATASET")
+    done = f"{len(todo)} drive(s) of {cfg.frames} frames simulated"
+    if len(todo) < len(requested):
+        done += f" ({len(requested) - len(todo)} done before)"
+    if segmenter is not None:
+        total = len(read_manifest(args.segments)["segments"]) if requested else 0
+        print(f"{done}; dataset {args.segments}: {total} segments")
+    else:
+        print(f"{done} in {args.out / cfg.date}; next: ogm-prepare kitti --root {args.out} "
+              f"--date {cfg.date} --out DATASET")
     return 0
