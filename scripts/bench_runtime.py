@@ -2,10 +2,11 @@
 latency of both state modes on real KITTI scans (grid building and features included), and
 peak RSS per stream. Prints figures; not a test.
 
-    python scripts/bench_runtime.py [--sizes paper,default] [--threads 2] [--scans 30]
+    python scripts/bench_runtime.py [--sizes paper,reduced,default] [--threads 2] [--scans 30]
 
 ``paper`` is a Diff.2 Ext2 network at the paper's sizes (256 x 256 grid, ``ModelConfig()``
-widths) with random weights (latency does not depend on the weights); ``default`` is the export
+widths) with random weights (latency does not depend on the weights), ``reduced`` the same
+widths on a 128 x 128 grid of 0.4 m (the same area); ``default`` is the export
 shipped in ``ogm_infer/default_model`` (skipped with a note while none ships). ``--export DIR``
 adds any other export directory. Other processes on the machine move these figures: run it on
 a quiet machine and read medians.
@@ -13,25 +14,34 @@ a quiet machine and read medians.
 
 from __future__ import annotations
 
-import argparse
-import subprocess
-import sys
-import tempfile
-import time
-from pathlib import Path
+import os
 
-import numpy as np
-from tqdm import tqdm
+# Neither side spins: onnxruntime sessions run with allow_spinning=0, and OpenMP (PyTorch's
+# intra-op pool) must be told before torch loads. Busy-waiting threads on a shared 2-core machine
+# made PyTorch steps swing between 20 and 600 ms.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from ogm_infer.kitti import KittiDrive
-from ogm_infer.model_dir import DEFAULT_MODEL_DIR
-from ogm_infer.onnx_model import MANIFEST, ExportedModel, SessionConfig
-from ogm_infer.predictor import StreamConfig, StreamingPredictor, push_batch
+import argparse  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from ogm_infer.kitti import KittiDrive  # noqa: E402
+from ogm_infer.model_dir import DEFAULT_MODEL_DIR  # noqa: E402
+from ogm_infer.onnx_model import MANIFEST, ExportedModel, SessionConfig  # noqa: E402
+from ogm_infer.predictor import StreamConfig, StreamingPredictor, push_batch  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def paper_export(tmp: Path) -> Path:
+def random_export(tmp: Path, name: str, rows: int) -> Path:
+    """A Diff.2 Ext2 export with the paper's widths on a ``rows x rows`` grid over the paper's
+    51.2 m x 51.2 m area, random weights."""
     import torch
     from ogm_export.export import export_checkpoint
     from ogm_infer.features import FarnebackParams
@@ -42,10 +52,12 @@ def paper_export(tmp: Path) -> Path:
     from ogm_models.nets import build_model
 
     torch.manual_seed(0)
-    ckpt = save_checkpoint(tmp / "paper.pt", build_model(ModelConfig()), metadata={
-        "grid_spec": GridSpec().to_dict(), "preprocess": PreprocessConfig().to_dict(),
-        "farneback": FarnebackParams().to_dict(), "dt": 0.1})
-    return export_checkpoint(ckpt, tmp / "paper")
+    cfg = ModelConfig(grid_rows=rows, grid_cols=rows)
+    ckpt = save_checkpoint(tmp / f"{name}.pt", build_model(cfg), metadata={
+        "grid_spec": GridSpec.centered(rows, rows, 51.2 / rows).to_dict(),
+        "preprocess": PreprocessConfig().to_dict(), "farneback": FarnebackParams().to_dict(),
+        "dt": 0.1})
+    return export_checkpoint(ckpt, tmp / name)
 
 
 def _stats(ms: list[float]) -> str:
@@ -53,8 +65,9 @@ def _stats(ms: list[float]) -> str:
     return f"median {np.median(a):7.1f} ms  p95 {np.percentile(a, 95):7.1f} ms  (n={len(a)})"
 
 
-def step_latency(export_dir: Path, threads: int, reps: int) -> dict[str, float]:
-    """Median ms of one model step at batch 1 (all graphs of the model), per backend."""
+def step_latency(export_dir: Path, threads: int, reps: int) -> dict[str, tuple[float, float]]:
+    """Median wall-clock and process-CPU ms of one model step at batch 1 (all graphs of the
+    model), per backend."""
     out = {}
     for backend in ("torch", "onnxruntime"):
         m = ExportedModel.load(export_dir, backend=backend,
@@ -64,14 +77,15 @@ def step_latency(export_dir: Path, threads: int, reps: int) -> dict[str, float]:
         x = (rng.random((1, h, w)) > 0.9).astype(np.float32)
         f = None if m.metadata.features == "none" else rng.random((1, 2, h, w)).astype(np.float32)
         state = m.zero_state(1)
-        for _ in range(3):
+        for _ in range(5):
             state = m.step(x, f, state).state
-        times = []
+        wall, cpu = [], []
         for _ in range(reps):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             state = m.step(x, f, state).state
-            times.append((time.perf_counter() - t) * 1e3)
-        out[backend] = float(np.median(times))
+            wall.append((time.perf_counter() - t) * 1e3)
+            cpu.append((time.process_time() - c) * 1e3)
+        out[backend] = (float(np.median(wall)), float(np.median(cpu)))
     return out
 
 
@@ -150,7 +164,7 @@ def rss_mb(export_dir: Path, root: Path, mode: str, streams: int) -> tuple[float
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="paper,default")
+    ap.add_argument("--sizes", default="paper,reduced,default")
     ap.add_argument("--export", type=Path, action="append", default=[])
     ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
     ap.add_argument("--threads", type=int, default=2)
@@ -164,7 +178,11 @@ def main(argv: list[str] | None = None) -> int:
         targets: list[tuple[str, Path]] = []
         for size in a.sizes.split(","):
             if size == "paper":
-                targets.append(("paper (Diff.2 Ext2, 256x256, random weights)", paper_export(Path(tmp))))
+                targets.append(("paper (Diff.2 Ext2, 256x256 x 0.2 m, random weights)",
+                                random_export(Path(tmp), "paper", 256)))
+            elif size == "reduced":
+                targets.append(("reduced (Diff.2 Ext2 paper widths, 128x128 x 0.4 m, random weights)",
+                                random_export(Path(tmp), "reduced", 128)))
             elif size == "default":
                 if (DEFAULT_MODEL_DIR / MANIFEST).is_file():
                     targets.append(("deployed default", DEFAULT_MODEL_DIR))
@@ -180,8 +198,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"core {cfg.get('core_channels')}x{cfg.get('core_layers')}, "
                   f"threads {a.threads} (intra-op = torch.set_num_threads)")
             st = step_latency(d, a.threads, a.steps)
-            print(f"per step, batch 1: PyTorch eager {st['torch']:.1f} ms, onnxruntime "
-                  f"{st['onnxruntime']:.1f} ms (ratio {st['onnxruntime'] / st['torch']:.2f})")
+            (tw, tc), (ow, oc) = st["torch"], st["onnxruntime"]
+            print(f"per step, batch 1: PyTorch eager {tw:.1f} ms (CPU {tc:.0f}), onnxruntime "
+                  f"{ow:.1f} ms (CPU {oc:.0f}); onnxruntime/PyTorch {ow / tw:.2f} wall, "
+                  f"{oc / tc:.2f} CPU")
             for mode in ("exact", "incremental"):
                 wall, cpu = scan_latency(d, drive, mode, a.threads, a.scans)
                 print(f"per scan, {mode:11s}: {_stats(wall)}; CPU {np.median(cpu):.0f} ms "
