@@ -114,6 +114,23 @@ class Agent:
         p = self.present
         return bool(p.any() and np.hypot(np.ptp(self.x[p]), np.ptp(self.y[p])) > 0.5)
 
+    def pose_at(self, frame: int, dt: float, period: float) -> tuple[float, float, float]:
+        """``(x, y, yaw)`` ``dt`` seconds after ``frame`` (frames ``period`` apart), moving on
+        at the frame's velocity and turn rate (differences to the neighbouring frames)."""
+        x, y, h = float(self.x[frame]), float(self.y[frame]), float(self.yaw[frame])
+        if dt == 0.0:
+            return x, y, h
+        n = len(self.present)
+        before = frame - 1 if frame > 0 and self.present[frame - 1] else frame
+        after = frame + 1 if frame + 1 < n and self.present[frame + 1] else frame
+        if after == before:
+            return x, y, h
+        span = (after - before) * period
+        vx = (self.x[after] - self.x[before]) / span
+        vy = (self.y[after] - self.y[before]) / span
+        w = math.remainder(self.yaw[after] - self.yaw[before], 2 * math.pi) / span
+        return x + vx * dt, y + vy * dt, h + w * dt
+
     def circles(self) -> tuple[np.ndarray, float]:
         """Local x offsets of the covering circles and their radius."""
         if self.kind == "pedestrian":
@@ -123,13 +140,14 @@ class Agent:
         return np.linspace(-half, half, n), self.width / 2.0 * 1.15 + 0.1
 
 
-def shapes_at(agents: list[Agent], frame: int, terrain: Terrain) -> tuple[BoxSet, CylinderSet]:
-    """World-frame primitives of every agent present at ``frame``."""
+def shapes_at(agents: list[Agent], frame: int, terrain: Terrain, dt: float = 0.0,
+              period: float = 0.1) -> tuple[BoxSet, CylinderSet]:
+    """World-frame primitives of every agent present at ``frame``, ``dt`` seconds after it."""
     boxes, cyls = [], []
     for a in agents:
         if not a.present[frame]:
             continue
-        x, y, h = float(a.x[frame]), float(a.y[frame]), float(a.yaw[frame])
+        x, y, h = a.pose_at(frame, dt, period)
         g = float(terrain.height(x, y))
         L, W, H, r = a.length, a.width, a.height, a.reflectance
         if a.kind == "car":

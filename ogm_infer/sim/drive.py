@@ -31,6 +31,9 @@ SIM_VERSION = 1
 BASE_LAT, BASE_LON, BASE_ALT = 49.01, 8.42, 115.0
 # Drive d starts at 08:00 UTC on the date plus d times (its length + this gap).
 DRIVE_GAP_S = 10.0
+# Moving traffic is re-placed this many times per turn (every 22.5 degrees, 6.25 ms: a car at
+# 50 km/h steps 9 cm between sectors).
+TRAFFIC_SECTORS = 16
 
 
 @dataclass(frozen=True)
@@ -118,6 +121,10 @@ def simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path |
     lidar = Lidar(lidar_cfg)
     column_dt = lidar_cfg.column_times() if lidar_cfg.rolling_shutter else np.zeros(lidar_cfg.columns)
     scan_rng = drive_rng(seed, drive, 1)
+    moving = [a for a in agents if a.moving]
+    parked = [a for a in agents if not a.moving]
+    edges = np.linspace(0, lidar_cfg.columns, TRAFFIC_SECTORS + 1).astype(int)
+    sectors = list(zip(edges[:-1], edges[1:]))
     start = _drive_start_epoch(cfg, drive)
 
     writer = DriveWriter(Path(out_root), cfg.date, drive) if out_root is not None else None
@@ -127,11 +134,17 @@ def simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path |
     npts = np.zeros(cfg.frames, dtype=np.int64)
     for f in range(cfg.frames):
         column_poses = ego.velo_poses(frame_times[f] + column_dt)
-        ab, ac = shapes_at(agents, f, terrain)
         centre = velo[f, :2, 3]
         sb, sc = _near(static.boxes, static.cylinders, centre, lidar_cfg.max_range + 30.0)
-        points = lidar.scan(column_poses, BoxSet.concat([sb, ab]), CylinderSet.concat([sc, ac]),
-                            terrain, scan_rng)
+        # Traffic moves during the turn too: placed anew for each sector of columns.
+        timed = []
+        for j0, j1 in sectors:
+            dt = float(column_dt[j0:j1].mean())
+            ab, ac = shapes_at(moving, f, terrain, dt, period)
+            timed.append((j0, j1, ab, ac))
+        pb, pc = shapes_at(parked, f, terrain)
+        points = lidar.scan(column_poses, BoxSet.concat([sb, pb]), CylinderSet.concat([sc, pc]),
+                            terrain, scan_rng, tuple(timed))
         npts[f] = len(points)
         T_velo_world = np.linalg.inv(velo[f])
         by_x = points[np.argsort(points[:, 0])]

@@ -155,9 +155,13 @@ class Lidar:
         self.blocked = cfg.blocked()
 
     def scan(self, poses: np.ndarray, boxes: BoxSet, cylinders: CylinderSet, terrain: Terrain,
-             rng: np.random.Generator) -> np.ndarray:
+             rng: np.random.Generator,
+             timed: tuple[tuple[int, int, BoxSet, CylinderSet], ...] = ()) -> np.ndarray:
         """``(N, 4)`` float32 points of one turn; ``poses (columns, 4, 4)`` is ``T_world_velo``
-        at each column's firing time. Points are ordered by beam (top first), then firing time."""
+        at each column's firing time. ``boxes`` and ``cylinders`` stand still; each entry
+        ``(j0, j1, boxes, cylinders)`` of ``timed`` holds shapes (moving traffic) as they are
+        while columns ``j0 .. j1 - 1`` fire. Points are ordered by beam (top first), then
+        firing time."""
         cfg = self.cfg
         if poses.shape != (cfg.columns, 4, 4):
             raise ValueError(f"scan needs ({cfg.columns}, 4, 4) column poses, got {poses.shape}")
@@ -171,16 +175,20 @@ class Lidar:
         f = -np.unwrap(np.arctan2(heading[:, 1], heading[:, 0]))   # increasing with the column
         mid = o[cfg.columns // 2]
         shift = float(np.hypot(*(o[:, :2] - mid[:2]).T).max())
-        for kind, shapes in (("box", boxes), ("cylinder", cylinders)):
-            if not len(shapes):
-                continue
-            lo, hi, near = _azimuth_spans(kind, shapes, mid)
-            keep = near < cfg.max_range
-            pad = np.arcsin(np.clip(shift / np.maximum(near, 0.5), 0.0, 1.0)) + 0.04
-            for i in np.flatnonzero(keep):
-                for j0, j1 in _column_ranges(f, lo[i] - pad[i], hi[i] + pad[i]):
-                    self._cast(kind, shapes, i, o[j0:j1], d[j0:j1], t[j0:j1], albedo[j0:j1],
-                               material[j0:j1], cos_inc[j0:j1], rng)
+        groups = [(0, cfg.columns, boxes, cylinders)] + list(timed)
+        for first, last, group_boxes, group_cylinders in groups:
+            for kind, shapes in (("box", group_boxes), ("cylinder", group_cylinders)):
+                if not len(shapes):
+                    continue
+                lo, hi, near = _azimuth_spans(kind, shapes, mid)
+                keep = near < cfg.max_range
+                pad = np.arcsin(np.clip(shift / np.maximum(near, 0.5), 0.0, 1.0)) + 0.04
+                for i in np.flatnonzero(keep):
+                    for j0, j1 in _column_ranges(f, lo[i] - pad[i], hi[i] + pad[i]):
+                        j0, j1 = max(j0, first), min(j1, last)
+                        if j1 > j0:
+                            self._cast(kind, shapes, i, o[j0:j1], d[j0:j1], t[j0:j1],
+                                       albedo[j0:j1], material[j0:j1], cos_inc[j0:j1], rng)
 
         if cfg.range_noise > 0:
             t = t + rng.normal(0.0, cfg.range_noise, t.shape)
