@@ -71,11 +71,7 @@ def export_graph(module: torch.nn.Module, g: GraphSpec, md: ModelMetadata, path:
                           output_names=list(g.outputs), opset_version=OPSET, dynamo=True,
                           dynamic_shapes=_batch_axes(module, len(args), batch), external_data=False,
                           verbose=False)
-    proto = onnx.load(str(path))
-    del proto.metadata_props[:]
-    for k, v in md.to_props(g.name).items():
-        proto.metadata_props.add(key=k, value=v)
-    onnx.save(proto, str(path))
+    set_metadata(path, md, g.name)
     check_graph(path, g)
 
 
@@ -97,33 +93,20 @@ def check_graph(path: Path, g: GraphSpec) -> None:
                          providers=["CPUExecutionProvider"])
 
 
-def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | None = None,
-                      dt: float | None = None, copy_checkpoint: bool = True) -> Path:
-    """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export)."""
-    checkpoint, out = Path(checkpoint), Path(out)
-    ckpt = load_checkpoint(checkpoint)
-    md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt)
-    wrappers = step_wrappers(ckpt.model)
+def write_export_dir(out: Path, md: ModelMetadata, fill, provenance: dict, exporter: dict) -> Path:
+    """Write an export directory atomically: ``fill(tmp)`` writes the files, then the manifest
+    (metadata, sha256 of every file, provenance) is added and the folder renamed into place, so a
+    failed export never leaves a half directory behind."""
     if out.exists() and any(out.iterdir()) and not (out / MANIFEST).is_file():
         raise ExportError(f"{out}: exists and is not an earlier export; refusing to overwrite it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    # Written next to the target and renamed into place, so a failed export leaves no half directory.
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
     tmp.chmod(0o755)  # mkdtemp makes it private; an export is meant to be shared
     try:
-        for g in md.graphs:
-            export_graph(wrappers[g.name], g, md, tmp / g.file)
-        if copy_checkpoint:
-            shutil.copyfile(checkpoint, tmp / CHECKPOINT)
+        fill(tmp)
         files = sorted(p.name for p in tmp.iterdir())
-        manifest = {
-            "metadata": md.to_dict(),
-            "files": {f: sha256_file(tmp / f) for f in files},
-            "provenance": provenance,
-            "exporter": {"torch": torch.__version__, "onnx": onnx.__version__,
-                         "onnxruntime": ort.__version__, "opset": OPSET, "dynamo": True,
-                         "example_batch": EXAMPLE_BATCH},
-        }
+        manifest = {"metadata": md.to_dict(), "files": {f: sha256_file(tmp / f) for f in files},
+                    "provenance": provenance, "exporter": exporter}
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         if out.exists():
             shutil.rmtree(out)
@@ -132,6 +115,34 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | N
         if tmp.exists():
             shutil.rmtree(tmp)
     return out
+
+
+def set_metadata(path: Path, md: ModelMetadata, graph: str) -> None:
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    for k, v in md.to_props(graph).items():
+        proto.metadata_props.add(key=k, value=v)
+    onnx.save(proto, str(path))
+
+
+def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | None = None,
+                      dt: float | None = None, copy_checkpoint: bool = True) -> Path:
+    """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export)."""
+    checkpoint, out = Path(checkpoint), Path(out)
+    ckpt = load_checkpoint(checkpoint)
+    md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt)
+    wrappers = step_wrappers(ckpt.model)
+
+    def fill(tmp: Path) -> None:
+        for g in md.graphs:
+            export_graph(wrappers[g.name], g, md, tmp / g.file)
+        if copy_checkpoint:
+            shutil.copyfile(checkpoint, tmp / CHECKPOINT)
+
+    exporter = {"torch": torch.__version__, "onnx": onnx.__version__,
+                "onnxruntime": ort.__version__, "opset": OPSET, "dynamo": True,
+                "example_batch": EXAMPLE_BATCH}
+    return write_export_dir(out, md, fill, provenance, exporter)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,6 +21,7 @@ ogm.farneback          ``FarnebackParams.to_dict()`` (JSON)
 ogm.model_config       the training-side ``ModelConfig.to_dict()`` (JSON), for provenance
 ogm.unknown_encoding   how unknown cells are fed to the model (:data:`UNKNOWN_ENCODING`)
 ogm.output_meaning     what ``prob`` / ``compensation`` mean (:data:`OUTPUT_MEANING`)
+ogm.precision          ``fp32``, or ``int8`` (convolutions quantised, QDQ, calibrated)
 ogm.graphs             the graphs of the model, comma-joined, in execution order
 ogm.graph              this graph's name
 ogm.inputs/outputs     this graph's tensor names in order, comma-joined
@@ -48,6 +49,7 @@ from .geometry import GridSpec
 FORMAT_VERSION = "1"
 MANIFEST = "manifest.json"
 MODEL_KINDS = ("ed", "ed_di", "diff1", "diff2")
+PRECISIONS = ("fp32", "int8")
 FEEDBACKS = ("prediction", "blank")
 UNKNOWN_ENCODING = ("grid input x = float32(occupied & visible): occupied and visible -> 1, "
                     "free and unknown -> 0; the visibility mask is not a model input")
@@ -115,6 +117,7 @@ class ModelMetadata:
     model_config: dict[str, Any]
     graphs: tuple[GraphSpec, ...]
     package_version: str
+    precision: str = "fp32"
     format_version: str = FORMAT_VERSION
     unknown_encoding: str = UNKNOWN_ENCODING
     output_meaning: str = OUTPUT_MEANING
@@ -124,6 +127,8 @@ class ModelMetadata:
             raise ExportFormatError(f"model kind {self.model_kind!r} is not one of {MODEL_KINDS}")
         if self.features not in KINDS:
             raise ExportFormatError(f"motion features {self.features!r} are not one of {KINDS}")
+        if self.precision not in PRECISIONS:
+            raise ExportFormatError(f"precision {self.precision!r} is not one of {PRECISIONS}")
         if self.feedback not in FEEDBACKS:
             raise ExportFormatError(f"feedback {self.feedback!r} is not one of {FEEDBACKS}")
         if self.tau_i < 1 or self.tau_p < 1 or not self.dt > 0:
@@ -162,6 +167,7 @@ class ModelMetadata:
             "model_config": json.dumps(self.model_config, sort_keys=True),
             "unknown_encoding": self.unknown_encoding,
             "output_meaning": self.output_meaning,
+            "precision": self.precision,
             "graphs": ",".join(x.name for x in self.graphs),
             "graph": g.name,
             "inputs": ",".join(g.inputs),
@@ -178,7 +184,7 @@ class ModelMetadata:
             raise ExportFormatError(f"{source}: no graphs")
         model_keys = ("format_version", "package_version", "model_kind", "features", "feedback",
                       "tau_i", "tau_p", "dt", "grid_spec", "preprocess", "farneback",
-                      "model_config", "unknown_encoding", "output_meaning", "graphs")
+                      "model_config", "unknown_encoding", "output_meaning", "precision", "graphs")
         stripped: dict[str, dict[str, str]] = {}
         for name, props in per_graph.items():
             p = {k[len(PREFIX):]: v for k, v in props.items() if k.startswith(PREFIX)}
@@ -224,7 +230,7 @@ class ModelMetadata:
                        farneback=FarnebackParams.from_dict(json.loads(first["farneback"])),
                        model_config=json.loads(first["model_config"]), graphs=tuple(graphs),
                        package_version=first["package_version"],
-                       format_version=first["format_version"],
+                       precision=first["precision"], format_version=first["format_version"],
                        unknown_encoding=first["unknown_encoding"],
                        output_meaning=first["output_meaning"])
         except (KeyError, ValueError, TypeError) as e:
@@ -248,7 +254,8 @@ class ModelMetadata:
                    farneback=FarnebackParams.from_dict(d["farneback"]),
                    model_config=dict(d["model_config"]),
                    graphs=tuple(GraphSpec.from_dict(g) for g in d["graphs"]),
-                   package_version=d["package_version"], format_version=d["format_version"],
+                   package_version=d["package_version"], precision=d["precision"],
+                   format_version=d["format_version"],
                    unknown_encoding=d["unknown_encoding"], output_meaning=d["output_meaning"])
 
 

@@ -4,6 +4,7 @@ over full rollouts on grids from the real KITTI sample."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -117,3 +118,25 @@ def test_export_refuses_a_checkpoint_without_preprocessing(tmp_path, capsys):
     assert export_main([str(ckpt), "--out", str(tmp_path / "out")]) == 2
     assert "--dataset" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_int8_variant_keeps_the_contract_and_stays_close(tmp_path_factory, kitti_root, sample_grids):
+    from ogm_export.quantize import quantize_export
+    from ogm_infer.segments import build_dataset
+    from ogm_infer.step_loop import rollout_exact
+
+    src = tiny_export(tmp_path_factory, "diff2", "diff")
+    data = tmp_path_factory.mktemp("calib")
+    build_dataset([kitti_root / "2011_09_26" / "2011_09_26_drive_0013_sync"], data, SPEC,
+                  PreprocessConfig(), source={"kind": "kitti_raw"}, progress=False)
+    out = quantize_export(src, tmp_path_factory.mktemp("q") / "int8", data)
+    q, f = ExportedModel.load(out), ExportedModel.load(src)
+    assert q.metadata.precision == "int8" and f.metadata.precision == "fp32"
+    assert dataclasses.replace(q.metadata, precision="fp32") == f.metadata
+    ops = {n.op_type for n in onnx.load(str(out / "diff_learner.onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    x = sample_grids[:, :10]
+    pq, pf = rollout_exact(q, x)[0].probs, rollout_exact(f, x)[0].probs
+    err = np.abs(pq - pf)
+    assert err.max() < 0.1 and err.mean() < 0.01, (err.max(), err.mean())
+    assert err.max() > 0   # it really is another graph
