@@ -413,7 +413,8 @@ def plan_traffic(rng: np.random.Generator, net: RoadNetwork, static: StaticScene
         road_index = int(rng.integers(len(net.roads))) if rng.random() < 0.3 else 0
         road = net.roads[road_index]
         side = 1 if rng.random() < 0.5 else -1
-        path = road.center.offset(side * (road.half_width + static.sidewalk_width * 0.45))
+        # The pavement's house side: bins and posts stand on its kerb side.
+        path = road.center.offset(side * (road.half_width + static.sidewalk_width * 0.6))
         if rng.random() < 0.5:
             path = path.reversed()
         if road_index == 0:

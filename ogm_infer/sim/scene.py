@@ -1,5 +1,5 @@
 """Static structure along the roads: building fronts, walls, fences, hedges, trees, poles and
-the slots of parked cars.
+street furniture and the slots of parked cars.
 
 Each side of each road is cut into blocks of a random *frontage* (urban: contiguous building
 fronts near the pavement; residential: fences, walls or hedges with houses set back and trees;
@@ -36,6 +36,7 @@ class SceneConfig:
     pole_spacing_min: float = 18.0
     pole_spacing_max: float = 40.0
     parked_occupancy: float = 0.3      # share of parking slots holding a car
+    furniture_spacing: float = 15.0     # mean metres between bins, bollards, signs, benches
     corridor: float = 130.0             # structure farther than this from the ego's track is skipped
 
     def __post_init__(self) -> None:
@@ -46,6 +47,8 @@ class SceneConfig:
             raise ValueError("SceneConfig needs 0 < block_min <= block_max")
         if not 0 < self.sidewalk_min <= self.sidewalk_max:
             raise ValueError("SceneConfig needs 0 < sidewalk_min <= sidewalk_max")
+        if not self.furniture_spacing > 0:
+            raise ValueError(f"SceneConfig.furniture_spacing must be positive, got {self.furniture_spacing}")
         if not 0 < self.pole_spacing_min <= self.pole_spacing_max:
             raise ValueError("SceneConfig needs 0 < pole_spacing_min <= pole_spacing_max")
         if not 0.0 <= self.parked_occupancy <= 1.0:
@@ -158,6 +161,7 @@ def _build_side(rng, road: Road, side: int, near: np.ndarray, sidewalk: float, c
             kind = FRONTAGES[int(rng.choice(3, p=weights))]
             _frontage(rng, road, side, s, s_end, kerb + sidewalk, kind, boxes, cyls)
         s = s_end
+    _street_furniture(rng, road, side, near, kerb, cfg, boxes, cyls)
     # Poles along the kerb, parked cars along the parking lane.
     s = float(rng.uniform(0, cfg.pole_spacing_max))
     while s < length:
@@ -257,6 +261,31 @@ def _trees(rng, road, side, s0, s1, offset, spacing, cyls: list) -> None:
         cyls.append((x, y, crown, trunk_top, trunk_top + float(rng.uniform(2.5, 6.0)), 0.45,
                      float(rng.uniform(0.4, 0.6)), MATERIAL_VEGETATION))
         s += float(rng.uniform(*spacing))
+
+
+def _street_furniture(rng, road: Road, side: int, near: np.ndarray, kerb: float,
+                      cfg: SceneConfig, boxes: list, cyls: list) -> None:
+    """Bins, bollards, sign posts, benches and cabinets on the kerb side of the pavement: the
+    small clutter real grids are full of."""
+    s = float(rng.uniform(0.0, cfg.furniture_spacing))
+    while s < road.center.length:
+        if near[min(np.searchsorted(road.center.s, s), len(near) - 1)]:
+            kind = int(rng.integers(5))
+            lateral = side * (kerb + float(rng.uniform(0.3, 0.7)))
+            x, y, h = _frame_at(road, s, lateral)
+            refl = float(rng.uniform(0.2, 0.6))
+            if kind == 0:      # litter bin
+                cyls.append((x, y, 0.3, -0.3, 1.0, 0.0, refl, MATERIAL_WALL))
+            elif kind == 1:    # bollard
+                cyls.append((x, y, 0.08, -0.3, 0.9, 0.0, refl, MATERIAL_POLE))
+            elif kind == 2:    # sign post (the plate is above the obstacle band)
+                cyls.append((x, y, 0.04, -0.3, 2.6, 0.0, refl, MATERIAL_POLE))
+                boxes.append((x, y, h, 0.6, 0.05, 2.0, 2.6, 0.0, 0.8, MATERIAL_POLE))
+            elif kind == 3:    # bench, along the kerb
+                boxes.append((x, y, h, 1.8, 0.6, -0.3, 0.8, 0.3, refl, MATERIAL_WALL))
+            else:              # street cabinet
+                boxes.append((x, y, h, 0.9, 0.5, -0.3, 1.3, 0.0, refl, MATERIAL_WALL))
+        s += float(rng.uniform(0.3, 1.7)) * cfg.furniture_spacing
 
 
 def _bushes(rng, road, side, s0, s1, offset, cyls: list) -> None:
