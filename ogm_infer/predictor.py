@@ -340,8 +340,9 @@ def _forecast(plan: _Plan, pred: Prediction, i: int) -> Forecast:
     f = plan.frames[-m.tau_i:]
     t0 = f[-1].timestamp
     dt = float(np.median(np.diff([x.timestamp for x in f]))) if len(f) > 1 else m.dt
-    return Forecast(probs=pred.probs[i], no_evidence=~plan.visible[-m.tau_i:].any(axis=0), t0_pose=f[-1].pose,
-                    t0_timestamp=t0, timestamps=t0 + dt * np.arange(1, m.tau_p + 1),
+    return Forecast(probs=pred.probs[i], no_evidence=~plan.visible[-m.tau_i:].any(axis=0),
+                    t0_pose=f[-1].pose, t0_timestamp=t0,
+                    timestamps=t0 + dt * np.arange(1, m.tau_p + 1),
                     spec=plan.stream.spec,
                     compensation=None if pred.compensation is None else pred.compensation[i])
 
@@ -380,6 +381,8 @@ def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]
             results[i] = e
     for p in plans.values():
         f = p.frames
+        if p.stream.config.mode == "exact" and len(f) < m.tau_i:
+            continue  # warming up: nothing to run yet
         occ, vis = frames_to_common_frame([x.grid for x in f], [x.pose for x in f], f[-1].pose,
                                           model.spec)
         p.x = (occ & vis).astype(np.float32)
@@ -396,7 +399,7 @@ def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]
         for j, i in enumerate(exact):
             p = plans[i]
             if p.stream.config.mode == "incremental":
-                p.state = {k: v[j:j + 1] for k, v in last.state.items()}
+                p.state = {k: v[j:j + 1].copy() for k, v in last.state.items()}
                 p.since_anchor = 0
             p.result = PushResult(_forecast(p, pred, j), p.frames_seen, p.reset, p.reason)
 
