@@ -252,7 +252,7 @@ class _Planner:
         t = TYPES[kind]
         v = speed if speed is not None else float(self.rng.uniform(*t.speed_kmh)) * KMH
         cruise = np.full(len(path.s), v)
-        if kind not in ("pedestrian",) and self.rng.random() < 0.3:
+        if kind != "pedestrian" and self.rng.random() < 0.3:
             # A slower stretch: a driver easing off, a cyclist on a climb.
             a = float(self.rng.uniform(0, path.length))
             cruise[(path.s > a) & (path.s < a + float(self.rng.uniform(20, 80)))] *= 0.5
