@@ -1,8 +1,8 @@
 """A Velodyne HDL-64E model and a vectorised ray caster for 2.5-D scenes.
 
-The sensor: 64 lasers in two blocks like KITTI's HDL-64E (32 from +2.0 to -8.33 degrees in
-1/3-degree steps, 32 from -8.83 to -24.33 degrees in 1/2-degree steps, the S2's datasheet values), spinning clockwise
-seen from above at 10 Hz and firing ``columns`` times per turn. The turn starts facing backwards
+The sensor: 64 lasers in two blocks like KITTI's HDL-64E (the S2 datasheet's: 32 from +2.0
+to -8.33 degrees in 1/3-degree steps, 32 from -8.83 to -24.33 degrees in 1/2-degree steps),
+spinning clockwise seen from above at 10 Hz and firing ``columns`` times per turn. The turn starts facing backwards
 and faces forward at the frame's timestamp, as in KITTI, whose scans are not de-skewed: each
 column is cast from the sensor pose at its own firing time (``rolling_shutter``), and its points
 are written in that column's sensor frame.
@@ -19,9 +19,9 @@ Ray casting, all in the world frame:
   (cylinders). Porous shapes (foliage, fences) let each ray through with their porosity.
 
 Rays the ego car's own body hides (``self_occlusion``: sectors of the lower beams, KITTI's
-car by default) return nothing. Returns: range noise (Gaussian), dropout (a constant rate plus a falloff with range that comes
-sooner for dark surfaces and grazing incidence), reflectance from the surface albedo and the
-incidence, quantised to 0.01 like KITTI's.
+car by default) return nothing. Returns: range noise (Gaussian), dropout (a constant rate plus
+a falloff with range that comes sooner for dark surfaces and grazing incidence), reflectance
+from the surface albedo and the incidence, quantised to 0.01 like KITTI's.
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
-"""Static structure along the roads: building fronts, walls, fences, hedges, trees, poles and
-street furniture and the slots of parked cars.
+"""Static structure along the roads: building fronts, walls, fences, hedges, trees, poles,
+street furniture, and the slots of parked cars.
 
 Each side of each road is cut into blocks of a random *frontage* (urban: contiguous building
 fronts near the pavement; residential: fences, walls or hedges with houses set back and trees;
-open: vegetation and the odd wall), with a second row of buildings or trees behind. Nothing may stand on a road surface (any road's, so corners
-of intersections stay clear); only parked cars use the parking lanes. Only structure within
-lidar range of the ego's track is built.
+open: vegetation and the odd wall), with a second row of buildings or trees behind. Nothing
+may stand on a road surface (any road's, so corners of intersections stay clear); only parked
+cars use the parking lanes. Only structure within lidar range of the ego's track is built.
 """
 
 from __future__ import annotations
