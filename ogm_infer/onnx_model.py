@@ -184,7 +184,7 @@ class ModelMetadata:
             raise ExportFormatError(f"{source}: no graphs")
         model_keys = ("format_version", "package_version", "model_kind", "features", "feedback",
                       "tau_i", "tau_p", "dt", "grid_spec", "preprocess", "farneback",
-                      "model_config", "unknown_encoding", "output_meaning", "precision", "graphs")
+                      "model_config", "unknown_encoding", "output_meaning", "graphs")
         stripped: dict[str, dict[str, str]] = {}
         for name, props in per_graph.items():
             p = {k[len(PREFIX):]: v for k, v in props.items() if k.startswith(PREFIX)}
@@ -194,10 +194,12 @@ class ModelMetadata:
                 raise ExportFormatError(f"{source}/{name}.onnx: metadata lacks {PREFIX}{missing}")
             if p["graph"] != name:
                 raise ExportFormatError(f"{source}/{name}.onnx: metadata says graph {p['graph']!r}")
+            # Exports written before ogm.precision existed were all fp32.
+            p.setdefault("precision", "fp32")
             stripped[name] = p
         first_name, first = next(iter(stripped.items()))
         for name, p in stripped.items():
-            for k in model_keys:
+            for k in model_keys + ("precision",):
                 if p[k] != first[k]:
                     raise ExportFormatError(f"{source}: {name}.onnx and {first_name}.onnx disagree "
                                             f"on {PREFIX}{k}")
@@ -254,7 +256,7 @@ class ModelMetadata:
                    farneback=FarnebackParams.from_dict(d["farneback"]),
                    model_config=dict(d["model_config"]),
                    graphs=tuple(GraphSpec.from_dict(g) for g in d["graphs"]),
-                   package_version=d["package_version"], precision=d["precision"],
+                   package_version=d["package_version"], precision=d.get("precision", "fp32"),
                    format_version=d["format_version"],
                    unknown_encoding=d["unknown_encoding"], output_meaning=d["output_meaning"])
 
