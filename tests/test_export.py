@@ -140,3 +140,26 @@ def test_int8_variant_keeps_the_contract_and_stays_close(tmp_path_factory, kitti
     err = np.abs(pq - pf)
     assert err.max() < 0.1 and err.mean() < 0.01, (err.max(), err.mean())
     assert err.max() > 0   # it really is another graph
+
+
+def test_torch_backend_runs_the_same_step_behind_the_same_interface(tmp_path_factory, sample_grids):
+    d = tiny_export(tmp_path_factory, "diff1", "diff")
+    ort_m, torch_m = ExportedModel.load(d), ExportedModel.load(d, backend="torch")
+    x = sample_grids[:, 3]
+    f = np.random.default_rng(1).random((2, 2, 64, 64)).astype(np.float32)
+    a, b = ort_m.step(x, f, ort_m.zero_state(2)), torch_m.step(x, f, torch_m.zero_state(2))
+    np.testing.assert_allclose(a.prob, b.prob, atol=1e-4)
+    np.testing.assert_allclose(a.compensation, b.compensation, atol=1e-4)
+    for k in a.state:
+        np.testing.assert_allclose(a.state[k], b.state[k], atol=1e-4)
+
+
+def test_sessions_are_configured_for_embedding(tmp_path_factory):
+    from ogm_infer.onnx_model import SessionConfig
+
+    m = ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"),
+                           session=SessionConfig(intra_op_threads=2, inter_op_threads=1))
+    so = m.backend.sessions["net"].get_session_options()
+    assert so.intra_op_num_threads == 2 and so.inter_op_num_threads == 1
+    assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert so.graph_optimization_level.name == "ORT_ENABLE_ALL"
