@@ -186,7 +186,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     """Run training; returns a summary (steps, best validation loss, samples per second)."""
     dist_info = setup_distributed()
     try:
-        return _train(cfg, dist_info, resume, progress)
+        summary = _train(cfg, dist_info, resume, progress)
+        if dist_info.world > 1:
+            # Leave together, so no rank tears gloo down under another's last collective.
+            dist.barrier()
+        return summary
     finally:
         if dist_info.world > 1:
             dist.destroy_process_group()

@@ -221,6 +221,10 @@ s = torch.stack([p.detach().sum() for p in net.parameters()])
 both = [torch.zeros_like(s) for _ in range(2)]
 dist.all_gather(both, s)
 assert torch.equal(both[0], both[1]), "ranks diverged: gradients were not averaged"
+# Tear down DDP's reducer before its process group, and leave together: otherwise gloo's
+# threads can be destroyed while still joinable ("terminate called without an active exception").
+del ddp
+dist.barrier()
 dist.destroy_process_group()
 """
 
