@@ -216,6 +216,8 @@ class StreamingPredictor:
 
     def push_grid(self, frame: GridFrame, pose: Pose2D, timestamp: float) -> PushResult:
         """A ready-made grid (in its own sensor frame) instead of a scan."""
+        if not isinstance(frame, GridFrame):
+            raise InvalidGrid(f"push_grid takes a GridFrame, got {type(frame).__name__}")
         return _unwrap(push_batch([(self, frame, pose, timestamp)])[0])
 
     def reset(self) -> None:

@@ -93,6 +93,7 @@ def test_bad_input_raises_typed_errors_and_leaves_the_stream_unchanged(export_di
         (NonMonotonicTimestamp, "not after", lambda: p.push(scans[2], poses[2], ts[1])),
         (PoseJump, "moved", lambda: p.push(scans[2], Pose2D(poses[1].x + 40, poses[1].y, poses[1].yaw), ts[2])),
         (PoseJump, "turned", lambda: p.push(scans[2], Pose2D(poses[1].x, poses[1].y, poses[1].yaw + 1.5), ts[2])),
+        (InvalidGrid, "GridFrame", lambda: p.push_grid(np.zeros((64, 64), bool), poses[2], ts[2])),
         (InvalidGrid, "grid spec", lambda: p.push_grid(GridFrame(np.zeros((32, 32), bool), np.zeros((32, 32), bool)), poses[2], ts[2])),
     ]
     for err, msg, call in bad:
