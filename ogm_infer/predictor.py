@@ -17,7 +17,9 @@ Per scan the stream builds the grid with the model's own preprocessing (``scan_t
   state in training; ``reanchor_every`` re-runs the exact init-phase every so many scans.
 
 Until ``tau_i`` scans have been seen the stream is warming up: a :class:`PushResult` without a
-forecast. Bad input raises a typed :class:`StreamError` and leaves the stream as it was; a gap
+forecast. ``push(..., forecast=False)`` only observes a scan (its grid enters the history; in
+incremental mode the state steps through it) and skips the prediction phase: what a server does
+with the scans a client sent faster than the model runs. Bad input raises a typed :class:`StreamError` and leaves the stream as it was; a gap
 longer than ``max_gap_s`` between scans restarts the stream (``PushResult.reset``).
 """
 
@@ -130,14 +132,15 @@ class Forecast:
 
 @dataclass
 class PushResult:
-    forecast: Forecast | None         # None while warming up
+    forecast: Forecast | None         # None while warming up, or when not asked for
     frames_seen: int                  # scans accepted since the stream (re)started
     reset: bool = False               # this scan restarted the stream
     reason: str | None = None         # why it restarted
+    forecast_requested: bool = True   # False: an observe-only push
 
     @property
     def warming_up(self) -> bool:
-        return self.forecast is None
+        return self.forecast_requested and self.forecast is None
 
 
 @dataclass(frozen=True)
@@ -161,6 +164,7 @@ class _Plan:
     state: dict[str, np.ndarray] | None = None
     since_anchor: int = 0
     result: PushResult | None = None
+    want_forecast: bool = True
 
 
 class StreamingPredictor:
@@ -209,16 +213,19 @@ class StreamingPredictor:
         return self._frames[-1].timestamp if self._frames else None
 
     # --- pushing -------------------------------------------------------------------------------
-    def push(self, points: np.ndarray, pose: Pose2D, timestamp: float) -> PushResult:
+    def push(self, points: np.ndarray, pose: Pose2D, timestamp: float,
+             forecast: bool = True) -> PushResult:
         """One lidar scan (``(N, 4)`` float32 x, y, z, reflectance in the sensor frame), the
-        sensor's pose in the world frame and the scan's time in seconds."""
-        return _unwrap(push_batch([(self, points, pose, timestamp)])[0])
+        sensor's pose in the world frame and the scan's time in seconds. ``forecast=False``
+        observes the scan without running the prediction phase."""
+        return _unwrap(push_batch([(self, points, pose, timestamp, forecast)])[0])
 
-    def push_grid(self, frame: GridFrame, pose: Pose2D, timestamp: float) -> PushResult:
+    def push_grid(self, frame: GridFrame, pose: Pose2D, timestamp: float,
+                  forecast: bool = True) -> PushResult:
         """A ready-made grid (in its own sensor frame) instead of a scan."""
         if not isinstance(frame, GridFrame):
             raise InvalidGrid(f"push_grid takes a GridFrame, got {type(frame).__name__}")
-        return _unwrap(push_batch([(self, frame, pose, timestamp)])[0])
+        return _unwrap(push_batch([(self, frame, pose, timestamp, forecast)])[0])
 
     def reset(self) -> None:
         with self._lock:
@@ -349,11 +356,11 @@ def _forecast(plan: _Plan, pred: Prediction, i: int) -> Forecast:
                     compensation=None if pred.compensation is None else pred.compensation[i])
 
 
-def push_batch(requests: Sequence[tuple[StreamingPredictor, Any, Any, Any]]) -> list[PushResult | StreamError]:
+def push_batch(requests: Sequence[tuple[Any, ...]]) -> list[PushResult | StreamError]:
     """Push one scan (or :class:`GridFrame`) each into several streams of one model, running each
     step of all of them as one batched call. ``requests`` are ``(stream, points_or_grid, pose,
-    timestamp)``; the result for a bad request is its :class:`StreamError` (that stream is left
-    unchanged, the others go on)."""
+    timestamp)`` or ``(..., forecast: bool)``; the result for a bad request is its
+    :class:`StreamError` (that stream is left unchanged, the others go on)."""
     if not requests:
         return []
     streams = [r[0] for r in requests]
@@ -376,23 +383,29 @@ def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]
     m = model.metadata
     results: list[PushResult | StreamError | None] = [None] * len(requests)
     plans: dict[int, _Plan] = {}
-    for i, (stream, data, pose, ts) in enumerate(requests):
+    for i, (stream, data, pose, ts, *want) in enumerate(requests):
         try:
             plans[i] = stream._plan(data, pose, ts)
         except StreamError as e:
             results[i] = e
+            continue
+        plans[i].want_forecast = bool(want[0]) if want else True
     for p in plans.values():
         f = p.frames
-        if p.stream.config.mode == "exact" and len(f) < m.tau_i:
-            continue  # warming up: nothing to run yet
+        if p.stream.config.mode == "exact" and (len(f) < m.tau_i or not p.want_forecast):
+            continue  # warming up, or observe-only: nothing to run
         occ, vis = frames_to_common_frame([x.grid for x in f], [x.pose for x in f], f[-1].pose,
                                           model.spec)
         p.x = (occ & vis).astype(np.float32)
         p.visible = vis
 
-    exact = [i for i, p in plans.items() if len(p.frames) >= m.tau_i and (
-        p.stream.config.mode == "exact" or p.state is None
-        or (p.stream.config.reanchor_every and p.since_anchor + 1 >= p.stream.config.reanchor_every))]
+    def runs_exact(p: _Plan) -> bool:
+        if p.stream.config.mode == "exact":
+            return p.want_forecast
+        every = p.stream.config.reanchor_every
+        return p.state is None or bool(every and p.since_anchor + 1 >= every)
+
+    exact = [i for i, p in plans.items() if len(p.frames) >= m.tau_i and runs_exact(p)]
     incremental = [i for i, p in plans.items()
                    if p.stream.config.mode == "incremental" and i not in exact]
 
@@ -403,7 +416,8 @@ def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]
             if p.stream.config.mode == "incremental":
                 p.state = {k: v[j:j + 1].copy() for k, v in last.state.items()}
                 p.since_anchor = 0
-            p.result = PushResult(_forecast(p, pred, j), p.frames_seen, p.reset, p.reason)
+            fc = _forecast(p, pred, j) if p.want_forecast else None
+            p.result = PushResult(fc, p.frames_seen, p.reset, p.reason, p.want_forecast)
 
     if incremental:
         states, prevs = [], []
@@ -417,18 +431,19 @@ def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]
                 prevs.append(p.x[-2])
         xs = np.stack([plans[i].x[-1] for i in incremental])
         last, _ = observe(model, xs[:, None], _stack(states), prevs)
-        ready = [j for j, i in enumerate(incremental) if len(plans[i].frames) >= m.tau_i]
+        ready = [j for j, i in enumerate(incremental)
+                 if len(plans[i].frames) >= m.tau_i and plans[i].want_forecast]
         pred = predict(model, _take(last, ready), xs[ready]) if ready else None
         for j, i in enumerate(incremental):
             p = plans[i]
             p.state = {k: v[j:j + 1].copy() for k, v in last.state.items()}
             p.since_anchor += 1
             fc = _forecast(p, pred, ready.index(j)) if j in ready else None
-            p.result = PushResult(fc, p.frames_seen, p.reset, p.reason)
+            p.result = PushResult(fc, p.frames_seen, p.reset, p.reason, p.want_forecast)
 
     for i, p in plans.items():
-        if p.result is None:  # exact mode, warming up
-            p.result = PushResult(None, p.frames_seen, p.reset, p.reason)
+        if p.result is None:  # exact mode: warming up or observe-only
+            p.result = PushResult(None, p.frames_seen, p.reset, p.reason, p.want_forecast)
         p.stream._commit(p)
         results[i] = p.result
     return results  # type: ignore[return-value]

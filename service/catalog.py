@@ -107,11 +107,13 @@ class ModelCatalog:
     @staticmethod
     def execute(predictor: rt.StreamingPredictor, scans: list[Scan]) -> list[Any]:
         """Push a stream's batch in order (see :mod:`ogm_service.scheduler`): per scan its
-        PushResult, or the StreamError the runtime raised (which left the stream unchanged)."""
+        PushResult, or the StreamError the runtime raised (which left the stream unchanged).
+        Only the newest scan is forecast; the older ones are observed only."""
         out: list[Any] = []
-        for s in scans:
+        for i, s in enumerate(scans):
             try:
-                out.append(predictor.push(s.points, s.pose, s.timestamp))
+                out.append(predictor.push(s.points, s.pose, s.timestamp,
+                                          forecast=i == len(scans) - 1))
             except rt.StreamError as e:
                 out.append(e)
         return out

@@ -8,9 +8,12 @@
   serialised and never interleave.
 * Latest scan wins: when scans pile up on a stream while its previous batch runs, the next batch
   takes all of them; every scan in it is *observed* (its grid enters the history, and in
-  incremental mode the recurrent state steps through it) but only the newest is *forecast*. The
-  older ones are answered ``superseded`` with no forecast. So a client that outruns the model gets
-  the freshest prediction at the model's pace, and no scan is lost from the history.
+  incremental mode the recurrent state steps through it, ``push(..., forecast=False)``) but only
+  the newest is *forecast*, so the skipped scans cost their grid (and, incrementally, one step),
+  not a prediction phase. The older ones are answered ``superseded`` with no forecast. So a
+  client that outruns the model gets the freshest prediction at the model's pace, and no scan is
+  lost from the history. (Should the newest scan of a batch be rejected, the others were still
+  only observed: they are answered ``superseded`` too.)
 """
 
 from __future__ import annotations
@@ -124,10 +127,9 @@ class InferenceScheduler:
             self._metrics.inference_time.labels(stream.model, stream.mode).observe(elapsed)
             stream.running = []
             self._set_queued(self.queued - len(batch))
-            ok = [i for i, r in enumerate(results) if not isinstance(r, BaseException)]
-            newest = ok[-1] if ok else None
-            for i, (job, res) in enumerate(zip(batch, results)):
-                self._settle(stream, job, res, i != newest, start, elapsed)
+            for job, res in zip(batch, results):
+                superseded = not isinstance(res, BaseException) and not res.forecast_requested
+                self._settle(stream, job, res, superseded, start, elapsed)
 
     def _timed(self, predictor: Any, scans: list[Scan]) -> tuple[float, list[Any], float]:
         # Timed in the worker thread, so that waiting for a free worker counts as queueing.

@@ -76,6 +76,24 @@ def test_exact_mode_is_the_init_phase_rerun_over_the_last_frames(export_dir, sam
     np.testing.assert_array_equal(r.forecast.probs, pred.probs[0])
 
 
+@pytest.mark.parametrize("mode", ["exact", "incremental"])
+def test_observe_only_pushes_keep_the_history_and_skip_the_forecast(export_dir, sample, mode):
+    """A scan pushed with forecast=False enters the history (and, incrementally, the state)
+    exactly as a full push does: the next forecast is the same either way."""
+    frames, poses, ts, _ = sample
+    full = StreamingPredictor.from_export_dir(export_dir, mode=mode)
+    lean = full.new_stream()
+    for i in range(14):
+        want = i in (9, 13)
+        a = full.push_grid(frames[i], poses[i], ts[i])
+        b = lean.push_grid(frames[i], poses[i], ts[i], forecast=want)
+        assert b.frames_seen == a.frames_seen and b.forecast_requested == want
+        if want:
+            np.testing.assert_array_equal(b.forecast.probs, a.forecast.probs)
+        else:
+            assert b.forecast is None and not b.warming_up
+
+
 def test_bad_input_raises_typed_errors_and_leaves_the_stream_unchanged(export_dir, sample):
     frames, poses, ts, scans = sample
     p = StreamingPredictor.from_export_dir(export_dir)
