@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Score what scripts/prepare_training_data.sh and the training runs produced, for docs/results.md:
+# the twelve reduced-scale models (ogm-table) and the default model against the baselines, on
+# the simulated test drives and on the real KITTI sample; and t/f through onnxruntime.
+#
+#   scripts/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/data /work/runs
+set -euo pipefail
+DATA=${1:-/work/data}
+RUNS=${2:-/work/runs}
+HERE=$(cd "$(dirname "$0")" && pwd)
+THREADS=${THREADS:-1}
+
+table=("$RUNS"/table/*/best.pt)
+default=$RUNS/default_diff2_diff/best.pt
+
+# The twelve, at the reduced scale they were trained at (128 x 128 cells of 0.4 m).
+for set in test128 kitti128; do
+    ogm-eval --data "$DATA/$set" --checkpoint "${table[@]}" --baselines --out "$RUNS/eval_table_$set" \
+        --figures 1 --threads "$THREADS" --no-progress
+done
+# The default deployment model at full scale, against persistence and constant velocity.
+for set in test256 kitti256; do
+    ogm-eval --data "$DATA/$set" --checkpoint "$default" --baselines --out "$RUNS/eval_default_$set" \
+        --figures 1 --threads "$THREADS" --no-progress
+done
+
+# t/f through onnxruntime, one thread, on the same CPU.
+exports=()
+for ck in "${table[@]}"; do
+    name=$(basename "$(dirname "$ck")")
+    ogm-export "$ck" --out "$RUNS/exports/$name" >/dev/null
+    exports+=("$RUNS/exports/$name")
+done
+python "$HERE/time_onnx.py" --data "$DATA/test128" --threads 1 "${exports[@]}" > "$RUNS/onnx_times_table.jsonl"
+ogm-export "$default" --out "$RUNS/exports/default" >/dev/null
+python "$HERE/time_onnx.py" --data "$DATA/test256" --threads 1 "$RUNS/exports/default" > "$RUNS/onnx_times_default.jsonl"
