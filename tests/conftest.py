@@ -27,3 +27,16 @@ def kitti_root() -> Path:
     if not drive.is_dir():
         pytest.fail(f"KITTI sample not found at {drive} (set OGM_KITTI_ROOT to its kitti_raw folder)")
     return root
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread: on shared 2-core machines, OpenMP threads competing with other
+    processes slow small ops down many times over. Imported here lazily, since the runtime's
+    tests must run without torch."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -15,14 +15,7 @@ from ogm_models.losses import (MS_SSIM_WEIGHTS, LossConfig, balanced_bce, max_sc
 C1, C2 = 0.01 ** 2, 0.03 ** 2
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on shared 2-core machines, OpenMP threads competing with other
-    processes slow these small ops down many times over."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def gauss(size=11, sigma=1.5):

@@ -18,14 +18,7 @@ FEATURES = ("none", "farneback", "diff")
 ALL = list(itertools.product(KINDS, FEATURES))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on shared 2-core machines, OpenMP threads competing with other
-    processes slow these small ops down many times over."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny(kind: str, features: str, **kw) -> ModelConfig:

@@ -4,7 +4,6 @@ with known geometry and on the real KITTI sample."""
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest

@@ -24,14 +24,7 @@ from ogm_models.train import TrainConfig, main
 SIZE, T = 32, 8
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on shared 2-core machines, OpenMP threads competing with other
-    processes slow these small ops down many times over."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def box_segment(start: int, size: int = SIZE, length: int = T) -> dict[str, np.ndarray]:

@@ -19,7 +19,8 @@ import numpy as np
 from ..kitti import KittiCalib
 from .agents import Agent, TrafficConfig, plan_traffic, shapes_at
 from .ego import EgoConfig, EgoTrack, max_distance, plan_ego
-from .kitti_writer import DriveWriter, TrackletRecord, kitti_T_velo_imu, oxts_packets
+from ..tracklets import Tracklet
+from .kitti_writer import DriveWriter, kitti_T_velo_imu, oxts_packets
 from .lidar import Lidar, LidarConfig
 from .primitives import BoxSet, CylinderSet
 from .roads import RoadConfig, RoadNetwork, build_network
@@ -220,9 +221,9 @@ def _occlusion_code(by_x: np.ndarray, pose: np.ndarray, a: Agent) -> int:
 
 
 def _tracklet(a: Agent, poses: np.ndarray, occ: np.ndarray,
-              fov: tuple[float, float] | None) -> TrackletRecord:
+              fov: tuple[float, float] | None) -> Tracklet:
     first = int(np.flatnonzero(a.present)[0])
-    return TrackletRecord(a.label, a.height, a.width, a.length, first, poses,
+    return Tracklet(a.label, a.height, a.width, a.length, first, poses,
                           _truncation_codes(a, poses, fov), occ)
 
 

@@ -16,13 +16,13 @@ the unit measures them) and angular rates come from finite differences of the IM
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from xml.sax.saxutils import escape
 
 import numpy as np
 
+from ..tracklets import Tracklet
 from .ego import rpy_from_matrix
 from .kitti_calib import CALIB_CAM_TO_CAM, CALIB_IMU_TO_VELO, CALIB_VELO_TO_CAM, OXTS_DATAFORMAT
 
@@ -103,22 +103,7 @@ def _oxts_line(p: np.ndarray) -> str:
     return " ".join(head + body + tail) + "\n"
 
 
-@dataclass(frozen=True)
-class TrackletRecord:
-    """One object over frames ``first_frame ..``: ``poses (M, 6)`` tx ty tz rx ry rz in each
-    frame's Velodyne frame (bottom-face centre), KITTI truncation and occlusion codes."""
-
-    object_type: str
-    height: float
-    width: float
-    length: float
-    first_frame: int
-    poses: np.ndarray
-    truncation: np.ndarray
-    occlusion: np.ndarray
-
-
-def tracklets_xml(records: list[TrackletRecord]) -> str:
+def tracklets_xml(records: list[Tracklet]) -> str:
     """The devkit's boost-serialisation XML (class ids on the first item of each kind only)."""
     out = ['<?xml version="1.0" encoding="UTF-8" standalone="yes" ?>',
            "<!DOCTYPE boost_serialization>",
@@ -167,7 +152,7 @@ class DriveWriter:
         np.ascontiguousarray(points, dtype="<f4").tofile(self.velo / "data" / f"{frame:010d}.bin")
 
     def finish(self, frame_times: np.ndarray, half_turn: float, packets: np.ndarray,
-               tracklets: list[TrackletRecord]) -> None:
+               tracklets: list[Tracklet]) -> None:
         write_timestamps(self.velo / "timestamps.txt", frame_times)
         write_timestamps(self.velo / "timestamps_start.txt", frame_times - half_turn)
         write_timestamps(self.velo / "timestamps_end.txt", frame_times + half_turn)
