@@ -24,8 +24,10 @@ target frame ``k`` let ``o_k`` be its occupancy (``ogm``), ``v_k`` its visibilit
 * **%TP** = ``100 TP / (TP + FN)`` and **%TN** = ``100 TN / (TN + FP)``, the confusion counts taken
   over the region's cells with ``t_k`` as the truth.
 * **S100** = ``100 x`` the mean of the SSIM map over the region's cells. The SSIM map is computed
-  once per frame between ``p * v_k`` and ``t_k`` (probabilities, not thresholded; invisible cells
-  set to 0 in both images so they agree there) with the standard constants of Wang et al. 2004:
+  once per frame between the thresholded prediction ``(p >= 0.5) & v_k`` and ``t_k`` (like %TP
+  and %TN it scores the predicted grid; how good the probabilities themselves are is what NLL,
+  Brier and the reliability diagram measure; invisible cells set to 0 in both images so they
+  agree there) with the standard constants of Wang et al. 2004:
   Gaussian window 11 x 11, sigma 1.5, ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2``, data range
   ``L = 1``; local statistics use reflected borders (``cv2.BORDER_REFLECT``, scipy's "reflect") so
   the map covers every cell. Unlike the paper, which masks both images with the tracklet boxes and
@@ -269,7 +271,7 @@ def evaluate_predictions(probs: np.ndarray, segment: Any, config: MetricsConfig 
         truth = ogm[i] & v
         p = probs[f].astype(np.float64)
         pred = p >= config.threshold
-        ssim = ssim_map(p * v, truth.astype(np.float64), config)
+        ssim = ssim_map((pred & v).astype(np.float64), truth.astype(np.float64), config)
         nll = log_loss(p, truth, config.prob_eps)
         sq = (p - truth) ** 2
         masks = (v,

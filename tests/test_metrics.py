@@ -147,8 +147,8 @@ def test_evaluate_predictions_counts_regions_and_frames_by_hand():
     np.testing.assert_array_equal(c.counts[:, d, tp], [1, 0, 0])
     np.testing.assert_array_equal(c.counts[:, d, fp], [0, 1, 1])
     np.testing.assert_array_equal(c.counts[:, d, fn], [0, 1, 1])
-    # SSIM sums are the SSIM map of (p * visible, truth) summed over each region
-    s_map = ssim_map(probs[1] * visible[2], (ogm[2] & visible[2]).astype(float))
+    # SSIM sums are the SSIM map of (thresholded prediction & visible, truth) summed over each region
+    s_map = ssim_map(((probs[1] >= 0.5) & visible[2]).astype(float), (ogm[2] & visible[2]).astype(float))
     assert c.counts[1, a, FIELDS.index("ssim_sum")] == pytest.approx(s_map[visible[2]].sum())
     assert c.counts[1, o, FIELDS.index("ssim_sum")] == pytest.approx(s_map[4:7, 4:8].sum())
 
@@ -245,3 +245,19 @@ def test_config_round_trip_and_validation():
         MetricsConfig(ssim_window=10)
     with pytest.raises(ValueError, match="confidence"):
         MetricsConfig(confidence=1.0)
+
+
+def test_s100_scores_the_thresholded_grid_and_nll_the_probabilities():
+    """S100 (like %TP and %TN) is a measure of the predicted grid: probabilities on the same side
+    of 0.5 score the same S100, while NLL and Brier tell them apart."""
+    T, H, W = 3, 24, 24
+    ogm = np.zeros((T, H, W), np.uint8)
+    ogm[:, 8:12, 8:12] = 1
+    seg = {"ogm": ogm, "visible": np.ones((T, H, W), bool), "t0_index": 0}
+    sharp = np.where(ogm[1:] > 0, 0.99, 0.01)
+    soft = np.where(ogm[1:] > 0, 0.6, 0.4)
+    a = summarize([evaluate_predictions(sharp, seg)], MetricsConfig(bootstrap_resamples=10))
+    b = summarize([evaluate_predictions(soft, seg)], MetricsConfig(bootstrap_resamples=10))
+    ra, rb = a["regions"]["all"]["whole"], b["regions"]["all"]["whole"]
+    assert ra["s100"]["value"] == pytest.approx(100.0) == pytest.approx(rb["s100"]["value"])
+    assert ra["nll"]["value"] < rb["nll"]["value"] and ra["brier"]["value"] < rb["brier"]["value"]
