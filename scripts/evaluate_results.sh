@@ -4,27 +4,43 @@
 # the simulated test drives and on the real KITTI sample; and t/f through onnxruntime.
 #
 #   scripts/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/data /work/runs
+#   PARTS=table scripts/evaluate_results.sh                 # only the twelve (or PARTS=default)
 set -euo pipefail
 DATA=${1:-/work/data}
 RUNS=${2:-/work/runs}
 HERE=$(cd "$(dirname "$0")" && pwd)
 THREADS=${THREADS:-1}
 
-table=("$RUNS"/table/*/best.pt)
+PARTS=${PARTS:-"table default"}
+# Only runs that reached the declared budget enter the table.
+mapfile -t table < <(python -c "
+import sys, json
+from pathlib import Path
+from ogm_models.table import finished
+root = Path(sys.argv[1])
+steps = json.loads((root / 'budget.json').read_text())['steps']
+print('\n'.join(str(r / 'best.pt') for r in sorted(root.iterdir()) if r.is_dir() and finished(r, steps)))
+" "$RUNS/table")
 default=$RUNS/default_diff2_diff/best.pt
 
+if [[ $PARTS == *table* ]]; then
 # The twelve, at the reduced scale they were trained at (128 x 128 cells of 0.4 m).
 for set in test128 kitti128; do
     ogm-eval --data "$DATA/$set" --checkpoint "${table[@]}" --baselines --out "$RUNS/eval_table_$set" \
         --figures 1 --threads "$THREADS" --no-progress
 done
+fi
+if [[ $PARTS == *default* ]]; then
 # The default deployment model at full scale, against persistence and constant velocity.
 for set in test256 kitti256; do
     ogm-eval --data "$DATA/$set" --checkpoint "$default" --baselines --out "$RUNS/eval_default_$set" \
         --figures 1 --threads "$THREADS" --no-progress
 done
 
+fi
+
 # t/f through onnxruntime, one thread, on the same CPU.
+if [[ $PARTS == *table* ]]; then
 exports=()
 for ck in "${table[@]}"; do
     name=$(basename "$(dirname "$ck")")
@@ -32,5 +48,8 @@ for ck in "${table[@]}"; do
     exports+=("$RUNS/exports/$name")
 done
 python "$HERE/time_onnx.py" --data "$DATA/test128" --threads 1 "${exports[@]}" > "$RUNS/onnx_times_table.jsonl"
+fi
+if [[ $PARTS == *default* ]]; then
 ogm-export "$default" --out "$RUNS/exports/default" >/dev/null
 python "$HERE/time_onnx.py" --data "$DATA/test256" --threads 1 "$RUNS/exports/default" > "$RUNS/onnx_times_default.jsonl"
+fi
