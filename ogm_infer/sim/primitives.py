@@ -21,15 +21,41 @@ MATERIAL_VEHICLE = 6
 MATERIAL_PERSON = 7
 
 
-def _concat(cls, parts):
-    parts = [p for p in parts if len(p)]
-    if not parts:
-        return cls.empty()
-    return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)})
+class _ColumnSet:
+    """Column-per-attribute sets of shapes: construction, concatenation and selection shared by
+    :class:`BoxSet` and :class:`CylinderSet` (their fields end with ``material``, an int code)."""
+
+    def __len__(self) -> int:
+        return len(self.cx)
+
+    @classmethod
+    def empty(cls):
+        return cls(**{f.name: np.zeros(0, dtype=np.int64 if f.name == "material" else np.float64)
+                      for f in fields(cls)})
+
+    @classmethod
+    def concat(cls, parts: list):
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return cls.empty()
+        return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)})
+
+    @classmethod
+    def of(cls, rows: list[tuple]):
+        """From rows of the fields' values, in field order."""
+        if not rows:
+            return cls.empty()
+        a = np.array(rows, dtype=np.float64)
+        cols = {f.name: a[:, i] for i, f in enumerate(fields(cls))}
+        cols["material"] = cols["material"].astype(np.int64)
+        return cls(**cols)
+
+    def subset(self, mask: np.ndarray):
+        return type(self)(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
 
 
 @dataclass(frozen=True, eq=False)
-class BoxSet:
+class BoxSet(_ColumnSet):
     """Boxes centred at ``(cx, cy)`` with yaw ``yaw``, ``length`` along their own x axis and
     ``width`` along y, spanning heights ``z0 .. z1`` in the world frame."""
 
@@ -43,31 +69,6 @@ class BoxSet:
     porosity: np.ndarray
     reflectance: np.ndarray
     material: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.cx)
-
-    @classmethod
-    def empty(cls) -> "BoxSet":
-        return cls(**{f.name: np.zeros(0, dtype=np.int64 if f.name == "material" else np.float64)
-                      for f in fields(cls)})
-
-    @classmethod
-    def concat(cls, parts: list["BoxSet"]) -> "BoxSet":
-        return _concat(cls, parts)
-
-    @classmethod
-    def of(cls, rows: list[tuple]) -> "BoxSet":
-        """From ``(cx, cy, yaw, length, width, z0, z1, porosity, reflectance, material)`` rows."""
-        if not rows:
-            return cls.empty()
-        a = np.array(rows, dtype=np.float64)
-        cols = {f.name: a[:, i] for i, f in enumerate(fields(cls))}
-        cols["material"] = cols["material"].astype(np.int64)
-        return cls(**cols)
-
-    def subset(self, mask: np.ndarray) -> "BoxSet":
-        return BoxSet(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
 
     def corners(self) -> np.ndarray:
         """``(n, 4, 2)`` footprint corners."""
@@ -90,7 +91,7 @@ class BoxSet:
 
 
 @dataclass(frozen=True, eq=False)
-class CylinderSet:
+class CylinderSet(_ColumnSet):
     """Upright cylinders of ``radius`` centred at ``(cx, cy)`` spanning heights ``z0 .. z1``."""
 
     cx: np.ndarray
@@ -101,28 +102,3 @@ class CylinderSet:
     porosity: np.ndarray
     reflectance: np.ndarray
     material: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.cx)
-
-    @classmethod
-    def empty(cls) -> "CylinderSet":
-        return cls(**{f.name: np.zeros(0, dtype=np.int64 if f.name == "material" else np.float64)
-                      for f in fields(cls)})
-
-    @classmethod
-    def concat(cls, parts: list["CylinderSet"]) -> "CylinderSet":
-        return _concat(cls, parts)
-
-    @classmethod
-    def of(cls, rows: list[tuple]) -> "CylinderSet":
-        """From ``(cx, cy, radius, z0, z1, porosity, reflectance, material)`` rows."""
-        if not rows:
-            return cls.empty()
-        a = np.array(rows, dtype=np.float64)
-        cols = {f.name: a[:, i] for i, f in enumerate(fields(cls))}
-        cols["material"] = cols["material"].astype(np.int64)
-        return cls(**cols)
-
-    def subset(self, mask: np.ndarray) -> "CylinderSet":
-        return CylinderSet(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
