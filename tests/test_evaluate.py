@@ -124,7 +124,8 @@ def test_ogm_eval_scores_checkpoints_on_objects_masks(tmp_path):
             for horizon in ("whole", "prediction"):
                 s = r["summary"]["regions"][region][horizon]
                 assert s["cells"] > 0
-                assert 0.0 <= s["tn"]["value"] <= 100.0 and 0.0 <= s["s100"]["value"] <= 100.0
+                # SSIM lies in [-1, 1]: an untrained model's grid can score below zero
+                assert 0.0 <= s["tn"]["value"] <= 100.0 and -100.0 <= s["s100"]["value"] <= 100.0
     table = (out / "table.md").read_text()
     assert "| Diff.2 | Ext2 |" in table and "| ED | Base |" in table
     assert "Objects only, whole seq." in table and "## Dynamic cells" in table
