@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import ogm_infer
+from ogm_infer.calibration import Calibration, CalibrationError
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
 from ogm_infer.onnx_model import ModelMetadata
@@ -66,6 +67,13 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
     if spec.shape != (cfg.grid_rows, cfg.grid_cols):
         raise ExportError(f"{source}: grid spec {spec.shape} differs from the model's "
                           f"{cfg.grid_rows}x{cfg.grid_cols}")
+    try:  # ogm-calibrate's per-step Platt scaling, fitted on validation drives
+        calibration = Calibration.from_dict(meta["calibration"]) if "calibration" in meta else None
+    except CalibrationError as e:
+        raise ExportError(f"{source}: bad calibration metadata: {e}") from None
+    if calibration is not None and calibration.steps != cfg.tau_p:
+        raise ExportError(f"{source}: the calibration has {calibration.steps} steps, the model "
+                          f"predicts {cfg.tau_p}")
     if dt is None:
         dt = float(meta.get("dt", DEFAULT_DT))
         origin["dt"] = "metadata" if "dt" in meta else f"default {DEFAULT_DT} s (KITTI 10 Hz)"
@@ -77,5 +85,5 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
         tau_i=cfg.tau_i, tau_p=cfg.tau_p, dt=float(dt), grid_spec=spec,
         preprocess=preprocess.to_dict(), farneback=farneback,
         model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
-        package_version=ogm_infer.__version__)
+        package_version=ogm_infer.__version__, calibration=calibration)
     return md, {"checkpoint": source, "step": ckpt.step, "origin": origin}

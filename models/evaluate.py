@@ -41,6 +41,7 @@ import torch
 from tqdm import tqdm
 
 from ogm_infer.baselines import constant_velocity, persistence
+from ogm_infer.calibration import Calibration
 from ogm_infer.features import FarnebackParams
 from ogm_infer.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
                                bootstrap_mean, evaluate_predictions, summarize)
@@ -131,8 +132,10 @@ class Predictor:
 
 # --- predictors -------------------------------------------------------------------------------
 
-def model_predictor(path: str, info: DatasetInfo, device: torch.device,
-                    allow_mismatch: bool) -> Predictor:
+def model_predictors(path: str, info: DatasetInfo, device: torch.device,
+                     allow_mismatch: bool) -> list[Predictor]:
+    """The checkpoint's model; and, when ``ogm-calibrate`` gave it a calibration, the same
+    rollout with calibrated probabilities as a second row (run once, scored twice)."""
     ck = load_checkpoint(path, map_location=device)
     for key in PREPROCESSING_KEYS:
         trained, scored = ck.metadata.get(key), info.manifest.get(key)
@@ -157,8 +160,29 @@ def model_predictor(path: str, info: DatasetInfo, device: torch.device,
         return Prediction(out.probs[0].cpu().numpy(), comp, seconds)
 
     model_name, cfg_name = ck.config.name.split(" ")
-    return Predictor(name=ck.config.name, model=model_name, cfg=cfg_name, kind="model", run=run,
-                     source=str(path), config={"model": ck.config.to_dict(), "step": ck.step})
+    config = {"model": ck.config.to_dict(), "step": ck.step}
+    raw = Predictor(name=ck.config.name, model=model_name, cfg=cfg_name, kind="model", run=run,
+                    source=str(path), config=config)
+    if "calibration" not in ck.metadata:
+        return [raw]
+    cal = Calibration.from_dict(ck.metadata["calibration"])
+    last: dict[str, Any] = {}
+
+    def run_once(grids: np.ndarray, t0_index: int) -> Prediction:
+        if last.get("grids") is not grids or last.get("t0") != t0_index:
+            last.update(grids=grids, t0=t0_index, pred=run(grids, t0_index))
+        return last["pred"]
+
+    def run_calibrated(grids: np.ndarray, t0_index: int) -> Prediction:
+        pred = run_once(grids, t0_index)
+        start = time.perf_counter()
+        probs = cal.apply_rollout(pred.probs, t0_index)
+        return Prediction(probs, pred.compensation, pred.seconds + time.perf_counter() - start)
+
+    raw.run = run_once
+    return [raw, Predictor(name=f"{ck.config.name} calibrated", model=model_name,
+                           cfg=f"{cfg_name} cal.", kind="model", run=run_calibrated,
+                           source=str(path), config={**config, "calibration": cal.to_dict()})]
 
 
 def _baseline(fn: Callable[[np.ndarray, int], np.ndarray]) -> Callable[[np.ndarray, int], Prediction]:
@@ -351,8 +375,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         records = records[:cfg.limit]
     if not records:
         raise EvaluationError(f"no segments to evaluate in {info.root}")
-    predictors = [model_predictor(c, info, device, cfg.allow_preprocessing_mismatch)
-                  for c in cfg.checkpoints]
+    predictors = [p for c in cfg.checkpoints
+                  for p in model_predictors(c, info, device, cfg.allow_preprocessing_mismatch)]
     if cfg.baselines:
         predictors += baseline_predictors(info.farneback)
     _unique_names(predictors)

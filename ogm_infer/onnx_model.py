@@ -22,6 +22,8 @@ ogm.model_config       the training-side ``ModelConfig.to_dict()`` (JSON), for p
 ogm.unknown_encoding   how unknown cells are fed to the model (:data:`UNKNOWN_ENCODING`)
 ogm.output_meaning     what ``prob`` / ``compensation`` mean (:data:`OUTPUT_MEANING`)
 ogm.precision          ``fp32``, or ``int8`` (convolutions quantised, QDQ, calibrated)
+ogm.calibration        ``Calibration.to_dict()`` (JSON) mapping ``prob`` to calibrated
+                       probabilities per forecast step, or empty: none (optional key)
 ogm.graphs             the graphs of the model, comma-joined, in execution order
 ogm.graph              this graph's name
 ogm.inputs/outputs     this graph's tensor names in order, comma-joined
@@ -43,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from .calibration import Calibration
 from .features import KINDS, FarnebackParams
 from .geometry import GridSpec
 
@@ -118,6 +121,7 @@ class ModelMetadata:
     graphs: tuple[GraphSpec, ...]
     package_version: str
     precision: str = "fp32"
+    calibration: Calibration | None = None
     format_version: str = FORMAT_VERSION
     unknown_encoding: str = UNKNOWN_ENCODING
     output_meaning: str = OUTPUT_MEANING
@@ -133,6 +137,9 @@ class ModelMetadata:
             raise ExportFormatError(f"feedback {self.feedback!r} is not one of {FEEDBACKS}")
         if self.tau_i < 1 or self.tau_p < 1 or not self.dt > 0:
             raise ExportFormatError(f"bad timing tau_i={self.tau_i} tau_p={self.tau_p} dt={self.dt}")
+        if self.calibration is not None and self.calibration.steps != self.tau_p:
+            raise ExportFormatError(f"the calibration has {self.calibration.steps} steps, the model "
+                                    f"predicts {self.tau_p}")
         expected = ("diff_learner", "classifier") if self.is_diff else ("net",)
         if tuple(g.name for g in self.graphs) != expected:
             raise ExportFormatError(f"a {self.model_kind} model has graphs {expected}, "
@@ -168,6 +175,8 @@ class ModelMetadata:
             "unknown_encoding": self.unknown_encoding,
             "output_meaning": self.output_meaning,
             "precision": self.precision,
+            "calibration": ("" if self.calibration is None
+                            else json.dumps(self.calibration.to_dict(), sort_keys=True)),
             "graphs": ",".join(x.name for x in self.graphs),
             "graph": g.name,
             "inputs": ",".join(g.inputs),
@@ -196,10 +205,11 @@ class ModelMetadata:
                 raise ExportFormatError(f"{source}/{name}.onnx: metadata says graph {p['graph']!r}")
             # Exports written before ogm.precision existed were all fp32.
             p.setdefault("precision", "fp32")
+            p.setdefault("calibration", "")
             stripped[name] = p
         first_name, first = next(iter(stripped.items()))
         for name, p in stripped.items():
-            for k in model_keys + ("precision",):
+            for k in model_keys + ("precision", "calibration"):
                 if p[k] != first[k]:
                     raise ExportFormatError(f"{source}: {name}.onnx and {first_name}.onnx disagree "
                                             f"on {PREFIX}{k}")
@@ -232,7 +242,10 @@ class ModelMetadata:
                        farneback=FarnebackParams.from_dict(json.loads(first["farneback"])),
                        model_config=json.loads(first["model_config"]), graphs=tuple(graphs),
                        package_version=first["package_version"],
-                       precision=first["precision"], format_version=first["format_version"],
+                       precision=first["precision"],
+                       calibration=(Calibration.from_dict(json.loads(first["calibration"]))
+                                    if first["calibration"] else None),
+                       format_version=first["format_version"],
                        unknown_encoding=first["unknown_encoding"],
                        output_meaning=first["output_meaning"])
         except (KeyError, ValueError, TypeError) as e:
@@ -246,6 +259,7 @@ class ModelMetadata:
         d["grid_spec"] = self.grid_spec.to_dict()
         d["farneback"] = self.farneback.to_dict()
         d["graphs"] = [g.to_dict() for g in self.graphs]
+        d["calibration"] = None if self.calibration is None else self.calibration.to_dict()
         return d
 
     @classmethod
@@ -257,6 +271,8 @@ class ModelMetadata:
                    model_config=dict(d["model_config"]),
                    graphs=tuple(GraphSpec.from_dict(g) for g in d["graphs"]),
                    package_version=d["package_version"], precision=d.get("precision", "fp32"),
+                   calibration=(None if d.get("calibration") is None
+                                else Calibration.from_dict(d["calibration"])),
                    format_version=d["format_version"],
                    unknown_encoding=d["unknown_encoding"], output_meaning=d["output_meaning"])
 

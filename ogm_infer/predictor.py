@@ -112,12 +112,17 @@ class Forecast:
     """``tau_p`` predicted grids in the ego frame at time ``t0`` (the latest scan).
 
     ``probs[k]`` is the occupancy probability at ``timestamps[k] = t0_timestamp + (k + 1) dt``
-    with ``dt`` the measured scan period. ``no_evidence`` marks cells never visible in any of the
-    observed grids (outside the field of view, occluded throughout, beyond range): their
-    probabilities are the model's prior, not a measurement (ROS -1).
+    with ``dt`` the measured scan period: calibrated on validation drives when the model carries
+    a calibration (``calibrated``), else the model's output. ``raw_probs`` is always the model's
+    output, trained class-balanced as in the paper: thresholded at 0.5 it is the paper's decision
+    (its %TP/%TN), but it over-states occupancy as a probability. ``no_evidence`` marks cells
+    never visible in any of the observed grids (outside the field of view, occluded throughout,
+    beyond range): their probabilities are the model's prior, not a measurement (ROS -1).
     """
 
     probs: np.ndarray                 # (tau_p, H, W) float32
+    raw_probs: np.ndarray             # (tau_p, H, W) float32, the model's output
+    calibrated: bool
     no_evidence: np.ndarray           # (H, W) bool
     t0_pose: Pose2D
     t0_timestamp: float
@@ -349,7 +354,10 @@ def _forecast(plan: _Plan, pred: Prediction, i: int) -> Forecast:
     f = plan.frames[-m.tau_i:]
     t0 = f[-1].timestamp
     dt = float(np.median(np.diff([x.timestamp for x in f]))) if len(f) > 1 else m.dt
-    return Forecast(probs=pred.probs[i], no_evidence=~plan.visible[-m.tau_i:].any(axis=0),
+    raw = pred.probs[i]
+    probs = raw if m.calibration is None else m.calibration.apply(raw)
+    return Forecast(probs=probs, raw_probs=raw, calibrated=m.calibration is not None,
+                    no_evidence=~plan.visible[-m.tau_i:].any(axis=0),
                     t0_pose=f[-1].pose, t0_timestamp=t0,
                     timestamps=t0 + dt * np.arange(1, m.tau_p + 1),
                     spec=plan.stream.spec,

@@ -316,9 +316,7 @@ def _encode(s: Stream, scan: codec.Scan, out: Outcome, media: str) -> Response:
     if media == codec.BINARY:
         tensors = []
         if fc is not None:
-            doc["forecast"] = {"frame": codec.forecast_frame(fc, s.frame_id),
-                               "grid": fc.spec.to_dict(),
-                               "timestamps": [float(t) for t in fc.timestamps]}
+            doc["forecast"] = codec.forecast_header(fc, s.frame_id)
             tensors = codec.forecast_tensors(fc)
         else:
             doc["forecast"] = None

@@ -207,9 +207,13 @@ def _b64(a: np.ndarray) -> str:
     return base64.b64encode(np.ascontiguousarray(a).tobytes()).decode("ascii")
 
 
-def forecast_frame(fc: Any, frame_id: str) -> dict[str, Any]:
-    return {"frame_id": frame_id, "t0_pose": pose_dict(fc.t0_pose),
-            "t0_timestamp": float(fc.t0_timestamp)}
+def forecast_header(fc: Any, frame_id: str) -> dict[str, Any]:
+    """What every form of a forecast carries besides its grids."""
+    return {"frame": {"frame_id": frame_id, "t0_pose": pose_dict(fc.t0_pose),
+                      "t0_timestamp": float(fc.t0_timestamp)},
+            "grid": fc.spec.to_dict(),
+            "timestamps": [float(t) for t in fc.timestamps],
+            "calibrated": bool(fc.calibrated)}
 
 
 def forecast_json(fc: Any, frame_id: str) -> dict[str, Any]:
@@ -217,9 +221,7 @@ def forecast_json(fc: Any, frame_id: str) -> dict[str, Any]:
     probs = np.asarray(fc.probs)
     mask = np.asarray(fc.no_evidence, dtype=bool)
     return {
-        "frame": forecast_frame(fc, frame_id),
-        "grid": fc.spec.to_dict(),
-        "timestamps": [float(t) for t in fc.timestamps],
+        **forecast_header(fc, frame_id),
         "probs": {"encoding": "uint8", "scale": 1.0 / 255.0, "shape": list(probs.shape),
                   "order": "C", "data": _b64(quantise(probs))},
         "no_evidence": {"encoding": "packbits", "bitorder": "big", "shape": list(mask.shape),
@@ -243,9 +245,7 @@ def forecast_ros(fc: Any, frame_id: str) -> dict[str, Any]:
     stamp = ros_stamp(float(fc.t0_timestamp))
     info = {"map_load_time": stamp, **spec.ros_map_metadata()}
     return {
-        "frame": forecast_frame(fc, frame_id),
-        "grid": spec.to_dict(),
-        "timestamps": [float(t) for t in fc.timestamps],
+        **forecast_header(fc, frame_id),
         "grids": [{"header": {"stamp": stamp, "frame_id": frame_id}, "info": info,
                    "data": step.reshape(-1).tolist()} for step in occ],
     }

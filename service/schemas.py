@@ -100,10 +100,15 @@ class PackedMask(BaseModel):
                       "true = no evidence (never observed by any scan of the history)")
 
 
+CALIBRATED = ("true: probs are calibrated on validation drives (the model carries a calibration); "
+              "false: they are the model's class-balanced output, which over-states occupancy")
+
+
 class Forecast(BaseModel):
     frame: Frame
     grid: GridGeometry
     timestamps: list[float] = Field(description="[tau_p] time of each predicted step")
+    calibrated: bool = Field(description=CALIBRATED)
     probs: QuantisedProbs = Field(description="Occupancy probability per predicted step")
     no_evidence: PackedMask
 
@@ -175,6 +180,7 @@ class RosForecast(BaseModel):
     frame: Frame
     grid: GridGeometry
     timestamps: list[float]
+    calibrated: bool = Field(description=CALIBRATED)
     grids: list[RosOccupancyGrid] = Field(description="[tau_p] one grid per predicted step")
 
 

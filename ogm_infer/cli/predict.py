@@ -18,6 +18,10 @@ with :func:`ogm_infer.metrics.evaluate_predictions`, and so is the persistence b
 same observed grids. A forecast is not scored when a scan in its window was rejected, the stream
 restarted inside it, or the future scans are not ``dt`` apart (the forecast's own timestamps).
 
+The model's raw output (``Forecast.raw_probs``, the paper's class-balanced decision at 0.5) is
+what gets scored and drawn; a calibrated model's returned probabilities (``Forecast.probs``) are
+scored too, for their NLL, Brier score and ECE (``calibration`` in the report).
+
 Writes ``OUT/metrics.json`` (:func:`ogm_infer.metrics.summarize` of the model and of persistence:
 pooled measures over the ``tau_P`` steps with bootstrap intervals over forecasts, per-step values;
 latency per scan), ``OUT/forecast_<frame>.png`` for ``--images`` evenly spaced ``t0`` and prints one
@@ -146,6 +150,7 @@ class Replay:
     forecasts: int = 0
     scored: list[SegmentCounts] = field(default_factory=list)
     baseline_scored: list[SegmentCounts] = field(default_factory=list)
+    calibrated_scored: list[SegmentCounts] = field(default_factory=list)
     unscored: dict[str, int] = field(default_factory=dict)
     rejected: list[dict[str, Any]] = field(default_factory=list)
     resets: list[dict[str, Any]] = field(default_factory=list)
@@ -217,10 +222,12 @@ def replay(drive: KittiDrive, predictor: StreamingPredictor, num_frames: int,
         segment = build_segment(grids, start, length, tau_i - 1)
         observed = segment["ogm"][:tau_i].astype(np.float32)
         baseline = persistence(observed, tau_p)[tau_i - 1:]
-        model_counts = evaluate_predictions(fc.probs, segment, metrics)
+        model_counts = evaluate_predictions(fc.raw_probs, segment, metrics)
         baseline_counts = evaluate_predictions(baseline, segment, metrics)
         out.scored.append(model_counts)
         out.baseline_scored.append(baseline_counts)
+        if fc.calibrated:
+            out.calibrated_scored.append(evaluate_predictions(fc.probs, segment, metrics))
         if i in picture_at:
             out.pictures.append(ScoredForecast(i, fc, segment, baseline, model_counts,
                                                baseline_counts))
@@ -292,6 +299,14 @@ def report(run: Replay, drive: KittiDrive, source: str, predictor: StreamingPred
         doc["comparison"] = compare(model, baseline)
         doc["model_metrics"] = model
         doc["persistence_metrics"] = baseline
+    if run.calibrated_scored:
+        cal = summarize(run.calibrated_scored, metrics)
+        doc["calibrated_model_metrics"] = cal
+        doc["calibration"] = {
+            region: {name: {"raw": doc["model_metrics"]["regions"][region]["prediction"][name],
+                            "calibrated": cal["regions"][region]["prediction"][name]}
+                     for name in ("nll", "brier", "ece")}
+            for region in doc["comparison"]}
     return doc
 
 
@@ -316,6 +331,9 @@ def summary_line(doc: dict[str, Any], out_dir: Path) -> str:
         tp = cmp["objects"]["tp"]
         parts.append(f"objects %TP model {fmt(tp['model']['value'])} vs persistence "
                      f"{fmt(tp['persistence']['value'])}")
+    if "calibration" in doc:
+        ece = doc["calibration"]["all"]["ece"]
+        parts.append(f"ECE raw {ece['raw']['value']:.3f} -> calibrated {ece['calibrated']['value']:.3f}")
     if lat["n"]:
         parts.append(f"latency median {lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms per scan")
     parts.append(f"-> {out_dir}")
@@ -330,7 +348,7 @@ def draw(run: Replay, out_dir: Path, gif: bool) -> list[Path]:
         tau_i = int(seg["t0_index"]) + 1
         title = (f"t0 = frame {p.t0}: %TP over visible cells, model {_pooled_tp(p.model_counts):.1f}"
                  f" / persistence {_pooled_tp(p.baseline_counts):.1f}")
-        pic = ForecastPicture(probs=p.forecast.probs, no_evidence=p.forecast.no_evidence,
+        pic = ForecastPicture(probs=p.forecast.raw_probs, no_evidence=p.forecast.no_evidence,
                               observed=seg["ogm"][tau_i - 1].astype(np.float32),
                               target_occupied=seg["ogm"][tau_i:].astype(bool),
                               target_visible=seg["visible"][tau_i:], baseline=p.baseline,
