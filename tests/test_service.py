@@ -125,6 +125,7 @@ def assert_same_forecast(doc: dict, fc, frame_id: str = "velodyne") -> None:
     assert f["frame"] == {"frame_id": frame_id, "t0_pose": codec.pose_dict(fc.t0_pose),
                           "t0_timestamp": fc.t0_timestamp}
     assert f["grid"] == fc.spec.to_dict()
+    assert f["calibrated"] is fc.calibrated
 
 
 # --- the forecast over HTTP is the runtime's -------------------------------------------------------
@@ -155,6 +156,7 @@ def test_kitti_stream_matches_in_process_runtime(server, export_dir, scans):
                 assert np.array_equal(tensors["timestamps"], fc.timestamps)
                 assert np.array_equal(tensors["compensation"], fc.compensation)
                 assert doc["forecast"]["frame"]["t0_pose"] == codec.pose_dict(fc.t0_pose)
+                assert doc["forecast"]["calibrated"] is fc.calibrated
             else:
                 f = doc["forecast"]
                 ros = to_ros_occupancy(fc.probs, fc.no_evidence, fc.spec)
