@@ -47,6 +47,32 @@ LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "lr", "samples_per_
 
 
 @dataclass(frozen=True)
+class TrainLog:
+    """A run's ``train_log.csv`` read across resumes. A resumed run restarts from its last
+    checkpoint, so steps logged after it are logged again and ``elapsed_s`` restarts at 0:
+    ``rows`` keeps the rows of the attempt that went on, ``wall_s`` adds up every attempt's time."""
+
+    rows: list[dict[str, str]]
+    wall_s: float
+    attempts: int
+
+
+def read_train_log(path: str | Path) -> TrainLog:
+    with open(path, newline="") as f:
+        raw = list(csv.DictReader(f))
+    by_step: dict[int, dict[str, str]] = {}
+    wall, attempts, last = 0.0, 1 if raw else 0, 0.0
+    for r in raw:
+        elapsed = float(r["elapsed_s"])
+        if elapsed < last:  # a new attempt: what the last one logged past its checkpoint is void
+            wall, attempts = wall + last, attempts + 1
+            by_step = {k: v for k, v in by_step.items() if k < int(r["step"])}
+        last = elapsed
+        by_step[int(r["step"])] = r
+    return TrainLog(rows=[by_step[k] for k in sorted(by_step)], wall_s=wall + last, attempts=attempts)
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything a training run depends on. ``crop=None`` trains on full grids;
     ``threads=None`` leaves torch's default thread count."""

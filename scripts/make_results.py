@@ -11,12 +11,13 @@ Discussion text is kept in ``docs/results_discussion.md`` and appended as it is.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import shutil
 from pathlib import Path
 
 import numpy as np
+
+from ogm_models.train import read_train_log
 
 # The paper's Table 2 "Ord." column (1 = best).
 PAPER_ORDER = {
@@ -72,11 +73,12 @@ def onnx_times(path: Path) -> dict[str, dict]:
 
 
 def run_summary(run: Path) -> str:
-    rows = list(csv.DictReader((run / "train_log.csv").open()))
-    last = rows[-1]
-    vals = [float(r["val_loss"]) for r in rows if r["val_loss"]]
-    return (f"{last['step']} steps, {float(last['elapsed_s']) / 60:.1f} min, "
-            f"best validation loss {min(vals):.4f}" if vals else f"{last['step']} steps")
+    log = read_train_log(run / "train_log.csv")
+    vals = [float(r["val_loss"]) for r in log.rows if r["val_loss"]]
+    text = f"{log.rows[-1]['step']} steps, {log.wall_s / 60:.1f} min"
+    if log.attempts > 1:
+        text += f" over {log.attempts} resumed attempts"
+    return text + (f", best validation loss {min(vals):.4f}" if vals else "")
 
 
 def main() -> None:
@@ -131,6 +133,28 @@ def main() -> None:
         for name, t in sorted(times.items()):
             out.append(f"| `{name}` | {t['ms_per_frame_median']:.1f} | {t['ms_per_frame_p95']:.1f} |")
         out.append("")
+
+    long_runs = runs / "table_long"
+    if long_runs.is_dir():
+        long_budget = json.loads((long_runs / "budget.json").read_text())
+        out += ["## ED Base against Diff.2 Ext2 with three times the budget", "",
+                "The two models issue 7 compares, continued from their table runs to "
+                f"{long_budget['steps']} steps with everything else of the table's budget "
+                "unchanged (`ogm-table --out RUNS/table_long --steps "
+                f"{long_budget['steps']} --only ed_none diff2_diff` on copies of the two runs; the "
+                "learning rate is constant, so this equals training them that long from the "
+                "start, up to the order of the data).", "", "| run | training |", "|---|---|"]
+        for run in sorted(long_runs.iterdir()):
+            if (run / "train_log.csv").is_file():
+                out.append(f"| `{run.name}` | {run_summary(run)} |")
+        out.append("")
+        for dataset, title in (("test128", "Simulated test drives"), ("kitti128", "Real KITTI sample")):
+            d = runs / f"eval_long_{dataset}"
+            if (d / "table.md").is_file():
+                md = (d / "table.md").read_text()
+                out += [f"### {title}", "", md.split("\n")[2], "",
+                        section(md, "Accuracy (Table 2 layout)"), "", "95% bootstrap intervals:", "",
+                        section(md, "95% bootstrap intervals"), ""]
 
     out += ["## The default deployment model (Diff.2 Ext2, paper size, 256 x 256 of 0.2 m)", ""]
     default = runs / "default_diff2_diff"

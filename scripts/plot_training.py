@@ -6,8 +6,9 @@
 from __future__ import annotations
 
 import argparse
-import csv
 from pathlib import Path
+
+from ogm_models.train import read_train_log
 
 import matplotlib
 
@@ -20,7 +21,8 @@ def main() -> None:
     ap.add_argument("run", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
-    rows = list(csv.DictReader((args.run / "train_log.csv").open()))
+    log = read_train_log(args.run / "train_log.csv")
+    rows = log.rows
     step = [int(r["step"]) for r in rows]
     fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
     ax.plot(step, [float(r["loss"]) for r in rows], lw=0.8, alpha=0.6, label="training loss (crops)")
@@ -31,7 +33,8 @@ def main() -> None:
         ax.plot(*zip(*val), "o-", color="black", label="validation loss (full grids)")
     ax.set_xlabel("step (batch of 4 segments)")
     ax.set_ylabel("loss")
-    ax.set_title(f"{args.run.name}: {float(rows[-1]['elapsed_s']) / 60:.0f} min on one CPU thread")
+    ax.set_title(f"{args.run.name}: {rows[-1]['step']} steps, {log.wall_s / 60:.0f} min of training "
+                 f"on one CPU thread")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

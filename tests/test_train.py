@@ -266,3 +266,19 @@ def test_ogm_table_trains_each_configuration_once_with_one_budget(tmp_path, caps
     capsys.readouterr()
     assert table_main(args) == 0  # resumable: finished runs are skipped
     assert capsys.readouterr().err.count(": done") == 2
+
+
+def test_train_log_across_resumed_attempts(tmp_path):
+    from ogm_models.train import LOG_FIELDS, read_train_log
+    rows = [(10, 5.0), (20, 10.0), (30, 15.0),   # attempt 1 checkpointed at 20, died after 30
+            (30, 4.0), (40, 8.0)]                # attempt 2 resumed from 20
+    lines = [",".join(LOG_FIELDS)]
+    for step, elapsed in rows:
+        r = dict.fromkeys(LOG_FIELDS, "")
+        r.update(step=str(step), loss=str(step / 100), elapsed_s=str(elapsed))
+        lines.append(",".join(r[k] for k in LOG_FIELDS))
+    (tmp_path / "train_log.csv").write_text("\n".join(lines) + "\n")
+    log = read_train_log(tmp_path / "train_log.csv")
+    assert [int(r["step"]) for r in log.rows] == [10, 20, 30, 40]
+    assert log.rows[2]["elapsed_s"] == "4.0"     # the attempt that went on
+    assert log.wall_s == 15.0 + 8.0 and log.attempts == 2
