@@ -8,7 +8,8 @@ Each candidate is a constant speed and yaw rate (a unicycle) starting at the car
 ``t0``; at forecast time ``timestamps[k]`` the car's footprint is placed on the trajectory in the
 ``t0`` frame (the forecast's frame, so no further egomotion is needed) and the forecast grid
 ``probs[k]`` is read under it. A candidate collides when a cell under the footprint with evidence
-has ``p >= threshold``; cells without evidence (``no_evidence``) cannot clear a path, so they are
+has ``p >= threshold`` (with a calibrated model, as the shipped one, ``probs`` are calibrated
+probabilities, so the threshold is a risk level a planner can reason about); cells without evidence (``no_evidence``) cannot clear a path, so they are
 counted and printed, and a planner would treat them with caution. Only the runtime is used: no
 torch.
 """

@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def prob_difference(drive: KittiDrive, base: StreamingPredictor, cfg: StreamConfig,
                     frames: int) -> tuple[float, float]:
-    """Mean and max |p_mode - p_exact| over every forecast of the drive, scan by scan."""
+    """Mean and max |p_mode - p_exact| of the raw output over every forecast, scan by scan."""
     exact, other = base.new_stream(StreamConfig()), base.new_stream(cfg)
     grids = DriveGrids(drive, base.spec, base.model.preprocess)
     diffs = []
@@ -40,7 +40,7 @@ def prob_difference(drive: KittiDrive, base: StreamingPredictor, cfg: StreamConf
         a = exact.push_grid(frame, grids.poses[j], float(drive.timestamps[j]))
         b = other.push_grid(frame, grids.poses[j], float(drive.timestamps[j]))
         if a.forecast is not None:
-            diffs.append(np.abs(a.forecast.probs - b.forecast.probs))
+            diffs.append(np.abs(a.forecast.raw_probs - b.forecast.raw_probs))
     d = np.stack(diffs)
     return float(d.mean()), float(d.max())
 
