@@ -346,6 +346,7 @@ def test_health_metadata_openapi_and_metrics(server):
         assert md["name"] == "tiny" and md["platform"] == "onnxruntime_onnx"
         assert {o["name"]: o["shape"] for o in md["outputs"]}["probs"] == [10, 64, 64]
         assert md["parameters"]["tau_i"] == 10 and md["parameters"]["grid_spec"]["rows"] == 64
+        assert md["parameters"]["calibration"] is None  # the tiny test model is not calibrated
         assert c.get("/v2/models/tiny/ready").json()["ready"] is True
         assert c.get("/v2/models/other").status_code == 404
         api = c.get("/openapi.json").json()
