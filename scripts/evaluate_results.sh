@@ -43,9 +43,12 @@ if [[ $PARTS == *default* ]]; then
 # probability calibration is fitted on the validation drives, then scored on the test sets.
 ogm-calibrate "$RUNS/default_diff2_diff/best.pt" --data "$DATA/val256" --out "$default" \
     --threads "$THREADS" --no-progress > "$RUNS/default_diff2_diff/calibration.json"
+# ED Base trained with the default model's recipe at the same (paper) size, when that run exists.
+paper_ed=()
+[[ -f $RUNS/paper_ed_none/best.pt ]] && paper_ed=("$RUNS/paper_ed_none/best.pt")
 for set in test256 kitti256; do
-    ogm-eval --data "$DATA/$set" --checkpoint "$default" --baselines --out "$RUNS/eval_default_$set" \
-        --figures 1 --threads "$THREADS" --no-progress
+    ogm-eval --data "$DATA/$set" --checkpoint "$default" "${paper_ed[@]}" --baselines \
+        --out "$RUNS/eval_default_$set" --figures 1 --threads "$THREADS" --no-progress
 done
 
 fi

@@ -160,6 +160,10 @@ def main() -> None:
     default = runs / "default_diff2_diff"
     if (default / "train_log.csv").is_file():
         out += [f"Training: {run_summary(default)} (see `docs/MODEL_CARD.md`).", ""]
+    paper_ed = runs / "paper_ed_none"
+    if (paper_ed / "train_log.csv").is_file():
+        out += ["ED Base at the same size, trained with the same command but `--kind ed --features "
+                f"none` (`{paper_ed}`): {run_summary(paper_ed)}.", ""]
     for dataset, title in (("test256", "Simulated test drives"), ("kitti256", "Real KITTI sample")):
         d = runs / f"eval_default_{dataset}"
         if not (d / "table.md").is_file():
