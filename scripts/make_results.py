@@ -81,6 +81,20 @@ def run_summary(run: Path) -> str:
     return text + (f", best validation loss {min(vals):.4f}" if vals else "")
 
 
+def data_line(run: Path) -> str:
+    """What a run trained and validated on, from its train_config.json and the datasets' manifests."""
+    cfg = json.loads((run / "train_config.json").read_text())
+    parts = []
+    for key, what in (("data", "training"), ("val_data", "validation")):
+        if not cfg.get(key):
+            continue
+        segs = json.loads((Path(cfg[key]) / "manifest.json").read_text())["segments"]
+        drives = sorted({s["drive"] for s in segs})
+        parts.append(f"{what} `{cfg[key]}`: {len(segs)} segments of {len(drives)} drives "
+                     f"({drives[0]} .. {drives[-1]})")
+    return "Data: " + "; ".join(parts) + "."
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=Path, default=Path("/work/runs"))
@@ -103,7 +117,10 @@ def main() -> None:
             f"(`ogm-table --steps {budget['steps']} --crop {budget['crop']}`): "
             f"`{json.dumps(budget)}`, on 128 x 128 grids of 0.4 m (the paper's 51.2 m x 51.2 m "
             "at half the resolution), random crops for training, full grids for evaluation.", ""]
-    out += ["| run | training |", "|---|---|"]
+    out += [data_line(runs / "table" / "ed_none") + " Training drives are simulator seed 101, "
+            "validation seed 202, test seed 303; drives 1-3 of the training set are left out at "
+            "this scale because they were re-simulated with a later simulator version "
+            "(`docs/MODEL_CARD.md`).", "", "| run | training |", "|---|---|"]
     for run in sorted((runs / "table").iterdir()):
         if (run / "train_log.csv").is_file():
             out.append(f"| `{run.name}` | {run_summary(run)} |")
@@ -159,7 +176,8 @@ def main() -> None:
     out += ["## The default deployment model (Diff.2 Ext2, paper size, 256 x 256 of 0.2 m)", ""]
     default = runs / "default_diff2_diff"
     if (default / "train_log.csv").is_file():
-        out += [f"Training: {run_summary(default)} (see `docs/MODEL_CARD.md`).", ""]
+        out += [f"Training: {run_summary(default)} (see `docs/MODEL_CARD.md`).", "",
+                data_line(default), ""]
     paper_ed = runs / "paper_ed_none"
     if (paper_ed / "train_log.csv").is_file():
         out += ["ED Base at the same size, trained with the same command but `--kind ed --features "
