@@ -129,7 +129,9 @@ def fit_platt(z: np.ndarray, occupied: np.ndarray, free: np.ndarray,
             if trial >= current:
                 break
             step = step / 2
-        theta, current = theta + step, max(trial, current)
+        else:
+            break  # no step improves: at the optimum up to rounding
+        theta, current = theta + step, trial
         if np.abs(step).max() < 1e-10:
             break
     if not np.all(np.isfinite(theta)) or theta[0] <= 0:
