@@ -173,7 +173,8 @@ def main() -> None:
                         section(md, "Accuracy (Table 2 layout)"), "", "95% bootstrap intervals:", "",
                         section(md, "95% bootstrap intervals"), ""]
 
-    out += ["## The default deployment model (Diff.2 Ext2, paper size, 256 x 256 of 0.2 m)", ""]
+    out += ["## The default deployment model (Diff.2 Ext2) and ED Base at the paper's size "
+            "(256 x 256 of 0.2 m)", ""]
     default = runs / "default_diff2_diff"
     if (default / "train_log.csv").is_file():
         out += [f"Training: {run_summary(default)} (see `docs/MODEL_CARD.md`).", "",
