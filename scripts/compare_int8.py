@@ -19,7 +19,8 @@ import numpy as np
 
 from ogm_infer.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
-from ogm_infer.segments import DriveGrids
+
+from compare_modes import paired_forecasts  # scripts/ is on sys.path when run as a script
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -38,14 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"fp32 {ref.model.metadata.precision} vs {low.model.metadata.precision}, "
           f"{ref.spec.rows}x{ref.spec.cols}")
     drive = KittiDrive.open(a.kitti_root, "2011_09_26", "0013")
-    grids = DriveGrids(drive, ref.spec, ref.model.preprocess)
     raw, cal, flips, cells = [], [], 0, 0
-    for j in range(min(a.scans, drive.num_frames)):
-        frame = grids.grids(range(j, j + 1))[0]
-        t = float(drive.timestamps[j])
-        f, g = ref.push_grid(frame, grids.poses[j], t).forecast, low.push_grid(frame, grids.poses[j], t).forecast
-        if f is None:
-            continue
+    for f, g in paired_forecasts(drive, ref, low, min(a.scans, drive.num_frames)):
         raw.append(np.abs(f.raw_probs - g.raw_probs))
         cal.append(np.abs(f.probs - g.probs))
         flips += int(((f.raw_probs >= 0.5) != (g.raw_probs >= 0.5)).sum())

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,25 +24,31 @@ import numpy as np
 from ogm_infer.cli.predict import replay, simulate_drive
 from ogm_infer.kitti import KittiDrive
 from ogm_infer.metrics import summarize
-from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor
 from ogm_infer.segments import DriveGrids
 
 REPO = Path(__file__).resolve().parents[1]
 
 
+def paired_forecasts(drive: KittiDrive, a: StreamingPredictor, b: StreamingPredictor,
+                     frames: int) -> Iterator[tuple[Forecast, Forecast]]:
+    """Both streams fed the same grids (built once, with ``a``'s preprocessing), scan by scan;
+    yields their two forecasts of every scan that gives one."""
+    grids = DriveGrids(drive, a.spec, a.model.preprocess)
+    for j in range(frames):
+        frame = grids.grids(range(j, j + 1))[0]
+        t = float(drive.timestamps[j])
+        fa = a.push_grid(frame, grids.poses[j], t).forecast
+        fb = b.push_grid(frame, grids.poses[j], t).forecast
+        if fa is not None:
+            yield fa, fb
+
+
 def prob_difference(drive: KittiDrive, base: StreamingPredictor, cfg: StreamConfig,
                     frames: int) -> tuple[float, float]:
     """Mean and max |p_mode - p_exact| of the raw output over every forecast, scan by scan."""
-    exact, other = base.new_stream(StreamConfig()), base.new_stream(cfg)
-    grids = DriveGrids(drive, base.spec, base.model.preprocess)
-    diffs = []
-    for j in range(frames):
-        frame = grids.grids(range(j, j + 1))[0]
-        a = exact.push_grid(frame, grids.poses[j], float(drive.timestamps[j]))
-        b = other.push_grid(frame, grids.poses[j], float(drive.timestamps[j]))
-        if a.forecast is not None:
-            diffs.append(np.abs(a.forecast.raw_probs - b.forecast.raw_probs))
-    d = np.stack(diffs)
+    d = np.stack([np.abs(a.raw_probs - b.raw_probs) for a, b in paired_forecasts(
+        drive, base.new_stream(StreamConfig()), base.new_stream(cfg), frames)])
     return float(d.mean()), float(d.max())
 
 
