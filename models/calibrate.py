@@ -24,9 +24,9 @@ from tqdm import tqdm
 
 from ogm_infer.calibration import CalibrationFit
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import save_checkpoint
 from .dataset import open_dataset
-from .evaluate import load_checked_segment, model_predictors
+from .evaluate import checked_checkpoint, load_checked_segment, model_predictors
 
 
 def calibrate(checkpoint: str, data: str, out: str, threads: int | None = None,
@@ -35,8 +35,9 @@ def calibrate(checkpoint: str, data: str, out: str, threads: int | None = None,
         torch.set_num_threads(threads)
     info = open_dataset(data)
     records = info.records[:limit] if limit else info.records
-    raw = model_predictors(checkpoint, info, torch.device("cpu"), allow_mismatch=False)[0]
-    ck = load_checkpoint(checkpoint)
+    device = torch.device("cpu")
+    ck = checked_checkpoint(checkpoint, info, device, allow_mismatch=False)
+    raw = model_predictors(ck, checkpoint, info, device)[0]
     fit = CalibrationFit(ck.config.tau_p)
     for record in tqdm(records, desc="ogm-calibrate", unit="segment", disable=not progress):
         seg = load_checked_segment(info, record)

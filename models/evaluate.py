@@ -47,7 +47,7 @@ from ogm_infer.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfi
                                bootstrap_mean, evaluate_predictions, summarize)
 from ogm_infer.segments import DatasetError, SegmentRecord, read_segment
 
-from .checkpoint import load_checkpoint
+from .checkpoint import Checkpoint, load_checkpoint
 from .dataset import DatasetInfo, open_dataset, split_records
 from .figures import (PanelSet, last_frame_figure, per_frame_figure, reliability_figure,
                       sequence_figure)
@@ -132,10 +132,10 @@ class Predictor:
 
 # --- predictors -------------------------------------------------------------------------------
 
-def model_predictors(path: str, info: DatasetInfo, device: torch.device,
-                     allow_mismatch: bool) -> list[Predictor]:
-    """The checkpoint's model; and, when ``ogm-calibrate`` gave it a calibration, the same
-    rollout with calibrated probabilities as a second row (run once, scored twice)."""
+def checked_checkpoint(path: str, info: DatasetInfo, device: torch.device,
+                       allow_mismatch: bool) -> Checkpoint:
+    """The checkpoint at ``path``, refused when it was trained with other preprocessing than
+    the dataset it is to be run on has."""
     ck = load_checkpoint(path, map_location=device)
     for key in PREPROCESSING_KEYS:
         trained, scored = ck.metadata.get(key), info.manifest.get(key)
@@ -143,6 +143,13 @@ def model_predictors(path: str, info: DatasetInfo, device: torch.device,
             raise EvaluationError(
                 f"checkpoint {path} was trained with {key} {trained}, the dataset {info.root} has "
                 f"{scored}; pass --allow-preprocessing-mismatch to score it anyway")
+    return ck
+
+
+def model_predictors(ck: Checkpoint, path: str, info: DatasetInfo,
+                     device: torch.device) -> list[Predictor]:
+    """The checkpoint's model; and, when ``ogm-calibrate`` gave it a calibration, the same
+    rollout with calibrated probabilities as a second row (run once, scored twice)."""
     farneback = FarnebackParams.from_dict(ck.metadata.get("farneback", info.manifest["farneback"]))
     net = ck.model.to(device).eval()
 
@@ -375,8 +382,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         records = records[:cfg.limit]
     if not records:
         raise EvaluationError(f"no segments to evaluate in {info.root}")
-    predictors = [p for c in cfg.checkpoints
-                  for p in model_predictors(c, info, device, cfg.allow_preprocessing_mismatch)]
+    predictors = [p for c in cfg.checkpoints for p in model_predictors(
+        checked_checkpoint(c, info, device, cfg.allow_preprocessing_mismatch), c, info, device)]
     if cfg.baselines:
         predictors += baseline_predictors(info.farneback)
     _unique_names(predictors)
