@@ -16,7 +16,7 @@ import ogm_infer
 from ogm_infer.calibration import Calibration, CalibrationError
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
-from ogm_infer.onnx_model import ModelMetadata
+from ogm_infer.onnx_model import ExportFormatError, ModelMetadata
 from ogm_infer.scan_to_grid import PreprocessConfig
 from ogm_models.checkpoint import Checkpoint
 
@@ -71,19 +71,19 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
         calibration = Calibration.from_dict(meta["calibration"]) if "calibration" in meta else None
     except CalibrationError as e:
         raise ExportError(f"{source}: bad calibration metadata: {e}") from None
-    if calibration is not None and calibration.steps != cfg.tau_p:
-        raise ExportError(f"{source}: the calibration has {calibration.steps} steps, the model "
-                          f"predicts {cfg.tau_p}")
     if dt is None:
         dt = float(meta.get("dt", DEFAULT_DT))
         origin["dt"] = "metadata" if "dt" in meta else f"default {DEFAULT_DT} s (KITTI 10 Hz)"
     else:
         origin["dt"] = "command line"
-    md = ModelMetadata(
-        model_kind=cfg.kind, features=cfg.features,
-        feedback="prediction" if cfg.feeds_back else "blank",
-        tau_i=cfg.tau_i, tau_p=cfg.tau_p, dt=float(dt), grid_spec=spec,
-        preprocess=preprocess.to_dict(), farneback=farneback,
-        model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
-        package_version=ogm_infer.__version__, calibration=calibration)
+    try:  # ModelMetadata checks its own consistency (e.g. one calibration step per forecast step)
+        md = ModelMetadata(
+            model_kind=cfg.kind, features=cfg.features,
+            feedback="prediction" if cfg.feeds_back else "blank",
+            tau_i=cfg.tau_i, tau_p=cfg.tau_p, dt=float(dt), grid_spec=spec,
+            preprocess=preprocess.to_dict(), farneback=farneback,
+            model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
+            package_version=ogm_infer.__version__, calibration=calibration)
+    except ExportFormatError as e:
+        raise ExportError(f"{source}: {e}") from None
     return md, {"checkpoint": source, "step": ckpt.step, "origin": origin}

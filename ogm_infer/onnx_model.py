@@ -203,7 +203,7 @@ class ModelMetadata:
                 raise ExportFormatError(f"{source}/{name}.onnx: metadata lacks {PREFIX}{missing}")
             if p["graph"] != name:
                 raise ExportFormatError(f"{source}/{name}.onnx: metadata says graph {p['graph']!r}")
-            # Exports written before ogm.precision existed were all fp32.
+            # Exports written before these keys existed were fp32 and uncalibrated.
             p.setdefault("precision", "fp32")
             p.setdefault("calibration", "")
             stripped[name] = p
