@@ -2,7 +2,7 @@
 
 Writes one graph per step module (``net.onnx``, or ``diff_learner.onnx`` and ``classifier.onnx``),
 every tensor with a dynamic batch axis ``N``, the ``ogm.*`` metadata (see
-:mod:`ogm_infer.onnx_model`) in each graph's ``metadata_props``, a copy of the checkpoint (for the
+:mod:`ogm_infer.exported_model`) in each graph's ``metadata_props``, a copy of the checkpoint (for the
 runtime's torch backend and parity checks) and ``manifest.json`` with the same metadata and the
 files' sha256. Each graph must pass ``onnx.checker`` (full check), strict shape inference and an
 onnxruntime load with every optimisation before the directory is written.
@@ -24,7 +24,7 @@ import onnxruntime as ort
 import torch
 
 from ogm_infer.backends import CHECKPOINT, session_options
-from ogm_infer.onnx_model import MANIFEST, GraphSpec, ModelMetadata, SessionConfig, sha256_file
+from ogm_infer.exported_model import MANIFEST, GraphSpec, ModelMetadata, SessionConfig, sha256_file
 from ogm_models.checkpoint import load_checkpoint
 
 from .metadata import ExportError, build_metadata

@@ -16,7 +16,7 @@ import ogm_infer
 from ogm_infer.calibration import Calibration, CalibrationError
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
-from ogm_infer.onnx_model import ExportFormatError, ModelMetadata
+from ogm_infer.exported_model import ExportFormatError, ModelMetadata
 from ogm_infer.scan_to_grid import PreprocessConfig
 from ogm_models.checkpoint import Checkpoint
 

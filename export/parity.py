@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ogm_infer.backends import CHECKPOINT
-from ogm_infer.onnx_model import ExportedModel
+from ogm_infer.exported_model import ExportedModel
 from ogm_infer.step_loop import observe, predict
 from ogm_models.checkpoint import load_checkpoint
 from ogm_models.rollout import rollout

@@ -31,8 +31,8 @@ from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantT
                                       quantize_static)
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from ogm_infer.onnx_model import MANIFEST, ExportedModel, SessionConfig, read_manifest
-from ogm_infer.segments import read_segment
+from ogm_infer.exported_model import MANIFEST, ExportedModel, SessionConfig, read_manifest
+from ogm_infer.data.segments import read_segment
 from ogm_infer.step_loop import observe, predict
 
 from .export import check_graph, set_metadata, write_export_dir

@@ -1,4 +1,4 @@
-"""Segments written by ``ogm-prepare`` as PyTorch datasets (format: ``ogm_infer.segments`` and
+"""Segments written by ``ogm-prepare`` as PyTorch datasets (format: ``ogm_infer.data.segments`` and
 docs/ARCHITECTURE.md).
 
 Training uses random crops (the networks are fully convolutional; a crop side must be a
@@ -20,7 +20,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ogm_infer.features import FarnebackParams
-from ogm_infer.segments import DatasetError, SegmentRecord, read_manifest, read_segment
+from ogm_infer.data.segments import DatasetError, SegmentRecord, read_manifest, read_segment
 
 from .config import DOWNSAMPLE
 

@@ -5,8 +5,8 @@
 
 Every predictor runs on the full grids of every segment (batch 1, ``torch.no_grad``): a model
 through :func:`ogm_models.rollout.rollout` with ``tau_i = t0_index + 1`` observed frames, the
-baselines through :mod:`ogm_infer.baselines`. The measures, their pooling and their bootstrap
-intervals are defined in :mod:`ogm_infer.metrics`. Outputs in ``--out``:
+baselines through :mod:`ogm_infer.evaluation.baselines`. The measures, their pooling and their bootstrap
+intervals are defined in :mod:`ogm_infer.evaluation.metrics`. Outputs in ``--out``:
 
 * ``report.json``: configuration, dataset, and per predictor the full summary (every region,
   horizon and measure with its interval, reliability bins, per-frame values) and ``t/f``;
@@ -40,12 +40,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ogm_infer.baselines import constant_velocity, persistence
+from ogm_infer.evaluation.baselines import constant_velocity, persistence
 from ogm_infer.calibration import Calibration
 from ogm_infer.features import FarnebackParams
-from ogm_infer.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
+from ogm_infer.evaluation.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
                                bootstrap_mean, evaluate_predictions, summarize)
-from ogm_infer.segments import DatasetError, SegmentRecord, read_segment
+from ogm_infer.data.segments import DatasetError, SegmentRecord, read_segment
 
 from .checkpoint import Checkpoint, load_checkpoint
 from .dataset import DatasetInfo, open_dataset, split_records
@@ -280,7 +280,7 @@ def markdown_report(report: dict[str, Any]) -> str:
              f"{ds['segments']} segments ({ds['segments_with_objects']} with objects masks), "
              f"target frames 2..{ds['segment_length']} (whole seq.) and "
              f"{ds['t0_index'] + 2}..{ds['segment_length']} (prediction seq.). "
-             "Counts pooled over frames and segments (ogm_infer.metrics); "
+             "Counts pooled over frames and segments (ogm_infer.evaluation.metrics); "
              f"{100 * mc['confidence']:.0f}% percentile bootstrap over segments, "
              f"{mc['bootstrap_resamples']} resamples, seed {mc['seed']}. "
              f"t/f: ms per output frame, {report['timing']['device']}, "

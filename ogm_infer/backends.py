@@ -1,7 +1,7 @@
 """Backends that run one step graph: onnxruntime (the product) and PyTorch (parity checks).
 
 Both take feeds keyed by the graph's input names and return outputs keyed by its output names,
-so :class:`ogm_infer.onnx_model.ExportedModel` runs either without knowing which. The torch
+so :class:`ogm_infer.exported_model.ExportedModel` runs either without knowing which. The torch
 backend runs the export directory's ``checkpoint.pt`` through the very wrapper modules that
 were exported; torch is imported only when that backend is asked for, so ``import ogm_infer``
 never imports it.
@@ -15,7 +15,7 @@ from typing import Protocol
 import numpy as np
 import onnxruntime as ort
 
-from .onnx_model import ExportFormatError, SessionConfig
+from .exported_model import ExportFormatError, SessionConfig
 
 BACKENDS = ("onnxruntime", "torch")
 CHECKPOINT = "checkpoint.pt"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .onnx_model import MANIFEST, ExportFormatError
+from .exported_model import MANIFEST, ExportFormatError
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "default_model"
 

@@ -8,7 +8,7 @@ Per scan the stream builds the grid with the model's own preprocessing (``scan_t
 ``PreprocessConfig`` from the export's metadata), keeps the last ``tau_i`` grids, and:
 
 * ``mode="exact"`` (default, the paper's semantics): warps those grids into the current frame
-  with :func:`ogm_infer.segments.frames_to_common_frame` (the function ``ogm-prepare`` uses) and
+  with :func:`ogm_infer.warp.frames_to_common_frame` (the function ``ogm-prepare`` uses) and
   runs the init-phase from zero state, then ``tau_p - 1`` prediction steps: ``tau_i + tau_p - 1``
   steps per scan.
 * ``mode="incremental"``: carries the recurrent state from scan to scan, bilinearly warped with
@@ -36,11 +36,10 @@ import numpy as np
 from . import scan_to_grid as s2g
 from .features import FarnebackParams
 from .geometry import GridSpec, Pose2D, to_ros_occupancy, wrap_angle
-from .onnx_model import ExportedModel, SessionConfig, StepOutput
+from .exported_model import ExportedModel, SessionConfig, StepOutput
 from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
-from .segments import frames_to_common_frame
 from .step_loop import Prediction, observe, predict, rollout_exact
-from .warp import BILINEAR, warp_to_frame
+from .warp import BILINEAR, frames_to_common_frame, warp_to_frame
 
 MODES = ("exact", "incremental")
 

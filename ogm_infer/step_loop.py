@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .features import motion_features
-from .onnx_model import ExportedModel, StepOutput
+from .exported_model import ExportedModel, StepOutput
 
 
 def batch_features(model: ExportedModel, prev, curr: np.ndarray) -> np.ndarray | None:

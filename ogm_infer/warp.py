@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from .geometry import GridSpec, Pose2D, relative_transform
+from .scan_to_grid import GridFrame
 
 NEAREST = cv2.INTER_NEAREST
 BILINEAR = cv2.INTER_LINEAR
@@ -57,3 +58,21 @@ def warp_sequence(grids: np.ndarray, spec: GridSpec, poses: list[Pose2D], dst_po
         raise ValueError(f"{len(grids)} grids but {len(poses)} poses")
     return np.stack([warp_to_frame(g, spec, p, dst_pose, interpolation, border_value)
                      for g, p in zip(grids, poses)])
+
+
+def frames_to_common_frame(frames: list[GridFrame], poses: list[Pose2D], t0_pose: Pose2D,
+                           spec: GridSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Warp each frame's grid, built at ``poses[t]``, once into ``t0_pose``'s frame.
+
+    Returns ``(occupied, visible)``, each ``(T, H, W)`` bool. Cells that come from outside a
+    frame's grid are unknown (not visible, not occupied)."""
+    if len(frames) != len(poses):
+        raise ValueError(f"{len(frames)} grid frames but {len(poses)} poses")
+    if not frames:
+        raise ValueError("frames_to_common_frame needs at least one frame")
+    occupied = np.empty((len(frames), *spec.shape), dtype=bool)
+    visible = np.empty_like(occupied)
+    for t, (frame, pose) in enumerate(zip(frames, poses)):
+        occupied[t] = warp_to_frame(frame.occupied & frame.visible, spec, pose, t0_pose, NEAREST)
+        visible[t] = warp_to_frame(frame.visible, spec, pose, t0_pose, NEAREST)
+    return occupied, visible

@@ -31,9 +31,9 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from ogm_infer.kitti import KittiDrive  # noqa: E402
+from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.model_dir import DEFAULT_MODEL_DIR  # noqa: E402
-from ogm_infer.onnx_model import MANIFEST, ExportedModel, SessionConfig  # noqa: E402
+from ogm_infer.exported_model import MANIFEST, ExportedModel, SessionConfig  # noqa: E402
 from ogm_infer.predictor import StreamConfig, StreamingPredictor, push_batch  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -129,7 +129,7 @@ def batch_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int, 
 
 RSS_SCRIPT = """
 import sys
-from ogm_infer.kitti import KittiDrive
+from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
 def status(key):  # VmHWM / VmRSS of this process; ru_maxrss would include the parent's (fork)

@@ -22,7 +22,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ogm_infer.geometry import GridSpec  # noqa: E402
-from ogm_infer.kitti import KittiDrive  # noqa: E402
+from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

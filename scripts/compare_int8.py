@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ogm_infer.kitti import KittiDrive
+from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 
 from compare_modes import paired_forecasts  # scripts/ is on sys.path when run as a script

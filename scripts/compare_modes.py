@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ogm_infer.cli.predict import replay, simulate_drive
-from ogm_infer.kitti import KittiDrive
-from ogm_infer.metrics import summarize
+from ogm_infer.evaluation.replay import replay, simulate_drive
+from ogm_infer.data.kitti import KittiDrive
+from ogm_infer.evaluation.metrics import summarize
 from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor
-from ogm_infer.segments import DriveGrids
+from ogm_infer.data.segments import DriveGrids
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ogm_infer.onnx_model import ExportedModel, SessionConfig
-from ogm_infer.segments import read_manifest, read_segment
+from ogm_infer.exported_model import ExportedModel, SessionConfig
+from ogm_infer.data.segments import read_manifest, read_segment
 from ogm_infer.step_loop import rollout_exact
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ogm_infer.baselines import advect, constant_velocity, persistence
-from ogm_infer.metrics import MetricsConfig, evaluate_predictions, summarize
+from ogm_infer.evaluation.baselines import advect, constant_velocity, persistence
+from ogm_infer.evaluation.metrics import MetricsConfig, evaluate_predictions, summarize
 
 T, TAU_I, TAU_P, H, W = 20, 10, 10, 48, 48
 CFG = MetricsConfig(bootstrap_resamples=20)

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from ogm_infer.geometry import GridSpec
-from ogm_infer.kitti import KittiDrive
+from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.model_dir import DEFAULT_MODEL_DIR
-from ogm_infer.onnx_model import read_manifest
+from ogm_infer.exported_model import read_manifest
 from ogm_infer.predictor import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig
 

@@ -10,7 +10,7 @@ import pytest
 
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
-from ogm_infer.metrics import MetricsConfig
+from ogm_infer.evaluation.metrics import MetricsConfig
 from ogm_models.figures import (FN_RGB, FP_RGB, TN_RGB, TP_RGB, UNSEEN_PREDICTED_RGB, UNSEEN_RGB,
                             compensation_image, outcome_image)
 from ogm_models.checkpoint import save_checkpoint

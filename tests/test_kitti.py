@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from kitti_copy import copy_drive
-from ogm_infer.kitti import (KittiDrive, KittiFormatError, SensorGeometry, find_drives,
+from ogm_infer.data.kitti import (KittiDrive, KittiFormatError, SensorGeometry, find_drives,
                              oxts_to_imu_poses, parse_timestamp, read_timestamps)
 
 

@@ -1,4 +1,4 @@
-"""Every measure of ogm_infer.metrics against values computed by hand on small arrays."""
+"""Every measure of ogm_infer.evaluation.metrics against values computed by hand on small arrays."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ogm_infer.metrics import (FIELDS, REGIONS, MetricsConfig, MetricsInputError, bootstrap,
+from ogm_infer.evaluation.metrics import (FIELDS, REGIONS, MetricsConfig, MetricsInputError, bootstrap,
                                bootstrap_mean, confusion_counts, dynamic_mask, evaluate_predictions,
                                log_loss, measures, reliability_counts, ssim_map, summarize)
 

@@ -30,12 +30,12 @@ SCRIPT = textwrap.dedent('''
     names = [m.name for m in pkgutil.walk_packages(ogm_infer.__path__, "ogm_infer.")]
     for n in names:
         importlib.import_module(n)
-    assert "ogm_infer.predictor" in names and "ogm_infer.onnx_model" in names, names
+    assert "ogm_infer.predictor" in names and "ogm_infer.exported_model" in names, names
 
     from ogm_infer.backends import BackendUnavailable
     from ogm_infer.geometry import Pose2D
-    from ogm_infer.kitti import KittiDrive
-    from ogm_infer.onnx_model import ExportedModel
+    from ogm_infer.data.kitti import KittiDrive
+    from ogm_infer.exported_model import ExportedModel
     from ogm_infer.predictor import StreamingPredictor
 
     export_dir, kitti_root = sys.argv[1], sys.argv[2]

@@ -15,10 +15,10 @@ import pytest
 from conftest import KITTI_DATE, KITTI_DRIVE
 from tiny_export import tiny_export
 
-from ogm_infer.cli.predict import main, picture_t0s, replay
-from ogm_infer.forecast_images import (FN_RED, FP_BLUE, TP_GREEN, ForecastImageError,
+from ogm_infer.evaluation.replay import main, picture_t0s, replay
+from ogm_infer.evaluation.forecast_images import (FN_RED, FP_BLUE, TP_GREEN, ForecastImageError,
                                        ForecastPicture, error_image)
-from ogm_infer.kitti import KittiDrive
+from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 
 FRAMES = 25  # tau_i + tau_p = 20 scans give one scored forecast; 25 give six
@@ -31,7 +31,7 @@ NO_TORCH = textwrap.dedent("""
             if name == "torch" or name.startswith("torch."):
                 raise ImportError("ogm-predict must not import torch")
     sys.meta_path.insert(0, NoTorch())
-    from ogm_infer.cli.predict import main
+    from ogm_infer.evaluation.replay import main
     code = main(sys.argv[1:])
     assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules)
     sys.exit(code)

@@ -11,13 +11,14 @@ import pytest
 from tiny_export import SPEC, tiny_export
 
 from ogm_infer.geometry import Pose2D
-from ogm_infer.kitti import KittiDrive
-from ogm_infer.onnx_model import ConfigMismatch
+from ogm_infer.data.kitti import KittiDrive
+from ogm_infer.exported_model import ConfigMismatch
 from ogm_infer.predictor import (InvalidGrid, InvalidPose, InvalidScan, NonMonotonicTimestamp,
                                  PoseJump, StreamConfig, StreamError, StreamingPredictor,
                                  push_batch, state_spec, warp_state)
 from ogm_infer.scan_to_grid import GridFrame, PreprocessConfig
-from ogm_infer.segments import DriveGrids, frames_to_common_frame
+from ogm_infer.data.segments import DriveGrids
+from ogm_infer.warp import frames_to_common_frame
 from ogm_infer.step_loop import rollout_exact
 
 

@@ -5,15 +5,14 @@ import numpy as np
 import pytest
 
 from kitti_copy import copy_drive
-from ogm_infer.cli import prepare, render
+from ogm_infer.data import prepare, render
 from ogm_infer.geometry import GridSpec
-from ogm_infer.kitti import KittiDrive, KittiFormatError, SensorGeometry
+from ogm_infer.data.kitti import KittiDrive, KittiFormatError, SensorGeometry
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
-from ogm_infer.segments import (DatasetError, build_dataset, build_drive_segments,
-                                frames_to_common_frame, read_manifest, read_segment,
-                                segment_starts)
-from ogm_infer.tracklets import boxes_to_mask
-from ogm_infer.warp import warp_to_frame
+from ogm_infer.data.segments import (DatasetError, build_dataset, build_drive_segments,
+                                     read_manifest, read_segment, segment_starts)
+from ogm_infer.data.tracklets import boxes_to_mask
+from ogm_infer.warp import frames_to_common_frame, warp_to_frame
 
 XML = Path(__file__).parent / "data" / "tracklet_labels.xml"
 SMALL = GridSpec.centered(64, 64, 0.8)

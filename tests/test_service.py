@@ -18,7 +18,7 @@ import pytest
 
 from conftest import KITTI_DATE, KITTI_DRIVE, REPO
 from ogm_infer.geometry import Pose2D, to_ros_occupancy
-from ogm_infer.kitti import KittiDrive
+from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
 from tiny_export import tiny_export

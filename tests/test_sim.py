@@ -13,21 +13,21 @@ import cv2
 import numpy as np
 import pytest
 
-from ogm_infer.cli.prepare import main
+from ogm_infer.data.prepare import main
 from ogm_infer.geometry import GridSpec, Pose2D
-from ogm_infer.kitti import KittiDrive, find_drives
+from ogm_infer.data.kitti import KittiDrive, find_drives
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
-from ogm_infer.segments import read_manifest, read_segment
-from ogm_infer.sim.agents import TrafficConfig
-from ogm_infer.sim.cli import SynthArgumentError, register, resolve
-from ogm_infer.sim.drive import SimConfig, simulate_drive
-from ogm_infer.sim.ego import EGO_BOX_VELO, EgoConfig
-from ogm_infer.sim.lidar import Lidar, LidarConfig
-from ogm_infer.sim.primitives import MATERIAL_WALL, BoxSet, CylinderSet
-from ogm_infer.sim.roads import RoadConfig
-from ogm_infer.sim.scene import SceneConfig
-from ogm_infer.sim.terrain import Terrain, TerrainConfig
-from ogm_infer.tracklets import boxes_to_mask
+from ogm_infer.data.segments import read_manifest, read_segment
+from ogm_infer.data.sim.agents import TrafficConfig
+from ogm_infer.data.sim.cli import SynthArgumentError, register, resolve
+from ogm_infer.data.sim.drive import SimConfig, simulate_drive
+from ogm_infer.data.sim.ego import EGO_BOX_VELO, EgoConfig
+from ogm_infer.data.sim.lidar import Lidar, LidarConfig
+from ogm_infer.data.sim.primitives import MATERIAL_WALL, BoxSet, CylinderSet
+from ogm_infer.data.sim.roads import RoadConfig
+from ogm_infer.data.sim.scene import SceneConfig
+from ogm_infer.data.sim.terrain import Terrain, TerrainConfig
+from ogm_infer.data.tracklets import boxes_to_mask
 from ogm_infer.warp import NEAREST, warp_to_frame
 
 FAST_LIDAR = LidarConfig(columns=1024)

@@ -6,8 +6,8 @@ import pytest
 
 from kitti_copy import copy_drive
 from ogm_infer.geometry import GridSpec
-from ogm_infer.kitti import KittiDrive, KittiFormatError
-from ogm_infer.tracklets import Box, TrackletFormatError, boxes_at_frame, boxes_to_mask, parse_tracklets
+from ogm_infer.data.kitti import KittiDrive, KittiFormatError
+from ogm_infer.data.tracklets import Box, TrackletFormatError, boxes_at_frame, boxes_to_mask, parse_tracklets
 
 XML = Path(__file__).parent / "data" / "tracklet_labels.xml"
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from ogm_infer.segments import SegmentRecord
+from ogm_infer.data.segments import SegmentRecord
 from ogm_models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ogm_models.config import ModelConfig
 from ogm_models.dataset import SegmentDataset, open_dataset, split_records

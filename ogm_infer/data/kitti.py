@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import Pose2D
+from ..geometry import Pose2D
 from .tracklets import Box, Tracklet, TrackletFormatError, boxes_at_frame, parse_tracklets
 
 EARTH_RADIUS_M = 6378137.0

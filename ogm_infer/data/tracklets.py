@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .geometry import GridSpec
+from ..geometry import GridSpec
 
 POSE_FIELDS = ("tx", "ty", "tz", "rx", "ry", "rz")
 # fillPoly takes integer vertices; 8 fractional bits keep footprints accurate to 1/256 cell.

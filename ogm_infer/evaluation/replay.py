@@ -12,9 +12,9 @@ without data still gets real predictions. Without ``--model-dir`` the model ship
 The drive is replayed scan by scan through :class:`~ogm_infer.predictor.StreamingPredictor`, as a
 car would feed it. Each forecast made at ``t0`` whose ``tau_P`` future scans exist in the drive is
 scored against the grids observed later: the ``tau_I + tau_P`` frames around ``t0`` are turned
-into exactly the segment ``ogm-prepare`` would build (:func:`ogm_infer.segments.build_segment`:
+into exactly the segment ``ogm-prepare`` would build (:func:`ogm_infer.data.segments.build_segment`:
 same grid builder, warped into ``t0``'s frame), the forecast is scored on its prediction frames
-with :func:`ogm_infer.metrics.evaluate_predictions`, and so is the persistence baseline of the
+with :func:`ogm_infer.evaluation.metrics.evaluate_predictions`, and so is the persistence baseline of the
 same observed grids. A forecast is not scored when a scan in its window was rejected, the stream
 restarted inside it, or the future scans are not ``dt`` apart (the forecast's own timestamps).
 
@@ -22,7 +22,7 @@ The model's raw output (``Forecast.raw_probs``, the paper's class-balanced decis
 what gets scored and drawn; a calibrated model's returned probabilities (``Forecast.probs``) are
 scored too, for their NLL, Brier score and ECE (``calibration`` in the report).
 
-Writes ``OUT/metrics.json`` (:func:`ogm_infer.metrics.summarize` of the model and of persistence:
+Writes ``OUT/metrics.json`` (:func:`ogm_infer.evaluation.metrics.summarize` of the model and of persistence:
 pooled measures over the ``tau_P`` steps with bootstrap intervals over forecasts, per-step values;
 latency per scan), ``OUT/forecast_<frame>.png`` for ``--images`` evenly spaced ``t0`` and prints one
 summary line. Forecasts of neighbouring ``t0`` share most of their frames, so the bootstrap
@@ -44,14 +44,14 @@ from typing import Any, Collection, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from ..baselines import persistence
-from ..forecast_images import ForecastImageError, ForecastPicture, write_forecast_images
-from ..kitti import KittiDrive, KittiFormatError, find_drives
-from ..metrics import (REGIONS, MetricsConfig, SegmentCounts, evaluate_predictions, measures,
+from .baselines import persistence
+from .forecast_images import ForecastImageError, ForecastPicture, write_forecast_images
+from ..data.kitti import KittiDrive, KittiFormatError, find_drives
+from .metrics import (REGIONS, MetricsConfig, SegmentCounts, evaluate_predictions, measures,
                        summarize)
-from ..onnx_model import ConfigMismatch, ExportFormatError
+from ..exported_model import ConfigMismatch, ExportFormatError
 from ..predictor import Forecast, StreamError, StreamingPredictor
-from ..segments import DriveGrids, build_segment
+from ..data.segments import DriveGrids, build_segment
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
@@ -112,7 +112,7 @@ def simulate_drive(out_root: Path, seed: int, frames: int, progress: bool = True
     """Drive 1 of ``seed``, ``frames`` scans long, in the KITTI raw layout under
     ``out_root/seed<S>_<F>frames`` (one folder per seed and length, so no stale scans of another
     length mix in); reused when its ``synth.json`` records the same seed and configuration."""
-    from ..sim.drive import SimConfig, simulate_drive as simulate
+    from ..data.sim.drive import SimConfig, simulate_drive as simulate
 
     cfg = SimConfig(frames=frames)
     root = out_root / f"seed{seed}_{frames}frames"

@@ -37,12 +37,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .features import FarnebackParams
-from .geometry import GridSpec, Pose2D
+from ..features import FarnebackParams
+from ..geometry import GridSpec, Pose2D
 from .kitti import KittiDrive, SensorGeometry
-from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
+from ..scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
 from .tracklets import boxes_to_mask
-from .warp import NEAREST, warp_to_frame
+from ..warp import NEAREST, frames_to_common_frame, warp_to_frame
 
 MANIFEST_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -56,24 +56,6 @@ _CHUNK = 8
 
 class DatasetError(ValueError):
     """A dataset folder or segment file is inconsistent; the message names the file."""
-
-
-def frames_to_common_frame(frames: list[GridFrame], poses: list[Pose2D], t0_pose: Pose2D,
-                           spec: GridSpec) -> tuple[np.ndarray, np.ndarray]:
-    """Warp each frame's grid, built at ``poses[t]``, once into ``t0_pose``'s frame.
-
-    Returns ``(occupied, visible)``, each ``(T, H, W)`` bool. Cells that come from outside a
-    frame's grid are unknown (not visible, not occupied)."""
-    if len(frames) != len(poses):
-        raise ValueError(f"{len(frames)} grid frames but {len(poses)} poses")
-    if not frames:
-        raise ValueError("frames_to_common_frame needs at least one frame")
-    occupied = np.empty((len(frames), *spec.shape), dtype=bool)
-    visible = np.empty_like(occupied)
-    for t, (frame, pose) in enumerate(zip(frames, poses)):
-        occupied[t] = warp_to_frame(frame.occupied & frame.visible, spec, pose, t0_pose, NEAREST)
-        visible[t] = warp_to_frame(frame.visible, spec, pose, t0_pose, NEAREST)
-    return occupied, visible
 
 
 def segment_starts(num_frames: int, length: int = SEGMENT_LENGTH, stride: int = SEGMENT_LENGTH) -> list[int]:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..cli.prepare import add_grid_arguments, grid_from_args
+from ..prepare import add_grid_arguments, grid_from_args
 from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_manifest
 from .drive import SimConfig, simulate_drive
 
@@ -144,7 +144,7 @@ class _Segmenter:
     def __init__(self, args: argparse.Namespace, cfg: SimConfig) -> None:
         self.args, self.cfg = args, cfg
         self.spec, self.config = grid_from_args(args)
-        self.source = {"kind": "synthetic", "generator": "ogm_infer.sim", "root": str(args.out),
+        self.source = {"kind": "synthetic", "generator": "ogm_infer.data.sim", "root": str(args.out),
                        "seed": args.seed, "config": cfg.to_dict()}
 
     def __call__(self, drive: int) -> None:

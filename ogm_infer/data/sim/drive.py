@@ -175,7 +175,7 @@ def simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path |
                    for k, a in enumerate(agents) if boxes_per_agent[k]]
         writer.finish(start + frame_times, 0.5 * period, packets, records)
         (writer.path / "synth.json").write_text(json.dumps(
-            {"generator": "ogm_infer.sim", "version": SIM_VERSION, "seed": int(seed),
+            {"generator": "ogm_infer.data.sim", "version": SIM_VERSION, "seed": int(seed),
              "drive": int(drive), "config": cfg.to_dict()}, indent=1))
     return DriveTruth(writer.path if writer else None, start + frame_times, velo_k, imu_k, origin,
                       net, terrain, static, ego, agents, npts)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .features import FarnebackParams, farneback_flow
+from ..features import FarnebackParams, farneback_flow
 
 
 def _check_observed(observed: np.ndarray, tau_p: int) -> np.ndarray:

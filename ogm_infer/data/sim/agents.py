@@ -1,7 +1,7 @@
 """Traffic: cars, vans, buses, cyclists and pedestrians with plausible kinematics.
 
 Every agent follows a path (a lane, a turn through an intersection, a pavement, a zebra
-crossing) with the shared longitudinal model (:mod:`ogm_infer.sim.longitudinal`): cruising,
+crossing) with the shared longitudinal model (:mod:`ogm_infer.data.sim.longitudinal`): cruising,
 braking for curves, stopping and pulling away. Overtakers change lanes around the ego. Agents
 enter the scene at the start of their path and leave it at the end; parked cars stand still.
 

@@ -1,4 +1,4 @@
-"""Write a simulated drive in KITTI raw's layout, readable by :mod:`ogm_infer.kitti`::
+"""Write a simulated drive in KITTI raw's layout, readable by :mod:`ogm_infer.data.kitti`::
 
     <root>/<date>/calib_cam_to_cam.txt, calib_imu_to_velo.txt, calib_velo_to_cam.txt
     <root>/<date>/<date>_drive_<nnnn>_sync/velodyne_points/data/<10 digits>.bin

@@ -19,12 +19,12 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ..geometry import GridSpec
-from ..kitti import SensorGeometry, find_drives
+from .kitti import SensorGeometry, find_drives
 from ..scan_to_grid import PreprocessConfig
-from ..segments import SEGMENT_LENGTH, build_dataset
+from .segments import SEGMENT_LENGTH, build_dataset
 
 # Further subcommands (the simulator's ``synth``): modules with a ``register(subparsers)``.
-SUBCOMMAND_MODULES = ("ogm_infer.sim.cli",)
+SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli",)
 
 
 class CommandLineError(ValueError):
