@@ -1,4 +1,5 @@
-"""The FastAPI application: routes, error bodies, authentication and metrics middleware.
+"""The FastAPI application: routes and error bodies (authentication, body limits and metrics are
+:class:`ogm_service.guard.Gate`'s).
 
 Routes (``/openapi.json`` documents every body and shape):
 
@@ -8,52 +9,42 @@ Routes (``/openapi.json`` documents every body and shape):
   ``POST /v1/streams/{id}/scans`` (see :mod:`ogm_service.codec` for the wire forms).
 * ``GET /metrics`` (Prometheus text format).
 
-Every error is ``{"error": "..."}`` with a 4xx/5xx status; 429 and 503 carry ``Retry-After``.
-With a token set, every route but ``/v2/health/*`` needs ``Authorization: Bearer <token>``.
+Every error is ``{"error": "..."}`` with a 4xx/5xx status; 429 and 503 carry ``Retry-After``
+(and ``retry_after_s`` in the body). With tokens set, every route but ``/v2/health/*`` needs
+``Authorization: Bearer <token>``; a stream belongs to the principal that created it.
 """
 
 from __future__ import annotations
 
 import asyncio
-import hmac
 import json
-import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from typing import Any
 
+import msgspec
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
-from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ogm_infer import __version__
 
 from . import codec
+from .auth import Authenticator
 from .catalog import ModelCatalog, UnknownModel, classify
+from .guard import PRINCIPAL_KEY, ApiError, Gate, QuietLoopErrors
 from .metrics import ServiceMetrics
-from .registry import Stream, StreamLimitReached, StreamNotFound, StreamRegistry
+from .registry import (Stream, StreamLimitReached, StreamNotFound, StreamRegistry,
+                       TimestampRefused, admit_timestamp)
 from .scheduler import InferenceScheduler, Outcome, QueueFull, StreamBacklog, StreamClosed
-from .schemas import (BinaryScanHeader, CreateStream, ErrorBody, JsonScan, ModelMetadata,
-                      PushResponse, RosPushResponse, StreamInfo)
+from .schemas import ErrorBody, ModelMetadata, PushResponse, RosPushResponse, StreamInfo
 from .settings import ServiceSettings
 
-HEALTH_PREFIX = "/v2/health/"
-
-
-class ApiError(Exception):
-    """An answer other than 2xx: status, message, a metrics reason, and Retry-After if any."""
-
-    def __init__(self, status: int, message: str, reason: str, retry_after: int | None = None,
-                 headers: dict[str, str] | None = None) -> None:
-        super().__init__(message)
-        self.status = status
-        self.message = message
-        self.reason = reason
-        self.headers = dict(headers or {})
-        if retry_after is not None:
-            self.headers["Retry-After"] = str(retry_after)
+# Parsing and encoding run on a pool of their own: off the event loop, not queued behind
+# inference, and with a fixed number of threads (each thread may keep its own malloc arena).
+IO_THREADS = 2
 
 
 def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -> FastAPI:
@@ -65,13 +56,19 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         metrics.expired.inc()
         metrics.active_streams.set(len(registry))
 
-    registry = StreamRegistry(settings.max_streams, settings.stream_ttl_s, on_expire=on_expire)
+    registry = StreamRegistry(settings.max_streams, settings.stream_ttl_s,
+                              per_owner=settings.max_streams_per_principal, on_expire=on_expire)
     scheduler = InferenceScheduler(settings.workers, settings.max_queue,
                                    settings.max_pending_per_stream, catalog.execute, metrics)
+    io_pool = ThreadPoolExecutor(IO_THREADS, thread_name_prefix="ogm-io")
     ready = asyncio.Event()
+
+    async def off_loop(fn, *args):
+        return await asyncio.get_running_loop().run_in_executor(io_pool, fn, *args)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
+        asyncio.get_running_loop().set_exception_handler(QuietLoopErrors())
         # Loading the models is blocking (onnxruntime sessions, checksums): off the loop.
         await scheduler.run_blocking(catalog.load)
         ready.set()
@@ -81,22 +78,27 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         finally:
             sweeper.cancel()
             scheduler.shutdown()
+            io_pool.shutdown(wait=False, cancel_futures=True)
 
     app = FastAPI(title="ogm-serve", version=__version__, lifespan=lifespan,
                   description="Multi-step occupancy grid prediction: lidar scans and poses in, "
                               "predicted grids out. Grid and pose conventions: "
                               "ogm_infer.geometry.",
-                  responses={k: {"model": ErrorBody} for k in (400, 401, 404, 409, 413, 415,
+                  responses={k: {"model": ErrorBody} for k in (400, 401, 404, 408, 409, 413, 415,
                                                                422, 429, 503)})
 
     # --- errors -------------------------------------------------------------------------------
     def error_response(exc: ApiError) -> JSONResponse:
         metrics.rejected.labels(exc.reason).inc()
-        return JSONResponse({"error": exc.message}, status_code=exc.status, headers=exc.headers)
+        return JSONResponse(exc.body(), status_code=exc.status, headers=exc.headers)
 
     @app.exception_handler(ApiError)
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
         return error_response(exc)
+
+    @app.exception_handler(codec.BodyError)
+    async def _body_error(_: Request, exc: codec.BodyError) -> JSONResponse:
+        return error_response(ApiError(exc.status, str(exc), "bad_body"))
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -110,12 +112,13 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
                                        headers=getattr(exc, "headers", None)))
 
     # --- health and model metadata (KServe v2) ------------------------------------------------
-    @app.get("/v2/health/live", tags=["health"])
+    # HEAD too: some load balancers' probes use it.
+    @app.api_route("/v2/health/live", methods=["GET", "HEAD"], tags=["health"])
     async def live() -> dict[str, bool]:
         return {"live": True}
 
-    @app.get("/v2/health/ready", tags=["health"],
-             responses={503: {"model": ErrorBody, "description": "models still loading"}})
+    @app.api_route("/v2/health/ready", methods=["GET", "HEAD"], tags=["health"],
+                   responses={503: {"model": ErrorBody, "description": "models still loading"}})
     async def health_ready() -> Any:
         if not ready.is_set():
             return JSONResponse({"ready": False}, status_code=503)
@@ -145,48 +148,56 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
     def info(s: Stream) -> dict[str, Any]:
         return {"stream_id": s.id, "model": s.model, "mode": s.mode, "frame_id": s.frame_id,
                 "frames_seen": s.frames_seen, "scans_superseded": s.skipped,
-                "last_timestamp": s.last_accepted_timestamp(),
+                "scans_stale": s.stale, "last_timestamp": s.last_accepted_timestamp(),
                 "pending": len(s.pending) + len(s.running), "created_at": s.created_wall,
                 "idle_s": registry.idle_s(s), "expires_in_s": registry.expires_in_s(s)}
 
-    def stream(stream_id: str) -> Stream:
+    def stream(request: Request, stream_id: str) -> Stream:
         try:
-            return registry.get(stream_id)
+            return registry.get(stream_id, request.scope[PRINCIPAL_KEY])
         except StreamNotFound as e:
             raise ApiError(404, str(e), "unknown_stream") from None
 
-    @app.post("/v1/streams", tags=["streams"], status_code=201, response_model=StreamInfo)
-    async def create_stream(body: CreateStream | None = None) -> JSONResponse:
-        body = body or CreateStream()
+    create_doc = {"requestBody": {"required": False, "content": {
+        codec.JSON: {"schema": {"$ref": "#/components/schemas/CreateStream"}}}}}
+
+    @app.post("/v1/streams", tags=["streams"], status_code=201, response_model=StreamInfo,
+              openapi_extra=create_doc,
+              responses={429: {"model": ErrorBody, "description": "stream limit or quota"}})
+    async def create_stream(request: Request) -> JSONResponse:
+        raw = await _read_body(request)
+        body = codec.decode(codec.CreateStream, raw, "body") if raw.strip() else codec.CreateStream()
         _require_ready(ready)
         entry = _model(body.model or catalog.default_name)
         mode = body.mode or settings.default_mode
+        owner = request.scope[PRINCIPAL_KEY]
         try:
-            registry.reserve()
+            registry.reserve(owner)
         except StreamLimitReached as e:
-            raise ApiError(429, str(e), "stream_limit", settings.retry_after_s) from None
+            raise ApiError(429, str(e), "stream_limit", e.retry_after_s) from None
         try:
             predictor = await scheduler.run_blocking(entry.new_predictor, mode)
         except BaseException:
-            registry.release()
+            registry.release(owner)
             raise
-        s = registry.add(entry.name, mode, body.frame_id or settings.frame_id, predictor)
+        s = registry.add(owner, entry.name, mode, body.frame_id or settings.frame_id, predictor)
         metrics.active_streams.set(len(registry))
         return JSONResponse(info(s), status_code=201,
                             headers={"Location": f"/v1/streams/{s.id}"})
 
     @app.get("/v1/streams", tags=["streams"], response_model=list[StreamInfo])
-    async def list_streams() -> list[dict[str, Any]]:
+    async def list_streams(request: Request) -> list[dict[str, Any]]:
+        """The caller's own streams."""
         registry.expire()
-        return [info(s) for s in registry.streams()]
+        return [info(s) for s in registry.streams(request.scope[PRINCIPAL_KEY])]
 
     @app.get("/v1/streams/{stream_id}", tags=["streams"], response_model=StreamInfo)
-    async def stream_status(stream_id: str) -> dict[str, Any]:
-        return info(stream(stream_id))
+    async def stream_status(stream_id: str, request: Request) -> dict[str, Any]:
+        return info(stream(request, stream_id))
 
     @app.delete("/v1/streams/{stream_id}", tags=["streams"], response_model=StreamInfo)
-    async def delete_stream(stream_id: str) -> dict[str, Any]:
-        s = stream(stream_id)
+    async def delete_stream(stream_id: str, request: Request) -> dict[str, Any]:
+        s = stream(request, stream_id)
         registry.remove(s.id)
         scheduler.cancel(s)
         metrics.active_streams.set(len(registry))
@@ -220,27 +231,31 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         if media is None:
             raise ApiError(406, f"cannot answer in {request.headers.get('accept')!r}; accept one "
                                 f"of {list(codec.RESPONSE_TYPES)}", "not_acceptable")
-        s = stream(stream_id)
-        body = await _read_capped(request, settings.max_body_bytes)
-        try:
-            # Off the loop: a large JSON body takes a while to parse.
-            scan = await run_in_threadpool(codec.parse_scan, body, request.headers.get("content-type"),
-                                           request.headers.get(codec.HEADER_LENGTH),
-                                           settings.max_points)
-        except codec.BodyError as e:
-            raise ApiError(e.status, str(e), "bad_body") from None
+        s = stream(request, stream_id)
+        body = await _read_body(request)
+        scan = await off_loop(codec.parse_scan, body, request.headers.get("content-type"),
+                              request.headers.get(codec.HEADER_LENGTH), settings.max_points,
+                              settings.max_abs_timestamp_s)
+        del body
         if s.closed:
             raise ApiError(404, f"stream {stream_id!r} was deleted", "unknown_stream")
-        last = s.last_accepted_timestamp()
-        if last is not None and not scan.timestamp > last:
-            raise ApiError(409, f"timestamp {scan.timestamp!r} is not after the stream's last "
-                                f"accepted timestamp {last!r}", "non_monotonic")
         try:
-            future = scheduler.submit(s, scan)
+            # Load first: a scan refused for load must not count towards a clock restart.
+            scheduler.check(s)
+            restart = admit_timestamp(s, scan.timestamp, scan.reset,
+                                      s.predictor.config.max_gap_s, settings.rewind_after)
+            future = scheduler.submit(
+                s, scan, settings.max_wait_s if scan.max_wait_s is None else scan.max_wait_s,
+                restart=None if not restart else
+                "reset requested by the client" if scan.reset else
+                f"{settings.rewind_after} scans in a row far behind the stream's clock: "
+                "restarted on the new clock")
         except QueueFull as e:
-            raise ApiError(503, str(e), "queue_full", settings.retry_after_s) from None
+            raise ApiError(503, str(e), "queue_full", e.retry_after_s) from None
         except StreamBacklog as e:
-            raise ApiError(429, str(e), "stream_backlog", settings.retry_after_s) from None
+            raise ApiError(429, str(e), "stream_backlog", e.retry_after_s) from None
+        except TimestampRefused as e:
+            raise ApiError(409, str(e), "non_monotonic") from None
         try:
             outcome: Outcome = await asyncio.shield(future)
         except StreamClosed as e:
@@ -250,28 +265,32 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
             raise ApiError(status, f"{type(e).__name__}: {e}", reason) from None
         finally:
             registry.touch(s)
-        return await run_in_threadpool(_encode, s, scan, outcome, media)
+        return await off_loop(_encode, s, scan, outcome, media)
 
     @app.get("/metrics", tags=["metrics"])
     async def prometheus() -> Response:
         return Response(metrics.render(), media_type=metrics.content_type)
 
     def openapi() -> dict[str, Any]:
-        # The push route reads its body itself, so FastAPI cannot see the models that document
-        # it: add them (and the models they refer to) to the components.
+        # The push and create routes read their bodies themselves, so FastAPI cannot see the
+        # types that document them: add them (and the types they refer to) to the components.
         if app.openapi_schema is None:
             doc = get_openapi(title=app.title, version=app.version, description=app.description,
                               routes=app.routes)
             components = doc.setdefault("components", {}).setdefault("schemas", {})
-            for model in (JsonScan, BinaryScanHeader, PushResponse, RosPushResponse):
+            for model in (PushResponse, RosPushResponse):
                 schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 components.update(schema.pop("$defs", {}))
                 components[model.__name__] = schema
+            _, request_types = msgspec.json.schema_components(
+                codec.REQUEST_TYPES, ref_template="#/components/schemas/{name}")
+            components.update(request_types)
             app.openapi_schema = doc
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
-    app.add_middleware(_Gate, settings=settings, metrics=metrics)
+    app.add_middleware(Gate, settings=settings, metrics=metrics,
+                       auth=Authenticator(settings.principals))
     return app
 
 
@@ -286,22 +305,11 @@ async def _sweep(registry: StreamRegistry, period_s: float) -> None:
         registry.expire()
 
 
-async def _read_capped(request: Request, limit: int) -> bytes:
-    """The body, refused with 413 as soon as it is known to exceed ``limit``: from Content-Length
-    before reading anything, else while streaming it."""
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        try:
-            n = int(declared)
-        except ValueError:
-            raise ApiError(400, f"bad Content-Length {declared!r}", "bad_body") from None
-        if n > limit:
-            raise ApiError(413, f"body of {n} bytes is over the limit of {limit} bytes", "too_large")
+async def _read_body(request: Request) -> bytes:
+    """The whole body; :class:`ogm_service.guard.Gate` enforces the limit and the deadline."""
     buf = bytearray()
     async for chunk in request.stream():
         buf += chunk
-        if len(buf) > limit:
-            raise ApiError(413, f"body is over the limit of {limit} bytes", "too_large")
     return bytes(buf)
 
 
@@ -312,7 +320,7 @@ def _encode(s: Stream, scan: codec.Scan, out: Outcome, media: str) -> Response:
         "frames_seen": out.frames_seen, "reset": res.reset, "reset_reason": res.reason,
         "timing": {"queue_s": out.queue_s, "inference_s": out.inference_s},
     }
-    fc = None if out.superseded else res.forecast
+    fc = res.forecast if out.status == "forecast" else None
     if media == codec.BINARY:
         tensors = []
         if fc is not None:
@@ -329,45 +337,3 @@ def _encode(s: Stream, scan: codec.Scan, out: Outcome, media: str) -> Response:
     else:
         doc["forecast"] = codec.forecast_json(fc, s.frame_id)
     return Response(json.dumps(doc, allow_nan=False).encode(), media_type=media)
-
-
-class _Gate:
-    """Pure ASGI middleware: bearer-token check, then request latency by route template."""
-
-    def __init__(self, app: Any, settings: ServiceSettings, metrics: ServiceMetrics) -> None:
-        self.app = app
-        self.token = None if settings.token is None else settings.token.encode()
-        self.metrics = metrics
-
-    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        start = time.perf_counter()
-        status = {"code": 500}
-
-        async def send_wrapper(message: dict) -> None:
-            if message["type"] == "http.response.start":
-                status["code"] = message["status"]
-            await send(message)
-
-        try:
-            if self.token is not None and not scope["path"].startswith(HEALTH_PREFIX) \
-                    and not self._authorised(scope):
-                self.metrics.rejected.labels("unauthorized").inc()
-                await JSONResponse({"error": "missing or wrong bearer token"}, status_code=401,
-                                   headers={"WWW-Authenticate": "Bearer"})(scope, receive, send_wrapper)
-                return
-            await self.app(scope, receive, send_wrapper)
-        finally:
-            route = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
-            self.metrics.request_latency.labels(scope["method"], template, str(status["code"])) \
-                .observe(time.perf_counter() - start)
-
-    def _authorised(self, scope: dict) -> bool:
-        for key, value in scope.get("headers", ()):
-            if key == b"authorization":
-                scheme, _, cred = value.partition(b" ")
-                return scheme.lower() == b"bearer" and hmac.compare_digest(cred.strip(), self.token)
-        return False

@@ -14,7 +14,7 @@ from typing import Any
 from ogm_infer import predictor as rt
 from ogm_infer.model_dir import resolve_export_dir
 
-from .codec import Scan
+from .scheduler import Step
 from .settings import ModelSource, ServiceSettings
 
 DEFAULT_NAME = "default"
@@ -106,17 +106,24 @@ class ModelCatalog:
             raise UnknownModel(name, self.names()) from None
 
     @staticmethod
-    def execute(predictor: rt.StreamingPredictor, scans: list[Scan]) -> list[Any]:
+    def execute(predictor: rt.StreamingPredictor, steps: list[Step]) -> list[Any]:
         """Push a stream's batch in order (see :mod:`ogm_service.scheduler`): per scan its
         PushResult, or the StreamError the runtime raised (which left the stream unchanged).
-        Only the newest scan is forecast; the older ones are observed only."""
+        A restart drops the history first: the scan was admitted as the start of a new clock
+        (``ogm_service.registry.admit_timestamp``), which the old history cannot be mixed with."""
         out: list[Any] = []
-        for i, s in enumerate(scans):
+        for st in steps:
+            if st.restart:
+                predictor.reset()
             try:
-                out.append(predictor.push(s.points, s.pose, s.timestamp,
-                                          forecast=i == len(scans) - 1))
+                res = predictor.push(st.scan.points, st.scan.pose, st.scan.timestamp,
+                                     forecast=st.forecast)
             except rt.StreamError as e:
                 out.append(e)
+                continue
+            if st.restart:
+                res.reset, res.reason = True, st.restart
+            out.append(res)
         return out
 
 

@@ -1,8 +1,8 @@
 """``ogm-serve``: run the HTTP service with uvicorn.
 
-Settings come from defaults, then ``OGM_*`` environment variables, then flags. The bearer token is
-read from ``OGM_TOKEN`` or a file (``--token-file``), never from a flag, so that it does not show
-in the process list.
+Settings come from defaults, then ``OGM_*`` environment variables, then flags. Bearer tokens are
+read from ``OGM_TOKEN`` or a token file (``--token-file`` / ``OGM_TOKEN_FILE``, ``name:token``
+lines), never from a flag, so that they do not show in the process list.
 """
 
 from __future__ import annotations
@@ -14,9 +14,11 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from .settings import MODES, ModelSource, ServiceSettings, SettingsError
+from .settings import MODES, ModelSource, ServiceSettings, SettingsError, read_token_file
 
 log = logging.getLogger("ogm_service")
+# Request line and headers together at most (uvicorn answers 400 past it).
+MAX_HEADER_BYTES = 16 * 1024
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,12 +43,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-streams", type=int, help="open streams at most (default 32)")
     p.add_argument("--stream-ttl-s", type=float, help="idle seconds before a stream closes")
     p.add_argument("--max-points", type=int, help="points per scan at most")
+    p.add_argument("--max-streams-per-principal", type=int,
+                   help="open streams of one principal at most (default 8)")
     p.add_argument("--max-body-bytes", type=int, help="push body size limit")
-    p.add_argument("--retry-after-s", type=int, help="Retry-After of 429/503 answers")
+    p.add_argument("--max-request-body-bytes", type=int,
+                   help="body size limit of every other route (default 64 KiB)")
+    p.add_argument("--body-timeout-s", type=float,
+                   help="seconds for a whole request body to arrive after its headers (408)")
+    p.add_argument("--max-wait-s", type=float,
+                   help="a scan that waited longer for inference is observed, not forecast "
+                        "(status stale); a push may set its own max_wait_s")
+    p.add_argument("--max-abs-timestamp-s", type=float, help="timestamps beyond +- are a 422")
+    p.add_argument("--rewind-after", type=int,
+                   help="scans in a row far behind the stream's clock that restart it (default 3)")
+    p.add_argument("--max-connections", type=int,
+                   help="connections served at once; past it uvicorn answers 503 (default 256)")
+    p.add_argument("--keep-alive-timeout-s", type=int,
+                   help="idle seconds before a keep-alive connection is closed (default 5)")
     p.add_argument("--frame-id", help="default sensor frame name in ROS headers")
     p.add_argument("--token-file", type=Path,
-                   help="file holding the bearer token for every non-health route "
-                        "(or set OGM_TOKEN)")
+                   help="file of name:token lines (one principal each; a single line without a "
+                        "colon is one token) guarding every non-health route; or OGM_TOKEN")
     p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"))
     return p
 
@@ -59,10 +76,7 @@ def settings_from(argv: Sequence[str] | None, environ: dict[str, str]) -> Servic
     if args.model_dir:
         flags["models"] = tuple(ModelSource.parse(m) for m in args.model_dir)
     if args.token_file is not None:
-        try:
-            flags["token"] = args.token_file.read_text().strip()
-        except OSError as e:
-            raise SettingsError(f"--token-file {args.token_file}: {e.strerror}") from None
+        flags["principals"] = read_token_file(args.token_file)
     return ServiceSettings.from_dict({**settings.to_dict(), **flags})
 
 
@@ -76,10 +90,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .app import create_app
     from .catalog import ModelCatalog
+    from .guard import raise_fd_limit
 
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log.info("settings %s", settings.redacted())
+    if not settings.principals:
+        log.warning("no token: every route is open, and all clients share one principal")
+    connections = raise_fd_limit(settings.max_connections)
     # Load the models before binding, so that a bad model directory is a clear message and exit
     # status 2 rather than a failed ASGI startup.
     catalog = ModelCatalog(settings)
@@ -91,7 +109,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     # One process: streams and their recurrent state live in memory, so uvicorn workers > 1
     # would split streams across processes.
     uvicorn.run(create_app(settings, catalog), host=settings.host, port=settings.port,
-                log_level=settings.log_level, access_log=False, timeout_graceful_shutdown=5)
+                log_level=settings.log_level, access_log=False, timeout_graceful_shutdown=5,
+                limit_concurrency=connections, timeout_keep_alive=settings.keep_alive_timeout_s,
+                # h11's default cap on a request head; said here because it is a limit we rely on.
+                h11_max_incomplete_event_size=MAX_HEADER_BYTES)
     return 0
 
 

@@ -12,8 +12,9 @@ import base64
 import json
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, Literal
 
+import msgspec
 import numpy as np
 
 from ogm_infer.geometry import GridSpec, Pose2D, to_ros_occupancy
@@ -27,6 +28,8 @@ RESPONSE_TYPES = (JSON, ROS_JSON, BINARY)
 
 POINT_DTYPE = np.dtype("<f4")
 POINT_BYTES = 4 * POINT_DTYPE.itemsize
+# A push may ask to wait up to this long for inference (max_wait_s).
+MAX_WAIT_LIMIT_S = 60.0
 
 
 class BodyError(ValueError):
@@ -39,39 +42,102 @@ class BodyError(ValueError):
 
 @dataclass(frozen=True)
 class Scan:
-    """One parsed push: points ``(N, 4)`` float32 in the sensor frame, the sensor's pose, time."""
+    """One parsed push: points ``(N, 4)`` float32 in the sensor frame, the sensor's pose, time;
+    ``reset``: the client restarts the stream with it; ``max_wait_s``: its own freshness
+    deadline (None: the server's)."""
 
     points: np.ndarray
     pose: Pose2D
     timestamp: float
+    reset: bool = False
+    max_wait_s: float | None = None
 
 
 # --- requests -----------------------------------------------------------------------------------
+# Request bodies are decoded by msgspec against these types in one pass: types are strict (a
+# string or a bool is no number), unknown fields are refused, and nesting cannot go deeper than
+# the types do, so no body can reach the recursion limit or Python's int-to-str digit limit.
+# Numbers that do not fit a float64 are "out of range". Errors name the field (``$.pose.x``).
+Seconds = Annotated[float, msgspec.Meta(description="Seconds; see the stream rules in the README")]
+
+
+class Pose(msgspec.Struct, forbid_unknown_fields=True):
+    """The sensor's (Velodyne's) pose in a fixed world frame: ``p_world = R(yaw) p_sensor +
+    (x, y)`` (ogm_infer.geometry). Metres and radians."""
+
+    x: float
+    y: float
+    yaw: float
+
+
+class _ScanFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    timestamp: Seconds
+    pose: Pose
+    reset: bool = False
+    max_wait_s: Annotated[float, msgspec.Meta(gt=0, le=MAX_WAIT_LIMIT_S)] | None = None
+
+
+class BinaryScanHeader(_ScanFields, kw_only=True):
+    """JSON header of a binary push (``application/octet-stream``): ``num_points`` x 4
+    little-endian float32 follow it. ``reset``: drop the stream's history first (its clock may
+    start anew); ``max_wait_s``: forecast this scan only if it waited at most that long."""
+
+    num_points: Annotated[int, msgspec.Meta(ge=0)]
+
+
+class JsonScan(_ScanFields, kw_only=True):
+    """All-JSON push, for small clients: the binary header's fields with ``points`` instead of
+    ``num_points``."""
+
+    points: list[tuple[float, float, float, float]]
+
+
+class CreateStream(msgspec.Struct, forbid_unknown_fields=True):
+    """Body of ``POST /v1/streams`` (all optional)."""
+
+    model: Annotated[str, msgspec.Meta(max_length=128)] | None = None
+    mode: Literal["exact", "incremental"] | None = None
+    frame_id: Annotated[str, msgspec.Meta(max_length=128)] | None = None
+
+
+REQUEST_TYPES = (BinaryScanHeader, JsonScan, CreateStream)
+_DECODERS = {t: msgspec.json.Decoder(t) for t in REQUEST_TYPES}
+
+
+def decode(kind: type, raw: bytes | memoryview, what: str) -> Any:
+    """``raw`` as a ``kind``; malformed JSON is a 400, valid JSON of the wrong shape or with an
+    out-of-range number a 422, each naming the place."""
+    try:
+        return _DECODERS[kind].decode(raw)
+    except msgspec.ValidationError as e:
+        raise BodyError(f"{what}: {e}", status=422) from None
+    except msgspec.DecodeError as e:
+        raise BodyError(f"{what} is not valid JSON: {e}") from None
+
+
 def parse_scan(body: bytes, content_type: str | None, header_length: str | None,
-               max_points: int) -> Scan:
+               max_points: int, max_abs_timestamp_s: float) -> Scan:
     """Parse a push body of either form; every problem is a :class:`BodyError` naming it."""
     media = (content_type or "").split(";")[0].strip().lower()
     if media == BINARY:
         if header_length is None:
             raise BodyError(f"{BINARY} push needs the {HEADER_LENGTH} header (length of the "
                             "JSON header in bytes)")
-        return _parse_binary(body, header_length, max_points)
+        return _parse_binary(body, header_length, max_points, max_abs_timestamp_s)
     if media == JSON:
-        return _parse_json(body, max_points)
+        return _parse_json(body, max_points, max_abs_timestamp_s)
     raise BodyError(f"unsupported Content-Type {content_type!r}: send {BINARY} (JSON header + "
                     f"float32 points) or {JSON}", status=415)
 
 
-def _parse_binary(body: bytes, header_length: str, max_points: int) -> Scan:
-    try:
-        n_header = int(header_length)
-    except ValueError:
-        raise BodyError(f"{HEADER_LENGTH} must be an integer, got {header_length!r}") from None
+def _parse_binary(body: bytes, header_length: str, max_points: int, max_abs_ts: float) -> Scan:
+    if not header_length.isdigit() or len(header_length) > 9:
+        raise BodyError(f"{HEADER_LENGTH} must be a non-negative integer, got {header_length[:40]!r}")
+    n_header = int(header_length)
     if not 0 < n_header <= len(body):
         raise BodyError(f"{HEADER_LENGTH} is {n_header} but the body has {len(body)} bytes")
-    header = _load_json(body[:n_header], "JSON header")
-    meta = _scan_fields(header, binary=True)
-    n_points = meta["num_points"]
+    head: BinaryScanHeader = decode(BinaryScanHeader, memoryview(body)[:n_header], "JSON header")
+    n_points = head.num_points
     _check_count(n_points, max_points)
     payload = memoryview(body)[n_header:]
     if len(payload) != n_points * POINT_BYTES:
@@ -79,89 +145,60 @@ def _parse_binary(body: bytes, header_length: str, max_points: int) -> Scan:
                         f"float32 x 4) but {len(payload)} bytes follow the header (truncated or "
                         "malformed body)")
     points = np.frombuffer(payload, dtype=POINT_DTYPE).reshape(n_points, 4).astype(np.float32)
-    return _finish(points, meta)
+    return _finish(points, head, max_abs_ts)
 
 
-def _parse_json(body: bytes, max_points: int) -> Scan:
-    doc = _load_json(body, "JSON body")
-    meta = _scan_fields(doc, binary=False)
-    raw = doc.get("points")
-    if not isinstance(raw, list):
-        raise BodyError("field 'points' must be a list of [x, y, z, reflectance] rows")
-    _check_count(len(raw), max_points)
-    if any(not isinstance(r, list) or len(r) != 4 for r in raw):
-        raise BodyError("every row of 'points' must be a list of 4 numbers [x, y, z, reflectance]")
-    try:
-        arr = np.array(raw, dtype=np.float64).reshape(len(raw), 4)
-    except (TypeError, ValueError):
-        raise BodyError("'points' must hold numbers only") from None
-    return _finish(arr.astype(np.float32), meta)
-
-
-def _load_json(raw: bytes | memoryview, what: str) -> dict[str, Any]:
-    try:
-        doc = json.loads(bytes(raw), parse_constant=_reject_constant)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BodyError(f"{what} is not valid JSON: {exc}") from None
-    if not isinstance(doc, dict):
-        raise BodyError(f"{what} must be a JSON object")
-    return doc
-
-
-def _reject_constant(name: str) -> float:
-    raise BodyError(f"non-finite number {name} in the JSON; poses, timestamps and points must be "
-                    "finite")
-
-
-def _scan_fields(doc: dict[str, Any], binary: bool) -> dict[str, Any]:
-    allowed = {"timestamp", "pose"} | ({"num_points"} if binary else {"points"})
-    unknown = set(doc) - allowed
-    if unknown:
-        raise BodyError(f"unknown field(s) {sorted(unknown)}; expected {sorted(allowed)}")
-    ts = _number(doc.get("timestamp"), "timestamp")
-    pose = doc.get("pose")
-    if not isinstance(pose, dict) or set(pose) != {"x", "y", "yaw"}:
-        raise BodyError("field 'pose' must be an object {x, y, yaw}: the sensor's pose in the "
-                        "world frame, metres and radians (ogm_infer.geometry)")
-    out = {"timestamp": ts, "pose": Pose2D(*(_number(pose[k], f"pose.{k}") for k in ("x", "y", "yaw")))}
-    if binary:
-        n = doc.get("num_points")
-        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-            raise BodyError("field 'num_points' must be a non-negative integer")
-        out["num_points"] = n
-    return out
-
-
-def _number(v: Any, name: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise BodyError(f"field '{name}' must be a number, got {type(v).__name__}")
-    if not math.isfinite(v):
-        raise BodyError(f"field '{name}' must be finite, got {v}")
-    return float(v)
+def _parse_json(body: bytes, max_points: int, max_abs_ts: float) -> Scan:
+    # Every row opens a bracket, so this bounds the rows before any is decoded: a 16 MiB body of
+    # "[0,0,0,0]," rows would otherwise become 1.6 M Python tuples (~250 MB) before the count
+    # check. (A bracket inside a string only makes the bound stricter; the schema has none.)
+    if body.count(b"[") > max_points + 1:
+        raise BodyError(f"JSON push has more than {max_points} rows of points, the limit",
+                        status=413)
+    doc: JsonScan = decode(JsonScan, body, "JSON body")
+    _check_count(len(doc.points), max_points)
+    points = np.array(doc.points, dtype=np.float64).reshape(len(doc.points), 4)
+    return _finish(points.astype(np.float32), doc, max_abs_ts)
 
 
 def _check_count(n: int, max_points: int) -> None:
     if n > max_points:
         raise BodyError(f"scan has {n} points, more than the limit of {max_points}", status=413)
+    if n == 0:
+        raise BodyError("scan has no points; a scan must hold at least one", status=422)
 
 
-def _finish(points: np.ndarray, meta: dict[str, Any]) -> Scan:
+def _finish(points: np.ndarray, head: _ScanFields, max_abs_ts: float) -> Scan:
+    for name, v in (("timestamp", head.timestamp), ("pose.x", head.pose.x),
+                    ("pose.y", head.pose.y), ("pose.yaw", head.pose.yaw)):
+        if not math.isfinite(v):  # msgspec parses 1e999 as inf
+            raise BodyError(f"field '{name}' must be finite, got {v}", status=422)
+    if abs(head.timestamp) > max_abs_ts:
+        raise BodyError(f"field 'timestamp' is {head.timestamp!r}, outside +-{max_abs_ts:g} s",
+                        status=422)
     bad = ~np.isfinite(points)
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
         raise BodyError(f"{int(bad.any(axis=1).sum())} point(s) with NaN or inf values "
                         f"(first at row {row})", status=422)
-    return Scan(points=points, pose=meta["pose"], timestamp=meta["timestamp"])
+    return Scan(points=points, pose=Pose2D(head.pose.x, head.pose.y, head.pose.yaw),
+                timestamp=head.timestamp, reset=head.reset, max_wait_s=head.max_wait_s)
 
 
-def encode_binary_scan(points: np.ndarray, pose: Pose2D, timestamp: float) -> tuple[bytes, dict[str, str]]:
+def encode_binary_scan(points: np.ndarray, pose: Pose2D, timestamp: float, reset: bool = False,
+                       max_wait_s: float | None = None) -> tuple[bytes, dict[str, str]]:
     """A push body in the binary form, and its headers (for clients in Python and the tests)."""
     pts = np.ascontiguousarray(points, dtype=POINT_DTYPE)
     if pts.ndim != 2 or pts.shape[1] != 4:
         raise ValueError(f"points must be (N, 4), got {pts.shape}")
-    header = json.dumps({"timestamp": float(timestamp),
-                         "pose": {"x": pose.x, "y": pose.y, "yaw": pose.yaw},
-                         "num_points": int(pts.shape[0])}).encode()
+    doc: dict[str, Any] = {"timestamp": float(timestamp),
+                           "pose": {"x": pose.x, "y": pose.y, "yaw": pose.yaw},
+                           "num_points": int(pts.shape[0])}
+    if reset:
+        doc["reset"] = True
+    if max_wait_s is not None:
+        doc["max_wait_s"] = float(max_wait_s)
+    header = json.dumps(doc).encode()
     return header + pts.tobytes(), {"Content-Type": BINARY, HEADER_LENGTH: str(len(header))}
 
 

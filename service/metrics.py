@@ -33,8 +33,11 @@ class ServiceMetrics:
                                 "Requests answered with a 4xx/5xx, by reason", ("reason",),
                                 registry=r)
         self.scans = Counter("ogm_scans_total",
-                             "Scans observed, by outcome (forecast | warming_up | superseded)",
-                             ("outcome",), registry=r)
+                             "Scans observed, by outcome (forecast | warming_up | superseded | "
+                             "stale)", ("outcome",), registry=r)
+        self.aborted = Counter("ogm_client_aborts_total",
+                               "Requests whose client went away before its body was complete "
+                               "(status 499 in the latency histogram, not an error)", registry=r)
         self.expired = Counter("ogm_streams_expired_total", "Streams closed by the idle TTL",
                                registry=r)
 

@@ -1,5 +1,9 @@
-"""Streams as resources: a bounded set of open streams, each with one predictor, closed by DELETE
-or after an idle TTL.
+"""Streams as resources: a bounded set of open streams, each with one predictor and one owner
+(the principal that created it), closed by DELETE or after an idle TTL.
+
+A principal sees only its own streams: another's stream id is answered exactly like an unknown
+one, so ids do not leak across principals. Each principal has its own quota under the
+service-wide limit.
 
 Everything here runs on the event loop thread only (no locks): the predictor itself is touched
 from inference threads, one batch at a time per stream, by :mod:`ogm_service.scheduler`.
@@ -24,12 +28,18 @@ class StreamNotFound(KeyError):
 
 
 class StreamLimitReached(RuntimeError):
-    """The service already holds its maximum number of streams."""
+    """The service, or the principal, already holds its maximum number of streams;
+    ``retry_after_s`` is when the earliest of the streams that count would expire if left idle."""
+
+    def __init__(self, message: str, retry_after_s: float) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 @dataclass
 class Stream:
     id: str
+    owner: str
     model: str
     mode: str
     frame_id: str
@@ -43,6 +53,9 @@ class Stream:
     observed_timestamp: float | None = None
     frames_seen: int = 0
     skipped: int = 0
+    stale: int = 0
+    # Scans refused in a row for being far behind the stream's clock (see ogm_service.timing).
+    rewinds: list = field(default_factory=list)
     closed: bool = False
 
     @property
@@ -50,18 +63,19 @@ class Stream:
         return bool(self.running) or bool(self.pending)
 
     def last_accepted_timestamp(self) -> float | None:
-        """The newest timestamp accepted (queued, running or observed): a push must be after it."""
-        ts = [j.scan.timestamp for j in (*self.running, *self.pending)]
-        if self.observed_timestamp is not None:
-            ts.append(self.observed_timestamp)
-        return max(ts) if ts else None
+        """The timestamp of the newest scan accepted (queued, running or observed): a push must be
+        after it. Accepted scans increase except at a restart, so the newest in arrival order is
+        the one that counts."""
+        jobs = (*self.running, *self.pending)
+        return jobs[-1].scan.timestamp if jobs else self.observed_timestamp
 
 
 class StreamRegistry:
-    def __init__(self, max_streams: int, ttl_s: float,
+    def __init__(self, max_streams: int, ttl_s: float, per_owner: int | None = None,
                  on_expire: Callable[[Stream], None] | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.max_streams = max_streams
+        self.per_owner = max_streams if per_owner is None else per_owner
         self.ttl_s = ttl_s
         self._on_expire = on_expire
         self._clock = clock
@@ -69,37 +83,53 @@ class StreamRegistry:
         # Slots promised to creations still loading their predictor, so the bound holds while
         # they are off the event loop.
         self._reserved = 0
+        self._reserved_by: dict[str, int] = {}
 
     def __len__(self) -> int:
         return len(self._streams)
 
-    def reserve(self) -> None:
-        """Hold a slot for a stream about to be created; raises when the set is full."""
+    def reserve(self, owner: str) -> None:
+        """Hold a slot for a stream ``owner`` is about to create; raises when the service or the
+        owner's quota is full."""
         self.expire()
+        mine = [s for s in self._streams.values() if s.owner == owner]
+        if len(mine) + self._reserved_by.get(owner, 0) >= self.per_owner:
+            raise StreamLimitReached(
+                f"principal {owner!r} has {len(mine)} open streams, its limit of "
+                f"{self.per_owner}; delete one or wait for idle ones to expire (TTL "
+                f"{self.ttl_s:g} s)", self._first_expiry(mine))
         if len(self._streams) + self._reserved >= self.max_streams:
-            raise StreamLimitReached(f"stream limit reached ({self.max_streams} open streams); "
-                                     f"delete one or wait for idle streams to expire "
-                                     f"(TTL {self.ttl_s:g} s)")
+            raise StreamLimitReached(
+                f"stream limit reached ({self.max_streams} open streams); delete one or wait "
+                f"for idle streams to expire (TTL {self.ttl_s:g} s)",
+                self._first_expiry(list(self._streams.values())))
         self._reserved += 1
+        self._reserved_by[owner] = self._reserved_by.get(owner, 0) + 1
 
-    def release(self) -> None:
+    def release(self, owner: str) -> None:
         self._reserved -= 1
+        self._reserved_by[owner] -= 1
 
-    def add(self, model: str, mode: str, frame_id: str, predictor: Any) -> Stream:
+    def _first_expiry(self, streams: list[Stream]) -> float:
+        idle = [self.expires_in_s(s) for s in streams if not s.busy]
+        return min(idle) if idle else self.ttl_s
+
+    def add(self, owner: str, model: str, mode: str, frame_id: str, predictor: Any) -> Stream:
         """Create a stream in a slot taken by :meth:`reserve`."""
-        self.release()
+        self.release(owner)
         sid = secrets.token_hex(8)
         now = self._clock()
-        s = Stream(id=sid, model=model, mode=mode, frame_id=frame_id, predictor=predictor,
-                   created_wall=time.time(), last_access=now)
+        s = Stream(id=sid, owner=owner, model=model, mode=mode, frame_id=frame_id,
+                   predictor=predictor, created_wall=time.time(), last_access=now)
         self._streams[sid] = s
         return s
 
-    def get(self, stream_id: str) -> Stream:
-        """The stream, refreshed as used now; expired streams are gone."""
+    def get(self, stream_id: str, owner: str) -> Stream:
+        """``owner``'s stream, refreshed as used now; expired streams are gone, and another
+        principal's stream is not found."""
         self.expire()
         s = self._streams.get(stream_id)
-        if s is None:
+        if s is None or s.owner != owner:
             raise StreamNotFound(stream_id)
         self.touch(s)
         return s
@@ -131,5 +161,47 @@ class StreamRegistry:
                 self._on_expire(s)
         return gone
 
-    def streams(self) -> list[Stream]:
-        return list(self._streams.values())
+    def streams(self, owner: str) -> list[Stream]:
+        return [s for s in self._streams.values() if s.owner == owner]
+
+    def count_by_owner(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for s in self._streams.values():
+            out[s.owner] = out.get(s.owner, 0) + 1
+        return out
+
+
+class TimestampRefused(ValueError):
+    """A scan whose timestamp the stream cannot take (answered 409)."""
+
+
+def admit_timestamp(s: Stream, ts: float, reset: bool, max_gap_s: float, rewind_after: int) -> bool:
+    """Whether a scan at ``ts`` restarts ``s`` (True) or continues it (False); raises
+    :class:`TimestampRefused` for a scan the stream must not take.
+
+    The rule: a scan continues the stream when it is after the last accepted one. One that is not
+    is refused, except that ``rewind_after`` such scans in a row, each more than ``max_gap_s``
+    behind and each after the one before, say that the clock itself went back (a wild timestamp
+    was accepted, or the sensor's clock restarted): the last of them restarts the stream on the
+    new clock. A scan with ``reset`` restarts it at once. Refused scans change nothing but this
+    count."""
+    last = s.last_accepted_timestamp()
+    if reset or last is None or ts > last:
+        s.rewinds.clear()
+        return reset and last is not None
+    behind = last - ts
+    if behind <= max_gap_s:
+        s.rewinds.clear()
+        raise TimestampRefused(f"timestamp {ts!r} is not after the stream's last accepted "
+                               f"timestamp {last!r}: a late or repeated scan")
+    if s.rewinds and ts <= s.rewinds[-1]:
+        s.rewinds.clear()
+    s.rewinds.append(ts)
+    if len(s.rewinds) >= rewind_after:
+        s.rewinds.clear()
+        return True
+    left = rewind_after - len(s.rewinds)
+    raise TimestampRefused(
+        f"timestamp {ts!r} is {behind:.3f} s behind the stream's last accepted timestamp "
+        f"{last!r}; {left} more scan(s) in a row like it restart the stream on the new clock "
+        f"(or send \"reset\": true)")

@@ -14,11 +14,18 @@
   client that outruns the model gets the freshest prediction at the model's pace, and no scan is
   lost from the history. (Should the newest scan of a batch be rejected, the others were still
   only observed: they are answered ``superseded`` too.)
+* Freshness: a batch's newest scan that waited longer than its deadline (``max_wait_s``, the
+  server's or the push's own) before inference started is observed only too, and answered
+  ``stale``: a forecast that late is of no use to a planner, and the client must not resend it.
+* ``Retry-After`` of a refusal is the scheduler's estimate of when the queue will have drained
+  (the mean batch time so far, times the rounds of batches the queue holds), so clients back off
+  in proportion to the overload instead of coming back after a fixed second.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -29,11 +36,19 @@ from .metrics import ServiceMetrics
 from .registry import Stream
 
 
-class QueueFull(RuntimeError):
+class Overloaded(RuntimeError):
+    """A scan refused for load; ``retry_after_s`` is when to try again."""
+
+    def __init__(self, message: str, retry_after_s: float) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
+class QueueFull(Overloaded):
     """The service-wide inference queue is full."""
 
 
-class StreamBacklog(RuntimeError):
+class StreamBacklog(Overloaded):
     """Too many scans wait on one stream."""
 
 
@@ -44,13 +59,12 @@ class StreamClosed(RuntimeError):
 @dataclass
 class Outcome:
     """What happened to one scan: ``status`` is ``forecast``, ``warming_up`` (observed, not
-    enough history for a forecast yet) or ``superseded`` (observed, a newer scan of the same batch
-    was forecast; its own forecast, if computed, is dropped); ``result`` is the runtime's
-    PushResult."""
+    enough history for a forecast yet), ``superseded`` (observed, a newer scan of the same batch
+    was forecast; its own forecast, if computed, is dropped) or ``stale`` (observed, not forecast:
+    it waited past its deadline); ``result`` is the runtime's PushResult."""
 
     status: str
     result: Any
-    superseded: bool
     frames_seen: int
     queue_s: float
     inference_s: float
@@ -61,11 +75,27 @@ class Job:
     scan: Scan
     accepted_at: float
     future: asyncio.Future
+    restart: str | None = None  # why the stream's history is dropped before this scan
+    max_wait_s: float = math.inf
+    stale: bool = False         # set by the worker when the batch starts
 
 
-# ``execute(predictor, scans)`` observes every scan in order; returns one entry per scan: the
+@dataclass(frozen=True)
+class Step:
+    """One scan of a batch as the runtime is to take it."""
+
+    scan: Scan
+    forecast: bool
+    restart: str | None
+
+
+# ``execute(predictor, steps)`` pushes every step in order; returns one entry per step: the
 # runtime's PushResult or the exception it raised for that scan (the stream then unchanged).
-Execute = Callable[[Any, list[Scan]], list[Any]]
+Execute = Callable[[Any, list[Step]], list[Any]]
+
+# Weight of the newest batch in the running mean of batch time behind Retry-After.
+EWMA_WEIGHT = 0.2
+MAX_RETRY_AFTER_S = 60
 
 
 class InferenceScheduler:
@@ -76,26 +106,44 @@ class InferenceScheduler:
         self.max_pending_per_stream = max_pending_per_stream
         self._execute = execute
         self._metrics = metrics
+        self.workers = workers
         self.queued = 0
         self._tasks: set[asyncio.Task] = set()
+        self._draining = 0          # streams with a batch running or waiting for a worker
+        self.batch_s: float | None = None
 
     async def run_blocking(self, fn: Callable[..., Any], *args: Any) -> Any:
         """Run other blocking runtime work (loading a predictor) on the same pool."""
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
 
-    def submit(self, stream: Stream, scan: Scan) -> asyncio.Future:
-        """Queue a scan on its stream; the future resolves to an :class:`Outcome` or raises the
-        runtime's error for that scan (the stream is then unchanged)."""
+    def retry_after_s(self, whole_queue: bool) -> float:
+        """Seconds until the queue (``whole_queue``) or one stream's next batch should have run."""
+        batch = self.batch_s if self.batch_s is not None else 1.0
+        rounds = math.ceil(self._draining / self.workers) if whole_queue else 1
+        return min(MAX_RETRY_AFTER_S, max(1.0, batch * max(1, rounds)))
+
+    def check(self, stream: Stream) -> None:
+        """Raise :class:`QueueFull` or :class:`StreamBacklog` if a scan for ``stream`` would be
+        refused now."""
         if self.queued >= self.max_queue:
-            raise QueueFull(f"inference queue full ({self.max_queue} scans waiting)")
+            raise QueueFull(f"inference queue full ({self.max_queue} scans waiting)",
+                            self.retry_after_s(True))
         if len(stream.pending) >= self.max_pending_per_stream:
             raise StreamBacklog(f"stream {stream.id} has {len(stream.pending)} scans waiting; "
-                                "send slower or wait for the forecasts")
+                                "send slower or wait for the forecasts", self.retry_after_s(False))
+
+    def submit(self, stream: Stream, scan: Scan, max_wait_s: float, restart: str | None = None
+               ) -> asyncio.Future:
+        """Queue a scan on its stream; the future resolves to an :class:`Outcome` or raises the
+        runtime's error for that scan (the stream is then unchanged)."""
+        self.check(stream)
         loop = asyncio.get_running_loop()
-        job = Job(scan=scan, accepted_at=time.perf_counter(), future=loop.create_future())
+        job = Job(scan=scan, accepted_at=time.perf_counter(), future=loop.create_future(),
+                  restart=restart, max_wait_s=max_wait_s)
         stream.pending.append(job)
         self._set_queued(self.queued + 1)
         if not stream.running:
+            self._draining += 1
             task = loop.create_task(self._drain(stream))
             self._tasks.add(task)
             task.add_done_callback(self._tasks.discard)
@@ -111,49 +159,59 @@ class InferenceScheduler:
 
     async def _drain(self, stream: Stream) -> None:
         loop = asyncio.get_running_loop()
-        while stream.pending and not stream.closed:
-            batch = list(stream.pending)
-            stream.pending.clear()
-            stream.running = batch
-            try:
-                start, results, end = await loop.run_in_executor(
-                    self._pool, self._timed, stream.predictor, [j.scan for j in batch])
-            except Exception as exc:  # the runtime broke, not the input: fail the batch
-                start = end = time.perf_counter()
-                results = [exc] * len(batch)
-            elapsed = end - start
-            for job in batch:
-                self._metrics.queue_wait.observe(start - job.accepted_at)
-            self._metrics.inference_time.labels(stream.model, stream.mode).observe(elapsed)
-            stream.running = []
-            self._set_queued(self.queued - len(batch))
-            for job, res in zip(batch, results):
-                superseded = not isinstance(res, BaseException) and not res.forecast_requested
-                self._settle(stream, job, res, superseded, start, elapsed)
+        try:
+            while stream.pending and not stream.closed:
+                batch = list(stream.pending)
+                stream.pending.clear()
+                stream.running = batch
+                try:
+                    start, results, end = await loop.run_in_executor(
+                        self._pool, self._timed, stream.predictor, batch)
+                except Exception as exc:  # the runtime broke, not the input: fail the batch
+                    start = end = time.perf_counter()
+                    results = [exc] * len(batch)
+                elapsed = end - start
+                self.batch_s = elapsed if self.batch_s is None else \
+                    (1 - EWMA_WEIGHT) * self.batch_s + EWMA_WEIGHT * elapsed
+                for job in batch:
+                    self._metrics.queue_wait.observe(start - job.accepted_at)
+                self._metrics.inference_time.labels(stream.model, stream.mode).observe(elapsed)
+                stream.running = []
+                self._set_queued(self.queued - len(batch))
+                for job, res in zip(batch, results):
+                    self._settle(stream, job, res, start, elapsed)
+        finally:
+            self._draining -= 1
 
-    def _timed(self, predictor: Any, scans: list[Scan]) -> tuple[float, list[Any], float]:
-        # Timed in the worker thread, so that waiting for a free worker counts as queueing.
+    def _timed(self, predictor: Any, batch: list[Job]) -> tuple[float, list[Any], float]:
+        # Timed in the worker thread, so that waiting for a free worker counts as queueing, and
+        # the deadline is judged when inference really starts.
         start = time.perf_counter()
-        results = self._execute(predictor, scans)
+        newest = batch[-1]
+        newest.stale = start - newest.accepted_at > newest.max_wait_s
+        steps = [Step(j.scan, forecast=j is newest and not j.stale, restart=j.restart)
+                 for j in batch]
+        results = self._execute(predictor, steps)
         return start, results, time.perf_counter()
 
-    def _settle(self, stream: Stream, job: Job, res: Any, superseded: bool, start: float,
-                elapsed: float) -> None:
+    def _settle(self, stream: Stream, job: Job, res: Any, start: float, elapsed: float) -> None:
         if isinstance(res, BaseException):
             if not job.future.done():
                 job.future.set_exception(res)
             return
         stream.observed_timestamp = job.scan.timestamp
         stream.frames_seen = res.frames_seen
-        if superseded:
+        if job.stale:
+            status = "stale"
+            stream.stale += 1
+        elif not res.forecast_requested:
             status = "superseded"
             stream.skipped += 1
         else:
             status = "forecast" if res.forecast is not None else "warming_up"
         self._metrics.scans.labels(status).inc()
         if not job.future.done():
-            job.future.set_result(Outcome(status=status, result=res, superseded=superseded,
-                                          frames_seen=res.frames_seen,
+            job.future.set_result(Outcome(status=status, result=res, frames_seen=res.frames_seen,
                                           queue_s=start - job.accepted_at, inference_s=elapsed))
 
     def _set_queued(self, n: int) -> None:

@@ -1,6 +1,5 @@
-"""Pydantic models of the JSON bodies: they validate the small requests and document every shape
-in the OpenAPI schema (``/openapi.json``). Push bodies are parsed by :mod:`ogm_service.codec`
-(binary, or JSON too large for per-point validation); their models here are for the schema."""
+"""Pydantic models of the JSON answers, for the OpenAPI schema (``/openapi.json``). Request
+bodies are typed and parsed with limits by :mod:`ogm_service.codec`."""
 
 from __future__ import annotations
 
@@ -9,31 +8,20 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
 class ErrorBody(BaseModel):
     error: str = Field(description="What was wrong, in words")
+    retry_after_s: float | None = Field(
+        None, description="429/503: the server's estimate of when to try again (Retry-After is "
+        "the same, rounded up to whole seconds)")
 
 
-class Pose(Strict):
+class Pose(BaseModel):
     """The sensor's (Velodyne's) pose in a fixed world frame: ``p_world = R(yaw) p_sensor + (x, y)``
     (ogm_infer.geometry)."""
 
     x: float = Field(description="metres")
     y: float = Field(description="metres")
     yaw: float = Field(description="radians, counter-clockwise about +z")
-
-
-class CreateStream(Strict):
-    model: str | None = Field(None, description="Model name (GET /v2/models/{name}); default: "
-                              "the service's first model")
-    mode: Literal["exact", "incremental"] | None = Field(
-        None, description="exact: re-run the model over the last tau_I warped grids at every "
-        "scan; incremental: carry the recurrent state from scan to scan (warped)")
-    frame_id: str | None = Field(None, max_length=128,
-                                 description="Name of the sensor frame, for ROS headers")
 
 
 class StreamInfo(BaseModel):
@@ -44,27 +32,14 @@ class StreamInfo(BaseModel):
     frames_seen: int = Field(description="Scans observed so far (superseded ones included)")
     scans_superseded: int = Field(description="Scans observed without their own forecast "
                                   "because a newer scan was waiting (latest scan wins)")
-    last_timestamp: float | None = Field(description="A push must have a later timestamp")
+    scans_stale: int = Field(description="Scans observed without a forecast because they waited "
+                             "past their deadline (max_wait_s)")
+    last_timestamp: float | None = Field(description="A push must have a later timestamp (see "
+                                         "the README for the restart rules)")
     pending: int = Field(description="Scans queued or running")
     created_at: float = Field(description="Unix time")
     idle_s: float
     expires_in_s: float = Field(description="Seconds until the idle TTL closes the stream")
-
-
-class JsonScan(Strict):
-    """All-JSON push, for small clients. Binary pushes (application/octet-stream) carry the same
-    header fields with ``num_points`` instead of ``points``, then N x 4 little-endian float32."""
-
-    timestamp: float = Field(description="Seconds, strictly increasing within a stream")
-    pose: Pose
-    points: list[list[float]] = Field(description="N rows of [x, y, z, reflectance] in the "
-                                      "sensor frame (KITTI .bin layout)")
-
-
-class BinaryScanHeader(Strict):
-    timestamp: float
-    pose: Pose
-    num_points: int = Field(ge=0, description="N; exactly N * 16 bytes must follow the header")
 
 
 class Frame(BaseModel):
@@ -120,13 +95,16 @@ class Timing(BaseModel):
 
 class PushResponse(BaseModel):
     """``status``: forecast; warming_up (observed, history too short, forecast null);
-    superseded (observed, a newer scan of this stream was forecast instead, forecast null)."""
+    superseded (observed, a newer scan of this stream was forecast instead, forecast null);
+    stale (observed, not forecast: it waited for inference longer than its max_wait_s; do not
+    resend it)."""
 
     stream_id: str
-    status: Literal["forecast", "warming_up", "superseded"]
+    status: Literal["forecast", "warming_up", "superseded", "stale"]
     scan_timestamp: float
     frames_seen: int
-    reset: bool = Field(description="The runtime dropped the history before this scan")
+    reset: bool = Field(description="The stream's history was dropped before this scan (a gap "
+                        "over max_gap_s, a clock restart, or the client's reset)")
     reset_reason: str | None
     timing: Timing
     forecast: Forecast | None

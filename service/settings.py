@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any, Mapping
+
+from .auth import AuthConfigError, DEFAULT_PRINCIPAL, Principal, check_token, parse_token_file
 
 ENV_PREFIX = "OGM_"
 MODES = ("exact", "incremental")
@@ -52,35 +55,57 @@ class ServiceSettings:
     # Scans waiting on one stream; more -> 429 + Retry-After (the client outruns the model).
     max_pending_per_stream: int = 8
     max_streams: int = 32
+    # Open streams of one principal at most, so that one client cannot take every slot.
+    max_streams_per_principal: int = 8
     stream_ttl_s: float = 300.0
     max_points: int = 250_000
+    # Body of a push; every other route takes at most max_request_body_bytes.
     max_body_bytes: int = 16 * 1024 * 1024
-    retry_after_s: int = 1
-    # Bearer token for every route but /v2/health/*; None: no authentication.
-    token: str | None = None
+    max_request_body_bytes: int = 64 * 1024
+    # Whole body, from the end of the headers: a trickled or short body is answered 408.
+    body_timeout_s: float = 10.0
+    # A scan that waited longer than this for inference is observed but not forecast (status
+    # "stale"); a push may ask for less or more with max_wait_s.
+    max_wait_s: float = 1.0
+    # Timestamps beyond +-this many seconds are refused (422): no sensor clock reads 1e300.
+    max_abs_timestamp_s: float = 1e10
+    # This many scans in a row, each more than the model's max_gap_s behind the stream's last
+    # timestamp and each after the one before, restart the stream on the new clock (a single
+    # late scan stays a 409).
+    rewind_after: int = 3
+    # Connections uvicorn serves at once; requests past it are answered 503 by uvicorn.
+    max_connections: int = 256
+    # Idle seconds before uvicorn closes a keep-alive connection.
+    keep_alive_timeout_s: int = 5
+    # Authentication: empty means none (every request acts as "anonymous").
+    principals: tuple[Principal, ...] = ()
     frame_id: str = "velodyne"
     log_level: str = "info"
 
     def __post_init__(self) -> None:
         positive = ("port", "threads", "workers", "max_queue", "max_pending_per_stream",
-                    "max_streams", "max_points", "max_body_bytes", "retry_after_s")
+                    "max_streams", "max_streams_per_principal", "max_points", "max_body_bytes",
+                    "max_request_body_bytes", "rewind_after", "max_connections",
+                    "keep_alive_timeout_s")
         for name in positive:
             if int(getattr(self, name)) < (0 if name == "port" else 1):
                 raise SettingsError(f"{name} must be positive, got {getattr(self, name)}")
-        if not self.stream_ttl_s > 0:
-            raise SettingsError(f"stream_ttl_s must be positive, got {self.stream_ttl_s}")
+        for name in ("stream_ttl_s", "body_timeout_s", "max_wait_s", "max_abs_timestamp_s"):
+            if not getattr(self, name) > 0:
+                raise SettingsError(f"{name} must be positive, got {getattr(self, name)}")
         if self.default_mode not in MODES:
             raise SettingsError(f"default_mode must be one of {MODES}, got {self.default_mode!r}")
-        if self.token is not None and not self.token.strip():
-            raise SettingsError("token is empty; leave it unset to disable authentication")
         names = [m.name for m in self.models]
         if len(set(names)) != len(names):
             raise SettingsError(f"model names must be unique, got {names}")
+        if len({p.name for p in self.principals}) != len(self.principals):
+            raise SettingsError("principal names must be unique")
 
     # --- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["models"] = [asdict(m) for m in self.models]
+        d["principals"] = [asdict(p) for p in self.principals]
         return d
 
     @classmethod
@@ -93,31 +118,54 @@ class ServiceSettings:
         if "models" in kw:
             kw["models"] = tuple(m if isinstance(m, ModelSource) else ModelSource(**m)
                                  for m in kw["models"])
+        if "principals" in kw:
+            kw["principals"] = tuple(p if isinstance(p, Principal) else Principal(**p)
+                                     for p in kw["principals"])
         return replace(cls(), **_coerce(kw))
 
     def redacted(self) -> dict[str, Any]:
-        """``to_dict`` without the token, for logs."""
+        """``to_dict`` with the principals' names only, for logs."""
         d = self.to_dict()
-        if d["token"] is not None:
-            d["token"] = "***"
+        d["principals"] = [p.name for p in self.principals]
         return d
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str], base: "ServiceSettings | None" = None
                  ) -> "ServiceSettings":
         """``OGM_<FIELD>`` overrides, e.g. ``OGM_PORT=9000``, ``OGM_MAX_STREAMS=8``;
-        ``OGM_MODEL_DIR`` holds one or more ``[NAME=]DIR`` separated by ``os.pathsep``."""
+        ``OGM_MODEL_DIR`` holds one or more ``[NAME=]DIR`` separated by ``os.pathsep``;
+        ``OGM_TOKEN`` is one principal's token, ``OGM_TOKEN_FILE`` a file of ``name:token``
+        lines (:mod:`ogm_service.auth`)."""
         base = base or cls()
         kw: dict[str, Any] = {}
         for f in fields(cls):
             key = ENV_PREFIX + f.name.upper()
             if f.name == "models":
                 key = ENV_PREFIX + "MODEL_DIR"
-            if key in environ and environ[key] != "":
+            if f.name != "principals" and key in environ and environ[key] != "":
                 kw[f.name] = environ[key]
         if "models" in kw:
             kw["models"] = tuple(ModelSource.parse(p) for p in kw["models"].split(os.pathsep) if p)
+        token, token_file = environ.get(ENV_PREFIX + "TOKEN"), environ.get(ENV_PREFIX + "TOKEN_FILE")
+        if token_file:
+            kw["principals"] = read_token_file(Path(token_file))
+        elif token is not None:
+            try:
+                kw["principals"] = (Principal(DEFAULT_PRINCIPAL, check_token(token, "OGM_TOKEN")),)
+            except AuthConfigError as e:
+                raise SettingsError(str(e)) from None
         return replace(base, **_coerce(kw))
+
+
+def read_token_file(path: Path) -> tuple[Principal, ...]:
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise SettingsError(f"token file {path}: {e.strerror}") from None
+    try:
+        return parse_token_file(text, f"token file {path}")
+    except AuthConfigError as e:
+        raise SettingsError(str(e)) from None
 
 
 def _coerce(kw: dict[str, Any]) -> dict[str, Any]:
@@ -131,7 +179,7 @@ def _coerce(kw: dict[str, Any]) -> dict[str, Any]:
                 out[name] = int(value)
             elif t == "float":
                 out[name] = float(value)
-            elif name == "models":
+            elif name in ("models", "principals"):
                 out[name] = tuple(value)
             else:
                 out[name] = None if value is None else str(value)

@@ -93,7 +93,9 @@ def scans(drive) -> list[tuple[np.ndarray, Pose2D, float]]:
 def server(export_dir, tmp_path_factory):
     s = Server(tmp_path_factory.mktemp("serve") / "server.log",
                ["--model-dir", f"tiny={export_dir}", "--max-points", str(MAX_POINTS),
-                "--max-body-bytes", str(4 * 1024 * 1024), "--max-pending-per-stream", "16"])
+                "--max-body-bytes", str(4 * 1024 * 1024), "--max-pending-per-stream", "16",
+                # Freshness is tested on its own; a loaded CI machine must not make scans stale.
+                "--max-wait-s", "60"])
     yield s
     s.stop()
 
@@ -234,13 +236,13 @@ def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_di
             (400, "header length not a number", body, {**headers, codec.HEADER_LENGTH: "x"}),
             (400, "binary without header length", body, {"content-type": codec.BINARY}),
             (415, "wrong content type", body, {**headers, "Content-Type": "text/plain"}),
-            (400, "pose with the wrong fields", json.dumps(
+            (422, "pose with the wrong fields", json.dumps(
                 {"timestamp": ts, "pose": [1, 2, 3], "points": [[1, 2, 3, 4]]}).encode(),
              {"content-type": codec.JSON}),
-            (400, "non-finite pose in JSON", json.dumps(
+            (400, "non-finite pose in JSON (Infinity is no JSON)", json.dumps(
                 {"timestamp": ts, "pose": {"x": float("inf"), "y": 0, "yaw": 0},
                  "points": [[1, 2, 3, 4]]}).encode(), {"content-type": codec.JSON}),
-            (400, "points of 3 columns", json.dumps(
+            (422, "points of 3 columns", json.dumps(
                 {"timestamp": ts, "pose": codec.pose_dict(pose), "points": [[1, 2, 3]]}).encode(),
              {"content-type": codec.JSON}),
         ]
@@ -255,7 +257,7 @@ def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_di
         many_body, many_h = codec.encode_binary_scan(np.zeros((MAX_POINTS + 1, 4), np.float32), pose, ts)
         bad(413, "too many points", c.post(url, content=many_body, headers=many_h))
         empty_body, empty_h = codec.encode_binary_scan(np.zeros((0, 4), np.float32), pose, ts)
-        bad(422, "empty scan (the runtime's InvalidScan)", c.post(url, content=empty_body, headers=empty_h))
+        bad(422, "empty scan", c.post(url, content=empty_body, headers=empty_h))
         last_ts = good[4][2]
         same = codec.encode_binary_scan(pts, pose, last_ts)
         bad(409, "timestamp equal to the last", c.post(url, content=same[0], headers=same[1]))
@@ -272,7 +274,7 @@ def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_di
         status, reply = raw_request(server.port,
                                     f"POST {url} HTTP/1.1\r\nHost: x\r\nContent-Type: {codec.BINARY}\r\n"
                                     f"{codec.HEADER_LENGTH}: 10\r\nContent-Length: {10 ** 9}\r\n\r\n")
-        assert status == 413 and b"over the limit" in reply and time.perf_counter() - t < 5
+        assert status == 413 and b"over this route's limit" in reply and time.perf_counter() - t < 5
         # ... and without Content-Length (chunked), while streaming, once past the limit.
         def chunks():
             for _ in range(10):
@@ -292,7 +294,7 @@ def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_di
         assert r.json()["frames_seen"] == len(good)
 
         m = c.get("/metrics").text
-        for reason in ("bad_body", "too_large", "non_monotonic", "PoseJump", "InvalidScan",
+        for reason in ("bad_body", "too_large", "non_monotonic", "PoseJump",
                        "not_acceptable", "unknown_stream"):
             assert f'ogm_rejected_requests_total{{reason="{reason}"}}' in m, reason
 
@@ -375,8 +377,7 @@ def strict_server(export_dir, tmp_path_factory):
     # Settings from the environment (OGM_*) and flags together; flags win.
     s = Server(d / "server.log", ["--max-streams", "2", "--stream-ttl-s", "1.0",
                                    "--token-file", str(d / "token")],
-               env={"OGM_MODEL_DIR": f"tiny={export_dir}", "OGM_MAX_STREAMS": "7",
-                    "OGM_RETRY_AFTER_S": "3"})
+               env={"OGM_MODEL_DIR": f"tiny={export_dir}", "OGM_MAX_STREAMS": "7"})
     yield s
     s.stop()
 
@@ -398,7 +399,9 @@ def test_stream_limit_and_ttl_expiry(strict_server, scans):
     with strict_server.client(headers={"authorization": "Bearer s3cret"}) as c:
         a, b = create(c), create(c)
         r = c.post("/v1/streams", json={})
-        assert r.status_code == 429 and r.headers["retry-after"] == "3" and "limit" in r.json()["error"]
+        # Retry-After: when the first idle stream would expire (TTL 1 s).
+        assert r.status_code == 429 and r.headers["retry-after"] == "1" and "limit" in r.json()["error"]
+        assert 0 < r.json()["retry_after_s"] <= 1.0
         assert c.delete(f"/v1/streams/{b}").status_code == 200
         assert c.delete(f"/v1/streams/{b}").status_code == 404
         b = create(c)
@@ -422,6 +425,10 @@ def test_bad_settings_stop_the_server_with_a_message(tmp_path):
     r = subprocess.run([sys.executable, "-c", NO_TORCH, "--max-streams", "0"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "max_streams must be positive" in r.stderr
+    # A token with a trailing space could never be presented: refused before anything loads.
+    r = subprocess.run([sys.executable, "-c", NO_TORCH], capture_output=True, text=True,
+                       timeout=60, env={**os.environ, "OGM_TOKEN": "s3cret "})
+    assert r.returncode == 2 and "OGM_TOKEN: the token has leading or trailing whitespace" in r.stderr
     r = subprocess.run([sys.executable, "-c", NO_TORCH, "--model-dir", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "manifest.json" in r.stderr

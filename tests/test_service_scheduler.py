@@ -19,6 +19,8 @@ from ogm_service.registry import StreamRegistry
 from ogm_service.scheduler import InferenceScheduler, QueueFull, StreamBacklog, StreamClosed
 from tiny_export import tiny_export
 
+WAIT = 60.0  # the freshness deadline, out of the way where a test is not about it
+
 
 @pytest.fixture(scope="module")
 def scans(kitti_root) -> list[Scan]:
@@ -60,24 +62,24 @@ def test_latest_scan_wins_and_skipped_scans_are_observed(prototype, scans):
     reg = StreamRegistry(max_streams=4, ttl_s=60)
 
     async def run():
-        reg.reserve()
-        s = reg.add("tiny", "exact", "velodyne", prototype.new_stream())
+        reg.reserve("car")
+        s = reg.add("car", "tiny", "exact", "velodyne", prototype.new_stream())
         # Ten scans one at a time: the history fills, forecasts start.
         held.gate.set()
         for sc in scans[:10]:
-            out = await sched.submit(s, sc)
+            out = await sched.submit(s, sc, WAIT)
         assert out.status == "forecast" and out.frames_seen == 10
         # Now hold the next batch and pile four scans up behind it.
         held.gate.clear()
         held.started.clear()
-        first = sched.submit(s, scans[10])
+        first = sched.submit(s, scans[10], WAIT)
         await _wait(held.started)
-        piled = [sched.submit(s, sc) for sc in scans[11:13]]
+        piled = [sched.submit(s, sc, WAIT) for sc in scans[11:13]]
         assert s.last_accepted_timestamp() == scans[12].timestamp
         assert len(s.pending) == 2 and len(s.running) == 1 and sched.queued == 3
         sched.max_queue = 3  # three scans accepted and not yet observed: a queue of 3 is full
         with pytest.raises(QueueFull):
-            sched.submit(s, Scan(scans[12].points, scans[12].pose, scans[12].timestamp + 0.1))
+            sched.submit(s, Scan(scans[12].points, scans[12].pose, scans[12].timestamp + 0.1), WAIT)
         sched.max_queue = 16
         held.gate.set()
         return s, await first, [await p for p in piled]
@@ -105,13 +107,13 @@ def test_backlog_per_stream_and_delete_while_waiting(prototype, scans):
     reg = StreamRegistry(max_streams=4, ttl_s=60)
 
     async def run():
-        reg.reserve()
-        s = reg.add("tiny", "exact", "velodyne", prototype.new_stream())
-        running = sched.submit(s, scans[0])
+        reg.reserve("car")
+        s = reg.add("car", "tiny", "exact", "velodyne", prototype.new_stream())
+        running = sched.submit(s, scans[0], WAIT)
         await _wait(held.started)
-        waiting = [sched.submit(s, sc) for sc in scans[1:3]]
+        waiting = [sched.submit(s, sc, WAIT) for sc in scans[1:3]]
         with pytest.raises(StreamBacklog):
-            sched.submit(s, scans[3])
+            sched.submit(s, scans[3], WAIT)
         assert sched.queued == 3
         # Deleting the stream fails what waits; what runs completes.
         reg.remove(s.id)
@@ -129,3 +131,47 @@ def test_backlog_per_stream_and_delete_while_waiting(prototype, scans):
     assert done.status == "warming_up" and done.frames_seen == 1
     assert errors == [True, True] and queued == 0
     sched.shutdown()
+
+
+def test_a_scan_that_waited_past_its_deadline_is_observed_not_forecast(prototype, scans):
+    held = Held()
+    metrics = ServiceMetrics()
+    sched = InferenceScheduler(workers=1, max_queue=16, max_pending_per_stream=4,
+                               execute=held, metrics=metrics)
+    reg = StreamRegistry(max_streams=4, ttl_s=60)
+
+    async def run():
+        reg.reserve("car")
+        s = reg.add("car", "tiny", "exact", "velodyne", prototype.new_stream())
+        held.gate.set()
+        for sc in scans[:10]:
+            await sched.submit(s, sc, WAIT)
+        held.gate.clear()
+        held.started.clear()
+        first = sched.submit(s, scans[10], WAIT)
+        await _wait(held.started)
+        # Waits behind the held batch for longer than its own 50 ms deadline.
+        late = sched.submit(s, scans[11], 0.05)
+        await asyncio.sleep(0.3)
+        assert sched.retry_after_s(True) >= 1.0
+        held.gate.set()
+        return s, await first, await late
+
+    s, first, late = asyncio.run(run())
+    assert first.status == "forecast"
+    assert late.status == "stale" and late.result.forecast is None and late.queue_s > 0.05
+    # Stale is observed: the history holds it, and the next forecast equals a control stream's.
+    assert late.frames_seen == 12 and s.stale == 1 and s.skipped == 0
+    ref = prototype.new_stream()
+    for sc in scans[:12]:
+        ref.push(sc.points, sc.pose, sc.timestamp)
+    want = ref.push(scans[12].points, scans[12].pose, scans[12].timestamp).forecast
+    got = asyncio.run(_one(sched, s, scans[12]))
+    assert got.status == "forecast"
+    assert np.array_equal(got.result.forecast.probs, want.probs)
+    assert 'ogm_scans_total{outcome="stale"} 1.0' in metrics.render().decode()
+    sched.shutdown()
+
+
+async def _one(sched, s, sc):
+    return await sched.submit(s, sc, WAIT)

@@ -7,13 +7,14 @@ import os
 import pytest
 
 from ogm_service import codec
+from ogm_service.auth import Authenticator, Principal
 from ogm_service.cli import settings_from
 from ogm_service.settings import ModelSource, ServiceSettings, SettingsError
 
 
 def test_defaults_bind_loopback_without_token():
     s = settings_from([], {})
-    assert s.host == "127.0.0.1" and s.token is None and s.models == ()
+    assert s.host == "127.0.0.1" and s.principals == () and s.models == ()
     assert ServiceSettings.from_dict(s.to_dict()) == s
 
 
@@ -22,28 +23,66 @@ def test_environment_then_flags(tmp_path):
            "OGM_MODEL_DIR": os.pathsep.join(["a=/m/one", "/m/two"]), "OGM_TOKEN": "t0k",
            "OGM_UNRELATED": "x"}
     s = settings_from([], env)
-    assert (s.port, s.max_streams, s.stream_ttl_s, s.token) == (9100, 5, 2.5, "t0k")
+    assert (s.port, s.max_streams, s.stream_ttl_s) == (9100, 5, 2.5)
+    assert s.principals == (Principal("default", "t0k"),)
     assert s.models == (ModelSource("a", "/m/one"), ModelSource("two", "/m/two"))
     (tmp_path / "tok").write_text("from-file\n")
     s = settings_from(["--port", "9200", "--model-dir", "b=/m/three", "--token-file",
                        str(tmp_path / "tok")], env)
-    assert (s.port, s.max_streams, s.token) == (9200, 5, "from-file")
+    assert (s.port, s.max_streams) == (9200, 5)
+    assert s.principals == (Principal("default", "from-file"),)
     assert s.models == (ModelSource("b", "/m/three"),)
-    assert s.redacted()["token"] == "***"
+    assert s.redacted()["principals"] == ["default"] and "from-file" not in str(s.redacted())
+    assert ServiceSettings.from_dict(s.to_dict()) == s
+
+
+def test_token_file_of_named_principals(tmp_path):
+    f = tmp_path / "tokens"
+    f.write_text("# fleet\ncar-a:tok-a-123\r\n\ncar-b:tok:b:456\n")
+    s = settings_from(["--token-file", str(f)], {})
+    assert s.principals == (Principal("car-a", "tok-a-123"), Principal("car-b", "tok:b:456"))
+    assert s.principals[0].__repr__() == "Principal('car-a')"  # no token in logs
+    auth = Authenticator(s.principals)
+    assert auth.principal(b"Bearer tok-a-123") == "car-a"
+    assert auth.principal(b"bearer tok:b:456") == "car-b"
+    for wrong in (b"Bearer tok-a-12", b"Bearer tok-a-1234", b"Basic tok-a-123", b"tok-a-123", None):
+        assert auth.principal(wrong) is None, wrong
+    assert Authenticator(()).principal(None) == "anonymous"
+    assert settings_from([], {"OGM_TOKEN_FILE": str(f)}).principals == s.principals
 
 
 @pytest.mark.parametrize("env,flags,message", [
     ({"OGM_PORT": "eighty"}, [], "setting port"),
     ({}, ["--workers", "0"], "workers must be positive"),
     ({}, ["--stream-ttl-s", "0"], "stream_ttl_s must be positive"),
-    ({"OGM_TOKEN": "  "}, [], "token is empty"),
+    ({"OGM_TOKEN": ""}, [], "OGM_TOKEN: the token is empty"),
+    ({"OGM_TOKEN": "s3cret "}, [], "OGM_TOKEN: the token has leading or trailing whitespace"),
+    ({"OGM_TOKEN": "s3 cret"}, [], "whitespace or control characters"),
     ({}, ["--model-dir", "a=/x", "--model-dir", "a=/y"], "model names must be unique"),
     ({}, ["--model-dir", "a="], "NAME=DIR or DIR"),
-    ({}, ["--token-file", "/nonexistent/token"], "--token-file"),
+    ({}, ["--token-file", "/nonexistent/token"], "token file /nonexistent/token"),
+    ({}, ["--max-wait-s", "0"], "max_wait_s must be positive"),
 ])
 def test_bad_settings_name_the_setting(env, flags, message):
     with pytest.raises(SettingsError, match=message):
         settings_from(flags, env)
+
+
+@pytest.mark.parametrize("text,message", [
+    ("", "no token in the file"),
+    ("car-a:tok-a \n", "line 1 \\(principal 'car-a'\\): the token has leading or trailing"),
+    ("car-a: tok-a\n", "leading or trailing whitespace"),
+    (" s3cret\n", "line 1: the token has leading or trailing whitespace"),
+    ("car-a:tok-a\nbad name:tok-b\n", "line 2: principal name 'bad name'"),
+    ("car-a:tok-a\ncar-a:tok-b\n", "principal names must be unique"),
+    ("car-a:same\ncar-b:same\n", "two principals share a token"),
+    ("car-a:tok-a\nno-colon\n", "line 2: expected name:token"),
+])
+def test_bad_token_files_are_refused_at_startup(tmp_path, text, message):
+    f = tmp_path / "tokens"
+    f.write_text(text)
+    with pytest.raises(SettingsError, match=message):
+        settings_from(["--token-file", str(f)], {})
 
 
 def test_accept_negotiation():

@@ -1,0 +1,235 @@
+"""What stands between a hostile client and the routes: authentication, body limits and the body
+deadline, a JSON answer for anything unexpected, and quiet logs when descriptors run out.
+
+:class:`Gate` is pure ASGI middleware (no buffering of the body). Per request it
+
+* authenticates the bearer token (every route but ``/v2/health/*``) and puts the principal's
+  name in ``scope["ogm.principal"]``;
+* refuses a body over the route's limit from ``Content-Length`` before reading any of it, and
+  while reading a chunked one (413), and a body that has not fully arrived within
+  ``body_timeout_s`` of the headers (408); both close the connection, since the rest of such a
+  body would otherwise keep it busy;
+* counts a client that went away mid-body as an abort (status label 499, nginx's name for it),
+  not as a server error;
+* answers any exception the routes did not turn into an answer with a JSON 500 and
+  ``Connection: close``, so the client learns the connection is gone instead of meeting
+  ECONNRESET on its next request.
+
+The header-read timeout, idle connections and the connection cap cannot be handled here: an ASGI
+app only runs after the headers are parsed. nginx does that in front (``deploy/nginx``); uvicorn
+has the keep-alive timeout and ``limit_concurrency``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import re
+import resource
+import time
+from typing import Any
+
+from .auth import Authenticator
+from .metrics import ServiceMetrics
+from .settings import ServiceSettings
+
+log = logging.getLogger("ogm_service")
+
+HEALTH_PREFIX = "/v2/health/"
+PUSH_ROUTE = re.compile(r"/v1/streams/[^/]+/scans")
+PRINCIPAL_KEY = "ogm.principal"
+CLOSE = (b"connection", b"close")
+
+
+class ApiError(Exception):
+    """An answer other than 2xx: status, message, a metrics reason; ``retry_after_s`` becomes
+    ``Retry-After`` (whole seconds, rounded up) and a ``retry_after_s`` field of the body;
+    ``close`` ends the connection after the answer."""
+
+    def __init__(self, status: int, message: str, reason: str, retry_after_s: float | None = None,
+                 headers: dict[str, str] | None = None, close: bool = False) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+        self.reason = reason
+        self.retry_after_s = retry_after_s
+        self.headers = dict(headers or {})
+        if retry_after_s is not None:
+            self.headers["Retry-After"] = str(max(1, math.ceil(retry_after_s)))
+        if close:
+            self.headers["Connection"] = "close"
+
+    def body(self) -> dict[str, Any]:
+        doc: dict[str, Any] = {"error": self.message}
+        if self.retry_after_s is not None:
+            doc["retry_after_s"] = round(self.retry_after_s, 3)
+        return doc
+
+
+class ClientAborted(Exception):
+    """The client closed the connection before its request body was complete."""
+
+
+class _Body:
+    """``receive`` with the route's body limit and the body deadline."""
+
+    def __init__(self, receive: Any, limit: int, deadline: float) -> None:
+        self._receive = receive
+        self.limit = limit
+        self.deadline = deadline
+        self.received = 0
+        self.complete = False
+
+    async def receive(self) -> dict:
+        if self.complete:  # after the body: waiting for a disconnect has no deadline
+            return await self._receive()
+        remaining = self.deadline - asyncio.get_running_loop().time()
+        try:
+            message = await asyncio.wait_for(self._receive(), max(remaining, 0.0))
+        except asyncio.TimeoutError:
+            raise ApiError(408, f"request body not complete within the body deadline "
+                                f"({self.received} bytes arrived); send the whole body at once",
+                           "body_timeout", close=True) from None
+        if message["type"] == "http.disconnect":
+            raise ClientAborted()
+        self.received += len(message.get("body", b""))
+        if self.received > self.limit:
+            raise ApiError(413, f"body is over this route's limit of {self.limit} bytes",
+                           "too_large", close=True)
+        if not message.get("more_body", False):
+            self.complete = True
+        return message
+
+
+class Gate:
+    def __init__(self, app: Any, settings: ServiceSettings, metrics: ServiceMetrics,
+                 auth: Authenticator) -> None:
+        self.app = app
+        self.settings = settings
+        self.metrics = metrics
+        self.auth = auth
+
+    def body_limit(self, scope: dict) -> int:
+        if scope["method"] == "POST" and PUSH_ROUTE.fullmatch(scope["path"]):
+            return self.settings.max_body_bytes
+        return self.settings.max_request_body_bytes
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        loop = asyncio.get_running_loop()
+        state = {"code": "500", "started": False}
+        headers = dict(scope.get("headers", ()))
+        has_body = b"transfer-encoding" in headers or headers.get(b"content-length", b"0") != b"0"
+        body = _Body(receive, self.body_limit(scope), loop.time() + self.settings.body_timeout_s)
+
+        async def send_wrapper(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                state["code"], state["started"] = str(message["status"]), True
+                if has_body and not body.complete and CLOSE not in message.get("headers", []):
+                    # The route answered without reading the whole body: close rather than
+                    # drain what may be a slow or endless upload.
+                    message = {**message, "headers": [*message.get("headers", []), CLOSE]}
+            await send(message)
+
+        try:
+            early = self._refuse_early(scope, headers, body.limit)
+            if early is not None:
+                await self._answer(early, send_wrapper)
+                return
+            await self.app(scope, body.receive, send_wrapper)
+        except ClientAborted:
+            state["code"] = "499"
+            self.metrics.aborted.inc()
+        except ApiError as e:  # raised outside a route (the body guard of an unrouted request)
+            if not state["started"]:
+                await self._answer(e, send_wrapper)
+        except Exception:
+            log.exception("unhandled error in %s %s", scope["method"], scope["path"])
+            if not state["started"]:
+                await self._answer(ApiError(500, "internal error; the stream is unchanged "
+                                                 "unless a forecast was answered", "internal",
+                                            close=True), send_wrapper)
+        finally:
+            route = scope.get("route")
+            template = getattr(route, "path", None) or "unmatched"
+            self.metrics.request_latency.labels(scope["method"], template, state["code"]) \
+                .observe(time.perf_counter() - start)
+
+    def _refuse_early(self, scope: dict, headers: dict, limit: int) -> ApiError | None:
+        """Refusals decided on the headers alone: authentication and a declared body size."""
+        if not scope["path"].startswith(HEALTH_PREFIX):
+            principal = self.auth.principal(headers.get(b"authorization"))
+            if principal is None:
+                return ApiError(401, "missing or wrong bearer token", "unauthorized",
+                                headers={"WWW-Authenticate": "Bearer"})
+            scope[PRINCIPAL_KEY] = principal
+        declared = headers.get(b"content-length")
+        if declared is not None:
+            if not declared.isdigit() or len(declared) > 18:
+                return ApiError(400, f"bad Content-Length {declared[:40]!r}", "bad_body", close=True)
+            if int(declared) > limit:
+                return ApiError(413, f"body of {int(declared)} bytes is over this route's limit "
+                                     f"of {limit} bytes", "too_large", close=True)
+        return None
+
+    async def _answer(self, e: ApiError, send: Any) -> None:
+        from fastapi.responses import JSONResponse
+
+        self.metrics.rejected.labels(e.reason).inc()
+        await JSONResponse(e.body(), status_code=e.status, headers=e.headers)(
+            {"type": "http"}, _no_receive, send)
+
+
+async def _no_receive() -> dict:
+    return {"type": "http.disconnect"}
+
+
+class QuietLoopErrors:
+    """An asyncio exception handler that logs each kind of loop error once per ``period_s`` in one
+    line, with the count of those it held back. When descriptors run out, asyncio's accept loop
+    reports every failed accept with a traceback (tens of thousands a second)."""
+
+    def __init__(self, period_s: float = 10.0) -> None:
+        self.period_s = period_s
+        self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}
+
+    def __call__(self, loop: asyncio.AbstractEventLoop, context: dict) -> None:
+        kind = context.get("message", "loop error")
+        now = time.monotonic()
+        if now - self._last.get(kind, -math.inf) < self.period_s:
+            self._held[kind] = self._held.get(kind, 0) + 1
+            return
+        held = self._held.pop(kind, 0)
+        self._last[kind] = now
+        exc = context.get("exception")
+        log.error("asyncio: %s%s%s", kind, f": {exc!r}" if exc is not None else "",
+                  f" ({held} more held back in the last {self.period_s:g} s)" if held else "")
+
+
+# Descriptors the process needs besides client connections: model files, logs, the listening
+# socket, thread pools' pipes, and headroom.
+FD_RESERVE = 64
+
+
+def raise_fd_limit(max_connections: int) -> int:
+    """Raise the soft descriptor limit to the hard one and return how many connections fit in
+    it (``max_connections`` or fewer, with a warning)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard == resource.RLIM_INFINITY or hard > soft:
+        target = hard if hard != resource.RLIM_INFINITY else max(soft, 65536)
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (ValueError, OSError):
+            pass
+    fit = max(1, soft - FD_RESERVE)
+    if fit < max_connections:
+        log.warning("the descriptor limit is %d: max_connections lowered from %d to %d",
+                    soft, max_connections, fit)
+        return fit
+    return max_connections
