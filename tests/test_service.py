@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -16,62 +15,16 @@ import httpx
 import numpy as np
 import pytest
 
-from conftest import KITTI_DATE, KITTI_DRIVE, REPO
+from conftest import KITTI_DATE, KITTI_DRIVE
 from ogm_infer.geometry import Pose2D, to_ros_occupancy
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
+from serving import NO_TORCH, Server, raw_request
 from tiny_export import tiny_export
 
 N_SCANS = 14          # tiny export: tau_i = tau_p = 10, so 5 forecasts in exact mode
 MAX_POINTS = 200_000
-# Loaded in the server process before anything else: the service must run without torch.
-NO_TORCH = "import sys; sys.modules['torch'] = None; from ogm_service.cli import main; sys.exit(main())"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """``ogm-serve`` in a subprocess with torch made unimportable."""
-
-    def __init__(self, log: Path, args: list[str], env: dict[str, str] | None = None) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = log
-        full_env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
-        full_env.update(env or {})
-        with open(log, "wb") as f:
-            self.proc = subprocess.Popen([sys.executable, "-c", NO_TORCH, "--port", str(self.port),
-                                          "--log-level", "warning", *args],
-                                         stdout=f, stderr=subprocess.STDOUT, env=full_env, cwd=REPO)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"ogm-serve exited with {self.proc.returncode}:\n{log.read_text()}")
-            try:
-                if httpx.get(self.url + "/v2/health/ready", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise RuntimeError(f"ogm-serve not ready after 60 s:\n{log.read_text()}")
-
-    def client(self, **kw) -> httpx.Client:
-        return httpx.Client(base_url=self.url, timeout=30, **kw)
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-
 
 @pytest.fixture(scope="module")
 def export_dir(tmp_path_factory) -> Path:
@@ -191,25 +144,6 @@ def test_json_push_and_incremental_mode(server, export_dir, scans):
 
 
 # --- bad input: a clear 4xx, and the stream goes on as if it never came ----------------------------
-def raw_request(port: int, head: str, body: bytes = b"") -> tuple[int, bytes]:
-    """Send bytes as they are (httpx would fix a lying Content-Length); the status and reply."""
-    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
-        s.sendall(head.encode() + body)
-        reply = b""
-        while True:
-            head, sep, rest = reply.partition(b"\r\n\r\n")
-            if sep:
-                length = [int(line.split(b":")[1]) for line in head.split(b"\r\n")
-                          if line.lower().startswith(b"content-length:")]
-                if length and len(rest) >= length[0]:
-                    break
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            reply += chunk
-    return int(reply.split(b" ", 2)[1]), reply
-
-
 def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_dir, scans):
     good = scans[:N_SCANS - 1]
     expected = in_process(export_dir, good)

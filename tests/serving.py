@@ -1,0 +1,151 @@
+"""Helpers for the service tests: ``ogm-serve`` (and its nginx front) as real processes on
+127.0.0.1, and raw HTTP for what httpx would tidy up (a lying Content-Length, a trickle)."""
+
+from __future__ import annotations
+
+import os
+import resource
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+from conftest import REPO
+
+# Loaded in the server process before anything else: the service must run without torch.
+NO_TORCH = "import sys; sys.modules['torch'] = None; from ogm_service.cli import main; sys.exit(main())"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for {pid}")
+
+
+class Server:
+    """``ogm-serve`` in a subprocess with torch made unimportable. ``nofile``: a descriptor
+    limit (soft and hard) for the server process. ``front``: run it behind nginx through
+    ``scripts/serve_behind_nginx.sh`` (``url`` is then nginx's), with ``front_env`` for it."""
+
+    def __init__(self, log: Path, args: list[str], env: dict[str, str] | None = None,
+                 nofile: int | None = None, front: bool = False,
+                 front_env: dict[str, str] | None = None) -> None:
+        self.port = free_port()
+        self.upstream_port = free_port() if front else self.port
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = log
+        full_env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
+        full_env.update(env or {})
+        serve = [sys.executable, "-c", NO_TORCH]
+        if front:
+            self.run_dir = log.parent / "nginx"
+            full_env.update({"NGINX_LISTEN": f"127.0.0.1:{self.port}",
+                             "OGM_PORT": str(self.upstream_port), "RUN_DIR": str(self.run_dir),
+                             **(front_env or {})})
+            # The script word-splits OGM_SERVE; a -c program with spaces needs a wrapper file.
+            wrapper = log.parent / "ogm-serve-no-torch"
+            wrapper.write_text(f"#!/bin/sh\nexec {sys.executable} -c \"{NO_TORCH}\" \"$@\"\n")
+            wrapper.chmod(0o755)
+            full_env["OGM_SERVE"] = str(wrapper)
+            cmd = ["bash", str(REPO / "scripts" / "serve_behind_nginx.sh"), "--log-level",
+                   "warning", *args]
+        else:
+            cmd = [*serve, "--port", str(self.port), "--log-level", "warning", *args]
+        limit = None if nofile is None else (lambda: resource.setrlimit(
+            resource.RLIMIT_NOFILE, (nofile, nofile)))
+        with open(log, "wb") as f:
+            # A session of its own, so that stop() ends the script and both its children.
+            self.proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=full_env,
+                                         cwd=REPO, preexec_fn=limit, start_new_session=True)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"ogm-serve exited with {self.proc.returncode}:\n{log.read_text()}")
+            try:
+                if httpx.get(self.url + "/v2/health/ready", timeout=1).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        self.stop()
+        raise RuntimeError(f"ogm-serve not ready after 60 s:\n{log.read_text()}")
+
+    @property
+    def server_pid(self) -> int:
+        """The ogm-serve process itself (with a front, the script's child)."""
+        if self.upstream_port == self.port:
+            return self.proc.pid
+        out = subprocess.run(["pgrep", "-f", "-P", str(self.proc.pid), "ogm_service.cli"],
+                             capture_output=True, text=True).stdout.split()
+        return int(out[0])
+
+    def client(self, **kw) -> httpx.Client:
+        return httpx.Client(base_url=self.url, **{"timeout": 30, **kw})
+
+    def stop(self) -> None:
+        try:
+            os.killpg(self.proc.pid, 15)
+        except ProcessLookupError:
+            return
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, 9)
+            self.proc.wait()
+
+
+def read_reply(s: socket.socket) -> bytes:
+    """One HTTP answer with a Content-Length body, or what came before the peer closed."""
+    reply = b""
+    while True:
+        head, sep, rest = reply.partition(b"\r\n\r\n")
+        if sep:
+            length = [int(line.split(b":")[1]) for line in head.split(b"\r\n")
+                      if line.lower().startswith(b"content-length:")]
+            if length and len(rest) >= length[0]:
+                return reply
+        chunk = s.recv(65536)
+        if not chunk:
+            return reply
+        reply += chunk
+
+
+def status_of(reply: bytes) -> int:
+    return int(reply.split(b" ", 2)[1])
+
+
+def raw_request(port: int, head: str, body: bytes = b"") -> tuple[int, bytes]:
+    """Send bytes as they are (httpx would fix a lying Content-Length); the status and reply."""
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(head.encode() + body)
+        reply = read_reply(s)
+    return status_of(reply), reply
+
+
+def closed_by_peer(s: socket.socket, within_s: float) -> tuple[bool, bytes]:
+    """Wait up to ``within_s`` for the peer to close; whether it did, and what it sent first."""
+    s.settimeout(0.2)
+    got = b""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        try:
+            chunk = s.recv(65536)
+        except socket.timeout:
+            continue
+        except ConnectionResetError:
+            return True, got
+        if not chunk:
+            return True, got
+        got += chunk
+    return False, got
