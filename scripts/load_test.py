@@ -8,9 +8,16 @@ Starts ``ogm-serve`` on 127.0.0.1 (a free port), then
 2. STREAMS streams pushing concurrently (each waits for its answer before the next scan, as a
    car's client would): requests per second, latency p50/p95/p99, error counts by status.
 
+``--soak-minutes M`` runs a soak instead: STREAMS streams, each sending the drive's scans over and
+over at ``--rate`` scans per second (paced, and never more than one request in flight per
+stream), a stream deleted and opened anew at the end of each lap (the drive's poses jump back).
+The server's RSS is sampled every 10 s (``--rss-csv`` keeps the samples). It prints requests,
+errors, latency p50/p95/p99 and RSS at start, after warm-up, at the middle and at the end.
+
 Prints its figures; it is a benchmark, not a test. Loopback only.
 
     python scripts/load_test.py --model-dir DIR [--streams 8 --scans 50 --mode exact]
+    python scripts/load_test.py --soak-minutes 30 --streams 2 --rate 0.4 --rss-csv rss.csv
 """
 
 from __future__ import annotations
@@ -36,6 +43,8 @@ from ogm_service import codec
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_STREAMS, MAX_SCANS = 32, 200
+MAX_SOAK_MINUTES = 180
+RSS_PERIOD_S = 10.0
 
 
 def free_port() -> int:
@@ -51,7 +60,8 @@ def pct(xs: list[float], q: float) -> float:
 def start_server(args, port: int, log: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "ogm_service.cli", "--port", str(port), "--mode", args.mode,
            "--workers", str(args.workers), "--threads", str(args.threads), "--log-level", "warning",
-           "--max-streams", str(args.streams + 1), "--max-pending-per-stream", "4"]
+           "--max-streams", str(2 * args.streams + 1), "--max-pending-per-stream", "4",
+           *args.server_arg]
     if args.model_dir:
         cmd += ["--model-dir", f"load={args.model_dir}"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
@@ -82,11 +92,23 @@ def main() -> int:
     ap.add_argument("--accept", choices=codec.RESPONSE_TYPES, default=codec.JSON)
     ap.add_argument("--workers", type=int, default=2, help="server inference threads")
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads per stream")
+    ap.add_argument("--server-arg", action="append", default=[],
+                    help="extra ogm-serve argument (repeat; e.g. --server-arg=--max-wait-s=2)")
+    ap.add_argument("--soak-minutes", type=float, help="run a soak of this many minutes instead")
+    ap.add_argument("--rate", type=float, default=0.5, help="soak: scans per second per stream")
+    ap.add_argument("--rss-csv", type=Path, help="soak: write the RSS samples here, as taken")
+    ap.add_argument("--warmup-minutes", type=float, default=5.0,
+                    help="soak: growth is measured from the first sample after this")
     args = ap.parse_args()
     if not (1 <= args.streams <= MAX_STREAMS and 1 <= args.scans <= MAX_SCANS):
         sys.exit(f"bounded: at most {MAX_STREAMS} streams x {MAX_SCANS} scans")
+    if args.soak_minutes is not None and not (0 < args.soak_minutes <= MAX_SOAK_MINUTES
+                                              and 0 < args.rate <= 10):
+        sys.exit(f"bounded: a soak of at most {MAX_SOAK_MINUTES} minutes, 0 < rate <= 10 Hz")
 
     drive = KittiDrive.open(args.kitti_root, "2011_09_26", "0013")
+    if args.soak_minutes is not None:
+        return soak_main(args, drive)
     if args.scans + args.streams > drive.num_frames:
         sys.exit(f"the drive has {drive.num_frames} scans")
     poses = drive.poses()
@@ -185,6 +207,118 @@ def run(args, url: str, frames, bodies) -> int:
                     if line.startswith("ogm_rejected_requests_total")]
     print("  rejected (server) " + (", ".join(rejected) if rejected else "none"))
     return 0 if len(ok) == len(flat) else 1
+
+
+# --- soak ---------------------------------------------------------------------------------------
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+def soak_main(args, drive: KittiDrive) -> int:
+    poses = drive.poses()
+    bodies = [codec.encode_binary_scan(drive.scan(i), poses[i], float(drive.timestamps[i]))
+              for i in tqdm(range(drive.num_frames), desc="reading KITTI scans")]
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "server.log"
+        proc = start_server(args, port, log)
+        try:
+            return soak(args, url, proc.pid, bodies)
+        finally:
+            proc.terminate()
+            proc.wait(10)
+            tail = log.read_text().strip().splitlines()[-5:]
+            if tail:
+                print("server log, last lines:\n  " + "\n  ".join(tail))
+
+
+def soak(args, url: str, pid: int, bodies) -> int:
+    import threading
+
+    end = time.monotonic() + args.soak_minutes * 60
+    samples: list[tuple[float, float]] = []   # (seconds since start, RSS MB)
+    lock = threading.Lock()
+    latencies: list[float] = []
+    codes: Counter = Counter()
+    outcomes: Counter = Counter()
+    t_start = time.monotonic()
+
+    csv = args.rss_csv.open("w") if args.rss_csv else None
+    if csv:
+        csv.write("t_s,rss_mb,requests\n")
+
+    def sample() -> None:
+        while True:
+            samples.append((time.monotonic() - t_start, rss_mb(pid)))
+            if csv:
+                csv.write(f"{samples[-1][0]:.1f},{samples[-1][1]:.1f},{sum(codes.values())}\n")
+                csv.flush()
+            if time.monotonic() >= end:
+                return
+            time.sleep(min(RSS_PERIOD_S, max(0.0, end - time.monotonic())))
+
+    def client(k: int) -> None:
+        period = 1.0 / args.rate
+        with httpx.Client(base_url=url, timeout=120) as c:
+            nxt = time.monotonic() + k * period / args.streams  # spread the streams out
+            while time.monotonic() < end:
+                sid = c.post("/v1/streams", json={"mode": args.mode}).json()["stream_id"]
+                for body, headers in bodies:
+                    time.sleep(max(0.0, nxt - time.monotonic()))
+                    if time.monotonic() >= end:
+                        break
+                    nxt += period
+                    t = time.perf_counter()
+                    try:
+                        r = c.post(f"/v1/streams/{sid}/scans", content=body,
+                                   headers={**headers, "accept": args.accept})
+                        code, status = r.status_code, (r.json().get("status")
+                                                       if args.accept != codec.BINARY else None)
+                    except httpx.TransportError as e:
+                        code, status = type(e).__name__, None
+                    dt = time.perf_counter() - t
+                    with lock:
+                        codes[code] += 1
+                        if code == 200:
+                            latencies.append(dt)
+                            outcomes[status] += 1
+                c.delete(f"/v1/streams/{sid}")
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    with ThreadPoolExecutor(args.streams) as pool:
+        list(pool.map(client, range(args.streams)))
+    sampler.join(RSS_PERIOD_S + 5)
+    wall = time.monotonic() - t_start
+    n = sum(codes.values())
+    errors = n - codes.get(200, 0)
+    if csv:
+        csv.close()
+
+    def at(t: float) -> tuple[float, float]:
+        return min(samples, key=lambda s: abs(s[0] - t))
+
+    print(f"\nsoak: {args.streams} streams at {args.rate} scans/s each, {wall / 60:.1f} min, "
+          f"mode {args.mode}, {os.cpu_count()} CPUs")
+    print(f"  requests          {n} ({n / wall:.2f} req/s), errors {errors}, "
+          f"status codes {dict(sorted(codes.items(), key=str))}")
+    print(f"  outcomes (200)    {dict(sorted(outcomes.items(), key=str))}")
+    if latencies:
+        print(f"  latency           p50 {pct(latencies, 50):7.1f} ms  p95 {pct(latencies, 95):7.1f} ms"
+              f"  p99 {pct(latencies, 99):7.1f} ms")
+    warm = min(args.warmup_minutes * 60, wall / 2)
+    (t0, r0), (tw, rw), (tm, rm), (te, re) = at(0), at(warm), at(wall / 2), at(wall)
+    peak = max(r for t, r in samples if t >= tw)
+    print(f"  RSS               start {r0:.1f} MB (t={t0:.0f} s), after warm-up {rw:.1f} MB "
+          f"(t={tw:.0f} s), middle {rm:.1f} MB (t={tm:.0f} s), end {re:.1f} MB (t={te:.0f} s)")
+    print(f"  RSS after warm-up: end {100 * (re - rw) / rw:+.1f} %, peak {peak:.1f} MB "
+          f"({100 * (peak - rw) / rw:+.1f} %), {len(samples)} samples every {RSS_PERIOD_S:g} s")
+    return 0 if errors == 0 else 1
 
 
 if __name__ == "__main__":
