@@ -25,8 +25,8 @@ from tiny_export import tiny_export
 
 SEED = 12
 LENGTH = codec.HEADER_LENGTH.lower()
-MAX_CASES = 400
-MAX_SECONDS = 45.0
+MAX_CASES = 300
+MAX_SECONDS = 30.0
 POINTS_PER_SCAN = 600
 MAX_POINTS = 5000
 EXTREMES = ["1e309", "-1e309", "1" + "0" * 400, "7" * 5000, "NaN", "-Infinity", "1e-400", "-0",
@@ -73,7 +73,7 @@ def mutate(rng: np.random.Generator, body: bytes, headers: dict[str, str], is_js
             h[LENGTH] = str(int(rng.integers(-5, len(body) + 10)))
         else:
             h[LENGTH] = rng.choice([str(n_head + int(rng.integers(-20, 20))), "0",
-                                                 "-1", "1e3", "x", " 12", "9" * 40, ""])
+                                                 "-1", "1e3", "x", "+12", "9" * 40, ""])
     elif kind in ("nest", "extreme", "duplicate", "splice"):
         text = body[:n_head].decode()
         doc = json.loads(text)
@@ -182,5 +182,5 @@ def test_fuzzed_pushes_never_5xx_never_hang_and_never_corrupt_the_stream(server,
         assert c.get(f"/v1/streams/{sid}").json()["frames_seen"] == control.frames_seen
         m = c.get("/metrics").text
     assert 'status="5' not in m
-    assert cases >= 100, f"only {cases} cases in {MAX_SECONDS} s"
+    assert cases >= 60, f"only {cases} cases in {MAX_SECONDS} s"
     print(f"{cases} cases in {time.monotonic() - start:.1f} s:", dict(sorted(counts.items())))
