@@ -23,8 +23,8 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from ogm_infer.backends import CHECKPOINT, session_options
-from ogm_infer.exported_model import MANIFEST, GraphSpec, ModelMetadata, SessionConfig, sha256_file
+from ogm_infer.backends import SessionConfig, session_options
+from ogm_infer.export_format import CHECKPOINT, MANIFEST, GraphSpec, ModelMetadata, sha256_file
 from ogm_models.checkpoint import load_checkpoint
 
 from .metadata import ExportError, build_metadata

@@ -14,9 +14,10 @@ from typing import Any
 
 import ogm_infer
 from ogm_infer.calibration import Calibration, CalibrationError
+from ogm_infer.errors import InputError
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
-from ogm_infer.exported_model import ExportFormatError, ModelMetadata
+from ogm_infer.export_format import ExportFormatError, ModelMetadata
 from ogm_infer.scan_to_grid import PreprocessConfig
 from ogm_models.checkpoint import Checkpoint
 
@@ -27,7 +28,7 @@ DEFAULT_DT = 0.1
 REQUIRED = ("grid_spec", "preprocess", "farneback")
 
 
-class ExportError(ValueError):
+class ExportError(InputError):
     """A checkpoint that cannot be exported as it is (the message names the file and the gap)."""
 
 
@@ -81,7 +82,7 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
             model_kind=cfg.kind, features=cfg.features,
             feedback="prediction" if cfg.feeds_back else "blank",
             tau_i=cfg.tau_i, tau_p=cfg.tau_p, dt=float(dt), grid_spec=spec,
-            preprocess=preprocess.to_dict(), farneback=farneback,
+            preprocess=preprocess, farneback=farneback,
             model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
             package_version=ogm_infer.__version__, calibration=calibration)
     except ExportFormatError as e:

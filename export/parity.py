@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ogm_infer.backends import CHECKPOINT
+from ogm_infer.export_format import CHECKPOINT
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.step_loop import observe, predict
 from ogm_models.checkpoint import load_checkpoint

@@ -31,8 +31,10 @@ from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantT
                                       quantize_static)
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from ogm_infer.exported_model import MANIFEST, ExportedModel, SessionConfig, read_manifest
+from ogm_infer.backends import SessionConfig
 from ogm_infer.data.segments import read_segment
+from ogm_infer.export_format import MANIFEST, read_export_manifest
+from ogm_infer.exported_model import ExportedModel
 from ogm_infer.step_loop import observe, predict
 
 from .export import check_graph, set_metadata, write_export_dir
@@ -108,7 +110,7 @@ def quantize_export(src: str | Path, out: str | Path, dataset: Path, graphs: tup
     if unknown:
         raise ExportError(f"{src}: the model has no graph {sorted(unknown)}")
     qmd = dataclasses.replace(md, precision="int8")
-    src_manifest = read_manifest(src)
+    src_manifest = read_export_manifest(src)
 
     def fill(tmp: Path) -> None:
         for g in md.graphs:

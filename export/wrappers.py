@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from ogm_infer.exported_model import GraphSpec
+from ogm_infer.export_format import GraphSpec
 from ogm_models.checkpoint import load_checkpoint
 from ogm_models.nets import OGMNet, StepModule
 

@@ -17,13 +17,15 @@ from typing import Any
 
 import torch
 
-from .config import ConfigError, ModelConfig
+from ogm_infer.errors import ConfigError, FormatError
+
+from .config import ModelConfig
 from .nets import OGMNet, build_model
 
 FORMAT = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(FormatError):
     """A checkpoint file is missing, unreadable or inconsistent (the message names the file)."""
 
 

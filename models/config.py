@@ -8,21 +8,18 @@ by 4 in the encoder, so recurrent state is ``(grid_rows / 4, grid_cols / 4)``.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
+from ogm_infer.config_dict import DictConfig
+from ogm_infer.errors import ConfigError
 from ogm_infer.features import KINDS as FEATURE_KINDS
 
 MODEL_KINDS = ("ed", "ed_di", "diff1", "diff2")
 DOWNSAMPLE = 4  # two conv + max-pool layers of stride 2
 
 
-class ConfigError(ValueError):
-    """A configuration value is out of range or of the wrong kind."""
-
-
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(DictConfig):
     """One network of Table 1.
 
     ``kind`` picks the architecture (ED, ED-Di, Diff.1, Diff.2), ``features`` the motion features
@@ -98,19 +95,3 @@ class ModelConfig:
         model = {"ed": "ED", "ed_di": "ED-Di", "diff1": "Diff.1", "diff2": "Diff.2"}[self.kind]
         cfg = {"none": "Base", "farneback": "Ext1", "diff": "Ext2"}[self.features]
         return f"{model} {cfg}"
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["encoder_channels"] = list(self.encoder_channels)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
-        known = set(cls.__dataclass_fields__)
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"unknown ModelConfig keys {sorted(unknown)}")
-        try:
-            return cls(**d)
-        except TypeError as e:  # wrong value types surface here
-            raise ConfigError(f"bad ModelConfig {d}: {e}") from e

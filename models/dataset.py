@@ -20,7 +20,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ogm_infer.features import FarnebackParams
-from ogm_infer.data.segments import DatasetError, SegmentRecord, read_manifest, read_segment
+from ogm_infer.data.segments import DatasetError, SegmentRecord, read_dataset_manifest, read_segment
 
 from .config import DOWNSAMPLE
 
@@ -56,7 +56,7 @@ class DatasetInfo:
 
 def open_dataset(root: str | Path) -> DatasetInfo:
     root = Path(root)
-    manifest = read_manifest(root)
+    manifest = read_dataset_manifest(root)
     for key in ("grid_spec", "preprocess", "farneback", "segment_length", "segments"):
         if key not in manifest:
             raise DatasetError(f"{root / 'manifest.json'}: lacks {key!r}")

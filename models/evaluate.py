@@ -31,7 +31,7 @@ import json
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ogm_infer.config_dict import DictConfig
+from ogm_infer.errors import InputError
 from ogm_infer.evaluation.baselines import constant_velocity, persistence
 from ogm_infer.calibration import Calibration
 from ogm_infer.features import FarnebackParams
@@ -60,12 +62,12 @@ HORIZON_TITLES = {"whole": "whole seq.", "prediction": "prediction seq."}
 PREPROCESSING_KEYS = ("grid_spec", "preprocess", "farneback")
 
 
-class EvaluationError(ValueError):
+class EvaluationError(InputError):
     """The evaluation cannot run as asked (no predictors, mismatched preprocessing, ...)."""
 
 
 @dataclass(frozen=True)
-class EvalConfig:
+class EvalConfig(DictConfig):
     """One ``ogm-eval`` run. ``val_fraction`` restricts scoring to the validation split that
     ``ogm-train`` computes with the same fraction; None scores every segment."""
 
@@ -91,19 +93,6 @@ class EvalConfig:
             raise EvaluationError(f"--threads must be positive, got {self.threads}")
         if self.val_fraction is not None and not 0.0 < self.val_fraction < 1.0:
             raise EvaluationError(f"--val-fraction must be in (0, 1), got {self.val_fraction}")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["checkpoints"] = list(self.checkpoints)
-        d["metrics"] = self.metrics.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "EvalConfig":
-        d = dict(d)
-        d["metrics"] = MetricsConfig.from_dict(d.get("metrics", MetricsConfig().to_dict()))
-        d["checkpoints"] = tuple(d.get("checkpoints", ()))
-        return cls(**d)
 
 
 @dataclass(frozen=True)

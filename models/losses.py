@@ -24,14 +24,14 @@ contrast-structure terms, whose fractional power is undefined.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .config import ConfigError
+from ogm_infer.config_dict import DictConfig
+from ogm_infer.errors import ConfigError
 
 MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
 _POW_FLOOR = 1e-6
@@ -117,7 +117,7 @@ def balanced_bce(logits: Tensor, target: Tensor, visible: Tensor) -> Tensor:
 
 
 @dataclass(frozen=True)
-class LossConfig:
+class LossConfig(DictConfig):
     """Weights of the Diff models' extra terms; ``msssim_scales=None`` = as many as fit."""
 
     l2_weight: float = 0.1
@@ -132,16 +132,6 @@ class LossConfig:
             raise ConfigError(f"msssim_scales must be 1..5 or null, got {self.msssim_scales}")
         if self.msssim_window <= 0 or self.msssim_window % 2 == 0:
             raise ConfigError(f"msssim_window must be a positive odd number, got {self.msssim_window}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "LossConfig":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"unknown LossConfig keys {sorted(unknown)}")
-        return cls(**d)
 
 
 @dataclass

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ogm_infer.errors import InputError
 from ogm_infer.features import FarnebackParams, motion_features
 
 from .config import DOWNSAMPLE
@@ -40,7 +41,7 @@ if TYPE_CHECKING:
     from .nets import OGMNet
 
 
-class RolloutError(ValueError):
+class RolloutError(InputError):
     """The grids do not fit the model or the timing."""
 
 

@@ -26,7 +26,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,8 +36,11 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
+from ogm_infer.config_dict import DictConfig
 from .checkpoint import load_checkpoint, save_checkpoint
-from .config import ConfigError, ModelConfig
+from ogm_infer.errors import ConfigError
+
+from .config import ModelConfig
 from .dataset import DatasetInfo, SegmentDataset, open_dataset, split_records
 from .losses import LossConfig, LossTerms, ogm_loss
 from .nets import OGMNet, build_model
@@ -73,7 +76,7 @@ def read_train_log(path: str | Path) -> TrainLog:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(DictConfig):
     """Everything a training run depends on. ``crop=None`` trains on full grids;
     ``threads=None`` leaves torch's default thread count."""
 
@@ -111,30 +114,8 @@ class TrainConfig:
         if self.workers < 0:
             raise ConfigError(f"workers must be >= 0, got {self.workers}")
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["model"] = self.model.to_dict()
-        d["loss"] = self.loss.to_dict()
-        d["crop"] = None if self.crop is None else list(self.crop)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"unknown TrainConfig keys {sorted(unknown)}")
-        d = dict(d)
-        if "model" in d:
-            d["model"] = ModelConfig.from_dict(d["model"])
-        if "loss" in d:
-            d["loss"] = LossConfig.from_dict(d["loss"])
-        try:
-            return cls(**d)
-        except TypeError as e:
-            raise ConfigError(f"bad TrainConfig: {e}") from e
-
-
 # --- distributed ---------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class DistInfo:

@@ -1,24 +1,29 @@
-"""Backends that run one step graph: onnxruntime (the product) and PyTorch (parity checks).
+"""Backends that run one step graph of an export directory, found by name.
 
-Both take feeds keyed by the graph's input names and return outputs keyed by its output names,
-so :class:`ogm_infer.exported_model.ExportedModel` runs either without knowing which. The torch
-backend runs the export directory's ``checkpoint.pt`` through the very wrapper modules that
-were exported; torch is imported only when that backend is asked for, so ``import ogm_infer``
-never imports it.
+A backend takes feeds keyed by the graph's input names and returns outputs keyed by its output
+names, so :class:`ogm_infer.exported_model.ExportedModel` runs any of them without knowing
+which. onnxruntime is built in. Other backends register under the entry-point group
+:data:`ENTRY_POINT_GROUP` (``name = "module:Class"``), so that backends with heavy or optional
+dependencies live with those dependencies: the PyTorch backend (parity checks) is
+``ogm_export.torch_backend``, and the runtime never imports the torch side, not even lazily.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 import onnxruntime as ort
 
-from .exported_model import ExportFormatError, SessionConfig
+from .config_dict import DictConfig
+from .errors import BackendUnavailable, ConfigError
+from .export_format import ExportFormatError
 
-BACKENDS = ("onnxruntime", "torch")
-CHECKPOINT = "checkpoint.pt"
+ENTRY_POINT_GROUP = "ogm_infer.backends"
+BUILTIN = "onnxruntime"
 
 _OPT_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -28,15 +33,36 @@ _OPT_LEVELS = {
 }
 
 
-class BackendUnavailable(ImportError):
-    """A backend whose libraries are not installed."""
+@dataclass(frozen=True)
+class SessionConfig(DictConfig):
+    """Inference-session settings for embedding in another process.
+
+    Thread counts are explicit (onnxruntime's default is one thread per core, which fights the
+    host process); spinning is off so idle intra-op threads do not burn the cores between scans.
+    """
+
+    intra_op_threads: int = 1
+    inter_op_threads: int = 1
+    allow_spinning: bool = False
+    graph_optimization: str = "all"   # "disable" | "basic" | "extended" | "all"
+    warmup: bool = True
+
+    def __post_init__(self) -> None:
+        if self.intra_op_threads < 1 or self.inter_op_threads < 1:
+            raise ConfigError("thread counts must be >= 1")
+        if self.graph_optimization not in _OPT_LEVELS:
+            raise ConfigError(f"unknown graph optimisation level {self.graph_optimization!r}")
 
 
 class Backend(Protocol):
-    props: dict[str, dict[str, str]]          # metadata_props per graph
+    props: dict[str, dict[str, str]]            # metadata_props per graph
     io: dict[str, tuple[list[str], list[str]]]  # (input names, output names) per graph
 
     def run(self, graph: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
+
+
+class BackendFactory(Protocol):
+    def __call__(self, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> Backend: ...
 
 
 def session_options(cfg: SessionConfig) -> ort.SessionOptions:
@@ -52,13 +78,25 @@ def session_options(cfg: SessionConfig) -> ort.SessionOptions:
     return so
 
 
-def _open(path: Path, so: ort.SessionOptions) -> ort.InferenceSession:
+def open_session(path: Path, so: ort.SessionOptions) -> ort.InferenceSession:
+    """An onnxruntime session on one graph file; a missing or unreadable file names itself."""
     if not path.is_file():
         raise ExportFormatError(f"{path}: graph file missing")
     try:
         return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own untyped errors for bad files
         raise ExportFormatError(f"{path}: onnxruntime cannot load it: {e}") from None
+
+
+def describe_graphs(export_dir: Path, graphs: list[str]) -> tuple[dict[str, dict[str, str]],
+                                                                  dict[str, tuple[list[str], list[str]]]]:
+    """``metadata_props`` and ``(inputs, outputs)`` of each graph, read without optimising it
+    (for backends that run the graphs with another engine)."""
+    so = session_options(SessionConfig(graph_optimization="disable", warmup=False))
+    props, io = {}, {}
+    for g in graphs:
+        props[g], io[g] = _describe(open_session(export_dir / f"{g}.onnx", so))
+    return props, io
 
 
 def _describe(sess: ort.InferenceSession) -> tuple[dict[str, str], tuple[list[str], list[str]]]:
@@ -69,7 +107,7 @@ def _describe(sess: ort.InferenceSession) -> tuple[dict[str, str], tuple[list[st
 class OnnxRuntimeBackend:
     def __init__(self, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> None:
         so = session_options(cfg)
-        self.sessions = {g: _open(export_dir / f"{g}.onnx", so) for g in graphs}
+        self.sessions = {g: open_session(export_dir / f"{g}.onnx", so) for g in graphs}
         self.props, self.io = {}, {}
         for g, s in self.sessions.items():
             self.props[g], self.io[g] = _describe(s)
@@ -80,44 +118,21 @@ class OnnxRuntimeBackend:
         return dict(zip(self._outputs[graph], out))
 
 
-class TorchBackend:
-    """PyTorch eager on the checkpoint shipped in the export directory (``ogm-export`` copies it)."""
-
-    def __init__(self, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> None:
-        try:  # lazy on purpose: the runtime never needs torch
-            import torch  # noqa: PLC0415
-
-            from ogm_export.wrappers import step_wrappers_from_checkpoint  # noqa: PLC0415
-        except ImportError as e:
-            raise BackendUnavailable(f"the torch backend needs PyTorch and ogm_export "
-                                     f"(pip install 'ogm-infer[train]'): {e}") from None
-
-        ckpt = export_dir / CHECKPOINT
-        if not ckpt.is_file():
-            raise ExportFormatError(f"{ckpt}: the torch backend needs the checkpoint copied by ogm-export")
-        self._torch = torch
-        torch.set_num_threads(cfg.intra_op_threads)
-        self.wrappers = step_wrappers_from_checkpoint(ckpt)
-        so = session_options(SessionConfig(graph_optimization="disable", warmup=False))
-        self.props, self.io = {}, {}
-        for g in graphs:
-            self.props[g], self.io[g] = _describe(_open(export_dir / f"{g}.onnx", so))
-        missing = set(graphs) - set(self.wrappers)
-        if missing:
-            raise ExportFormatError(f"{ckpt}: the checkpoint has no step module for {sorted(missing)}")
-
-    def run(self, graph: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        torch = self._torch
-        inputs, outputs = self.io[graph]
-        with torch.inference_mode():
-            out = self.wrappers[graph](*(torch.from_numpy(np.ascontiguousarray(feeds[n]))
-                                         for n in inputs))
-        return {n: t.numpy() for n, t in zip(outputs, out)}
+def registered_backends() -> dict[str, str]:
+    """Backend name -> ``module:attr`` of every backend this installation knows."""
+    found = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    return {BUILTIN: f"{__name__}:OnnxRuntimeBackend", **found}
 
 
 def make_backend(name: str, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> Backend:
-    if name == "onnxruntime":
+    if name == BUILTIN:
         return OnnxRuntimeBackend(export_dir, graphs, cfg)
-    if name == "torch":
-        return TorchBackend(export_dir, graphs, cfg)
-    raise ValueError(f"unknown backend {name!r}; expected one of {BACKENDS}")
+    eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    if name not in eps:
+        raise ConfigError(f"unknown backend {name!r}; installed: {sorted(registered_backends())}")
+    try:
+        factory: BackendFactory = eps[name].load()
+    except ImportError as e:
+        raise BackendUnavailable(f"the {name} backend ({eps[name].value}) cannot be imported: {e}; "
+                                 f"install its extra (see the README)") from None
+    return factory(export_dir, graphs, cfg)

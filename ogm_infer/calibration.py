@@ -25,12 +25,15 @@ from typing import Any
 
 import numpy as np
 
+from .config_dict import from_dict
+from .errors import ConfigError
+
 LOGIT_RANGE = 16.0      # |logit| beyond this is clipped (p within 1e-7 of 0 or 1)
 BINS = 3200             # 0.01 logit per bin
 EPS = 1e-7
 
 
-class CalibrationError(ValueError):
+class CalibrationError(ConfigError):
     """A calibration that cannot be fitted or applied as asked (the message says why)."""
 
 
@@ -92,13 +95,16 @@ class Calibration:
                 "intercept": list(self.intercept), "source": self.source, "cells": self.cells}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Calibration":
-        if d.get("method") != "platt_per_step":
-            raise CalibrationError(f"unknown calibration method {d.get('method')!r}")
+    def from_dict(cls, d: Any) -> "Calibration":
+        d = dict(d)
+        method = d.pop("method", None)
+        if method != "platt_per_step":
+            raise CalibrationError(f"unknown calibration method {method!r}")
         try:
-            return cls(slope=tuple(d["slope"]), intercept=tuple(d["intercept"]),
-                       source=str(d.get("source", "")), cells=int(d.get("cells", 0)))
-        except (KeyError, TypeError) as e:
+            return from_dict(cls, d)
+        except CalibrationError:
+            raise
+        except ConfigError as e:
             raise CalibrationError(f"bad calibration record: {e}") from None
 
 

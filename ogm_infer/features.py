@@ -8,17 +8,17 @@ float32 array. At the first step of a sequence there is no previous grid: use
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from .config_dict import DictConfig
 KINDS = ("none", "farneback", "diff")
 
 
 @dataclass(frozen=True)
-class FarnebackParams:
+class FarnebackParams(DictConfig):
     """Arguments of ``cv2.calcOpticalFlowFarneback`` (OpenCV's names), fixed at training time.
 
     The grids are converted with ``uint8(round(255 * p))`` first. The flow is returned in cells
@@ -33,16 +33,6 @@ class FarnebackParams:
     poly_n: int = 5
     poly_sigma: float = 1.2
     flags: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "FarnebackParams":
-        return cls(pyr_scale=float(d["pyr_scale"]), levels=int(d["levels"]),
-                   winsize=int(d["winsize"]), iterations=int(d["iterations"]),
-                   poly_n=int(d["poly_n"]), poly_sigma=float(d["poly_sigma"]),
-                   flags=int(d["flags"]))
 
 
 def _check_pair(prev: np.ndarray, curr: np.ndarray) -> None:

@@ -51,14 +51,17 @@ and ROS ``r`` along sensor +y: ``width = H`` (cells along x), ``height = W`` (ce
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from .config_dict import DictConfig
+from .errors import ConfigError
+
 
 @dataclass(frozen=True)
-class GridSpec:
+class GridSpec(DictConfig):
     """Geometry of a bird's-eye occupancy grid in the sensor frame (see the module docstring)."""
 
     rows: int = 256
@@ -69,9 +72,9 @@ class GridSpec:
 
     def __post_init__(self) -> None:
         if self.rows <= 0 or self.cols <= 0:
-            raise ValueError(f"GridSpec needs positive rows and cols, got {self.rows}x{self.cols}")
+            raise ConfigError(f"GridSpec needs positive rows and cols, got {self.rows}x{self.cols}")
         if not self.resolution > 0:
-            raise ValueError(f"GridSpec resolution must be positive, got {self.resolution}")
+            raise ConfigError(f"GridSpec resolution must be positive, got {self.resolution}")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -146,15 +149,6 @@ class GridSpec:
         if grid.shape[-2:] != self.shape:
             raise ValueError(f"grid shape {grid.shape[-2:]} does not match GridSpec {self.shape}")
         return np.swapaxes(grid[..., ::-1, ::-1], -1, -2)
-
-    # --- serialisation ------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "GridSpec":
-        return cls(rows=int(d["rows"]), cols=int(d["cols"]), resolution=float(d["resolution"]),
-                   x_min=float(d["x_min"]), y_min=float(d["y_min"]))
 
 
 def to_ros_occupancy(prob: np.ndarray, no_evidence: np.ndarray | None, spec: GridSpec) -> np.ndarray:

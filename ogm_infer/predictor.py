@@ -28,56 +28,50 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from . import scan_to_grid as s2g
+from .config_dict import DictConfig
 from .features import FarnebackParams
 from .geometry import GridSpec, Pose2D, to_ros_occupancy, wrap_angle
-from .exported_model import ExportedModel, SessionConfig, StepOutput
-from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
+from .backends import SessionConfig
+from .errors import ConfigError, InputError, InvalidScan, StreamError
+from .exported_model import ExportedModel, StepOutput
+from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig, validate_scan
 from .step_loop import Prediction, observe, predict, rollout_exact
 from .warp import BILINEAR, frames_to_common_frame, warp_to_frame
 
 MODES = ("exact", "incremental")
 
 
-class StreamError(Exception):
-    """Base of every error a stream raises for bad input or bad use; the stream is unchanged."""
-
-
-class InvalidScan(StreamError, s2g.InvalidScan):
-    """Points that are not a finite ``(N, 4)`` float32 array (or an empty one)."""
-
-
-class InvalidGrid(StreamError, ValueError):
+class InvalidGrid(StreamError, InputError):
     """A ready-made grid whose type or shape does not fit the model's grid spec."""
 
 
-class InvalidPose(StreamError, ValueError):
+class InvalidPose(StreamError, InputError):
     """A pose that is not a finite ``Pose2D`` (or ``(x, y, yaw)``)."""
 
 
-class InvalidTimestamp(StreamError, ValueError):
+class InvalidTimestamp(StreamError, InputError):
     """A timestamp that is not a finite number of seconds."""
 
 
-class NonMonotonicTimestamp(StreamError, ValueError):
+class NonMonotonicTimestamp(StreamError, InputError):
     """A timestamp not after the stream's last one."""
 
 
-class PoseJump(StreamError, ValueError):
+class PoseJump(StreamError, InputError):
     """A pose too far from the last one for the time between them."""
 
 
-class BatchError(StreamError, ValueError):
+class BatchError(StreamError, InputError):
     """A batch that mixes models or names one stream twice."""
 
 
 @dataclass(frozen=True)
-class StreamConfig:
+class StreamConfig(DictConfig):
     """Per-stream behaviour. Limits are deliberately loose: they catch broken localisation
     (a pose teleporting tens of metres), not hard braking."""
 
@@ -91,19 +85,12 @@ class StreamConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
         for name in ("max_gap_s", "max_speed_mps", "max_yaw_rate"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.jump_slack_m < 0 or self.jump_slack_rad < 0 or self.reanchor_every < 0:
-            raise ValueError("slacks and reanchor_every must be non-negative")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "StreamConfig":
-        return cls(**d)
+            raise ConfigError("slacks and reanchor_every must be non-negative")
 
 
 @dataclass
@@ -281,10 +268,7 @@ class StreamingPredictor:
                 raise InvalidGrid(f"grid shape {data.occupied.shape} does not match the model's "
                                   f"grid spec {self.spec.shape}")
             return GridFrame(data.occupied.copy(), data.visible.copy())
-        try:
-            points = s2g.validate_scan(data)
-        except s2g.InvalidScan as e:
-            raise InvalidScan(str(e)) from None
+        points = validate_scan(data)
         if len(points) == 0:
             raise InvalidScan("a scan must hold at least one point, got an empty array")
         return self._builder(points)

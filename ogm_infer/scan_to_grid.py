@@ -41,23 +41,21 @@ single scan.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import cv2
 import numpy as np
 
+from .config_dict import DictConfig
+from .errors import ConfigError, InvalidScan
 from .geometry import GridSpec
 
 GROUND_METHODS = ("blocks", "flat")
 
 
-class InvalidScan(ValueError):
-    """A scan that is not a finite ``(N, 4)`` float32 array of x, y, z, reflectance."""
-
-
 @dataclass(frozen=True)
-class PreprocessConfig:
+class PreprocessConfig(DictConfig):
     """Every knob of scan -> grid. Defaults are KITTI's (Velodyne HDL-64E on the roof, camera 2).
 
     Lengths in metres in the sensor frame, angles in degrees. Written into the dataset manifest
@@ -113,31 +111,7 @@ class PreprocessConfig:
                    if f.type != "str"):
             problems.append("every numeric field must be finite")
         if problems:
-            raise ValueError("invalid PreprocessConfig: " + "; ".join(problems))
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PreprocessConfig":
-        """Inverse of :meth:`to_dict`. Missing keys take the defaults; unknown keys are an error,
-        because a configuration this code does not understand cannot be reproduced."""
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(d) - set(known))
-        if unknown:
-            raise ValueError(f"unknown PreprocessConfig keys: {unknown}")
-        casts = {"float": float, "int": int, "str": str}
-        kwargs = {}
-        for name, value in d.items():
-            cast = casts[known[name].type]
-            if cast is int and isinstance(value, float) and not value.is_integer():
-                raise ValueError(f"PreprocessConfig.{name} must be an integer, got {value}")
-            try:
-                kwargs[name] = cast(value)
-            except (TypeError, ValueError):
-                raise ValueError(f"PreprocessConfig.{name} must be a {cast.__name__}, "
-                                 f"got {value!r}") from None
-        return cls(**kwargs)
+            raise ConfigError("invalid PreprocessConfig: " + "; ".join(problems))
 
 
 @dataclass

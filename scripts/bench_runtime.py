@@ -32,8 +32,9 @@ import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
-from ogm_infer.model_dir import DEFAULT_MODEL_DIR  # noqa: E402
-from ogm_infer.exported_model import MANIFEST, ExportedModel, SessionConfig  # noqa: E402
+from ogm_infer.backends import SessionConfig  # noqa: E402
+from ogm_infer.export_format import MANIFEST  # noqa: E402
+from ogm_infer.exported_model import DEFAULT_MODEL_DIR, ExportedModel  # noqa: E402
 from ogm_infer.predictor import StreamConfig, StreamingPredictor, push_batch  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

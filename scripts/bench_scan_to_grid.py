@@ -76,5 +76,6 @@ def _report(what: str, wall: np.ndarray, cpu: np.ndarray) -> None:
     print(f"{what}: median {np.median(wall):.2f} ms, p95 {np.percentile(wall, 95):.2f} ms wall; "
           f"median {np.median(cpu):.2f} ms, p95 {np.percentile(cpu, 95):.2f} ms CPU")
 
+
 if __name__ == "__main__":
     main()

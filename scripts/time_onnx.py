@@ -18,8 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ogm_infer.exported_model import ExportedModel, SessionConfig
-from ogm_infer.data.segments import read_manifest, read_segment
+from ogm_infer.backends import SessionConfig
+from ogm_infer.exported_model import ExportedModel
+from ogm_infer.data.segments import read_dataset_manifest, read_segment
 from ogm_infer.step_loop import rollout_exact
 
 
@@ -31,7 +32,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
-    manifest = read_manifest(args.data)
+    manifest = read_dataset_manifest(args.data)
     files = [args.data / s["file"] for s in manifest["segments"][: args.segments]]
     for export in args.exports:
         model = ExportedModel.load(str(export), session=SessionConfig(intra_op_threads=args.threads))

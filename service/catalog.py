@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ogm_infer import predictor as rt
-from ogm_infer.model_dir import resolve_export_dir
+from ogm_infer.exported_model import resolve_export_dir
 
 from .codec import Scan
 from .settings import ModelSource, ServiceSettings

@@ -7,14 +7,14 @@ import numpy as np
 
 from ogm_infer.geometry import GridSpec
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.model_dir import DEFAULT_MODEL_DIR
-from ogm_infer.exported_model import read_manifest
+from ogm_infer.exported_model import DEFAULT_MODEL_DIR
+from ogm_infer.export_format import read_export_manifest
 from ogm_infer.predictor import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig
 
 
 def test_shipped_model_is_the_calibrated_paper_size_diff2_ext2(kitti_root):
-    read_manifest(DEFAULT_MODEL_DIR)  # every file's sha256 verified
+    read_export_manifest(DEFAULT_MODEL_DIR)  # every file's sha256 verified
     # Passing the library defaults must not raise ConfigMismatch: a model trained with other
     # preprocessing than the runtime's defaults would be served wrongly by every plain caller.
     p = StreamingPredictor.from_export_dir(None, spec=GridSpec(), preprocess=PreprocessConfig())

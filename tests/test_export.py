@@ -17,8 +17,9 @@ from ogm_export.export import main as export_main
 from ogm_export.metadata import ExportError
 from ogm_export.parity import ATOL, parity
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.exported_model import (MANIFEST, ConfigMismatch, ExportedModel, ExportFormatError,
-                                  InvalidModelInput, ModelMetadata)
+from ogm_infer.errors import ConfigMismatch
+from ogm_infer.export_format import MANIFEST, ExportFormatError, ModelMetadata
+from ogm_infer.exported_model import ExportedModel, InvalidModelInput
 from ogm_infer.scan_to_grid import PreprocessConfig
 from ogm_infer.data.segments import DriveGrids, build_segment
 
@@ -158,7 +159,7 @@ def test_torch_backend_runs_the_same_step_behind_the_same_interface(tmp_path_fac
 
 
 def test_sessions_are_configured_for_embedding(tmp_path_factory):
-    from ogm_infer.exported_model import SessionConfig
+    from ogm_infer.backends import SessionConfig
 
     m = ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"),
                            session=SessionConfig(intra_op_threads=2, inter_op_threads=1))

@@ -13,7 +13,7 @@ import pytest
 import torch
 from tiny_export import SPEC, tiny_export
 
-from ogm_infer.backends import CHECKPOINT
+from ogm_infer.export_format import CHECKPOINT
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig

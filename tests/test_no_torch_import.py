@@ -32,7 +32,7 @@ SCRIPT = textwrap.dedent('''
         importlib.import_module(n)
     assert "ogm_infer.predictor" in names and "ogm_infer.exported_model" in names, names
 
-    from ogm_infer.backends import BackendUnavailable
+    from ogm_infer.errors import BackendUnavailable
     from ogm_infer.geometry import Pose2D
     from ogm_infer.data.kitti import KittiDrive
     from ogm_infer.exported_model import ExportedModel

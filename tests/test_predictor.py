@@ -12,7 +12,7 @@ from tiny_export import SPEC, tiny_export
 
 from ogm_infer.geometry import Pose2D
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.exported_model import ConfigMismatch
+from ogm_infer.errors import ConfigMismatch
 from ogm_infer.predictor import (InvalidGrid, InvalidPose, InvalidScan, NonMonotonicTimestamp,
                                  PoseJump, StreamConfig, StreamError, StreamingPredictor,
                                  push_batch, state_spec, warp_state)

@@ -10,6 +10,7 @@ import pytest
 
 from ogm_infer.geometry import GridSpec
 from ogm_infer.data.kitti import KittiDrive
+from ogm_infer.errors import ConfigError
 from ogm_infer.scan_to_grid import (GridBuilder, GridFrame, InvalidScan, PreprocessConfig,
                                     scan_to_grid)
 
@@ -53,10 +54,12 @@ def test_config_round_trips_through_json_and_rejects_unknown_keys():
     cfg = PreprocessConfig(ground_block_size=0.8, fov_center_deg=-0.4889, azimuth_bins=720)
     assert PreprocessConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     assert PreprocessConfig.from_dict({}) == PreprocessConfig()
-    with pytest.raises(ValueError, match="unknown PreprocessConfig keys"):
+    with pytest.raises(ConfigError, match=r"PreprocessConfig: unknown keys \['ground_threshold'\]"):
         PreprocessConfig.from_dict({**cfg.to_dict(), "ground_threshold": 0.2})
-    with pytest.raises(ValueError, match="integer"):
+    with pytest.raises(ConfigError, match="azimuth_bins: expected an integer"):
         PreprocessConfig.from_dict({"azimuth_bins": 720.5})
+    with pytest.raises(ConfigError, match="sensor_height: expected a number"):
+        PreprocessConfig.from_dict({"sensor_height": True})   # bool is not a number
 
 
 @pytest.mark.parametrize("bad", [dict(ground_method="ransac"), dict(height_min=2.0, height_max=1.0),

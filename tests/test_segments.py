@@ -10,7 +10,7 @@ from ogm_infer.geometry import GridSpec
 from ogm_infer.data.kitti import KittiDrive, KittiFormatError, SensorGeometry
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_infer.data.segments import (DatasetError, build_dataset, build_drive_segments,
-                                     read_manifest, read_segment, segment_starts)
+                                     read_dataset_manifest, read_segment, segment_starts)
 from ogm_infer.data.tracklets import boxes_to_mask
 from ogm_infer.warp import frames_to_common_frame, warp_to_frame
 
@@ -125,7 +125,7 @@ def test_dataset_manifest_and_workers(kitti_root, drive, tmp_path):
                        workers=1, progress=False)
     m2 = build_dataset([drive.path], tmp_path / "b", SMALL, config, source, stride=10,
                        workers=2, progress=False)
-    assert m1 == m2 == read_manifest(tmp_path / "a")
+    assert m1 == m2 == read_dataset_manifest(tmp_path / "a")
     assert m1["version"] == 1 and m1["source"] == source
     assert GridSpec.from_dict(m1["grid_spec"]) == SMALL
     assert PreprocessConfig.from_dict(m1["preprocess"]) == config

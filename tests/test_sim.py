@@ -17,7 +17,7 @@ from ogm_infer.data.prepare import main
 from ogm_infer.geometry import GridSpec, Pose2D
 from ogm_infer.data.kitti import KittiDrive, find_drives
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
-from ogm_infer.data.segments import read_manifest, read_segment
+from ogm_infer.data.segments import read_dataset_manifest, read_segment
 from ogm_infer.data.sim.agents import TrafficConfig
 from ogm_infer.data.sim.cli import SynthArgumentError, register, resolve
 from ogm_infer.data.sim.drive import SimConfig, simulate_drive
@@ -269,12 +269,12 @@ def test_synth_command_builds_segments_and_drops_the_scans(tmp_path):
             "--segments", str(tmp_path / "ds"), "--config", str(config), "--rows", "64",
             "--cols", "64", "--resolution", "0.4"]
     assert main(argv) == 0
-    manifest = read_manifest(tmp_path / "ds")
+    manifest = read_dataset_manifest(tmp_path / "ds")
     assert [s["drive"] for s in manifest["segments"]] == ["2001_01_01_drive_0001"]
     assert manifest["source"]["seed"] == 4
     seg = read_segment(tmp_path / "ds" / manifest["segments"][0]["file"])
     assert seg["ogm"].shape == (20, 64, 64) and seg["objects"].shape == (20, 64, 64)
     assert not (tmp_path / "raw" / "2001_01_01" / "2001_01_01_drive_0001_sync").exists()
     assert main(argv) == 0                      # a re-run finds the drive done
-    assert read_manifest(tmp_path / "ds")["segments"] == manifest["segments"]
+    assert read_dataset_manifest(tmp_path / "ds")["segments"] == manifest["segments"]
     assert main(["synth", "--out", str(tmp_path), "--drives", "0", "--frames", "5"]) == 2

@@ -21,10 +21,11 @@ import re
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from ..config_dict import DictConfig
+from ..errors import FormatError
 from ..geometry import Pose2D
 from .tracklets import Box, Tracklet, TrackletFormatError, boxes_at_frame, parse_tracklets
 
@@ -33,7 +34,7 @@ OXTS_FIELDS = 30
 DRIVE_RE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_sync$")
 
 
-class KittiFormatError(ValueError):
+class KittiFormatError(FormatError):
     """A KITTI file or folder is missing or malformed; the message names the file."""
 
 
@@ -126,7 +127,7 @@ class KittiCalib:
 
 
 @dataclass(frozen=True)
-class SensorGeometry:
+class SensorGeometry(DictConfig):
     """Sensor extrinsics replacing a drive's calibration files, for recordings from other cars
     written in KITTI's layout. ``T_velo_imu`` is row-major 4x4 (the pose source's frame into the
     lidar frame); the camera field of view is in the lidar frame, degrees. By default a drive
@@ -156,17 +157,8 @@ class SensorGeometry:
     def matrix(self) -> np.ndarray:
         return np.asarray(self.T_velo_imu, dtype=np.float64).reshape(4, 4)
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"T_velo_imu": list(self.T_velo_imu), "fov_center_deg": self.fov_center_deg,
-                "fov_width_deg": self.fov_width_deg}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SensorGeometry":
-        return cls(T_velo_imu=tuple(float(v) for v in d["T_velo_imu"]),
-                   fov_center_deg=float(d["fov_center_deg"]), fov_width_deg=float(d["fov_width_deg"]))
-
-
 # --- OXTS -> poses ------------------------------------------------------------------------------
+
 
 def _rot_x(a: np.ndarray) -> np.ndarray:
     c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)

@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from ..errors import InputError
 from ..geometry import GridSpec
 from .kitti import SensorGeometry, find_drives
 from ..scan_to_grid import PreprocessConfig
@@ -27,7 +28,7 @@ from .segments import SEGMENT_LENGTH, build_dataset
 SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli",)
 
 
-class CommandLineError(ValueError):
+class CommandLineError(InputError):
     """Arguments that name nothing to do, or a configuration file that cannot be read."""
 
 

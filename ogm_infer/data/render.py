@@ -20,6 +20,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from ..geometry import GridSpec, Pose2D, relative_transform
 
 UNKNOWN_GREY = (128, 128, 128)
@@ -29,7 +30,7 @@ EGO_RED = (230, 30, 30)
 LABEL_YELLOW = (255, 220, 0)
 
 
-class RenderError(ValueError):
+class RenderError(InputError):
     """The file holds no renderable ``(T, H, W)`` grid sequence."""
 
 

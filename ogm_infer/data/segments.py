@@ -37,8 +37,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..config_dict import DictConfig
+from ..errors import FormatError
 from ..features import FarnebackParams
-from ..geometry import GridSpec, Pose2D
+from ..geometry import GridSpec
 from .kitti import KittiDrive, SensorGeometry
 from ..scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
 from .tracklets import boxes_to_mask
@@ -54,7 +56,7 @@ _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 _CHUNK = 8
 
 
-class DatasetError(ValueError):
+class DatasetError(FormatError):
     """A dataset folder or segment file is inconsistent; the message names the file."""
 
 
@@ -70,22 +72,15 @@ def segment_file_name(drive_name: str, start: int) -> str:
 
 
 @dataclass(frozen=True)
-class SegmentRecord:
+class SegmentRecord(DictConfig):
     """One manifest entry."""
 
     file: str
     drive: str
     start_frame: int
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"file": self.file, "drive": self.drive, "start_frame": self.start_frame}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SegmentRecord":
-        return cls(file=str(d["file"]), drive=str(d["drive"]), start_frame=int(d["start_frame"]))
-
-
 # --- segment files ------------------------------------------------------------------------------
+
 
 def write_segment(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write ``arrays`` as a compressed ``.npz`` that ``np.load`` reads, atomically (a temporary
@@ -211,7 +206,7 @@ def manifest_header(source: dict[str, Any], spec: GridSpec, config: PreprocessCo
             "segment_length": length, "t0_index": t0_index}
 
 
-def read_manifest(out_dir: str | Path) -> dict[str, Any]:
+def read_dataset_manifest(out_dir: str | Path) -> dict[str, Any]:
     path = Path(out_dir) / MANIFEST_NAME
     try:
         manifest = json.loads(path.read_text())
@@ -230,7 +225,7 @@ def _existing_records(out_dir: Path, header: dict[str, Any]) -> list[SegmentReco
     segments could not be mixed with new ones."""
     if not (out_dir / MANIFEST_NAME).exists():
         return []
-    old = read_manifest(out_dir)
+    old = read_dataset_manifest(out_dir)
     for key in ("grid_spec", "preprocess", "farneback", "segment_length", "t0_index"):
         if old.get(key) != header[key]:
             raise DatasetError(f"{out_dir / MANIFEST_NAME}: built with another {key} "

@@ -26,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import FormatError
 from ..geometry import GridSpec
 
 POSE_FIELDS = ("tx", "ty", "tz", "rx", "ry", "rz")
@@ -33,7 +34,7 @@ POSE_FIELDS = ("tx", "ty", "tz", "rx", "ry", "rz")
 _SHIFT = 8
 
 
-class TrackletFormatError(ValueError):
+class TrackletFormatError(FormatError):
     """``tracklet_labels.xml`` is missing fields or inconsistent; the message names the file."""
 
 

@@ -22,6 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..errors import InputError
+
 TP_GREEN = (0, 200, 0)
 FP_BLUE = (40, 90, 255)
 FN_RED = (230, 30, 30)
@@ -32,7 +34,7 @@ LABEL_YELLOW = (255, 220, 0)
 GAP = 4
 
 
-class ForecastImageError(ValueError):
+class ForecastImageError(InputError):
     """Arrays that do not describe one forecast (shapes, ranges), or an image that cannot be written."""
 
 

@@ -65,6 +65,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..config_dict import DictConfig
+from ..errors import InputError
 FIELDS = ("tp", "fn", "tn", "fp", "cells", "ssim_sum", "nll_sum", "brier_sum")
 REGIONS = ("all", "objects", "dynamic")
 HORIZONS = ("whole", "prediction")
@@ -72,12 +74,12 @@ MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 _F = {name: i for i, name in enumerate(FIELDS)}
 
 
-class MetricsInputError(ValueError):
+class MetricsInputError(InputError):
     """A prediction or segment that the metrics cannot be computed on (shape, range, keys)."""
 
 
 @dataclass(frozen=True)
-class MetricsConfig:
+class MetricsConfig(DictConfig):
     """Every constant of the measures (defaults are the definitions in the module docstring)."""
 
     threshold: float = 0.5
@@ -106,20 +108,8 @@ class MetricsConfig:
         if not 0.0 < self.confidence < 1.0:
             raise ValueError(f"confidence must lie in (0, 1), got {self.confidence}")
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "MetricsConfig":
-        return cls(threshold=float(d["threshold"]), ssim_window=int(d["ssim_window"]),
-                   ssim_sigma=float(d["ssim_sigma"]), ssim_k1=float(d["ssim_k1"]),
-                   ssim_k2=float(d["ssim_k2"]), data_range=float(d["data_range"]),
-                   prob_eps=float(d["prob_eps"]), reliability_bins=int(d["reliability_bins"]),
-                   bootstrap_resamples=int(d["bootstrap_resamples"]),
-                   confidence=float(d["confidence"]), seed=int(d["seed"]))
-
-
 # --- per-cell building blocks ----------------------------------------------------------------
+
 
 def ssim_map(x: np.ndarray, y: np.ndarray, config: MetricsConfig = MetricsConfig()) -> np.ndarray:
     """SSIM of two ``(H, W)`` images at every cell (float64), Gaussian-weighted local statistics."""

@@ -37,19 +37,22 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Collection, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
+from ..config_dict import DictConfig
+from ..errors import InputError
 from .baselines import persistence
 from .forecast_images import ForecastImageError, ForecastPicture, write_forecast_images
 from ..data.kitti import KittiDrive, KittiFormatError, find_drives
 from .metrics import (REGIONS, MetricsConfig, SegmentCounts, evaluate_predictions, measures,
                        summarize)
-from ..exported_model import ConfigMismatch, ExportFormatError
+from ..errors import ConfigMismatch
+from ..export_format import ExportFormatError
 from ..predictor import Forecast, StreamError, StreamingPredictor
 from ..data.segments import DriveGrids, build_segment
 
@@ -58,12 +61,12 @@ SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 TIMESTAMP_TOLERANCE = 0.5
 
 
-class PredictError(ValueError):
+class PredictError(InputError):
     """Arguments that name no drive, a drive too short to score, or an unusable output folder."""
 
 
 @dataclass(frozen=True)
-class PredictConfig:
+class PredictConfig(DictConfig):
     """What one run does, apart from where the drive and the model come from."""
 
     mode: str = "exact"
@@ -81,17 +84,8 @@ class PredictConfig:
         if self.sim_frames < 1 or self.images < 0 or self.threads < 1:
             raise PredictError("sim_frames and threads must be positive, images non-negative")
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PredictConfig":
-        return cls(mode=str(d["mode"]), frames=None if d["frames"] is None else int(d["frames"]),
-                   seed=int(d["seed"]), sim_frames=int(d["sim_frames"]), images=int(d["images"]),
-                   gif=bool(d["gif"]), threads=int(d["threads"]), progress=bool(d["progress"]))
-
-
 # --- the drive ------------------------------------------------------------------------------------
+
 
 def kitti_drive_dir(root: Path, drive: str, date: str | None = None) -> Path:
     """The ``<date>_drive_<nnnn>_sync`` folder numbered ``drive`` under a KITTI raw root."""

@@ -13,11 +13,11 @@ a few circles). Only agents that come within ``relevant_range`` of the ego are k
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
+from ...config_dict import DictConfig
 from .ego import EgoTrack
 from .longitudinal import Stop, integrate, speed_cap
 from .paths import Path
@@ -51,7 +51,7 @@ TYPES = {
 
 
 @dataclass(frozen=True)
-class TrafficConfig:
+class TrafficConfig(DictConfig):
     """Expected numbers of agents of each kind that come near the ego, per 100 m of road it
     drives or sees ahead (cross traffic: per intersection); each drive scales them all by a
     density drawn from ``density_min .. density_max``."""
@@ -81,13 +81,6 @@ class TrafficConfig:
             raise ValueError("TrafficConfig.p_van and p_bus must be probabilities summing to <= 1")
         if not self.relevant_range > 0 or not self.lateral_accel > 0:
             raise ValueError("TrafficConfig.relevant_range and lateral_accel must be positive")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrafficConfig":
-        return cls(**{k: float(v) for k, v in d.items()})
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,12 +25,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from ...errors import InputError
 from ..prepare import add_grid_arguments, grid_from_args
-from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_manifest
+from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_dataset_manifest
 from .drive import SimConfig, simulate_drive
 
 
-class SynthArgumentError(ValueError):
+class SynthArgumentError(InputError):
     """Arguments of ``ogm-prepare synth`` that cannot describe a run."""
 
 
@@ -126,7 +127,7 @@ def _segmented(dataset: Path | None, cfg: SimConfig, seed: int) -> set[str]:
     """Names of the drives of this seed and configuration the dataset already holds."""
     if dataset is None or not (dataset / MANIFEST_NAME).exists():
         return set()
-    manifest = read_manifest(dataset)
+    manifest = read_dataset_manifest(dataset)
     source = manifest.get("source", {})
     if source.get("seed") != seed or source.get("config") != cfg.to_dict():
         return set()
@@ -187,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     if len(todo) < len(requested):
         done += f" ({len(requested) - len(todo)} done before)"
     if segmenter is not None:
-        total = len(read_manifest(args.segments)["segments"]) if requested else 0
+        total = len(read_dataset_manifest(args.segments)["segments"]) if requested else 0
         print(f"{done}; dataset {args.segments}: {total} segments")
     else:
         print(f"{done} in {args.out / cfg.date}; next: ogm-prepare kitti --root {args.out} "

@@ -12,10 +12,11 @@ import math
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
+from ...config_dict import DictConfig
 from ..kitti import KittiCalib
 from .agents import Agent, TrafficConfig, plan_traffic, shapes_at
 from .ego import EgoConfig, EgoTrack, max_distance, plan_ego
@@ -38,7 +39,7 @@ TRAFFIC_SECTORS = 16
 
 
 @dataclass(frozen=True)
-class SimConfig:
+class SimConfig(DictConfig):
     """Everything that shapes a simulated drive except the seed and the drive number."""
 
     frames: int = 100
@@ -56,20 +57,6 @@ class SimConfig:
         parts = self.date.split("_")
         if len(parts) != 3 or not all(p.isdigit() for p in parts) or [len(p) for p in parts] != [4, 2, 2]:
             raise ValueError(f"SimConfig.date must look like YYYY_MM_DD, got {self.date!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"frames": self.frames, "date": self.date, "road": self.road.to_dict(),
-                "terrain": self.terrain.to_dict(), "scene": self.scene.to_dict(),
-                "ego": self.ego.to_dict(), "traffic": self.traffic.to_dict(),
-                "lidar": self.lidar.to_dict()}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SimConfig":
-        return cls(frames=int(d["frames"]), date=str(d["date"]),
-                   road=RoadConfig.from_dict(d["road"]), terrain=TerrainConfig.from_dict(d["terrain"]),
-                   scene=SceneConfig.from_dict(d["scene"]), ego=EgoConfig.from_dict(d["ego"]),
-                   traffic=TrafficConfig.from_dict(d["traffic"]),
-                   lidar=LidarConfig.from_dict(d["lidar"]))
 
 
 @dataclass(frozen=True, eq=False)

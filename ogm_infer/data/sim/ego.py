@@ -8,11 +8,11 @@ lidar 1.73 m above the road like on the real car.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
+from ...config_dict import DictConfig
 from .longitudinal import Motion, Stop, integrate, speed_cap
 from .paths import Path
 from .roads import RoadNetwork
@@ -26,7 +26,7 @@ EGO_BOX_VELO = ((-2.0, 2.8), (-0.95, 0.95), (-1.73, -0.25))
 
 
 @dataclass(frozen=True)
-class EgoConfig:
+class EgoConfig(DictConfig):
     speed_min_kmh: float = 15.0      # cruise speeds are drawn per stretch of road in this range
     speed_max_kmh: float = 60.0
     stretch_min: float = 60.0
@@ -56,13 +56,6 @@ class EgoConfig:
             raise ValueError("EgoConfig needs 0 <= dwell_min <= dwell_max")
         if self.stretch_max < self.stretch_min:
             raise ValueError("EgoConfig needs stretch_min <= stretch_max")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "EgoConfig":
-        return cls(**{k: float(v) for k, v in d.items()})
 
 
 @dataclass(frozen=True, eq=False)

@@ -27,11 +27,11 @@ from the surface albedo and the incidence, quantised to 0.01 like KITTI's.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
+from ...config_dict import DictConfig
 from .primitives import MATERIAL_GROUND, BoxSet, CylinderSet
 from .terrain import Terrain
 
@@ -44,7 +44,7 @@ KITTI_SELF_OCCLUSION = ((-10.0, 10.0, -20.3), (-105.0, -90.0, -15.8), (140.0, 22
 
 
 @dataclass(frozen=True)
-class LidarConfig:
+class LidarConfig(DictConfig):
     upper_beams: int = 32
     upper_top_deg: float = 2.0
     upper_bottom_deg: float = -8.33
@@ -118,23 +118,6 @@ class LidarConfig:
             inside = ((az - lo) % 360.0) <= (hi - lo)
             out |= inside & (el <= top)
         return out
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["self_occlusion"] = [list(s) for s in self.self_occlusion]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "LidarConfig":
-        ints = {"upper_beams", "lower_beams", "columns", "ground_samples"}
-
-        def cast(k: str, v: Any) -> Any:
-            if k == "rolling_shutter":
-                return bool(v)
-            if k == "self_occlusion":
-                return tuple(tuple(float(x) for x in s) for s in v)
-            return int(v) if k in ints else float(v)
-        return cls(**{k: cast(k, v) for k, v in d.items()})
 
 
 class Lidar:

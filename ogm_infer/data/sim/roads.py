@@ -10,18 +10,18 @@ or turns left or right through it on an arc, and the other arms become straight 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
+from ...config_dict import DictConfig
 from .paths import Path
 
 PARKING_LANE_M = 2.2
 
 
 @dataclass(frozen=True)
-class RoadConfig:
+class RoadConfig(DictConfig):
     """Knobs of the route generator. Lengths in metres, angles in degrees."""
 
     lane_width: float = 3.5
@@ -56,13 +56,6 @@ class RoadConfig:
                 raise ValueError(f"RoadConfig.{name} must be a probability, got {getattr(self, name)}")
         if self.p_intersection + self.p_curve > 1.0:
             raise ValueError("RoadConfig.p_intersection + p_curve must not exceed 1")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RoadConfig":
-        return cls(**{k: float(v) for k, v in d.items()})
 
 
 @dataclass(frozen=True, eq=False)

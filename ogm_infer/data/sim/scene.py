@@ -11,11 +11,11 @@ cars use the parking lanes. Only structure within lidar range of the ego's track
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
+from ...config_dict import DictConfig
 from .primitives import (MATERIAL_BUILDING, MATERIAL_FENCE, MATERIAL_POLE, MATERIAL_VEGETATION,
                          MATERIAL_WALL, BoxSet, CylinderSet)
 from .roads import PARKING_LANE_M, Road, RoadNetwork
@@ -25,7 +25,7 @@ FRONTAGES = ("urban", "residential", "open")
 
 
 @dataclass(frozen=True)
-class SceneConfig:
+class SceneConfig(DictConfig):
     """Densities and sizes of static structure. Lengths in metres."""
 
     frontage_weights: tuple[float, float, float] = (0.25, 0.35, 0.4)   # urban, residential, open
@@ -55,18 +55,6 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.parked_occupancy must be in [0, 1], got {self.parked_occupancy}")
         if not self.corridor > 0:
             raise ValueError(f"SceneConfig.corridor must be positive, got {self.corridor}")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["frontage_weights"] = list(self.frontage_weights)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SceneConfig":
-        d = dict(d)
-        if "frontage_weights" in d:
-            d["frontage_weights"] = tuple(float(v) for v in d["frontage_weights"])
-        return cls(**{k: (v if k == "frontage_weights" else float(v)) for k, v in d.items()})
 
 
 @dataclass(frozen=True)

@@ -9,14 +9,15 @@ sits decimetres off the plane under the car, as on the real KITTI sample.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
+from ...config_dict import DictConfig
+
 
 @dataclass(frozen=True)
-class TerrainConfig:
+class TerrainConfig(DictConfig):
     p_flat: float = 0.25            # share of drives on exactly flat ground
     waves: int = 3
     wavelength_min: float = 150.0
@@ -32,13 +33,6 @@ class TerrainConfig:
             raise ValueError("TerrainConfig needs 0 < wavelength_min <= wavelength_max")
         if not 0.0 <= self.max_slope < 0.3:
             raise ValueError(f"TerrainConfig.max_slope must be in [0, 0.3), got {self.max_slope}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TerrainConfig":
-        return cls(**{k: (int(v) if k == "waves" else float(v)) for k, v in d.items()})
 
 
 @dataclass(frozen=True, eq=False)
