@@ -80,7 +80,7 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
     try:  # ModelMetadata checks its own consistency (e.g. one calibration step per forecast step)
         md = ModelMetadata(
             model_kind=cfg.kind, features=cfg.features,
-            feedback="prediction" if cfg.feeds_back else "blank",
+            feedback=cfg.feedback,
             tau_i=cfg.tau_i, tau_p=cfg.tau_p, dt=float(dt), grid_spec=spec,
             preprocess=preprocess, farneback=farneback,
             model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),

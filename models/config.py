@@ -73,10 +73,10 @@ class ModelConfig(DictConfig):
         return self.features != "none"
 
     @property
-    def feeds_back(self) -> bool:
-        """Eq. 8 (own prediction fed back) for every configuration except ED / ED-Di Base, which
-        get blank grids in the prediction phase (eq. 7)."""
-        return self.is_diff or self.uses_features
+    def feedback(self) -> str:
+        """The prediction-phase input (:mod:`ogm_infer.timing`): the model's own prediction
+        (eq. 8) for every configuration except ED / ED-Di Base, which get blank grids (eq. 7)."""
+        return "prediction" if self.is_diff or self.uses_features else "blank"
 
     @property
     def dilations(self) -> tuple[int, ...]:

@@ -4,11 +4,9 @@
 For grids ``(N, T, H, W)`` (frames 1..T) the rollout makes ``T - 1`` steps. Step ``k`` (1-based)
 takes input ``x_k`` and outputs the prediction of frame ``k + 1``:
 
-* ``k <= tau_i`` (init-phase): ``x_k`` is the observed grid ``grids[:, k - 1]``;
-* ``k > tau_i`` (prediction phase): ``x_k`` is the model's own previous probability
-  ``sigmoid(logit_{k-1})`` (eq. 8), or a blank grid for ED / ED-Di Base (eq. 7).
-
-Observed frames after ``tau_i`` are never read (they are the targets).
+which input is the rule of :func:`ogm_infer.timing.step_input`, shared with the runtime: the
+observed grid ``grids[:, k - 1]``, the model's own previous probability ``sigmoid(logit_{k-1})``
+(eq. 8), or a blank grid (eq. 7). Observed frames after ``tau_i`` are never read.
 
 Motion features at step ``k`` are ``motion_features(kind, x_{k-1}, x_k)`` from
 :mod:`ogm_infer.features` (the runtime's own function), zero at ``k = 1``, computed on numpy from
@@ -33,7 +31,8 @@ import torch
 from torch import Tensor
 
 from ogm_infer.errors import InputError
-from ogm_infer.features import FarnebackParams, motion_features
+from ogm_infer.features import FarnebackParams, batch_motion_features
+from ogm_infer.timing import StepInput, step_input
 
 from .config import DOWNSAMPLE
 
@@ -59,15 +58,6 @@ class RolloutOutput:
     final_state: dict[str, tuple[Tensor, ...]]
 
 
-def step_features(kind: str, prev: np.ndarray | None, curr: np.ndarray,
-                  farneback: FarnebackParams) -> np.ndarray | None:
-    """Motion features for a batch: ``prev`` / ``curr`` ``(N, H, W)`` -> ``(N, 2, H, W)``."""
-    if kind == "none":
-        return None
-    return np.stack([motion_features(kind, None if prev is None else prev[i], curr[i], farneback)
-                     for i in range(curr.shape[0])])
-
-
 def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
             farneback: FarnebackParams = FarnebackParams(),
             detach_feedback: bool = False) -> RolloutOutput:
@@ -91,9 +81,10 @@ def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
     inputs: list[Tensor] = []
     prev_np: np.ndarray | None = None
     for j in range(t - 1):  # step k = j + 1
-        if j < tau_i:
+        source = step_input(j + 1, tau_i, cfg.feedback)
+        if source is StepInput.OBSERVED:
             x = grids[:, j]
-        elif cfg.feeds_back:
+        elif source is StepInput.FED_BACK:
             x = torch.sigmoid(logits[-1][:, 0])
             if detach_feedback:
                 x = x.detach()
@@ -102,7 +93,7 @@ def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
         feats = None
         if cfg.uses_features:
             curr_np = x.detach().cpu().numpy()
-            feats = torch.from_numpy(step_features(cfg.features, prev_np, curr_np, farneback)
+            feats = torch.from_numpy(batch_motion_features(cfg.features, prev_np, curr_np, farneback)
                                      ).to(grids.device, grids.dtype)
             prev_np = curr_np
         out = model.step(x[:, None], feats, state)

@@ -66,6 +66,7 @@ from .features import KINDS as FEATURE_KINDS
 from .features import FarnebackParams
 from .geometry import GridSpec
 from .scan_to_grid import PreprocessConfig
+from .timing import FEEDBACKS
 
 FORMAT_MAJOR = 1
 FORMAT_MINOR = 1
@@ -76,7 +77,6 @@ CHECKPOINT = "checkpoint.pt"
 PREFIX = "ogm."
 MODEL_KINDS = ("ed", "ed_di", "diff1", "diff2")
 PRECISIONS = ("fp32", "int8")
-FEEDBACKS = ("prediction", "blank")
 UNKNOWN_ENCODING = ("grid input x = float32(occupied & visible): occupied and visible -> 1, "
                     "free and unknown -> 0; the visibility mask is not a model input")
 OUTPUT_MEANING = ("prob (N,1,H,W): probability that each cell is occupied one step (dt) after the "

@@ -8,6 +8,7 @@ float32 array. At the first step of a sequence there is no previous grid: use
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -64,6 +65,21 @@ def farneback_flow(prev: np.ndarray, curr: np.ndarray,
 
 def zero_features(shape: tuple[int, int]) -> np.ndarray:
     return np.zeros((2, *shape), dtype=np.float32)
+
+
+def batch_motion_features(kind: str, prev: np.ndarray | Sequence[np.ndarray | None] | None,
+                          curr: np.ndarray, farneback: FarnebackParams = FarnebackParams()
+                          ) -> np.ndarray | None:
+    """:func:`motion_features` for a batch: ``curr`` ``(N, H, W)`` -> ``(N, 2, H, W)`` (None for
+    ``kind="none"``). ``prev`` is ``(N, H, W)``, None at a sequence start, or one previous grid
+    or None per sample (streams at different points of their sequence)."""
+    if kind == "none":
+        return None
+    prevs = [None] * curr.shape[0] if prev is None else prev
+    if len(prevs) != curr.shape[0]:
+        raise ValueError(f"{len(prevs)} previous grids for a batch of {curr.shape[0]}")
+    return np.stack([motion_features(kind, prevs[i], curr[i], farneback)
+                     for i in range(curr.shape[0])])
 
 
 def motion_features(kind: str, prev: np.ndarray | None, curr: np.ndarray,

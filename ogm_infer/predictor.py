@@ -5,22 +5,26 @@ One :class:`StreamingPredictor` is one stream (one car, one sensor). Streams mad
 graphs of many streams in one call per step, their states stacked along the batch axis ``N``.
 
 Per scan the stream builds the grid with the model's own preprocessing (``scan_to_grid`` with the
-``PreprocessConfig`` from the export's metadata), keeps the last ``tau_i`` grids, and:
+``PreprocessConfig`` from the export's metadata), keeps the last ``tau_i`` grids, warps them into
+the current frame with :func:`ogm_infer.warp.frames_to_common_frame` (the function
+``ogm-prepare`` uses), and runs the step graphs as its mode says. A mode is a strategy object
+(:data:`MODES`):
 
-* ``mode="exact"`` (default, the paper's semantics): warps those grids into the current frame
-  with :func:`ogm_infer.warp.frames_to_common_frame` (the function ``ogm-prepare`` uses) and
-  runs the init-phase from zero state, then ``tau_p - 1`` prediction steps: ``tau_i + tau_p - 1``
-  steps per scan.
-* ``mode="incremental"``: carries the recurrent state from scan to scan, bilinearly warped with
-  the egomotion at the state's own resolution, runs one observed step for the new scan, and the
-  prediction phase on a copy of the state: ``tau_p`` steps per scan. The networks never saw warped
-  state in training; ``reanchor_every`` re-runs the exact init-phase every so many scans.
+* :class:`ExactMode` (``"exact"``, default, the paper's semantics): the init-phase from zero
+  state over the warped grids, then ``tau_p - 1`` prediction steps: ``tau_i + tau_p - 1`` steps
+  per scan.
+* :class:`IncrementalMode` (``"incremental"``): carries the recurrent state from scan to scan,
+  bilinearly warped with the egomotion at the state's own resolution, runs one observed step for
+  the new scan, and the prediction phase on a copy of the state: ``tau_p`` steps per scan. The
+  networks never saw warped state in training; ``reanchor_every`` re-runs the exact init-phase
+  every so many scans.
 
 Until ``tau_i`` scans have been seen the stream is warming up: a :class:`PushResult` without a
 forecast. ``push(..., forecast=False)`` only observes a scan (its grid enters the history; in
 incremental mode the state steps through it) and skips the prediction phase: what a server does
-with the scans a client sent faster than the model runs. Bad input raises a typed :class:`StreamError` and leaves the stream as it was; a gap
-longer than ``max_gap_s`` between scans restarts the stream (``PushResult.reset``).
+with the scans a client sent faster than the model runs. Bad input raises a typed
+:class:`~ogm_infer.errors.StreamError` and leaves the stream as it was; a gap longer than
+``max_gap_s`` between scans restarts the stream (``PushResult.reset``).
 """
 
 from __future__ import annotations
@@ -29,21 +33,19 @@ import math
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, ClassVar, NamedTuple, Protocol
 
 import numpy as np
 
-from .config_dict import DictConfig
-from .features import FarnebackParams
-from .geometry import GridSpec, Pose2D, to_ros_occupancy, wrap_angle
 from .backends import SessionConfig
+from .config_dict import DictConfig
 from .errors import ConfigError, InputError, InvalidScan, StreamError
 from .exported_model import ExportedModel, StepOutput
+from .features import FarnebackParams
+from .geometry import GridSpec, Pose2D, to_ros_occupancy, wrap_angle
 from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig, validate_scan
-from .step_loop import Prediction, observe, predict, rollout_exact
+from .step_loop import PredictionPhase, observe, predict, rollout_exact
 from .warp import BILINEAR, frames_to_common_frame, warp_to_frame
-
-MODES = ("exact", "incremental")
 
 
 class InvalidGrid(StreamError, InputError):
@@ -67,7 +69,7 @@ class PoseJump(StreamError, InputError):
 
 
 class BatchError(StreamError, InputError):
-    """A batch that mixes models or names one stream twice."""
+    """A batch that mixes models, names one stream twice, or holds something not a request."""
 
 
 @dataclass(frozen=True)
@@ -85,7 +87,7 @@ class StreamConfig(DictConfig):
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
+            raise ConfigError(f"mode must be one of {tuple(MODES)}, got {self.mode!r}")
         for name in ("max_gap_s", "max_speed_mps", "max_yaw_rate"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
@@ -134,6 +136,16 @@ class PushResult:
         return self.forecast_requested and self.forecast is None
 
 
+class PushRequest(NamedTuple):
+    """One scan (or ready-made :class:`GridFrame`) for one stream, as :func:`push_batch` takes it."""
+
+    stream: "StreamingPredictor"
+    data: np.ndarray | GridFrame
+    pose: Pose2D | Sequence[float]
+    timestamp: float
+    forecast: bool = True
+
+
 @dataclass(frozen=True)
 class _Frame:
     grid: GridFrame
@@ -141,21 +153,124 @@ class _Frame:
     timestamp: float
 
 
+@dataclass(frozen=True)
+class _Carry:
+    """What incremental mode carries from scan to scan: the state after the last observed step."""
+
+    state: dict[str, np.ndarray]
+    since_anchor: int
+
+
 @dataclass
 class _Plan:
-    """A validated push, not yet committed."""
+    """A validated push, not yet committed: the stream's next history and carried state."""
 
     stream: "StreamingPredictor"
     frames: tuple[_Frame, ...]
     frames_seen: int
     reset: bool
     reason: str | None
+    want_forecast: bool
+    carry: _Carry | None                    # the mode's carried state, None at a (re)start
     x: np.ndarray | None = None             # (tau_i or fewer, H, W) inputs in the current frame
     visible: np.ndarray | None = None       # (same, H, W) visibility in the current frame
-    state: dict[str, np.ndarray] | None = None
-    since_anchor: int = 0
     result: PushResult | None = None
-    want_forecast: bool = True
+
+    def ready(self, tau_i: int) -> bool:
+        return len(self.frames) >= tau_i
+
+    def warp_history(self, spec: GridSpec) -> None:
+        f = self.frames
+        occ, vis = frames_to_common_frame([x.grid for x in f], [x.pose for x in f], f[-1].pose, spec)
+        self.x = (occ & vis).astype(np.float32)
+        self.visible = vis
+
+    def finish(self, forecast: Forecast | None) -> None:
+        self.result = PushResult(forecast, self.frames_seen, self.reset, self.reason,
+                                 self.want_forecast)
+
+
+class Mode(Protocol):
+    """How a stream turns its history into steps: runs a batch of plans of one model, filling
+    each plan's ``result`` (and ``carry``)."""
+
+    name: ClassVar[str]
+
+    def run(self, model: ExportedModel, plans: list[_Plan]) -> None: ...
+
+
+class ExactMode:
+    """The paper's protocol per scan: init-phase from zero state, then the prediction phase."""
+
+    name: ClassVar[str] = "exact"
+
+    def __init__(self, config: StreamConfig) -> None:
+        self.config = config
+
+    def run(self, model: ExportedModel, plans: list[_Plan]) -> None:
+        tau_i = model.metadata.tau_i
+        todo = [p for p in plans if p.want_forecast and p.ready(tau_i)]
+        for p in plans:
+            if p not in todo:   # warming up, or observe-only: nothing to run
+                p.finish(None)
+        if not todo:
+            return
+        for p in todo:
+            p.warp_history(model.spec)
+        pred, _, _ = rollout_exact(model, np.stack([p.x[-tau_i:] for p in todo]))
+        for j, p in enumerate(todo):
+            p.finish(_forecast(p, pred, j))
+
+
+class IncrementalMode:
+    """Carried, egomotion-warped state: one observed step per scan plus the prediction phase."""
+
+    name: ClassVar[str] = "incremental"
+
+    def __init__(self, config: StreamConfig) -> None:
+        self.config = config
+
+    def _anchors(self, p: _Plan, tau_i: int) -> bool:
+        every = self.config.reanchor_every
+        due = p.carry is None or bool(every and p.carry.since_anchor + 1 >= every)
+        return p.ready(tau_i) and due
+
+    def run(self, model: ExportedModel, plans: list[_Plan]) -> None:
+        tau_i = model.metadata.tau_i
+        for p in plans:
+            p.warp_history(model.spec)
+        anchored = [p for p in plans if self._anchors(p, tau_i)]
+        stepped = [p for p in plans if p not in anchored]
+        if anchored:
+            pred, last, _ = rollout_exact(model, np.stack([p.x[-tau_i:] for p in anchored]))
+            for j, p in enumerate(anchored):
+                p.carry = _Carry(_take_state(last.state, j), 0)
+                p.finish(_forecast(p, pred, j) if p.want_forecast else None)
+        if stepped:
+            self._step(model, stepped, tau_i)
+
+    def _step(self, model: ExportedModel, plans: list[_Plan], tau_i: int) -> None:
+        states, prevs = [], []
+        for p in plans:
+            if p.carry is None:   # first scan of the stream
+                states.append(model.zero_state(1))
+                prevs.append(None)
+            else:
+                states.append(warp_state(p.carry.state, model.spec, p.frames[-2].pose,
+                                         p.frames[-1].pose))
+                prevs.append(p.x[-2])
+        xs = np.stack([p.x[-1] for p in plans])
+        last, _ = observe(model, xs[:, None], _stack(states), prevs)
+        ready = [j for j, p in enumerate(plans) if p.ready(tau_i) and p.want_forecast]
+        pred = predict(model, _take(last, ready), xs[ready]) if ready else None
+        for j, p in enumerate(plans):
+            since = (0 if p.carry is None else p.carry.since_anchor) + 1
+            p.carry = _Carry(_take_state(last.state, j), since)
+            p.finish(_forecast(p, pred, ready.index(j)) if j in ready else None)
+
+
+MODES: dict[str, type[ExactMode] | type[IncrementalMode]] = {
+    ExactMode.name: ExactMode, IncrementalMode.name: IncrementalMode}
 
 
 class StreamingPredictor:
@@ -167,12 +282,12 @@ class StreamingPredictor:
         model.check_config(spec, preprocess, farneback)
         self.model = model
         self.config = config
+        self.mode: Mode = MODES[config.mode](config)
         self._builder = GridBuilder(model.spec, model.preprocess)
         self._lock = threading.Lock()
         self._frames: tuple[_Frame, ...] = ()
         self._frames_seen = 0
-        self._state: dict[str, np.ndarray] | None = None  # incremental: after the last scan
-        self._since_anchor = 0
+        self._carry: _Carry | None = None
 
     @classmethod
     def from_export_dir(cls, path: str | None = None, mode: str = "exact", threads: int = 1,
@@ -181,13 +296,14 @@ class StreamingPredictor:
         """Load an export directory (None: the shipped default model) and open one stream.
 
         ``checks`` (``preprocess``, ``spec``, ``farneback``) are the caller's own configuration:
-        it must match the model's metadata or :class:`ConfigMismatch` is raised."""
+        it must match the model's metadata or :class:`~ogm_infer.errors.ConfigMismatch` is
+        raised."""
         session = session or SessionConfig(intra_op_threads=threads)
         config = config or StreamConfig(mode=mode)
         return cls(ExportedModel.load(path, backend=backend, session=session), config, **checks)
 
     def new_stream(self, config: StreamConfig | None = None) -> "StreamingPredictor":
-        """Another stream over the same loaded model (and its onnxruntime sessions)."""
+        """Another stream over the same loaded model (and its inference sessions)."""
         return StreamingPredictor(self.model, config or self.config)
 
     # --- properties ----------------------------------------------------------------------------
@@ -209,21 +325,26 @@ class StreamingPredictor:
         """One lidar scan (``(N, 4)`` float32 x, y, z, reflectance in the sensor frame), the
         sensor's pose in the world frame and the scan's time in seconds. ``forecast=False``
         observes the scan without running the prediction phase."""
-        return _unwrap(push_batch([(self, points, pose, timestamp, forecast)])[0])
+        with self._lock:
+            plan = self._plan(points, pose, timestamp, forecast)
+            self.mode.run(self.model, [plan])
+            self._commit(plan)
+        return plan.result
 
     def push_grid(self, frame: GridFrame, pose: Pose2D, timestamp: float,
                   forecast: bool = True) -> PushResult:
         """A ready-made grid (in its own sensor frame) instead of a scan."""
         if not isinstance(frame, GridFrame):
             raise InvalidGrid(f"push_grid takes a GridFrame, got {type(frame).__name__}")
-        return _unwrap(push_batch([(self, frame, pose, timestamp, forecast)])[0])
+        return self.push(frame, pose, timestamp, forecast)   # type: ignore[arg-type]
 
     def reset(self) -> None:
         with self._lock:
-            self._frames, self._frames_seen, self._state, self._since_anchor = (), 0, None, 0
+            self._frames, self._frames_seen, self._carry = (), 0, None
 
     # --- internals -----------------------------------------------------------------------------
-    def _plan(self, data: np.ndarray | GridFrame, pose: Any, timestamp: Any) -> _Plan:
+    def _plan(self, data: np.ndarray | GridFrame, pose: Any, timestamp: Any,
+              want_forecast: bool) -> _Plan:
         """Validate one push and build its frame; raises a StreamError, changes nothing."""
         pose = _check_pose(pose)
         ts = _check_timestamp(timestamp)
@@ -247,9 +368,8 @@ class StreamingPredictor:
         # Incremental mode needs the previous grid even when tau_i is 1.
         frames = (frames + (_Frame(grid, pose, ts),))[-max(2, self.model.metadata.tau_i):]
         seen = (0 if reset else self._frames_seen) + 1
-        return _Plan(self, frames, seen, reset, reason,
-                     state=None if reset else self._state,
-                     since_anchor=0 if reset else self._since_anchor)
+        return _Plan(self, frames, seen, reset, reason, bool(want_forecast),
+                     carry=None if reset else self._carry)
 
     def _check_jump(self, last: _Frame, pose: Pose2D, gap: float) -> None:
         c = self.config
@@ -276,14 +396,7 @@ class StreamingPredictor:
     def _commit(self, plan: _Plan) -> None:
         self._frames = plan.frames
         self._frames_seen = plan.frames_seen
-        self._state = plan.state
-        self._since_anchor = plan.since_anchor
-
-
-def _unwrap(r: "PushResult | StreamError") -> PushResult:
-    if isinstance(r, StreamError):
-        raise r
-    return r
+        self._carry = plan.carry
 
 
 def _check_pose(pose: Any) -> Pose2D:
@@ -327,12 +440,16 @@ def _stack(states: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([s[k] for s in states]) for k in states[0]}
 
 
+def _take_state(state: dict[str, np.ndarray], j: int) -> dict[str, np.ndarray]:
+    return {k: v[j:j + 1].copy() for k, v in state.items()}
+
+
 def _take(out: StepOutput, idx: list[int]) -> StepOutput:
     return StepOutput(out.prob[idx], None if out.compensation is None else out.compensation[idx],
                       {k: v[idx] for k, v in out.state.items()})
 
 
-def _forecast(plan: _Plan, pred: Prediction, i: int) -> Forecast:
+def _forecast(plan: _Plan, pred: PredictionPhase, i: int) -> Forecast:
     m = plan.stream.model.metadata
     f = plan.frames[-m.tau_i:]
     t0 = f[-1].timestamp
@@ -347,14 +464,16 @@ def _forecast(plan: _Plan, pred: Prediction, i: int) -> Forecast:
                     compensation=None if pred.compensation is None else pred.compensation[i])
 
 
-def push_batch(requests: Sequence[tuple[Any, ...]]) -> list[PushResult | StreamError]:
+def push_batch(requests: Sequence[PushRequest]) -> list[PushResult | StreamError]:
     """Push one scan (or :class:`GridFrame`) each into several streams of one model, running each
-    step of all of them as one batched call. ``requests`` are ``(stream, points_or_grid, pose,
-    timestamp)`` or ``(..., forecast: bool)``; the result for a bad request is its
-    :class:`StreamError` (that stream is left unchanged, the others go on)."""
+    step of all of them as one batched call. The result for a bad request is its
+    :class:`~ogm_infer.errors.StreamError` (that stream is left unchanged, the others go on)."""
     if not requests:
         return []
-    streams = [r[0] for r in requests]
+    bad = [type(r).__name__ for r in requests if not isinstance(r, PushRequest)]
+    if bad:
+        raise BatchError(f"push_batch takes PushRequest items, got {sorted(set(bad))}")
+    streams = [r.stream for r in requests]
     model = streams[0].model
     if any(s.model is not model for s in streams):
         raise BatchError("push_batch needs streams over one loaded model (use new_stream)")
@@ -370,71 +489,20 @@ def push_batch(requests: Sequence[tuple[Any, ...]]) -> list[PushResult | StreamE
             streams[i]._lock.release()
 
 
-def _run_batch(model: ExportedModel, requests) -> list[PushResult | StreamError]:
-    m = model.metadata
+def _run_batch(model: ExportedModel, requests: Sequence[PushRequest]) -> list[PushResult | StreamError]:
     results: list[PushResult | StreamError | None] = [None] * len(requests)
     plans: dict[int, _Plan] = {}
-    for i, (stream, data, pose, ts, *want) in enumerate(requests):
+    for i, r in enumerate(requests):
         try:
-            plans[i] = stream._plan(data, pose, ts)
+            plans[i] = r.stream._plan(r.data, r.pose, r.timestamp, r.forecast)
         except StreamError as e:
             results[i] = e
-            continue
-        plans[i].want_forecast = bool(want[0]) if want else True
+    by_mode: dict[type, list[_Plan]] = {}
     for p in plans.values():
-        f = p.frames
-        if p.stream.config.mode == "exact" and (len(f) < m.tau_i or not p.want_forecast):
-            continue  # warming up, or observe-only: nothing to run
-        occ, vis = frames_to_common_frame([x.grid for x in f], [x.pose for x in f], f[-1].pose,
-                                          model.spec)
-        p.x = (occ & vis).astype(np.float32)
-        p.visible = vis
-
-    def runs_exact(p: _Plan) -> bool:
-        if p.stream.config.mode == "exact":
-            return p.want_forecast
-        every = p.stream.config.reanchor_every
-        return p.state is None or bool(every and p.since_anchor + 1 >= every)
-
-    exact = [i for i, p in plans.items() if len(p.frames) >= m.tau_i and runs_exact(p)]
-    incremental = [i for i, p in plans.items()
-                   if p.stream.config.mode == "incremental" and i not in exact]
-
-    if exact:
-        pred, last, _ = rollout_exact(model, np.stack([plans[i].x[-m.tau_i:] for i in exact]))
-        for j, i in enumerate(exact):
-            p = plans[i]
-            if p.stream.config.mode == "incremental":
-                p.state = {k: v[j:j + 1].copy() for k, v in last.state.items()}
-                p.since_anchor = 0
-            fc = _forecast(p, pred, j) if p.want_forecast else None
-            p.result = PushResult(fc, p.frames_seen, p.reset, p.reason, p.want_forecast)
-
-    if incremental:
-        states, prevs = [], []
-        for i in incremental:
-            p = plans[i]
-            if p.state is None:  # first scan of the stream
-                states.append(model.zero_state(1))
-                prevs.append(None)
-            else:
-                states.append(warp_state(p.state, model.spec, p.frames[-2].pose, p.frames[-1].pose))
-                prevs.append(p.x[-2])
-        xs = np.stack([plans[i].x[-1] for i in incremental])
-        last, _ = observe(model, xs[:, None], _stack(states), prevs)
-        ready = [j for j, i in enumerate(incremental)
-                 if len(plans[i].frames) >= m.tau_i and plans[i].want_forecast]
-        pred = predict(model, _take(last, ready), xs[ready]) if ready else None
-        for j, i in enumerate(incremental):
-            p = plans[i]
-            p.state = {k: v[j:j + 1].copy() for k, v in last.state.items()}
-            p.since_anchor += 1
-            fc = _forecast(p, pred, ready.index(j)) if j in ready else None
-            p.result = PushResult(fc, p.frames_seen, p.reset, p.reason, p.want_forecast)
-
+        by_mode.setdefault(type(p.stream.mode), []).append(p)
+    for group in by_mode.values():
+        group[0].stream.mode.run(model, group)
     for i, p in plans.items():
-        if p.result is None:  # exact mode: warming up or observe-only
-            p.result = PushResult(None, p.frames_seen, p.reset, p.reason, p.want_forecast)
         p.stream._commit(p)
         results[i] = p.result
     return results  # type: ignore[return-value]

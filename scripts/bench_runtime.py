@@ -35,7 +35,7 @@ from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.backends import SessionConfig  # noqa: E402
 from ogm_infer.export_format import MANIFEST  # noqa: E402
 from ogm_infer.exported_model import DEFAULT_MODEL_DIR, ExportedModel  # noqa: E402
-from ogm_infer.predictor import StreamConfig, StreamingPredictor, push_batch  # noqa: E402
+from ogm_infer.predictor import PushRequest, StreamConfig, StreamingPredictor, push_batch  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -122,7 +122,7 @@ def batch_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int, 
     times = []
     for i in tqdm(range(n), desc=f"{mode} batch of {streams}", leave=False):
         t = time.perf_counter()
-        res = push_batch([(s, data[i], poses[i], ts[i]) for s in group])
+        res = push_batch([PushRequest(s, data[i], poses[i], ts[i]) for s in group])
         if res[0].forecast is not None:
             times.append((time.perf_counter() - t) * 1e3 / streams)
     return times

@@ -62,7 +62,7 @@ class ModelEntry:
             "parameters": {"model_kind": m.model_kind, "features": m.features,
                            "feedback": m.feedback, "tau_i": m.tau_i, "tau_p": m.tau_p,
                            "dt": m.dt, "grid_spec": m.grid_spec.to_dict(),
-                           "preprocess": m.preprocess, "modes": list(rt.MODES),
+                           "preprocess": m.preprocess.to_dict(), "modes": list(rt.MODES),
                            "calibration": None if m.calibration is None else m.calibration.to_dict(),
                            "package_version": m.package_version},
         }

@@ -7,11 +7,14 @@ import os
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping
 
+from ogm_infer.errors import ConfigError
+from ogm_infer.predictor import MODES as RUNTIME_MODES
+
 ENV_PREFIX = "OGM_"
-MODES = ("exact", "incremental")
+MODES = tuple(RUNTIME_MODES)   # the CLI's choices are the runtime's modes
 
 
-class SettingsError(ValueError):
+class SettingsError(ConfigError):
     """A setting has a value the service cannot run with; the message names the setting."""
 
 

@@ -95,7 +95,7 @@ def test_sequence_timing(kind, features):
     with torch.no_grad():
         out = model(grids)
         assert torch.equal(out.inputs[:, :3], grids[:, :3])
-        if cfg.feeds_back:
+        if cfg.feedback == "prediction":
             assert torch.allclose(out.inputs[:, 3:], out.probs[:, 2:4])
         else:
             assert torch.count_nonzero(out.inputs[:, 3:]) == 0
@@ -161,9 +161,9 @@ def test_config_round_trip_and_names():
     import json
     assert ModelConfig.from_dict(json.loads(json.dumps(d))) == cfg
     assert cfg.name == "Diff.2 Ext1"
-    assert not ModelConfig(kind="ed_di", features="none").feeds_back
-    assert ModelConfig(kind="ed", features="diff").feeds_back
-    assert ModelConfig(kind="diff1", features="none").feeds_back
+    assert ModelConfig(kind="ed_di", features="none").feedback == "blank"
+    assert ModelConfig(kind="ed", features="diff").feedback == "prediction"
+    assert ModelConfig(kind="diff1", features="none").feedback == "prediction"
 
 
 def test_diff_classifier_sees_unclamped_grid_plus_compensation():

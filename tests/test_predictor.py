@@ -13,9 +13,9 @@ from tiny_export import SPEC, tiny_export
 from ogm_infer.geometry import Pose2D
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.errors import ConfigMismatch
-from ogm_infer.predictor import (InvalidGrid, InvalidPose, InvalidScan, NonMonotonicTimestamp,
+from ogm_infer.predictor import (BatchError, InvalidGrid, InvalidPose, InvalidScan, NonMonotonicTimestamp,
                                  PoseJump, StreamConfig, StreamError, StreamingPredictor,
-                                 push_batch, state_spec, warp_state)
+                                 PushRequest, push_batch, state_spec, warp_state)
 from ogm_infer.scan_to_grid import GridFrame, PreprocessConfig
 from ogm_infer.data.segments import DriveGrids
 from ogm_infer.warp import frames_to_common_frame
@@ -41,7 +41,7 @@ def sample(drive):
 
 
 def _snapshot(p: StreamingPredictor):
-    return (p.frames_seen, p.last_timestamp, len(p._frames), p._state is None)
+    return (p.frames_seen, p.last_timestamp, len(p._frames), p._carry is None)
 
 
 def test_warm_up_then_forecast_in_the_current_frame(export_dir, sample):
@@ -170,16 +170,21 @@ def test_push_batch_equals_separate_pushes_and_isolates_bad_requests(export_dir,
     solo_a, solo_c = base.new_stream(), base.new_stream(StreamConfig(mode="incremental"))
     for i in range(11):
         j = i + 3
-        res = push_batch([(a, frames[i], poses[i], ts[i]), (b, frames[j], poses[j], ts[j]),
-                          (c, frames[i], poses[i], ts[i])])
+        res = push_batch([PushRequest(a, frames[i], poses[i], ts[i]),
+                          PushRequest(b, frames[j], poses[j], ts[j]),
+                          PushRequest(c, frames[i], poses[i], ts[i])])
         ra, rc = solo_a.push_grid(frames[i], poses[i], ts[i]), solo_c.push_grid(frames[i], poses[i], ts[i])
     assert res[0].forecast is not None and res[1].forecast is not None
     np.testing.assert_allclose(res[0].forecast.probs, ra.forecast.probs, atol=1e-5)
     np.testing.assert_allclose(res[2].forecast.probs, rc.forecast.probs, atol=1e-5)
     assert not np.allclose(res[0].forecast.probs, res[1].forecast.probs)
     before = _snapshot(b)
-    res = push_batch([(a, frames[11], poses[11], ts[11]), (b, frames[12], poses[12], ts[0])])
+    res = push_batch([PushRequest(a, frames[11], poses[11], ts[11]),
+                      PushRequest(b, frames[12], poses[12], ts[0])])
     assert isinstance(res[1], NonMonotonicTimestamp) and res[0].forecast is not None
+    assert _snapshot(b) == before
+    with pytest.raises(BatchError, match="PushRequest"):
+        push_batch([(a, frames[12], poses[12], ts[12])])
     assert _snapshot(b) == before
 
 
