@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
+from ogm_infer.export_format import MODEL_KINDS
 from ogm_infer.features import KINDS as FEATURE_KINDS
 
-MODEL_KINDS = ("ed", "ed_di", "diff1", "diff2")
 DOWNSAMPLE = 4  # two conv + max-pool layers of stride 2
 
 

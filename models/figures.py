@@ -20,12 +20,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-TP_RGB = (0, 200, 0)
-FP_RGB = (40, 110, 255)
-FN_RGB = (230, 0, 0)
-TN_RGB = (0, 0, 0)
-UNSEEN_RGB = (70, 70, 70)
-UNSEEN_PREDICTED_RGB = (140, 140, 140)
+from ogm_infer.data.images import compensation_image, observed_image, outcome_image
 
 
 @dataclass(frozen=True)
@@ -36,38 +31,6 @@ class PanelSet:
     name: str
     probs: np.ndarray
     compensation: np.ndarray | None
-
-
-def outcome_image(prob: np.ndarray, target: np.ndarray, visible: np.ndarray,
-                  threshold: float = 0.5) -> np.ndarray:
-    """``(H, W, 3)`` uint8: the prediction ``prob >= threshold`` against ``target`` on visible cells."""
-    pred = prob >= threshold
-    truth = target.astype(bool)
-    img = np.empty((*prob.shape, 3), np.uint8)
-    img[...] = TN_RGB
-    img[pred & truth] = TP_RGB
-    img[pred & ~truth] = FP_RGB
-    img[~pred & truth] = FN_RGB
-    img[~visible] = UNSEEN_RGB
-    img[~visible & pred] = UNSEEN_PREDICTED_RGB
-    return img
-
-
-def observed_image(occupied: np.ndarray, visible: np.ndarray) -> np.ndarray:
-    """``(H, W, 3)`` uint8: occupied white, free black, unseen grey."""
-    img = np.zeros((*occupied.shape, 3), np.uint8)
-    img[occupied.astype(bool) & visible] = 255
-    img[~visible] = UNSEEN_RGB
-    return img
-
-
-def compensation_image(comp: np.ndarray) -> np.ndarray:
-    """``(H, W, 3)`` uint8: green ``255 * max(c, 0)``, red ``255 * max(-c, 0)``."""
-    c = np.clip(np.asarray(comp, dtype=np.float64), -1.0, 1.0)
-    img = np.zeros((*c.shape, 3), np.uint8)
-    img[..., 1] = np.rint(255 * np.maximum(c, 0.0))
-    img[..., 0] = np.rint(255 * np.maximum(-c, 0.0))
-    return img
 
 
 def _show(ax: Any, img: np.ndarray) -> None:

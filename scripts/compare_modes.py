@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ogm_infer.evaluation.replay import replay, simulate_drive
+from ogm_infer.evaluation.replay import demo_drive, replay
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.evaluation.metrics import summarize
 from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{md.grid_spec.rows}x{md.grid_spec.cols}; prediction sequence, pooled over forecasts")
     with tempfile.TemporaryDirectory() as tmp:
         drives = [("kitti 0013", KittiDrive.open(a.kitti_root, "2011_09_26", "0013"))]
-        drives += [(f"sim seed {s}", KittiDrive(simulate_drive(Path(tmp), s, a.frames, True)))
+        drives += [(f"sim seed {s}", KittiDrive(demo_drive(Path(tmp), s, a.frames, True)))
                    for s in a.sim_seeds]
         modes = [("exact", StreamConfig())] + [
             (f"incremental/re{r}" if r else "incremental", StreamConfig(mode="incremental",

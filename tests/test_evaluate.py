@@ -11,8 +11,8 @@ import pytest
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
 from ogm_infer.evaluation.metrics import MetricsConfig
-from ogm_models.figures import (FN_RGB, FP_RGB, TN_RGB, TP_RGB, UNSEEN_PREDICTED_RGB, UNSEEN_RGB,
-                            compensation_image, outcome_image)
+from ogm_infer.data.images import (FN_RED, FP_BLUE, TN_BLACK, TP_GREEN, UNSEEN_GREY,
+                                   UNSEEN_PREDICTED, compensation_image, outcome_image)
 from ogm_models.checkpoint import save_checkpoint
 from ogm_models.config import ModelConfig
 from ogm_models.evaluate import EvalConfig, EvaluationError, main
@@ -66,8 +66,8 @@ def test_outcome_and_compensation_colours():
     target = np.array([[1, 0, 1, 0, 1, 1]], bool)
     visible = np.array([[1, 1, 1, 1, 0, 0]], bool)
     img = outcome_image(prob, target, visible)
-    assert [tuple(px) for px in img[0]] == [TP_RGB, FP_RGB, FN_RGB, TN_RGB,
-                                           UNSEEN_PREDICTED_RGB, UNSEEN_RGB]
+    assert [tuple(px) for px in img[0]] == [TP_GREEN, FP_BLUE, FN_RED, TN_BLACK,
+                                           UNSEEN_PREDICTED, UNSEEN_GREY]
     comp = compensation_image(np.array([[1.0, -0.5, 0.0]]))
     assert [tuple(px) for px in comp[0]] == [(0, 255, 0), (128, 0, 0), (0, 0, 0)]
 

@@ -16,8 +16,8 @@ from conftest import KITTI_DATE, KITTI_DRIVE
 from tiny_export import tiny_export
 
 from ogm_infer.evaluation.replay import main, picture_t0s, replay
-from ogm_infer.evaluation.forecast_images import (FN_RED, FP_BLUE, TP_GREEN, ForecastImageError,
-                                       ForecastPicture, error_image)
+from ogm_infer.data.images import FN_RED, FP_BLUE, TP_GREEN, outcome_image
+from ogm_infer.evaluation.forecast_images import ForecastImageError, ForecastPicture
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 
@@ -147,7 +147,7 @@ def test_error_colours_follow_figure_6():
     prob = np.array([[0.9, 0.9, 0.1, 0.1, 0.9]], np.float32)
     occ = np.array([[1, 0, 1, 0, 1]], bool)
     vis = np.array([[1, 1, 1, 1, 0]], bool)
-    rgb = error_image(prob, occ, vis)
+    rgb = outcome_image(prob, occ, vis)
     assert [tuple(c) for c in rgb[0, :4]] == [TP_GREEN, FP_BLUE, FN_RED, (0, 0, 0)]
     assert rgb[0, 4, 0] == rgb[0, 4, 1] == rgb[0, 4, 2] > 0  # not visible: grey, not scored
     with pytest.raises(ForecastImageError, match="must match probs"):

@@ -21,13 +21,13 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from .images import label
 from ..geometry import GridSpec, Pose2D, relative_transform
 
 UNKNOWN_GREY = (128, 128, 128)
 UNKNOWN_TINT = (40, 40, 110)
 OBJECT_GREEN = (0, 200, 0)
 EGO_RED = (230, 30, 30)
-LABEL_YELLOW = (255, 220, 0)
 
 
 class RenderError(InputError):
@@ -43,12 +43,6 @@ def colour_frame(grid: np.ndarray, visible: np.ndarray | None, binary: bool) -> 
     return rgb
 
 
-def _label(img: np.ndarray, text: str) -> None:
-    """Text on a dark box in the top-left corner, readable over any cell colour."""
-    scale = max(0.35, img.shape[1] / 700.0)
-    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-    cv2.rectangle(img, (0, 0), (w + 8, h + base + 6), (0, 0, 0), -1)
-    cv2.putText(img, text, (4, h + 3), cv2.FONT_HERSHEY_SIMPLEX, scale, LABEL_YELLOW, 1, cv2.LINE_AA)
 
 
 def ego_pixels(poses: np.ndarray, t0: int, spec: GridSpec) -> np.ndarray:
@@ -92,7 +86,7 @@ def render_sequence(data: dict[str, np.ndarray], key: str = "ogm", scale: int = 
             u, v = (ego[t] + 0.5) * scale
             cv2.circle(rgb, (int(round(u)), int(round(v))), max(2, 2 * scale), EGO_RED, -1, cv2.LINE_AA)
         text = f"k={t + 1}" + (" t0" if t == t0 else "") + f"  frame {int(frames[t])}"
-        _label(rgb, text)
+        label(rgb, text)
         images.append(rgb)
     return images
 

@@ -22,15 +22,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..data.images import compensation_image, label, outcome_image, probability_image, scaled
 from ..errors import InputError
 
-TP_GREEN = (0, 200, 0)
-FP_BLUE = (40, 90, 255)
-FN_RED = (230, 30, 30)
-UNSEEN_GREY = (90, 90, 90)
-UNSEEN_PREDICTED = (170, 170, 170)
-NO_EVIDENCE_TINT = np.array((40, 40, 140), dtype=np.float32)
-LABEL_YELLOW = (255, 220, 0)
 GAP = 4
 
 
@@ -69,49 +63,14 @@ class ForecastPicture:
             raise ForecastImageError("probs must be finite probabilities in [0, 1]")
 
 
-def probability_image(prob: np.ndarray, no_evidence: np.ndarray | None) -> np.ndarray:
-    """``(H, W, 3)`` uint8: grey levels, blue-tinted where there is no evidence."""
-    level = np.clip(prob.astype(np.float32), 0.0, 1.0) * 255.0
-    rgb = np.repeat(level[..., None], 3, axis=2)
-    if no_evidence is not None:
-        rgb[no_evidence] = 0.5 * rgb[no_evidence] + 0.5 * NO_EVIDENCE_TINT
-    return np.rint(rgb).astype(np.uint8)
 
 
-def error_image(prob: np.ndarray, occupied: np.ndarray, visible: np.ndarray,
-                threshold: float = 0.5) -> np.ndarray:
-    """``(H, W, 3)`` uint8 TP green / FP blue / FN red / TN black over the visible cells."""
-    pred = prob >= threshold
-    truth = occupied & visible
-    rgb = np.zeros((*prob.shape, 3), dtype=np.uint8)
-    rgb[~visible] = UNSEEN_GREY
-    rgb[~visible & pred] = UNSEEN_PREDICTED
-    rgb[visible & pred & truth] = TP_GREEN
-    rgb[visible & pred & ~truth] = FP_BLUE
-    rgb[visible & ~pred & truth] = FN_RED
-    return rgb
 
 
-def compensation_image(comp: np.ndarray) -> np.ndarray:
-    """``(H, W, 3)`` uint8: positive values green, negative red, magnitude as brightness."""
-    c = np.clip(comp.astype(np.float32), -1.0, 1.0)
-    rgb = np.zeros((*c.shape, 3), dtype=np.float32)
-    rgb[..., 1] = np.maximum(c, 0.0) * 255.0
-    rgb[..., 0] = np.maximum(-c, 0.0) * 255.0
-    return np.rint(rgb).astype(np.uint8)
 
 
-def _label(img: np.ndarray, text: str) -> None:
-    """Text on a dark box in the top-left corner, readable over any cell colour."""
-    scale = max(0.3, img.shape[1] / 600.0)
-    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-    cv2.rectangle(img, (0, 0), (w + 6, h + base + 4), (0, 0, 0), -1)
-    cv2.putText(img, text, (3, h + 2), cv2.FONT_HERSHEY_SIMPLEX, scale, LABEL_YELLOW, 1, cv2.LINE_AA)
 
 
-def _scaled(rgb: np.ndarray, scale: int) -> np.ndarray:
-    h, w = rgb.shape[:2]
-    return cv2.resize(rgb, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
 
 
 def auto_scale(shape: tuple[int, int], target: int = 192) -> int:
@@ -127,19 +86,19 @@ def picture_panels(pic: ForecastPicture, scale: int | None = None) -> list[list[
     blank = np.full((H * scale, W * scale, 3), 255, dtype=np.uint8)
 
     def panel(rgb: np.ndarray, text: str) -> np.ndarray:
-        img = _scaled(rgb, scale)
-        _label(img, text)
+        img = scaled(rgb, scale)
+        label(img, text)
         return img
 
     observed = panel(probability_image(pic.observed, pic.no_evidence), "t0 input")
     rows = [[observed] + [panel(probability_image(pic.probs[k], pic.no_evidence), f"+{k + 1} p")
                           for k in range(P)]]
     if pic.target_occupied is not None:
-        rows.append([blank] + [panel(error_image(pic.probs[k], pic.target_occupied[k],
+        rows.append([blank] + [panel(outcome_image(pic.probs[k], pic.target_occupied[k],
                                                  pic.target_visible[k], pic.threshold),
                                      f"+{k + 1} model") for k in range(P)])
         if pic.baseline is not None:
-            rows.append([blank] + [panel(error_image(pic.baseline[k], pic.target_occupied[k],
+            rows.append([blank] + [panel(outcome_image(pic.baseline[k], pic.target_occupied[k],
                                                      pic.target_visible[k], pic.threshold),
                                          f"+{k + 1} persist.") for k in range(P)])
     if pic.compensation is not None:

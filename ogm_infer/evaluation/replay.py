@@ -55,6 +55,7 @@ from ..errors import ConfigMismatch
 from ..export_format import ExportFormatError
 from ..predictor import Forecast, StreamError, StreamingPredictor
 from ..data.segments import DriveGrids, build_segment
+from ..data.sim.drive import SimConfig, simulate_drive
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
@@ -102,12 +103,10 @@ def kitti_drive_dir(root: Path, drive: str, date: str | None = None) -> Path:
     return found[0]
 
 
-def simulate_drive(out_root: Path, seed: int, frames: int, progress: bool = True) -> Path:
+def demo_drive(out_root: Path, seed: int, frames: int, progress: bool = True) -> Path:
     """Drive 1 of ``seed``, ``frames`` scans long, in the KITTI raw layout under
     ``out_root/seed<S>_<F>frames`` (one folder per seed and length, so no stale scans of another
     length mix in); reused when its ``synth.json`` records the same seed and configuration."""
-    from ..data.sim.drive import SimConfig, simulate_drive as simulate
-
     cfg = SimConfig(frames=frames)
     root = out_root / f"seed{seed}_{frames}frames"
     drive_dir = root / cfg.date / f"{cfg.date}_drive_0001_sync"
@@ -118,7 +117,7 @@ def simulate_drive(out_root: Path, seed: int, frames: int, progress: bool = True
     if meta.get("seed") == seed and meta.get("config") == cfg.to_dict():
         return drive_dir
     with tqdm(total=frames, desc="simulating a demo drive", unit="scan", disable=not progress) as bar:
-        truth = simulate(cfg, seed, 1, root, on_frame=lambda _f: bar.update(1))
+        truth = simulate_drive(cfg, seed, 1, root, on_frame=lambda _f: bar.update(1))
     return Path(truth.path)
 
 
@@ -398,7 +397,7 @@ def run(args: argparse.Namespace) -> int:
         drive_dir, source = Path(args.drive), "kitti"
     else:
         frames = config.frames or config.sim_frames
-        drive_dir = simulate_drive(out_dir / "sim", config.seed, frames, config.progress)
+        drive_dir = demo_drive(out_dir / "sim", config.seed, frames, config.progress)
         source = "simulated"
     drive = KittiDrive(drive_dir)
     num_frames = min(drive.num_frames, config.frames or drive.num_frames)

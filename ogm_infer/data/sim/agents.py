@@ -18,15 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...config_dict import DictConfig
-from .ego import EgoTrack
+from .ego import KMH, EgoTrack
 from .longitudinal import Stop, integrate, speed_cap
 from .paths import Path
 from .primitives import MATERIAL_PERSON, MATERIAL_VEHICLE, BoxSet, CylinderSet
 from .roads import Intersection, Road, RoadNetwork
 from .scene import StaticScene
 from .terrain import Terrain
-
-KMH = 1.0 / 3.6
 
 
 @dataclass(frozen=True)

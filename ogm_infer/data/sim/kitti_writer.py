@@ -22,11 +22,11 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
+from ..kitti import EARTH_RADIUS_M
 from ..tracklets import Tracklet
 from .ego import rpy_from_matrix
 from .kitti_calib import CALIB_CAM_TO_CAM, CALIB_IMU_TO_VELO, CALIB_VELO_TO_CAM, OXTS_DATAFORMAT
 
-EARTH_RADIUS_M = 6378137.0
 GRAVITY = 9.81
 
 
