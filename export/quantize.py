@@ -32,10 +32,10 @@ from onnxruntime.quantization import (CalibrationDataReader, QuantFormat, QuantT
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from ogm_infer.backends import SessionConfig
-from ogm_infer.data.segments import read_segment
 from ogm_infer.export_format import MANIFEST, read_export_manifest
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.step_loop import observe, predict
+from ogm_models.dataset import DatasetError, open_dataset, spread_grids
 
 from .export import check_graph, set_metadata, write_export_dir
 from .metadata import ExportError
@@ -82,17 +82,6 @@ def calibration_feeds(model: ExportedModel, grids: np.ndarray, limit: int = MAX_
     return out
 
 
-def dataset_grids(dataset: Path, count: int) -> np.ndarray:
-    try:
-        files = [dataset / s["file"] for s in json.loads((dataset / "manifest.json").read_text())["segments"]]
-    except (OSError, KeyError, json.JSONDecodeError) as e:
-        raise ExportError(f"{dataset}: not a dataset folder written by ogm-prepare: {e}") from None
-    if not files:
-        raise ExportError(f"{dataset}: no segments to calibrate on")
-    pick = [files[int(i)] for i in np.linspace(0, len(files) - 1, min(count, len(files))).round()]
-    return np.stack([read_segment(f)["ogm"].astype(np.float32) for f in pick])
-
-
 def quantize_export(src: str | Path, out: str | Path, dataset: Path, graphs: tuple[str, ...] | None = None,
                     segments: int = 2) -> Path:
     src, out = Path(src), Path(out)
@@ -100,7 +89,10 @@ def quantize_export(src: str | Path, out: str | Path, dataset: Path, graphs: tup
     md = model.metadata
     if md.precision != "fp32":
         raise ExportError(f"{src}: already {md.precision}; quantise the fp32 export")
-    grids = dataset_grids(dataset, segments)
+    try:
+        grids = spread_grids(open_dataset(dataset), segments)
+    except DatasetError as e:
+        raise ExportError(f"{dataset}: no segments to calibrate on: {e}") from None
     if grids.shape[2:] != md.grid_spec.shape or grids.shape[1] < md.tau_i + md.tau_p:
         raise ExportError(f"{dataset}: segments {grids.shape[1:]} do not fit the model "
                           f"({md.tau_i + md.tau_p} frames of {md.grid_spec.shape})")

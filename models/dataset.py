@@ -19,8 +19,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ogm_infer.features import FarnebackParams
 from ogm_infer.data.segments import DatasetError, SegmentRecord, read_dataset_manifest, read_segment
+from ogm_infer.features import FarnebackParams
 
 from .config import DOWNSAMPLE
 
@@ -63,6 +63,15 @@ def open_dataset(root: str | Path) -> DatasetInfo:
     if not manifest["segments"]:
         raise DatasetError(f"{root / 'manifest.json'}: lists no segments")
     return DatasetInfo(root, manifest)
+
+
+def spread_grids(info: DatasetInfo, count: int) -> np.ndarray:
+    """The model-input grids ``(count, T, H, W)`` float32 of ``count`` segments spread evenly over
+    the dataset (int8 calibration, quick checks)."""
+    records = info.records
+    picks = np.unique(np.linspace(0, len(records) - 1, min(count, len(records))).round().astype(int))
+    return np.stack([read_segment(info.root / records[i].file)["ogm"].astype(np.float32)
+                     for i in picks])
 
 
 def split_records(records: list[SegmentRecord], val_fraction: float,

@@ -24,7 +24,7 @@ the recurrent state still carries gradients across all steps).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -34,14 +34,31 @@ from ogm_infer.errors import InputError
 from ogm_infer.features import FarnebackParams, batch_motion_features
 from ogm_infer.timing import StepInput, step_input
 
-from .config import DOWNSAMPLE
-
-if TYPE_CHECKING:
-    from .nets import OGMNet
+from .config import DOWNSAMPLE, ModelConfig
 
 
 class RolloutError(InputError):
     """The grids do not fit the model or the timing."""
+
+
+class StepResultLike(Protocol):
+    logit: Tensor
+    compensation: Tensor | None
+    state: dict[str, tuple[Tensor, ...]]
+
+
+class SteppedModel(Protocol):
+    """What the rollout needs of a network (``ogm_models.nets.OGMNet``): its config, its zero
+    state and one step."""
+
+    config: ModelConfig
+
+    def init_state(self, batch: int, device: torch.device | str | None = None,
+                   dtype: torch.dtype = torch.float32,
+                   grid_shape: tuple[int, int] | None = None) -> dict[str, tuple[Tensor, ...]]: ...
+
+    def step(self, grid: Tensor, features: Tensor | None,
+             state: dict[str, tuple[Tensor, ...]]) -> StepResultLike: ...
 
 
 @dataclass
@@ -58,7 +75,7 @@ class RolloutOutput:
     final_state: dict[str, tuple[Tensor, ...]]
 
 
-def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
+def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
             farneback: FarnebackParams = FarnebackParams(),
             detach_feedback: bool = False) -> RolloutOutput:
     """Run ``model`` over ``grids`` (``(N, T, H, W)`` float, observed frames 1..T) for ``T - 1``
