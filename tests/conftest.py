@@ -17,15 +17,25 @@ def _kitti_root() -> Path:
     return Path(env) if env else REPO.parent / "shared" / "data" / "kitti_raw"
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Every test that uses the real sample (the ``kitti_root`` fixture, directly or through
+    another fixture) carries the ``kitti`` marker, so ``pytest -m "not kitti"`` runs the rest."""
+    for item in items:
+        if "kitti_root" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.kitti)
+
+
 @pytest.fixture(scope="session")
 def kitti_root() -> Path:
     """Root of the real KITTI raw sample (``<root>/2011_09_26/2011_09_26_drive_0013_sync``).
 
-    The tests need it: a missing sample is an error, not a skip."""
+    Without it the tests that need it skip, saying where it was looked for; ``.ci/run`` refuses
+    to run without it, so CI runs them all."""
     root = _kitti_root()
     drive = root / KITTI_DATE / f"{KITTI_DATE}_drive_{KITTI_DRIVE}_sync"
     if not drive.is_dir():
-        pytest.fail(f"KITTI sample not found at {drive} (set OGM_KITTI_ROOT to its kitti_raw folder)")
+        pytest.skip(f"the real KITTI sample is not at {drive} (set OGM_KITTI_ROOT to its "
+                    f"kitti_raw folder)")
     return root
 
 

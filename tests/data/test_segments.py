@@ -14,7 +14,7 @@ from ogm_infer.data.segments import (DatasetError, build_dataset, build_drive_se
 from ogm_infer.data.tracklets import boxes_to_mask
 from ogm_infer.warp import frames_to_common_frame, warp_to_frame
 
-XML = Path(__file__).parent / "data" / "tracklet_labels.xml"
+XML = Path(__file__).parents[1] / "fixtures" / "tracklet_labels.xml"
 SMALL = GridSpec.centered(64, 64, 0.8)
 
 

@@ -3,63 +3,16 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ogm_infer.features import FarnebackParams
-from ogm_infer.geometry import GridSpec
 from ogm_infer.evaluation.metrics import MetricsConfig
 from ogm_infer.data.images import (FN_RED, FP_BLUE, TN_BLACK, TP_GREEN, UNSEEN_GREY,
                                    UNSEEN_PREDICTED, compensation_image, outcome_image)
-from ogm_models.checkpoint import save_checkpoint
-from ogm_models.config import ModelConfig
 from ogm_models.evaluate import EvalConfig, EvaluationError, main
-from ogm_models.nets import build_model
-
-T, T0, N = 20, 9, 32
-SPEC = GridSpec.centered(N, N, 0.2)
-
-
-def _write_dataset(root: Path, with_objects: bool) -> Path:
-    """Three segments: a box moving right at 1 and 2 cells per frame, and a static scene."""
-    root.mkdir(parents=True)
-    records = []
-    for i, speed in enumerate((1, 2, 0)):
-        ogm = np.zeros((T, N, N), np.uint8)
-        objects = np.zeros((T, N, N), bool)
-        for k in range(T):
-            c = 2 + speed * k
-            ogm[k, 10:14, c:c + 4] = 1
-            objects[k, 9:15, c - 1:c + 5] = True
-        ogm[:, 25:28, 20:23] = 1
-        visible = np.ones((T, N, N), bool)
-        visible[:, :, :3] = False
-        arrays = {"ogm": ogm * visible, "visible": visible, "poses": np.zeros((T, 3)),
-                  "timestamps": np.arange(T) * 0.1, "t0_index": np.int64(T0)}
-        if with_objects:
-            arrays["objects"] = objects
-        name = f"toy_{i:06d}.npz"
-        np.savez_compressed(root / name, **arrays)
-        records.append({"file": name, "drive": "toy", "start_frame": 20 * i})
-    manifest = {"version": 1, "source": {"kind": "test"}, "grid_spec": SPEC.to_dict(),
-                "preprocess": {"test": True}, "farneback": FarnebackParams().to_dict(),
-                "segment_length": T, "t0_index": T0, "segments": records}
-    (root / "manifest.json").write_text(json.dumps(manifest))
-    return root
-
-
-def _tiny_checkpoint(path: Path, kind: str, features: str, metadata: dict) -> Path:
-    cfg = ModelConfig(kind=kind, features=features, grid_rows=N, grid_cols=N, encoder_channels=(4, 4),
-                      core_channels=4, core_layers=2, classifier_channels=4)
-    return save_checkpoint(path, build_model(cfg), metadata=metadata)
-
-
-def _metadata() -> dict:
-    return {"grid_spec": SPEC.to_dict(), "preprocess": {"test": True},
-            "farneback": FarnebackParams().to_dict()}
-
+from toy_dataset import toy_checkpoint, toy_metadata, write_toy_dataset
 
 def test_outcome_and_compensation_colours():
     prob = np.array([[0.9, 0.9, 0.1, 0.1, 0.6, 0.2]])
@@ -73,7 +26,7 @@ def test_outcome_and_compensation_colours():
 
 
 def test_ogm_eval_baselines_only_uses_dynamic_cells_without_objects(tmp_path, capsys):
-    data = _write_dataset(tmp_path / "data", with_objects=False)
+    data = write_toy_dataset(tmp_path / "data", with_objects=False)
     out = tmp_path / "eval"
     assert main(["--data", str(data), "--baselines", "--out", str(out), "--figures", "1",
                  "--bootstrap", "50", "--no-progress"]) == 0
@@ -107,9 +60,9 @@ def test_ogm_eval_baselines_only_uses_dynamic_cells_without_objects(tmp_path, ca
 
 
 def test_ogm_eval_scores_checkpoints_on_objects_masks(tmp_path):
-    data = _write_dataset(tmp_path / "data", with_objects=True)
-    ck1 = _tiny_checkpoint(tmp_path / "diff2" / "best.pt", "diff2", "diff", _metadata())
-    ck2 = _tiny_checkpoint(tmp_path / "ed" / "best.pt", "ed", "none", _metadata())
+    data = write_toy_dataset(tmp_path / "data", with_objects=True)
+    ck1 = toy_checkpoint(tmp_path / "diff2" / "best.pt", "diff2", "diff", toy_metadata())
+    ck2 = toy_checkpoint(tmp_path / "ed" / "best.pt", "ed", "none", toy_metadata())
     out = tmp_path / "eval"
     assert main(["--data", str(data), "--checkpoint", str(ck1), str(ck2), "--baselines",
                  "--out", str(out), "--figures", "1", "--bootstrap", "50", "--threads", "1",
@@ -134,9 +87,9 @@ def test_ogm_eval_scores_checkpoints_on_objects_masks(tmp_path):
 
 
 def test_ogm_eval_refuses_mismatched_preprocessing_and_empty_runs(tmp_path, capsys):
-    data = _write_dataset(tmp_path / "data", with_objects=False)
-    meta = dict(_metadata(), farneback=FarnebackParams(winsize=9).to_dict())
-    ck = _tiny_checkpoint(tmp_path / "ck.pt", "ed", "farneback", meta)
+    data = write_toy_dataset(tmp_path / "data", with_objects=False)
+    meta = dict(toy_metadata(), farneback=FarnebackParams(winsize=9).to_dict())
+    ck = toy_checkpoint(tmp_path / "ck.pt", "ed", "farneback", meta)
     assert main(["--data", str(data), "--checkpoint", str(ck), "--out", str(tmp_path / "e")]) == 2
     assert "farneback" in capsys.readouterr().err
     assert main(["--data", str(data), "--out", str(tmp_path / "e")]) == 2

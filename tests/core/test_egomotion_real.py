@@ -3,7 +3,7 @@
 The car moves about 6 m in 5 frames, so the grid of frame k-5 laid unwarped over frame k misses
 most static structure; warped into frame k with the two poses it must overlay it far better.
 The sample barely turns, so this checks translation and the pose chain (OXTS -> Velodyne ->
-SE(2)), not the yaw sign or the rotation centre (tests/test_geometry.py covers those).
+SE(2)), not the yaw sign or the rotation centre (tests/core/test_geometry.py covers those).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ from ogm_infer.geometry import GridSpec
 from ogm_infer.data.kitti import KittiDrive, KittiFormatError
 from ogm_infer.data.tracklets import Box, TrackletFormatError, boxes_at_frame, boxes_to_mask, parse_tracklets
 
-XML = Path(__file__).parent / "data" / "tracklet_labels.xml"
+XML = Path(__file__).parents[1] / "fixtures" / "tracklet_labels.xml"
 
 
 def test_parses_the_devkit_format():

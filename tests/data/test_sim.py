@@ -242,7 +242,7 @@ def test_realism_figures_on_small_numbers(tmp_path, kitti_root, monkeypatch):
     """scripts/realism_check.py on a few frames: simulated scans and grids in the real sample's
     range (the cut of the real sample applied to the simulated scans)."""
     spec_ = importlib.util.spec_from_file_location(
-        "realism_check", Path(__file__).resolve().parents[1] / "scripts" / "realism_check.py")
+        "realism_check", Path(__file__).resolve().parents[2] / "scripts" / "realism_check.py")
     rc = importlib.util.module_from_spec(spec_)
     monkeypatch.setitem(sys.modules, "realism_check", rc)    # dataclasses look their module up
     spec_.loader.exec_module(rc)

@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_evaluate import _metadata, _tiny_checkpoint, _write_dataset
+from toy_dataset import toy_checkpoint, toy_metadata, write_toy_dataset
 from tiny_export import SPEC, write_checkpoint
 
 from ogm_infer.calibration import (Calibration, CalibrationError, CalibrationFit, fit_platt,
@@ -150,8 +150,8 @@ def test_ogm_calibrate_then_eval_scores_raw_and_calibrated(tmp_path, capsys):
     from ogm_models.checkpoint import load_checkpoint
     from ogm_models.evaluate import main as eval_main
 
-    data = _write_dataset(tmp_path / "val", with_objects=False)
-    ck = _tiny_checkpoint(tmp_path / "run" / "best.pt", "diff2", "diff", _metadata())
+    data = write_toy_dataset(tmp_path / "val", with_objects=False)
+    ck = toy_checkpoint(tmp_path / "run" / "best.pt", "diff2", "diff", toy_metadata())
     out = tmp_path / "run" / "calibrated.pt"
     assert calibrate_main([str(ck), "--data", str(data), "--out", str(ck), "--no-progress"]) == 2
     assert "must differ" in capsys.readouterr().err
