@@ -305,26 +305,25 @@ def markdown_report(report: dict[str, Any]) -> str:
         lines.append(" | ".join([f"| {row['model']}", row["cfg"],
                                  *[_fmt_ci(cell(row, c)) for c in cols],
                                  _fmt_ci(row["ms_per_frame"], 1)]) + " |")
-    if second == "objects":
-        dyn = [(r, h, m) for r in ("dynamic",) for h in HORIZONS for m in TABLE_MEASURES]
-        lines += ["", "## Dynamic cells (label-free: visible in the target and the last observed "
-                  "grid, occupancy changed)", "",
-                  "| Model | Cfg. | " + " | ".join(f"{m.upper() if m != 's100' else 'S100'} "
-                                                 f"({HORIZON_TITLES[h]})" for _, h, m in dyn) + " |",
-                  "|---|---|" + "---:|" * len(dyn)]
+    def value_table(title: str, region: str, measures: Sequence[str], digits: int) -> list[str]:
+        """One row per model: value (interval) of each measure at both horizons."""
+        cs = [(region, h, m) for h in HORIZONS for m in measures]
+        names = {"s100": "S100", "brier": "Brier"}
+        out = ["", title, "",
+               "| Model | Cfg. | " + " | ".join(f"{names.get(m, m.upper())} ({HORIZON_TITLES[h]})"
+                                              for _, h, m in cs) + " |",
+               "|---|---|" + "---:|" * len(cs)]
         for row in rows:
-            lines.append(" | ".join([f"| {row['model']}", row["cfg"],
-                                     *[f"{_fmt(cell(row, c)['value'])} ({_fmt_ci(cell(row, c))})"
-                                       for c in dyn]]) + " |")
-    cal = [("all", h, m) for h in HORIZONS for m in ("nll", "brier", "ece")]
-    lines += ["", "## Calibration over visible cells (NLL in nats per cell)", "",
-              "| Model | Cfg. | " + " | ".join(f"{m.upper() if m != 'brier' else 'Brier'} "
-                                             f"({HORIZON_TITLES[h]})" for _, h, m in cal) + " |",
-              "|---|---|" + "---:|" * len(cal)]
-    for row in rows:
-        lines.append(" | ".join([f"| {row['model']}", row["cfg"],
-                                 *[f"{_fmt(cell(row, c)['value'], 4)} ({_fmt_ci(cell(row, c), 4)})"
-                                   for c in cal]]) + " |")
+            out.append(" | ".join([f"| {row['model']}", row["cfg"],
+                                   *[f"{_fmt(cell(row, c)['value'], digits)} "
+                                     f"({_fmt_ci(cell(row, c), digits)})" for c in cs]]) + " |")
+        return out
+
+    if second == "objects":
+        lines += value_table("## Dynamic cells (label-free: visible in the target and the last "
+                             "observed grid, occupancy changed)", "dynamic", TABLE_MEASURES, 2)
+    lines += value_table("## Calibration over visible cells (NLL in nats per cell)", "all",
+                         ("nll", "brier", "ece"), 4)
     if report["figures"]:
         lines += ["", "## Figures", ""] + [f"* `{f}`" for f in report["figures"]]
     return "\n".join(lines) + "\n"

@@ -14,6 +14,7 @@ from ogm_infer.data.images import (FN_RED, FP_BLUE, TN_BLACK, TP_GREEN, UNSEEN_G
 from ogm_models.evaluate import EvalConfig, EvaluationError, main
 from toy_dataset import toy_checkpoint, toy_metadata, write_toy_dataset
 
+
 def test_outcome_and_compensation_colours():
     prob = np.array([[0.9, 0.9, 0.1, 0.1, 0.6, 0.2]])
     target = np.array([[1, 0, 1, 0, 1, 1]], bool)
