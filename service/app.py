@@ -35,7 +35,7 @@ from .catalog import ModelCatalog, UnknownModel, classify
 from .metrics import ServiceMetrics
 from .registry import Stream, StreamLimitReached, StreamNotFound, StreamRegistry
 from .scheduler import InferenceScheduler, Outcome, QueueFull, StreamBacklog, StreamClosed
-from .schemas import (BinaryScanHeader, CreateStream, ErrorBody, JsonScan, ModelMetadata,
+from .schemas import (BinaryScanHeader, CreateStream, ErrorBody, JsonScan, ModelMetadataBody,
                       PushResponse, RosPushResponse, StreamInfo)
 from .settings import ServiceSettings
 
@@ -126,7 +126,7 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         return {"name": "ogm-serve", "version": __version__,
                 "extensions": ["binary_tensor_data", "streams"], "models": catalog.names()}
 
-    @app.get("/v2/models/{name}", tags=["models"], response_model=ModelMetadata)
+    @app.get("/v2/models/{name}", tags=["models"], response_model=ModelMetadataBody)
     async def model_metadata(name: str) -> dict[str, Any]:
         return _model(name).kserve_metadata()
 

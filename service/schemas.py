@@ -104,7 +104,7 @@ CALIBRATED = ("true: probs are calibrated on validation drives (the model carrie
               "false: they are the model's class-balanced output, which over-states occupancy")
 
 
-class Forecast(BaseModel):
+class ForecastBody(BaseModel):
     frame: Frame
     grid: GridGeometry
     timestamps: list[float] = Field(description="[tau_p] time of each predicted step")
@@ -129,7 +129,7 @@ class PushResponse(BaseModel):
     reset: bool = Field(description="The runtime dropped the history before this scan")
     reset_reason: str | None
     timing: Timing
-    forecast: Forecast | None
+    forecast: ForecastBody | None
 
 
 class RosTime(BaseModel):
@@ -194,7 +194,7 @@ class TensorMeta(BaseModel):
     shape: list[int]
 
 
-class ModelMetadata(BaseModel):
+class ModelMetadataBody(BaseModel):
     """KServe v2 model metadata, plus the model's geometry and timing."""
 
     name: str
