@@ -37,9 +37,11 @@ from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
 from ogm_infer.config_dict import DictConfig
-from .checkpoint import load_checkpoint, save_checkpoint
 from ogm_infer.errors import ConfigError
+from ogm_infer.export_format import MODEL_KINDS
+from ogm_infer.features import KINDS as FEATURE_KINDS
 
+from .checkpoint import load_checkpoint, save_checkpoint
 from .config import ModelConfig
 from .dataset import DatasetInfo, SegmentDataset, open_dataset, split_records
 from .losses import LossConfig, LossTerms, ogm_loss
@@ -344,8 +346,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from <out>/latest.pt")
     p.add_argument("--no-progress", action="store_true")
     m = p.add_argument_group("model")
-    m.add_argument("--kind", choices=("ed", "ed_di", "diff1", "diff2"))
-    m.add_argument("--features", choices=("none", "farneback", "diff"))
+    m.add_argument("--kind", choices=MODEL_KINDS)
+    m.add_argument("--features", choices=FEATURE_KINDS)
     m.add_argument("--encoder-channels", type=int, nargs=2, metavar=("C1", "C2"))
     m.add_argument("--core-channels", type=int)
     m.add_argument("--classifier-channels", type=int)

@@ -51,9 +51,9 @@ from .forecast_images import ForecastImageError, ForecastPicture, write_forecast
 from ..data.kitti import KittiDrive, KittiFormatError, find_drives
 from .metrics import (REGIONS, MetricsConfig, SegmentCounts, evaluate_predictions, measures,
                        summarize)
-from ..errors import ConfigMismatch
+from ..errors import ConfigMismatch, StreamError
 from ..export_format import ExportFormatError
-from ..predictor import Forecast, StreamError, StreamingPredictor
+from ..predictor import MODES, Forecast, StreamingPredictor
 from ..data.segments import DriveGrids, build_segment
 from ..data.sim.drive import SimConfig, simulate_drive
 
@@ -365,16 +365,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kitti-root", type=Path, help="KITTI raw root holding <date>/<date>_drive_*_sync")
     p.add_argument("--date", help="with --kitti-root: the date folder, when a number is ambiguous")
     p.add_argument("--model-dir", type=Path, help="export directory (default: the shipped model)")
-    p.add_argument("--mode", choices=("exact", "incremental"), default="exact",
+    defaults = PredictConfig()
+    p.add_argument("--mode", choices=tuple(MODES), default=defaults.mode,
                    help="streaming mode (default %(default)s)")
     p.add_argument("--out", type=Path, default=Path("ogm-predict-out"),
                    help="output folder (default %(default)s)")
     p.add_argument("--frames", type=int, help="replay only the first N scans (simulated drive: "
                                               f"its length, default {PredictConfig.sim_frames})")
-    p.add_argument("--seed", type=int, default=0, help="simulated drive's seed (default %(default)s)")
-    p.add_argument("--images", type=int, default=3, help="forecast pictures (default %(default)s)")
+    p.add_argument("--seed", type=int, default=defaults.seed,
+                   help="simulated drive's seed (default %(default)s)")
+    p.add_argument("--images", type=int, default=defaults.images,
+                   help="forecast pictures (default %(default)s)")
     p.add_argument("--gif", action="store_true", help="also an animated GIF per picture (Pillow)")
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=int, default=defaults.threads,
+                   help="inference intra-op threads (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
