@@ -398,6 +398,52 @@ class StreamingPredictor:
         self._frames_seen = plan.frames_seen
         self._carry = plan.carry
 
+    # --- batches of streams --------------------------------------------------------------------
+    @staticmethod
+    def push_batch(requests: Sequence[PushRequest]) -> list[PushResult | StreamError]:
+        """Push one scan (or :class:`GridFrame`) each into several streams of one model, running
+        each step of all of them as one batched call. The result for a bad request is its
+        :class:`~ogm_infer.errors.StreamError` (that stream is left unchanged, the others go on)."""
+        if not requests:
+            return []
+        bad = [type(r).__name__ for r in requests if not isinstance(r, PushRequest)]
+        if bad:
+            raise BatchError(f"push_batch takes PushRequest items, got {sorted(set(bad))}")
+        streams = [r.stream for r in requests]
+        model = streams[0].model
+        if any(s.model is not model for s in streams):
+            raise BatchError("push_batch needs streams over one loaded model (use new_stream)")
+        if len({id(s) for s in streams}) != len(streams):
+            raise BatchError("push_batch got the same stream twice; push its scans in order instead")
+        order = sorted(range(len(streams)), key=lambda i: id(streams[i]))
+        for i in order:  # a fixed lock order: concurrent batches cannot deadlock
+            streams[i]._lock.acquire()
+        try:
+            return StreamingPredictor._run_batch(model, requests)
+        finally:
+            for i in order:
+                streams[i]._lock.release()
+
+    @staticmethod
+    def _run_batch(model: ExportedModel, requests: Sequence[PushRequest]
+                   ) -> list[PushResult | StreamError]:
+        results: list[PushResult | StreamError | None] = [None] * len(requests)
+        plans: dict[int, _Plan] = {}
+        for i, r in enumerate(requests):
+            try:
+                plans[i] = r.stream._plan(r.data, r.pose, r.timestamp, r.forecast)
+            except StreamError as e:
+                results[i] = e
+        by_mode: dict[type, list[_Plan]] = {}
+        for p in plans.values():
+            by_mode.setdefault(type(p.stream.mode), []).append(p)
+        for group in by_mode.values():
+            group[0].stream.mode.run(model, group)
+        for i, p in plans.items():
+            p.stream._commit(p)
+            results[i] = p.result
+        return results  # type: ignore[return-value]
+
 
 def _check_pose(pose: Any) -> Pose2D:
     if isinstance(pose, Pose2D):
@@ -464,45 +510,5 @@ def _forecast(plan: _Plan, pred: PredictionPhase, i: int) -> Forecast:
                     compensation=None if pred.compensation is None else pred.compensation[i])
 
 
-def push_batch(requests: Sequence[PushRequest]) -> list[PushResult | StreamError]:
-    """Push one scan (or :class:`GridFrame`) each into several streams of one model, running each
-    step of all of them as one batched call. The result for a bad request is its
-    :class:`~ogm_infer.errors.StreamError` (that stream is left unchanged, the others go on)."""
-    if not requests:
-        return []
-    bad = [type(r).__name__ for r in requests if not isinstance(r, PushRequest)]
-    if bad:
-        raise BatchError(f"push_batch takes PushRequest items, got {sorted(set(bad))}")
-    streams = [r.stream for r in requests]
-    model = streams[0].model
-    if any(s.model is not model for s in streams):
-        raise BatchError("push_batch needs streams over one loaded model (use new_stream)")
-    if len({id(s) for s in streams}) != len(streams):
-        raise BatchError("push_batch got the same stream twice; push its scans in order instead")
-    order = sorted(range(len(streams)), key=lambda i: id(streams[i]))
-    for i in order:  # a fixed lock order: concurrent batches cannot deadlock
-        streams[i]._lock.acquire()
-    try:
-        return _run_batch(model, requests)
-    finally:
-        for i in order:
-            streams[i]._lock.release()
-
-
-def _run_batch(model: ExportedModel, requests: Sequence[PushRequest]) -> list[PushResult | StreamError]:
-    results: list[PushResult | StreamError | None] = [None] * len(requests)
-    plans: dict[int, _Plan] = {}
-    for i, r in enumerate(requests):
-        try:
-            plans[i] = r.stream._plan(r.data, r.pose, r.timestamp, r.forecast)
-        except StreamError as e:
-            results[i] = e
-    by_mode: dict[type, list[_Plan]] = {}
-    for p in plans.values():
-        by_mode.setdefault(type(p.stream.mode), []).append(p)
-    for group in by_mode.values():
-        group[0].stream.mode.run(model, group)
-    for i, p in plans.items():
-        p.stream._commit(p)
-        results[i] = p.result
-    return results  # type: ignore[return-value]
+# The batch entry point, importable beside the class: `from ogm_infer.predictor import push_batch`.
+push_batch = StreamingPredictor.push_batch
