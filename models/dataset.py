@@ -19,8 +19,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ogm_infer.data.segments import DatasetError, SegmentRecord, read_dataset_manifest, read_segment
 from ogm_infer.features import FarnebackParams
-from ogm_infer.data.segments import DatasetError, SegmentRecord, read_manifest, read_segment
 
 from .config import DOWNSAMPLE
 
@@ -56,13 +56,22 @@ class DatasetInfo:
 
 def open_dataset(root: str | Path) -> DatasetInfo:
     root = Path(root)
-    manifest = read_manifest(root)
+    manifest = read_dataset_manifest(root)
     for key in ("grid_spec", "preprocess", "farneback", "segment_length", "segments"):
         if key not in manifest:
             raise DatasetError(f"{root / 'manifest.json'}: lacks {key!r}")
     if not manifest["segments"]:
         raise DatasetError(f"{root / 'manifest.json'}: lists no segments")
     return DatasetInfo(root, manifest)
+
+
+def spread_grids(info: DatasetInfo, count: int) -> np.ndarray:
+    """The model-input grids ``(count, T, H, W)`` float32 of ``count`` segments spread evenly over
+    the dataset (int8 calibration, quick checks)."""
+    records = info.records
+    picks = np.unique(np.linspace(0, len(records) - 1, min(count, len(records))).round().astype(int))
+    return np.stack([read_segment(info.root / records[i].file)["ogm"].astype(np.float32)
+                     for i in picks])
 
 
 def split_records(records: list[SegmentRecord], val_fraction: float,

@@ -4,11 +4,9 @@
 For grids ``(N, T, H, W)`` (frames 1..T) the rollout makes ``T - 1`` steps. Step ``k`` (1-based)
 takes input ``x_k`` and outputs the prediction of frame ``k + 1``:
 
-* ``k <= tau_i`` (init-phase): ``x_k`` is the observed grid ``grids[:, k - 1]``;
-* ``k > tau_i`` (prediction phase): ``x_k`` is the model's own previous probability
-  ``sigmoid(logit_{k-1})`` (eq. 8), or a blank grid for ED / ED-Di Base (eq. 7).
-
-Observed frames after ``tau_i`` are never read (they are the targets).
+which input is the rule of :func:`ogm_infer.timing.step_input`, shared with the runtime: the
+observed grid ``grids[:, k - 1]``, the model's own previous probability ``sigmoid(logit_{k-1})``
+(eq. 8), or a blank grid (eq. 7). Observed frames after ``tau_i`` are never read.
 
 Motion features at step ``k`` are ``motion_features(kind, x_{k-1}, x_k)`` from
 :mod:`ogm_infer.features` (the runtime's own function), zero at ``k = 1``, computed on numpy from
@@ -26,22 +24,41 @@ the recurrent state still carries gradients across all steps).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from ogm_infer.features import FarnebackParams, motion_features
+from ogm_infer.errors import InputError
+from ogm_infer.features import FarnebackParams, batch_motion_features
+from ogm_infer.timing import StepInput, step_input
 
-from .config import DOWNSAMPLE
-
-if TYPE_CHECKING:
-    from .nets import OGMNet
+from .config import DOWNSAMPLE, ModelConfig
 
 
-class RolloutError(ValueError):
+class RolloutError(InputError):
     """The grids do not fit the model or the timing."""
+
+
+class StepResultLike(Protocol):
+    logit: Tensor
+    compensation: Tensor | None
+    state: dict[str, tuple[Tensor, ...]]
+
+
+class SteppedModel(Protocol):
+    """What the rollout needs of a network (``ogm_models.nets.OGMNet``): its config, its zero
+    state and one step."""
+
+    config: ModelConfig
+
+    def init_state(self, batch: int, device: torch.device | str | None = None,
+                   dtype: torch.dtype = torch.float32,
+                   grid_shape: tuple[int, int] | None = None) -> dict[str, tuple[Tensor, ...]]: ...
+
+    def step(self, grid: Tensor, features: Tensor | None,
+             state: dict[str, tuple[Tensor, ...]]) -> StepResultLike: ...
 
 
 @dataclass
@@ -58,16 +75,7 @@ class RolloutOutput:
     final_state: dict[str, tuple[Tensor, ...]]
 
 
-def step_features(kind: str, prev: np.ndarray | None, curr: np.ndarray,
-                  farneback: FarnebackParams) -> np.ndarray | None:
-    """Motion features for a batch: ``prev`` / ``curr`` ``(N, H, W)`` -> ``(N, 2, H, W)``."""
-    if kind == "none":
-        return None
-    return np.stack([motion_features(kind, None if prev is None else prev[i], curr[i], farneback)
-                     for i in range(curr.shape[0])])
-
-
-def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
+def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
             farneback: FarnebackParams = FarnebackParams(),
             detach_feedback: bool = False) -> RolloutOutput:
     """Run ``model`` over ``grids`` (``(N, T, H, W)`` float, observed frames 1..T) for ``T - 1``
@@ -90,9 +98,10 @@ def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
     inputs: list[Tensor] = []
     prev_np: np.ndarray | None = None
     for j in range(t - 1):  # step k = j + 1
-        if j < tau_i:
+        source = step_input(j + 1, tau_i, cfg.feedback)
+        if source is StepInput.OBSERVED:
             x = grids[:, j]
-        elif cfg.feeds_back:
+        elif source is StepInput.FED_BACK:
             x = torch.sigmoid(logits[-1][:, 0])
             if detach_feedback:
                 x = x.detach()
@@ -101,7 +110,7 @@ def rollout(model: "OGMNet", grids: Tensor, tau_i: int | None = None,
         feats = None
         if cfg.uses_features:
             curr_np = x.detach().cpu().numpy()
-            feats = torch.from_numpy(step_features(cfg.features, prev_np, curr_np, farneback)
+            feats = torch.from_numpy(batch_motion_features(cfg.features, prev_np, curr_np, farneback)
                                      ).to(grids.device, grids.dtype)
             prev_np = curr_np
         out = model.step(x[:, None], feats, state)

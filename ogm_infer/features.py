@@ -8,17 +8,18 @@ float32 array. At the first step of a sequence there is no previous grid: use
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from .config_dict import DictConfig
 KINDS = ("none", "farneback", "diff")
 
 
 @dataclass(frozen=True)
-class FarnebackParams:
+class FarnebackParams(DictConfig):
     """Arguments of ``cv2.calcOpticalFlowFarneback`` (OpenCV's names), fixed at training time.
 
     The grids are converted with ``uint8(round(255 * p))`` first. The flow is returned in cells
@@ -33,16 +34,6 @@ class FarnebackParams:
     poly_n: int = 5
     poly_sigma: float = 1.2
     flags: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "FarnebackParams":
-        return cls(pyr_scale=float(d["pyr_scale"]), levels=int(d["levels"]),
-                   winsize=int(d["winsize"]), iterations=int(d["iterations"]),
-                   poly_n=int(d["poly_n"]), poly_sigma=float(d["poly_sigma"]),
-                   flags=int(d["flags"]))
 
 
 def _check_pair(prev: np.ndarray, curr: np.ndarray) -> None:
@@ -74,6 +65,21 @@ def farneback_flow(prev: np.ndarray, curr: np.ndarray,
 
 def zero_features(shape: tuple[int, int]) -> np.ndarray:
     return np.zeros((2, *shape), dtype=np.float32)
+
+
+def batch_motion_features(kind: str, prev: np.ndarray | Sequence[np.ndarray | None] | None,
+                          curr: np.ndarray, farneback: FarnebackParams = FarnebackParams()
+                          ) -> np.ndarray | None:
+    """:func:`motion_features` for a batch: ``curr`` ``(N, H, W)`` -> ``(N, 2, H, W)`` (None for
+    ``kind="none"``). ``prev`` is ``(N, H, W)``, None at a sequence start, or one previous grid
+    or None per sample (streams at different points of their sequence)."""
+    if kind == "none":
+        return None
+    prevs = [None] * curr.shape[0] if prev is None else prev
+    if len(prevs) != curr.shape[0]:
+        raise ValueError(f"{len(prevs)} previous grids for a batch of {curr.shape[0]}")
+    return np.stack([motion_features(kind, prevs[i], curr[i], farneback)
+                     for i in range(curr.shape[0])])
 
 
 def motion_features(kind: str, prev: np.ndarray | None, curr: np.ndarray,

@@ -39,7 +39,7 @@ from .metrics import ServiceMetrics
 from .registry import (Stream, StreamLimitReached, StreamNotFound, StreamRegistry,
                        TimestampRefused, admit_timestamp)
 from .scheduler import InferenceScheduler, Outcome, QueueFull, StreamBacklog, StreamClosed
-from .schemas import ErrorBody, ModelMetadata, PushResponse, RosPushResponse, StreamInfo
+from .schemas import ErrorBody, ModelMetadataBody, PushResponse, RosPushResponse, StreamInfo
 from .settings import ServiceSettings
 
 # Parsing and encoding run on a pool of their own: off the event loop, not queued behind
@@ -137,7 +137,7 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         return {"name": "ogm-serve", "version": __version__,
                 "extensions": ["binary_tensor_data", "streams"], "models": catalog.names()}
 
-    @app.get("/v2/models/{name}", tags=["models"], response_model=ModelMetadata)
+    @app.get("/v2/models/{name}", tags=["models"], response_model=ModelMetadataBody)
     async def model_metadata(name: str) -> dict[str, Any]:
         return _model(name).kserve_metadata()
 

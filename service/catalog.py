@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ogm_infer import predictor as rt
-from ogm_infer.model_dir import resolve_export_dir
+from ogm_infer.exported_model import resolve_export_dir
 
 from .scheduler import Step
 from .settings import ModelSource, ServiceSettings
@@ -62,7 +62,7 @@ class ModelEntry:
             "parameters": {"model_kind": m.model_kind, "features": m.features,
                            "feedback": m.feedback, "tau_i": m.tau_i, "tau_p": m.tau_p,
                            "dt": m.dt, "grid_spec": m.grid_spec.to_dict(),
-                           "preprocess": m.preprocess, "modes": list(rt.MODES),
+                           "preprocess": m.preprocess.to_dict(), "modes": list(rt.MODES),
                            "calibration": None if m.calibration is None else m.calibration.to_dict(),
                            "package_version": m.package_version},
         }
