@@ -31,7 +31,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ogm_infer import __version__
 
-from . import codec, memory
+from . import codec
 from .auth import Authenticator
 from .catalog import ModelCatalog, UnknownModel, classify
 from .guard import PRINCIPAL_KEY, ApiError, Gate, QuietLoopErrors
@@ -66,25 +66,17 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
     async def off_loop(fn, *args):
         return await asyncio.get_running_loop().run_in_executor(io_pool, fn, *args)
 
-    async def _trim_heap(period_s: float) -> None:
-        while True:
-            await asyncio.sleep(period_s)
-            metrics.malloc_trim.observe(await off_loop(memory.trim))
-
     @asynccontextmanager
     async def lifespan(_: FastAPI):
         asyncio.get_running_loop().set_exception_handler(QuietLoopErrors())
         # Loading the models is blocking (onnxruntime sessions, checksums): off the loop.
         await scheduler.run_blocking(catalog.load)
         ready.set()
-        tasks = [asyncio.create_task(_sweep(registry, min(settings.stream_ttl_s / 2, 5.0)))]
-        if settings.malloc_trim_period_s > 0 and memory.available():
-            tasks.append(asyncio.create_task(_trim_heap(settings.malloc_trim_period_s)))
+        sweeper = asyncio.create_task(_sweep(registry, min(settings.stream_ttl_s / 2, 5.0)))
         try:
             yield
         finally:
-            for t in tasks:
-                t.cancel()
+            sweeper.cancel()
             scheduler.shutdown()
             io_pool.shutdown(wait=False, cancel_futures=True)
 

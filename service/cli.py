@@ -60,9 +60,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="connections served at once; past it uvicorn answers 503 (default 256)")
     p.add_argument("--keep-alive-timeout-s", type=int,
                    help="idle seconds before a keep-alive connection is closed (default 5)")
-    p.add_argument("--malloc-trim-period-s", type=float,
-                   help="seconds between returning freed heap to the system (0: never; "
-                        "default 10)")
     p.add_argument("--frame-id", help="default sensor frame name in ROS headers")
     p.add_argument("--token-file", type=Path,
                    help="file of name:token lines (one principal each; a single line without a "

@@ -38,9 +38,6 @@ class ServiceMetrics:
         self.aborted = Counter("ogm_client_aborts_total",
                                "Requests whose client went away before its body was complete "
                                "(status 499 in the latency histogram, not an error)", registry=r)
-        self.malloc_trim = Histogram(
-            "ogm_malloc_trim_duration_seconds", "Time of each malloc_trim (ogm_service.memory)",
-            buckets=LATENCY_BUCKETS, registry=r)
         self.expired = Counter("ogm_streams_expired_total", "Streams closed by the idle TTL",
                                registry=r)
 

@@ -80,8 +80,6 @@ class ServiceSettings:
     max_connections: int = 256
     # Idle seconds before uvicorn closes a keep-alive connection.
     keep_alive_timeout_s: int = 5
-    # Seconds between two malloc_trim calls (ogm_service.memory); 0: never.
-    malloc_trim_period_s: float = 10.0
     # Authentication: empty means none (every request acts as "anonymous").
     principals: tuple[Principal, ...] = ()
     frame_id: str = "velodyne"
@@ -98,8 +96,6 @@ class ServiceSettings:
         for name in ("stream_ttl_s", "body_timeout_s", "max_wait_s", "max_abs_timestamp_s"):
             if not getattr(self, name) > 0:
                 raise SettingsError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.malloc_trim_period_s < 0:
-            raise SettingsError(f"malloc_trim_period_s must be >= 0, got {self.malloc_trim_period_s}")
         if self.default_mode not in MODES:
             raise SettingsError(f"default_mode must be one of {MODES}, got {self.default_mode!r}")
         names = [m.name for m in self.models]
