@@ -57,6 +57,7 @@ class Stream:
     # Scans refused in a row for being far behind the stream's clock (see ogm_service.timing).
     rewinds: list = field(default_factory=list)
     closed: bool = False
+    draining: bool = False      # a scheduler task is taking this stream's batches
 
     @property
     def busy(self) -> bool:

@@ -142,7 +142,11 @@ class InferenceScheduler:
                   restart=restart, max_wait_s=max_wait_s)
         stream.pending.append(job)
         self._set_queued(self.queued + 1)
-        if not stream.running:
+        # One drain task per stream: keyed on a flag set here, not on ``running``, which stays
+        # empty until the new task first runs (a second push in between would start a second
+        # task, and two batches of one stream could then race for its lock out of order).
+        if not stream.draining:
+            stream.draining = True
             self._draining += 1
             task = loop.create_task(self._drain(stream))
             self._tasks.add(task)
@@ -181,6 +185,7 @@ class InferenceScheduler:
                 for job, res in zip(batch, results):
                     self._settle(stream, job, res, start, elapsed)
         finally:
+            stream.draining = False
             self._draining -= 1
 
     def _timed(self, predictor: Any, batch: list[Job]) -> tuple[float, list[Any], float]:

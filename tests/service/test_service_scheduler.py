@@ -175,3 +175,25 @@ def test_a_scan_that_waited_past_its_deadline_is_observed_not_forecast(prototype
 
 async def _one(sched, s, sc):
     return await sched.submit(s, sc, WAIT)
+
+
+def test_pushes_in_one_tick_start_one_drain_and_keep_their_order(prototype, scans):
+    # Two scans submitted before the first drain task has run: one task must take both, in
+    # order, as one batch (two tasks would race two batches for the stream's lock).
+    held = Held()
+    held.gate.set()
+    sched = InferenceScheduler(workers=2, max_queue=16, max_pending_per_stream=4,
+                               execute=held, metrics=ServiceMetrics())
+    reg = StreamRegistry(max_streams=4, ttl_s=60)
+
+    async def run():
+        reg.reserve("car")
+        s = reg.add("car", "tiny", "exact", "velodyne", prototype.new_stream())
+        futures = [sched.submit(s, sc, WAIT) for sc in scans[:3]]
+        assert len(sched._tasks) == 1
+        return [await f for f in futures]
+
+    outs = asyncio.run(run())
+    assert held.calls == [3]
+    assert [o.frames_seen for o in outs] == [1, 2, 3]
+    sched.shutdown()
