@@ -25,6 +25,7 @@ import torch
 
 from ogm_infer.backends import SessionConfig, session_options
 from ogm_infer.export_format import CHECKPOINT, MANIFEST, GraphSpec, ModelMetadata, sha256_file
+from ogm_infer.scan_to_grid import SensorLimits
 from ogm_models.checkpoint import load_checkpoint
 
 from .metadata import ExportError, build_metadata
@@ -126,11 +127,12 @@ def set_metadata(path: Path, md: ModelMetadata, graph: str) -> None:
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | None = None,
-                      dt: float | None = None, copy_checkpoint: bool = True) -> Path:
+                      dt: float | None = None, copy_checkpoint: bool = True,
+                      sensor_limits: SensorLimits | None = None) -> Path:
     """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export)."""
     checkpoint, out = Path(checkpoint), Path(out)
     ckpt = load_checkpoint(checkpoint)
-    md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt)
+    md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt, sensor_limits)
     wrappers = step_wrappers(ckpt.model)
 
     def fill(tmp: Path) -> None:
@@ -156,9 +158,19 @@ def main(argv: list[str] | None = None) -> int:
                     "from the checkpoint or dataset, else 0.1)")
     ap.add_argument("--no-checkpoint", action="store_true",
                     help="do not copy the checkpoint (the torch backend then cannot run)")
+    ap.add_argument("--sensor-limits", type=Path, metavar="JSON",
+                    help="SensorLimits as JSON ({\"sensor_height\": [lo, hi], \"fov_center_deg\": "
+                         "[lo, hi], \"fov_width_deg\": [lo, hi]}): other sensor setups this model "
+                         "may run with (default: only the one it was trained for)")
     a = ap.parse_args(argv)
     try:
-        out = export_checkpoint(a.checkpoint, a.out, a.dataset, a.dt, not a.no_checkpoint)
+        limits = None
+        if a.sensor_limits is not None:
+            try:
+                limits = SensorLimits.from_dict(json.loads(a.sensor_limits.read_text()))
+            except (OSError, json.JSONDecodeError) as e:
+                raise ExportError(f"{a.sensor_limits}: cannot read the sensor limits: {e}") from None
+        out = export_checkpoint(a.checkpoint, a.out, a.dataset, a.dt, not a.no_checkpoint, limits)
     except (ExportError, ValueError) as e:
         print(f"ogm-export: error: {e}", file=sys.stderr)
         return 2

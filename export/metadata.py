@@ -18,7 +18,7 @@ from ogm_infer.errors import InputError
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
 from ogm_infer.export_format import ExportFormatError, ModelMetadata
-from ogm_infer.scan_to_grid import PreprocessConfig
+from ogm_infer.scan_to_grid import PreprocessConfig, SensorLimits
 from ogm_models.checkpoint import Checkpoint
 
 from .wrappers import graph_specs
@@ -41,8 +41,11 @@ def _dataset_manifest(path: Path) -> dict[str, Any]:
 
 
 def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
-                   dt: float | None = None) -> tuple[ModelMetadata, dict[str, Any]]:
-    """The model's :class:`ModelMetadata` and a provenance record for the manifest."""
+                   dt: float | None = None, sensor_limits: SensorLimits | None = None
+                   ) -> tuple[ModelMetadata, dict[str, Any]]:
+    """The model's :class:`ModelMetadata` and a provenance record for the manifest.
+    ``sensor_limits`` are the other sensor setups the exporting person vouches for; they must
+    contain the model's own setup."""
     meta = dict(ckpt.metadata)
     origin = {k: "checkpoint" for k in REQUIRED if k in meta}
     if dataset is not None:
@@ -77,6 +80,11 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
         origin["dt"] = "metadata" if "dt" in meta else f"default {DEFAULT_DT} s (KITTI 10 Hz)"
     else:
         origin["dt"] = "command line"
+    if sensor_limits is not None:
+        if sensor_limits.outside(preprocess.sensor_setup()):
+            raise ExportError(f"{source}: sensor limits {sensor_limits.to_dict()} do not contain "
+                              f"the model's own setup {preprocess.sensor_setup().to_dict()}")
+        origin["sensor_limits"] = "command line"
     try:  # ModelMetadata checks its own consistency (e.g. one calibration step per forecast step)
         md = ModelMetadata(
             model_kind=cfg.kind, features=cfg.features,
@@ -84,7 +92,8 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
             tau_i=cfg.tau_i, tau_p=cfg.tau_p, dt=float(dt), grid_spec=spec,
             preprocess=preprocess, farneback=farneback,
             model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
-            package_version=ogm_infer.__version__, calibration=calibration)
+            package_version=ogm_infer.__version__, calibration=calibration,
+            sensor_limits=sensor_limits)
     except ExportFormatError as e:
         raise ExportError(f"{source}: {e}") from None
     return md, {"checkpoint": source, "step": ckpt.step, "origin": origin}

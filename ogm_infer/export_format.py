@@ -25,6 +25,9 @@ ogm.output_meaning     what ``prob`` / ``compensation`` mean (:data:`OUTPUT_MEAN
 ogm.precision          ``fp32``, or ``int8`` (convolutions quantised, QDQ, calibrated)
 ogm.calibration        ``Calibration.to_dict()`` (JSON) mapping ``prob`` to calibrated
                        probabilities per forecast step, or empty: none
+ogm.sensor_limits      ``SensorLimits.to_dict()`` (JSON): the sensor setups (mounting height,
+                       field of view) the model accepts besides its own ``preprocess`` one, or
+                       empty: only its own (format 1.2)
 ogm.graphs             the graphs of the model, comma-joined, in execution order
 ogm.graph              this graph's name
 ogm.inputs/outputs     this graph's tensor names in order, comma-joined
@@ -44,7 +47,12 @@ Versions and keys a runtime does not know (the compatibility rule):
   the export and names the key, so a new export fails clearly on an old runtime.
 * Any other ``ogm.*`` key the runtime does not know is informational: it is ignored (and listed
   in :attr:`ModelMetadata.ignored_keys` for the caller who wants to know).
-* Exports written before a key existed read its default (format 1.0: fp32, no calibration).
+* Exports written before a key existed read its default (format 1.0: fp32, no calibration;
+  before 1.2: no sensor limits).
+
+``sensor_limits`` (1.2) is informational, not listed in ``ogm.requires``: it only widens what a
+runtime that knows it may accept (a caller's own sensor setup), and a runtime that ignores it
+refuses any setup but the model's own, which is the safe reading.
 
 This module imports only the configuration it describes (grid spec, preprocessing, Farneback
 parameters, calibration) and the error and config-dict helpers; the exported model and the
@@ -65,11 +73,11 @@ from .errors import ConfigError, FormatError
 from .features import KINDS as FEATURE_KINDS
 from .features import FarnebackParams
 from .geometry import GridSpec
-from .scan_to_grid import PreprocessConfig
+from .scan_to_grid import PreprocessConfig, SensorLimits
 from .timing import FEEDBACKS
 
 FORMAT_MAJOR = 1
-FORMAT_MINOR = 1
+FORMAT_MINOR = 2
 FORMAT_VERSION = f"{FORMAT_MAJOR}.{FORMAT_MINOR}"
 MANIFEST = "manifest.json"
 # The training checkpoint, copied into an export for provenance and the torch backend (optional).
@@ -87,10 +95,10 @@ OUTPUT_MEANING = ("prob (N,1,H,W): probability that each cell is occupied one st
 MODEL_KEYS = ("format_version", "requires", "package_version", "model_kind", "features",
               "feedback", "tau_i", "tau_p", "dt", "grid_spec", "preprocess", "farneback",
               "model_config", "unknown_encoding", "output_meaning", "precision", "calibration",
-              "graphs")
+              "sensor_limits", "graphs")
 GRAPH_KEYS = ("graph", "inputs", "outputs", "state_names", "state_shapes")
 # Keys a 1.0 export may lack, with the value they had then.
-LATER_KEYS = {"requires": "", "precision": "fp32", "calibration": ""}
+LATER_KEYS = {"requires": "", "precision": "fp32", "calibration": "", "sensor_limits": ""}
 # Keys added after 1.0 that change what a runtime must do: an exporter lists them in `requires`.
 MUST_UNDERSTAND = ("precision", "calibration")
 
@@ -149,6 +157,7 @@ class ModelMetadata(DictConfig):
     package_version: str
     precision: str = "fp32"
     calibration: Calibration | None = None
+    sensor_limits: SensorLimits | None = None
     format_version: str = FORMAT_VERSION
     requires: tuple[str, ...] = MUST_UNDERSTAND
     unknown_encoding: str = UNKNOWN_ENCODING
@@ -210,6 +219,8 @@ class ModelMetadata(DictConfig):
             "precision": self.precision,
             "calibration": ("" if self.calibration is None
                             else json.dumps(self.calibration.to_dict(), sort_keys=True)),
+            "sensor_limits": ("" if self.sensor_limits is None
+                              else json.dumps(self.sensor_limits.to_dict(), sort_keys=True)),
             "graphs": ",".join(x.name for x in self.graphs),
             "graph": g.name,
             "inputs": ",".join(g.inputs),
@@ -273,6 +284,8 @@ class ModelMetadata(DictConfig):
                        precision=first["precision"],
                        calibration=(Calibration.from_dict(json.loads(first["calibration"]))
                                     if first["calibration"] else None),
+                       sensor_limits=(SensorLimits.from_dict(json.loads(first["sensor_limits"]))
+                                      if first["sensor_limits"] else None),
                        format_version=first["format_version"], requires=requires,
                        unknown_encoding=first["unknown_encoding"],
                        output_meaning=first["output_meaning"], ignored_keys=ignored)

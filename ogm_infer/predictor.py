@@ -43,7 +43,7 @@ from .errors import ConfigError, InputError, InvalidScan, StreamError
 from .exported_model import ExportedModel, StepOutput
 from .features import FarnebackParams
 from .geometry import GridSpec, Pose2D, to_ros_occupancy, wrap_angle
-from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig, validate_scan
+from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig, SensorSetup, validate_scan
 from .step_loop import PredictionPhase, observe, predict, rollout_exact
 from .warp import BILINEAR, frames_to_common_frame, warp_to_frame
 
@@ -278,12 +278,15 @@ class StreamingPredictor:
 
     def __init__(self, model: ExportedModel, config: StreamConfig = StreamConfig(),
                  preprocess: PreprocessConfig | None = None, spec: GridSpec | None = None,
-                 farneback: FarnebackParams | None = None) -> None:
+                 farneback: FarnebackParams | None = None,
+                 sensor: SensorSetup | None = None) -> None:
         model.check_config(spec, preprocess, farneback)
         self.model = model
         self.config = config
         self.mode: Mode = MODES[config.mode](config)
-        self._builder = GridBuilder(model.spec, model.preprocess)
+        self.sensor = sensor
+        self.preprocess = model.preprocess_for(sensor)
+        self._builder = GridBuilder(model.spec, self.preprocess)
         self._lock = threading.Lock()
         self._frames: tuple[_Frame, ...] = ()
         self._frames_seen = 0
@@ -297,14 +300,16 @@ class StreamingPredictor:
 
         ``checks`` (``preprocess``, ``spec``, ``farneback``) are the caller's own configuration:
         it must match the model's metadata or :class:`~ogm_infer.errors.ConfigMismatch` is
-        raised."""
+        raised. ``sensor`` (a :class:`SensorSetup`: mounting height, field of view) builds the
+        grids for another sensor setup, if the model's sensor limits accept it
+        (:meth:`ExportedModel.preprocess_for`)."""
         session = session or SessionConfig(intra_op_threads=threads)
         config = config or StreamConfig(mode=mode)
         return cls(ExportedModel.load(path, backend=backend, session=session), config, **checks)
 
     def new_stream(self, config: StreamConfig | None = None) -> "StreamingPredictor":
         """Another stream over the same loaded model (and its inference sessions)."""
-        return StreamingPredictor(self.model, config or self.config)
+        return StreamingPredictor(self.model, config or self.config, sensor=self.sensor)
 
     # --- properties ----------------------------------------------------------------------------
     @property

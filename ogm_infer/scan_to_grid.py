@@ -41,7 +41,7 @@ single scan.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import cv2
@@ -112,6 +112,65 @@ class PreprocessConfig(DictConfig):
             problems.append("every numeric field must be finite")
         if problems:
             raise ConfigError("invalid PreprocessConfig: " + "; ".join(problems))
+
+    def sensor_setup(self) -> "SensorSetup":
+        """The part of this configuration that describes the sensor rather than the method."""
+        return SensorSetup(sensor_height=self.sensor_height, fov_center_deg=self.fov_center_deg,
+                           fov_width_deg=self.fov_width_deg)
+
+    def with_sensor(self, setup: "SensorSetup") -> "PreprocessConfig":
+        """This configuration for another sensor setup (every other knob unchanged)."""
+        return replace(self, sensor_height=setup.sensor_height,
+                       fov_center_deg=setup.fov_center_deg, fov_width_deg=setup.fov_width_deg)
+
+
+@dataclass(frozen=True)
+class SensorSetup(DictConfig):
+    """Where the lidar sits and which wedge of the grid its setup observes: the mounting height
+    above the road (m) and the camera field of view that bounds the grids (degrees, azimuth
+    counter-clockwise from the sensor's +x). These are :class:`PreprocessConfig`'s sensor fields;
+    a model is trained for one setup (its metadata's ``preprocess``)."""
+
+    sensor_height: float
+    fov_center_deg: float
+    fov_width_deg: float
+
+    def __post_init__(self) -> None:
+        if not all(math.isfinite(v) for v in (self.sensor_height, self.fov_center_deg,
+                                               self.fov_width_deg)):
+            raise ConfigError(f"SensorSetup must be finite, got {self}")
+        if not self.sensor_height > 0 or not 0 < self.fov_width_deg <= 360:
+            raise ConfigError(f"SensorSetup needs a positive height and a field of view in "
+                              f"(0, 360] degrees, got {self}")
+
+
+@dataclass(frozen=True)
+class SensorLimits(DictConfig):
+    """The sensor setups a model accepts besides its own, each field a closed ``(low, high)``
+    range of the :class:`SensorSetup` field of the same name. Whoever exports a model states them
+    (``ogm-export --sensor-limits``), having checked the model on such setups; a model without
+    limits runs only with the setup it was trained for."""
+
+    sensor_height: tuple[float, float]
+    fov_center_deg: tuple[float, float]
+    fov_width_deg: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        for name in ("sensor_height", "fov_center_deg", "fov_width_deg"):
+            low, high = getattr(self, name)
+            if not (math.isfinite(low) and math.isfinite(high) and low <= high):
+                raise ConfigError(f"SensorLimits.{name} must be a finite (low, high) range, "
+                                  f"got {(low, high)}")
+
+    def outside(self, setup: SensorSetup) -> dict[str, tuple[float, tuple[float, float]]]:
+        """The fields of ``setup`` outside these limits: ``{name: (value, (low, high))}``."""
+        out = {}
+        for name in ("sensor_height", "fov_center_deg", "fov_width_deg"):
+            low, high = getattr(self, name)
+            value = getattr(setup, name)
+            if not low <= value <= high:
+                out[name] = (value, (low, high))
+        return out
 
 
 @dataclass

@@ -57,3 +57,22 @@ def _export(base: str, kind: str, features: str) -> Path:
 def tiny_export(tmp_path_factory, kind: str = "diff2", features: str = "diff") -> Path:
     """The export directory of a tiny ``kind``/``features`` model on :data:`SPEC`."""
     return _export(str(tmp_path_factory.getbasetemp()), kind, features)
+
+
+def with_metadata(src: Path, dst: Path, md) -> Path:
+    """A copy of the export ``src`` at ``dst`` whose graphs and manifest carry the metadata
+    ``md``, written by the exporter's own metadata writer (checksums updated)."""
+    import json
+    import shutil
+
+    from ogm_export.export import set_metadata
+    from ogm_infer.export_format import MANIFEST, sha256_file
+
+    shutil.copytree(src, dst)
+    for g in md.graphs:
+        set_metadata(dst / g.file, md, g.name)
+    manifest = json.loads((dst / MANIFEST).read_text())
+    manifest["metadata"] = md.to_dict()
+    manifest["files"] = {f: sha256_file(dst / f) for f in manifest["files"]}
+    (dst / MANIFEST).write_text(json.dumps(manifest))
+    return dst
