@@ -132,15 +132,21 @@ class GridSpec(DictConfig):
         return np.linalg.inv(self.pixel_from_metric())
 
     # --- ROS ----------------------------------------------------------------------------------
-    def ros_map_metadata(self) -> dict[str, Any]:
-        """``nav_msgs/MapMetaData`` for :meth:`to_ros_layout` arrays, origin in the sensor frame."""
+    def ros_map_metadata(self, pose: "Pose2D | None" = None, z: float = 0.0) -> dict[str, Any]:
+        """``nav_msgs/MapMetaData`` for :meth:`to_ros_layout` arrays. The origin is in the sensor
+        frame; given the sensor's ``pose`` in a fixed frame (the module docstring's world frame:
+        odometry, map), it is in that frame instead, at height ``z``: the grid's corner
+        ``(x_min, y_min)`` carried by the pose, rotated by its yaw about +z."""
+        corner = Pose2D(self.x_min, self.y_min, 0.0)
+        origin = corner if pose is None else pose.compose(corner)
         return {
             "resolution": self.resolution,
             "width": self.rows,
             "height": self.cols,
             "origin": {
-                "position": {"x": self.x_min, "y": self.y_min, "z": 0.0},
-                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                "position": {"x": origin.x, "y": origin.y, "z": float(z)},
+                "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(origin.yaw / 2.0),
+                                "w": math.cos(origin.yaw / 2.0)},
             },
         }
 

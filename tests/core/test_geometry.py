@@ -96,3 +96,22 @@ def test_ros_layout():
             assert ros[r, c] == g[row, col]
     occ = to_ros_occupancy(g, g > 0.9, s)
     assert occ.dtype == np.int8 and occ.min() == -1 and occ.max() == 82
+
+
+def test_ros_origin_in_a_fixed_frame_is_carried_by_the_pose():
+    # A ROS reader places cell (r, c) at origin + R(origin yaw) (c + 0.5, r + 0.5) res; that
+    # world point must be where the pose puts our cell's centre.
+    s = GridSpec(rows=4, cols=3, resolution=0.5, x_min=1.0, y_min=-0.75)
+    pose = Pose2D(10.0, -4.0, 2.5)
+    meta = s.ros_map_metadata(pose, z=-1.5)
+    o, q = meta["origin"]["position"], meta["origin"]["orientation"]
+    assert o["z"] == -1.5 and q["x"] == q["y"] == 0.0
+    yaw = 2.0 * np.arctan2(q["z"], q["w"])
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    for r in range(3):
+        for c in range(4):
+            world = np.array([o["x"], o["y"]]) + R @ ((np.array([c, r]) + 0.5) * s.resolution)
+            row, col = s.metric_to_cell(*(np.linalg.inv(pose.matrix()) @ [*world, 1.0])[:2])
+            ros_cell = s.to_ros_layout(np.arange(12).reshape(4, 3))[r, c]
+            assert ros_cell == row * 3 + col
+    assert s.ros_map_metadata() == s.ros_map_metadata(None)
