@@ -114,16 +114,22 @@ class KittiCalib:
         the Velodyne's xy plane taken. The camera sits a few decimetres from the lidar; at grid
         ranges that offset moves the edges by well under a cell, so the FOV is a pure angle."""
         P = self.P_rect_02
-        fx, cx = P[0, 0], P[0, 2]
-        width = self.S_rect_02[0]
         R_velo_rect = np.linalg.inv(self.R_rect_00 @ self.T_cam_velo[:3, :3])
-        azimuths = []
-        for u in (-0.5, width - 0.5):
-            ray_rect = np.array([(u - cx) / fx, 0.0, 1.0])
-            d = R_velo_rect @ ray_rect
-            azimuths.append(math.degrees(math.atan2(d[1], d[0])))
-        left, right = azimuths[0], azimuths[1]  # image column 0 looks left (+y in the Velodyne frame)
-        return (0.5 * (left + right), left - right)
+        return horizontal_fov(P[0, 0], P[0, 2], self.S_rect_02[0], R_velo_rect)
+
+
+def horizontal_fov(fx: float, cx: float, width: float, R_sensor_cam: np.ndarray) -> tuple[float, float]:
+    """``(center_deg, width_deg)`` in a sensor frame of a pinhole camera (optical frame: z
+    forward, x right, y down; focal length ``fx`` and principal point ``cx`` in pixels, image
+    ``width`` pixels) whose rotation into the sensor frame is ``R_sensor_cam``: the image's outer
+    pixel edges back-projected and their azimuths taken on the sensor's xy plane."""
+    azimuths = []
+    for u in (-0.5, width - 0.5):
+        ray_cam = np.array([(u - cx) / fx, 0.0, 1.0])
+        d = np.asarray(R_sensor_cam, dtype=np.float64) @ ray_cam
+        azimuths.append(math.degrees(math.atan2(d[1], d[0])))
+    left, right = azimuths[0], azimuths[1]  # image column 0 looks left (+y in the sensor frame)
+    return (0.5 * (left + right), left - right)
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,9 @@ from .kitti import SensorGeometry, find_drives
 from ..scan_to_grid import PreprocessConfig
 from .segments import SEGMENT_LENGTH, build_dataset
 
-# Further subcommands (the simulator's ``synth``): modules with a ``register(subparsers)``.
-SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli",)
+# Further subcommands (the simulator's ``synth``, ``kitti2bag``): modules with a
+# ``register(subparsers)``.
+SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli", "ogm_infer.data.kitti2bag")
 
 
 class CommandLineError(InputError):
@@ -59,7 +60,7 @@ def grid_from_args(args: argparse.Namespace) -> tuple[GridSpec, PreprocessConfig
     return spec, config
 
 
-def _kitti_drives(root: Path, dates: str | None, drives: list[str] | None) -> list[Path]:
+def select_kitti_drives(root: Path, dates: str | None, drives: list[str] | None) -> list[Path]:
     found = find_drives(root, dates)
     if not drives:
         if not found:
@@ -86,7 +87,7 @@ def _run_kitti(args: argparse.Namespace) -> int:
     spec, config = grid_from_args(args)
     geometry = (SensorGeometry.from_dict(_read_json(args.sensor_geometry, "sensor geometry"))
                 if args.sensor_geometry else None)
-    drives = _kitti_drives(args.root, args.date, args.drive)
+    drives = select_kitti_drives(args.root, args.date, args.drive)
     source = {"kind": "kitti_raw", "root": str(args.root.resolve())}
     if geometry is not None:
         source["sensor_geometry"] = geometry.to_dict()

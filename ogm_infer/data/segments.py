@@ -31,7 +31,7 @@ import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Protocol
 
 import cv2
 import numpy as np
@@ -40,10 +40,10 @@ from tqdm import tqdm
 from ..config_dict import DictConfig
 from ..errors import FormatError
 from ..features import FarnebackParams
-from ..geometry import GridSpec
+from ..geometry import GridSpec, Pose2D
 from .kitti import KittiDrive, SensorGeometry
 from ..scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
-from .tracklets import boxes_to_mask
+from .tracklets import Box, Tracklet, boxes_to_mask
 from ..warp import NEAREST, frames_to_common_frame, warp_to_frame
 
 MANIFEST_VERSION = 1
@@ -131,11 +131,34 @@ def read_segment(path: str | Path) -> dict[str, np.ndarray]:
 
 # --- building -----------------------------------------------------------------------------------
 
+class DriveSource(Protocol):
+    """What the segment builder and ``ogm-predict`` read of a drive: a KITTI folder
+    (:class:`~ogm_infer.data.kitti.KittiDrive`) or a ROS bag (:class:`~ogm_infer.data.bags.BagDrive`)."""
+
+    path: Path
+    timestamps: np.ndarray
+    tracklets: list[Tracklet] | None
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def num_frames(self) -> int: ...
+
+    def scan(self, i: int) -> np.ndarray: ...
+
+    def poses(self) -> list[Pose2D]: ...
+
+    def poses_matrix(self) -> np.ndarray: ...
+
+    def object_boxes(self, i: int) -> list[Box]: ...
+
+
 class DriveGrids:
     """Per-frame grids (and object masks) of one drive, each built once even when consecutive
     segments overlap; frames before the current segment are dropped to bound memory."""
 
-    def __init__(self, drive: KittiDrive, spec: GridSpec, config: PreprocessConfig) -> None:
+    def __init__(self, drive: DriveSource, spec: GridSpec, config: PreprocessConfig) -> None:
         self.drive, self.spec = drive, spec
         self.builder = GridBuilder(spec, config)
         self.poses = drive.poses()
