@@ -1,8 +1,10 @@
 """``ogm-predict``: run a model on a drive, score its forecasts and draw them.
 
-    ogm-predict [--drive PATH/<date>_drive_<nnnn>_sync | --kitti-root ROOT --drive 0013 [--date D]]
+    ogm-predict [--drive PATH/<date>_drive_<nnnn>_sync | --kitti-root ROOT --drive 0013 [--date D]
+                 | --bag BAG [--cloud-topic T --odom-topic T --odom-frame F --sensor-frame F ...]]
                 [--model-dir DIR] [--mode exact|incremental] [--out DIR] [--frames N] [--seed S]
-                [--images K] [--gif]
+                [--images K] [--gif] [--bag-out BAG_OUT]
+                [--sensor-height M --fov-center-deg D --fov-width-deg D]
 
 Without a drive a short simulated drive is generated first (seeded, into
 ``OUT/sim/seed<S>_<F>frames``, reused by a later run with the same seed and length), so a machine
@@ -22,6 +24,14 @@ The model's raw output (``Forecast.raw_probs``, the paper's class-balanced decis
 what gets scored and drawn; a calibrated model's returned probabilities (``Forecast.probs``) are
 scored too, for their NLL, Brier score and ECE (``calibration`` in the report).
 
+A ROS bag (``--bag``: a ROS 2 folder, ``.mcap``, ``.db3`` or ROS 1 ``.bag``) is read by
+:class:`ogm_infer.data.bags.BagDrive`: ``sensor_msgs/PointCloud2`` scans, the sensor's pose in
+the odometry frame from ``tf`` or ``--odom-topic``. Its recorded sensor setup (mounting height,
+camera field of view) must match the model's, or be given with ``--sensor-height`` /
+``--fov-*-deg`` and accepted by the model's sensor limits. With ``--bag`` (or ``--bag-out``
+for any drive) the forecasts are also written as an MCAP bag for Foxglove
+(:mod:`ogm_infer.evaluation.forecast_bag`), by default ``OUT/forecast_bag``.
+
 Writes ``OUT/metrics.json`` (:func:`ogm_infer.evaluation.metrics.summarize` of the model and of persistence:
 pooled measures over the ``tau_P`` steps with bootstrap intervals over forecasts, per-step values;
 latency per scan), ``OUT/forecast_<frame>.png`` for ``--images`` evenly spaced ``t0`` and prints one
@@ -39,7 +49,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Collection, Sequence
+from typing import Any, Callable, Collection, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -48,13 +58,17 @@ from ..config_dict import DictConfig
 from ..errors import InputError
 from .baselines import persistence
 from .forecast_images import ForecastImageError, ForecastPicture, write_forecast_images
+from ..data.bags import (BagDrive, BagError, BagTopics, PointCloudError, RosSupportMissing,
+                         SetupTolerance, resolve_setup)
 from ..data.kitti import KittiDrive, KittiFormatError, find_drives
+from .forecast_bag import ForecastBagConfig, ForecastBagWriter
 from .metrics import (REGIONS, MetricsConfig, SegmentCounts, evaluate_predictions, measures,
                        summarize)
 from ..errors import ConfigMismatch, StreamError
 from ..export_format import ExportFormatError
 from ..predictor import MODES, Forecast, StreamingPredictor
-from ..data.segments import DriveGrids, build_segment
+from ..scan_to_grid import GridFrame
+from ..data.segments import DriveGrids, DriveSource, build_segment
 from ..data.sim.drive import SimConfig, simulate_drive
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
@@ -160,17 +174,19 @@ def picture_t0s(num_frames: int, tau_i: int, tau_p: int, count: int) -> set[int]
     return {int(round(x)) for x in np.linspace(first, last, min(count, last - first + 1))}
 
 
-def replay(drive: KittiDrive, predictor: StreamingPredictor, num_frames: int,
+def replay(drive: DriveSource, predictor: StreamingPredictor, num_frames: int,
            picture_at: Collection[int] = (), metrics: MetricsConfig = MetricsConfig(),
-           progress: bool = True) -> Replay:
+           progress: bool = True,
+           on_push: Callable[[int, GridFrame, Forecast | None], None] | None = None) -> Replay:
     """Feed the first ``num_frames`` scans of ``drive`` into ``predictor`` and score every
-    forecast whose future lies in the drive (see the module docstring)."""
+    forecast whose future lies in the drive (see the module docstring). ``on_push(j, grid,
+    forecast)`` sees every scan the stream accepted, with its forecast (None while warming up)."""
     md = predictor.model.metadata
     tau_i, tau_p = md.tau_i, md.tau_p
     length = tau_i + tau_p
     # The segment builder's grid cache doubles as the stream's input: each scan is gridded once,
     # with the model's own preprocessing, and the scored segments see the very same grids.
-    grids = DriveGrids(drive, predictor.spec, predictor.model.preprocess)
+    grids = DriveGrids(drive, predictor.spec, predictor.preprocess)
     poses, stamps = grids.poses, drive.timestamps
     out = Replay(frames=num_frames)
     pending: dict[int, Forecast] = {}
@@ -200,6 +216,8 @@ def replay(drive: KittiDrive, predictor: StreamingPredictor, num_frames: int,
                 out.grid_ms.append(grid_ms)
                 out.predict_ms.append(predict_ms)
                 pending[j] = result.forecast
+            if on_push is not None:
+                on_push(j, frame, result.forecast)
 
         i = j - tau_p  # the forecast whose last target frame just arrived
         fc = pending.pop(i, None)
@@ -263,7 +281,7 @@ def compare(model: dict[str, Any], baseline: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def report(run: Replay, drive: KittiDrive, source: str, predictor: StreamingPredictor,
+def report(run: Replay, drive: DriveSource, source: str, predictor: StreamingPredictor,
            config: PredictConfig, metrics: MetricsConfig) -> dict[str, Any]:
     md = predictor.model.metadata
     doc: dict[str, Any] = {
@@ -380,7 +398,58 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=defaults.threads,
                    help="inference intra-op threads (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    bag = p.add_argument_group("ROS bag input (a ROS 2 folder, .mcap, .db3 or ROS 1 .bag)")
+    topics = BagTopics()
+    bag.add_argument("--bag", type=Path, help="read the drive from this bag instead")
+    bag.add_argument("--cloud-topic", default=topics.cloud_topic,
+                     help="sensor_msgs/PointCloud2 topic (default: the bag's only one)")
+    bag.add_argument("--odom-topic", default=topics.odom_topic,
+                     help="nav_msgs/Odometry topic for the pose (default: poses from tf)")
+    bag.add_argument("--tf-topic", default=topics.tf_topic, help="default %(default)s")
+    bag.add_argument("--tf-static-topic", default=topics.tf_static_topic, help="default %(default)s")
+    bag.add_argument("--odom-frame", default=topics.odom_frame,
+                     help="fixed frame the sensor's pose is taken in (default %(default)s)")
+    bag.add_argument("--sensor-frame", default=topics.sensor_frame,
+                     help="the lidar's frame (default: the clouds' header.frame_id)")
+    bag.add_argument("--ground-frame", default=topics.ground_frame,
+                     help="frame on the road under the car, for the mounting height "
+                          "(default %(default)s)")
+    bag.add_argument("--camera-info-topic", default=topics.camera_info_topic,
+                     help="sensor_msgs/CameraInfo of the camera bounding the grids, for the "
+                          "field of view (default: the bag's only one)")
+    bag.add_argument("--bag-out", type=Path,
+                     help="write the forecasts as an MCAP bag here (default with --bag: "
+                          "OUT/forecast_bag)")
+
+    setup = p.add_argument_group(
+        "sensor setup (default: the model's; a bag's recorded setup must match it)")
+    setup.add_argument("--sensor-height", type=float, help="lidar above the road, m")
+    setup.add_argument("--fov-center-deg", type=float,
+                       help="centre of the camera field of view bounding the grids, degrees "
+                            "counter-clockwise from the lidar's +x")
+    setup.add_argument("--fov-width-deg", type=float, help="width of that field of view, degrees")
     return p
+
+
+def _open_drive(args: argparse.Namespace, config: PredictConfig,
+                out_dir: Path) -> tuple[KittiDrive | BagDrive, str]:
+    if args.bag is not None:
+        if args.drive is not None or args.kitti_root is not None:
+            raise PredictError("--bag replaces --drive and --kitti-root; give one of them")
+        topics = BagTopics(cloud_topic=args.cloud_topic, odom_topic=args.odom_topic,
+                           tf_topic=args.tf_topic, tf_static_topic=args.tf_static_topic,
+                           odom_frame=args.odom_frame, sensor_frame=args.sensor_frame,
+                           ground_frame=args.ground_frame, camera_info_topic=args.camera_info_topic)
+        return BagDrive(args.bag, topics, max_frames=config.frames), "bag"
+    if args.kitti_root is not None:
+        if args.drive is None:
+            raise PredictError("--kitti-root needs --drive NUMBER")
+        return KittiDrive(kitti_drive_dir(args.kitti_root, args.drive, args.date)), "kitti"
+    if args.drive is not None:
+        return KittiDrive(Path(args.drive)), "kitti"
+    frames = config.frames or config.sim_frames
+    return KittiDrive(demo_drive(out_dir / "sim", config.seed, frames, config.progress)), "simulated"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -391,29 +460,67 @@ def run(args: argparse.Namespace) -> int:
         raise PredictError(f"{out_dir}: --out exists and is not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     # Load the model first: a missing model must fail before minutes of simulation.
-    predictor = StreamingPredictor.from_export_dir(args.model_dir, mode=config.mode,
-                                                   threads=config.threads)
-    if args.kitti_root is not None:
-        if args.drive is None:
-            raise PredictError("--kitti-root needs --drive NUMBER")
-        drive_dir, source = kitti_drive_dir(args.kitti_root, args.drive, args.date), "kitti"
-    elif args.drive is not None:
-        drive_dir, source = Path(args.drive), "kitti"
-    else:
-        frames = config.frames or config.sim_frames
-        drive_dir = demo_drive(out_dir / "sim", config.seed, frames, config.progress)
-        source = "simulated"
-    drive = KittiDrive(drive_dir)
+    loaded = StreamingPredictor.from_export_dir(args.model_dir, mode=config.mode,
+                                                threads=config.threads)
+    drive, source = _open_drive(args, config, out_dir)
+    try:
+        return _run(args, config, out_dir, loaded, drive, source)
+    finally:
+        if isinstance(drive, BagDrive):
+            drive.close()
+
+
+def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
+         loaded: StreamingPredictor, drive: KittiDrive | BagDrive, source: str) -> int:
+    md = loaded.model.metadata
+    given = {"sensor_height": args.sensor_height, "fov_center_deg": args.fov_center_deg,
+             "fov_width_deg": args.fov_width_deg}
+    recorded = drive.recorded_setup() if isinstance(drive, BagDrive) else None
+    sensor, setup_report = resolve_setup(md.preprocess.sensor_setup(), recorded, given,
+                                         SetupTolerance())
+    # The stream builds its grids for that setup; the runtime refuses one the model does not accept.
+    predictor = StreamingPredictor(loaded.model, loaded.config, sensor=sensor)
     num_frames = min(drive.num_frames, config.frames or drive.num_frames)
-    md = predictor.model.metadata
     if num_frames < md.tau_i + md.tau_p:
         raise PredictError(f"{drive.path}: {num_frames} scans; scoring a forecast needs at least "
                            f"tau_i + tau_p = {md.tau_i + md.tau_p}")
+    bag_out = args.bag_out if args.bag_out is not None else (
+        out_dir / "forecast_bag" if source == "bag" else None)
+    writer = None
+    if bag_out is not None:
+        frames = ({"odom_frame": drive.odom_frame, "sensor_frame": drive.sensor_frame}
+                  if isinstance(drive, BagDrive) else {})
+        writer = ForecastBagWriter(bag_out, predictor.spec, md.tau_p,
+                                   predictor.preprocess.sensor_height, ForecastBagConfig(**frames))
+    on_push = None
+    if writer is not None:
+        poses, stamps = drive.poses_matrix(), drive.timestamps
+
+        def on_push(j: int, frame: GridFrame, forecast: Forecast | None) -> None:
+            writer.scan(float(stamps[j]), poses[j], frame)
+            if forecast is not None:
+                writer.forecast(forecast, poses[j], frame)
+
     metrics = MetricsConfig()
-    result = replay(drive, predictor, num_frames,
-                    picture_t0s(num_frames, md.tau_i, md.tau_p, config.images), metrics,
-                    config.progress)
+    try:
+        result = replay(drive, predictor, num_frames,
+                        picture_t0s(num_frames, md.tau_i, md.tau_p, config.images), metrics,
+                        config.progress, on_push)
+    finally:
+        if writer is not None:
+            writer.close()
     doc = report(result, drive, source, predictor, config, metrics)
+    doc["sensor_setup"] = {"fields": setup_report,
+                           "used": predictor.preprocess.sensor_setup().to_dict(),
+                           "model": md.preprocess.sensor_setup().to_dict(),
+                           "model_limits": None if md.sensor_limits is None
+                           else md.sensor_limits.to_dict()}
+    if isinstance(drive, BagDrive):
+        doc["bag"] = {"path": str(drive.path), "cloud_topic": drive.cloud_topic,
+                      "pose_source": drive.pose_source, "odom_frame": drive.odom_frame,
+                      "sensor_frame": drive.sensor_frame, "scans_without_pose": drive.skipped}
+    if writer is not None:
+        doc["forecast_bag"] = {"path": str(bag_out), "messages": writer.counts}
     doc["images"] = [str(p) for p in draw(result, out_dir, config.gif)]
     (out_dir / "metrics.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
     print(summary_line(doc, out_dir))
@@ -425,7 +532,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return run(args)
     except (PredictError, KittiFormatError, ExportFormatError, ConfigMismatch,
-            ForecastImageError) as e:
+            ForecastImageError, BagError, PointCloudError, RosSupportMissing) as e:
         print(f"ogm-predict: error: {e}", file=sys.stderr)
         return 2
 
