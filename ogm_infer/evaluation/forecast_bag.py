@@ -36,6 +36,7 @@ from ..data.kitti2bag import KittiBagConfig
 from ..geometry import GridSpec, Pose2D, to_ros_occupancy
 from ..predictor import Forecast
 from ..scan_to_grid import GridFrame
+from ..data.images import label, observed_image, probability_image
 from .forecast_images import ForecastPicture, montage_image
 
 
@@ -172,6 +173,107 @@ class ForecastBagWriter:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _read_topics(bag: Path, wanted: Any) -> dict[str, list[tuple[int, Any]]]:
+    """``{topic: [(log time, message), ...]}`` of the topics for which ``wanted(topic)`` holds."""
+    reader = open_reader(bag)
+    try:
+        conns = [c for c in reader.connections if wanted(c.topic)]
+        out: dict[str, list[tuple[int, Any]]] = {c.topic: [] for c in conns}
+        for conn, log, raw in (reader.messages(connections=conns) if conns else ()):
+            out[conn.topic].append((log, reader.deserialize(raw, conn.msgtype)))
+    finally:
+        reader.close()
+    return out
+
+
+# Off-grid canvas: neither the white of occupied cells nor the grey of unseen ones.
+CANVAS = (236, 230, 214)
+
+
+def _placed(grid: Any, rgb: np.ndarray, to_pixel: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """An OccupancyGrid's cell colours drawn where its origin puts them on a canvas whose
+    ``to_pixel`` maps fixed-frame metres to pixels (nearest cell)."""
+    o, res = grid.info.origin, grid.info.resolution
+    yaw = 2.0 * np.arctan2(o.orientation.z, o.orientation.w)
+    c, s = np.cos(yaw), np.sin(yaw)
+    # map cell (col, row) -> fixed frame: origin + R(yaw) ((col + 0.5) res, (row + 0.5) res)
+    cell_to_world = np.array([[c * res, -s * res, o.position.x + 0.5 * res * (c - s)],
+                              [s * res, c * res, o.position.y + 0.5 * res * (s + c)],
+                              [0.0, 0.0, 1.0]])
+    M = (to_pixel @ cell_to_world)[:2]
+    return cv2.warpAffine(rgb, M, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=CANVAS)
+
+
+def top_view(bag: Path, config: ForecastBagConfig = ForecastBagConfig(), forecast: int | None = None,
+             step: int | None = None, scale: int | None = None) -> np.ndarray:
+    """A forecast bag seen from above in its fixed frame, from its messages alone (what a viewer
+    such as Foxglove draws): left, the forecast made at one t0 for ``step`` (default the last)
+    steps ahead, grey levels of its probabilities, no-evidence cells tinted blue; right, the grid
+    the car observed at that time (occupied white, free black, unseen grey). Both are placed by
+    their own origins; the car's path from ``/tf`` is drawn in yellow, with its position at t0
+    (hollow) and at the forecast's time (filled). ``forecast`` indexes the forecasts (default:
+    the middle one of those whose time the bag observed); ``scale`` is pixels per cell (default:
+    panels at least 320 pixels wide)."""
+    prefix = config.forecast_topic(0)[:-2]
+    got = _read_topics(bag, lambda t: t in (config.tf_topic, config.input_topic())
+                       or t.startswith(prefix))
+    steps = sum(1 for t in got if t.startswith(prefix))
+    if not steps or config.input_topic() not in got or config.tf_topic not in got:
+        raise BagError(f"{bag}: not an ogm-predict forecast bag (topics {sorted(got)})")
+    step = steps if step is None else step
+    if not 1 <= step <= steps:
+        raise BagError(f"{bag}: step {step} outside the bag's 1..{steps}")
+    forecasts = got[config.forecast_topic(step)]
+    seen_until = got[config.input_topic()][-1][0]
+    covered = [k for k, (_t, g) in enumerate(forecasts) if stamp_ns(g.header.stamp) <= seen_until]
+    i = (covered[len(covered) // 2] if covered else len(forecasts) // 2) if forecast is None else forecast
+    if not -len(forecasts) <= i < len(forecasts):
+        raise BagError(f"{bag}: forecast {i} outside the bag's {len(forecasts)}")
+    t0, fc = forecasts[i]
+    target = stamp_ns(fc.header.stamp)
+    observed_at, observed = min(got[config.input_topic()], key=lambda m: abs(m[0] - target))
+    path = np.array([[tr.transform.translation.x, tr.transform.translation.y]
+                     for _log, msg in got[config.tf_topic] for tr in msg.transforms
+                     if t0 <= stamp_ns(tr.header.stamp) <= max(target, observed_at)])
+
+    def corners(g: Any) -> np.ndarray:
+        o, res = g.info.origin, g.info.resolution
+        yaw = 2.0 * np.arctan2(o.orientation.z, o.orientation.w)
+        R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        box = np.array([[0, 0], [g.info.width, 0], [0, g.info.height],
+                        [g.info.width, g.info.height]]) * res
+        return box @ R.T + [o.position.x, o.position.y]
+
+    pts = np.concatenate([corners(fc), corners(observed), path])
+    lo, hi = pts.min(0) - 2.0, pts.max(0) + 2.0
+    cells = max(fc.info.width, fc.info.height)
+    scale = scale or max(1, int(np.ceil(320 / cells)))
+    res = float(fc.info.resolution) / scale          # metres per pixel
+    size = (int(np.ceil((hi[0] - lo[0]) / res)), int(np.ceil((hi[1] - lo[1]) / res)))
+    # fixed-frame metres -> pixels, x to the right and y up (the frame seen from above)
+    to_pixel = np.array([[1 / res, 0, -lo[0] / res - 0.5], [0, -1 / res, hi[1] / res - 0.5],
+                         [0, 0, 1]])
+
+    def values(g: Any) -> np.ndarray:
+        return np.asarray(g.data, dtype=np.int16).reshape(g.info.height, g.info.width)
+
+    v = values(fc)
+    left = _placed(fc, probability_image(np.clip(v, 0, 100) / 100.0, v < 0), to_pixel, size)
+    v = values(observed)
+    right = _placed(observed, observed_image(v == 100, v >= 0), to_pixel, size)
+    px = np.rint((to_pixel[:2, :2] @ path.T).T + to_pixel[:2, 2]).astype(np.int32)
+    horizon = (target - t0) * 1e-9
+    for img, text in ((left, f"forecast made at t0 for t0 + {horizon:.1f} s"),
+                      (right, f"observed at t0 + {(observed_at - t0) * 1e-9:.1f} s")):
+        cv2.polylines(img, [px], False, (255, 200, 0), 2, cv2.LINE_AA)
+        cv2.circle(img, tuple(int(v) for v in px[0]), 5, (255, 200, 0), 2, cv2.LINE_AA)
+        cv2.circle(img, tuple(int(v) for v in px[-1]), 5, (255, 200, 0), -1, cv2.LINE_AA)
+        label(img, text)
+    gap = np.full((size[1], 6, 3), 255, np.uint8)   # white between the panels
+    return np.concatenate([left, gap, right], axis=1)
 
 
 def read_strip(bag: Path, index: int = -1) -> tuple[float, np.ndarray]:

@@ -259,3 +259,18 @@ def test_a_bag_from_another_sensor_setup_needs_the_setup_and_a_model_that_accept
     doc = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert doc["sensor_setup"]["used"]["sensor_height"] == 2.3
     assert doc["sensor_setup"]["model_limits"]["sensor_height"] == [1.5, 2.4]
+
+
+def test_the_top_view_draws_a_forecast_and_what_was_observed_from_the_bag(predicted):
+    from ogm_infer.data.bags import BagError
+    from ogm_infer.evaluation.forecast_bag import CANVAS, top_view
+
+    img = top_view(predicted / "forecast_bag")
+    left, right = img[:, :img.shape[1] // 2 - 3], img[:, img.shape[1] // 2 + 3:]
+    assert img.ndim == 3 and left.shape == right.shape and min(left.shape[:2]) >= 320
+    for panel in (left, right):
+        drawn = (panel != CANVAS).any(axis=2)
+        assert 0.2 < drawn.mean() < 0.9        # a grid, rotated with the car, on the canvas
+    assert (right == 255).all(axis=2).any()      # observed occupied cells are white
+    with pytest.raises(BagError, match="outside the bag's 1..10"):
+        top_view(predicted / "forecast_bag", step=11)
