@@ -32,7 +32,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from ..config_dict import DictConfig
-from ..errors import ConfigMismatch, FormatError, InputError, OGMError
+from ..errors import ConfigError, ConfigMismatch, FormatError, InputError, OGMError
 from ..geometry import Pose2D
 from ..scan_to_grid import SensorSetup
 from .kitti import horizontal_fov
@@ -399,7 +399,7 @@ class BagTopics(DictConfig):
 
     def __post_init__(self) -> None:
         if not self.max_pose_gap_s > 0:
-            raise ValueError(f"max_pose_gap_s must be positive, got {self.max_pose_gap_s}")
+            raise ConfigError(f"max_pose_gap_s must be positive, got {self.max_pose_gap_s}")
 
 
 def open_reader(path: Path) -> Any:
@@ -409,11 +409,11 @@ def open_reader(path: Path) -> Any:
     path = Path(path)
     if not path.exists():
         raise BagError(f"{path}: bag missing")
-    reader = rosbags.highlevel.AnyReader([path], default_typestore=typestore())
     try:
+        reader = rosbags.highlevel.AnyReader([path], default_typestore=typestore())
         reader.open()
-    except Exception as e:   # rosbags' reader errors have no common base worth naming
-        raise BagError(f"{path}: not a readable ROS bag ({type(e).__name__}: {e})") from None
+    except (rosbags.highlevel.AnyReaderError, OSError) as e:
+        raise BagError(f"{path}: not a readable ROS bag ({e})") from None
     return reader
 
 

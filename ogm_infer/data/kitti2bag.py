@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..scan_to_grid import PreprocessConfig
 from .bags import (CAMERA_INFO, ODOMETRY, POINTCLOUD2, STORAGES, TF_MESSAGE, BagError, header,
                    pointcloud2, quaternion_from_rotation, rosbags_modules, seconds_to_ns,
@@ -65,9 +66,9 @@ class KittiBagConfig(DictConfig):
 
     def __post_init__(self) -> None:
         if self.storage not in STORAGES:
-            raise ValueError(f"storage must be one of {STORAGES}, got {self.storage!r}")
+            raise ConfigError(f"storage must be one of {STORAGES}, got {self.storage!r}")
         if not self.sensor_height > 0:
-            raise ValueError(f"sensor_height must be positive, got {self.sensor_height}")
+            raise ConfigError(f"sensor_height must be positive, got {self.sensor_height}")
 
 
 class Kitti2BagError(InputError):
@@ -102,27 +103,31 @@ def write_kitti_bag(drive: KittiDrive, out: Path, config: KittiBagConfig = Kitti
     c = config
     plugin = {"mcap": rosbags.rosbag2.StoragePlugin.MCAP,
               "sqlite3": rosbags.rosbag2.StoragePlugin.SQLITE3}[c.storage]
-    TFMessage = ts.types[TF_MESSAGE]
-    with rosbags.rosbag2.Writer(out, version=9, storage_plugin=plugin) as w:
-        conns = {topic: w.add_connection(topic, msgtype, typestore=ts) for topic, msgtype in (
-            (c.tf_static_topic, TF_MESSAGE), (c.camera_info_topic, CAMERA_INFO),
-            (c.tf_topic, TF_MESSAGE), (c.odom_topic, ODOMETRY), (c.cloud_topic, POINTCLOUD2))}
+    try:
+        TFMessage = ts.types[TF_MESSAGE]
+        with rosbags.rosbag2.Writer(out, version=9, storage_plugin=plugin) as w:
+            conns = {topic: w.add_connection(topic, msgtype, typestore=ts) for topic, msgtype in (
+                (c.tf_static_topic, TF_MESSAGE), (c.camera_info_topic, CAMERA_INFO),
+                (c.tf_topic, TF_MESSAGE), (c.odom_topic, ODOMETRY), (c.cloud_topic, POINTCLOUD2))}
 
-        def write(topic: str, msg, ns: int) -> None:
-            w.write(conns[topic], ns, ts.serialize_cdr(msg, msg.__msgtype__))
+            def write(topic: str, msg, ns: int) -> None:
+                w.write(conns[topic], ns, ts.serialize_cdr(msg, msg.__msgtype__))
 
-        t0 = stamps[0]
-        write(c.tf_static_topic, TFMessage(transforms=[
-            transform_stamped(ts, T_imu_velo, c.base_frame, c.sensor_frame, t0),
-            transform_stamped(ts, T_imu_ground, c.base_frame, c.ground_frame, t0),
-            transform_stamped(ts, camera_in_sensor(drive), c.sensor_frame, c.camera_frame, t0)]), t0)
-        write(c.camera_info_topic, _camera_info(ts, drive, t0, c.camera_frame), t0)
-        for i in tqdm(range(n), desc=f"kitti2bag {drive.name}", unit="scan", disable=not progress):
-            ns = stamps[i]
-            write(c.tf_topic, TFMessage(transforms=[
-                transform_stamped(ts, T_world_imu[i], c.odom_frame, c.base_frame, ns)]), ns)
-            write(c.odom_topic, _odometry(ts, T_world_imu[i], drive.oxts[i], ns, c), ns)
-            write(c.cloud_topic, pointcloud2(ts, drive.scan(i), ns, c.sensor_frame), ns)
+            t0 = stamps[0]
+            write(c.tf_static_topic, TFMessage(transforms=[
+                transform_stamped(ts, T_imu_velo, c.base_frame, c.sensor_frame, t0),
+                transform_stamped(ts, T_imu_ground, c.base_frame, c.ground_frame, t0),
+                transform_stamped(ts, camera_in_sensor(drive), c.sensor_frame, c.camera_frame, t0)]), t0)
+            write(c.camera_info_topic, _camera_info(ts, drive, t0, c.camera_frame), t0)
+            for i in tqdm(range(n), desc=f"kitti2bag {drive.name}", unit="scan", disable=not progress):
+                ns = stamps[i]
+                write(c.tf_topic, TFMessage(transforms=[
+                    transform_stamped(ts, T_world_imu[i], c.odom_frame, c.base_frame, ns)]), ns)
+                write(c.odom_topic, _odometry(ts, T_world_imu[i], drive.oxts[i], ns, c), ns)
+                write(c.cloud_topic, pointcloud2(ts, drive.scan(i), ns, c.sensor_frame), ns)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)   # no half bag that a re-run would refuse
+        raise
     return out
 
 
@@ -191,6 +196,7 @@ def run(args: argparse.Namespace) -> int:
         except (OSError, json.JSONDecodeError) as e:
             raise Kitti2BagError(f"{args.sensor_geometry}: cannot read the sensor geometry: {e}") from None
     drives = select_kitti_drives(args.root, args.date, args.drive)
+    rosbags_modules()   # a missing [ros] extra fails before any folder is made
     args.out.mkdir(parents=True, exist_ok=True)
     for d in drives:
         drive = KittiDrive(d, geometry)

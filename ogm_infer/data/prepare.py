@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..errors import InputError
+from ..errors import InputError, OGMError
 from ..geometry import GridSpec
 from .kitti import SensorGeometry, find_drives
 from ..scan_to_grid import PreprocessConfig
@@ -135,7 +135,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as e:   # CommandLineError, KittiFormatError, DatasetError, bad configs
+    # CommandLineError, KittiFormatError, DatasetError, bad configs; RosSupportMissing (an ImportError)
+    except (ValueError, OGMError) as e:
         print(f"ogm-prepare: error: {e}", file=sys.stderr)
         return 2
 

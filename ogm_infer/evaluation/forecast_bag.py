@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from ..config_dict import DictConfig
+from ..errors import ConfigError
 from ..data.bags import (COMPRESSED_IMAGE, OCCUPANCY_GRID, TF_MESSAGE, BagError, header,
                          open_reader, ros_time, rosbags_modules, seconds_to_ns, stamp_ns,
                          transform_stamped, typestore)
@@ -54,9 +55,9 @@ class ForecastBagConfig(DictConfig):
 
     def __post_init__(self) -> None:
         if not self.topic_prefix.startswith("/") or self.topic_prefix.endswith("/"):
-            raise ValueError(f"topic_prefix must start and not end with '/', got {self.topic_prefix!r}")
+            raise ConfigError(f"topic_prefix must start and not end with '/', got {self.topic_prefix!r}")
         if self.image_scale is not None and self.image_scale < 1:
-            raise ValueError(f"image_scale must be at least 1, got {self.image_scale}")
+            raise ConfigError(f"image_scale must be at least 1, got {self.image_scale}")
 
     def input_topic(self) -> str:
         return f"{self.topic_prefix}/input_grid"
