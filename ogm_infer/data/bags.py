@@ -124,7 +124,9 @@ def ros_time(ts: Any, ns: int) -> Any:
 
 
 def header(ts: Any, ns: int, frame_id: str) -> Any:
-    return ts.types["std_msgs/msg/Header"](stamp=ros_time(ts, ns), frame_id=frame_id)
+    Header = ts.types["std_msgs/msg/Header"]
+    seq = {"seq": 0} if "seq" in Header.__dataclass_fields__ else {}   # ROS 1's headers count
+    return Header(stamp=ros_time(ts, ns), frame_id=frame_id, **seq)
 
 
 def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:

@@ -168,22 +168,33 @@ def test_transform_chains_interpolate_and_refuse_what_they_do_not_cover():
 def _write_bag(path, storage="sqlite3", frames=6, odom=True, extra_cloud=False):
     """A drive of ``frames`` scans at 10 Hz: the car drives along x at 5 m/s turning slowly;
     tf odom -> base_link and a static base_link -> lidar; an Odometry topic; scans of random
-    points; the tf starts one scan late so the first scan has no pose."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
+    points; the tf starts one scan late so the first scan has no pose. ``storage``: sqlite3 or
+    mcap (ROS 2), or ros1."""
+    from rosbags import rosbag1, rosbag2
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    if storage == "ros1":
+        ts = get_typestore(Stores.ROS1_NOETIC)
+        # Noetic's store lacks tf2_msgs; its one message is a list of transforms.
+        ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
+                                       "tf2_msgs/msg/TFMessage"))
+        writer, serialize = rosbag1.Writer(path), ts.serialize_ros1
+    else:
+        ts = TS
+        plugin = rosbag2.StoragePlugin.MCAP if storage == "mcap" else rosbag2.StoragePlugin.SQLITE3
+        writer, serialize = rosbag2.Writer(path, version=9, storage_plugin=plugin), ts.serialize_cdr
     scans, truth = [], []
     T_bl = matrix(np.array([0.5, 0.0, 1.8]), quaternion_from_rotation(np.eye(3)))
-    with Writer(path, version=9, storage_plugin=plugin) as w:
-        c_cloud = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=TS)
-        c_tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=TS)
-        c_st = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=TS)
-        c_od = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=TS) if odom else None
+    with writer as w:
+        c_cloud = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=ts)
+        c_tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts)
+        c_st = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
+        c_od = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts) if odom else None
         if extra_cloud:
-            w.add_connection("/other_points", "sensor_msgs/msg/PointCloud2", typestore=TS)
-        TF = TS.types["tf2_msgs/msg/TFMessage"]
-        w.write(c_st, 0, TS.serialize_cdr(TF(transforms=[
-            transform_stamped(TS, T_bl, "base_link", "lidar", 0)]), TF.__msgtype__))
+            w.add_connection("/other_points", "sensor_msgs/msg/PointCloud2", typestore=ts)
+        TF = ts.types["tf2_msgs/msg/TFMessage"]
+        w.write(c_st, 0, serialize(TF(transforms=[
+            transform_stamped(ts, T_bl, "base_link", "lidar", 0)]), TF.__msgtype__))
         for k in range(frames):
             ns = 1_000_000_000 + k * 100_000_000
             yaw = 0.05 * k
@@ -191,12 +202,12 @@ def _write_bag(path, storage="sqlite3", frames=6, odom=True, extra_cloud=False):
             T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
             T[:3, 3] = [0.5 * k, 0.02 * k * k, 0.0]
             if k >= 1:
-                w.write(c_tf, ns, TS.serialize_cdr(TF(transforms=[
-                    transform_stamped(TS, T, "odom", "base_link", ns)]), TF.__msgtype__))
+                w.write(c_tf, ns, serialize(TF(transforms=[
+                    transform_stamped(ts, T, "odom", "base_link", ns)]), TF.__msgtype__))
                 truth.append(T @ T_bl)
                 if c_od is not None:
-                    tr = transform_stamped(TS, T, "odom", "base_link", ns)
-                    g = TS.types
+                    tr = transform_stamped(ts, T, "odom", "base_link", ns)
+                    g = ts.types
                     msg = g["nav_msgs/msg/Odometry"](
                         header=tr.header, child_frame_id="base_link",
                         pose=g["geometry_msgs/msg/PoseWithCovariance"](
@@ -210,18 +221,19 @@ def _write_bag(path, storage="sqlite3", frames=6, odom=True, extra_cloud=False):
                                 linear=g["geometry_msgs/msg/Vector3"](x=5.0, y=0.0, z=0.0),
                                 angular=g["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.5)),
                             covariance=np.zeros(36)))
-                    w.write(c_od, ns, TS.serialize_cdr(msg, msg.__msgtype__))
+                    w.write(c_od, ns, serialize(msg, msg.__msgtype__))
             pts = np.concatenate([_xyz(200), RNG.random((200, 1))], axis=1).astype(np.float32)
             scans.append(pts)
-            cloud = pointcloud2(TS, pts, ns, "lidar")
-            w.write(c_cloud, ns + 1000, TS.serialize_cdr(cloud, cloud.__msgtype__))
+            cloud = pointcloud2(ts, pts, ns, "lidar")
+            w.write(c_cloud, ns + 1000, serialize(cloud, cloud.__msgtype__))
     return scans[1:], truth
 
 
-@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap", "ros1"])
 def test_a_drive_is_read_from_a_bag_with_poses_from_tf_or_odometry(tmp_path, storage):
-    scans, truth = _write_bag(tmp_path / "bag", storage)
-    with BagDrive(tmp_path / "bag") as d:
+    bag = tmp_path / ("drive.bag" if storage == "ros1" else "bag")
+    scans, truth = _write_bag(bag, storage)
+    with BagDrive(bag) as d:
         assert d.num_frames == 5 and d.skipped == {
             "no pose: odom -> base_link outside the time span of the transforms (no extrapolation)": 1}
         assert d.sensor_frame == "lidar" and d.cloud_topic == "/points"
@@ -231,7 +243,7 @@ def test_a_drive_is_read_from_a_bag_with_poses_from_tf_or_odometry(tmp_path, sto
             np.testing.assert_array_equal(d.scan(i), scans[i])
         assert d.recorded_setup().sensor_height is None
         assert "no frame 'base_footprint'" in d.recorded_setup().height_source
-    with BagDrive(tmp_path / "bag", BagTopics(odom_topic="/odom", tf_topic="/nothing")) as d:
+    with BagDrive(bag, BagTopics(odom_topic="/odom", tf_topic="/nothing")) as d:
         assert d.pose_source == "odometry /odom"
         np.testing.assert_allclose(d.poses_matrix(), np.stack(truth), atol=1e-12)
 
