@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ogm_infer.backends import SessionConfig, describe_graphs
+from ogm_infer.backends import SessionConfig, describe_graphs, fp32_only
 from ogm_infer.export_format import CHECKPOINT, ExportFormatError
 
 from .wrappers import step_wrappers_from_checkpoint
@@ -22,7 +22,10 @@ from .wrappers import step_wrappers_from_checkpoint
 class TorchBackend:
     """PyTorch eager on the checkpoint shipped in the export directory (``ogm-export`` copies it)."""
 
+    name = "torch"
+
     def __init__(self, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> None:
+        self.precision = fp32_only(self.name, cfg)
         ckpt = export_dir / CHECKPOINT
         if not ckpt.is_file():
             raise ExportFormatError(f"{ckpt}: the torch backend needs the checkpoint copied by ogm-export")

@@ -5,12 +5,21 @@ names, so :class:`ogm_infer.exported_model.ExportedModel` runs any of them witho
 which. onnxruntime is built in. Other backends register under the entry-point group
 :data:`ENTRY_POINT_GROUP` (``name = "module:Class"``), so that backends with heavy or optional
 dependencies live with those dependencies: the PyTorch backend (parity checks) is
-``ogm_export.torch_backend``, and the runtime never imports the torch side, not even lazily.
+``ogm_export.torch_backend``, and the runtime never imports the torch side, not even lazily;
+OpenVINO (``ogm_infer.openvino_backend``, extra ``openvino``) reads the same ONNX files.
+
+Precision is a run-time choice of the backend (:data:`PRECISIONS`); an int8 export is a different
+artifact (``ogm.precision`` in its metadata), and its unquantised parts run at the run-time
+precision. A backend refuses a precision it cannot run on this CPU with
+:class:`BackendUnavailable`; what it runs is its ``precision`` attribute, which answers and
+benchmarks report. ``"auto"`` (:func:`choose_backend`) picks backend and precision from the CPU's
+features.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import importlib.util
+from dataclasses import dataclass, replace
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Protocol
@@ -19,11 +28,15 @@ import numpy as np
 import onnxruntime as ort
 
 from .config_dict import DictConfig
+from .cpu_features import CpuFeatures
 from .errors import BackendUnavailable, ConfigError
 from .export_format import ExportFormatError
 
 ENTRY_POINT_GROUP = "ogm_infer.backends"
 BUILTIN = "onnxruntime"
+AUTO = "auto"
+# Run-time precisions; "auto" lets the backend run the fastest one this CPU has in hardware.
+PRECISIONS = ("fp32", "bf16", AUTO)
 
 _OPT_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -46,15 +59,23 @@ class SessionConfig(DictConfig):
     allow_spinning: bool = False
     graph_optimization: str = "all"   # "disable" | "basic" | "extended" | "all"
     warmup: bool = True
+    # None: fp32 on a named backend, "auto" when the backend is "auto" (see choose_backend).
+    precision: str | None = None
+    # Per-operator timings: onnxruntime's enable_profiling, OpenVINO's PERF_COUNT.
+    profile: bool = False
 
     def __post_init__(self) -> None:
         if self.intra_op_threads < 1 or self.inter_op_threads < 1:
             raise ConfigError("thread counts must be >= 1")
         if self.graph_optimization not in _OPT_LEVELS:
             raise ConfigError(f"unknown graph optimisation level {self.graph_optimization!r}")
+        if self.precision is not None and self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 class Backend(Protocol):
+    name: str                                   # the registered name ("onnxruntime", ...)
+    precision: str                              # what it runs: "fp32" | "bf16"
     props: dict[str, dict[str, str]]            # metadata_props per graph
     io: dict[str, tuple[list[str], list[str]]]  # (input names, output names) per graph
 
@@ -65,6 +86,34 @@ class BackendFactory(Protocol):
     def __call__(self, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> Backend: ...
 
 
+def fp32_only(backend: str, cfg: SessionConfig) -> str:
+    """The precision of a backend that runs fp32 only: "fp32", or BackendUnavailable for bf16."""
+    if cfg.precision == "bf16":
+        raise BackendUnavailable(f"the {backend} backend runs fp32 only; bf16 needs the openvino "
+                                 f"backend on a CPU with AMX or AVX-512 BF16")
+    return "fp32"
+
+
+def choose_backend(precision: str | None, cpu: CpuFeatures,
+                   installed: set[str]) -> tuple[str, str]:
+    """``(backend, precision)`` for ``backend="auto"``.
+
+    bf16 only where the CPU has it in hardware (``amx_bf16`` / ``avx512_bf16``) and OpenVINO is
+    installed: there OpenVINO bf16 is the fastest (issue 16: 19.2 ms per paper-size step against
+    28.9 ms for onnxruntime fp32, 2 threads, AMX). Everywhere else, and whenever fp32 is asked
+    for, onnxruntime fp32: on AMX it beat OpenVINO f32 (35.3 ms), and on this project's AVX-512
+    machines without VNNI or BF16 it beat it too (``scripts/bench_runtime.py``).
+    """
+    precision = AUTO if precision is None else precision
+    if precision in ("bf16", AUTO) and cpu.native_bf16 and "openvino" in installed:
+        return "openvino", "bf16"
+    if precision == "bf16":
+        why = ("the openvino backend is not installed (pip install 'ogm-infer[openvino]')"
+               if cpu.native_bf16 else f"this CPU has no bf16 arithmetic ({cpu.describe()})")
+        raise BackendUnavailable(f"backend auto cannot run bf16: {why}")
+    return BUILTIN, "fp32"
+
+
 def session_options(cfg: SessionConfig) -> ort.SessionOptions:
     so = ort.SessionOptions()
     so.intra_op_num_threads = cfg.intra_op_threads
@@ -72,6 +121,7 @@ def session_options(cfg: SessionConfig) -> ort.SessionOptions:
     so.execution_mode = (ort.ExecutionMode.ORT_PARALLEL if cfg.inter_op_threads > 1
                          else ort.ExecutionMode.ORT_SEQUENTIAL)
     so.graph_optimization_level = _OPT_LEVELS[cfg.graph_optimization]
+    so.enable_profiling = cfg.profile
     flag = "1" if cfg.allow_spinning else "0"
     so.add_session_config_entry("session.intra_op.allow_spinning", flag)
     so.add_session_config_entry("session.inter_op.allow_spinning", flag)
@@ -105,7 +155,11 @@ def _describe(sess: ort.InferenceSession) -> tuple[dict[str, str], tuple[list[st
 
 
 class OnnxRuntimeBackend:
+    name = BUILTIN
+
     def __init__(self, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> None:
+        # onnxruntime's CPU provider has no bf16 kernels on x86.
+        self.precision = fp32_only(self.name, cfg)
         so = session_options(cfg)
         self.sessions = {g: open_session(export_dir / f"{g}.onnx", so) for g in graphs}
         self.props, self.io = {}, {}
@@ -124,12 +178,27 @@ def registered_backends() -> dict[str, str]:
     return {BUILTIN: f"{__name__}:OnnxRuntimeBackend", **found}
 
 
-def make_backend(name: str, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> Backend:
+def _openvino_installed() -> bool:
+    """Whether the openvino backend is registered and its library importable, without importing
+    either (``auto`` must not load libraries it then does not use)."""
+    registered = any(ep.name == "openvino" for ep in entry_points(group=ENTRY_POINT_GROUP))
+    return registered and importlib.util.find_spec("openvino") is not None
+
+
+def make_backend(name: str, export_dir: Path, graphs: list[str], cfg: SessionConfig,
+                 cpu: CpuFeatures | None = None) -> Backend:
+    """The backend ``name`` (or ``"auto"``, chosen from ``cpu``, default this machine's) over
+    ``graphs`` of ``export_dir``."""
+    if name == AUTO:
+        installed = {BUILTIN} | ({"openvino"} if _openvino_installed() else set())
+        name, precision = choose_backend(cfg.precision, cpu or CpuFeatures.detect(), installed)
+        cfg = replace(cfg, precision=precision)
     if name == BUILTIN:
         return OnnxRuntimeBackend(export_dir, graphs, cfg)
     eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
     if name not in eps:
-        raise ConfigError(f"unknown backend {name!r}; installed: {sorted(registered_backends())}")
+        raise ConfigError(f"unknown backend {name!r}; known: "
+                          f"{sorted(registered_backends()) + [AUTO]}")
     try:
         factory: BackendFactory = eps[name].load()
     except ImportError as e:

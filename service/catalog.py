@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ogm_infer import predictor as rt
+from ogm_infer.backends import SessionConfig
 from ogm_infer.exported_model import resolve_export_dir
 
 from .codec import Scan
@@ -47,6 +48,7 @@ class ModelEntry:
 
     def kserve_metadata(self) -> dict[str, Any]:
         m = self.prototype.model.metadata
+        backend = self.prototype.model.backend
         H, W = m.grid_spec.shape
         outputs = [{"name": "probs", "datatype": "FP32", "shape": [m.tau_p, H, W]},
                    {"name": "no_evidence", "datatype": "BOOL", "shape": [H, W]},
@@ -54,7 +56,7 @@ class ModelEntry:
         if m.is_diff:
             outputs.append({"name": "compensation", "datatype": "FP32", "shape": [m.tau_p, H, W]})
         return {
-            "name": self.name, "versions": [self.version], "platform": "onnxruntime_onnx",
+            "name": self.name, "versions": [self.version], "platform": f"{backend.name}_onnx",
             "inputs": [{"name": "points", "datatype": "FP32", "shape": [-1, 4]},
                        {"name": "pose", "datatype": "FP64", "shape": [3]},
                        {"name": "timestamp", "datatype": "FP64", "shape": [1]}],
@@ -64,7 +66,10 @@ class ModelEntry:
                            "dt": m.dt, "grid_spec": m.grid_spec.to_dict(),
                            "preprocess": m.preprocess, "modes": list(rt.MODES),
                            "calibration": None if m.calibration is None else m.calibration.to_dict(),
-                           "package_version": m.package_version},
+                           "package_version": m.package_version,
+                           # int8 is the export's (precision), bf16 a run-time choice (backend).
+                           "precision": m.precision, "backend": backend.name,
+                           "backend_precision": backend.precision},
         }
 
 
@@ -73,6 +78,7 @@ class ModelCatalog:
         self._sources = settings.models or (ModelSource(DEFAULT_NAME, ""),)
         self._threads = settings.threads
         self._backend = settings.backend
+        self._precision = settings.precision
         self._entries: dict[str, ModelEntry] = {}
 
     @property
@@ -91,8 +97,9 @@ class ModelCatalog:
         entries = {}
         for src in self._sources:
             path = resolve_export_dir(src.path or None)
-            proto = rt.StreamingPredictor.from_export_dir(str(path), threads=self._threads,
-                                                          backend=self._backend)
+            session = SessionConfig(intra_op_threads=self._threads, precision=self._precision)
+            proto = rt.StreamingPredictor.from_export_dir(str(path), backend=self._backend,
+                                                          session=session)
             entries[src.name] = ModelEntry(src.name, path, proto)
         self._entries = entries
 

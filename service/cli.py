@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from ogm_infer.errors import BackendUnavailable
+
 from .settings import MODES, ModelSource, ServiceSettings, SettingsError
 
 log = logging.getLogger("ogm_service")
@@ -32,7 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "model shipped with ogm_infer)")
     p.add_argument("--mode", dest="default_mode", choices=MODES,
                    help="default stream mode (default exact)")
-    p.add_argument("--backend", help="runtime backend (default onnxruntime)")
+    p.add_argument("--backend", help="runtime backend: onnxruntime (default), openvino, or auto "
+                                     "(chosen from the CPU's features)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "auto"),
+                   help="run-time precision (default fp32; auto with --backend auto)")
     p.add_argument("--threads", type=int, help="onnxruntime threads per stream (default 1)")
     p.add_argument("--workers", type=int, help="inference threads (default 2)")
     p.add_argument("--max-queue", type=int, help="scans waiting over all streams before 503")
@@ -85,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     catalog = ModelCatalog(settings)
     try:
         catalog.load()
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, BackendUnavailable) as e:
         print(f"ogm-serve: cannot load the model: {e}", file=sys.stderr)
         return 2
     # One process: streams and their recurrent state live in memory, so uvicorn workers > 1

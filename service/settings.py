@@ -43,6 +43,8 @@ class ServiceSettings:
     models: tuple[ModelSource, ...] = ()
     default_mode: str = "exact"
     backend: str = "onnxruntime"
+    # Run-time precision: None = fp32 (auto with backend "auto"); "fp32" | "bf16" | "auto".
+    precision: str | None = None
     # onnxruntime intra-op threads of each stream's predictor.
     threads: int = 1
     # Threads running inference; at most this many streams compute at once.

@@ -77,6 +77,8 @@ def test_real_drive_without_torch_writes_metrics_and_pictures(export_dir, kitti_
     # Over all visible cells persistence is good one step ahead and worse ten steps ahead.
     per_step = cmp["all"]["tp"]["persistence_per_step"]
     assert per_step[0] > 60.0 and per_step[0] > per_step[-1]
+    assert (doc["backend"]["name"], doc["backend"]["precision"]) == ("onnxruntime", "fp32")
+    assert doc["model"]["precision"] == "fp32" and doc["backend"]["cpu"]["model"]
     lat = doc["latency_ms"]
     assert lat["total"]["n"] == doc["forecasts"] and 0 < lat["total"]["median"] <= lat["total"]["p95"]
 
@@ -141,6 +143,10 @@ def test_bad_arguments_are_refused_with_a_clear_message(export_dir, kitti_root, 
     assert main(["--drive", str(_drive_dir(kitti_root)), "--model-dir", str(tmp_path),
                  "--out", str(tmp_path / "o")]) == 2
     assert "manifest.json" in capsys.readouterr().err
+    assert main(["--drive", str(_drive_dir(kitti_root)), "--backend", "tensorrt", *base]) == 2
+    assert "unknown backend 'tensorrt'" in capsys.readouterr().err
+    assert main(["--drive", str(_drive_dir(kitti_root)), "--precision", "bf16", *base]) == 2
+    assert "runs fp32 only" in capsys.readouterr().err
 
 
 def test_error_colours_follow_figure_6():

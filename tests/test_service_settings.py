@@ -30,6 +30,9 @@ def test_environment_then_flags(tmp_path):
     assert (s.port, s.max_streams, s.token) == (9200, 5, "from-file")
     assert s.models == (ModelSource("b", "/m/three"),)
     assert s.redacted()["token"] == "***"
+    s = settings_from(["--backend", "openvino", "--precision", "bf16"], {"OGM_PRECISION": "fp32"})
+    assert (s.backend, s.precision) == ("openvino", "bf16")
+    assert settings_from([], {"OGM_BACKEND": "auto", "OGM_PRECISION": "auto"}).precision == "auto"
 
 
 @pytest.mark.parametrize("env,flags,message", [

@@ -45,7 +45,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ..config_dict import DictConfig
-from ..errors import InputError
+from ..backends import SessionConfig
+from ..cpu_features import CpuFeatures
+from ..errors import BackendUnavailable, ConfigError, InputError
 from .baselines import persistence
 from .forecast_images import ForecastImageError, ForecastPicture, write_forecast_images
 from ..data.kitti import KittiDrive, KittiFormatError, find_drives
@@ -76,6 +78,8 @@ class PredictConfig(DictConfig):
     images: int = 3                  # forecast pictures, evenly spaced over the scored t0s
     gif: bool = False
     threads: int = 1
+    backend: str = "onnxruntime"
+    precision: str | None = None     # None: fp32 (auto with backend "auto")
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -272,7 +276,11 @@ def report(run: Replay, drive: KittiDrive, source: str, predictor: StreamingPred
                   "frames_in_drive": drive.num_frames, "frames_replayed": run.frames},
         "model": {"export_dir": str(predictor.model.export_dir), "kind": md.model_kind,
                   "features": md.features, "feedback": md.feedback, "tau_i": md.tau_i,
-                  "tau_p": md.tau_p, "dt": md.dt, "grid_spec": md.grid_spec.to_dict()},
+                  "tau_p": md.tau_p, "dt": md.dt, "grid_spec": md.grid_spec.to_dict(),
+                  "precision": md.precision},
+        "backend": {"name": predictor.model.backend.name,
+                    "precision": predictor.model.backend.precision,
+                    "cpu": CpuFeatures.detect().to_dict()},
         "config": config.to_dict(),
         "forecasts": run.forecasts,
         "scored_forecasts": len(run.scored),
@@ -375,21 +383,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="simulated drive's seed (default %(default)s)")
     p.add_argument("--images", type=int, default=3, help="forecast pictures (default %(default)s)")
     p.add_argument("--gif", action="store_true", help="also an animated GIF per picture (Pillow)")
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=int, default=1, help="backend intra-op threads")
+    p.add_argument("--backend", default="onnxruntime",
+                   help="onnxruntime (default), openvino, or auto (chosen from the CPU's features)")
+    p.add_argument("--precision", choices=("fp32", "bf16", "auto"),
+                   help="run-time precision (default fp32; auto with --backend auto)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     config = PredictConfig(mode=args.mode, frames=args.frames, seed=args.seed, images=args.images,
-                           gif=args.gif, threads=args.threads, progress=not args.no_progress)
+                           gif=args.gif, threads=args.threads, backend=args.backend,
+                           precision=args.precision, progress=not args.no_progress)
     out_dir: Path = args.out
     if out_dir.exists() and not out_dir.is_dir():
         raise PredictError(f"{out_dir}: --out exists and is not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     # Load the model first: a missing model must fail before minutes of simulation.
-    predictor = StreamingPredictor.from_export_dir(args.model_dir, mode=config.mode,
-                                                   threads=config.threads)
+    predictor = StreamingPredictor.from_export_dir(
+        args.model_dir, mode=config.mode, backend=config.backend,
+        session=SessionConfig(intra_op_threads=config.threads, precision=config.precision))
     if args.kitti_root is not None:
         if args.drive is None:
             raise PredictError("--kitti-root needs --drive NUMBER")
@@ -421,8 +435,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return run(args)
-    except (PredictError, KittiFormatError, ExportFormatError, ConfigMismatch,
-            ForecastImageError) as e:
+    except (PredictError, KittiFormatError, ExportFormatError, ConfigMismatch, ConfigError,
+            BackendUnavailable, ForecastImageError) as e:
         print(f"ogm-predict: error: {e}", file=sys.stderr)
         return 2
 
