@@ -1,49 +1,59 @@
-"""Runtime benchmark: per-step latency (PyTorch eager vs onnxruntime, same threads), per-scan
-latency of both state modes on real KITTI scans (grid building and features included), and
-peak RSS per stream. Prints figures; not a test.
+"""Runtime benchmark: one table from one run. Per size x backend/precision: per-step latency
+(p50/p95 wall, CPU), achieved GFLOP/s (FLOPs counted from the graphs), the ratio to PyTorch
+eager at the same thread count, per-scan latency of both state modes on real KITTI scans (grid
+building, warps, features and every step counted), peak RSS; the roofline of the same backend
+and precision beside it. Prints figures; not a test.
 
-    python scripts/bench_runtime.py [--sizes paper,reduced,default] [--threads 2] [--scans 30]
+    python scripts/bench_runtime.py [--sizes paper,reduced] [--threads 2] [--scans 10]
+        [--configs onnxruntime:fp32,openvino:fp32,openvino:bf16,onnxruntime:int8,openvino:int8]
 
-``paper`` is a Diff.2 Ext2 network at the paper's sizes (256 x 256 grid, ``ModelConfig()``
-widths) with random weights (latency does not depend on the weights), ``reduced`` the same
-widths on a 128 x 128 grid of 0.4 m (the same area); ``default`` is the export
-shipped in ``ogm_infer/default_model`` (skipped with a note while none ships). ``--export DIR``
-adds any other export directory. Other processes on the machine move these figures: run it on
-a quiet machine and read medians.
+``paper`` is a Diff.2 Ext2 network at the paper's sizes (256 x 256 grid of 0.2 m,
+``ModelConfig()`` widths), ``reduced`` the same widths on a 128 x 128 grid of 0.4 m (the
+real-time profile, the same 51.2 m area); both with random weights (latency does not depend on
+the weights). int8 is ``ogm_export.quantize`` of that export (Core RNN convolutions, calibrated
+on real-sample segments of its grid spec). A configuration the backend refuses on this CPU gets
+a line saying why. Every line names the CPU features and the load average when it finished:
+other processes on the machine move wall-clock figures; CPU times move less.
 """
 
 from __future__ import annotations
 
 import os
 
-# Neither side spins: onnxruntime sessions run with allow_spinning=0, and OpenMP (PyTorch's
-# intra-op pool) must be told before torch loads. Busy-waiting threads on a shared 2-core machine
-# made PyTorch steps swing between 20 and 600 ms.
+# Neither side spins: backends run without spinning, and OpenMP (PyTorch's intra-op pool) must be
+# told before torch loads. Busy-waiting threads on a shared 2-core machine made PyTorch steps
+# swing between 20 and 600 ms.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
+import shlex  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
-from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.backends import SessionConfig  # noqa: E402
-from ogm_infer.export_format import MANIFEST  # noqa: E402
-from ogm_infer.exported_model import DEFAULT_MODEL_DIR, ExportedModel  # noqa: E402
-from ogm_infer.predictor import StreamConfig, StreamingPredictor, push_batch  # noqa: E402
+from ogm_infer.cpu_features import CpuFeatures  # noqa: E402
+from ogm_infer.data.kitti import KittiDrive  # noqa: E402
+from ogm_infer.errors import BackendUnavailable  # noqa: E402
+from ogm_infer.exported_model import ExportedModel  # noqa: E402
+from ogm_infer.predictor import StreamConfig, StreamingPredictor  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+SIZES = {"paper": (256, "256x256 @ 0.2 m"), "reduced": (128, "128x128 @ 0.4 m")}
+DEFAULT_CONFIGS = ("onnxruntime:fp32,openvino:fp32,openvino:bf16,onnxruntime:int8,"
+                   "openvino:int8")
 
 
 def random_export(tmp: Path, name: str, rows: int) -> Path:
     """A Diff.2 Ext2 export with the paper's widths on a ``rows x rows`` grid over the paper's
     51.2 m x 51.2 m area, random weights."""
     import torch
+
     from ogm_export.export import export_checkpoint
     from ogm_infer.features import FarnebackParams
     from ogm_infer.geometry import GridSpec
@@ -61,159 +71,227 @@ def random_export(tmp: Path, name: str, rows: int) -> Path:
     return export_checkpoint(ckpt, tmp / name)
 
 
-def _stats(ms: list[float]) -> str:
-    a = np.asarray(ms)
-    return f"median {np.median(a):7.1f} ms  p95 {np.percentile(a, 95):7.1f} ms  (n={len(a)})"
+def int8_export(tmp: Path, src: Path, drive_dir: Path) -> Path:
+    """``ogm_export.quantize`` of ``src``, calibrated on two real-sample segments of its spec."""
+    from ogm_export.quantize import quantize_export
+    from ogm_infer.data.segments import build_dataset
+
+    md = ExportedModel.load(src, session=SessionConfig(warmup=False)).metadata
+    data = tmp / f"{src.name}_calib"
+    build_dataset([drive_dir], data, md.grid_spec, md.preprocess, {"kind": "kitti"},
+                  stride=40, progress=False)
+    return quantize_export(src, tmp / f"{src.name}_int8", data)
 
 
-def step_latency(export_dir: Path, threads: int, reps: int) -> dict[str, tuple[float, float]]:
-    """Median wall-clock and process-CPU ms of one model step at batch 1 (all graphs of the
-    model), per backend."""
-    out = {}
-    for backend in ("torch", "onnxruntime"):
-        m = ExportedModel.load(export_dir, backend=backend,
-                               session=SessionConfig(intra_op_threads=threads))
-        h, w = m.spec.shape
-        rng = np.random.default_rng(0)
-        x = (rng.random((1, h, w)) > 0.9).astype(np.float32)
-        f = None if m.metadata.features == "none" else rng.random((1, 2, h, w)).astype(np.float32)
-        state = m.zero_state(1)
-        for _ in range(5):
-            state = m.step(x, f, state).state
-        wall, cpu = [], []
-        for _ in range(reps):
-            t, c = time.perf_counter(), time.process_time()
-            state = m.step(x, f, state).state
-            wall.append((time.perf_counter() - t) * 1e3)
-            cpu.append((time.process_time() - c) * 1e3)
-        out[backend] = (float(np.median(wall)), float(np.median(cpu)))
-    return out
+@dataclass
+class Timing:
+    wall: list[float]
+    cpu: list[float]
+
+    def p(self, q: float) -> float:
+        return float(np.percentile(self.wall, q))
+
+    @property
+    def cpu50(self) -> float:
+        return float(np.median(self.cpu))
 
 
-def scan_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int,
-                 scans: int) -> tuple[list[float], list[float]]:
-    """Wall-clock and process CPU ms per push of a real scan once the stream is warm (forecast
-    every scan). CPU time is what other processes on a shared machine cannot inflate."""
-    p = StreamingPredictor.from_export_dir(str(export_dir), threads=threads,
-                                           config=StreamConfig(mode=mode))
-    poses, ts = drive.poses(), drive.timestamps
-    tau_i = p.model.metadata.tau_i
-    n = min(drive.num_frames, tau_i + scans)
-    data = [drive.scan(i) for i in range(n)]
+def _timed(fn, reps: int) -> Timing:
     wall, cpu = [], []
-    for i in tqdm(range(n), desc=f"{mode} scans", leave=False):
+    for _ in range(reps):
         t, c = time.perf_counter(), time.process_time()
-        r = p.push(data[i], poses[i], ts[i])
-        if r.forecast is not None:
+        fn()
+        wall.append((time.perf_counter() - t) * 1e3)
+        cpu.append((time.process_time() - c) * 1e3)
+    return Timing(wall, cpu)
+
+
+def step_timing(model: ExportedModel, reps: int) -> Timing:
+    """One model step (every graph) at batch 1, state carried."""
+    h, w = model.spec.shape
+    rng = np.random.default_rng(0)
+    x = (rng.random((1, h, w)) > 0.97).astype(np.float32)
+    f = None if model.metadata.features == "none" else \
+        (0.1 * rng.standard_normal((1, 2, h, w))).astype(np.float32)
+    box = [model.zero_state(1)]
+
+    def step() -> None:
+        box[0] = model.step(x, f, box[0]).state
+
+    for _ in range(3):
+        step()
+    return _timed(step, reps)
+
+
+def scan_timing(model: ExportedModel, scans: list, poses, ts, mode: str) -> Timing:
+    """Per push of a real scan once the stream is warm (a forecast every scan)."""
+    p = StreamingPredictor(model, StreamConfig(mode=mode))
+    tau_i = model.metadata.tau_i
+    wall, cpu = [], []
+    for i in range(len(scans)):
+        t, c = time.perf_counter(), time.process_time()
+        r = p.push(scans[i], poses[i], ts[i])
+        if i >= tau_i - 1:
+            assert r.forecast is not None
             wall.append((time.perf_counter() - t) * 1e3)
             cpu.append((time.process_time() - c) * 1e3)
-    return wall, cpu
-
-
-def batch_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int, streams: int,
-                  scans: int) -> list[float]:
-    """ms per scan and stream when ``streams`` streams push together through push_batch."""
-    base = StreamingPredictor.from_export_dir(str(export_dir), threads=threads,
-                                              config=StreamConfig(mode=mode))
-    group = [base] + [base.new_stream() for _ in range(streams - 1)]
-    poses, ts = drive.poses(), drive.timestamps
-    n = min(drive.num_frames, base.model.metadata.tau_i + scans)
-    data = [drive.scan(i) for i in range(n)]
-    times = []
-    for i in tqdm(range(n), desc=f"{mode} batch of {streams}", leave=False):
-        t = time.perf_counter()
-        res = push_batch([(s, data[i], poses[i], ts[i]) for s in group])
-        if res[0].forecast is not None:
-            times.append((time.perf_counter() - t) * 1e3 / streams)
-    return times
+    return Timing(wall, cpu)
 
 
 RSS_SCRIPT = """
 import sys
+from ogm_infer.backends import SessionConfig
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
-def status(key):  # VmHWM / VmRSS of this process; ru_maxrss would include the parent's (fork)
-    for line in open("/proc/self/status"):
-        if line.startswith(key):
-            return float(line.split()[1]) / 1024.0
-
-export_dir, root, mode, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+export_dir, root, backend, precision, threads = sys.argv[1:6]
 drive = KittiDrive.open(root, "2011_09_26", "0013")
 poses, ts = drive.poses(), drive.timestamps
-scans = [drive.scan(i) for i in range(12)]
-base = StreamingPredictor.from_export_dir(export_dir, threads=1, config=StreamConfig(mode=mode))
-streams = [base] + [base.new_stream() for _ in range(n - 1)]
-rss = []
-for s in streams:
-    for i, scan in enumerate(scans):
-        s.push(scan, poses[i], ts[i])
-    rss.append(status("VmRSS"))
+p = StreamingPredictor.from_export_dir(export_dir, backend=backend, config=StreamConfig(
+    mode="exact"), session=SessionConfig(intra_op_threads=int(threads), precision=precision))
+for i in range(11):
+    p.push(drive.scan(i), poses[i], ts[i])
 assert "torch" not in sys.modules
-print(status("VmHWM"), rss[0], (rss[-1] - rss[0]) / max(1, n - 1))
+for line in open("/proc/self/status"):   # ru_maxrss would include the parent's (fork)
+    if line.startswith("VmHWM"):
+        print(float(line.split()[1]) / 1024.0)
 """
 
 
-def rss_mb(export_dir: Path, root: Path, mode: str, streams: int) -> tuple[float, float, float]:
-    """(peak RSS, RSS with one warm stream, RSS added per further warm stream), MB, in a fresh
-    runtime-only process."""
-    r = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(export_dir), str(root), mode,
-                        str(streams)], capture_output=True, text=True, check=True)
-    peak, one, per = (float(v) for v in r.stdout.split()[-3:])
-    return peak, one, per
+def peak_rss_mb(export_dir: Path, root: Path, backend: str, precision: str, threads: int) -> float:
+    """Peak RSS of a fresh runtime-only process with one warm exact-mode stream, MB."""
+    r = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(export_dir), str(root), backend,
+                        precision, str(threads)], capture_output=True, text=True, check=True)
+    return float(r.stdout.split()[-1])
+
+
+def roofline_lines(export_dir: Path, backend: str, precision: str, threads: int,
+                   step_ms: dict[str, float]) -> list[str]:
+    """The roofline of one backend/precision on one export, and each graph against it."""
+    from ogm_export.graph_cost import conv_shapes, graph_cost
+    from ogm_export.roofline import add_bandwidth, conv_rate, copy_bandwidth, matmul_rate
+
+    s = SessionConfig(intra_op_threads=threads, precision=precision, warmup=False)
+    mm = matmul_rate(1024, backend, s)
+    bw = add_bandwidth(64, backend, s)
+    cp = copy_bandwidth()
+    lines = [f"  roofline {backend} {precision}: dense MatMul 1024^3 {mm.per_s / 1e9:.0f} GFLOP/s; "
+             f"elementwise Add {bw.per_s / 1e9:.1f} GB/s; memcpy 1 core {cp.per_s / 1e9:.1f} GB/s"]
+    for g, ms in step_ms.items():
+        path = export_dir / f"{g}.onnx"
+        cost = graph_cost(path)
+        bound_ms = 0.0
+        for shape, flops in conv_shapes(path):
+            r = conv_rate(shape, backend, s)
+            t = flops / r.per_s * 1e3
+            bound_ms += t
+            lines.append(f"    {g}: {shape.label:36s} {r.per_s / 1e9:6.1f} GFLOP/s alone, "
+                         f"{flops / 1e9:.2f} GFLOP in the graph = {t:5.1f} ms")
+        other = cost.bytes - sum(n.bytes for n in cost.nodes if n.op_type in ("Conv", "ConvTranspose"))
+        mem_ms = other / bw.per_s * 1e3
+        lines.append(f"    {g}: {cost.flops / 1e9:.2f} GFLOP, {cost.bytes / 1e6:.0f} MB if unfused; "
+                     f"measured {ms:.1f} ms = {cost.flops / ms / 1e6:.0f} GFLOP/s; convolutions "
+                     f"alone {bound_ms:.1f} ms + non-conv bytes at Add bandwidth {mem_ms:.1f} ms "
+                     f"= {bound_ms + mem_ms:.1f} ms")
+    return lines
+
+
+def graph_ms(model: ExportedModel, reps: int) -> dict[str, float]:
+    """Median wall ms of each graph alone at batch 1 (the roofline's comparison)."""
+    h, w = model.spec.shape
+    rng = np.random.default_rng(1)
+    out = {}
+    for g in model.metadata.graphs:
+        feeds = {}
+        for name in g.inputs:
+            if name in g.state_names:
+                shape = (1, *g.state_shapes[g.state_names.index(name)])
+            else:
+                shape = (1, 2 if name == "features" else 1, h, w)
+            feeds[name] = (0.3 * rng.standard_normal(shape)).astype(np.float32)
+        for _ in range(2):
+            model.backend.run(g.name, feeds)
+        out[g.name] = float(np.median(_timed(lambda: model.backend.run(g.name, feeds), reps).wall))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="paper,reduced,default")
-    ap.add_argument("--export", type=Path, action="append", default=[])
+    ap.add_argument("--sizes", default="paper,reduced")
+    ap.add_argument("--configs", default=DEFAULT_CONFIGS, help="backend:precision, comma-separated; "
+                    "precision int8 runs the int8 export at the backend's fp32")
     ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--steps", type=int, default=20, help="timed steps per backend")
-    ap.add_argument("--scans", type=int, default=30, help="timed scans per mode")
-    ap.add_argument("--streams", type=int, default=4, help="streams for the RSS-per-stream figure")
+    ap.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
+    ap.add_argument("--scans", type=int, default=10, help="timed scans per mode")
+    ap.add_argument("--no-roofline", action="store_true")
     a = ap.parse_args(argv)
 
+    cpu = CpuFeatures.detect()
+    feat = " ".join(cpu.flags) or "-"
     drive = KittiDrive.open(a.kitti_root, "2011_09_26", "0013")
+    poses, ts = drive.poses(), drive.timestamps
+    scans = [drive.scan(i) for i in range(min(drive.num_frames, 10 + a.scans - 1))]
+    command = "python scripts/bench_runtime.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
+    print(f"{command}\n{cpu.describe()}, {a.threads} threads, batch 1, load average at start "
+          f"{os.getloadavg()[0]:.2f}")
+    rows, notes, roof = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
-        targets: list[tuple[str, Path]] = []
         for size in a.sizes.split(","):
-            if size == "paper":
-                targets.append(("paper (Diff.2 Ext2, 256x256 x 0.2 m, random weights)",
-                                random_export(Path(tmp), "paper", 256)))
-            elif size == "reduced":
-                targets.append(("reduced (Diff.2 Ext2 paper widths, 128x128 x 0.4 m, random weights)",
-                                random_export(Path(tmp), "reduced", 128)))
-            elif size == "default":
-                if (DEFAULT_MODEL_DIR / MANIFEST).is_file():
-                    targets.append(("deployed default", DEFAULT_MODEL_DIR))
+            rows_n, label = SIZES[size]
+            fp32_dir = random_export(Path(tmp), size, rows_n)
+            int8_dir = None
+            torch_model = ExportedModel.load(fp32_dir, backend="torch",
+                                             session=SessionConfig(intra_op_threads=a.threads))
+            torch_step = step_timing(torch_model, a.steps)
+            del torch_model
+            from ogm_export.graph_cost import graph_cost
+            step_flops = sum(graph_cost(fp32_dir / f"{g}.onnx").flops for g in ("diff_learner", "classifier"))
+            rows.append(f"| {label} | PyTorch eager fp32 | {torch_step.p(50):.1f} / {torch_step.p(95):.1f} "
+                        f"| {torch_step.cpu50:.0f} | {step_flops / torch_step.p(50) / 1e6:.0f} | 1.00 "
+                        f"| - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
+            for cfg in a.configs.split(","):
+                backend, precision = cfg.split(":")
+                if precision == "int8":
+                    if int8_dir is None:
+                        int8_dir = int8_export(Path(tmp), fp32_dir, drive.path)
+                    d, run_precision = int8_dir, "fp32"
                 else:
-                    print(f"note: no shipped default model in {DEFAULT_MODEL_DIR}; skipped")
-            else:
-                ap.error(f"unknown size {size!r}")
-        targets += [(str(d), d) for d in a.export]
-        for name, d in targets:
-            md = ExportedModel.load(d, session=SessionConfig(warmup=False)).metadata
-            cfg = md.model_config
-            print(f"\n== {name}: {md.model_kind}/{md.features} {md.grid_spec.rows}x{md.grid_spec.cols}, "
-                  f"core {cfg.get('core_channels')}x{cfg.get('core_layers')}, "
-                  f"threads {a.threads} (intra-op = torch.set_num_threads)")
-            st = step_latency(d, a.threads, a.steps)
-            (tw, tc), (ow, oc) = st["torch"], st["onnxruntime"]
-            print(f"per step, batch 1: PyTorch eager {tw:.1f} ms (CPU {tc:.0f}), onnxruntime "
-                  f"{ow:.1f} ms (CPU {oc:.0f}); onnxruntime/PyTorch {ow / tw:.2f} wall, "
-                  f"{oc / tc:.2f} CPU")
-            for mode in ("exact", "incremental"):
-                wall, cpu = scan_latency(d, drive, mode, a.threads, a.scans)
-                print(f"per scan, {mode:11s}: {_stats(wall)}; CPU {np.median(cpu):.0f} ms "
-                      f"(all threads)")
-            for mode in ("exact", "incremental"):
-                ms = batch_latency(d, drive, mode, a.threads, a.streams, max(3, a.scans // 3))
-                print(f"per scan and stream, {a.streams} streams in push_batch, {mode}: {_stats(ms)}")
-            for mode in ("exact", "incremental"):
-                peak, one, per = rss_mb(d, a.kitti_root, mode, a.streams)
-                print(f"memory, {mode:11s}: RSS with 1 warm stream {one:.0f} MB, +{per:.1f} MB per "
-                      f"further stream, peak {peak:.0f} MB with {a.streams} streams")
+                    d, run_precision = fp32_dir, precision
+                try:
+                    m = ExportedModel.load(d, backend=backend, session=SessionConfig(
+                        intra_op_threads=a.threads, precision=run_precision))
+                except BackendUnavailable as e:
+                    notes.append(f"{label}, {backend} {precision}: not run: {e}")
+                    continue
+                st = step_timing(m, a.steps)
+                ex = scan_timing(m, scans, poses, ts, "exact")
+                inc = scan_timing(m, scans, poses, ts, "incremental")
+                rss = peak_rss_mb(d, a.kitti_root, backend, run_precision, a.threads)
+                rows.append(
+                    f"| {label} | {backend} {precision} | {st.p(50):.1f} / {st.p(95):.1f} | {st.cpu50:.0f} "
+                    f"| {step_flops / st.p(50) / 1e6:.0f} | {st.p(50) / torch_step.p(50):.2f} "
+                    f"| {ex.p(50):.0f} / {ex.p(95):.0f} (CPU {ex.cpu50:.0f}) "
+                    f"| {inc.p(50):.0f} / {inc.p(95):.0f} (CPU {inc.cpu50:.0f}) | {rss:.0f} "
+                    f"| {feat} | {os.getloadavg()[0]:.1f} |")
+                if not a.no_roofline and precision != "int8":
+                    roof.append(f"{label}, {backend} {precision} (load average "
+                                f"{os.getloadavg()[0]:.1f}):")
+                    roof += roofline_lines(d, backend, run_precision, a.threads, graph_ms(m, a.steps))
+                del m
+    print("\n| grid | backend, precision | per step p50 / p95 ms | step CPU ms | GFLOP/s "
+          "| / PyTorch | per scan exact p50 / p95 ms | per scan incremental p50 / p95 ms "
+          "| peak RSS MB | CPU features | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
+    print("streaming mode: not in the runtime yet (the streaming issue); int8 rows compare with "
+          "PyTorch fp32; GFLOP/s = FLOPs counted from the graphs / p50 wall.")
+    for n in notes:
+        print(n)
+    if roof:
+        print("\nRoofline (each kernel alone, same backend, precision and threads):")
+        print("\n".join(roof))
+    print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
     return 0
 
 
