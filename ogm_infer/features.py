@@ -44,8 +44,12 @@ def two_channel_difference(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
     """Channel 0: positive part of ``curr - prev`` (cells becoming occupied); channel 1: magnitude
     of its negative part (cells becoming free)."""
     _check_pair(prev, curr)
-    d = curr.astype(np.float32) - prev.astype(np.float32)
-    return np.stack([np.maximum(d, 0.0), np.maximum(-d, 0.0)])
+    # In place in the output: three passes over memory instead of seven, the same arithmetic.
+    out = np.empty((2, *curr.shape), dtype=np.float32)
+    np.subtract(curr, prev, out=out[0], dtype=np.float32)
+    np.negative(out[0], out=out[1])
+    np.maximum(out, 0.0, out=out)
+    return out
 
 
 def to_uint8(grid: np.ndarray) -> np.ndarray:

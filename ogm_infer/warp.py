@@ -36,19 +36,26 @@ def warp_to_frame(grid: np.ndarray, spec: GridSpec, src_pose: Pose2D, dst_pose: 
     recurrent state. Cells that map outside the source grid get ``border_value`` (0: for
     visibility that means unknown).
     """
-    M = pixel_map(spec, src_pose, dst_pose)
-    if grid.ndim == 3:
-        return np.stack([warp_to_frame(g, spec, src_pose, dst_pose, interpolation, border_value)
-                         for g in grid])
-    if grid.shape != spec.shape:
+    if grid.shape[-2:] != spec.shape or grid.ndim not in (2, 3):
         raise ValueError(f"grid shape {grid.shape} does not match GridSpec {spec.shape}")
-    src = grid
-    if grid.dtype == bool:
-        src = grid.view(np.uint8)
+    M = pixel_map(spec, src_pose, dst_pose)
+    if grid.ndim == 2:
+        return _warp(grid, M, spec, interpolation, border_value)
+    # One channel at a time into one output: OpenCV's interleaved multi-channel path (channels
+    # last) rounds bilinear weights differently for more than 4 channels, so it is not used.
+    out = np.empty_like(grid)
+    for c in range(len(grid)):
+        out[c] = _warp(grid[c], M, spec, interpolation, border_value)
+    return out
+
+
+def _warp(grid: np.ndarray, M: np.ndarray, spec: GridSpec, interpolation: int,
+          border_value: float) -> np.ndarray:
+    src = grid.view(np.uint8) if grid.dtype == bool else grid
     out = cv2.warpAffine(src, M, (spec.cols, spec.rows),
                          flags=interpolation | cv2.WARP_INVERSE_MAP,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=float(border_value))
-    return out.astype(bool) if grid.dtype == bool else out
+    return out.view(bool) if grid.dtype == bool else out
 
 
 def warp_sequence(grids: np.ndarray, spec: GridSpec, poses: list[Pose2D], dst_pose: Pose2D,
@@ -70,9 +77,10 @@ def frames_to_common_frame(frames: list[GridFrame], poses: list[Pose2D], t0_pose
         raise ValueError(f"{len(frames)} grid frames but {len(poses)} poses")
     if not frames:
         raise ValueError("frames_to_common_frame needs at least one frame")
-    occupied = np.empty((len(frames), *spec.shape), dtype=bool)
-    visible = np.empty_like(occupied)
+    # Both masks in one uint8 (bit 0 occupied & visible, bit 1 visible): nearest-neighbour
+    # sampling moves whole cells, so one warp per frame gives exactly the two warps' result.
+    packed = np.empty((len(frames), *spec.shape), dtype=np.uint8)
     for t, (frame, pose) in enumerate(zip(frames, poses)):
-        occupied[t] = warp_to_frame(frame.occupied & frame.visible, spec, pose, t0_pose, NEAREST)
-        visible[t] = warp_to_frame(frame.visible, spec, pose, t0_pose, NEAREST)
-    return occupied, visible
+        bits = (frame.occupied & frame.visible).view(np.uint8) | (frame.visible.view(np.uint8) << 1)
+        packed[t] = _warp(bits, pixel_map(spec, pose, t0_pose), spec, NEAREST, 0.0)
+    return (packed & 1).view(bool), (packed >> 1).view(bool)

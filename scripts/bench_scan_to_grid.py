@@ -1,10 +1,16 @@
-"""Time scan -> occupancy + visibility on one core over every scan of a KITTI drive.
+"""Time everything a scan costs outside the networks, on one core, over real KITTI scans:
+scan -> grid, the warps into the current frame, the motion features of every step, the forecast's
+calibration and no-evidence mask, and the JSON answer's encoding. Prints figures; not a test.
 
-    python scripts/bench_scan_to_grid.py [--root ../shared/data/kitti_raw] [--repeats 5]
+    python scripts/bench_scan_to_grid.py [--root ../shared/data/kitti_raw] [--repeats 3]
 
-Prints the median and 95th percentile per scan (the target is 10 ms or less for a full 64-beam
-scan of about 120k points). Threads are pinned to one before numpy and OpenCV load, so the
-figure is a single core's.
+Per grid spec (256 x 256 @ 0.2 m, the paper's; 128 x 128 @ 0.4 m, the real-time profile) and
+mode: ``exact`` warps the last tau_i = 10 grids (occupancy and visibility, nearest) and computes
+two-channel difference features for the 19 steps; ``incremental`` warps one grid pair and the
+recurrent state of a paper-width Diff.2 (bilinear, each tensor at its own resolution) and computes
+features for 10 steps. The goal (issue 16): at most 10 ms per scan at 128 x 128 and 20 ms at
+256 x 256. Threads are pinned to one before numpy and OpenCV load, so every figure is a single
+core's; CPU time is the thread's (other processes on a shared machine do not inflate it).
 """
 
 from __future__ import annotations
@@ -21,11 +27,32 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ogm_infer.geometry import GridSpec  # noqa: E402
+from ogm_infer.calibration import Calibration  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
+from ogm_infer.features import motion_features  # noqa: E402
+from ogm_infer.geometry import GridSpec  # noqa: E402
+from ogm_infer.predictor import Forecast, warp_state  # noqa: E402
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig  # noqa: E402
+from ogm_infer.warp import frames_to_common_frame  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+TAU = 10
+
+
+def _time(fn, args_list) -> tuple[np.ndarray, np.ndarray]:
+    """Wall-clock and thread-CPU ms per call of ``fn(*args)``."""
+    wall, cpu = [], []
+    for args in args_list:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        fn(*args)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return 1e3 * np.asarray(wall), 1e3 * np.asarray(cpu)
+
+
+def _fmt(wall: np.ndarray, cpu: np.ndarray) -> str:
+    return (f"{np.median(wall):6.2f} ms (p95 {np.percentile(wall, 95):6.2f}) wall, "
+            f"{np.median(cpu):6.2f} ms CPU")
 
 
 def main() -> None:
@@ -33,48 +60,86 @@ def main() -> None:
     ap.add_argument("--root", default=str(REPO.parent / "shared" / "data" / "kitti_raw"))
     ap.add_argument("--date", default="2011_09_26")
     ap.add_argument("--drive", default="0013")
-    ap.add_argument("--repeats", type=int, default=5, help="timed passes over the drive")
+    ap.add_argument("--repeats", type=int, default=3, help="timed passes over the drive")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    from ogm_service import codec
 
     drive = KittiDrive.open(args.root, args.date, args.drive)
     center, width = drive.camera_fov()
     config = PreprocessConfig(fov_center_deg=center, fov_width_deg=width)
-    builder = GridBuilder(GridSpec(), config)
     scans = [drive.scan(i) for i in range(drive.num_frames)]
-    for points in scans:  # warm-up: page in code and caches
-        builder(points)
+    poses = drive.poses()
+    print(f"{drive.name}: {len(scans)} scans, {args.repeats} passes, 1 thread, load average "
+          f"{os.getloadavg()[0]:.2f}")
+    calib = Calibration(slope=tuple(np.linspace(0.5, 0.9, TAU)),
+                        intercept=tuple(np.linspace(-1.0, -0.5, TAU)), source="bench", cells=1)
+    rng = np.random.default_rng(0)
+    for rows, res in ((128, 0.4), (256, 0.2)):
+        spec = GridSpec.centered(rows, rows, res)
+        builder = GridBuilder(spec, config)
+        for p in scans[:5]:
+            builder(p)  # warm-up: page in code and caches
+        frames = [builder(p) for p in scans]
+        print(f"\n== {rows} x {rows} @ {res} m")
 
-    wall, cpu = _time(builder, scans * args.repeats)
-    points = np.array([len(p) for p in scans])
-    print(f"{drive.name}: {len(scans)} scans, {points.min()}-{points.max()} points, "
-          f"{args.repeats} passes, 1 thread")
-    _report("scan_to_grid per scan", wall, cpu)
-    # A full 64-beam scan keeps the points behind the car that KITTI's sample dropped. Most of
-    # them fall outside the crop but still cost the checks and the crop test, so time the same
-    # scans again with a mirrored copy of their front half appended.
-    mirror = np.array([-1, -1, 1, 1], np.float32)
-    full = [np.concatenate([p, p[p[:, 0] > 0] * mirror]) for p in scans]
-    wall, cpu = _time(builder, full)
-    _report(f"with the rear half filled in ({int(np.median([len(p) for p in full]))} points)",
-            wall, cpu)
+        w, c = _time(builder, [(p,) for p in scans] * args.repeats)
+        print(f"  scan_to_grid                        {_fmt(w, c)}")
+        parts = {"scan_to_grid": (w, c)}
 
+        idx = list(range(TAU - 1, len(frames))) * args.repeats
+        w, c = _time(lambda t: frames_to_common_frame(frames[t - TAU + 1:t + 1],
+                                                      poses[t - TAU + 1:t + 1], poses[t], spec),
+                     [(t,) for t in idx])
+        print(f"  warp {TAU} grids (exact)               {_fmt(w, c)}")
+        parts["warp_exact"] = (w, c)
+        w, c = _time(lambda t: frames_to_common_frame(frames[t - 1:t + 1], poses[t - 1:t + 1],
+                                                      poses[t], spec), [(t,) for t in idx])
+        print(f"  warp 2 grids (incremental)          {_fmt(w, c)}")
+        parts["warp_incremental"] = (w, c)
 
-def _time(builder: GridBuilder, scans: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Wall-clock and CPU milliseconds per call. On a shared machine the wall clock also counts
-    time spent waiting for the core; the thread's CPU time does not."""
-    wall, cpu = [], []
-    for points in scans:
-        t0, c0 = time.perf_counter(), time.thread_time()
-        builder(points)
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
-    return 1e3 * np.asarray(wall), 1e3 * np.asarray(cpu)
+        state = {f"diff_learner/{k}_{i}": rng.standard_normal((1, 32, rows // 4, rows // 4)).astype(np.float32)
+                 for i in range(4) for k in ("h", "c")}
+        state.update({f"classifier/{k}_0": rng.standard_normal((1, 16, rows, rows)).astype(np.float32)
+                      for k in ("h", "c")})
+        w, c = _time(lambda t: warp_state(state, spec, poses[t - 1], poses[t]), [(t,) for t in idx])
+        print(f"  warp Diff.2 state (incremental)     {_fmt(w, c)}")
+        parts["state_incremental"] = (w, c)
 
+        occ, vis = frames_to_common_frame(frames[:TAU], poses[:TAU], poses[TAU - 1], spec)
+        x = (occ & vis).astype(np.float32)
+        probs = rng.random((TAU, rows, rows)).astype(np.float32)
+        pairs = [(x[k - 1], x[k]) for k in range(1, TAU)] + [(probs[k - 1], probs[k]) for k in range(1, TAU)]
+        w, c = _time(lambda: [motion_features("diff", a, b) for a, b in pairs],
+                     [()] * (10 * args.repeats))
+        print(f"  diff features, 18 steps (exact)     {_fmt(w, c)}")
+        parts["features_exact"] = (w, c)
+        w, c = _time(lambda: [motion_features("diff", a, b) for a, b in pairs[-TAU:]],
+                     [()] * (10 * args.repeats))
+        print(f"  diff features, 10 steps (incr.)     {_fmt(w, c)}")
+        parts["features_incremental"] = (w, c)
 
-def _report(what: str, wall: np.ndarray, cpu: np.ndarray) -> None:
-    print(f"{what}: median {np.median(wall):.2f} ms, p95 {np.percentile(wall, 95):.2f} ms wall; "
-          f"median {np.median(cpu):.2f} ms, p95 {np.percentile(cpu, 95):.2f} ms CPU")
+        def forecast() -> Forecast:
+            return Forecast(probs=calib.apply(probs), raw_probs=probs, calibrated=True,
+                            no_evidence=~vis.any(axis=0), t0_pose=poses[TAU - 1], t0_timestamp=0.0,
+                            timestamps=0.1 * np.arange(1, TAU + 1), spec=spec,
+                            compensation=probs)
+        w, c = _time(forecast, [()] * (10 * args.repeats))
+        print(f"  forecast: calibration + mask        {_fmt(w, c)}")
+        parts["forecast"] = (w, c)
+        fc = forecast()
+        w, c = _time(lambda: codec.forecast_json(fc, "velodyne"), [()] * (10 * args.repeats))
+        print(f"  JSON answer encoding                {_fmt(w, c)}")
+        parts["encode"] = (w, c)
+
+        for mode, names in (("exact", ("scan_to_grid", "warp_exact", "features_exact", "forecast", "encode")),
+                            ("incremental", ("scan_to_grid", "warp_incremental", "state_incremental",
+                                             "features_incremental", "forecast", "encode"))):
+            wall = sum(float(np.median(parts[n][0])) for n in names)
+            cpu = sum(float(np.median(parts[n][1])) for n in names)
+            print(f"  total per scan, {mode:11s}         {wall:6.2f} ms wall (sum of medians), "
+                  f"{cpu:6.2f} ms CPU")
+    print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
