@@ -10,8 +10,8 @@ and precision beside it. Prints figures; not a test.
 ``paper`` is a Diff.2 Ext2 network at the paper's sizes (256 x 256 grid of 0.2 m,
 ``ModelConfig()`` widths), ``reduced`` the same widths on a 128 x 128 grid of 0.4 m (the
 real-time profile, the same 51.2 m area); both with random weights (latency does not depend on
-the weights). int8 is ``ogm_export.quantize`` of that export (Core RNN convolutions, calibrated
-on real-sample segments of its grid spec). A configuration the backend refuses on this CPU gets
+the weights). int8 is ``ogm_export.quantize`` of that export (Core RNN convolutions; ``int8all``
+the classifier's too), calibrated on real-sample segments of its grid spec. A configuration the backend refuses on this CPU gets
 a line saying why. Every line names the CPU features and the load average when it finished:
 other processes on the machine move wall-clock figures; CPU times move less.
 """
@@ -46,7 +46,7 @@ from ogm_infer.predictor import StreamConfig, StreamingPredictor  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 SIZES = {"paper": (256, "256x256 @ 0.2 m"), "reduced": (128, "128x128 @ 0.4 m")}
 DEFAULT_CONFIGS = ("onnxruntime:fp32,openvino:fp32,openvino:bf16,onnxruntime:int8,"
-                   "openvino:int8")
+                   "openvino:int8,onnxruntime:int8all,openvino:int8all")
 
 
 def random_export(tmp: Path, name: str, rows: int) -> Path:
@@ -71,16 +71,20 @@ def random_export(tmp: Path, name: str, rows: int) -> Path:
     return export_checkpoint(ckpt, tmp / name)
 
 
-def int8_export(tmp: Path, src: Path, drive_dir: Path) -> Path:
-    """``ogm_export.quantize`` of ``src``, calibrated on two real-sample segments of its spec."""
+def int8_export(tmp: Path, src: Path, drive_dir: Path, whole_step: bool) -> Path:
+    """``ogm_export.quantize`` of ``src`` (the Core RNN, or with ``whole_step`` the classifier
+    too), calibrated on two real-sample segments of its spec."""
     from ogm_export.quantize import quantize_export
     from ogm_infer.data.segments import build_dataset
 
     md = ExportedModel.load(src, session=SessionConfig(warmup=False)).metadata
     data = tmp / f"{src.name}_calib"
-    build_dataset([drive_dir], data, md.grid_spec, md.preprocess, {"kind": "kitti"},
-                  stride=40, progress=False)
-    return quantize_export(src, tmp / f"{src.name}_int8", data)
+    if not data.is_dir():
+        build_dataset([drive_dir], data, md.grid_spec, md.preprocess, {"kind": "kitti"},
+                      stride=40, progress=False)
+    graphs = tuple(g.name for g in md.graphs) if whole_step else None
+    return quantize_export(src, tmp / f"{src.name}_{'int8all' if whole_step else 'int8'}",
+                           data, graphs)
 
 
 @dataclass
@@ -106,36 +110,43 @@ def _timed(fn, reps: int) -> Timing:
     return Timing(wall, cpu)
 
 
-def step_timing(model: ExportedModel, reps: int) -> Timing:
-    """One model step (every graph) at batch 1, state carried."""
-    h, w = model.spec.shape
+def step_timings(models: dict[str, ExportedModel], reps: int) -> dict[str, Timing]:
+    """One model step (every graph) at batch 1, state carried, for every model, interleaved
+    round-robin so that a change of machine load hits all of them alike."""
+    any_model = next(iter(models.values()))
+    h, w = any_model.spec.shape
     rng = np.random.default_rng(0)
     x = (rng.random((1, h, w)) > 0.97).astype(np.float32)
-    f = None if model.metadata.features == "none" else \
+    f = None if any_model.metadata.features == "none" else \
         (0.1 * rng.standard_normal((1, 2, h, w))).astype(np.float32)
-    box = [model.zero_state(1)]
+    states = {k: m.zero_state(1) for k, m in models.items()}
+    out = {k: Timing([], []) for k in models}
+    for rep in range(reps + 3):
+        for k, m in models.items():
+            t, c = time.perf_counter(), time.process_time()
+            states[k] = m.step(x, f, states[k]).state
+            if rep >= 3:  # warm-up
+                out[k].wall.append((time.perf_counter() - t) * 1e3)
+                out[k].cpu.append((time.process_time() - c) * 1e3)
+    return out
 
-    def step() -> None:
-        box[0] = model.step(x, f, box[0]).state
 
-    for _ in range(3):
-        step()
-    return _timed(step, reps)
-
-
-def scan_timing(model: ExportedModel, scans: list, poses, ts, mode: str) -> Timing:
-    """Per push of a real scan once the stream is warm (a forecast every scan)."""
-    p = StreamingPredictor(model, StreamConfig(mode=mode))
-    tau_i = model.metadata.tau_i
-    wall, cpu = [], []
+def scan_timings(models: dict[str, ExportedModel], scans: list, poses, ts,
+                 mode: str) -> dict[str, Timing]:
+    """Per push of a real scan once each stream is warm (a forecast every scan), every model's
+    stream pushed the same scan in turn."""
+    streams = {k: StreamingPredictor(m, StreamConfig(mode=mode)) for k, m in models.items()}
+    tau_i = next(iter(models.values())).metadata.tau_i
+    out = {k: Timing([], []) for k in models}
     for i in range(len(scans)):
-        t, c = time.perf_counter(), time.process_time()
-        r = p.push(scans[i], poses[i], ts[i])
-        if i >= tau_i - 1:
-            assert r.forecast is not None
-            wall.append((time.perf_counter() - t) * 1e3)
-            cpu.append((time.process_time() - c) * 1e3)
-    return Timing(wall, cpu)
+        for k, p in streams.items():
+            t, c = time.perf_counter(), time.process_time()
+            r = p.push(scans[i], poses[i], ts[i])
+            if i >= tau_i - 1:
+                assert r.forecast is not None
+                out[k].wall.append((time.perf_counter() - t) * 1e3)
+                out[k].cpu.append((time.process_time() - c) * 1e3)
+    return out
 
 
 RSS_SCRIPT = """
@@ -219,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="paper,reduced")
     ap.add_argument("--configs", default=DEFAULT_CONFIGS, help="backend:precision, comma-separated; "
-                    "precision int8 runs the int8 export at the backend's fp32")
+                    "int8 runs the int8 export (Core RNN quantised), int8all the one with the "
+                    "classifier quantised too, both at the backend's fp32")
     ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
@@ -237,48 +249,58 @@ def main(argv: list[str] | None = None) -> int:
           f"{os.getloadavg()[0]:.2f}")
     rows, notes, roof = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
+        from ogm_export.graph_cost import graph_cost
+
         for size in a.sizes.split(","):
             rows_n, label = SIZES[size]
             fp32_dir = random_export(Path(tmp), size, rows_n)
-            int8_dir = None
-            torch_model = ExportedModel.load(fp32_dir, backend="torch",
-                                             session=SessionConfig(intra_op_threads=a.threads))
-            torch_step = step_timing(torch_model, a.steps)
-            del torch_model
-            from ogm_export.graph_cost import graph_cost
-            step_flops = sum(graph_cost(fp32_dir / f"{g}.onnx").flops for g in ("diff_learner", "classifier"))
-            rows.append(f"| {label} | PyTorch eager fp32 | {torch_step.p(50):.1f} / {torch_step.p(95):.1f} "
-                        f"| {torch_step.cpu50:.0f} | {step_flops / torch_step.p(50) / 1e6:.0f} | 1.00 "
-                        f"| - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
+            step_flops = sum(graph_cost(fp32_dir / f"{g}.onnx").flops
+                             for g in ("diff_learner", "classifier"))
+            int8_dirs: dict[str, Path] = {}
+            models: dict[str, ExportedModel] = {}
+            dirs: dict[str, tuple[Path, str]] = {}
             for cfg in a.configs.split(","):
                 backend, precision = cfg.split(":")
-                if precision == "int8":
-                    if int8_dir is None:
-                        int8_dir = int8_export(Path(tmp), fp32_dir, drive.path)
-                    d, run_precision = int8_dir, "fp32"
+                if precision in ("int8", "int8all"):
+                    if precision not in int8_dirs:
+                        int8_dirs[precision] = int8_export(Path(tmp), fp32_dir, drive.path,
+                                                           precision == "int8all")
+                    d, run_precision = int8_dirs[precision], "fp32"
                 else:
                     d, run_precision = fp32_dir, precision
                 try:
-                    m = ExportedModel.load(d, backend=backend, session=SessionConfig(
+                    models[cfg] = ExportedModel.load(d, backend=backend, session=SessionConfig(
                         intra_op_threads=a.threads, precision=run_precision))
                 except BackendUnavailable as e:
                     notes.append(f"{label}, {backend} {precision}: not run: {e}")
                     continue
-                st = step_timing(m, a.steps)
-                ex = scan_timing(m, scans, poses, ts, "exact")
-                inc = scan_timing(m, scans, poses, ts, "incremental")
+                dirs[cfg] = (d, run_precision)
+            torch_model = ExportedModel.load(fp32_dir, backend="torch",
+                                             session=SessionConfig(intra_op_threads=a.threads))
+            steps = step_timings({"torch": torch_model, **models}, a.steps)
+            del torch_model
+            ts_ = steps.pop("torch")
+            rows.append(f"| {label} | PyTorch eager fp32 | {ts_.p(50):.1f} / {ts_.p(95):.1f} "
+                        f"| {ts_.cpu50:.0f} | {step_flops / ts_.p(50) / 1e6:.0f} | 1.00 "
+                        f"| - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
+            exact = scan_timings(models, scans, poses, ts, "exact")
+            incr = scan_timings(models, scans, poses, ts, "incremental")
+            for cfg, m in models.items():
+                backend, precision = cfg.split(":")
+                d, run_precision = dirs[cfg]
+                st, ex, inc = steps[cfg], exact[cfg], incr[cfg]
                 rss = peak_rss_mb(d, a.kitti_root, backend, run_precision, a.threads)
                 rows.append(
                     f"| {label} | {backend} {precision} | {st.p(50):.1f} / {st.p(95):.1f} | {st.cpu50:.0f} "
-                    f"| {step_flops / st.p(50) / 1e6:.0f} | {st.p(50) / torch_step.p(50):.2f} "
+                    f"| {step_flops / st.p(50) / 1e6:.0f} | {st.p(50) / ts_.p(50):.2f} "
                     f"| {ex.p(50):.0f} / {ex.p(95):.0f} (CPU {ex.cpu50:.0f}) "
                     f"| {inc.p(50):.0f} / {inc.p(95):.0f} (CPU {inc.cpu50:.0f}) | {rss:.0f} "
                     f"| {feat} | {os.getloadavg()[0]:.1f} |")
-                if not a.no_roofline and precision != "int8":
+                if not a.no_roofline and not precision.startswith("int8"):
                     roof.append(f"{label}, {backend} {precision} (load average "
                                 f"{os.getloadavg()[0]:.1f}):")
                     roof += roofline_lines(d, backend, run_precision, a.threads, graph_ms(m, a.steps))
-                del m
+            models.clear()
     print("\n| grid | backend, precision | per step p50 / p95 ms | step CPU ms | GFLOP/s "
           "| / PyTorch | per scan exact p50 / p95 ms | per scan incremental p50 / p95 ms "
           "| peak RSS MB | CPU features | load |")
