@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ogm_infer.backends import SessionConfig
+from ogm_infer.backends import PRECISIONS, SessionConfig
 from ogm_infer.export_format import CHECKPOINT
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.step_loop import observe, predict
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("export_dir", type=Path)
     ap.add_argument("segments", type=Path, nargs="+", help="ogm-prepare segment files")
     ap.add_argument("--backend", default="onnxruntime")
-    ap.add_argument("--precision", choices=("fp32", "bf16", "auto"))
+    ap.add_argument("--precision", choices=PRECISIONS)
     ap.add_argument("--atol", type=float, help="default: the tolerance of the precision run")
     a = ap.parse_args(argv)
     grids = np.stack([np.load(p)["ogm"].astype(np.float32) for p in a.segments])

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
+from ogm_infer.export_format import MODEL_KINDS
 from ogm_infer.features import KINDS as FEATURE_KINDS
 
-MODEL_KINDS = ("ed", "ed_di", "diff1", "diff2")
 DOWNSAMPLE = 4  # two conv + max-pool layers of stride 2
 
 
@@ -73,10 +73,10 @@ class ModelConfig(DictConfig):
         return self.features != "none"
 
     @property
-    def feeds_back(self) -> bool:
-        """Eq. 8 (own prediction fed back) for every configuration except ED / ED-Di Base, which
-        get blank grids in the prediction phase (eq. 7)."""
-        return self.is_diff or self.uses_features
+    def feedback(self) -> str:
+        """The prediction-phase input (:mod:`ogm_infer.timing`): the model's own prediction
+        (eq. 8) for every configuration except ED / ED-Di Base, which get blank grids (eq. 7)."""
+        return "prediction" if self.is_diff or self.uses_features else "blank"
 
     @property
     def dilations(self) -> tuple[int, ...]:

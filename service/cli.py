@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from ogm_infer.backends import PRECISIONS
 from ogm_infer.errors import BackendUnavailable
 
 from .settings import MODES, ModelSource, ServiceSettings, SettingsError
@@ -36,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default stream mode (default exact)")
     p.add_argument("--backend", help="runtime backend: onnxruntime (default), openvino, or auto "
                                      "(chosen from the CPU's features)")
-    p.add_argument("--precision", choices=("fp32", "bf16", "auto"),
+    p.add_argument("--precision", choices=PRECISIONS,
                    help="run-time precision (default fp32; auto with --backend auto)")
     p.add_argument("--threads", type=int, help="onnxruntime threads per stream (default 1)")
     p.add_argument("--workers", type=int, help="inference threads (default 2)")

@@ -45,7 +45,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..config_dict import DictConfig
-from ..backends import SessionConfig
+from ..backends import PRECISIONS, SessionConfig
 from ..cpu_features import CpuFeatures
 from ..errors import BackendUnavailable, ConfigError, InputError
 from .baselines import persistence
@@ -53,10 +53,11 @@ from .forecast_images import ForecastImageError, ForecastPicture, write_forecast
 from ..data.kitti import KittiDrive, KittiFormatError, find_drives
 from .metrics import (REGIONS, MetricsConfig, SegmentCounts, evaluate_predictions, measures,
                        summarize)
-from ..errors import ConfigMismatch
+from ..errors import ConfigMismatch, StreamError
 from ..export_format import ExportFormatError
-from ..predictor import Forecast, StreamError, StreamingPredictor
+from ..predictor import MODES, Forecast, StreamingPredictor
 from ..data.segments import DriveGrids, build_segment
+from ..data.sim.drive import SimConfig, simulate_drive
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
@@ -106,12 +107,10 @@ def kitti_drive_dir(root: Path, drive: str, date: str | None = None) -> Path:
     return found[0]
 
 
-def simulate_drive(out_root: Path, seed: int, frames: int, progress: bool = True) -> Path:
+def demo_drive(out_root: Path, seed: int, frames: int, progress: bool = True) -> Path:
     """Drive 1 of ``seed``, ``frames`` scans long, in the KITTI raw layout under
     ``out_root/seed<S>_<F>frames`` (one folder per seed and length, so no stale scans of another
     length mix in); reused when its ``synth.json`` records the same seed and configuration."""
-    from ..data.sim.drive import SimConfig, simulate_drive as simulate
-
     cfg = SimConfig(frames=frames)
     root = out_root / f"seed{seed}_{frames}frames"
     drive_dir = root / cfg.date / f"{cfg.date}_drive_0001_sync"
@@ -122,7 +121,7 @@ def simulate_drive(out_root: Path, seed: int, frames: int, progress: bool = True
     if meta.get("seed") == seed and meta.get("config") == cfg.to_dict():
         return drive_dir
     with tqdm(total=frames, desc="simulating a demo drive", unit="scan", disable=not progress) as bar:
-        truth = simulate(cfg, seed, 1, root, on_frame=lambda _f: bar.update(1))
+        truth = simulate_drive(cfg, seed, 1, root, on_frame=lambda _f: bar.update(1))
     return Path(truth.path)
 
 
@@ -374,19 +373,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kitti-root", type=Path, help="KITTI raw root holding <date>/<date>_drive_*_sync")
     p.add_argument("--date", help="with --kitti-root: the date folder, when a number is ambiguous")
     p.add_argument("--model-dir", type=Path, help="export directory (default: the shipped model)")
-    p.add_argument("--mode", choices=("exact", "incremental"), default="exact",
+    defaults = PredictConfig()
+    p.add_argument("--mode", choices=tuple(MODES), default=defaults.mode,
                    help="streaming mode (default %(default)s)")
     p.add_argument("--out", type=Path, default=Path("ogm-predict-out"),
                    help="output folder (default %(default)s)")
     p.add_argument("--frames", type=int, help="replay only the first N scans (simulated drive: "
                                               f"its length, default {PredictConfig.sim_frames})")
-    p.add_argument("--seed", type=int, default=0, help="simulated drive's seed (default %(default)s)")
-    p.add_argument("--images", type=int, default=3, help="forecast pictures (default %(default)s)")
+    p.add_argument("--seed", type=int, default=defaults.seed,
+                   help="simulated drive's seed (default %(default)s)")
+    p.add_argument("--images", type=int, default=defaults.images,
+                   help="forecast pictures (default %(default)s)")
     p.add_argument("--gif", action="store_true", help="also an animated GIF per picture (Pillow)")
-    p.add_argument("--threads", type=int, default=1, help="backend intra-op threads")
-    p.add_argument("--backend", default="onnxruntime",
+    p.add_argument("--threads", type=int, default=defaults.threads,
+                   help="inference intra-op threads (default %(default)s)")
+    p.add_argument("--backend", default=defaults.backend,
                    help="onnxruntime (default), openvino, or auto (chosen from the CPU's features)")
-    p.add_argument("--precision", choices=("fp32", "bf16", "auto"),
+    p.add_argument("--precision", choices=PRECISIONS,
                    help="run-time precision (default fp32; auto with --backend auto)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -412,7 +415,7 @@ def run(args: argparse.Namespace) -> int:
         drive_dir, source = Path(args.drive), "kitti"
     else:
         frames = config.frames or config.sim_frames
-        drive_dir = simulate_drive(out_dir / "sim", config.seed, frames, config.progress)
+        drive_dir = demo_drive(out_dir / "sim", config.seed, frames, config.progress)
         source = "simulated"
     drive = KittiDrive(drive_dir)
     num_frames = min(drive.num_frames, config.frames or drive.num_frames)
