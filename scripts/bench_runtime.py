@@ -41,7 +41,8 @@ from ogm_infer.cpu_features import CpuFeatures  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.errors import BackendUnavailable  # noqa: E402
 from ogm_infer.exported_model import ExportedModel  # noqa: E402
-from ogm_infer.predictor import StreamConfig, StreamingPredictor  # noqa: E402
+from ogm_infer.predictor import (PushRequest, StreamConfig, StreamingPredictor,  # noqa: E402
+                                 push_batch)
 
 REPO = Path(__file__).resolve().parents[1]
 SIZES = {"paper": (256, "256x256 @ 0.2 m"), "reduced": (128, "128x128 @ 0.4 m")}
@@ -149,6 +150,21 @@ def scan_timings(models: dict[str, ExportedModel], scans: list, poses, ts,
     return out
 
 
+def batch_timing(model: ExportedModel, scans: list, poses, ts, mode: str, streams: int) -> Timing:
+    """ms per scan and stream when ``streams`` streams of one model push together
+    (``push_batch``: one batched call per step)."""
+    group = [StreamingPredictor(model, StreamConfig(mode=mode)) for _ in range(streams)]
+    tau_i = model.metadata.tau_i
+    wall, cpu = [], []
+    for i in range(len(scans)):
+        t, c = time.perf_counter(), time.process_time()
+        push_batch([PushRequest(s, scans[i], poses[i], ts[i]) for s in group])
+        if i >= tau_i - 1:
+            wall.append((time.perf_counter() - t) * 1e3 / streams)
+            cpu.append((time.process_time() - c) * 1e3 / streams)
+    return Timing(wall, cpu)
+
+
 RSS_SCRIPT = """
 import sys
 from ogm_infer.backends import SessionConfig
@@ -237,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
     ap.add_argument("--scans", type=int, default=10, help="timed scans per mode")
     ap.add_argument("--no-roofline", action="store_true")
+    ap.add_argument("--streams", type=int, default=0, help="also time N streams in one push_batch "
+                    "(the first configuration), per scan and stream")
     a = ap.parse_args(argv)
 
     cpu = CpuFeatures.detect()
@@ -300,6 +318,13 @@ def main(argv: list[str] | None = None) -> int:
                     roof.append(f"{label}, {backend} {precision} (load average "
                                 f"{os.getloadavg()[0]:.1f}):")
                     roof += roofline_lines(d, backend, run_precision, a.threads, graph_ms(m, a.steps))
+            if a.streams > 1 and models:
+                cfg, m = next(iter(models.items()))
+                for mode in ("exact", "incremental"):
+                    bt = batch_timing(m, scans, poses, ts, mode, a.streams)
+                    notes.append(f"{label}, {cfg}, {a.streams} streams in push_batch, {mode}: per "
+                                 f"scan and stream p50 {bt.p(50):.0f} ms, CPU {bt.cpu50:.0f} ms "
+                                 f"(load {os.getloadavg()[0]:.1f})")
             models.clear()
     print("\n| grid | backend, precision | per step p50 / p95 ms | step CPU ms | GFLOP/s "
           "| / PyTorch | per scan exact p50 / p95 ms | per scan incremental p50 / p95 ms "
