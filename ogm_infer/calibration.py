@@ -85,7 +85,21 @@ class Calibration:
         k = np.minimum(steps, self.steps) - 1
         a = np.asarray(self.slope)[k][:, None, None]
         b = np.asarray(self.intercept)[k][:, None, None]
-        return sigmoid(a * logit(probs) + b).astype(np.float32)
+        # sigmoid(a * logit(p) + b) as logit() and sigmoid() compute it, operation for
+        # operation, in two float64 buffers: fresh temporaries of a (10, 256, 256) forecast cost
+        # more in page faults than the arithmetic.
+        q = np.clip(probs.astype(np.float64), EPS, 1.0 - EPS)
+        z = np.log(q)
+        np.subtract(1.0, q, out=q)
+        np.log(q, out=q)
+        z -= q
+        z *= a
+        z += b
+        z *= 0.5
+        np.tanh(z, out=z)
+        z += 1.0
+        z *= 0.5
+        return z.astype(np.float32)
 
     def apply_rollout(self, probs: np.ndarray, t0_index: int) -> np.ndarray:
         """Calibrate a whole rollout (frames 2..T, as ``ogm-eval`` scores it): the init-phase
