@@ -21,6 +21,9 @@ COPY models /src/models
 COPY export /src/export
 COPY service /src/service
 # The lean runtime install of the README: numpy, OpenCV, onnxruntime, FastAPI, uvicorn; no torch.
+# onnxruntime alone: it is the fastest backend on the project's CPUs (AVX-512 without VNNI/BF16;
+# README "Runtime performance"). For AMX hosts install "/src[serve,openvino]" and run with
+# OGM_BACKEND=auto, which takes OpenVINO bf16 where the CPU has it.
 RUN --mount=type=secret,id=pipcert \
     if [ -s /run/secrets/pipcert ]; then export PIP_CERT=/run/secrets/pipcert; fi; \
     /opt/venv/bin/pip install "/src[serve]" \
