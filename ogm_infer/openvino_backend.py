@@ -6,11 +6,12 @@ metadata is read from them as for every backend.
 
 * Precision: ``fp32`` sets OpenVINO's inference precision to f32 (its own default on CPUs with
   AMX or AVX-512 BF16 is bf16, which would silently change the numbers); ``bf16`` is accepted
-  only where OpenVINO reports bf16 as an optimisation capability of this CPU (it emulates bf16
-  elsewhere, about 3x slower than f32 on an AVX-512 CPU without BF16); ``auto`` takes bf16 where
-  it is native, f32 elsewhere.
-* Shapes: each graph is compiled for a static batch size on first use (batch 1 at load).
-  OpenVINO's dynamic-shape kernels measured 10-50 % slower than static ones on this model.
+  only where OpenVINO reports bf16 as an optimisation capability of this CPU (elsewhere it
+  emulates bf16: 2-3x the CPU time of f32 per graph on an AVX-512 CPU without BF16); ``auto``
+  takes bf16 where it is native, f32 elsewhere.
+* Shapes: each graph is compiled for a static batch size on first use (batch 1 at load; a new
+  batch size costs one compile, about a second at paper size). With the dynamic batch axis as
+  exported, OpenVINO took 20-30 % more CPU per paper-size graph than with static shapes.
 * Threads: ``intra_op_threads`` is ``INFERENCE_NUM_THREADS``, one stream, no core pinning (the
   runtime shares the cores with its host process). A compiled model is shared by all threads;
   infer requests are not thread-safe, so each calling thread gets its own.
