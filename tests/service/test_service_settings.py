@@ -34,6 +34,9 @@ def test_environment_then_flags(tmp_path):
     assert s.models == (ModelSource("b", "/m/three"),)
     assert s.redacted()["principals"] == ["default"] and "from-file" not in str(s.redacted())
     assert ServiceSettings.from_dict(s.to_dict()) == s
+    s = settings_from(["--backend", "openvino", "--precision", "bf16"], {"OGM_PRECISION": "fp32"})
+    assert (s.backend, s.precision) == ("openvino", "bf16")
+    assert settings_from([], {"OGM_BACKEND": "auto", "OGM_PRECISION": "auto"}).precision == "auto"
 
 
 def test_token_file_of_named_principals(tmp_path):
