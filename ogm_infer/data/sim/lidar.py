@@ -16,7 +16,9 @@ Ray casting, all in the world frame:
 * **Boxes and cylinders.** Each shape is culled to the columns its azimuth span covers (padded
   for the sensor's motion during the turn and for its tilt), then intersected with those columns'
   rays by the slab method (boxes, upright so the z slab is axis-aligned) or the quadratic
-  (cylinders). Porous shapes (foliage, fences) let each ray through with their porosity.
+  (cylinders). Porous shapes (foliage, fences) let rays through their holes, which stay put
+  from turn to turn (:func:`_porous_pass`); foliage returns the rays it stops from a depth
+  within it (:data:`FOLIAGE_DEPTH_M` on average).
 
 Rays the ego car's own body hides (``self_occlusion``: sectors of the lower beams, KITTI's
 car by default) return nothing. Returns: range noise (Gaussian), dropout (a constant rate plus
@@ -32,8 +34,11 @@ from typing import Any
 
 import numpy as np
 
-from .primitives import MATERIAL_GROUND, BoxSet, CylinderSet
+from .primitives import MATERIAL_GROUND, MATERIAL_VEGETATION, BoxSet, CylinderSet
+from .surface import Ground
 from .terrain import Terrain
+
+GroundLike = Terrain | Ground
 
 
 # Sectors where KITTI's own car hides the ground from the lower beams (the roof, the rack's
@@ -56,9 +61,20 @@ class LidarConfig:
     max_range: float = 120.0
     min_range: float = 0.9
     range_noise: float = 0.02           # metres, 1 sigma (HDL-64E: under 2 cm)
+    # Calibration residuals, drawn per drive and laser: the elevation a laser really fires at
+    # and a range offset, against what the point cloud is computed with. On the real sample
+    # the rings of neighbouring lasers on the road ahead sit 1-2 cm apart in height.
+    beam_elevation_sigma_deg: float = 0.04
+    beam_range_sigma: float = 0.01
     dropout: float = 0.05               # returns lost whatever the range
-    reference_albedo: float = 0.8       # the albedo at which returns reach max_range
-    ground_albedo: float = 0.35
+    # The albedo at which returns reach max_range: the HDL-64E's datasheet gives 120 m for cars
+    # and foliage and 50 m for pavement (about 10 %), which reach = max_range * sqrt(albedo /
+    # this) meets at 0.6.
+    reference_albedo: float = 0.6
+    ground_albedo: float = 0.35         # roads
+    # Pavements, verges and fields: grass and leaves are bright in the near infrared, where
+    # asphalt is dark; the real sample's open field returns out to 40 m and more.
+    verge_albedo: float = 0.5
     rolling_shutter: bool = True
     ground_samples: int = 160
     self_occlusion: tuple[tuple[float, float, float], ...] = KITTI_SELF_OCCLUSION
@@ -78,9 +94,10 @@ class LidarConfig:
             raise ValueError("LidarConfig needs 0 <= min_range < max_range")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"LidarConfig.dropout must be in [0, 1), got {self.dropout}")
-        if self.range_noise < 0:
-            raise ValueError(f"LidarConfig.range_noise must be non-negative, got {self.range_noise}")
-        if not 0 < self.reference_albedo <= 1 or not 0 < self.ground_albedo <= 1:
+        for name in ("range_noise", "beam_elevation_sigma_deg", "beam_range_sigma"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"LidarConfig.{name} must be non-negative, got {getattr(self, name)}")
+        if not all(0 < v <= 1 for v in (self.reference_albedo, self.ground_albedo, self.verge_albedo)):
             raise ValueError("LidarConfig albedos must be in (0, 1]")
         if self.ground_samples < 8:
             raise ValueError(f"LidarConfig.ground_samples must be at least 8, got {self.ground_samples}")
@@ -137,16 +154,29 @@ class LidarConfig:
         return cls(**{k: cast(k, v) for k, v in d.items()})
 
 
+def _directions(el: np.ndarray, az: np.ndarray) -> np.ndarray:
+    """``(columns, beams, 3)`` unit ray directions in the sensor frame."""
+    return np.stack([np.cos(el)[None] * np.cos(az)[:, None],
+                     np.cos(el)[None] * np.sin(az)[:, None],
+                     np.broadcast_to(np.sin(el)[None], (len(az), len(el)))], -1)
+
+
 class Lidar:
-    def __init__(self, cfg: LidarConfig) -> None:
+    """The sensor; ``rng`` draws its calibration residuals (none without it)."""
+
+    def __init__(self, cfg: LidarConfig, rng: np.random.Generator | None = None) -> None:
         self.cfg = cfg
         el = cfg.elevations()
         az = cfg.azimuths()
         self.az = az
-        # Unit ray directions in the sensor frame, (columns, beams, 3).
-        self.dirs = np.stack([np.cos(el)[None] * np.cos(az)[:, None],
-                              np.cos(el)[None] * np.sin(az)[:, None],
-                              np.broadcast_to(np.sin(el)[None], (len(az), len(el)))], -1)
+        # Points are written along the nominal directions; rays fly along the true ones.
+        self.dirs = _directions(el, az)
+        self.range_bias = np.zeros(cfg.beams)
+        self.true_dirs = self.dirs
+        if rng is not None:
+            el_error = rng.normal(0.0, math.radians(cfg.beam_elevation_sigma_deg), cfg.beams)
+            self.range_bias = rng.normal(0.0, cfg.beam_range_sigma, cfg.beams)
+            self.true_dirs = _directions(el + el_error, az)
         # Terrain sample radii: dense near the car where the steep beams land, 2.5 m far out.
         k = cfg.ground_samples
         near = np.linspace(1.0, 20.0, k // 3)
@@ -154,7 +184,7 @@ class Lidar:
         self.radii = np.concatenate([near, far])
         self.blocked = cfg.blocked()
 
-    def scan(self, poses: np.ndarray, boxes: BoxSet, cylinders: CylinderSet, terrain: Terrain,
+    def scan(self, poses: np.ndarray, boxes: BoxSet, cylinders: CylinderSet, ground: GroundLike,
              rng: np.random.Generator,
              timed: tuple[tuple[int, int, BoxSet, CylinderSet], ...] = ()) -> np.ndarray:
         """``(N, 4)`` float32 points of one turn; ``poses (columns, 4, 4)`` is ``T_world_velo``
@@ -166,9 +196,11 @@ class Lidar:
         if poses.shape != (cfg.columns, 4, 4):
             raise ValueError(f"scan needs ({cfg.columns}, 4, 4) column poses, got {poses.shape}")
         R, o = poses[:, :3, :3], poses[:, :3, 3]
-        d = np.einsum("aij,abj->abi", R, self.dirs)
-        t, cos_inc = self._ground(o, R, d, terrain)
-        albedo = np.full(t.shape, cfg.ground_albedo)
+        if isinstance(ground, Terrain):
+            ground = Ground(ground)
+        d = self.true_dirs @ R.transpose(0, 2, 1)       # (columns, beams, 3) in the world frame
+        t, cos_inc, verge = self._ground(o, R, d, ground)
+        albedo = np.where(verge, cfg.verge_albedo, cfg.ground_albedo)
         material = np.full(t.shape, MATERIAL_GROUND, dtype=np.int8)
 
         heading = R[:, :2, 0] * np.cos(self.az)[:, None] + R[:, :2, 1] * np.sin(self.az)[:, None]
@@ -188,11 +220,12 @@ class Lidar:
                         j0, j1 = max(j0, first), min(j1, last)
                         if j1 > j0:
                             self._cast(kind, shapes, i, o[j0:j1], d[j0:j1], t[j0:j1],
-                                       albedo[j0:j1], material[j0:j1], cos_inc[j0:j1], rng)
+                                       albedo[j0:j1], material[j0:j1], cos_inc[j0:j1])
 
+        valid = np.isfinite(t) & (t > cfg.min_range) & (t < cfg.max_range) & ~self.blocked
+        t = t + self.range_bias[None]
         if cfg.range_noise > 0:
             t = t + rng.normal(0.0, cfg.range_noise, t.shape)
-        valid = np.isfinite(t) & (t > cfg.min_range) & (t < cfg.max_range) & ~self.blocked
         effective = albedo * (0.6 + 0.4 * cos_inc)
         reach = cfg.max_range * np.sqrt(np.clip(effective / cfg.reference_albedo, 1e-4, 1.0))
         with np.errstate(over="ignore", invalid="ignore"):
@@ -211,9 +244,9 @@ class Lidar:
 
     # --- ground ---------------------------------------------------------------------------------
     def _ground(self, o: np.ndarray, R: np.ndarray, d: np.ndarray,
-                terrain: Terrain) -> tuple[np.ndarray, np.ndarray]:
-        """Range to the ground per ray (inf where it is not met within the samples) and the
-        cosine of the incidence angle."""
+                ground: Ground) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Range to the ground per ray (inf where it is not met within the samples), the
+        cosine of the incidence angle, and whether the ray meets the ground off the roads."""
         A, B = d.shape[:2]
         r = self.radii
         K = len(r)
@@ -221,7 +254,7 @@ class Lidar:
         psi = np.arctan2(heading[:, 1], heading[:, 0])
         px = o[:, 0, None] + r[None] * np.cos(psi)[:, None]
         py = o[:, 1, None] + r[None] * np.sin(psi)[:, None]
-        h = terrain.height(px, py)
+        h = ground.height(px, py)
         phi = np.arctan2(h - o[:, 2, None], r[None])
         rising = np.maximum.accumulate(phi, axis=1)
         elev = np.arcsin(np.clip(d[..., 2], -1.0, 1.0))
@@ -244,29 +277,68 @@ class Lidar:
         t = np.where(hit, rr / np.cos(elev), np.inf)
         hx = o[:, 0, None] + t * d[..., 0]
         hy = o[:, 1, None] + t * d[..., 1]
-        n = terrain.normal(np.where(hit, hx, 0.0), np.where(hit, hy, 0.0))
+        hx, hy = np.where(hit, hx, 0.0), np.where(hit, hy, 0.0)
+        n = ground.normal(hx, hy)
         cos_inc = np.abs((n * d).sum(-1))
-        return t, cos_inc
+        return t, cos_inc, ground.beyond_kerb(hx, hy)
 
     # --- shapes ---------------------------------------------------------------------------------
     def _cast(self, kind: str, shapes, i: int, o: np.ndarray, d: np.ndarray, t: np.ndarray,
-              albedo: np.ndarray, material: np.ndarray, cos_inc: np.ndarray,
-              rng: np.random.Generator) -> None:
+              albedo: np.ndarray, material: np.ndarray, cos_inc: np.ndarray) -> None:
         """Intersect shape ``i`` with the rays of a slice of columns; update the slices in place."""
         if kind == "box":
-            t_new, cos_new = _box_hits(shapes, i, o, d)
+            t_new, cos_new, t_out = _box_hits(shapes, i, o, d)
         else:
-            t_new, cos_new = _cylinder_hits(shapes, i, o, d)
+            t_new, cos_new, t_out = _cylinder_hits(shapes, i, o, d)
         closer = t_new < t
         if shapes.porosity[i] > 0 and closer.any():
-            closer[closer] = rng.random(int(closer.sum())) >= shapes.porosity[i]
+            cols, _ = np.nonzero(closer)
+            hit = o[cols] + t_new[closer][:, None] * d[closer]
+            hit[:, 0] -= shapes.cx[i]
+            hit[:, 1] -= shapes.cy[i]
+            salt = int(round(shapes.cx[i] * 100.0)) * 1_000_003 + int(round(shapes.cy[i] * 100.0))
+            stopped = _porous_pass(hit, salt) >= shapes.porosity[i]
+            if shapes.material[i] == MATERIAL_VEGETATION:
+                # Foliage returns from within its volume, not from a skin: the real sample's
+                # shrubs fill several cells in depth.
+                depth = -FOLIAGE_DEPTH_M * np.log1p(-_porous_pass(hit, salt + 1) * (1 - 1e-12))
+                deep = np.minimum(t_new[closer] + depth, t_out[closer])
+                t_new = t_new.copy()
+                t_new[closer] = np.where(stopped, deep, t_new[closer])
+                stopped &= t_new[closer] < t[closer]
+            closer[closer] = stopped
         t[closer] = t_new[closer]
         albedo[closer] = shapes.reflectance[i]
         material[closer] = shapes.material[i]
         cos_inc[closer] = cos_new[closer]
 
 
-def _box_hits(b: BoxSet, i: int, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+FOLIAGE_DEPTH_M = 0.4      # mean depth inside foliage at which a stopped ray returns
+# Foliage and fences let rays through where they have holes, and the holes stay put: whether a
+# ray passes is a hash of where it meets the shape (in cells of this size, relative to the
+# shape's centre so that the pattern travels with a moving shape, and salted with that centre),
+# not a fresh draw per scan, which would make far hedges flicker from turn to turn as real ones
+# do not.
+POROSITY_CELL_M = 0.1
+
+
+def _porous_pass(hit: np.ndarray, salt: int) -> np.ndarray:
+    """``(n,)`` uniform [0, 1) numbers, a fixed function of the hit cells and ``salt``."""
+    q = np.floor(hit / POROSITY_CELL_M).astype(np.int64).astype(np.uint64)
+    h = (q[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (q[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)) \
+        ^ (q[:, 2] * np.uint64(0x165667B19E3779F9)) ^ np.uint64(salt * 0x27D4EB2F165667C5 % 2**64)
+    # splitmix64's finaliser: neighbouring cells get unrelated values.
+    h ^= h >> np.uint64(30)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(27)
+    h *= np.uint64(0x94D049BB133111EB)
+    h ^= h >> np.uint64(31)
+    return (h >> np.uint64(11)).astype(np.float64) / float(2 ** 53)
+
+
+def _box_hits(b: BoxSet, i: int, o: np.ndarray,
+              d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entry range (inf on a miss), the entry face's incidence cosine, and the exit range."""
     c, s = math.cos(b.yaw[i]), math.sin(b.yaw[i])
     ox, oy = o[:, 0] - b.cx[i], o[:, 1] - b.cy[i]
     lx = (c * ox + s * oy)[:, None]
@@ -287,11 +359,12 @@ def _box_hits(b: BoxSet, i: int, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarr
     hit = (t_out >= t_in) & (t_in > 0)
     # The entry face is the slab that was entered last.
     cos_inc = np.where(t_in == nx, np.abs(dx), np.where(t_in == ny, np.abs(dy), np.abs(dz)))
-    return np.where(hit, t_in, np.inf), cos_inc
+    return np.where(hit, t_in, np.inf), cos_inc, t_out
 
 
 def _cylinder_hits(cy: CylinderSet, i: int, o: np.ndarray,
-                   d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """As :func:`_box_hits`."""
     ox = (o[:, 0] - cy.cx[i])[:, None]
     oy = (o[:, 1] - cy.cy[i])[:, None]
     lz = o[:, 2, None]
@@ -313,7 +386,7 @@ def _cylinder_hits(cy: CylinderSet, i: int, o: np.ndarray,
     side = t_in == t0
     radial = np.abs(ex * dx + ey * dy) / cy.radius[i]
     cos_inc = np.where(side, np.clip(np.nan_to_num(radial), 0.0, 1.0), np.abs(dz))
-    return np.where(hit, t_in, np.inf), cos_inc
+    return np.where(hit, t_in, np.inf), cos_inc, t_out
 
 
 def _azimuth_spans(kind: str, shapes, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
