@@ -1,8 +1,10 @@
 """One simulated drive end to end: roads, terrain, ego, structure, traffic, scans, KITTI files.
 
-Everything random in a drive comes from ``numpy.random.default_rng([seed, drive])``, so a drive
-is the same whichever process builds it and however many others are built beside it; the
-scans' noise has its own stream so that the scene does not depend on the sensor's settings.
+Everything random in a drive comes from ``numpy.random.default_rng([seed, drive, stream])``, so
+a drive is the same whichever process builds it and however many others are built beside it.
+The scene is stream 0; the scans' noise, the ground's small-scale surface, the lidar's
+calibration and the OXTS unit's errors have streams of their own, so that the scene does not
+depend on the sensor's settings nor the sensor on the surface's.
 """
 
 from __future__ import annotations
@@ -25,9 +27,13 @@ from .lidar import Lidar, LidarConfig
 from .primitives import BoxSet, CylinderSet
 from .roads import RoadConfig, RoadNetwork, build_network
 from .scene import SceneConfig, StaticScene, build_static
+from .surface import Ground, Surface, build_surface
 from .terrain import Terrain, TerrainConfig
 
-SIM_VERSION = 1
+# Drives of different versions differ for the same seed and configuration: a dataset must come
+# from one. 2: kerbs, cambered roads, verges with low vegetation (surface.py); lidar calibration
+# residuals; OXTS packet timing and drift; more open streets; traffic alongside the ego.
+SIMULATOR_VERSION = 2
 # Karlsruhe, where KITTI was recorded; each drive starts somewhere within a few km.
 BASE_LAT, BASE_LON, BASE_ALT = 49.01, 8.42, 115.0
 # Drive d starts at 08:00 UTC on the date plus d times (its length + this gap).
@@ -79,11 +85,14 @@ class DriveTruth:
 
     path: Path | None
     timestamps: np.ndarray          # (F,) seconds since the epoch, sensor facing forward
-    velo_poses: np.ndarray          # (F, 4, 4) T_world_velo
-    imu_poses: np.ndarray           # (F, 4, 4) T_world_imu
+    velo_poses: np.ndarray          # (F, 4, 4) T_world_velo, true
+    imu_poses: np.ndarray           # (F, 4, 4) T_world_imu, true
     origin: np.ndarray              # (3,) the first IMU position in the simulation's own frame
+    oxts_velo_poses: np.ndarray     # (F, 4, 4) T_world_velo as the OXTS files give it (their
+                                    # first IMU pose at the origin): timing error and drift
     network: RoadNetwork
     terrain: Terrain
+    surface: Surface
     static: StaticScene
     ego: EgoTrack
     agents: list[Agent]
@@ -115,11 +124,13 @@ def simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path |
     track = ego.imu_poses(np.linspace(0.0, duration, max(2, int(duration * 4))))[:, :2, 3]
     static = build_static(rng, net, terrain, track, cfg.scene)
     agents = plan_traffic(rng, net, static, ego, frame_times, cfg.traffic)
+    surface = _surface(drive_rng(seed, drive, 2), net, track, static, cfg.scene)
+    ground = Ground(terrain, surface)
 
     imu = ego.imu_poses(frame_times)
     velo = ego.velo_poses(frame_times)
     origin = imu[0, :3, 3].copy()
-    lidar = Lidar(lidar_cfg)
+    lidar = Lidar(lidar_cfg, drive_rng(seed, drive, 3))
     column_dt = lidar_cfg.column_times() if lidar_cfg.rolling_shutter else np.zeros(lidar_cfg.columns)
     scan_rng = drive_rng(seed, drive, 1)
     moving = [a for a in agents if a.moving]
@@ -145,7 +156,7 @@ def simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path |
             timed.append((j0, j1, ab, ac))
         pb, pc = shapes_at(parked, f, terrain)
         points = lidar.scan(column_poses, BoxSet.concat([sb, pb]), CylinderSet.concat([sc, pc]),
-                            terrain, scan_rng, tuple(timed))
+                            ground, scan_rng, tuple(timed))
         npts[f] = len(points)
         T_velo_world = np.linalg.inv(velo[f])
         by_x = points[np.argsort(points[:, 0])]
@@ -163,22 +174,62 @@ def simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path |
     imu_k[:, :3, 3] -= origin
     velo_k = velo.copy()
     velo_k[:, :3, 3] -= origin
+    oxts_times = frame_times + _oxts_offsets(drive_rng(seed, drive, 4), cfg.frames, cfg.ego)
+    oxts_imu = _oxts_drift(drive_rng(seed, drive, 5), ego.imu_poses(oxts_times), cfg.ego)
+    oxts_origin = oxts_imu[0, :3, 3].copy()
+    oxts_imu[:, :3, 3] -= oxts_origin
+    oxts_velo = oxts_imu @ np.linalg.inv(T_velo_imu)
     if writer is not None:
         h = 0.01
-        before, after = ego.imu_poses(frame_times - h), ego.imu_poses(frame_times + h)
-        before[:, :3, 3] -= origin
-        after[:, :3, 3] -= origin
+        before, after = ego.imu_poses(oxts_times - h), ego.imu_poses(oxts_times + h)
+        before[:, :3, 3] -= oxts_origin
+        after[:, :3, 3] -= oxts_origin
         lat0 = BASE_LAT + float(rng.uniform(-0.03, 0.03))
         lon0 = BASE_LON + float(rng.uniform(-0.05, 0.05))
-        packets = oxts_packets(imu_k, before, after, h, lat0, lon0, BASE_ALT + float(origin[2]))
+        packets = oxts_packets(oxts_imu, before, after, h, lat0, lon0,
+                               BASE_ALT + float(oxts_origin[2]))
         records = [_tracklet(a, np.array(boxes_per_agent[k]), np.array(occlusion[k]), fov)
                    for k, a in enumerate(agents) if boxes_per_agent[k]]
         writer.finish(start + frame_times, 0.5 * period, packets, records)
         (writer.path / "synth.json").write_text(json.dumps(
-            {"generator": "ogm_infer.data.sim", "version": SIM_VERSION, "seed": int(seed),
-             "drive": int(drive), "config": cfg.to_dict()}, indent=1))
+            {"generator": "ogm_infer.data.sim", "simulator_version": SIMULATOR_VERSION,
+             "seed": int(seed), "drive": int(drive), "config": cfg.to_dict()}, indent=1))
     return DriveTruth(writer.path if writer else None, start + frame_times, velo_k, imu_k, origin,
-                      net, terrain, static, ego, agents, npts)
+                      oxts_velo, net, terrain, surface, static, ego, agents, npts)
+
+
+def _surface(rng: np.random.Generator, net: RoadNetwork, track: np.ndarray, static: StaticScene,
+             cfg: SceneConfig) -> Surface:
+    return build_surface(rng, net, track, static.sidewalk_width,
+                         camber=float(rng.uniform(0.0, cfg.camber_max)),
+                         kerb=float(rng.uniform(cfg.kerb_min, cfg.kerb_max)),
+                         relief=cfg.verge_relief, relief_scale=cfg.verge_relief_scale,
+                         cover=float(rng.uniform(0.0, cfg.cover_max)),
+                         cover_height=cfg.cover_height, cover_band=cfg.cover_band,
+                         roughness=cfg.roughness)
+
+
+def _oxts_offsets(rng: np.random.Generator, frames: int, cfg: EgoConfig) -> np.ndarray:
+    """``(F,)`` seconds between each scan's timestamp and the OXTS packet it is given: the
+    nearest of packets ``1 / oxts_rate_hz`` apart whose phase against the scans wanders (the
+    lidar's turn is not a whole number of packet periods)."""
+    if cfg.oxts_rate_hz <= 0:
+        return np.zeros(frames)
+    return rng.uniform(-0.5, 0.5, frames) / cfg.oxts_rate_hz
+
+
+def _oxts_drift(rng: np.random.Generator, T: np.ndarray, cfg: EgoConfig) -> np.ndarray:
+    """``T (F, 4, 4)`` with a random walk in position and in yaw about the vertical."""
+    n = len(T)
+    walk = np.cumsum(rng.normal(0.0, cfg.oxts_drift_m, (n, 3)), axis=0)
+    yaw = np.cumsum(rng.normal(0.0, math.radians(cfg.oxts_drift_deg), n))
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.zeros((n, 3, 3))
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+    out = T.copy()
+    out[:, :3, :3] = Rz @ T[:, :3, :3]
+    out[:, :3, 3] += walk
+    return out
 
 
 def _drive_start_epoch(cfg: SimConfig, drive: int) -> float:

@@ -1,7 +1,8 @@
 """The ego car: its speed profile along the route and its full 3-D pose at any time.
 
-The IMU (the OXTS unit) follows the centre of the ego's lane. Its frame is KITTI's: x forward,
-y left, z up, standing on the terrain, so it pitches and rolls with the road. The Velodyne pose
+The IMU (the OXTS unit) follows the centre of the ego's lane (the right-most, or on a wider
+road sometimes an inner one). Its frame is KITTI's: x forward, y left, z up, standing on the
+terrain, so it pitches and rolls with the road. The Velodyne pose
 is ``T_world_velo = T_world_imu @ inv(T_velo_imu)`` with KITTI's calibration, which puts the
 lidar 1.73 m above the road like on the real car.
 """
@@ -37,9 +38,20 @@ class EgoConfig:
     p_stop_at_intersection: float = 0.6
     p_start_standing: float = 0.25
     p_traffic_stop: float = 0.15     # per stretch: a stop in traffic away from intersections
+    # On roads of two or more lanes a way, the chance of keeping to an inner lane rather than
+    # the right-most: the real sample's car drives a lane away from the kerb, and a sensor
+    # beside the kerb has the poles, bins and parked cars of the pavement two metres away.
+    p_inner_lane: float = 0.5
     dwell_min: float = 1.0
     dwell_max: float = 6.0
     start_s: float = 70.0            # metres into the route; structure and traffic lie behind
+    # What the OXTS unit reports (the scans see the true pose). Its packets come at 100 Hz,
+    # unsynchronised with the lidar's turns, and a scan gets the nearest one: up to half a
+    # packet period off the scan's timestamp (on the real sample the pose steps alternate by
+    # 10 % at 41 km/h). The solution also wanders: a random walk per frame in position and yaw.
+    oxts_rate_hz: float = 100.0      # 0: packets exactly at the scans' timestamps
+    oxts_drift_m: float = 0.002      # sd per frame, each of x, y, z
+    oxts_drift_deg: float = 0.003    # sd per frame, yaw
 
     def __post_init__(self) -> None:
         if not 0 < self.speed_min_kmh <= self.speed_max_kmh:
@@ -49,13 +61,16 @@ class EgoConfig:
         for name in ("accel", "decel", "lateral_accel", "stretch_min", "start_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EgoConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("p_stop_at_intersection", "p_start_standing", "p_traffic_stop"):
+        for name in ("p_stop_at_intersection", "p_start_standing", "p_traffic_stop", "p_inner_lane"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"EgoConfig.{name} must be a probability, got {getattr(self, name)}")
         if not 0 <= self.dwell_min <= self.dwell_max:
             raise ValueError("EgoConfig needs 0 <= dwell_min <= dwell_max")
         if self.stretch_max < self.stretch_min:
             raise ValueError("EgoConfig needs stretch_min <= stretch_max")
+        for name in ("oxts_rate_hz", "oxts_drift_m", "oxts_drift_deg"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"EgoConfig.{name} must be non-negative, got {getattr(self, name)}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -68,6 +83,7 @@ class EgoConfig:
 @dataclass(frozen=True, eq=False)
 class EgoTrack:
     lane: Path
+    lane_index: int                  # 0 next to the centre line, route.lanes - 1 by the kerb
     motion: Motion
     terrain: Terrain
     T_velo_imu: np.ndarray
@@ -103,7 +119,10 @@ class EgoTrack:
 def plan_ego(rng: np.random.Generator, net: RoadNetwork, terrain: Terrain, T_velo_imu: np.ndarray,
              duration: float, cfg: EgoConfig) -> EgoTrack:
     route = net.route
-    lane = route.lane_path(route.lanes - 1)      # the right-most lane
+    k = route.lanes - 1
+    if route.lanes > 1 and rng.random() < cfg.p_inner_lane:
+        k = int(rng.integers(route.lanes - 1))
+    lane = route.lane_path(k)
     # Cruise speed per stretch of road.
     cruise = np.empty(len(lane.s))
     stops: list[Stop] = []
@@ -127,7 +146,7 @@ def plan_ego(rng: np.random.Generator, net: RoadNetwork, terrain: Terrain, T_vel
     v0 = 0.0 if rng.random() < cfg.p_start_standing else float(np.interp(cfg.start_s, lane.s, cap))
     motion = integrate(lane, cap, duration, cfg.start_s, v0, stops, cfg.accel, cfg.decel,
                        dt=0.01)
-    return EgoTrack(lane, motion, terrain, T_velo_imu, tuple(sorted(stops, key=lambda st: st.s)))
+    return EgoTrack(lane, k, motion, terrain, T_velo_imu, tuple(sorted(stops, key=lambda st: st.s)))
 
 
 def max_distance(duration: float, cfg: EgoConfig) -> float:
