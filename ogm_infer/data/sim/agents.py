@@ -59,19 +59,23 @@ class TrafficConfig:
     oncoming: float = 3.0
     same_direction: float = 1.5
     overtakers: float = 0.4
+    # Same-direction traffic in the ego's neighbour lane at about its speed: on the real sample
+    # a car keeps pace a lane to the side for the whole drive, and the cells that change most
+    # between its grids are that car's.
+    alongside: float = 0.5
     cross_per_intersection: float = 3.0
     cyclists: float = 1.0
     walkers: float = 5.0
     crossers: float = 1.0
-    density_min: float = 0.2
-    density_max: float = 1.0
+    density_min: float = 0.3
+    density_max: float = 1.1
     p_van: float = 0.15
     p_bus: float = 0.06
     relevant_range: float = 80.0
     lateral_accel: float = 2.2
 
     def __post_init__(self) -> None:
-        for name in ("oncoming", "same_direction", "overtakers", "cross_per_intersection",
+        for name in ("oncoming", "same_direction", "overtakers", "alongside", "cross_per_intersection",
                      "cyclists", "walkers", "crossers", "density_min"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrafficConfig.{name} must be non-negative, got {getattr(self, name)}")
@@ -391,15 +395,32 @@ def plan_traffic(rng: np.random.Generator, net: RoadNetwork, static: StaticScene
             return None
         w = route.lane_width
 
+        # Round the ego by the lane on its left, or on its right where it drives next to the
+        # centre line of a wider road.
+        side = 1.0 if ego.lane_index == route.lanes - 1 else -1.0
+
         def lateral(s: np.ndarray) -> np.ndarray:
             # Pull out 30 m behind the ego, back in 15 m ahead of it (both on the ego's lane).
             gap = s - p.ego_s
             u = np.minimum(np.clip((gap + 30.0) / 15.0, 0.0, 1.0),
                            np.clip((25.0 - gap) / 12.0, 0.0, 1.0))
-            return w * (3 * u ** 2 - 2 * u ** 3)
+            return side * w * (3 * u ** 2 - 2 * u ** 3)
 
         return p.follow("car", ego.lane, s_lo - float(rng.uniform(20.0, 50.0)), p_stop=0.0,
                         lateral=lateral, speed=mean_v + float(rng.uniform(3.0, 6.0)))
+
+    def alongside():
+        if route.lanes < 2:
+            return None
+        mean_v = (s_hi - s_lo) / max(p.duration, 1e-6)
+        k = int(rng.integers(route.lanes - 1))
+        lane = p.lane(0, k + (k >= ego.lane_index), True)      # any lane but the ego's
+        # From half a car length to three ahead of the ego, like the real sample's: a van right
+        # beside the sensor would hide half the turn.
+        x, y, _ = ego.lane.at(s_lo + float(rng.uniform(5.0, 15.0)))
+        speed = max(mean_v * float(rng.uniform(0.9, 1.15)), 2.0)
+        return p.follow(p.pick_kind(), lane, lane.project(float(x), float(y)), p_stop=0.0,
+                        speed=speed)
 
     def cyclist():
         forward = rng.random() < 0.6
@@ -470,7 +491,8 @@ def plan_traffic(rng: np.random.Generator, net: RoadNetwork, static: StaticScene
 
     generators = [(cfg.oncoming * per_100m, oncoming),
                   (cfg.same_direction * per_100m, same_direction),
-                  (cfg.overtakers * per_100m, overtaker), (cfg.cyclists * per_100m, cyclist),
+                  (cfg.overtakers * per_100m, overtaker), (cfg.alongside * per_100m, alongside),
+                  (cfg.cyclists * per_100m, cyclist),
                   (cfg.walkers * per_100m, walker), (cfg.crossers * per_100m, crosser)]
     for node in net.intersections:
         if s_lo - 100 < node.s_route < s_hi + 100:

@@ -37,7 +37,7 @@ class RoadConfig:
     p_intersection: float = 0.4
     p_curve: float = 0.3
     p_turn_at_intersection: float = 0.6
-    p_two_lanes: float = 0.35
+    p_two_lanes: float = 0.5
     p_parking: float = 0.4
 
     def __post_init__(self) -> None:

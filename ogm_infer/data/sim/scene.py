@@ -3,7 +3,8 @@ street furniture, and the slots of parked cars.
 
 Each side of each road is cut into blocks of a random *frontage* (urban: contiguous building
 fronts near the pavement; residential: fences, walls or hedges with houses set back and trees;
-open: vegetation and the odd wall), with a second row of buildings or trees behind. Nothing
+open: vegetation and the odd wall; field: open ground with a lone tree or bush, a tree line or
+buildings far back), with a second row of buildings or trees behind. Nothing
 may stand on a road surface (any road's, so corners of intersections stay clear); only parked
 cars use the parking lanes. Only structure within lidar range of the ego's track is built.
 """
@@ -21,14 +22,16 @@ from .primitives import (MATERIAL_BUILDING, MATERIAL_FENCE, MATERIAL_POLE, MATER
 from .roads import PARKING_LANE_M, Road, RoadNetwork
 from .terrain import Terrain
 
-FRONTAGES = ("urban", "residential", "open")
+FRONTAGES = ("urban", "residential", "open", "field")
 
 
 @dataclass(frozen=True)
 class SceneConfig:
     """Densities and sizes of static structure. Lengths in metres."""
 
-    frontage_weights: tuple[float, float, float] = (0.25, 0.35, 0.4)   # urban, residential, open
+    # urban, residential, open, field. The real sample looks over a field on one side: streets
+    # lined on both sides see too few far returns and too few visible cells.
+    frontage_weights: tuple[float, ...] = (0.15, 0.25, 0.2, 0.4)
     block_min: float = 30.0
     block_max: float = 90.0
     sidewalk_min: float = 2.0
@@ -36,13 +39,25 @@ class SceneConfig:
     pole_spacing_min: float = 18.0
     pole_spacing_max: float = 40.0
     parked_occupancy: float = 0.3      # share of parking slots holding a car
-    furniture_spacing: float = 15.0     # mean metres between bins, bollards, signs, benches
+    furniture_spacing: float = 25.0     # mean metres between bins, bollards, signs, benches
     corridor: float = 130.0             # structure farther than this from the ego's track is skipped
+    # The ground's small-scale shape (:mod:`ogm_infer.data.sim.surface`); per drive, camber and
+    # cover are drawn from 0 to their maximum, the kerb between its bounds.
+    camber_max: float = 0.025           # the road's cross fall, m/m
+    kerb_min: float = 0.08
+    kerb_max: float = 0.16
+    verge_relief: float = 0.12          # sd of the verge's rolling offsets ...
+    verge_relief_scale: float = 10.0    # ... at this horizontal scale
+    cover_max: float = 0.3              # share of the verge under low vegetation ...
+    cover_height: float = 0.45          # ... up to this tall, within this of the pavement
+    cover_band: float = 8.0             # (farther out, fields are grazed or mown: only rough)
+    roughness: float = 0.03             # sd of the verge's grain (roads, pavements: a third)
 
     def __post_init__(self) -> None:
         w = self.frontage_weights
-        if len(w) != 3 or min(w) < 0 or sum(w) <= 0:
-            raise ValueError(f"SceneConfig.frontage_weights must be 3 non-negative weights, got {w}")
+        if len(w) != len(FRONTAGES) or min(w) < 0 or sum(w) <= 0:
+            raise ValueError(f"SceneConfig.frontage_weights must be {len(FRONTAGES)} non-negative "
+                             f"weights ({', '.join(FRONTAGES)}), got {w}")
         if not 0 < self.block_min <= self.block_max:
             raise ValueError("SceneConfig needs 0 < block_min <= block_max")
         if not 0 < self.sidewalk_min <= self.sidewalk_max:
@@ -55,6 +70,14 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.parked_occupancy must be in [0, 1], got {self.parked_occupancy}")
         if not self.corridor > 0:
             raise ValueError(f"SceneConfig.corridor must be positive, got {self.corridor}")
+        if not 0 <= self.kerb_min <= self.kerb_max:
+            raise ValueError("SceneConfig needs 0 <= kerb_min <= kerb_max")
+        if not 0.0 <= self.cover_max <= 1.0:
+            raise ValueError(f"SceneConfig.cover_max must be in [0, 1], got {self.cover_max}")
+        for name in ("camber_max", "verge_relief", "verge_relief_scale", "cover_height",
+                     "cover_band", "roughness"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"SceneConfig.{name} must be non-negative, got {getattr(self, name)}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -158,7 +181,7 @@ def _build_side(rng, road: Road, side: int, near: np.ndarray, sidewalk: float, c
         s_end = min(length, s + block)
         idx = np.searchsorted(road.center.s, [s, s_end])
         if near[min(idx[0], len(near) - 1):min(idx[1] + 1, len(near))].any():
-            kind = FRONTAGES[int(rng.choice(3, p=weights))]
+            kind = FRONTAGES[int(rng.choice(len(FRONTAGES), p=weights))]
             _frontage(rng, road, side, s, s_end, kerb + sidewalk, kind, boxes, cyls)
         s = s_end
     _street_furniture(rng, road, side, near, kerb, cfg, boxes, cyls)
@@ -189,28 +212,42 @@ def _frontage(rng, road: Road, side: int, s0: float, s1: float, edge: float, kin
               boxes: list, cyls: list) -> None:
     """Fill ``s0 .. s1`` on one side, starting ``edge`` metres from the centre line."""
     if kind == "urban":
-        setback = float(rng.uniform(0.0, 4.0))
+        setback = float(rng.uniform(0.0, 12.0))
         _row_of_buildings(rng, road, side, s0, s1, edge + setback, (6.0, 25.0), (4.0, 20.0),
                           (0.0, 8.0), boxes)
     elif kind == "residential":
         barrier = ("fence", "wall", "hedge")[int(rng.integers(3))]
         _barrier(rng, road, side, s0, s1, edge + float(rng.uniform(0.0, 1.0)), barrier, boxes)
-        _row_of_buildings(rng, road, side, s0, s1, edge + float(rng.uniform(5.0, 12.0)),
+        house = float(rng.uniform(10.0, 25.0))
+        _row_of_buildings(rng, road, side, s0, s1, edge + house,
                           (7.0, 15.0), (4.0, 9.0), (3.0, 10.0), boxes)
         _trees(rng, road, side, s0, s1, edge + 0.6, (6.0, 14.0), cyls)
-    else:
-        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(1.0, 10.0)), (6.0, 20.0), cyls)
+        _shrubbery(rng, road, side, s0, s1, edge + 1.5, edge + house - 1.0, cyls)
+    elif kind == "open":
+        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(3.0, 15.0)), (6.0, 20.0), cyls)
         if rng.random() < 0.3:
             _barrier(rng, road, side, s0, s1, edge + float(rng.uniform(0.0, 1.0)), "wall", boxes)
-        if rng.random() < 0.5:
-            _bushes(rng, road, side, s0, s1, edge + float(rng.uniform(0.5, 3.0)), cyls)
-    # Streets are not lined by a void: a second row stands farther back (seen far down gaps
-    # and over low front rows by the upper beams).
-    if rng.random() < 0.6:
-        _row_of_buildings(rng, road, side, s0, s1, edge + float(rng.uniform(20.0, 40.0)),
-                          (10.0, 30.0), (6.0, 25.0), (2.0, 15.0), boxes)
+        _shrubbery(rng, road, side, s0, s1, edge + 1.0, edge + float(rng.uniform(5.0, 15.0)), cyls)
     else:
-        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(15.0, 35.0)), (4.0, 12.0), cyls)
+        if rng.random() < 0.15:
+            _barrier(rng, road, side, s0, s1, edge + float(rng.uniform(0.0, 2.0)), "fence", boxes)
+        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(6.0, 25.0)), (15.0, 45.0), cyls)
+        if rng.random() < 0.2:
+            _bushes(rng, road, side, s0, s1, edge + float(rng.uniform(4.0, 20.0)), cyls, (6.0, 25.0))
+        if rng.random() < 0.5:
+            _row_of_buildings(rng, road, side, s0, s1, edge + float(rng.uniform(10.0, 30.0)),
+                              (8.0, 30.0), (4.0, 15.0), (2.0, 10.0), boxes)
+        else:
+            _trees(rng, road, side, s0, s1, edge + float(rng.uniform(10.0, 30.0)), (3.0, 7.0), cyls)
+        return
+    # Streets are not lined by a void: a second row stands farther back (seen far down gaps
+    # and over low front rows by the upper beams). On the real sample the beams within 3
+    # degrees of the horizon come back from 25-50 m in almost every direction.
+    if rng.random() < 0.6:
+        _row_of_buildings(rng, road, side, s0, s1, edge + float(rng.uniform(15.0, 30.0)),
+                          (10.0, 30.0), (6.0, 25.0), (1.0, 8.0), boxes)
+    else:
+        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(15.0, 30.0)), (3.0, 7.0), cyls)
 
 
 def _row_of_buildings(rng, road, side, s0, s1, front, length_range, height_range, gap_range,
@@ -233,7 +270,7 @@ def _barrier(rng, road, side, s0, s1, offset, kind: str, boxes: list) -> None:
     thickness, height, porosity, refl, material = {
         "fence": (0.08, float(rng.uniform(1.0, 1.8)), 0.5, 0.4, MATERIAL_FENCE),
         "wall": (0.3, float(rng.uniform(0.8, 2.2)), 0.0, 0.35, MATERIAL_WALL),
-        "hedge": (float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.9, 2.0)), 0.35, 0.5,
+        "hedge": (float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.9, 2.0)), 0.45, 0.5,
                   MATERIAL_VEGETATION),
     }[kind]
     s = s0
@@ -255,7 +292,7 @@ def _trees(rng, road, side, s0, s1, offset, spacing, cyls: list) -> None:
     while s < s1:
         x, y, _ = _frame_at(road, s, side * (offset + float(rng.normal(0, 0.3))))
         trunk_top = float(rng.uniform(2.2, 3.5))
-        crown = float(rng.uniform(1.2, 3.0))
+        crown = float(rng.uniform(1.5, 3.5))
         cyls.append((x, y, float(rng.uniform(0.12, 0.3)), -0.5, trunk_top + 0.3, 0.0,
                      float(rng.uniform(0.3, 0.5)), MATERIAL_VEGETATION))
         cyls.append((x, y, crown, trunk_top, trunk_top + float(rng.uniform(2.5, 6.0)), 0.45,
@@ -288,14 +325,31 @@ def _street_furniture(rng, road: Road, side: int, near: np.ndarray, kerb: float,
         s += float(rng.uniform(0.3, 1.7)) * cfg.furniture_spacing
 
 
-def _bushes(rng, road, side, s0, s1, offset, cyls: list) -> None:
-    s = s0 + float(rng.uniform(0.0, 8.0))
+def _bushes(rng, road, side, s0, s1, offset, cyls: list,
+            spacing: tuple[float, float] = (2.0, 10.0)) -> None:
+    s = s0 + float(rng.uniform(0.0, spacing[1]))
     while s < s1:
         r = float(rng.uniform(0.4, 1.5))
         x, y, _ = _frame_at(road, s, side * (offset + r))
-        cyls.append((x, y, r, -0.5, float(rng.uniform(0.6, 2.0)), 0.3,
+        # Loose foliage: the real sample's shrubbery shows as clusters of occupied cells, most of
+        # them behind a nearer return.
+        cyls.append((x, y, r, -0.5, float(rng.uniform(0.6, 2.0)), 0.5,
                      float(rng.uniform(0.4, 0.6)), MATERIAL_VEGETATION))
-        s += float(rng.uniform(2.0, 10.0))
+        s += float(rng.uniform(*spacing))
+
+
+def _shrubbery(rng, road, side, s0, s1, near, far, cyls: list, per_metre: float = 0.4) -> None:
+    """Shrubs scattered over the band ``near .. far`` metres from the centre line (front
+    gardens, scrub): the real sample's grids are speckled with their cells, most of them
+    behind a nearer return."""
+    if far <= near:
+        return
+    n = int(rng.poisson(per_metre * (s1 - s0) * min(far - near, 10.0) / 5.0))
+    for s, lateral in zip(rng.uniform(s0, s1, n), rng.uniform(near, far, n)):
+        r = float(rng.uniform(0.3, 1.2))
+        x, y, _ = _frame_at(road, float(s), side * float(lateral + r))
+        cyls.append((x, y, r, -0.5, float(rng.uniform(0.5, 2.2)), 0.5,
+                     float(rng.uniform(0.4, 0.6)), MATERIAL_VEGETATION))
 
 
 def _ground(boxes: BoxSet, cyls: CylinderSet, terrain: Terrain) -> tuple[BoxSet, CylinderSet]:
