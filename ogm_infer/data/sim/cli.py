@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from ..prepare import add_grid_arguments, grid_from_args
 from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_manifest
-from .drive import SimConfig, simulate_drive
+from .drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 
 
 class SynthArgumentError(ValueError):
@@ -114,22 +114,31 @@ def _drive_dir(out: Path, cfg: SimConfig, drive: int) -> Path:
 
 
 def _simulated(out: Path, cfg: SimConfig, seed: int, drive: int) -> bool:
-    """The drive's files are there, made with this seed and configuration."""
+    """The drive's files are there, made by this simulator version with this seed and
+    configuration."""
     try:
         d = json.loads((_drive_dir(out, cfg, drive) / "synth.json").read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return False
-    return d.get("seed") == seed and d.get("config") == cfg.to_dict()
+    return (d.get("simulator_version") == SIMULATOR_VERSION and d.get("seed") == seed
+            and d.get("config") == cfg.to_dict())
 
 
 def _segmented(dataset: Path | None, cfg: SimConfig, seed: int) -> set[str]:
-    """Names of the drives of this seed and configuration the dataset already holds."""
+    """Names of the drives of this simulator version, seed and configuration the dataset
+    already holds."""
     if dataset is None or not (dataset / MANIFEST_NAME).exists():
         return set()
     manifest = read_manifest(dataset)
     source = manifest.get("source", {})
-    if source.get("seed") != seed or source.get("config") != cfg.to_dict():
-        return set()
+    mine = {"simulator_version": SIMULATOR_VERSION, "seed": seed, "config": cfg.to_dict()}
+    other = [k for k, v in mine.items() if source.get(k) != v]
+    if other and manifest.get("segments"):
+        # Segments of two simulator versions, seeds or configurations under one source record
+        # would pass for one dataset.
+        raise SynthArgumentError(f"{dataset}: holds segments of another {', '.join(other)} "
+                                 f"({', '.join(f'{k}={source.get(k)!r}' for k in other if k != 'config')}); "
+                                 "write into a new folder")
     return {s["drive"] for s in manifest.get("segments", [])}
 
 
@@ -144,7 +153,8 @@ class _Segmenter:
     def __init__(self, args: argparse.Namespace, cfg: SimConfig) -> None:
         self.args, self.cfg = args, cfg
         self.spec, self.config = grid_from_args(args)
-        self.source = {"kind": "synthetic", "generator": "ogm_infer.data.sim", "root": str(args.out),
+        self.source = {"kind": "synthetic", "generator": "ogm_infer.data.sim",
+                       "simulator_version": SIMULATOR_VERSION, "root": str(args.out),
                        "seed": args.seed, "config": cfg.to_dict()}
 
     def __call__(self, drive: int) -> None:
