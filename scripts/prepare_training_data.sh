@@ -1,25 +1,40 @@
 #!/usr/bin/env bash
 # The data every shipped model saw, end to end: simulated drives (training, validation and test,
-# each with its own seed) and the segments built from them, at the deployment scale (256 x 256
-# cells of 0.2 m) and at the reduced scale of the twelve-model comparison (128 x 128 of 0.4 m,
-# the same 51.2 m x 51.2 m). The real KITTI sample is prepared for evaluation only.
+# each with its own seed, all from one simulator version) and the segments built from them, at
+# the reduced scale of the twelve-model comparison and the recipe search (128 x 128 cells of
+# 0.4 m) first, then at the deployment scale (256 x 256 of 0.2 m, the same 51.2 m x 51.2 m). The
+# real KITTI sample is prepared for evaluation only.
 #
-#   scripts/prepare_training_data.sh [DATA_ROOT]     # default /work/data; resumable
+#   scripts/prepare_training_data.sh [DATA_ROOT]     # default /work/ogm_data; resumable
+#   SCALES="128 0.4" scripts/prepare_training_data.sh   # the reduced scale only
+#
+# Each split's drives are simulated once, into DATA_ROOT/sim_raw/<split>, and segmented drive
+# by drive as they finish (`ogm-prepare synth --segments`), so every dataset's manifest records
+# the simulator version, seed and configuration in its source. The raw drives stay until the
+# last scale is built from them (about 2 MB a scan). A re-run skips what is done.
 set -euo pipefail
-DATA=${1:-/work/data}
+DATA=${1:-/work/ogm_data}
 KITTI=${OGM_KITTI_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)/shared/data/kitti_raw}
-WORKERS=${WORKERS:-2}
+WORKERS=${WORKERS:-1}
+read -r -a SCALE_LIST <<< "${SCALES:-128 0.4 256 0.2}"
 
-ogm-prepare synth --out "$DATA/sim_train" --drives 24 --frames 200 --seed 101 --workers "$WORKERS"
-ogm-prepare synth --out "$DATA/sim_val" --drives 3 --frames 120 --seed 202 --workers "$WORKERS"
-ogm-prepare synth --out "$DATA/sim_test" --drives 4 --frames 120 --seed 303 --workers "$WORKERS"
+# split seed drives frames stride: overlapping training segments (stride 5) for more samples;
+# evaluation segments do not overlap.
+SPLITS=("train 101 24 200 5" "val 202 3 120 40" "test 303 4 120 20")
 
-for scale in "256 0.2" "128 0.4"; do
-    set -- $scale
-    n=$1 res=$2
-    # Overlapping training segments (stride 5) for more samples; evaluation segments do not overlap.
-    ogm-prepare kitti --root "$DATA/sim_train" --out "$DATA/train$n" --stride 5 --rows "$n" --cols "$n" --resolution "$res" --workers "$WORKERS"
-    ogm-prepare kitti --root "$DATA/sim_val" --out "$DATA/val$n" --stride 40 --rows "$n" --cols "$n" --resolution "$res" --workers "$WORKERS"
-    ogm-prepare kitti --root "$DATA/sim_test" --out "$DATA/test$n" --stride 20 --rows "$n" --cols "$n" --resolution "$res" --workers "$WORKERS"
-    ogm-prepare kitti --root "$KITTI" --out "$DATA/kitti$n" --stride 10 --rows "$n" --cols "$n" --resolution "$res" --workers "$WORKERS"
+for ((k = 0; k < ${#SCALE_LIST[@]}; k += 2)); do
+    n=${SCALE_LIST[k]} res=${SCALE_LIST[k + 1]}
+    keep=--keep-drives
+    if ((k + 2 >= ${#SCALE_LIST[@]})); then keep=; fi
+    for split in "${SPLITS[@]}"; do
+        read -r name seed drives frames stride <<< "$split"
+        echo "== $name at $n x $n, $res m ($(date -u +%H:%M:%S))"
+        ogm-prepare synth --out "$DATA/sim_raw/$name" --drives "$drives" --frames "$frames" \
+            --seed "$seed" --workers "$WORKERS" --segments "$DATA/$name$n" --stride "$stride" \
+            --rows "$n" --cols "$n" --resolution "$res" $keep
+    done
+    echo "== kitti at $n x $n, $res m ($(date -u +%H:%M:%S))"
+    ogm-prepare kitti --root "$KITTI" --out "$DATA/kitti$n" --stride 10 --rows "$n" --cols "$n" \
+        --resolution "$res" --workers "$WORKERS"
 done
+echo "== done ($(date -u +%H:%M:%S))"
