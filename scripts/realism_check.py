@@ -4,7 +4,10 @@
 Both go through the same path: :class:`ogm_infer.data.kitti.KittiDrive` reads the files,
 :class:`ogm_infer.scan_to_grid.GridBuilder` builds the grids, :func:`ogm_infer.warp.warp_to_frame`
 compensates egomotion. The real sample's scans lack the points behind the car (x < -5 m), so
-the simulated scans get the same cut first. Prints a Markdown table.
+the simulated scans get the same cut first. Prints a Markdown table: per measure the real and
+the simulated value (mean ± standard deviation over frames where there is one), their ratio
+with a 95 % interval from resampling the simulated drives, and whether the ratio lies within
+``--tolerance`` of 1 (the goal applies to measures whose real value exceeds 1, in their units).
 
     python scripts/realism_check.py                      # simulates 3 drives x 60 frames first
     python scripts/realism_check.py --sim-root /work/data/synth   # or reads existing drives
@@ -17,36 +20,43 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
+from tqdm import tqdm
 
 from ogm_infer.geometry import GridSpec
 from ogm_infer.data.kitti import KittiDrive, find_drives
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
-from ogm_infer.data.sim.drive import SimConfig, simulate_drive
+from ogm_infer.data.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 from ogm_infer.warp import NEAREST, warp_to_frame
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_CUT_X = -5.0
 RANGE_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, np.inf)
+BOOTSTRAP = 2000
 
 
 @dataclass
 class Stats:
+    """Per-frame figures; ``drive`` numbers each frame's drive (for resampling drives)."""
+
     points: list[int] = field(default_factory=list)
-    ranges: np.ndarray = field(default_factory=lambda: np.zeros(len(RANGE_BINS) - 1))
+    ranges: list[np.ndarray] = field(default_factory=list)       # per frame, points per bin
     occupied: list[float] = field(default_factory=list)
     visible: list[float] = field(default_factory=list)
     occupied_of_visible: list[float] = field(default_factory=list)
     changed: list[float] = field(default_factory=list)
+    drive: list[int] = field(default_factory=list)
+    changed_drive: list[int] = field(default_factory=list)
     frames: int = 0
 
 
 def collect(drives: list[Path], cut: bool, spec: GridSpec, config: PreprocessConfig,
-            max_frames: int | None) -> Stats:
+            max_frames: int | None, progress: bool = False) -> Stats:
     st = Stats()
     builder = GridBuilder(spec, config)
-    for path in drives:
+    for k, path in enumerate(tqdm(drives, desc="grids", unit="drive", disable=not progress)):
         drive = KittiDrive(path)
         poses = drive.poses()
         prev = None
@@ -57,42 +67,95 @@ def collect(drives: list[Path], cut: bool, spec: GridSpec, config: PreprocessCon
                 pts = pts[pts[:, 0] >= REAL_CUT_X]
             st.points.append(len(pts))
             r = np.linalg.norm(pts[:, :3], axis=1)
-            st.ranges += np.histogram(r, bins=RANGE_BINS)[0]
+            st.ranges.append(np.histogram(r, bins=RANGE_BINS)[0])
             g = builder(pts)
             st.occupied.append(float(g.occupied.mean()))
             st.visible.append(float(g.visible.mean()))
             st.occupied_of_visible.append(float(g.occupied.sum() / max(g.visible.sum(), 1)))
+            st.drive.append(k)
             if prev is not None:
                 p_occ = warp_to_frame(prev[0].occupied, spec, prev[1], poses[i], NEAREST)
                 p_vis = warp_to_frame(prev[0].visible, spec, prev[1], poses[i], NEAREST)
                 both = p_vis & g.visible
                 st.changed.append(float((p_occ != g.occupied)[both].mean()) if both.any() else 0.0)
+                st.changed_drive.append(k)
             prev = (g, poses[i])
             st.frames += 1
     return st
 
 
-def _ms(v: list[float], scale: float = 1.0, digits: int = 1) -> str:
-    a = np.asarray(v, dtype=np.float64) * scale
-    return f"{a.mean():.{digits}f} ± {a.std():.{digits}f}" if len(a) else "n/a"
+@dataclass(frozen=True)
+class Measure:
+    """One row: ``values`` gives a figure per frame (or per pair of frames) with ``spread`` (shown
+    as mean ± sd), or ``None`` for a share pooled over all points; ``mean`` gives the figure
+    with each frame weighted (resampled drives weigh their frames by how often they were drawn)."""
+
+    label: str
+    scale: float
+    digits: int
+    values: Callable[[Stats], np.ndarray] | None
+    mean: Callable[[Stats, np.ndarray, np.ndarray], float]
 
 
-def table(real: Stats, sim: Stats) -> str:
-    rows = [("frames", str(real.frames), str(sim.frames)),
-            ("points per scan (x >= -5 m)", _ms(real.points, digits=0), _ms(sim.points, digits=0))]
-    for k in range(len(RANGE_BINS) - 1):
-        lo, hi = RANGE_BINS[k], RANGE_BINS[k + 1]
-        label = f"range {lo:.0f}-{hi:.0f} m (% of points)" if np.isfinite(hi) else f"range > {lo:.0f} m (% of points)"
-        rows.append((label, f"{100 * real.ranges[k] / real.ranges.sum():.1f}",
-                     f"{100 * sim.ranges[k] / sim.ranges.sum():.1f}"))
-    rows += [("cells occupied (% of grid)", _ms(real.occupied, 100, 2), _ms(sim.occupied, 100, 2)),
-             ("cells visible (% of grid)", _ms(real.visible, 100, 1), _ms(sim.visible, 100, 1)),
-             ("occupied among visible (%)", _ms(real.occupied_of_visible, 100, 2),
-              _ms(sim.occupied_of_visible, 100, 2)),
-             ("cells changing between consecutive warped grids (% of cells visible in both)",
-              _ms(real.changed, 100, 2), _ms(sim.changed, 100, 2))]
-    out = ["| measure | real KITTI sample | simulated |", "|---|---|---|"]
-    out += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+def _per_frame(label: str, attr: str, digits: int, pairs: bool = False) -> Measure:
+    def mean(st: Stats, w: np.ndarray, w_pairs: np.ndarray) -> float:
+        return float(np.average(np.asarray(getattr(st, attr), dtype=np.float64),
+                                weights=w_pairs if pairs else w))
+    scale = 1.0 if attr == "points" else 100.0
+    return Measure(label, scale, digits, lambda st: np.asarray(getattr(st, attr), dtype=np.float64), mean)
+
+
+def _range_share(k: int) -> Measure:
+    lo, hi = RANGE_BINS[k], RANGE_BINS[k + 1]
+    label = (f"range {lo:.0f}-{hi:.0f} m (% of points)" if np.isfinite(hi)
+             else f"range > {lo:.0f} m (% of points)")
+
+    def mean(st: Stats, w: np.ndarray, w_pairs: np.ndarray) -> float:
+        h = (np.asarray(st.ranges, dtype=np.float64) * w[:, None]).sum(axis=0)
+        return float(h[k] / max(h.sum(), 1.0))
+    return Measure(label, 100.0, 1, None, mean)
+
+
+MEASURES = ([_per_frame("points per scan (x >= -5 m)", "points", 0)]
+            + [_range_share(k) for k in range(len(RANGE_BINS) - 1)]
+            + [_per_frame("cells occupied (% of grid)", "occupied", 2),
+               _per_frame("cells visible (% of grid)", "visible", 1),
+               _per_frame("occupied among visible (%)", "occupied_of_visible", 2),
+               _per_frame("cells changing between consecutive warped grids "
+                          "(% of cells visible in both)", "changed", 2, pairs=True)])
+
+
+def _shown(m: Measure, st: Stats) -> str:
+    if m.values is None:
+        w = np.ones(len(st.drive))
+        return f"{m.scale * m.mean(st, w, np.ones(len(st.changed_drive))):.{m.digits}f}"
+    a = m.values(st) * m.scale
+    return f"{a.mean():.{m.digits}f} ± {a.std():.{m.digits}f}" if len(a) else "n/a"
+
+
+def table(real: Stats, sim: Stats, tolerance: float = 0.2, seed: int = 0) -> str:
+    """The Markdown table. The ratio's interval resamples the simulated drives with replacement
+    (:data:`BOOTSTRAP` times): the drives differ far more than the frames of one drive do."""
+    rng = np.random.default_rng(seed)
+    drive, pair_drive = np.asarray(sim.drive), np.asarray(sim.changed_drive)
+    n = int(drive.max()) + 1 if len(drive) else 0
+    draws = [np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)
+             for _ in range(BOOTSTRAP)]
+    out = ["| measure | real KITTI sample | simulated | simulated / real (95 % interval) | "
+           f"within {100 * tolerance:.0f} % |", "|---|---|---|---|---|",
+           f"| frames | {real.frames} | {sim.frames} | | |"]
+    for m in MEASURES:
+        real_mean = m.mean(real, np.ones(len(real.drive)), np.ones(len(real.changed_drive)))
+        ratio = verdict = ""
+        if n and real_mean * m.scale >= 0.1:        # no ratio to a real value of about zero
+            r = m.mean(sim, np.ones(len(drive)), np.ones(len(pair_drive))) / real_mean
+            boot = [m.mean(sim, w[drive], w[pair_drive]) / real_mean for w in draws
+                    if w[drive].sum() > 0 and w[pair_drive].sum() > 0]
+            lo, hi = np.percentile(boot, [2.5, 97.5])
+            ratio = f"{r:.2f} [{lo:.2f}, {hi:.2f}]"
+            if real_mean * m.scale > 1.0:
+                verdict = "yes" if abs(r - 1.0) <= tolerance else "**no**"
+        out.append(f"| {m.label} | {_shown(m, real)} | {_shown(m, sim)} | {ratio} | {verdict} |")
     return "\n".join(out)
 
 
@@ -105,19 +168,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-frames", type=int, default=None, help="per drive, for both sides")
+    ap.add_argument("--tolerance", type=float, default=0.2, help="relative (default %(default)s)")
     args = ap.parse_args(argv)
 
     spec, config = GridSpec(), PreprocessConfig()
     real = collect(find_drives(args.kitti_root), False, spec, config, args.max_frames)
     if args.sim_root is not None:
-        sim = collect(find_drives(args.sim_root), True, spec, config, args.max_frames)
+        sim = collect(find_drives(args.sim_root), True, spec, config, args.max_frames, progress=True)
+        source = f"drives in {args.sim_root}"
     else:
         with tempfile.TemporaryDirectory() as tmp:
             cfg = SimConfig(frames=args.frames)
-            for d in range(1, args.drives + 1):
-                simulate_drive(cfg, args.seed, d, tmp)
-            sim = collect(find_drives(tmp), True, spec, config, args.max_frames)
-    print(table(real, sim))
+            with tqdm(total=args.drives * args.frames, desc="simulate", unit="frame") as bar:
+                for d in range(1, args.drives + 1):
+                    simulate_drive(cfg, args.seed, d, tmp, on_frame=lambda _f: bar.update(1))
+            sim = collect(find_drives(tmp), True, spec, config, args.max_frames, progress=True)
+        source = (f"simulator version {SIMULATOR_VERSION}, seed {args.seed}, "
+                  f"{args.drives} drives x {args.frames} frames")
+    print(f"Simulated: {source}.\n")
+    print(table(real, sim, args.tolerance))
     return 0
 
 
