@@ -14,14 +14,10 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-<<<<<<< HEAD
-from .settings import MODES, ModelSource, ServiceSettings, SettingsError, read_token_file
-=======
 from ogm_infer.backends import PRECISIONS
 from ogm_infer.errors import BackendUnavailable
 
-from .settings import MODES, ModelSource, ServiceSettings, SettingsError
->>>>>>> issue16
+from .settings import MODES, ModelSource, ServiceSettings, SettingsError, read_token_file
 
 log = logging.getLogger("ogm_service")
 # Request line and headers together at most (uvicorn answers 400 past it).

@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import json
 
-import cv2
 import numpy as np
 import pytest
 from conftest import KITTI_DATE, KITTI_DRIVE
