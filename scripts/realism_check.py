@@ -189,7 +189,8 @@ def write_png(out: Path, real_drive: Path, sim_drives: list[Path], spec: GridSpe
     panels = [_panel(real_drive, frame, False, spec, config)]
     panels += [_panel(p, frame, True, spec, config) for p in sim_drives[:3]]
     for p, label in zip(panels, ["real KITTI"] + [f"simulated {k + 1}" for k in range(3)]):
-        cv2.putText(p, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (40, 40, 200), 1, cv2.LINE_AA)
+        cv2.rectangle(p, (0, 0), (8 + 8 * len(label), 20), (255, 255, 255), -1)
+        cv2.putText(p, label, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     gap = np.full((spec.rows, 6, 3), 255, np.uint8)
     row = np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=1)
     out.parent.mkdir(parents=True, exist_ok=True)
