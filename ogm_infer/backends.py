@@ -197,8 +197,8 @@ def make_backend(name: str, export_dir: Path, graphs: list[str], cfg: SessionCon
         return OnnxRuntimeBackend(export_dir, graphs, cfg)
     eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
     if name not in eps:
-        raise ConfigError(f"unknown backend {name!r}; known: "
-                          f"{sorted(registered_backends()) + [AUTO]}")
+        raise ConfigError(f"unknown backend {name!r}; installed: {sorted(registered_backends())}, "
+                          f"or {AUTO!r} to choose from the CPU's features")
     try:
         factory: BackendFactory = eps[name].load()
     except ImportError as e:
