@@ -7,6 +7,7 @@
 #
 #   scripts/prepare_training_data.sh [DATA_ROOT]     # default /work/ogm_data; resumable
 #   SCALES="128 0.4" scripts/prepare_training_data.sh   # the reduced scale only
+#   TRAIN_DRIVES=8 ...                                   # the first 8 training drives only
 #
 # Each split's drives are simulated once, into DATA_ROOT/sim_raw/<split>, and segmented drive
 # by drive as they finish (`ogm-prepare synth --segments`), so every dataset's manifest records
@@ -16,11 +17,14 @@ set -euo pipefail
 DATA=${1:-/work/ogm_data}
 KITTI=${OGM_KITTI_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)/shared/data/kitti_raw}
 WORKERS=${WORKERS:-1}
+TRAIN_DRIVES=${TRAIN_DRIVES:-24}
 read -r -a SCALE_LIST <<< "${SCALES:-128 0.4 256 0.2}"
 
 # split seed drives frames stride: overlapping training segments (stride 5) for more samples;
-# evaluation segments do not overlap.
-SPLITS=("train 101 24 200 5" "val 202 3 120 40" "test 303 4 120 20")
+# evaluation segments do not overlap. Evaluation splits first: they are small and every
+# training run needs them. A drive is the same whatever else is built, so a later run with
+# more training drives only adds drives.
+SPLITS=("val 202 3 120 40" "test 303 4 120 20" "train 101 $TRAIN_DRIVES 200 5")
 
 for ((k = 0; k < ${#SCALE_LIST[@]}; k += 2)); do
     n=${SCALE_LIST[k]} res=${SCALE_LIST[k + 1]}

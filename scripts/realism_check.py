@@ -159,6 +159,43 @@ def table(real: Stats, sim: Stats, tolerance: float = 0.2, seed: int = 0) -> str
     return "\n".join(out)
 
 
+def _panel(path: Path, frame: int, cut: bool, spec: GridSpec, config: PreprocessConfig) -> np.ndarray:
+    """One frame's grid as an image, forward up: visible free white, unknown grey, occupied
+    black; cells that changed since the previous frame (warped) green (appeared) or red (gone)."""
+    drive = KittiDrive(path)
+    builder = GridBuilder(spec, config)
+    poses = drive.poses()
+    grids = []
+    for i in (frame - 1, frame):
+        pts = drive.scan(i)
+        grids.append(builder(pts[pts[:, 0] >= REAL_CUT_X] if cut else pts))
+    before = warp_to_frame(grids[0].occupied, spec, poses[frame - 1], poses[frame], NEAREST)
+    seen = warp_to_frame(grids[0].visible, spec, poses[frame - 1], poses[frame], NEAREST)
+    now = grids[1]
+    img = np.full(spec.shape + (3,), 90, np.uint8)
+    img[now.visible] = 255
+    img[now.occupied] = 0
+    both = seen & now.visible
+    img[both & now.occupied & ~before] = (0, 170, 0)
+    img[both & before & ~now.occupied] = (0, 0, 230)
+    return img
+
+
+def write_png(out: Path, real_drive: Path, sim_drives: list[Path], spec: GridSpec,
+              config: PreprocessConfig, frame: int = 20) -> None:
+    """The real sample's frame beside the same frame of up to three simulated drives."""
+    import cv2
+
+    panels = [_panel(real_drive, frame, False, spec, config)]
+    panels += [_panel(p, frame, True, spec, config) for p in sim_drives[:3]]
+    for p, label in zip(panels, ["real KITTI"] + [f"simulated {k + 1}" for k in range(3)]):
+        cv2.putText(p, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (40, 40, 200), 1, cv2.LINE_AA)
+    gap = np.full((spec.rows, 6, 3), 255, np.uint8)
+    row = np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), row, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
@@ -169,12 +206,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-frames", type=int, default=None, help="per drive, for both sides")
     ap.add_argument("--tolerance", type=float, default=0.2, help="relative (default %(default)s)")
+    ap.add_argument("--png", type=Path, default=None,
+                    help="also write the real sample's frame 20 beside three simulated drives'")
     args = ap.parse_args(argv)
 
     spec, config = GridSpec(), PreprocessConfig()
     real = collect(find_drives(args.kitti_root), False, spec, config, args.max_frames)
     if args.sim_root is not None:
         sim = collect(find_drives(args.sim_root), True, spec, config, args.max_frames, progress=True)
+        if args.png is not None:
+            write_png(args.png, find_drives(args.kitti_root)[0], find_drives(args.sim_root), spec, config)
         source = f"drives in {args.sim_root}"
     else:
         with tempfile.TemporaryDirectory() as tmp:
@@ -183,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
                 for d in range(1, args.drives + 1):
                     simulate_drive(cfg, args.seed, d, tmp, on_frame=lambda _f: bar.update(1))
             sim = collect(find_drives(tmp), True, spec, config, args.max_frames, progress=True)
+            if args.png is not None:
+                write_png(args.png, find_drives(args.kitti_root)[0], find_drives(tmp), spec, config)
         source = (f"simulator version {SIMULATOR_VERSION}, seed {args.seed}, "
                   f"{args.drives} drives x {args.frames} frames")
     print(f"Simulated: {source}.\n")

@@ -65,8 +65,8 @@ class TrafficConfig(DictConfig):
     cyclists: float = 1.0
     walkers: float = 5.0
     crossers: float = 1.0
-    density_min: float = 0.3
-    density_max: float = 1.1
+    density_min: float = 0.2
+    density_max: float = 1.0
     p_van: float = 0.15
     p_bus: float = 0.06
     relevant_range: float = 80.0

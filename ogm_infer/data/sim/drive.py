@@ -162,13 +162,16 @@ def simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path |
     velo_k = velo.copy()
     velo_k[:, :3, 3] -= origin
     oxts_times = frame_times + _oxts_offsets(drive_rng(seed, drive, 4), cfg.frames, cfg.ego)
-    oxts_imu = _oxts_drift(drive_rng(seed, drive, 5), ego.imu_poses(oxts_times), cfg.ego)
+    drift = _OxtsDrift.draw(drive_rng(seed, drive, 5), cfg.frames, cfg.ego)
+    oxts_imu = drift.apply(ego.imu_poses(oxts_times))
     oxts_origin = oxts_imu[0, :3, 3].copy()
     oxts_imu[:, :3, 3] -= oxts_origin
     oxts_velo = oxts_imu @ np.linalg.inv(T_velo_imu)
     if writer is not None:
+        # The rates and accelerations come from the same drifted solution (the drift is slow).
         h = 0.01
-        before, after = ego.imu_poses(oxts_times - h), ego.imu_poses(oxts_times + h)
+        before = drift.apply(ego.imu_poses(oxts_times - h))
+        after = drift.apply(ego.imu_poses(oxts_times + h))
         before[:, :3, 3] -= oxts_origin
         after[:, :3, 3] -= oxts_origin
         lat0 = BASE_LAT + float(rng.uniform(-0.03, 0.03))
@@ -205,18 +208,28 @@ def _oxts_offsets(rng: np.random.Generator, frames: int, cfg: EgoConfig) -> np.n
     return rng.uniform(-0.5, 0.5, frames) / cfg.oxts_rate_hz
 
 
-def _oxts_drift(rng: np.random.Generator, T: np.ndarray, cfg: EgoConfig) -> np.ndarray:
-    """``T (F, 4, 4)`` with a random walk in position and in yaw about the vertical."""
-    n = len(T)
-    walk = np.cumsum(rng.normal(0.0, cfg.oxts_drift_m, (n, 3)), axis=0)
-    yaw = np.cumsum(rng.normal(0.0, math.radians(cfg.oxts_drift_deg), n))
-    c, s = np.cos(yaw), np.sin(yaw)
-    Rz = np.zeros((n, 3, 3))
-    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
-    out = T.copy()
-    out[:, :3, :3] = Rz @ T[:, :3, :3]
-    out[:, :3, 3] += walk
-    return out
+@dataclass(frozen=True, eq=False)
+class _OxtsDrift:
+    """A random walk per frame in position (``walk (F, 3)``) and in yaw (``Rz (F, 3, 3)``)."""
+
+    walk: np.ndarray
+    Rz: np.ndarray
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, frames: int, cfg: EgoConfig) -> "_OxtsDrift":
+        walk = np.cumsum(rng.normal(0.0, cfg.oxts_drift_m, (frames, 3)), axis=0)
+        yaw = np.cumsum(rng.normal(0.0, math.radians(cfg.oxts_drift_deg), frames))
+        c, s = np.cos(yaw), np.sin(yaw)
+        Rz = np.zeros((frames, 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+        return cls(walk, Rz)
+
+    def apply(self, T: np.ndarray) -> np.ndarray:
+        """``T (F, 4, 4)`` as the drifted solution reports it."""
+        out = T.copy()
+        out[:, :3, :3] = self.Rz @ T[:, :3, :3]
+        out[:, :3, 3] += self.walk
+        return out
 
 
 def _drive_start_epoch(cfg: SimConfig, drive: int) -> float:

@@ -48,7 +48,7 @@ class SceneConfig(DictConfig):
     kerb_max: float = 0.16
     verge_relief: float = 0.12          # sd of the verge's rolling offsets ...
     verge_relief_scale: float = 10.0    # ... at this horizontal scale
-    cover_max: float = 0.3              # share of the verge under low vegetation ...
+    cover_max: float = 0.6              # share of the verge under low vegetation ...
     cover_height: float = 0.45          # ... up to this tall, within this of the pavement
     cover_band: float = 8.0             # (farther out, fields are grazed or mown: only rough)
     roughness: float = 0.03             # sd of the verge's grain (roads, pavements: a third)
@@ -200,42 +200,45 @@ def _frontage(rng, road: Road, side: int, s0: float, s1: float, edge: float, kin
               boxes: list, cyls: list) -> None:
     """Fill ``s0 .. s1`` on one side, starting ``edge`` metres from the centre line."""
     if kind == "urban":
-        setback = float(rng.uniform(0.0, 12.0))
+        setback = float(rng.uniform(8.0, 20.0))
         _row_of_buildings(rng, road, side, s0, s1, edge + setback, (6.0, 25.0), (4.0, 20.0),
                           (0.0, 8.0), boxes)
     elif kind == "residential":
         barrier = ("fence", "wall", "hedge")[int(rng.integers(3))]
         _barrier(rng, road, side, s0, s1, edge + float(rng.uniform(0.0, 1.0)), barrier, boxes)
-        house = float(rng.uniform(10.0, 25.0))
+        house = float(rng.uniform(15.0, 30.0))
         _row_of_buildings(rng, road, side, s0, s1, edge + house,
                           (7.0, 15.0), (4.0, 9.0), (3.0, 10.0), boxes)
         _trees(rng, road, side, s0, s1, edge + 0.6, (6.0, 14.0), cyls)
-        _shrubbery(rng, road, side, s0, s1, edge + 1.5, edge + house - 1.0, cyls)
+        _shrubbery(rng, road, side, s0, s1, edge + 2.5, edge + house - 1.0, cyls, per_metre=0.6)
     elif kind == "open":
-        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(3.0, 15.0)), (6.0, 20.0), cyls)
+        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(8.0, 20.0)), (6.0, 20.0), cyls)
         if rng.random() < 0.3:
             _barrier(rng, road, side, s0, s1, edge + float(rng.uniform(0.0, 1.0)), "wall", boxes)
-        _shrubbery(rng, road, side, s0, s1, edge + 1.0, edge + float(rng.uniform(5.0, 15.0)), cyls)
+        # Scrub set back from the pavement: on the real sample nothing but a wall stands
+        # within 20 m beside the road at the height of the lower upper beams.
+        near = edge + float(rng.uniform(8.0, 16.0))
+        _shrubbery(rng, road, side, s0, s1, near, near + float(rng.uniform(4.0, 10.0)), cyls)
     else:
         if rng.random() < 0.15:
             _barrier(rng, road, side, s0, s1, edge + float(rng.uniform(0.0, 2.0)), "fence", boxes)
-        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(6.0, 25.0)), (15.0, 45.0), cyls)
+        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(10.0, 30.0)), (15.0, 45.0), cyls)
         if rng.random() < 0.2:
             _bushes(rng, road, side, s0, s1, edge + float(rng.uniform(4.0, 20.0)), cyls, (6.0, 25.0))
         if rng.random() < 0.5:
-            _row_of_buildings(rng, road, side, s0, s1, edge + float(rng.uniform(10.0, 30.0)),
+            _row_of_buildings(rng, road, side, s0, s1, edge + float(rng.uniform(15.0, 35.0)),
                               (8.0, 30.0), (4.0, 15.0), (2.0, 10.0), boxes)
         else:
-            _trees(rng, road, side, s0, s1, edge + float(rng.uniform(10.0, 30.0)), (3.0, 7.0), cyls)
+            _trees(rng, road, side, s0, s1, edge + float(rng.uniform(15.0, 35.0)), (3.0, 7.0), cyls)
         return
     # Streets are not lined by a void: a second row stands farther back (seen far down gaps
     # and over low front rows by the upper beams). On the real sample the beams within 3
     # degrees of the horizon come back from 25-50 m in almost every direction.
     if rng.random() < 0.6:
-        _row_of_buildings(rng, road, side, s0, s1, edge + float(rng.uniform(15.0, 30.0)),
+        _row_of_buildings(rng, road, side, s0, s1, edge + float(rng.uniform(20.0, 35.0)),
                           (10.0, 30.0), (6.0, 25.0), (1.0, 8.0), boxes)
     else:
-        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(15.0, 30.0)), (3.0, 7.0), cyls)
+        _trees(rng, road, side, s0, s1, edge + float(rng.uniform(20.0, 35.0)), (3.0, 7.0), cyls)
 
 
 def _row_of_buildings(rng, road, side, s0, s1, front, length_range, height_range, gap_range,
@@ -256,9 +259,11 @@ def _barrier(rng, road, side, s0, s1, offset, kind: str, boxes: list) -> None:
     """Fences, walls and hedges in short straight pieces (so they follow curves and slopes),
     with gaps for gates and driveways."""
     thickness, height, porosity, refl, material = {
-        "fence": (0.08, float(rng.uniform(1.0, 1.8)), 0.5, 0.4, MATERIAL_FENCE),
-        "wall": (0.3, float(rng.uniform(0.8, 2.2)), 0.0, 0.35, MATERIAL_WALL),
-        "hedge": (float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.9, 2.0)), 0.45, 0.5,
+        # Mostly low: over a front garden's fence or wall the upper beams see its shrubs and
+        # the houses 20-40 m away, as on the real sample.
+        "fence": (0.08, float(rng.uniform(0.8, 1.6)), 0.5, 0.4, MATERIAL_FENCE),
+        "wall": (0.3, float(rng.uniform(0.5, 1.6)), 0.0, 0.35, MATERIAL_WALL),
+        "hedge": (float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.7, 1.6)), 0.45, 0.5,
                   MATERIAL_VEGETATION),
     }[kind]
     s = s0
