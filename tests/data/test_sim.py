@@ -21,7 +21,7 @@ from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_infer.data.segments import read_dataset_manifest, read_segment
 from ogm_infer.data.sim.agents import TrafficConfig, plan_traffic
 from ogm_infer.data.sim.cli import SynthArgumentError, register, resolve
-from ogm_infer.data.sim.drive import SIMULATOR_VERSION, SimConfig, drive_rng, simulate_drive
+from ogm_infer.data.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 from ogm_infer.data.sim.ego import EGO_BOX_VELO, EgoConfig, plan_ego
 from ogm_infer.data.sim.kitti_writer import kitti_T_velo_imu
 from ogm_infer.data.sim.lidar import Lidar, LidarConfig
