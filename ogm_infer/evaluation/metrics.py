@@ -38,6 +38,15 @@ target frame ``k`` let ``o_k`` be its occupancy (``ogm``), ``v_k`` its visibilit
   **Brier** = mean of ``(p - t)^2``. **Reliability**: 10 equal-width bins of ``p`` (the last one
   closed), per bin the cell count, mean ``p`` and observed frequency of ``t``; **ECE** =
   ``sum_b (n_b / N) |mean p_b - freq_b|``.
+* **Compensation measure** (Diff models; the paper's claim that the compensation matrix marks
+  what moves, its Figure 7). Over init-phase steps ``k`` (input ``x_k`` the observed grid of frame
+  ``k``, target frame ``k + 1``, both known), take the cells visible in both frames; a cell is
+  *changed* when its occupancy differs between them, *unchanged* otherwise. ``ratio`` = mean
+  ``|compensation|`` on changed cells / mean ``|compensation|`` on unchanged cells, reported with
+  ``changed_mean`` (the numerator) so that a near-zero field cannot score well. A uniform field
+  gives 1; a field that is zero on static cells and a signed pair on movers gives a large ratio.
+  Pooled like every other measure (sums of ``|compensation|`` and cell counts over steps and
+  segments), with the same bootstrap over segments.
 * **Horizons.** "Whole sequence" = target frames ``2..T`` (19 frames, init-phase and prediction);
   "prediction sequence" = frames ``t0 + 1..T`` (11..20, the ``tau_P`` predicted frames).
 
@@ -419,3 +428,64 @@ def summarize(segments: Sequence[SegmentCounts], config: MetricsConfig = Metrics
             "config": config.to_dict(),
             "regions": regions,
             "per_frame": per_frame}
+
+
+# --- the compensation measure ---------------------------------------------------------------
+
+COMPENSATION_FIELDS = ("changed_abs_sum", "changed_cells", "unchanged_abs_sum", "unchanged_cells")
+COMPENSATION_MEASURES = ("ratio", "changed_mean", "unchanged_mean")
+
+
+def compensation_counts(compensation: np.ndarray, ogm: np.ndarray, visible: np.ndarray,
+                        steps: Sequence[int]) -> np.ndarray:
+    """Sums of ``|compensation|`` and cell counts (:data:`COMPENSATION_FIELDS`) over the steps
+    ``steps`` (1-based step numbers ``k``: input frame ``k``, target frame ``k + 1``) of one
+    segment. ``compensation[i]`` is the ``(H, W)`` output of step ``steps[i]``; ``ogm`` and
+    ``visible`` are the segment's ``(T, H, W)`` frames. Only init-phase steps belong here: their
+    input is an observed grid, so "changed" is a fact of the data, not of the model's forecast."""
+    compensation = np.asarray(compensation)
+    ogm, visible = np.asarray(ogm).astype(bool), np.asarray(visible).astype(bool)
+    steps = [int(k) for k in steps]
+    if compensation.ndim != 3 or len(compensation) != len(steps):
+        raise MetricsInputError(f"compensation {compensation.shape} must be (S, H, W) with one grid "
+                                f"per step of {steps}")
+    if ogm.ndim != 3 or visible.shape != ogm.shape or compensation.shape[1:] != ogm.shape[1:]:
+        raise MetricsInputError(f"compensation {compensation.shape[1:]}, ogm {ogm.shape} and visible "
+                                f"{visible.shape} must share one (H, W) grid")
+    if any(not 1 <= k < ogm.shape[0] for k in steps):
+        raise MetricsInputError(f"steps {steps} need input and target frames inside a "
+                                f"{ogm.shape[0]}-frame segment")
+    if not np.all(np.isfinite(compensation)):
+        raise MetricsInputError("compensation must be finite")
+    out = np.zeros(len(COMPENSATION_FIELDS))
+    for c, k in zip(compensation, steps):
+        both = visible[k - 1] & visible[k]
+        changed = both & (ogm[k - 1] != ogm[k])
+        unchanged = both & ~changed
+        a = np.abs(c.astype(np.float64))
+        out += (a[changed].sum(), np.count_nonzero(changed), a[unchanged].sum(),
+                np.count_nonzero(unchanged))
+    return out
+
+
+def compensation_measures(counts: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` :data:`COMPENSATION_MEASURES` from pooled ``(N, 4)`` counts; NaN where undefined
+    (no changed or unchanged cells, or an all-zero field on unchanged cells)."""
+    c = np.atleast_2d(counts)
+    changed = _ratio(c[:, 0], c[:, 1])
+    unchanged = _ratio(c[:, 2], c[:, 3])
+    return np.stack([_ratio(changed, unchanged), changed, unchanged], axis=1)
+
+
+def summarize_compensation(per_segment: Sequence[np.ndarray] | np.ndarray,
+                           config: MetricsConfig = MetricsConfig()) -> dict[str, Any]:
+    """The compensation measure pooled over segments, each value with its bootstrap interval
+    (JSON-ready): ``ratio``, ``changed_mean``, ``unchanged_mean``, cell counts."""
+    counts = np.asarray(per_segment, dtype=np.float64).reshape(-1, len(COMPENSATION_FIELDS))
+    estimates = bootstrap(counts, compensation_measures, config)
+    pooled = counts.sum(axis=0)
+    out: dict[str, Any] = {name: e.to_dict() for name, e in zip(COMPENSATION_MEASURES, estimates)}
+    out["changed_cells"] = int(pooled[1])
+    out["unchanged_cells"] = int(pooled[3])
+    out["n_segments"] = int(len(counts))
+    return out

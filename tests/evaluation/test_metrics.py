@@ -261,3 +261,62 @@ def test_s100_scores_the_thresholded_grid_and_nll_the_probabilities():
     ra, rb = a["regions"]["all"]["whole"], b["regions"]["all"]["whole"]
     assert ra["s100"]["value"] == pytest.approx(100.0) == pytest.approx(rb["s100"]["value"])
     assert ra["nll"]["value"] < rb["nll"]["value"] and ra["brier"]["value"] < rb["brier"]["value"]
+
+
+# --- the compensation measure ----------------------------------------------------------------
+
+def _moving_box_segment(T: int = 12, n: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """A 4 x 4 box moving one cell right per frame past a static wall; left columns unseen."""
+    ogm = np.zeros((T, n, n), bool)
+    for k in range(T):
+        ogm[k, 10:14, 4 + k:8 + k] = True
+    ogm[:, 25:27, 5:25] = True
+    visible = np.ones((T, n, n), bool)
+    visible[:, :, :2] = False
+    return ogm & visible, visible
+
+
+def test_compensation_that_marks_movers_scores_high_and_a_uniform_field_scores_one():
+    from ogm_infer.evaluation.metrics import compensation_counts, compensation_measures
+    ogm, visible = _moving_box_segment()
+    steps = list(range(1, 10))
+    rng = np.random.default_rng(0)
+    # The paper's picture: +1 where the box arrives, -1 where it leaves, small noise elsewhere.
+    marks = np.stack([ogm[k].astype(float) - ogm[k - 1] for k in steps])
+    marks += 0.01 * rng.standard_normal(marks.shape)
+    ratio, changed, unchanged = compensation_measures(compensation_counts(marks, ogm, visible, steps))[0]
+    assert ratio > 50 and changed > 0.9 and unchanged < 0.02
+    uniform = np.full(marks.shape, -0.1)
+    ratio, changed, unchanged = compensation_measures(compensation_counts(uniform, ogm, visible, steps))[0]
+    assert ratio == pytest.approx(1.0) and changed == pytest.approx(0.1)
+    # A field that marks occupied cells (a copy of the input grid) is not a motion field either.
+    copy = np.stack([ogm[k - 1].astype(float) for k in steps])
+    ratio = compensation_measures(compensation_counts(copy, ogm, visible, steps))[0, 0]
+    assert 1.0 < ratio < 50
+
+
+def test_compensation_counts_by_hand_only_cells_visible_in_both_frames():
+    from ogm_infer.evaluation.metrics import compensation_counts
+    ogm = np.zeros((3, 1, 4), bool)
+    visible = np.ones((3, 1, 4), bool)
+    ogm[1, 0, 0] = True           # step 1: cell 0 changes (0 -> 1)
+    ogm[1, 0, 3] = True           # ... and cell 3, but it is unseen in the target
+    visible[1, 0, 3] = False
+    comp = np.array([[[0.5, -0.1, 0.2, 9.0]]])
+    c = compensation_counts(comp, ogm & visible, visible, [1])
+    np.testing.assert_allclose(c, [0.5, 1, 0.3, 2])
+    with pytest.raises(MetricsInputError, match="steps"):
+        compensation_counts(comp, ogm, visible, [3])
+
+
+def test_compensation_summary_pools_and_bootstraps_over_segments():
+    from ogm_infer.evaluation.metrics import summarize_compensation
+    per_segment = [np.array([2.0, 4, 1.0, 10]), np.array([6.0, 4, 1.0, 10])]
+    s = summarize_compensation(per_segment)
+    assert s["changed_mean"]["value"] == pytest.approx(1.0)
+    assert s["unchanged_mean"]["value"] == pytest.approx(0.1)
+    assert s["ratio"]["value"] == pytest.approx(10.0)
+    assert s["ratio"]["low"] < 10.0 < s["ratio"]["high"]
+    assert s["changed_cells"] == 8 and s["n_segments"] == 2
+    zero = summarize_compensation([np.array([0.0, 4, 0.0, 10])])
+    assert zero["ratio"]["value"] is None and zero["changed_mean"]["value"] == 0.0
