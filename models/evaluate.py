@@ -12,7 +12,9 @@ intervals are defined in :mod:`ogm_infer.evaluation.metrics`. Outputs in ``--out
   horizon and measure with its interval, reliability bins, per-frame values) and ``t/f``;
 * ``table.md``: the paper's Table 2 layout (whole OGM / objects only, or dynamic cells when no
   segment has ``objects`` masks; whole / prediction sequence; %TP, %TN, S100; t/f; Ord.), the
-  same with 95% intervals, and calibration (NLL, Brier, ECE);
+  same with 95% intervals, calibration (NLL, Brier, ECE) and, for Diff models, the compensation
+  measure (:func:`ogm_infer.evaluation.metrics.compensation_counts` over the init-phase steps
+  ``1..t0_index + 1``; ``compensation`` in each row of ``report.json``);
 * ``figures/``: for the ``--figures N`` segments with the most dynamic cells in the prediction
   frames, Figure 6 (``*_sequence.png``) and Figure 7 (``*_last.png``) layouts, plus
   ``reliability.png`` and ``per_frame.png`` over all segments.
@@ -46,7 +48,8 @@ from ogm_infer.evaluation.baselines import constant_velocity, persistence
 from ogm_infer.calibration import Calibration
 from ogm_infer.features import FarnebackParams
 from ogm_infer.evaluation.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
-                               bootstrap_mean, evaluate_predictions, summarize)
+                               bootstrap_mean, compensation_counts, evaluate_predictions, summarize,
+                               summarize_compensation)
 from ogm_infer.data.segments import DatasetError, SegmentRecord, read_segment
 
 from .checkpoint import Checkpoint, load_checkpoint
@@ -324,6 +327,17 @@ def markdown_report(report: dict[str, Any]) -> str:
                              "observed grid, occupancy changed)", "dynamic", TABLE_MEASURES, 2)
     lines += value_table("## Calibration over visible cells (NLL in nats per cell)", "all",
                          ("nll", "brier", "ece"), 4)
+    diff_rows = [row for row in rows if row.get("compensation")]
+    if diff_rows:
+        lines += ["", "## Compensation measure (init-phase steps; cells visible in input and target)",
+                  "", "| Model | Cfg. | ratio changed / unchanged | mean abs. on changed | "
+                  "mean abs. on unchanged | changed cells |", "|---|---|---:|---:|---:|---:|"]
+        for row in diff_rows:
+            c = row["compensation"]
+            lines.append(" | ".join([f"| {row['model']}", row["cfg"],
+                                     *[f"{_fmt(c[m]['value'], 3)} ({_fmt_ci(c[m], 3)})"
+                                       for m in ("ratio", "changed_mean", "unchanged_mean")],
+                                     str(c["changed_cells"])]) + " |")
     if report["figures"]:
         lines += ["", "## Figures", ""] + [f"* `{f}`" for f in report["figures"]]
     return "\n".join(lines) + "\n"
@@ -381,6 +395,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         p.run(first["ogm"].astype(np.float32), int(first["t0_index"]))
     counts: dict[str, list[SegmentCounts]] = {p.name: [] for p in predictors}
     ms: dict[str, list[float]] = {p.name: [] for p in predictors}
+    comp: dict[str, list[np.ndarray]] = {p.name: [] for p in predictors}
     with_objects = 0
     for record in tqdm(records, desc="ogm-eval", unit="segment", disable=not progress):
         seg = load_checked_segment(info, record)
@@ -391,12 +406,18 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
             pred = p.run(grids, t0)
             counts[p.name].append(evaluate_predictions(pred.probs, seg, cfg.metrics))
             ms[p.name].append(1000.0 * pred.seconds / len(pred.probs))
+            if pred.compensation is not None and len(pred.compensation) == len(grids) - 1:
+                # Init-phase steps 1..t0+1: observed input, observed target.
+                comp[p.name].append(compensation_counts(pred.compensation[:t0 + 1], seg["ogm"],
+                                                        seg["visible"], range(1, t0 + 2)))
 
     rows = []
     for p in predictors:
         e: Estimate = bootstrap_mean(ms[p.name], cfg.metrics)
         rows.append({**p.describe(), "ms_per_frame": e.to_dict(),
-                     "summary": summarize(counts[p.name], cfg.metrics)})
+                     "summary": summarize(counts[p.name], cfg.metrics),
+                     "compensation": (summarize_compensation(comp[p.name], cfg.metrics)
+                                      if comp[p.name] else None)})
     second = "objects" if with_objects else "dynamic"
     for row, rank in zip(rows, order(rows, second)):
         row["order"] = rank

@@ -15,7 +15,10 @@ scored against the grids observed later: the ``tau_I + tau_P`` frames around ``t
 into exactly the segment ``ogm-prepare`` would build (:func:`ogm_infer.data.segments.build_segment`:
 same grid builder, warped into ``t0``'s frame), the forecast is scored on its prediction frames
 with :func:`ogm_infer.evaluation.metrics.evaluate_predictions`, and so is the persistence baseline of the
-same observed grids. A forecast is not scored when a scan in its window was rejected, the stream
+same observed grids. For a Diff model the compensation of each scored forecast's last init-phase
+step (input the observed grid of ``t0``, target the grid observed at ``t0 + 1``) enters the
+compensation measure (:func:`ogm_infer.evaluation.metrics.compensation_counts`, ``compensation``
+in the report). A forecast is not scored when a scan in its window was rejected, the stream
 restarted inside it, or the future scans are not ``dt`` apart (the forecast's own timestamps).
 
 The model's raw output (``Forecast.raw_probs``, the paper's class-balanced decision at 0.5) is
@@ -49,8 +52,8 @@ from ..errors import InputError
 from .baselines import persistence
 from .forecast_images import ForecastImageError, ForecastPicture, write_forecast_images
 from ..data.kitti import KittiDrive, KittiFormatError, find_drives
-from .metrics import (REGIONS, MetricsConfig, SegmentCounts, evaluate_predictions, measures,
-                       summarize)
+from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts,
+                       evaluate_predictions, measures, summarize, summarize_compensation)
 from ..errors import ConfigMismatch, StreamError
 from ..export_format import ExportFormatError
 from ..predictor import MODES, Forecast, StreamingPredictor
@@ -144,6 +147,7 @@ class Replay:
     scored: list[SegmentCounts] = field(default_factory=list)
     baseline_scored: list[SegmentCounts] = field(default_factory=list)
     calibrated_scored: list[SegmentCounts] = field(default_factory=list)
+    compensation: list[np.ndarray] = field(default_factory=list)
     unscored: dict[str, int] = field(default_factory=dict)
     rejected: list[dict[str, Any]] = field(default_factory=list)
     resets: list[dict[str, Any]] = field(default_factory=list)
@@ -221,6 +225,10 @@ def replay(drive: KittiDrive, predictor: StreamingPredictor, num_frames: int,
         out.baseline_scored.append(baseline_counts)
         if fc.calibrated:
             out.calibrated_scored.append(evaluate_predictions(fc.probs, segment, metrics))
+        if fc.compensation is not None:
+            # The forecast's first output comes from step tau_i, the last with an observed input.
+            out.compensation.append(compensation_counts(fc.compensation[:1], segment["ogm"],
+                                                        segment["visible"], [tau_i]))
         if i in picture_at:
             out.pictures.append(ScoredForecast(i, fc, segment, baseline, model_counts,
                                                baseline_counts))
@@ -292,6 +300,12 @@ def report(run: Replay, drive: KittiDrive, source: str, predictor: StreamingPred
         doc["comparison"] = compare(model, baseline)
         doc["model_metrics"] = model
         doc["persistence_metrics"] = baseline
+    if run.compensation:
+        doc["compensation"] = {
+            "what": "mean |compensation| on cells whose occupancy changes from t0 to t0 + 1 (both "
+                    "visible) over the same mean on cells that do not change, at the last "
+                    "init-phase step of every scored forecast",
+            **summarize_compensation(run.compensation, metrics)}
     if run.calibrated_scored:
         cal = summarize(run.calibrated_scored, metrics)
         doc["calibrated_model_metrics"] = cal
@@ -312,6 +326,9 @@ def summary_line(doc: dict[str, Any], out_dir: Path) -> str:
     def fmt(x: float | None) -> str:
         return "n/a" if x is None else f"{x:.1f}"
 
+    def fmt3(x: float | None) -> str:
+        return "n/a" if x is None else f"{x:.3f}"
+
     cmp = doc.get("comparison", {})
     if "all" in cmp:
         s = cmp["all"]["score_tp_tn_s100"]
@@ -324,6 +341,10 @@ def summary_line(doc: dict[str, Any], out_dir: Path) -> str:
         tp = cmp["objects"]["tp"]
         parts.append(f"objects %TP model {fmt(tp['model']['value'])} vs persistence "
                      f"{fmt(tp['persistence']['value'])}")
+    if "compensation" in doc:
+        c = doc["compensation"]
+        parts.append(f"compensation changed/unchanged {fmt(c['ratio']['value'])} (mean on changed "
+                     f"cells {fmt3(c['changed_mean']['value'])})")
     if "calibration" in doc:
         ece = doc["calibration"]["all"]["ece"]
         parts.append(f"ECE raw {ece['raw']['value']:.3f} -> calibrated {ece['calibrated']['value']:.3f}")

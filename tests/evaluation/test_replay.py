@@ -103,6 +103,7 @@ def test_without_a_drive_a_seeded_simulated_drive_is_generated_and_reused(export
     # Simulated drives carry tracklets, so object cells are scored too.
     assert doc["comparison"]["objects"]["cells"] > 0
     assert (out / "forecast_000009.png").is_file()
+    assert doc["compensation"]["n_segments"] == 1 and doc["compensation"]["ratio"]["value"] > 0
     scans = sorted((out / "sim").rglob("*.bin"))
     assert len(scans) == 20
     stamp = scans[0].stat().st_mtime_ns
@@ -128,6 +129,14 @@ def test_forecasts_are_scored_against_the_frames_they_predict(export_dir, kitti_
             np.testing.assert_allclose(seg["timestamps"][10:], fc.timestamps, atol=0.02)
             np.testing.assert_array_equal(p.baseline, np.repeat(seg["ogm"][9:10], 10, axis=0))
             assert p.model_counts.frames.tolist() == list(range(11, 21))
+        # One init-phase step per scored forecast: t0's observed grid against t0 + 1's.
+        assert len(run.compensation) == len(run.scored)
+        o, v = run.pictures[0].segment["ogm"].astype(bool), run.pictures[0].segment["visible"]
+        changed = v[9] & v[10] & (o[9] != o[10])
+        a = np.abs(run.pictures[0].forecast.compensation[0].astype(np.float64))
+        np.testing.assert_allclose(run.compensation[run.pictures[0].t0 - 9],
+                                   [a[changed].sum(), changed.sum(),
+                                    a[v[9] & v[10] & ~changed].sum(), (v[9] & v[10] & ~changed).sum()])
 
 
 def test_bad_arguments_are_refused_with_a_clear_message(export_dir, kitti_root, tmp_path, capsys):

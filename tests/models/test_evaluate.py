@@ -80,8 +80,20 @@ def test_ogm_eval_scores_checkpoints_on_objects_masks(tmp_path):
                 assert s["cells"] > 0
                 # SSIM lies in [-1, 1]: an untrained model's grid can score below zero
                 assert 0.0 <= s["tn"]["value"] <= 100.0 and -100.0 <= s["s100"]["value"] <= 100.0
+    # The compensation measure covers the init-phase steps 1..10 (input frames 1..10, targets
+    # 2..11) of every segment: its changed cells are the data's, whatever the model.
+    changed = 0
+    for rec in json.loads((data / "manifest.json").read_text())["segments"]:
+        seg = np.load(data / rec["file"])
+        o, v = seg["ogm"].astype(bool), seg["visible"]
+        changed += int(sum(np.count_nonzero(v[k - 1] & v[k] & (o[k - 1] != o[k])) for k in range(1, 11)))
+    comp = report["predictors"][0]["compensation"]
+    assert comp["changed_cells"] == changed > 0 and comp["n_segments"] == 3
+    assert comp["ratio"]["value"] > 0 and comp["changed_mean"]["value"] > 0
+    assert report["predictors"][1]["compensation"] is None
     table = (out / "table.md").read_text()
     assert "| Diff.2 | Ext2 |" in table and "| ED | Base |" in table
+    assert "## Compensation measure" in table
     assert "Objects only, whole seq." in table and "## Dynamic cells" in table
     seq = [f for f in report["figures"] if f.endswith("_sequence.png")]
     assert len(seq) == 1 and (out / seq[0]).stat().st_size > 0
