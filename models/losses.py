@@ -37,25 +37,41 @@ MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
 _POW_FLOOR = 1e-6
 
 
+def gaussian_kernel(size: int, sigma: float, dtype: torch.dtype = torch.float32,
+                    device: torch.device | str | None = None) -> Tensor:
+    """Normalised 1-D Gaussian, ``(size,)``; the 2-D window is its outer product."""
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2.0
+    g = torch.exp(-(x ** 2) / (2.0 * sigma ** 2))
+    return g / g.sum()
+
+
 def gaussian_window(size: int, sigma: float, dtype: torch.dtype = torch.float32,
                     device: torch.device | str | None = None) -> Tensor:
     """Normalised 2-D Gaussian, ``(1, 1, size, size)``."""
-    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2.0
-    g = torch.exp(-(x ** 2) / (2.0 * sigma ** 2))
-    g = g / g.sum()
+    g = gaussian_kernel(size, sigma, dtype, device)
     return (g[:, None] * g[None, :])[None, None]
 
 
-def ssim_terms(x: Tensor, y: Tensor, window: Tensor, data_range: float = 1.0) -> tuple[Tensor, Tensor]:
+def _blur(images: Tensor, kernel: Tensor) -> Tensor:
+    """Valid convolution with the separable Gaussian: a column pass, then a row pass. The same
+    sums as one 2-D convolution, at 2k instead of k^2 multiplies per cell (the 11 x 11 window's
+    convolutions and their gradients were a tenth of a training step)."""
+    k = kernel.numel()
+    images = F.conv2d(images, kernel.reshape(1, 1, k, 1))
+    return F.conv2d(images, kernel.reshape(1, 1, 1, k))
+
+
+def ssim_terms(x: Tensor, y: Tensor, kernel: Tensor, data_range: float = 1.0) -> tuple[Tensor, Tensor]:
     """Mean SSIM and mean contrast-structure over the valid windows, per image: ``(N,)`` each
-    for ``(N, 1, H, W)`` inputs."""
+    for ``(N, 1, H, W)`` inputs; ``kernel`` is the 1-D Gaussian (:func:`gaussian_kernel`)."""
     c1 = (0.01 * data_range) ** 2
     c2 = (0.03 * data_range) ** 2
-    mu_x = F.conv2d(x, window)
-    mu_y = F.conv2d(y, window)
-    sxx = F.conv2d(x * x, window) - mu_x ** 2
-    syy = F.conv2d(y * y, window) - mu_y ** 2
-    sxy = F.conv2d(x * y, window) - mu_x * mu_y
+    n = x.shape[0]
+    # One blur call for all five local statistics.
+    mu_x, mu_y, exx, eyy, exy = _blur(torch.cat([x, y, x * x, y * y, x * y]), kernel).split(n)
+    sxx = exx - mu_x ** 2
+    syy = eyy - mu_y ** 2
+    sxy = exy - mu_x * mu_y
     cs = (2.0 * sxy + c2) / (sxx + syy + c2)
     lum = (2.0 * mu_x * mu_y + c1) / (mu_x ** 2 + mu_y ** 2 + c1)
     return (lum * cs).mean(dim=(1, 2, 3)), cs.mean(dim=(1, 2, 3))
@@ -94,7 +110,7 @@ def ms_ssim(x: Tensor, y: Tensor, scales: int | None = 5, window: int = 11, sigm
                          f"{fit} scales)")
     w = torch.tensor(MS_SSIM_WEIGHTS[:scales], dtype=x.dtype, device=x.device)
     w = w / w.sum()
-    win = gaussian_window(window, sigma, x.dtype, x.device)
+    win = gaussian_kernel(window, sigma, x.dtype, x.device)
     result = torch.ones(x.shape[0], dtype=x.dtype, device=x.device)
     for s in range(scales):
         full, cs = ssim_terms(x, y, win, data_range)
