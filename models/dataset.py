@@ -23,6 +23,7 @@ from ogm_infer.data.segments import DatasetError, SegmentRecord, read_dataset_ma
 from ogm_infer.features import FarnebackParams
 
 from .config import DOWNSAMPLE
+from .rollout import observed_features
 
 
 @dataclass(frozen=True)
@@ -102,10 +103,15 @@ def split_records(records: list[SegmentRecord], val_fraction: float,
 class SegmentDataset(Dataset):
     """Items are dicts of ``grids`` ``(T, H, W)`` float32 (``ogm``, the model input encoding),
     ``visible`` ``(T, H, W)`` float32 and ``index``. ``crop=(rows, cols)`` cuts one random
-    window per item (torch's RNG, so seeding and DataLoader workers behave as usual)."""
+    window per item (torch's RNG, so seeding and DataLoader workers behave as usual).
+    ``features`` (a motion-feature kind other than "none") adds ``features`` ``(tau_i, 2, H, W)``,
+    the init-phase steps' motion features (:func:`ogm_models.rollout.observed_features`), so that
+    DataLoader workers compute them while the model trains."""
 
     def __init__(self, root: str | Path, records: list[SegmentRecord],
-                 crop: tuple[int, int] | None = None) -> None:
+                 crop: tuple[int, int] | None = None, features: str = "none", tau_i: int = 10,
+                 farneback: FarnebackParams = FarnebackParams()) -> None:
+        self.features, self.tau_i, self.farneback = features, int(tau_i), farneback
         self.root = Path(root)
         self.records = list(records)
         if crop is not None:
@@ -130,6 +136,11 @@ class SegmentDataset(Dataset):
             c0 = int(torch.randint(0, cols - cc + 1, ()))
             ogm = ogm[:, r0:r0 + cr, c0:c0 + cc]
             visible = visible[:, r0:r0 + cr, c0:c0 + cc]
-        return {"grids": torch.from_numpy(np.ascontiguousarray(ogm, dtype=np.float32)),
+        grids = np.ascontiguousarray(ogm, dtype=np.float32)
+        item = {"grids": torch.from_numpy(grids),
                 "visible": torch.from_numpy(np.ascontiguousarray(visible, dtype=np.float32)),
                 "index": index}
+        feats = observed_features(self.features, grids, self.tau_i, self.farneback)
+        if feats is not None:
+            item["features"] = torch.from_numpy(feats)
+        return item

@@ -52,13 +52,23 @@ def gaussian_window(size: int, sigma: float, dtype: torch.dtype = torch.float32,
     return (g[:, None] * g[None, :])[None, None]
 
 
-def _blur(images: Tensor, kernel: Tensor) -> Tensor:
-    """Valid convolution with the separable Gaussian: a column pass, then a row pass. The same
-    sums as one 2-D convolution, at 2k instead of k^2 multiplies per cell (the 11 x 11 window's
-    convolutions and their gradients were a tenth of a training step)."""
+def _band(n: int, kernel: Tensor) -> Tensor:
+    """``(n - k + 1, n)`` matrix whose row i holds ``kernel`` at columns ``i..i + k - 1``: a valid
+    1-D convolution (correlation) as a matrix product."""
     k = kernel.numel()
-    images = F.conv2d(images, kernel.reshape(1, 1, k, 1))
-    return F.conv2d(images, kernel.reshape(1, 1, 1, k))
+    m = n - k + 1
+    cols = torch.arange(m, device=kernel.device)[:, None] + torch.arange(k, device=kernel.device)
+    return torch.zeros(m, n, dtype=kernel.dtype, device=kernel.device).scatter_(
+        1, cols, kernel.expand(m, k))
+
+
+def _blur(images: Tensor, kernel: Tensor) -> Tensor:
+    """Valid Gaussian blur of ``(N, 1, H, W)`` images as two matrix products with banded matrices
+    (column pass, row pass): the same sums as a 2-D convolution with the separable window. As
+    convolutions, oneDNN ran these one-channel 11-tap filters (and their backward) at a small
+    fraction of its matrix speed: half of a reduced-scale Diff.2 Ext2 training step."""
+    rows, cols = images.shape[-2:]
+    return _band(rows, kernel) @ images @ _band(cols, kernel).T
 
 
 def ssim_terms(x: Tensor, y: Tensor, kernel: Tensor, data_range: float = 1.0) -> tuple[Tensor, Tensor]:

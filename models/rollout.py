@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from ogm_infer.errors import InputError
-from ogm_infer.features import FarnebackParams, batch_motion_features
+from ogm_infer.features import FarnebackParams, batch_motion_features, motion_features
 from ogm_infer.timing import StepInput, step_input
 
 from .config import DOWNSAMPLE, ModelConfig
@@ -75,11 +75,30 @@ class RolloutOutput:
     final_state: dict[str, tuple[Tensor, ...]]
 
 
+def observed_features(kind: str, grids: np.ndarray, tau_i: int,
+                      farneback: FarnebackParams = FarnebackParams()) -> np.ndarray | None:
+    """The motion features of the init-phase steps ``1..tau_i`` of one segment's grids
+    ``(T, H, W)``: ``(tau_i, 2, H, W)`` float32 (None for ``kind="none"``), exactly what
+    :func:`rollout` computes at those steps, so that a data loader can compute them beside the
+    training step instead of inside it."""
+    if kind == "none":
+        return None
+    return np.stack([motion_features(kind, grids[k - 1] if k else None, grids[k], farneback)
+                     for k in range(tau_i)])
+
+
 def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
             farneback: FarnebackParams = FarnebackParams(),
-            detach_feedback: bool = False) -> RolloutOutput:
+            detach_feedback: bool = False, features: Tensor | None = None,
+            teacher_forcing: float = 0.0, generator: torch.Generator | None = None) -> RolloutOutput:
     """Run ``model`` over ``grids`` (``(N, T, H, W)`` float, observed frames 1..T) for ``T - 1``
-    steps with ``tau_i`` observed inputs (default: the model config's)."""
+    steps with ``tau_i`` observed inputs (default: the model config's).
+
+    ``features``: the init-phase steps' motion features ``(N, tau_i, 2, H, W)`` computed ahead
+    (:func:`observed_features`); otherwise they are computed here. ``teacher_forcing`` (training
+    only, scheduled sampling): the probability that a fed-back step's input is, for one sequence,
+    the observed grid of that frame instead of the model's own prediction; the features then
+    follow the input the step was given."""
     cfg = model.config
     tau_i = cfg.tau_i if tau_i is None else int(tau_i)
     if grids.ndim != 4:
@@ -92,6 +111,11 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
     if not grids.is_floating_point():
         raise RolloutError(f"grids must be floating point, got {grids.dtype}")
 
+    if features is not None and tuple(features.shape) != (n, tau_i, 2, h, w):
+        raise RolloutError(f"features must be (N, tau_i, 2, H, W) = {(n, tau_i, 2, h, w)}, got "
+                           f"{tuple(features.shape)}")
+    if not 0.0 <= teacher_forcing <= 1.0:
+        raise RolloutError(f"teacher_forcing must be a probability, got {teacher_forcing}")
     state = model.init_state(n, grids.device, grids.dtype, (h, w))
     logits: list[Tensor] = []
     comps: list[Tensor] = []
@@ -105,13 +129,21 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
             x = torch.sigmoid(logits[-1][:, 0])
             if detach_feedback:
                 x = x.detach()
+            if teacher_forcing > 0.0:
+                forced = torch.rand(n, generator=generator) < teacher_forcing
+                if bool(forced.any()):
+                    x = torch.where(forced.to(grids.device)[:, None, None], grids[:, j].to(x.dtype), x)
         else:
             x = torch.zeros_like(grids[:, 0])
         feats = None
         if cfg.uses_features:
-            curr_np = x.detach().cpu().numpy()
-            feats = torch.from_numpy(batch_motion_features(cfg.features, prev_np, curr_np, farneback)
-                                     ).to(grids.device, grids.dtype)
+            # The next step's features need this input on numpy; bf16 (autocast) has no numpy dtype.
+            curr_np = x.detach().float().cpu().numpy()
+            if features is not None and source is StepInput.OBSERVED:
+                feats = features[:, j].to(grids.device, grids.dtype)
+            else:
+                feats = torch.from_numpy(batch_motion_features(cfg.features, prev_np, curr_np,
+                                                               farneback)).to(grids.device, grids.dtype)
             prev_np = curr_np
         out = model.step(x[:, None], feats, state)
         state = out.state

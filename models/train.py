@@ -47,8 +47,11 @@ from .dataset import DatasetInfo, SegmentDataset, open_dataset, split_records
 from .losses import LossConfig, LossTerms, ogm_loss
 from .nets import OGMNet, build_model
 
-LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "lr", "samples_per_s",
-              "val_loss", "elapsed_s")
+LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "lr", "teacher_forcing",
+              "samples_per_s", "val_loss", "elapsed_s")
+# Autocast dtypes of the training rollout; the loss and validation always run in float32.
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,22 @@ class TrainConfig(DictConfig):
     threads: int | None = None
     workers: int = 0
     detach_feedback: bool = False
+    # Throughput (docs/TRAINING.md, "Throughput"): autocast precision of the rollout, NHWC
+    # tensors for oneDNN's convolutions, torch.compile of the step modules, and the observed
+    # grids' motion features computed by the data loader rather than inside the step.
+    precision: str = "fp32"
+    channels_last: bool = False
+    compile: bool = False
+    loader_features: bool = True
+    # Learning-rate schedule: linear warm-up over warmup_steps, then constant or a cosine decay
+    # to min_lr_fraction * lr at the last step.
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    min_lr_fraction: float = 0.0
+    # Scheduled sampling: probability of feeding a fed-back step the observed grid instead,
+    # decaying linearly from teacher_forcing at step 0 to 0 at teacher_forcing_steps.
+    teacher_forcing: float = 0.0
+    teacher_forcing_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.crop is not None:
@@ -115,6 +134,33 @@ class TrainConfig(DictConfig):
             raise ConfigError(f"threads must be positive, got {self.threads}")
         if self.workers < 0:
             raise ConfigError(f"workers must be >= 0, got {self.workers}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision {self.precision!r} unknown; expected one of {tuple(PRECISIONS)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"lr_schedule {self.lr_schedule!r} unknown; expected one of {LR_SCHEDULES}")
+        if self.warmup_steps < 0 or not 0.0 <= self.min_lr_fraction <= 1.0:
+            raise ConfigError(f"need warmup_steps >= 0 and min_lr_fraction in [0, 1], got "
+                              f"{self.warmup_steps}, {self.min_lr_fraction}")
+        if not 0.0 <= self.teacher_forcing <= 1.0 or self.teacher_forcing_steps < 0:
+            raise ConfigError(f"need teacher_forcing in [0, 1] and teacher_forcing_steps >= 0, got "
+                              f"{self.teacher_forcing}, {self.teacher_forcing_steps}")
+
+    def learning_rate(self, step: int) -> float:
+        """The learning rate of optimizer step ``step`` (0-based)."""
+        if self.warmup_steps and step < self.warmup_steps:
+            return self.lr * (step + 1) / self.warmup_steps
+        if self.lr_schedule == "constant":
+            return self.lr
+        span = max(1, self.steps - self.warmup_steps)
+        progress = min(1.0, (step - self.warmup_steps) / span)
+        floor = self.min_lr_fraction
+        return self.lr * (floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+    def teacher_forcing_at(self, step: int) -> float:
+        """Scheduled sampling's probability at optimizer step ``step``."""
+        if self.teacher_forcing == 0.0 or step >= self.teacher_forcing_steps:
+            return 0.0
+        return self.teacher_forcing * (1.0 - step / self.teacher_forcing_steps)
 
 # --- distributed ---------------------------------------------------------------------------------
 
@@ -148,15 +194,24 @@ def setup_distributed() -> DistInfo:
 # --- one step / validation -----------------------------------------------------------------------
 
 def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: TrainConfig,
-                 info: DatasetInfo, device: torch.device) -> LossTerms:
+                 info: DatasetInfo, device: torch.device, precision: str = "fp32",
+                 teacher_forcing: float = 0.0, generator: torch.Generator | None = None) -> LossTerms:
     """Roll the model over a batch and score frames 2..T against the observed grids.
-    ``model`` is an :class:`OGMNet` or its DDP wrapper (whose forward is the rollout)."""
+    ``model`` is an :class:`OGMNet` or its DDP wrapper (whose forward is the rollout). The
+    rollout runs under ``precision``'s autocast; the loss is always float32 (MS-SSIM's constants
+    C1 = 1e-4, C2 = 9e-4 are below bf16's resolution near 1)."""
     grids = batch["grids"].to(device)
     visible = batch["visible"].to(device)
-    out = model(grids, cfg.model.tau_i, farneback=info.farneback,
-                detach_feedback=cfg.detach_feedback)
-    return ogm_loss(out.logits, grids[:, 1:], visible[:, 1:], inputs=out.inputs,
-                    compensation=out.compensation, config=cfg.loss)
+    features = batch.get("features")
+    dtype = PRECISIONS[precision]
+    with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        out = model(grids, cfg.model.tau_i, farneback=info.farneback,
+                    detach_feedback=cfg.detach_feedback,
+                    features=None if features is None else features.to(device),
+                    teacher_forcing=teacher_forcing, generator=generator)
+    comp = None if out.compensation is None else out.compensation.float()
+    return ogm_loss(out.logits.float(), grids[:, 1:], visible[:, 1:], inputs=out.inputs.float(),
+                    compensation=comp, config=cfg.loss)
 
 
 @torch.no_grad()
@@ -186,8 +241,12 @@ def _loader(ds: SegmentDataset, cfg: TrainConfig, dist_info: DistInfo, shuffle: 
                                      shuffle=shuffle, seed=cfg.seed, drop_last=False)
     else:
         sampler = RandomSampler(ds, generator=generator) if shuffle else None
+    # Persistent workers with a deep prefetch queue: the step never waits for the next batch,
+    # not even at an epoch boundary.
+    extra: dict[str, Any] = ({"persistent_workers": True, "prefetch_factor": 4}
+                             if cfg.workers > 0 else {})
     loader = DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
-                        drop_last=False)
+                        drop_last=False, **extra)
     return loader, sampler if isinstance(sampler, DistributedSampler) else None
 
 
@@ -227,8 +286,11 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         train_recs, val_recs, val_root = info.records, val_info.records, val_info.root
     if not train_recs:
         raise ConfigError(f"{cfg.data}: no training segments left after the validation split")
-    train_ds = SegmentDataset(info.root, train_recs, cfg.crop)
-    val_ds = SegmentDataset(val_root, val_recs, None)
+    loader_features = cfg.model.features if cfg.loader_features else "none"
+    train_ds = SegmentDataset(info.root, train_recs, cfg.crop, loader_features, cfg.model.tau_i,
+                              info.farneback)
+    val_ds = SegmentDataset(val_root, val_recs, None, loader_features, cfg.model.tau_i,
+                            info.farneback)
     gen = torch.Generator().manual_seed(cfg.seed)
     train_loader, train_sampler = _loader(train_ds, cfg, dist_info, True, gen)
     val_loader, _ = _loader(val_ds, cfg, dist_info, False, gen)
@@ -246,9 +308,17 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         step = ck.step
         stored_best = ck.metadata.get("best_val_loss")
         best = math.inf if stored_best is None else float(stored_best)
+    if cfg.channels_last:
+        net = net.to(memory_format=torch.channels_last)
+    if cfg.compile:
+        # In place, per step module: the rollout's Python loop and numpy features stay eager,
+        # and the state_dict keeps its names (checkpoints load into an uncompiled model).
+        for m in net.step_modules().values():
+            m.compile(dynamic=False)
     model: torch.nn.Module = net
     if dist_info.world > 1:
         model = DistributedDataParallel(net)
+    tf_gen = torch.Generator().manual_seed(cfg.seed * 1000 + dist_info.rank)
 
     metadata = {**info.preprocessing(), "dataset": str(info.root), "train_config": cfg.to_dict(),
                 "train_segments": len(train_recs), "val_segments": len(val_recs)}
@@ -290,7 +360,11 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
             if train_sampler is not None:
                 train_sampler.set_epoch(epoch)
             for batch in train_loader:
-                terms = rollout_loss(model, batch, cfg, info, dist_info.device)
+                lr, forcing = cfg.learning_rate(step), cfg.teacher_forcing_at(step)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                terms = rollout_loss(model, batch, cfg, info, dist_info.device, cfg.precision,
+                                     forcing, tf_gen)
                 optimizer.zero_grad(set_to_none=True)
                 terms.total.backward()
                 if cfg.grad_clip > 0:
@@ -312,7 +386,7 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
                     now = time.perf_counter()
                     samples_per_s = window_n / max(now - window_t, 1e-9)
                     window_t, window_n = now, 0
-                    row = {"step": step, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
+                    row = {"step": step, "epoch": epoch, "lr": lr, "teacher_forcing": forcing,
                            "samples_per_s": round(samples_per_s, 3),
                            "val_loss": "" if math.isnan(val_loss) else val_loss,
                            "elapsed_s": round(now - start, 2), **terms.as_floats()}
@@ -334,6 +408,10 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
 
 
 # --- command line --------------------------------------------------------------------------------
+
+# Defaults shown in --help, read from the dataclass itself (data and out are required there).
+_DEFAULTS = TrainConfig(data="", out="")
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ogm-train", description=__doc__.split("\n\n")[0],
@@ -372,6 +450,26 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=int, help="DataLoader worker processes")
     t.add_argument("--detach-feedback", action="store_true", default=None,
                    help="cut the gradient at the fed-back grid")
+    t.add_argument("--lr-schedule", choices=LR_SCHEDULES,
+                   help=f"default {_DEFAULTS.lr_schedule}")
+    t.add_argument("--warmup-steps", type=int, help=f"linear LR warm-up (default {_DEFAULTS.warmup_steps})")
+    t.add_argument("--min-lr-fraction", type=float,
+                   help=f"cosine floor as a fraction of --lr (default {_DEFAULTS.min_lr_fraction})")
+    t.add_argument("--teacher-forcing", type=float,
+                   help="scheduled sampling: initial probability of feeding a fed-back step the "
+                        f"observed grid (default {_DEFAULTS.teacher_forcing})")
+    t.add_argument("--teacher-forcing-steps", type=int,
+                   help=f"steps over which it decays to 0 (default {_DEFAULTS.teacher_forcing_steps})")
+    f = p.add_argument_group("throughput")
+    f.add_argument("--precision", choices=tuple(PRECISIONS),
+                   help=f"autocast dtype of the rollout (default {_DEFAULTS.precision})")
+    f.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"NHWC convolutions (default {_DEFAULTS.channels_last})")
+    f.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"torch.compile the step modules (default {_DEFAULTS.compile})")
+    f.add_argument("--loader-features", action=argparse.BooleanOptionalAction, default=None,
+                   help="observed grids' motion features computed by the data loader "
+                        f"(default {_DEFAULTS.loader_features})")
     return p
 
 
@@ -394,7 +492,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             loss[key] = getattr(args, key)
     for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",
                 "val_fraction", "val_every", "log_every", "seed", "threads", "workers",
-                "detach_feedback"):
+                "detach_feedback", "lr_schedule", "warmup_steps", "min_lr_fraction",
+                "teacher_forcing", "teacher_forcing_steps", "precision", "channels_last",
+                "compile", "loader_features"):
         if getattr(args, key) is not None:
             d[key] = getattr(args, key)
     if args.crop is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import subprocess
 import sys
@@ -282,3 +283,61 @@ def test_train_log_across_resumed_attempts(tmp_path):
     assert [int(r["step"]) for r in log.rows] == [10, 20, 30, 40]
     assert log.rows[2]["elapsed_s"] == "4.0"     # the attempt that went on
     assert log.wall_s == 15.0 + 8.0 and log.attempts == 2
+
+
+def test_learning_rate_schedule_and_scheduled_sampling_by_hand():
+    cfg = TrainConfig(data="d", out="o", steps=110, lr=1e-3, lr_schedule="cosine", warmup_steps=10,
+                      min_lr_fraction=0.1, teacher_forcing=0.5, teacher_forcing_steps=40)
+    assert cfg.learning_rate(0) == pytest.approx(1e-4) and cfg.learning_rate(9) == pytest.approx(1e-3)
+    assert cfg.learning_rate(10) == pytest.approx(1e-3)
+    assert cfg.learning_rate(60) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))   # half way down
+    assert cfg.learning_rate(110) == pytest.approx(1e-4)
+    assert TrainConfig(data="d", out="o").learning_rate(500) == TrainConfig(data="d", out="o").lr
+    assert cfg.teacher_forcing_at(0) == 0.5 and cfg.teacher_forcing_at(20) == pytest.approx(0.25)
+    assert cfg.teacher_forcing_at(40) == 0.0
+    from ogm_models.config import ConfigError
+    for bad in ({"precision": "fp16"}, {"lr_schedule": "step"}, {"teacher_forcing": 1.5},
+                {"min_lr_fraction": 2.0}):
+        with pytest.raises(ConfigError):
+            TrainConfig(data="d", out="o", **bad)
+
+
+def test_loader_features_and_teacher_forcing_in_the_rollout():
+    from ogm_models.rollout import observed_features, rollout
+    torch.manual_seed(0)
+    seg = box_segment(3)
+    grids = torch.from_numpy(seg["ogm"]).float()[None].repeat(2, 1, 1, 1)
+    model = build_model(tiny_model("diff2", "diff")).eval()
+    feats = torch.from_numpy(observed_features("diff", grids[0].numpy(), 4))[None].repeat(2, 1, 1, 1, 1)
+    with torch.no_grad():
+        inline = model(grids)
+        ahead = model(grids, features=feats)
+        forced = model(grids, teacher_forcing=1.0)
+        free = model(grids, teacher_forcing=0.0)
+    # Features computed by the loader are exactly those the rollout computes itself.
+    assert torch.equal(inline.logits, ahead.logits)
+    # Teacher forcing 1: every fed-back step gets the observed grid of its frame instead.
+    assert torch.equal(forced.inputs, grids[:, :-1])
+    assert torch.equal(free.logits, inline.logits)
+    assert not torch.equal(forced.logits[:, 4:], inline.logits[:, 4:])
+    with pytest.raises(ValueError, match="features"):
+        rollout(model, grids, features=feats[:, :2])
+
+
+def test_ogm_train_throughput_options_bf16_channels_last_loader(tmp_path, capsys):
+    root = write_box_dataset(tmp_path / "ds", {"a": 4, "b": 4})
+    out = tmp_path / "run"
+    assert main(_cli_args(root, out, 2) + ["--precision", "bf16", "--channels-last", "--workers", "1",
+                                           "--lr-schedule", "cosine", "--teacher-forcing", "0.5",
+                                           "--teacher-forcing-steps", "2"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["steps"] == 2
+    rows = list(csv.DictReader((out / "train_log.csv").open()))
+    assert float(rows[0]["teacher_forcing"]) == 0.5 and float(rows[1]["teacher_forcing"]) == 0.25
+    assert all(math.isfinite(float(r["loss"])) for r in rows)
+    cfg = json.loads((out / "train_config.json").read_text())
+    assert cfg["precision"] == "bf16" and cfg["channels_last"] is True
+    # The checkpoint of a channels-last run loads into a plain model.
+    x = torch.rand(1, 6, SIZE, SIZE)
+    with torch.no_grad():
+        assert torch.isfinite(load_checkpoint(out / "latest.pt").model(x).logits).all()
