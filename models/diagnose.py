@@ -40,7 +40,7 @@ from ogm_infer.evaluation.metrics import compensation_counts, compensation_measu
 
 from .checkpoint import load_checkpoint
 from .dataset import open_dataset
-from .losses import LossConfig, balanced_bce, ms_ssim
+from .losses import LossConfig, balanced_bce, difference_term, ms_ssim
 from .nets import DiffNet
 from .rollout import rollout
 
@@ -88,7 +88,11 @@ def _terms(out: Any, grids: Tensor, visible: Tensor, loss: LossConfig) -> dict[s
     ssim = ms_ssim((out.inputs + out.compensation).reshape(n * s, 1, h, w),
                    target.reshape(n * s, 1, h, w), scales=loss.msssim_scales,
                    window=loss.msssim_window).mean()
-    return {"ce": ce, "l2": loss.l2_weight * l2, "msssim": loss.msssim_weight * (1.0 - ssim)}
+    terms = {"ce": ce, "l2": loss.l2_weight * l2, "msssim": loss.msssim_weight * (1.0 - ssim)}
+    if loss.difference_weight > 0:
+        terms["difference"] = loss.difference_weight * difference_term(
+            out.inputs, out.compensation, target, visible[:, :-1] * visible[:, 1:])
+    return terms
 
 
 def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | None = None,

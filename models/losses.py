@@ -10,6 +10,13 @@
 * Diff models add ``l2_weight * mean(compensation ** 2)`` (a mean, not a sum, so the weight does
   not depend on the grid size) and ``msssim_weight * (1 - MS-SSIM(grid + compensation, target))``
   over the whole grid, where ``grid`` is the input of that step.
+* Not in the paper, off by default (``difference_weight``): the compensation's own target,
+  ``difference_weight * balanced mean((grid + compensation - target) ** 2)`` over cells visible in
+  both the step's input and its target, the mean over cells that change (``|target - grid| >
+  0.5``) and the mean over cells that do not, averaged. MS-SSIM asks the same of
+  ``grid + compensation`` in principle, but its gradient on the 1 % of cells that change is
+  small beside what the classifier can absorb (``ogm_models.diagnose``); balancing gives the
+  changed cells half of the term whatever their share.
 
 MS-SSIM (Wang, Simoncelli, Bovik 2003): Gaussian window (11 cells, sigma 1.5, "valid"
 convolution), ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2`` with data range ``L = 1``, contrast-
@@ -150,9 +157,10 @@ class LossConfig(DictConfig):
     msssim_weight: float = 1.0
     msssim_scales: int | None = None
     msssim_window: int = 11
+    difference_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.l2_weight < 0 or self.msssim_weight < 0:
+        if self.l2_weight < 0 or self.msssim_weight < 0 or self.difference_weight < 0:
             raise ConfigError(f"loss weights must be non-negative, got {self}")
         if self.msssim_scales is not None and not 1 <= self.msssim_scales <= 5:
             raise ConfigError(f"msssim_scales must be 1..5 or null, got {self.msssim_scales}")
@@ -166,17 +174,33 @@ class LossTerms:
     ce: Tensor
     l2: Tensor | None
     msssim: Tensor | None   # the MS-SSIM value (the cost term is 1 - msssim)
+    difference: Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
         return {k: float(v.detach()) for k, v in (("loss", self.total), ("ce", self.ce),
-                                                   ("l2", self.l2), ("msssim", self.msssim))
+                                                   ("l2", self.l2), ("msssim", self.msssim),
+                                                   ("difference", self.difference))
                 if v is not None}
 
 
+def difference_term(inputs: Tensor, compensation: Tensor, target: Tensor, both_visible: Tensor) -> Tensor:
+    """Balanced squared error of ``inputs + compensation`` against ``target`` on ``both_visible``
+    cells: the mean over changed cells (``|target - inputs| > 0.5``) and the mean over unchanged
+    ones, averaged per frame, then over frames (all ``(..., H, W)``)."""
+    err = (inputs + compensation - target).square()
+    changed = both_visible * ((target - inputs).abs() > 0.5).to(err.dtype)
+    unchanged = both_visible - changed
+    ch = (err * changed).sum(dim=(-2, -1)) / changed.sum(dim=(-2, -1)).clamp(min=1.0)
+    un = (err * unchanged).sum(dim=(-2, -1)) / unchanged.sum(dim=(-2, -1)).clamp(min=1.0)
+    return (0.5 * (ch + un)).mean()
+
+
 def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | None = None,
-             compensation: Tensor | None = None, config: LossConfig = LossConfig()) -> LossTerms:
+             compensation: Tensor | None = None, config: LossConfig = LossConfig(),
+             input_visible: Tensor | None = None) -> LossTerms:
     """The paper's cost for one rollout: ``logits``, ``target``, ``visible`` (and for Diff
-    models ``inputs``, ``compensation``) all ``(N, S, H, W)``, step ``j`` predicting
+    models ``inputs``, ``compensation``; with ``difference_weight``, ``input_visible``, the
+    visibility of each step's input frame) all ``(N, S, H, W)``, step ``j`` predicting
     ``target[:, j]``."""
     if not (logits.shape == target.shape == visible.shape):
         raise ValueError(f"logits {tuple(logits.shape)}, target {tuple(target.shape)} and visible "
@@ -191,4 +215,10 @@ def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | N
     value = ms_ssim((inputs + compensation).reshape(n * s, 1, h, w), target.reshape(n * s, 1, h, w),
                     scales=config.msssim_scales, window=config.msssim_window).mean()
     total = ce + config.l2_weight * l2 + config.msssim_weight * (1.0 - value)
-    return LossTerms(total, ce, l2, value)
+    difference = None
+    if config.difference_weight > 0:
+        if input_visible is None or input_visible.shape != target.shape:
+            raise ValueError("the difference term needs input_visible shaped like the target")
+        difference = difference_term(inputs, compensation, target, input_visible * visible)
+        total = total + config.difference_weight * difference
+    return LossTerms(total, ce, l2, value, difference)

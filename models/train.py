@@ -47,7 +47,7 @@ from .dataset import DatasetInfo, SegmentDataset, open_dataset, split_records
 from .losses import LossConfig, LossTerms, ogm_loss
 from .nets import OGMNet, build_model
 
-LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "lr", "teacher_forcing",
+LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr", "teacher_forcing",
               "samples_per_s", "val_loss", "elapsed_s")
 # Autocast dtypes of the training rollout; the loss and validation always run in float32.
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
@@ -211,7 +211,7 @@ def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: Tr
                     teacher_forcing=teacher_forcing, generator=generator)
     comp = None if out.compensation is None else out.compensation.float()
     return ogm_loss(out.logits.float(), grids[:, 1:], visible[:, 1:], inputs=out.inputs.float(),
-                    compensation=comp, config=cfg.loss)
+                    compensation=comp, config=cfg.loss, input_visible=visible[:, :-1])
 
 
 @torch.no_grad()
@@ -434,6 +434,9 @@ def _parser() -> argparse.ArgumentParser:
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)
     lo.add_argument("--msssim-scales", type=int, help="1..5; default: as many as the crop allows")
+    lo.add_argument("--difference-weight", type=float,
+                    help="weight of the compensation's balanced difference target (not in the "
+                         "paper; default 0, see ogm_models.losses)")
     t = p.add_argument_group("training")
     t.add_argument("--steps", type=int)
     t.add_argument("--batch-size", type=int, help="per process")
@@ -487,7 +490,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                      ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i")):
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
-    for key in ("l2_weight", "msssim_weight", "msssim_scales"):
+    for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight"):
         if getattr(args, key) is not None:
             loss[key] = getattr(args, key)
     for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",

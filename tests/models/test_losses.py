@@ -115,7 +115,7 @@ def test_balanced_bce_by_hand():
 
 
 def test_balancing_weights_the_rare_class_up():
-    target = torch.zeros(1, 1, 10, 10)
+    target = torch.zeros(1, 1, 32, 32)
     target[..., 0, 0] = 1.0
     visible = torch.ones_like(target)
     miss_occ = torch.full_like(target, -3.0)            # everything predicted free
@@ -142,3 +142,32 @@ def test_ogm_loss_terms():
     with pytest.raises(ConfigError):
         LossConfig(msssim_scales=6)
     assert LossConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_difference_term_balances_changed_and_unchanged_cells():
+    from ogm_models.losses import difference_term
+    inputs = torch.zeros(1, 1, 32, 32)
+    target = torch.zeros(1, 1, 32, 32)
+    target[..., 0, 0] = 1.0                      # one cell changes, 1023 do not
+    both = torch.ones_like(target)
+    zero = torch.zeros_like(target)
+    # No compensation: the one changed cell is wholly wrong, so half the term is 1.
+    assert float(difference_term(inputs, zero, target, both)) == pytest.approx(0.5)
+    # The paper's field (target - input) scores 0; a uniform field cannot do well on both halves.
+    assert float(difference_term(inputs, target - inputs, target, both)) == 0.0
+    uniform = torch.full_like(target, 0.5)
+    assert float(difference_term(inputs, uniform, target, both)) == pytest.approx(0.25)
+    # Cells not visible in both frames do not count.
+    hidden = both.clone()
+    hidden[..., 0, 0] = 0.0
+    assert float(difference_term(inputs, zero, target, hidden)) == 0.0
+    cfg = LossConfig(difference_weight=2.0)
+    logits = torch.zeros_like(target)
+    terms = ogm_loss(logits, target, both, inputs=inputs, compensation=zero, config=cfg,
+                     input_visible=both)
+    assert float(terms.difference) == pytest.approx(0.5)
+    no_diff = ogm_loss(logits, target, both, inputs=inputs, compensation=zero,
+                       config=LossConfig())
+    assert float(terms.total) == pytest.approx(float(no_diff.total) + 2.0 * 0.5)
+    with pytest.raises(ValueError, match="input_visible"):
+        ogm_loss(logits, target, both, inputs=inputs, compensation=zero, config=cfg)
