@@ -10,6 +10,13 @@
 * Diff models add ``l2_weight * mean(compensation ** 2)`` (a mean, not a sum, so the weight does
   not depend on the grid size) and ``msssim_weight * (1 - MS-SSIM(grid + compensation, target))``
   over the whole grid, where ``grid`` is the input of that step.
+* Not in the paper, off by default (``difference_weight``): the compensation's own target,
+  ``difference_weight * balanced mean((grid + compensation - target) ** 2)`` over cells visible in
+  both the step's input and its target, the mean over cells that change (``|target - grid| >
+  0.5``) and the mean over cells that do not, averaged. MS-SSIM asks the same of
+  ``grid + compensation`` in principle, but its gradient on the 1 % of cells that change is
+  small beside what the classifier can absorb (``ogm_models.diagnose``); balancing gives the
+  changed cells half of the term whatever their share.
 
 MS-SSIM (Wang, Simoncelli, Bovik 2003): Gaussian window (11 cells, sigma 1.5, "valid"
 convolution), ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2`` with data range ``L = 1``, contrast-
@@ -37,25 +44,51 @@ MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
 _POW_FLOOR = 1e-6
 
 
+def gaussian_kernel(size: int, sigma: float, dtype: torch.dtype = torch.float32,
+                    device: torch.device | str | None = None) -> Tensor:
+    """Normalised 1-D Gaussian, ``(size,)``; the 2-D window is its outer product."""
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2.0
+    g = torch.exp(-(x ** 2) / (2.0 * sigma ** 2))
+    return g / g.sum()
+
+
 def gaussian_window(size: int, sigma: float, dtype: torch.dtype = torch.float32,
                     device: torch.device | str | None = None) -> Tensor:
     """Normalised 2-D Gaussian, ``(1, 1, size, size)``."""
-    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2.0
-    g = torch.exp(-(x ** 2) / (2.0 * sigma ** 2))
-    g = g / g.sum()
+    g = gaussian_kernel(size, sigma, dtype, device)
     return (g[:, None] * g[None, :])[None, None]
 
 
-def ssim_terms(x: Tensor, y: Tensor, window: Tensor, data_range: float = 1.0) -> tuple[Tensor, Tensor]:
+def _band(n: int, kernel: Tensor) -> Tensor:
+    """``(n - k + 1, n)`` matrix whose row i holds ``kernel`` at columns ``i..i + k - 1``: a valid
+    1-D convolution (correlation) as a matrix product."""
+    k = kernel.numel()
+    m = n - k + 1
+    cols = torch.arange(m, device=kernel.device)[:, None] + torch.arange(k, device=kernel.device)
+    return torch.zeros(m, n, dtype=kernel.dtype, device=kernel.device).scatter_(
+        1, cols, kernel.expand(m, k))
+
+
+def _blur(images: Tensor, kernel: Tensor) -> Tensor:
+    """Valid Gaussian blur of ``(N, 1, H, W)`` images as two matrix products with banded matrices
+    (column pass, row pass): the same sums as a 2-D convolution with the separable window. As
+    convolutions, oneDNN ran these one-channel 11-tap filters (and their backward) at a small
+    fraction of its matrix speed: half of a reduced-scale Diff.2 Ext2 training step."""
+    rows, cols = images.shape[-2:]
+    return _band(rows, kernel) @ images @ _band(cols, kernel).T
+
+
+def ssim_terms(x: Tensor, y: Tensor, kernel: Tensor, data_range: float = 1.0) -> tuple[Tensor, Tensor]:
     """Mean SSIM and mean contrast-structure over the valid windows, per image: ``(N,)`` each
-    for ``(N, 1, H, W)`` inputs."""
+    for ``(N, 1, H, W)`` inputs; ``kernel`` is the 1-D Gaussian (:func:`gaussian_kernel`)."""
     c1 = (0.01 * data_range) ** 2
     c2 = (0.03 * data_range) ** 2
-    mu_x = F.conv2d(x, window)
-    mu_y = F.conv2d(y, window)
-    sxx = F.conv2d(x * x, window) - mu_x ** 2
-    syy = F.conv2d(y * y, window) - mu_y ** 2
-    sxy = F.conv2d(x * y, window) - mu_x * mu_y
+    n = x.shape[0]
+    # One blur call for all five local statistics.
+    mu_x, mu_y, exx, eyy, exy = _blur(torch.cat([x, y, x * x, y * y, x * y]), kernel).split(n)
+    sxx = exx - mu_x ** 2
+    syy = eyy - mu_y ** 2
+    sxy = exy - mu_x * mu_y
     cs = (2.0 * sxy + c2) / (sxx + syy + c2)
     lum = (2.0 * mu_x * mu_y + c1) / (mu_x ** 2 + mu_y ** 2 + c1)
     return (lum * cs).mean(dim=(1, 2, 3)), cs.mean(dim=(1, 2, 3))
@@ -94,7 +127,7 @@ def ms_ssim(x: Tensor, y: Tensor, scales: int | None = 5, window: int = 11, sigm
                          f"{fit} scales)")
     w = torch.tensor(MS_SSIM_WEIGHTS[:scales], dtype=x.dtype, device=x.device)
     w = w / w.sum()
-    win = gaussian_window(window, sigma, x.dtype, x.device)
+    win = gaussian_kernel(window, sigma, x.dtype, x.device)
     result = torch.ones(x.shape[0], dtype=x.dtype, device=x.device)
     for s in range(scales):
         full, cs = ssim_terms(x, y, win, data_range)
@@ -124,9 +157,10 @@ class LossConfig(DictConfig):
     msssim_weight: float = 1.0
     msssim_scales: int | None = None
     msssim_window: int = 11
+    difference_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.l2_weight < 0 or self.msssim_weight < 0:
+        if self.l2_weight < 0 or self.msssim_weight < 0 or self.difference_weight < 0:
             raise ConfigError(f"loss weights must be non-negative, got {self}")
         if self.msssim_scales is not None and not 1 <= self.msssim_scales <= 5:
             raise ConfigError(f"msssim_scales must be 1..5 or null, got {self.msssim_scales}")
@@ -140,17 +174,33 @@ class LossTerms:
     ce: Tensor
     l2: Tensor | None
     msssim: Tensor | None   # the MS-SSIM value (the cost term is 1 - msssim)
+    difference: Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
         return {k: float(v.detach()) for k, v in (("loss", self.total), ("ce", self.ce),
-                                                   ("l2", self.l2), ("msssim", self.msssim))
+                                                   ("l2", self.l2), ("msssim", self.msssim),
+                                                   ("difference", self.difference))
                 if v is not None}
 
 
+def difference_term(inputs: Tensor, compensation: Tensor, target: Tensor, both_visible: Tensor) -> Tensor:
+    """Balanced squared error of ``inputs + compensation`` against ``target`` on ``both_visible``
+    cells: the mean over changed cells (``|target - inputs| > 0.5``) and the mean over unchanged
+    ones, averaged per frame, then over frames (all ``(..., H, W)``)."""
+    err = (inputs + compensation - target).square()
+    changed = both_visible * ((target - inputs).abs() > 0.5).to(err.dtype)
+    unchanged = both_visible - changed
+    ch = (err * changed).sum(dim=(-2, -1)) / changed.sum(dim=(-2, -1)).clamp(min=1.0)
+    un = (err * unchanged).sum(dim=(-2, -1)) / unchanged.sum(dim=(-2, -1)).clamp(min=1.0)
+    return (0.5 * (ch + un)).mean()
+
+
 def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | None = None,
-             compensation: Tensor | None = None, config: LossConfig = LossConfig()) -> LossTerms:
+             compensation: Tensor | None = None, config: LossConfig = LossConfig(),
+             input_visible: Tensor | None = None) -> LossTerms:
     """The paper's cost for one rollout: ``logits``, ``target``, ``visible`` (and for Diff
-    models ``inputs``, ``compensation``) all ``(N, S, H, W)``, step ``j`` predicting
+    models ``inputs``, ``compensation``; with ``difference_weight``, ``input_visible``, the
+    visibility of each step's input frame) all ``(N, S, H, W)``, step ``j`` predicting
     ``target[:, j]``."""
     if not (logits.shape == target.shape == visible.shape):
         raise ValueError(f"logits {tuple(logits.shape)}, target {tuple(target.shape)} and visible "
@@ -165,4 +215,10 @@ def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | N
     value = ms_ssim((inputs + compensation).reshape(n * s, 1, h, w), target.reshape(n * s, 1, h, w),
                     scales=config.msssim_scales, window=config.msssim_window).mean()
     total = ce + config.l2_weight * l2 + config.msssim_weight * (1.0 - value)
-    return LossTerms(total, ce, l2, value)
+    difference = None
+    if config.difference_weight > 0:
+        if input_visible is None or input_visible.shape != target.shape:
+            raise ValueError("the difference term needs input_visible shaped like the target")
+        difference = difference_term(inputs, compensation, target, input_visible * visible)
+        total = total + config.difference_weight * difference
+    return LossTerms(total, ce, l2, value, difference)
