@@ -4,9 +4,17 @@
 Routes (``/openapi.json`` documents every body and shape):
 
 * KServe Open Inference Protocol v2: ``GET /v2/health/live``, ``GET /v2/health/ready``,
-  ``GET /v2``, ``GET /v2/models/{name}``, ``GET /v2/models/{name}/ready``.
-* Streams: ``POST /v1/streams``, ``GET /v1/streams``, ``GET|DELETE /v1/streams/{id}``,
-  ``POST /v1/streams/{id}/scans`` (see :mod:`ogm_service.codec` for the wire forms).
+  ``GET /v2``, ``GET /v2/models/{name}``, ``GET /v2/models/{name}/ready``,
+  ``POST /v2/models/{name}/infer`` (each also under ``/versions/{version}``; see
+  :mod:`ogm_service.kserve`: Triton's sequence parameters name the stream).
+* Streams: ``POST /v1/streams`` (a server-assigned id), ``PUT /v1/streams/{id}`` (the client's
+  own), ``GET /v1/streams``, ``GET|DELETE /v1/streams/{id}``, ``POST /v1/streams/{id}/scans``
+  (see :mod:`ogm_service.codec` for the wire forms).
+
+Behind several replicas the front routes by stream id: the path's, or the ``OGM-Stream`` header
+(:data:`ROUTE_HEADER`) where the path has none (v2 inference). A request whose header names
+another stream than the path or the sequence is refused (400), since it was routed by the header
+and may have reached a replica that does not hold the stream it addresses.
 * ``GET /metrics`` (Prometheus text format).
 
 Every error is ``{"error": "..."}`` with a 4xx/5xx status; 429 and 503 carry ``Retry-After``
@@ -17,6 +25,7 @@ Every error is ``{"error": "..."}`` with a 4xx/5xx status; 429 and 503 carry ``R
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -31,13 +40,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ogm_infer import __version__
 
-from . import codec
+from . import codec, kserve
 from .auth import Authenticator
 from .catalog import ModelCatalog, UnknownModel, classify
 from .guard import PRINCIPAL_KEY, ApiError, Gate, QuietLoopErrors
 from .metrics import ServiceMetrics
-from .registry import (Stream, StreamLimitReached, StreamNotFound, StreamRegistry,
-                       TimestampRefused, admit_timestamp)
+from .registry import (CLIENT_ID_RE, Stream, StreamLimitReached, StreamNotFound,
+                       StreamRegistry, TimestampRefused, admit_timestamp)
 from .scheduler import InferenceScheduler, Outcome, QueueFull, StreamBacklog, StreamClosed
 from .schemas import ErrorBody, ModelMetadataBody, PushResponse, RosPushResponse, StreamInfo
 from .settings import ServiceSettings
@@ -45,6 +54,8 @@ from .settings import ServiceSettings
 # Parsing and encoding run on a pool of their own: off the event loop, not queued behind
 # inference, and with a fixed number of threads (each thread may keep its own malloc arena).
 IO_THREADS = 2
+# The front's routing key (deploy/nginx/ogm.conf hashes on it where the path has no stream id).
+ROUTE_HEADER = "ogm-stream"
 
 
 def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -> FastAPI:
@@ -127,22 +138,41 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
     @app.get("/v2", tags=["models"])
     async def server_metadata() -> dict[str, Any]:
         return {"name": "ogm-serve", "version": __version__,
-                "extensions": ["binary_tensor_data", "streams"], "models": catalog.names()}
+                "extensions": ["binary_tensor_data", "sequence", "streams"], "models": catalog.names()}
 
     @app.get("/v2/models/{name}", tags=["models"], response_model=ModelMetadataBody)
     async def model_metadata(name: str) -> dict[str, Any]:
         return _model(name).kserve_metadata()
 
-    @app.get("/v2/models/{name}/ready", tags=["models"])
-    async def model_ready(name: str) -> dict[str, Any]:
-        _model(name)
-        return {"name": name, "ready": ready.is_set()}
+    @app.get("/v2/models/{name}/versions/{version}", tags=["models"],
+             response_model=ModelMetadataBody)
+    async def model_version_metadata(name: str, version: str) -> dict[str, Any]:
+        return _model(name, version).kserve_metadata()
 
-    def _model(name: str):
+    # 200 means ready and anything else not (tritonclient's is_model_ready reads the status).
+    @app.get("/v2/models/{name}/ready", tags=["models"],
+             responses={503: {"description": "models still loading"}})
+    async def model_ready(name: str) -> JSONResponse:
+        _model(name)
+        return JSONResponse({"name": name, "ready": ready.is_set()},
+                            status_code=200 if ready.is_set() else 503)
+
+    @app.get("/v2/models/{name}/versions/{version}/ready", tags=["models"],
+             responses={503: {"description": "models still loading"}})
+    async def model_version_ready(name: str, version: str) -> JSONResponse:
+        _model(name, version)
+        return JSONResponse({"name": name, "ready": ready.is_set()},
+                            status_code=200 if ready.is_set() else 503)
+
+    def _model(name: str, version: str | None = None):
         try:
-            return catalog.get(name)
+            entry = catalog.get(name)
         except UnknownModel as e:
             raise ApiError(404, str(e), "unknown_model") from None
+        if version is not None and version != entry.version:
+            raise ApiError(404, f"model {name!r} has version {entry.version!r}, not {version!r}",
+                           "unknown_model")
+        return entry
 
     # --- streams ------------------------------------------------------------------------------
     def info(s: Stream) -> dict[str, Any]:
@@ -153,10 +183,80 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
                 "idle_s": registry.idle_s(s), "expires_in_s": registry.expires_in_s(s)}
 
     def stream(request: Request, stream_id: str) -> Stream:
+        check_route_key(request, stream_id, "the path")
         try:
             return registry.get(stream_id, request.scope[PRINCIPAL_KEY])
         except StreamNotFound as e:
             raise ApiError(404, str(e), "unknown_stream") from None
+
+    def check_route_key(request: Request, stream_id: str, where: str) -> None:
+        key = request.headers.get(ROUTE_HEADER)
+        if key is not None and key != stream_id:
+            raise ApiError(400, f"header OGM-Stream is {key[:64]!r} but {where} names stream "
+                                f"{stream_id!r}; the front routes by it, so they must agree",
+                           "route_key")
+
+    async def open_stream(owner: str, model: str, mode: str, frame_id: str,
+                          stream_id: str | None = None) -> Stream:
+        _require_ready(ready)
+        entry = _model(model)
+        try:
+            registry.reserve(owner)
+        except StreamLimitReached as e:
+            raise ApiError(429, str(e), "stream_limit", e.retry_after_s) from None
+        try:
+            predictor = await scheduler.run_blocking(entry.new_predictor, mode)
+        except BaseException:
+            registry.release(owner)
+            raise
+        # Another request may have opened the same client id while the predictor loaded.
+        if stream_id is not None and registry.find(stream_id, owner) is not None:
+            registry.release(owner)
+            raise ApiError(409, f"stream {stream_id!r} was opened by a concurrent request",
+                           "stream_exists")
+        s = registry.add(owner, entry.name, mode, frame_id, predictor, stream_id)
+        metrics.active_streams.set(len(registry))
+        return s
+
+    def close_stream(s: Stream) -> None:
+        try:
+            registry.remove(s)
+        except StreamNotFound:
+            return
+        scheduler.cancel(s)
+        metrics.active_streams.set(len(registry))
+
+    async def run_scan(s: Stream, scan: codec.Scan) -> Outcome:
+        """Admit a parsed scan to its stream and wait for its outcome; refusals are ApiErrors
+        and leave the stream as it was."""
+        if s.closed:
+            raise ApiError(404, f"stream {s.id!r} was deleted", "unknown_stream")
+        try:
+            # Load first: a scan refused for load must not count towards a clock restart.
+            scheduler.check(s)
+            restart = admit_timestamp(s, scan.timestamp, scan.reset,
+                                      s.predictor.config.max_gap_s, settings.rewind_after)
+            future = scheduler.submit(
+                s, scan, settings.max_wait_s if scan.max_wait_s is None else scan.max_wait_s,
+                restart=None if not restart else
+                "reset requested by the client" if scan.reset else
+                f"{settings.rewind_after} scans in a row far behind the stream's clock: "
+                "restarted on the new clock")
+        except QueueFull as e:
+            raise ApiError(503, str(e), "queue_full", e.retry_after_s) from None
+        except StreamBacklog as e:
+            raise ApiError(429, str(e), "stream_backlog", e.retry_after_s) from None
+        except TimestampRefused as e:
+            raise ApiError(409, str(e), "non_monotonic") from None
+        try:
+            return await asyncio.shield(future)
+        except StreamClosed as e:
+            raise ApiError(410, str(e), "stream_deleted") from None
+        except Exception as e:  # the runtime's typed errors for this scan
+            status, reason = classify(e)
+            raise ApiError(status, f"{type(e).__name__}: {e}", reason) from None
+        finally:
+            registry.touch(s)
 
     create_doc = {"requestBody": {"required": False, "content": {
         codec.JSON: {"schema": {"$ref": "#/components/schemas/CreateStream"}}}}}
@@ -167,21 +267,43 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
     async def create_stream(request: Request) -> JSONResponse:
         raw = await _read_body(request)
         body = codec.decode(codec.CreateStream, raw, "body") if raw.strip() else codec.CreateStream()
-        _require_ready(ready)
-        entry = _model(body.model or catalog.default_name)
-        mode = body.mode or settings.default_mode
+        s = await open_stream(request.scope[PRINCIPAL_KEY], body.model or catalog.default_name,
+                              body.mode or settings.default_mode,
+                              body.frame_id or settings.frame_id)
+        return JSONResponse(info(s), status_code=201,
+                            headers={"Location": f"/v1/streams/{s.id}"})
+
+    @app.put("/v1/streams/{stream_id}", tags=["streams"], response_model=StreamInfo,
+             openapi_extra=create_doc,
+             responses={201: {"model": StreamInfo, "description": "opened"},
+                        409: {"model": ErrorBody, "description": "open with other settings"},
+                        429: {"model": ErrorBody, "description": "stream limit or quota"}})
+    async def put_stream(stream_id: str, request: Request) -> JSONResponse:
+        """Open a stream with the client's own id (the vehicle's name), in the caller's
+        namespace: 201 when opened, 200 when it is open already with these settings (a repeated
+        PUT is harmless), 409 when open with others. A front with several replicas routes by
+        this id."""
+        if not CLIENT_ID_RE.fullmatch(stream_id):
+            raise ApiError(422, f"stream id {stream_id[:64]!r} must be 1-64 of A-Z a-z 0-9 "
+                                "_ . : -", "validation")
+        check_route_key(request, stream_id, "the path")
+        raw = await _read_body(request)
+        body = codec.decode(codec.CreateStream, raw, "body") if raw.strip() else codec.CreateStream()
         owner = request.scope[PRINCIPAL_KEY]
-        try:
-            registry.reserve(owner)
-        except StreamLimitReached as e:
-            raise ApiError(429, str(e), "stream_limit", e.retry_after_s) from None
-        try:
-            predictor = await scheduler.run_blocking(entry.new_predictor, mode)
-        except BaseException:
-            registry.release(owner)
-            raise
-        s = registry.add(owner, entry.name, mode, body.frame_id or settings.frame_id, predictor)
-        metrics.active_streams.set(len(registry))
+        s = registry.find(stream_id, owner)
+        if s is not None:
+            differ = [f"{k} is {have!r}, not {want!r}" for k, have, want in
+                      (("model", s.model, body.model), ("mode", s.mode, body.mode),
+                       ("frame_id", s.frame_id, body.frame_id))
+                      if want is not None and want != have]
+            if differ:
+                raise ApiError(409, f"stream {stream_id!r} is open with other settings: "
+                                    + "; ".join(differ) + " (DELETE it first)", "stream_exists")
+            registry.touch(s)
+            return JSONResponse(info(s), status_code=200)
+        s = await open_stream(owner, body.model or catalog.default_name,
+                              body.mode or settings.default_mode,
+                              body.frame_id or settings.frame_id, stream_id)
         return JSONResponse(info(s), status_code=201,
                             headers={"Location": f"/v1/streams/{s.id}"})
 
@@ -198,9 +320,7 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
     @app.delete("/v1/streams/{stream_id}", tags=["streams"], response_model=StreamInfo)
     async def delete_stream(stream_id: str, request: Request) -> dict[str, Any]:
         s = stream(request, stream_id)
-        registry.remove(s.id)
-        scheduler.cancel(s)
-        metrics.active_streams.set(len(registry))
+        close_stream(s)
         return info(s)
 
     push_doc = {
@@ -237,35 +357,70 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
                               request.headers.get(codec.HEADER_LENGTH), settings.max_points,
                               settings.max_abs_timestamp_s)
         del body
-        if s.closed:
-            raise ApiError(404, f"stream {stream_id!r} was deleted", "unknown_stream")
-        try:
-            # Load first: a scan refused for load must not count towards a clock restart.
-            scheduler.check(s)
-            restart = admit_timestamp(s, scan.timestamp, scan.reset,
-                                      s.predictor.config.max_gap_s, settings.rewind_after)
-            future = scheduler.submit(
-                s, scan, settings.max_wait_s if scan.max_wait_s is None else scan.max_wait_s,
-                restart=None if not restart else
-                "reset requested by the client" if scan.reset else
-                f"{settings.rewind_after} scans in a row far behind the stream's clock: "
-                "restarted on the new clock")
-        except QueueFull as e:
-            raise ApiError(503, str(e), "queue_full", e.retry_after_s) from None
-        except StreamBacklog as e:
-            raise ApiError(429, str(e), "stream_backlog", e.retry_after_s) from None
-        except TimestampRefused as e:
-            raise ApiError(409, str(e), "non_monotonic") from None
-        try:
-            outcome: Outcome = await asyncio.shield(future)
-        except StreamClosed as e:
-            raise ApiError(410, str(e), "stream_deleted") from None
-        except Exception as e:  # the runtime's typed errors for this scan
-            status, reason = classify(e)
-            raise ApiError(status, f"{type(e).__name__}: {e}", reason) from None
-        finally:
-            registry.touch(s)
+        outcome = await run_scan(s, scan)
         return await off_loop(_encode, s, scan, outcome, media)
+
+    # --- KServe v2 inference ------------------------------------------------------------------
+    infer_doc = {
+        "requestBody": {"required": True, "content": {
+            codec.JSON: {"schema": {"$ref": "#/components/schemas/InferRequestBody"}},
+            codec.BINARY: {"schema": {"type": "string", "format": "binary", "description":
+                "Binary tensor extension: the JSON request (InferRequestBody, inputs with "
+                "parameters.binary_data_size) of Inference-Header-Content-Length bytes, then "
+                "the inputs' raw little-endian bytes in the order listed"}}}},
+        "parameters": [{"name": codec.HEADER_LENGTH, "in": "header", "required": False,
+                        "schema": {"type": "integer"}},
+                       {"name": "OGM-Stream", "in": "header", "required": False,
+                        "schema": {"type": "string"},
+                        "description": "Routing key for a front with several replicas: the "
+                                       "sequence_id"}],
+        "responses": {"200": {"description": "KServe v2 inference answer (JSON, or the binary "
+                                             "tensor extension's form when binary_data is set)"}},
+    }
+
+    async def infer(name: str, version: str | None, request: Request) -> Response:
+        entry = _model(name, version)
+        body = await _read_body(request)
+        req: kserve.InferRequest = await off_loop(
+            kserve.parse_infer, body, request.headers.get(codec.HEADER_LENGTH),
+            settings.max_points, settings.max_abs_timestamp_s, codec.MAX_WAIT_LIMIT_S)
+        del body
+        kserve.check_outputs(req, entry.prototype.model.metadata.is_diff)
+        sid = req.sequence_id
+        if sid is None:
+            raise ApiError(400, f"model {name!r} keeps state per vehicle: send Triton's "
+                                "sequence_id (and sequence_start=true on a sequence's first "
+                                "request)", "no_sequence")
+        check_route_key(request, sid, "sequence_id")
+        owner = request.scope[PRINCIPAL_KEY]
+        s = registry.find(sid, owner)
+        if s is not None and s.model != entry.name:
+            raise ApiError(409, f"sequence {sid!r} is a stream of model {s.model!r}, not "
+                                f"{entry.name!r}; end it first", "stream_exists")
+        scan = req.scan
+        if s is None:
+            if not req.sequence_start:
+                raise ApiError(404, f"no sequence {sid!r} (never started, ended, expired after "
+                                    "its idle TTL, or its replica restarted): send this request "
+                                    "again with sequence_start=true", "unknown_stream")
+            s = await open_stream(owner, entry.name, settings.default_mode, settings.frame_id,
+                                  sid)
+        elif req.sequence_start:
+            registry.touch(s)
+            scan = dataclasses.replace(scan, reset=True)
+        outcome = await run_scan(s, scan)
+        if req.sequence_end:
+            close_stream(s)
+        return await off_loop(_encode_infer, s, entry, req, outcome)
+
+    @app.post("/v2/models/{name}/infer", tags=["models"], openapi_extra=infer_doc)
+    async def model_infer(name: str, request: Request) -> Response:
+        return await infer(name, None, request)
+
+    @app.post("/v2/models/{name}/versions/{version}/infer", tags=["models"],
+              openapi_extra=infer_doc)
+    async def model_version_infer(name: str, version: str, request: Request) -> Response:
+        return await infer(name, version, request)
 
     @app.get("/metrics", tags=["metrics"])
     async def prometheus() -> Response:
@@ -283,7 +438,7 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
                 components.update(schema.pop("$defs", {}))
                 components[model.__name__] = schema
             _, request_types = msgspec.json.schema_components(
-                codec.REQUEST_TYPES, ref_template="#/components/schemas/{name}")
+                (*codec.REQUEST_TYPES, kserve.InferRequestBody), ref_template="#/components/schemas/{name}")
             components.update(request_types)
             app.openapi_schema = doc
         return app.openapi_schema
@@ -337,3 +492,28 @@ def _encode(s: Stream, scan: codec.Scan, out: Outcome, media: str) -> Response:
     else:
         doc["forecast"] = codec.forecast_json(fc, s.frame_id)
     return Response(json.dumps(doc, allow_nan=False).encode(), media_type=media)
+
+
+def _encode_infer(s: Stream, entry: Any, req: kserve.InferRequest, out: Outcome) -> Response:
+    res = out.result
+    fc = res.forecast if out.status == "forecast" else None
+    params: dict[str, Any] = {
+        "sequence_id": s.id, "status": out.status, "frames_seen": out.frames_seen,
+        "reset": bool(res.reset), "scan_timestamp": req.scan.timestamp,
+        "queue_s": out.queue_s, "inference_s": out.inference_s, "frame_id": s.frame_id}
+    if res.reason:
+        params["reset_reason"] = res.reason
+    tensors: dict[str, Any] = {}
+    if fc is not None:
+        # KServe parameters are flat scalars: the t0 frame of the grids, spelled out.
+        params.update({"t0_x": fc.t0_pose.x, "t0_y": fc.t0_pose.y, "t0_yaw": fc.t0_pose.yaw,
+                       "t0_timestamp": float(fc.t0_timestamp), "calibrated": bool(fc.calibrated)})
+        tensors = dict(codec.forecast_tensors(fc))
+    doc: dict[str, Any] = {"model_name": entry.name, "model_version": entry.version}
+    if req.request_id is not None:
+        doc["id"] = req.request_id
+    doc["parameters"] = params
+    body, n = kserve.encode_answer(doc, tensors, req)
+    if n is None:
+        return Response(body, media_type=codec.JSON)
+    return Response(body, media_type=codec.BINARY, headers={codec.HEADER_LENGTH: str(n)})

@@ -107,8 +107,11 @@ _DECODERS = {t: msgspec.json.Decoder(t) for t in REQUEST_TYPES}
 def decode(kind: type, raw: bytes | memoryview, what: str) -> Any:
     """``raw`` as a ``kind``; malformed JSON is a 400, valid JSON of the wrong shape or with an
     out-of-range number a 422, each naming the place."""
+    decoder = _DECODERS.get(kind)
+    if decoder is None:
+        decoder = _DECODERS[kind] = msgspec.json.Decoder(kind)
     try:
-        return _DECODERS[kind].decode(raw)
+        return decoder.decode(raw)
     except msgspec.ValidationError as e:
         raise BodyError(f"{what}: {e}", status=422) from None
     except msgspec.DecodeError as e:
@@ -169,20 +172,28 @@ def _check_count(n: int, max_points: int) -> None:
 
 
 def _finish(points: np.ndarray, head: _ScanFields, max_abs_ts: float) -> Scan:
-    for name, v in (("timestamp", head.timestamp), ("pose.x", head.pose.x),
-                    ("pose.y", head.pose.y), ("pose.yaw", head.pose.yaw)):
+    return make_scan(points, (head.pose.x, head.pose.y, head.pose.yaw), head.timestamp,
+                     max_abs_ts, reset=head.reset, max_wait_s=head.max_wait_s)
+
+
+def make_scan(points: np.ndarray, pose: tuple[float, float, float], timestamp: float,
+              max_abs_ts: float, reset: bool = False, max_wait_s: float | None = None,
+              names: tuple[str, ...] = ("pose.x", "pose.y", "pose.yaw", "timestamp")) -> Scan:
+    """A :class:`Scan` from decoded values, with the checks every wire form shares; ``names``
+    are the fields' names in the caller's wire form, for the messages."""
+    for name, v in zip(names, (*pose, timestamp)):
         if not math.isfinite(v):  # msgspec parses 1e999 as inf
             raise BodyError(f"field '{name}' must be finite, got {v}", status=422)
-    if abs(head.timestamp) > max_abs_ts:
-        raise BodyError(f"field 'timestamp' is {head.timestamp!r}, outside +-{max_abs_ts:g} s",
+    if abs(timestamp) > max_abs_ts:
+        raise BodyError(f"field '{names[3]}' is {timestamp!r}, outside +-{max_abs_ts:g} s",
                         status=422)
     bad = ~np.isfinite(points)
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
         raise BodyError(f"{int(bad.any(axis=1).sum())} point(s) with NaN or inf values "
                         f"(first at row {row})", status=422)
-    return Scan(points=points, pose=Pose2D(head.pose.x, head.pose.y, head.pose.yaw),
-                timestamp=head.timestamp, reset=head.reset, max_wait_s=head.max_wait_s)
+    return Scan(points=points, pose=Pose2D(float(pose[0]), float(pose[1]), float(pose[2])),
+                timestamp=float(timestamp), reset=reset, max_wait_s=max_wait_s)
 
 
 def encode_binary_scan(points: np.ndarray, pose: Pose2D, timestamp: float, reset: bool = False,

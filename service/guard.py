@@ -37,7 +37,7 @@ from .settings import ServiceSettings
 log = logging.getLogger("ogm_service")
 
 HEALTH_PREFIX = "/v2/health/"
-PUSH_ROUTE = re.compile(r"/v1/streams/[^/]+/scans")
+PUSH_ROUTE = re.compile(r"/v1/streams/[^/]+/scans|/v2/models/[^/]+(/versions/[^/]+)?/infer")
 PRINCIPAL_KEY = "ogm.principal"
 CLOSE = (b"connection", b"close")
 

@@ -3,7 +3,9 @@
 
 A principal sees only its own streams: another's stream id is answered exactly like an unknown
 one, so ids do not leak across principals. Each principal has its own quota under the
-service-wide limit.
+service-wide limit. Ids are the server's (random) or the client's own (``PUT /v1/streams/{id}``,
+a v2 ``sequence_id``: the vehicle's name, so that a front can route by it); either way a stream
+is keyed by (owner, id), so two principals may both name a stream ``truck-7``.
 
 Everything here runs on the event loop thread only (no locks): the predictor itself is touched
 from inference threads, one batch at a time per stream, by :mod:`ogm_service.scheduler`.
@@ -11,11 +13,17 @@ from inference threads, one batch at a time per stream, by :mod:`ogm_service.sch
 
 from __future__ import annotations
 
+import re
 import secrets
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
+
+
+# Client-chosen ids: what a path segment, an HTTP header value (the front's routing key) and a
+# log line carry without escaping.
+CLIENT_ID_RE = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
 
 
 class StreamNotFound(KeyError):
@@ -80,7 +88,7 @@ class StreamRegistry:
         self.ttl_s = ttl_s
         self._on_expire = on_expire
         self._clock = clock
-        self._streams: dict[str, Stream] = {}
+        self._streams: dict[tuple[str, str], Stream] = {}
         # Slots promised to creations still loading their predictor, so the bound holds while
         # they are off the event loop.
         self._reserved = 0
@@ -115,22 +123,32 @@ class StreamRegistry:
         idle = [self.expires_in_s(s) for s in streams if not s.busy]
         return min(idle) if idle else self.ttl_s
 
-    def add(self, owner: str, model: str, mode: str, frame_id: str, predictor: Any) -> Stream:
-        """Create a stream in a slot taken by :meth:`reserve`."""
+    def add(self, owner: str, model: str, mode: str, frame_id: str, predictor: Any,
+            stream_id: str | None = None) -> Stream:
+        """Create a stream in a slot taken by :meth:`reserve`, with the client's ``stream_id``
+        (which the caller has checked is free: :meth:`find`) or a new random one."""
         self.release(owner)
-        sid = secrets.token_hex(8)
+        sid = stream_id or secrets.token_hex(8)
+        while stream_id is None and (owner, sid) in self._streams:
+            sid = secrets.token_hex(8)
+        if (owner, sid) in self._streams:
+            raise ValueError(f"stream {sid!r} of {owner!r} exists")
         now = self._clock()
         s = Stream(id=sid, owner=owner, model=model, mode=mode, frame_id=frame_id,
                    predictor=predictor, created_wall=time.time(), last_access=now)
-        self._streams[sid] = s
+        self._streams[(owner, sid)] = s
         return s
+
+    def find(self, stream_id: str, owner: str) -> Stream | None:
+        """``owner``'s stream of that id, or None; not refreshed."""
+        self.expire()
+        return self._streams.get((owner, stream_id))
 
     def get(self, stream_id: str, owner: str) -> Stream:
         """``owner``'s stream, refreshed as used now; expired streams are gone, and another
         principal's stream is not found."""
-        self.expire()
-        s = self._streams.get(stream_id)
-        if s is None or s.owner != owner:
+        s = self.find(stream_id, owner)
+        if s is None:
             raise StreamNotFound(stream_id)
         self.touch(s)
         return s
@@ -138,10 +156,10 @@ class StreamRegistry:
     def touch(self, s: Stream) -> None:
         s.last_access = self._clock()
 
-    def remove(self, stream_id: str) -> Stream:
-        s = self._streams.pop(stream_id, None)
-        if s is None:
-            raise StreamNotFound(stream_id)
+    def remove(self, s: Stream) -> Stream:
+        if self._streams.get((s.owner, s.id)) is not s:
+            raise StreamNotFound(s.id)
+        del self._streams[(s.owner, s.id)]
         s.closed = True
         return s
 
@@ -157,7 +175,7 @@ class StreamRegistry:
         gone = [s for s in self._streams.values()
                 if not s.busy and now - s.last_access > self.ttl_s]
         for s in gone:
-            self.remove(s.id)
+            self.remove(s)
             if self._on_expire is not None:
                 self._on_expire(s)
         return gone

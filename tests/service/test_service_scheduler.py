@@ -116,7 +116,7 @@ def test_backlog_per_stream_and_delete_while_waiting(prototype, scans):
             sched.submit(s, scans[3], WAIT)
         assert sched.queued == 3
         # Deleting the stream fails what waits; what runs completes.
-        reg.remove(s.id)
+        reg.remove(s)
         sched.cancel(s)
         held.gate.set()
         done = await running
