@@ -25,6 +25,25 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def free_ports(n: int) -> int:
+    """The first of ``n`` consecutive free ports (replica i of a fleet listens on first + i)."""
+    for _ in range(100):
+        first = free_port()
+        try:
+            socks = []
+            for p in range(first, first + n):
+                s = socket.socket()
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return first
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no {n} consecutive free ports")
+
+
 def rss_mb(pid: int) -> float:
     with open(f"/proc/{pid}/status") as f:
         for line in f:
@@ -36,13 +55,16 @@ def rss_mb(pid: int) -> float:
 class Server:
     """``ogm-serve`` in a subprocess with torch made unimportable. ``nofile``: a descriptor
     limit (soft and hard) for the server process. ``front``: run it behind nginx through
-    ``scripts/serve_behind_nginx.sh`` (``url`` is then nginx's), with ``front_env`` for it."""
+    ``scripts/serve_behind_nginx.sh`` (``url`` is then nginx's), with ``front_env`` for it, and
+    ``replicas`` ogm-serve processes behind it on ``upstream_port`` + i."""
 
     def __init__(self, log: Path, args: list[str], env: dict[str, str] | None = None,
                  nofile: int | None = None, front: bool = False,
-                 front_env: dict[str, str] | None = None) -> None:
+                 front_env: dict[str, str] | None = None, replicas: int = 1) -> None:
         self.port = free_port()
-        self.upstream_port = free_port() if front else self.port
+        self.upstream_port = free_ports(replicas) if front else self.port
+        self.replicas = replicas
+        self.args = args
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = log
         full_env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
@@ -52,6 +74,7 @@ class Server:
             self.run_dir = log.parent / "nginx"
             full_env.update({"NGINX_LISTEN": f"127.0.0.1:{self.port}",
                              "OGM_PORT": str(self.upstream_port), "RUN_DIR": str(self.run_dir),
+                             "OGM_REPLICAS": str(replicas),
                              **(front_env or {})})
             # The script word-splits OGM_SERVE; a -c program with spaces needs a wrapper file.
             wrapper = log.parent / "ogm-serve-no-torch"
@@ -89,6 +112,21 @@ class Server:
         out = subprocess.run(["pgrep", "-f", "-P", str(self.proc.pid), "ogm_service.cli"],
                              capture_output=True, text=True).stdout.split()
         return int(out[0])
+
+    def replica_url(self, i: int) -> str:
+        return f"http://127.0.0.1:{self.upstream_port + i}"
+
+    def replica_pid(self, i: int) -> int:
+        """The ogm-serve process of replica ``i``, a child of the front's script."""
+        want = f"--port\0{self.upstream_port + i}\0".encode()
+        for proc in Path("/proc").glob("[0-9]*"):
+            try:
+                ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                if ppid == self.proc.pid and want in (proc / "cmdline").read_bytes():
+                    return int(proc.name)
+            except (OSError, ValueError, IndexError):
+                continue
+        raise RuntimeError(f"no replica {i} (port {self.upstream_port + i}) under {self.proc.pid}")
 
     def client(self, **kw) -> httpx.Client:
         return httpx.Client(base_url=self.url, **{"timeout": 30, **kw})

@@ -1,0 +1,202 @@
+"""Several ogm-serve replicas behind the nginx front (issue 17): scripts/serve_behind_nginx.sh
+with OGM_REPLICAS=2, each stream routed by its id (``hash ... consistent``).
+
+Eight vehicles drive; one replica is killed mid-drive. Its vehicles get 404 for their streams
+(the next replica in the ring does not hold them), open them again and warm up anew; the other
+vehicles' forecasts stay equal, cell for cell, to their in-process controls throughout. When
+the replica is started again its vehicles hash back and lose their state a second time: the cost
+the README's rolling-update procedure keeps to one move. Two cores prove correctness here, not
+scaling."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+import pytest
+import tritonclient.http as httpclient
+
+from conftest import KITTI_DATE, KITTI_DRIVE
+from ogm_infer.data.kitti import KittiDrive
+from ogm_infer.predictor import StreamingPredictor
+from ogm_service import codec
+from serving import NO_TORCH, Server
+from tiny_export import tiny_export
+
+VEHICLES = [f"car-{k}" for k in range(8)]
+FAIL_TIMEOUT_S = 1
+STEP = 8  # every 8th point of a KITTI scan: small bodies, the same code paths
+
+
+@pytest.fixture(scope="module")
+def export_dir(tmp_path_factory):
+    return tiny_export(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def scans(kitti_root):
+    d = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
+    poses = d.poses()
+    return [(d.scan(i)[::STEP].copy(), poses[i], float(d.timestamps[i])) for i in range(40)]
+
+
+@pytest.fixture(scope="module")
+def fleet(export_dir, tmp_path_factory):
+    if shutil.which("nginx") is None and not shutil.which("/usr/sbin/nginx"):
+        pytest.fail("nginx is not installed (apt-get install nginx; .ci/run does)")
+    s = Server(tmp_path_factory.mktemp("fleet") / "server.log",
+               ["--model-dir", f"tiny={export_dir}", "--max-wait-s", "60",
+                "--max-streams-per-principal", "32"], front=True,
+               replicas=2, front_env={"NGINX_FAIL_TIMEOUT": f"{FAIL_TIMEOUT_S}s"})
+    for i in range(2):
+        wait_ready(s.replica_url(i))
+    yield s
+    s.stop()
+
+
+def wait_ready(url: str, within_s: float = 60) -> None:
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url + "/v2/health/ready", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"{url} not ready after {within_s} s")
+
+
+def held_by(fleet: Server, i: int) -> set[str]:
+    """The streams replica ``i`` holds, asked directly rather than through the front."""
+    return {s["stream_id"] for s in httpx.get(fleet.replica_url(i) + "/v1/streams").json()}
+
+
+class Vehicle:
+    """A car's client as the README describes it: PUT its stream, push scans, and on 404 (the
+    stream is gone: its replica was lost or came back) PUT again and go on with the next scan.
+    ``control`` is an in-process runtime fed what the server's stream was fed since it opened."""
+
+    def __init__(self, name: str, export_dir, scans) -> None:
+        self.name, self.export_dir, self.scans = name, export_dir, scans
+        self.restarts = 0
+        self.open_control()
+
+    def open_control(self) -> None:
+        self.control = StreamingPredictor.from_export_dir(str(self.export_dir))
+
+    def push(self, c: httpx.Client, scan) -> str:
+        body, h = codec.encode_binary_scan(*scan)
+        url = f"/v1/streams/{self.name}/scans"
+        r = c.post(url, content=body, headers={**h, "accept": codec.BINARY})
+        if r.status_code == 404:
+            assert "no stream" in r.json()["error"]
+            assert c.put(f"/v1/streams/{self.name}", json={}).status_code == 201
+            self.restarts += 1
+            self.open_control()
+            r = c.post(url, content=body, headers={**h, "accept": codec.BINARY})
+        assert r.status_code == 200, r.text
+        doc, tensors = codec.decode_binary(r.content, int(r.headers[codec.HEADER_LENGTH]))
+        want = self.control.push(*scan)
+        if want.forecast is None:
+            assert doc["status"] == "warming_up"
+        else:
+            assert doc["status"] == "forecast"
+            assert np.array_equal(tensors["probs"], want.forecast.probs)
+            assert np.array_equal(tensors["no_evidence"], want.forecast.no_evidence)
+        return doc["status"]
+
+
+def drive(c, cars, scans, frames) -> dict[str, list[str]]:
+    """One round per frame: each car pushes its scan (car k is k frames ahead of car 0)."""
+    out = {v.name: [] for v in cars}
+    for f in frames:
+        for k, v in enumerate(cars):
+            out[v.name].append(v.push(c, scans[f + k]))
+    return out
+
+
+def test_the_front_refuses_what_it_cannot_route(fleet):
+    with fleet.client() as c:
+        r = c.post("/v1/streams", json={})
+        assert r.status_code == 400 and "PUT /v1/streams/{id}" in r.json()["error"]
+        r = c.post("/v2/models/tiny/infer", json={"inputs": []})
+        assert r.status_code == 400 and "OGM-Stream" in r.json()["error"]
+
+
+def test_triton_sequences_route_by_the_header(fleet, export_dir, scans):
+    client = httpclient.InferenceServerClient(fleet.url.removeprefix("http://"))
+    control = StreamingPredictor.from_export_dir(str(export_dir))
+    try:
+        for i, (points, pose, t) in enumerate(scans[:11]):
+            ins = [httpclient.InferInput("points", list(points.shape), "FP32"),
+                   httpclient.InferInput("pose", [3], "FP64"),
+                   httpclient.InferInput("timestamp", [1], "FP64")]
+            ins[0].set_data_from_numpy(points)
+            ins[1].set_data_from_numpy(np.array([pose.x, pose.y, pose.yaw]))
+            ins[2].set_data_from_numpy(np.array([t]))
+            r = client.infer("tiny", ins, sequence_id="truck-v2", sequence_start=i == 0,
+                             sequence_end=i == 10, headers={"OGM-Stream": "truck-v2"})
+            want = control.push(points, pose, t)
+            if i == 9:  # every request reached the one replica that holds the sequence
+                assert sum("truck-v2" in held_by(fleet, k) for k in range(2)) == 1
+        assert np.array_equal(r.as_numpy("probs"), want.forecast.probs)
+        assert not any("truck-v2" in held_by(fleet, k) for k in range(2))
+    finally:
+        client.close()
+
+
+# Last: it leaves replica 0 down.
+def test_losing_and_restarting_a_replica_moves_only_its_streams(fleet, export_dir, scans):
+    cars = [Vehicle(n, export_dir, scans) for n in VEHICLES]
+    replacement = None
+    with fleet.client() as c:
+        for v in cars:
+            assert c.put(f"/v1/streams/{v.name}", json={}).status_code == 201
+        on = [held_by(fleet, i) for i in range(2)]
+        assert on[0] | on[1] == set(VEHICLES) and not on[0] & on[1]
+        assert on[0] and on[1], "the hash put every vehicle on one replica"
+        lost = [v for v in cars if v.name in on[0]]
+        kept = [v for v in cars if v.name in on[1]]
+
+        status = drive(c, cars, scans, range(0, 11))
+        assert all(s[-2:] == ["forecast"] * 2 for s in status.values())
+
+        # Replica 0 dies between two rounds (no request in flight).
+        fleet_pid = fleet.replica_pid(0)
+        subprocess.run(["kill", "-9", str(fleet_pid)], check=True)
+        time.sleep(0.5)
+        try:
+            status = drive(c, cars, scans, range(11, 22))
+            for v in lost:  # restarted once, warmed up again from scratch, then forecast
+                assert v.restarts == 1
+                assert status[v.name][:9] == ["warming_up"] * 9 and status[v.name][9:] == ["forecast"] * 2
+            for v in kept:  # never noticed: every forecast is the control's, cell for cell
+                assert v.restarts == 0 and status[v.name] == ["forecast"] * 11
+            assert held_by(fleet, 1) == set(VEHICLES)
+
+            # Replica 0 comes back on its port (what a supervisor would do) ...
+            replacement = subprocess.Popen(
+                [sys.executable, "-c", NO_TORCH, "--host", "127.0.0.1", "--port",
+                 str(fleet.upstream_port), "--log-level", "warning", *fleet.args],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            wait_ready(fleet.replica_url(0))
+            time.sleep(FAIL_TIMEOUT_S + 0.5)   # ... and nginx tries it again
+            status = drive(c, cars, scans, range(22, 25))
+            for v in lost:  # hashed back: their state lost a second time
+                assert v.restarts == 2 and status[v.name] == ["warming_up"] * 3
+            for v in kept:
+                assert v.restarts == 0 and status[v.name] == ["forecast"] * 3
+            assert held_by(fleet, 0) == {v.name for v in lost}
+            # Their copies on replica 1 are orphans now (no request routes there): they hold
+            # memory and count towards the principal's quota until their idle TTL closes them.
+            assert held_by(fleet, 1) == set(VEHICLES)
+            for v in cars:
+                assert c.delete(f"/v1/streams/{v.name}").status_code == 200
+        finally:
+            if replacement is not None:
+                replacement.terminate()
+                replacement.wait(10)
