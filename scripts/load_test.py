@@ -14,9 +14,21 @@ stream), a stream deleted and opened anew at the end of each lap (the drive's po
 The server's RSS is sampled every 10 s (``--rss-csv`` keeps the samples). It prints requests,
 errors, latency p50/p95/p99 and RSS at start, after warm-up, at the middle and at the end.
 
+``--via nginx`` runs step 2 through the production front instead (scripts/serve_behind_nginx.sh),
+twice in one run, after the same without the front as the baseline: behind it one replica, then
+two, each stream opened with ``PUT
+/v1/streams/{id}`` and routed by its id; it prints req/s, p50/p95, errors and how the streams
+fell on the replicas. On a 2-core machine two replicas share the same two cores: this checks the
+routing under load and measures what the front costs, not scaling.
+
+``--model tiny`` or ``--model realtime`` builds a random-weight export first (needs torch): the
+tests' tiny Diff.2 (64 x 64 cells of 0.8 m) or the real-time profile (the paper's Diff.2 Ext2
+widths on 128 x 128 cells of 0.4 m).
+
 Prints its figures; it is a benchmark, not a test. Loopback only.
 
     python scripts/load_test.py --model-dir DIR [--streams 8 --scans 50 --mode exact]
+    python scripts/load_test.py --via nginx --model tiny --streams 8 --scans 30
     python scripts/load_test.py --soak-minutes 30 --streams 2 --rate 0.4 --rss-csv rss.csv
 """
 
@@ -24,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -57,15 +70,16 @@ def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs) * 1e3, q))
 
 
-def start_server(args, port: int, log: Path) -> subprocess.Popen:
+def start_server(args, port: int, log: Path, new_session: bool = False) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "ogm_service.cli", "--port", str(port), "--mode", args.mode,
            "--workers", str(args.workers), "--threads", str(args.threads), "--log-level", "warning",
-           "--max-streams", str(2 * args.streams + 1), "--max-pending-per-stream", "4",
-           *args.server_arg]
+           "--max-streams", str(2 * args.streams + 1), "--max-streams-per-principal",
+           str(2 * args.streams + 1), "--max-pending-per-stream", "4", *args.server_arg]
     if args.model_dir:
         cmd += ["--model-dir", f"load={args.model_dir}"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
-    proc = subprocess.Popen(cmd, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env, cwd=REPO)
+    proc = subprocess.Popen(cmd, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env, cwd=REPO,
+                            start_new_session=new_session)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -84,6 +98,10 @@ def start_server(args, port: int, log: Path) -> subprocess.Popen:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model-dir", help="export directory (default: the shipped model)")
+    ap.add_argument("--model", choices=("tiny", "realtime"),
+                    help="build a random-weight export of this size instead (needs torch)")
+    ap.add_argument("--via", choices=("direct", "nginx"), default="direct",
+                    help="nginx: the concurrent streams through the front, 1 then 2 replicas")
     ap.add_argument("--kitti-root", default=os.environ.get(
         "OGM_KITTI_ROOT", str(REPO.parent / "shared" / "data" / "kitti_raw")))
     ap.add_argument("--streams", type=int, default=8)
@@ -107,6 +125,26 @@ def main() -> int:
         sys.exit(f"bounded: a soak of at most {MAX_SOAK_MINUTES} minutes, 0 < rate <= 10 Hz")
 
     drive = KittiDrive.open(args.kitti_root, "2011_09_26", "0013")
+    with tempfile.TemporaryDirectory() as models:
+        if args.model:
+            args.model_dir = str(build_model(args.model, Path(models)))
+        return run_all(args, drive)
+
+
+def build_model(kind: str, where: Path) -> Path:
+    if kind == "tiny":
+        sys.path.insert(0, str(REPO / "tests"))
+        from tiny_export import write_checkpoint
+
+        from ogm_export.export import export_checkpoint
+        return export_checkpoint(write_checkpoint(where / "tiny.pt", "diff2", "diff"),
+                                 where / "tiny")
+    sys.path.insert(0, str(REPO / "scripts"))
+    from bench_runtime import SIZES, random_export
+    return random_export(where, "realtime", SIZES["reduced"][0])
+
+
+def run_all(args, drive: KittiDrive) -> int:
     if args.soak_minutes is not None:
         return soak_main(args, drive)
     if args.scans + args.streams > drive.num_frames:
@@ -115,6 +153,8 @@ def main() -> int:
     frames = [(drive.scan(i), poses[i], float(drive.timestamps[i]))
               for i in tqdm(range(args.scans + args.streams), desc="reading KITTI scans")]
     bodies = [codec.encode_binary_scan(*f) for f in frames]
+    if args.via == "nginx":
+        return via_nginx(args, bodies)
 
     port = free_port()
     url = f"http://127.0.0.1:{port}"
@@ -127,8 +167,113 @@ def main() -> int:
             proc.wait(10)
 
 
-def timed_push(c: httpx.Client, sid: str, body: bytes, headers: dict, accept: str
-               ) -> tuple[float, int, dict | None]:
+# --- through the nginx front ---------------------------------------------------------------------
+def free_ports(n: int) -> int:
+    for _ in range(100):
+        first = free_port()
+        try:
+            for p in range(first, first + n):
+                with socket.socket() as s:
+                    s.bind(("127.0.0.1", p))
+            return first
+        except OSError:
+            continue
+    sys.exit(f"no {n} consecutive free ports")
+
+
+def wait_ready(url: str, proc: subprocess.Popen, log: Path) -> None:
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            sys.exit(f"the front exited:\n{log.read_text()}")
+        try:
+            if httpx.get(url + "/v2/health/ready", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    sys.exit(f"{url} not ready after 120 s:\n{log.read_text()}")
+
+
+def start_front(args, replicas: int, tmp: Path) -> tuple[subprocess.Popen, str, list[str]]:
+    port, first = free_port(), free_ports(replicas)
+    log = tmp / "front.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
+    env.update({"NGINX_LISTEN": f"127.0.0.1:{port}", "OGM_PORT": str(first),
+                "OGM_REPLICAS": str(replicas), "RUN_DIR": str(tmp / "nginx"),
+                "OGM_SERVE": f"{sys.executable} -m ogm_service.cli"})
+    cmd = ["bash", str(REPO / "scripts" / "serve_behind_nginx.sh"), "--mode", args.mode,
+           "--workers", str(args.workers), "--threads", str(args.threads), "--log-level",
+           "warning", "--max-streams", str(2 * args.streams + 1), "--max-streams-per-principal",
+           str(2 * args.streams + 1), "--max-pending-per-stream", "4", *args.server_arg]
+    if args.model_dir:
+        cmd += ["--model-dir", f"load={args.model_dir}"]
+    proc = subprocess.Popen(cmd, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env,
+                            cwd=REPO, start_new_session=True)
+    replica_urls = [f"http://127.0.0.1:{first + i}" for i in range(replicas)]
+    for url in replica_urls:
+        wait_ready(url, proc, log)
+    wait_ready(f"http://127.0.0.1:{port}", proc, log)
+    return proc, f"http://127.0.0.1:{port}", replica_urls
+
+
+def via_nginx(args, bodies) -> int:
+    n = args.scans
+    jobs = [bodies[k:k + n] for k in range(args.streams)]
+    print(f"through nginx (scripts/serve_behind_nginx.sh): {args.streams} streams x {n} scans, "
+          f"mode {args.mode}; each replica: workers={args.workers}, ORT threads/stream="
+          f"{args.threads}; {os.cpu_count()} CPUs shared by all replicas and nginx")
+    rc = 0
+    for replicas in (0, 1, 2):   # 0: ogm-serve alone, no front (the baseline)
+        with tempfile.TemporaryDirectory() as tmp:
+            if replicas:
+                proc, url, replica_urls = start_front(args, replicas, Path(tmp))
+            else:
+                port = free_port()
+                proc = start_server(args, port, Path(tmp) / "server.log", new_session=True)
+                url = f"http://127.0.0.1:{port}"
+                replica_urls = [url]
+            try:
+                with httpx.Client(base_url=url) as c:
+                    model = c.get("/v2").json()["models"][0]
+                ids = [f"load-{k}" for k in range(args.streams)]
+
+                def one(k: int):
+                    with httpx.Client(base_url=url, timeout=120) as c:
+                        r = c.put(f"/v1/streams/{ids[k]}", json={"model": model, "mode": args.mode})
+                        assert r.status_code == 201, r.text
+                        out = [timed_push(c, ids[k], body, h, args.accept)
+                               for body, h in jobs[k]]
+                        c.delete(f"/v1/streams/{ids[k]}")
+                    return out
+
+                # Where the hash puts the streams (asked of each replica, before the drive).
+                with httpx.Client(base_url=url) as c:
+                    for sid in ids:
+                        c.put(f"/v1/streams/{sid}", json={"model": model, "mode": args.mode})
+                    spread = [len(httpx.get(u + "/v1/streams").json()) for u in replica_urls]
+                    for sid in ids:
+                        c.delete(f"/v1/streams/{sid}")
+                t = time.perf_counter()
+                with ThreadPoolExecutor(args.streams) as pool:
+                    results = list(pool.map(one, range(args.streams)))
+                wall = time.perf_counter() - t
+            finally:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(20)
+        flat = [r for rs in results for r in rs]
+        ok = [r[0] for r in flat if r[1] == 200]
+        codes = Counter(r[1] for r in flat)
+        where = f"{replicas} replica(s) behind nginx" if replicas else "no front, 1 ogm-serve"
+        print(f"\n{where} ({len(flat)} requests, {wall:.1f} s; streams per replica {spread}):")
+        print(f"  throughput        {len(flat) / wall:7.1f} req/s")
+        print(f"  latency           p50 {pct(ok, 50):7.1f} ms  p95 {pct(ok, 95):7.1f} ms")
+        print(f"  status codes      {dict(sorted(codes.items()))}  errors {len(flat) - len(ok)}")
+        rc |= 0 if len(ok) == len(flat) else 1
+    return rc
+
+
+def timed_push(c: httpx.Client, sid: str, body: bytes, headers: dict, accept: str) -> tuple[float, int, dict | None]:
     """Round trip, status, and the server's own timing block (JSON answers)."""
     t = time.perf_counter()
     r = c.post(f"/v1/streams/{sid}/scans", content=body, headers={**headers, "accept": accept})
