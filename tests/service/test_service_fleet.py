@@ -5,8 +5,8 @@ Eight vehicles drive; one replica is killed mid-drive. Its vehicles get 404 for 
 (the next replica in the ring does not hold them), open them again and warm up anew; the other
 vehicles' forecasts stay equal, cell for cell, to their in-process controls throughout. When
 the replica is started again its vehicles hash back and lose their state a second time: the cost
-the README's rolling-update procedure keeps to one move. Two cores prove correctness here, not
-scaling."""
+the README's rolling-update procedure (new replicas beside the old, one nginx reload) keeps to
+one move, as the last test but one shows. Two cores prove correctness here, not scaling."""
 
 from __future__ import annotations
 
@@ -24,10 +24,10 @@ from conftest import KITTI_DATE, KITTI_DRIVE
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
-from serving import NO_TORCH, Server
+from serving import NO_TORCH, Server, free_ports
 from tiny_export import tiny_export
 
-VEHICLES = [f"car-{k}" for k in range(8)]
+N_VEHICLES = 8
 FAIL_TIMEOUT_S = 1
 STEP = 8  # every 8th point of a KITTI scan: small bodies, the same code paths
 
@@ -110,6 +110,23 @@ class Vehicle:
         return doc["status"]
 
 
+def open_fleet(c: httpx.Client, fleet: Server, prefix: str, export_dir, scans) -> list[Vehicle]:
+    """Eight vehicles, at least two on each replica. Where an id lands depends on the replicas'
+    addresses (free ports, new each run), so 16 candidates are opened and 8 kept."""
+    names = [f"{prefix}-{k}" for k in range(2 * N_VEHICLES)]
+    for n in names:
+        assert c.put(f"/v1/streams/{n}", json={}).status_code == 201
+    on = [held_by(fleet, i) for i in range(2)]
+    assert on[0] | on[1] == set(names) and not on[0] & on[1]
+    keep = sorted(on[0])[:N_VEHICLES // 2]
+    keep += sorted(on[1])[:N_VEHICLES - len(keep)]
+    keep += sorted(on[0])[N_VEHICLES // 2:][:N_VEHICLES - len(keep)]
+    assert len(keep) == N_VEHICLES and min(len(on[0] & set(keep)), len(on[1] & set(keep))) >= 2
+    for n in set(names) - set(keep):
+        assert c.delete(f"/v1/streams/{n}").status_code == 200
+    return [Vehicle(n, export_dir, scans) for n in sorted(keep)]
+
+
 def drive(c, cars, scans, frames) -> dict[str, list[str]]:
     """One round per frame: each car pushes its scan (car k is k frames ahead of car 0)."""
     out = {v.name: [] for v in cars}
@@ -149,16 +166,78 @@ def test_triton_sequences_route_by_the_header(fleet, export_dir, scans):
         client.close()
 
 
+def test_a_rolling_update_by_one_reload_moves_each_vehicle_once(fleet, export_dir, scans):
+    """The README's procedure: the new replicas start beside the old, the rendered config's
+    server lines are pointed at them, nginx reloads. Each vehicle gets one 404, warms up once on
+    its new replica, and then forecasts as its control does."""
+    conf = fleet.run_dir / "nginx.conf"
+    before = conf.read_text()
+    new = free_ports(2)
+    news = []
+    nginx = shutil.which("nginx") or "/usr/sbin/nginx"
+
+    def reload(text: str) -> None:
+        conf.write_text(text)
+        subprocess.run([nginx, "-p", str(fleet.run_dir), "-c", str(conf), "-e",
+                        str(fleet.run_dir / "error.log"), "-s", "reload"], check=True)
+
+    with fleet.client() as c:
+        vans = open_fleet(c, fleet, "van", export_dir, scans)
+        try:
+            drive(c, vans, scans, range(0, 3))
+            for i in range(2):
+                news.append(subprocess.Popen(
+                    [sys.executable, "-c", NO_TORCH, "--host", "127.0.0.1", "--port",
+                     str(new + i), "--log-level", "warning", *fleet.args],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            for i in range(2):
+                wait_ready(f"http://127.0.0.1:{new + i}")
+            text = before
+            for i in range(2):
+                text = text.replace(f"127.0.0.1:{fleet.upstream_port + i} ", f"127.0.0.1:{new + i} ")
+            assert text != before
+            reload(text)
+            # The reload is a signal: wait until nginx's new workers answer (the new replicas
+            # hold none of the vans' streams yet).
+            deadline = time.monotonic() + 10
+            while c.get(f"/v1/streams/{vans[0].name}").status_code != 404:
+                assert time.monotonic() < deadline, "nginx did not reload"
+                time.sleep(0.1)
+            status = drive(c, vans, scans, range(3, 14))
+            for v in vans:
+                assert v.restarts == 1
+                assert status[v.name] == ["warming_up"] * 9 + ["forecast"] * 2
+            on_new = [{s["stream_id"] for s in httpx.get(f"http://127.0.0.1:{new + i}/v1/streams").json()}
+                      for i in range(2)]
+            assert on_new[0] | on_new[1] == {v.name for v in vans}
+        finally:
+            reload(before)
+            for p in news:
+                p.terminate()
+                p.wait(10)
+            # The old replicas' copies (what stopping them would have dropped).
+            for i in range(2):
+                for sid in held_by(fleet, i):
+                    httpx.delete(f"{fleet.replica_url(i)}/v1/streams/{sid}")
+        deadline = time.monotonic() + 10
+        while True:  # back on the old replicas before the next test
+            try:
+                if c.put("/v1/streams/probe", json={}).status_code == 201:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "nginx did not reload back"
+            time.sleep(0.1)
+        assert c.delete("/v1/streams/probe").status_code == 200
+
+
 # Last: it leaves replica 0 down.
 def test_losing_and_restarting_a_replica_moves_only_its_streams(fleet, export_dir, scans):
-    cars = [Vehicle(n, export_dir, scans) for n in VEHICLES]
     replacement = None
     with fleet.client() as c:
-        for v in cars:
-            assert c.put(f"/v1/streams/{v.name}", json={}).status_code == 201
+        cars = open_fleet(c, fleet, "car", export_dir, scans)
+        everyone = {v.name for v in cars}
         on = [held_by(fleet, i) for i in range(2)]
-        assert on[0] | on[1] == set(VEHICLES) and not on[0] & on[1]
-        assert on[0] and on[1], "the hash put every vehicle on one replica"
         lost = [v for v in cars if v.name in on[0]]
         kept = [v for v in cars if v.name in on[1]]
 
@@ -176,7 +255,7 @@ def test_losing_and_restarting_a_replica_moves_only_its_streams(fleet, export_di
                 assert status[v.name][:9] == ["warming_up"] * 9 and status[v.name][9:] == ["forecast"] * 2
             for v in kept:  # never noticed: every forecast is the control's, cell for cell
                 assert v.restarts == 0 and status[v.name] == ["forecast"] * 11
-            assert held_by(fleet, 1) == set(VEHICLES)
+            assert held_by(fleet, 1) == everyone
 
             # Replica 0 comes back on its port (what a supervisor would do) ...
             replacement = subprocess.Popen(
@@ -193,7 +272,7 @@ def test_losing_and_restarting_a_replica_moves_only_its_streams(fleet, export_di
             assert held_by(fleet, 0) == {v.name for v in lost}
             # Their copies on replica 1 are orphans now (no request routes there): they hold
             # memory and count towards the principal's quota until their idle TTL closes them.
-            assert held_by(fleet, 1) == set(VEHICLES)
+            assert held_by(fleet, 1) == everyone
             for v in cars:
                 assert c.delete(f"/v1/streams/{v.name}").status_code == 200
         finally:
