@@ -250,3 +250,51 @@ def test_the_openapi_document_describes_the_infer_body(server):
     doc = httpx.get(server.url + "/openapi.json", headers=auth()).json()
     assert "InferRequestBody" in doc["components"]["schemas"]
     assert "put" in doc["paths"]["/v1/streams/{stream_id}"]
+
+
+def test_the_infer_parser_answers_any_body_with_a_body_error():
+    """Seeded mutations of a valid binary request (bytes flipped, cut, spliced; JSON values
+    swapped for others): each either parses or is a BodyError with a 4xx, nothing else."""
+    from ogm_service import kserve
+    from ogm_service.codec import BodyError
+
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(50, 4)).astype(np.float32)
+    head = json.dumps({"inputs": [
+        {"name": "points", "datatype": "FP32", "shape": [50, 4],
+         "parameters": {"binary_data_size": points.nbytes}},
+        {"name": "pose", "datatype": "FP64", "shape": [3], "data": [1.0, 2.0, 0.5]},
+        {"name": "timestamp", "datatype": "FP64", "shape": [1], "data": [10.0]}],
+        "outputs": [{"name": "probs", "parameters": {"binary_data": True}}],
+        "parameters": {"sequence_id": 3, "sequence_start": True}}).encode()
+    body = head + points.tobytes()
+    ok = kserve.parse_infer(body, str(len(head)), 1000, 1e10, 60)
+    assert np.array_equal(ok.scan.points, points) and ok.sequence_id == "3"
+    values = [b"null", b"-1", b"1e999", b"true", b'"x"', b"[]", b"{}", b"[[1,2]]", b"1.5",
+              b"18446744073709551616", b'"FP32"', b"[0, 4]", b"[-1, 4]"]
+    seen = 0
+    for _ in range(3000):
+        b = bytearray(body)
+        n_head = len(head)
+        kind = rng.integers(5)
+        if kind == 0:
+            for _ in range(rng.integers(1, 4)):
+                b[rng.integers(len(b))] = rng.integers(256)
+        elif kind == 1:
+            b = b[:rng.integers(len(b))]
+        elif kind == 2:  # a JSON token replaced by another value
+            toks = [i for i, ch in enumerate(head) if ch in b":,["]
+            at = toks[rng.integers(len(toks))] + 1
+            end = at + rng.integers(1, 12)
+            b = b[:at] + values[rng.integers(len(values))] + b[end:]
+            n_head = len(b) - points.nbytes   # the header's new length
+        elif kind == 3:
+            n_head = int(rng.integers(-5, len(b) + 5))
+        else:
+            b += bytes(rng.integers(1, 9))
+        try:
+            kserve.parse_infer(bytes(b), str(n_head) if n_head >= 0 else "-1", 1000, 1e10, 60)
+        except BodyError as e:
+            assert 400 <= e.status < 500 and str(e)
+            seen += 1
+    assert seen > 2000
