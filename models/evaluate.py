@@ -159,7 +159,9 @@ def model_predictors(ck: Checkpoint, path: str, info: DatasetInfo,
         return Prediction(out.probs[0].cpu().numpy(), comp, seconds)
 
     model_name, cfg_name = ck.config.name.split(" ")
-    config = {"model": ck.config.to_dict(), "step": ck.step}
+    # The training configuration (seed, loss weights) tells several runs of one model apart.
+    config = {"model": ck.config.to_dict(), "step": ck.step,
+              "train_config": ck.metadata.get("train_config")}
     raw = Predictor(name=ck.config.name, model=model_name, cfg=cfg_name, kind="model", run=run,
                     source=str(path), config=config)
     if "calibration" not in ck.metadata:
