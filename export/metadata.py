@@ -16,6 +16,7 @@ import ogm_infer
 from ogm_infer.calibration import Calibration, CalibrationError
 from ogm_infer.errors import InputError
 from ogm_infer.features import FarnebackParams
+from ogm_infer.formulation import Formulation
 from ogm_infer.geometry import GridSpec
 from ogm_infer.export_format import ExportFormatError, ModelMetadata
 from ogm_infer.scan_to_grid import PreprocessConfig
@@ -72,6 +73,10 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
         calibration = Calibration.from_dict(meta["calibration"]) if "calibration" in meta else None
     except CalibrationError as e:
         raise ExportError(f"{source}: bad calibration metadata: {e}") from None
+    try:  # how training carried the state (ogm-train --formulation); older checkpoints: segment
+        formulation = Formulation.from_dict(meta.get("formulation", {}))
+    except ValueError as e:
+        raise ExportError(f"{source}: bad formulation metadata: {e}") from None
     if dt is None:
         dt = float(meta.get("dt", DEFAULT_DT))
         origin["dt"] = "metadata" if "dt" in meta else f"default {DEFAULT_DT} s (KITTI 10 Hz)"
@@ -84,7 +89,8 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
             tau_i=cfg.tau_i, tau_p=cfg.tau_p, dt=float(dt), grid_spec=spec,
             preprocess=preprocess, farneback=farneback,
             model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
-            package_version=ogm_infer.__version__, calibration=calibration)
+            package_version=ogm_infer.__version__, calibration=calibration,
+            formulation=formulation)
     except ExportFormatError as e:
         raise ExportError(f"{source}: {e}") from None
     return md, {"checkpoint": source, "step": ckpt.step, "origin": origin}

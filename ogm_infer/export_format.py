@@ -25,6 +25,9 @@ ogm.output_meaning     what ``prob`` / ``compensation`` mean (:data:`OUTPUT_MEAN
 ogm.precision          ``fp32``, or ``int8`` (convolutions quantised, QDQ, calibrated)
 ogm.calibration        ``Calibration.to_dict()`` (JSON) mapping ``prob`` to calibrated
                        probabilities per forecast step, or empty: none
+ogm.formulation        ``Formulation.to_dict()`` (JSON, :mod:`ogm_infer.formulation`): how the
+                       state was carried in training (``segment`` | ``rolling`` + its lattice
+                       and re-anchor rule), so which modes may run the model; empty: segment
 ogm.graphs             the graphs of the model, comma-joined, in execution order
 ogm.graph              this graph's name
 ogm.inputs/outputs     this graph's tensor names in order, comma-joined
@@ -39,12 +42,14 @@ Versions and keys a runtime does not know (the compatibility rule):
 * A runtime reads every export of its own major version. A newer major version is refused with
   a message naming the version this runtime reads and the one the export needs.
 * A minor version only adds keys. Keys added after 1.0 that change what the runtime must do
-  (``precision``, ``calibration``, and whatever later issues add, such as a formulation) are
+  (``precision``, ``calibration`` in 1.1, ``formulation`` in 1.2, and whatever later issues
+  add) are
   listed in ``ogm.requires`` by the exporter: a runtime that does not know one of them refuses
   the export and names the key, so a new export fails clearly on an old runtime.
 * Any other ``ogm.*`` key the runtime does not know is informational: it is ignored (and listed
   in :attr:`ModelMetadata.ignored_keys` for the caller who wants to know).
-* Exports written before a key existed read its default (format 1.0: fp32, no calibration).
+* Exports written before a key existed read its default (format 1.0: fp32, no calibration;
+  before 1.2: the segment formulation).
 
 This module imports only the configuration it describes (grid spec, preprocessing, Farneback
 parameters, calibration) and the error and config-dict helpers; the exported model and the
@@ -64,12 +69,13 @@ from .config_dict import DictConfig, from_dict
 from .errors import ConfigError, FormatError
 from .features import KINDS as FEATURE_KINDS
 from .features import FarnebackParams
+from .formulation import Formulation
 from .geometry import GridSpec
 from .scan_to_grid import PreprocessConfig
 from .timing import FEEDBACKS
 
 FORMAT_MAJOR = 1
-FORMAT_MINOR = 1
+FORMAT_MINOR = 2
 FORMAT_VERSION = f"{FORMAT_MAJOR}.{FORMAT_MINOR}"
 MANIFEST = "manifest.json"
 # The training checkpoint, copied into an export for provenance and the torch backend (optional).
@@ -87,12 +93,12 @@ OUTPUT_MEANING = ("prob (N,1,H,W): probability that each cell is occupied one st
 MODEL_KEYS = ("format_version", "requires", "package_version", "model_kind", "features",
               "feedback", "tau_i", "tau_p", "dt", "grid_spec", "preprocess", "farneback",
               "model_config", "unknown_encoding", "output_meaning", "precision", "calibration",
-              "graphs")
+              "formulation", "graphs")
 GRAPH_KEYS = ("graph", "inputs", "outputs", "state_names", "state_shapes")
 # Keys a 1.0 export may lack, with the value they had then.
-LATER_KEYS = {"requires": "", "precision": "fp32", "calibration": ""}
+LATER_KEYS = {"requires": "", "precision": "fp32", "calibration": "", "formulation": ""}
 # Keys added after 1.0 that change what a runtime must do: an exporter lists them in `requires`.
-MUST_UNDERSTAND = ("precision", "calibration")
+MUST_UNDERSTAND = ("precision", "calibration", "formulation")
 
 
 class ExportFormatError(FormatError):
@@ -149,6 +155,7 @@ class ModelMetadata(DictConfig):
     package_version: str
     precision: str = "fp32"
     calibration: Calibration | None = None
+    formulation: Formulation = Formulation()
     format_version: str = FORMAT_VERSION
     requires: tuple[str, ...] = MUST_UNDERSTAND
     unknown_encoding: str = UNKNOWN_ENCODING
@@ -176,6 +183,16 @@ class ModelMetadata(DictConfig):
         if tuple(g.name for g in self.graphs) != expected:
             raise ExportFormatError(f"a {self.model_kind} model has graphs {expected}, "
                                     f"got {tuple(g.name for g in self.graphs)}")
+        if self.formulation.rolling is not None:
+            # Every state tensor must shift by whole cells of its own resolution.
+            stride = self.formulation.rolling.stride_cells
+            for g in self.graphs:
+                for name, (_, h, w) in zip(g.state_names, g.state_shapes):
+                    if (stride * h) % self.grid_spec.rows or (stride * w) % self.grid_spec.cols:
+                        raise ExportFormatError(
+                            f"rolling stride of {stride} cells is not a whole number of cells of "
+                            f"{g.name}/{name} ({h}x{w} on a {self.grid_spec.rows}x"
+                            f"{self.grid_spec.cols} grid)")
 
     @property
     def is_diff(self) -> bool:
@@ -210,6 +227,7 @@ class ModelMetadata(DictConfig):
             "precision": self.precision,
             "calibration": ("" if self.calibration is None
                             else json.dumps(self.calibration.to_dict(), sort_keys=True)),
+            "formulation": json.dumps(self.formulation.to_dict(), sort_keys=True),
             "graphs": ",".join(x.name for x in self.graphs),
             "graph": g.name,
             "inputs": ",".join(g.inputs),
@@ -273,6 +291,8 @@ class ModelMetadata(DictConfig):
                        precision=first["precision"],
                        calibration=(Calibration.from_dict(json.loads(first["calibration"]))
                                     if first["calibration"] else None),
+                       formulation=(Formulation.from_dict(json.loads(first["formulation"]))
+                                    if first["formulation"] else Formulation()),
                        format_version=first["format_version"], requires=requires,
                        unknown_encoding=first["unknown_encoding"],
                        output_meaning=first["output_meaning"], ignored_keys=ignored)

@@ -14,6 +14,7 @@ from ogm_infer.errors import ConfigError, FormatError
 from ogm_infer.export_format import (FORMAT_VERSION, MANIFEST, MUST_UNDERSTAND, PREFIX,
                                      ExportFormatError, ModelMetadata, sha256_file)
 from ogm_infer.exported_model import ExportedModel
+from ogm_infer.formulation import Formulation
 
 
 @pytest.fixture(scope="module")
@@ -63,10 +64,10 @@ def test_a_newer_major_version_is_refused_naming_both_versions(export_dir, tmp_p
 
 def test_a_required_key_this_runtime_does_not_know_is_refused_by_name(export_dir, tmp_path):
     md = ExportedModel.load(export_dir).metadata
-    md = dataclasses.replace(md, format_version="1.7", requires=md.requires + ("formulation",))
-    d = _rewrite(export_dir, tmp_path / "req", md, {PREFIX + "formulation": "rolling"},
-                 {"formulation": "rolling"})
-    with pytest.raises(ExportFormatError, match=r"requires \['ogm.formulation'\].*upgrade"):
+    md = dataclasses.replace(md, format_version="1.7", requires=md.requires + ("state_codec",))
+    d = _rewrite(export_dir, tmp_path / "req", md, {PREFIX + "state_codec": "fp16"},
+                 {"state_codec": "fp16"})
+    with pytest.raises(ExportFormatError, match=r"requires \['ogm.state_codec'\].*upgrade"):
         ExportedModel.load(d)
 
 
@@ -81,12 +82,14 @@ def test_an_informational_key_of_a_newer_minor_version_is_ignored_and_reported(e
 def test_a_version_1_0_export_reads_with_the_defaults_of_later_keys(export_dir):
     md = ExportedModel.load(export_dir).metadata
     props = {g: {k: v for k, v in p.items()
-                 if k not in (PREFIX + "requires", PREFIX + "precision", PREFIX + "calibration")}
+                 if k not in (PREFIX + "requires", PREFIX + "precision", PREFIX + "calibration",
+                              PREFIX + "formulation")}
              for g, p in _props(md).items()}
     for p in props.values():
         p[PREFIX + "format_version"] = "1"
     old = ModelMetadata.from_props(props, "old")
     assert old.requires == () and old.precision == "fp32" and old.calibration is None
+    assert old.formulation == Formulation() and old.formulation.default_mode == "exact"
     with pytest.raises(ExportFormatError, match="not MAJOR"):
         ModelMetadata.from_props({g: {**p, PREFIX + "format_version": "one"}
                                   for g, p in props.items()}, "bad")

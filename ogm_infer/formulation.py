@@ -1,0 +1,85 @@
+"""How a model was trained to carry its recurrent state, and which runtime modes that allows.
+
+Written once for training, export and the runtime (the export format's ``ogm.formulation`` key):
+
+* ``segment`` (the paper's protocol): trained from zero state on ``tau_i + tau_p`` frame windows
+  warped into the ego frame of their ``tau_i``-th scan. Its native mode is ``exact``; the
+  ``incremental`` mode carries such a model's state bilinearly warped between scans, an
+  approximation of ``exact`` that the model never saw in training (kept as the opt-in it was).
+* ``rolling`` (issue 14): trained over whole drives with the state carried, in a frame with
+  fixed axes (the heading at the last anchor) whose origin moves only in whole lattice steps of
+  ``stride_cells`` cells; the state shifts by whole cells with zero fill, and the frame is
+  re-anchored when the heading has drifted past ``reanchor_deg`` (the new frame's init-phase
+  starts at the trigger scan and answers from ``reanchor_lag`` scans later). Its native mode is
+  ``streaming``; ``exact`` (the paper's protocol, zero state every scan) also runs it, since
+  every trained stream starts from zero state in its first scan's frame.
+
+A model is refused (:class:`~ogm_infer.errors.ConfigMismatch`) in a mode its formulation does
+not list; with no mode asked for, a stream runs the formulation's native mode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .config_dict import DictConfig
+from .errors import ConfigError, ConfigMismatch
+
+SEGMENT = "segment"
+ROLLING = "rolling"
+FORMULATIONS = (SEGMENT, ROLLING)
+# Modes each formulation may run, its native (default) mode first.
+MODES_OF = {SEGMENT: ("exact", "incremental"), ROLLING: ("streaming", "exact")}
+
+
+@dataclass(frozen=True)
+class RollingConfig(DictConfig):
+    """The rolling frame's lattice and re-anchoring: training and the runtime must use the same."""
+
+    stride_cells: int = 4        # lattice step in grid cells: a multiple of the encoder's stride
+    reanchor_deg: float = 15.0   # heading drift from the anchor that triggers a re-anchor
+    reanchor_lag: int = 2        # scans from the trigger until the new frame answers (>= 1)
+
+    def __post_init__(self) -> None:
+        if self.stride_cells < 1:
+            raise ConfigError(f"stride_cells must be positive, got {self.stride_cells}")
+        if not 0.0 < self.reanchor_deg < 180.0:
+            raise ConfigError(f"reanchor_deg must be in (0, 180), got {self.reanchor_deg}")
+        if self.reanchor_lag < 1:
+            raise ConfigError(f"reanchor_lag must be at least 1, got {self.reanchor_lag}")
+
+
+@dataclass(frozen=True)
+class Formulation(DictConfig):
+    """``kind`` (:data:`FORMULATIONS`) and, for ``rolling``, its lattice and re-anchor rule."""
+
+    kind: str = SEGMENT
+    rolling: RollingConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in FORMULATIONS:
+            raise ConfigError(f"formulation must be one of {FORMULATIONS}, got {self.kind!r}")
+        if (self.kind == ROLLING) != (self.rolling is not None):
+            raise ConfigError(f"a {self.kind!r} formulation "
+                              f"{'needs' if self.kind == ROLLING else 'takes no'} rolling settings")
+
+    @classmethod
+    def make_rolling(cls, **settings) -> "Formulation":
+        return cls(kind=ROLLING, rolling=RollingConfig(**settings))
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        return MODES_OF[self.kind]
+
+    @property
+    def default_mode(self) -> str:
+        return self.modes[0]
+
+    def check_mode(self, mode: str) -> None:
+        """Refuse a mode this formulation was not trained for, naming both."""
+        if mode not in self.modes:
+            needs = [k for k, modes in MODES_OF.items() if mode in modes]
+            raise ConfigMismatch(
+                f"mode {mode!r} needs a model trained in the {' or '.join(map(repr, needs))} "
+                f"formulation; this model was trained in the {self.kind!r} formulation, which "
+                f"runs modes {list(self.modes)}")
