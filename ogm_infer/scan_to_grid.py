@@ -49,7 +49,7 @@ import numpy as np
 
 from .config_dict import DictConfig
 from .errors import ConfigError, InvalidScan
-from .geometry import GridSpec
+from .geometry import GridSpec, Pose2D
 
 GROUND_METHODS = ("blocks", "flat")
 
@@ -154,29 +154,60 @@ def validate_scan(points: Any) -> np.ndarray:
     return points
 
 
+@dataclass(frozen=True)
+class GridPlacement:
+    """Where a grid lies relative to the scan's sensor, for grids not in the sensor's own frame.
+
+    The grid is the :class:`GridSpec` laid out in a *lattice frame* whose pose in the sensor frame
+    is ``lattice_in_sensor``, shifted by whole cells: its cell ``(row, col)`` is the lattice
+    frame's cell ``(row - row_offset, col - col_offset)``. The scan is classified (crop, ground,
+    obstacles, rays) on the raster around the lattice grid at ``raster_row_offset,
+    raster_col_offset`` (default: the grid's own offsets), and the grid is a window of that, so
+    rasterising a scan at two offsets of one lattice frame gives grids that are exact whole-cell
+    shifts of each other, which is what the rolling frame (:mod:`ogm_infer.rolling`) needs.
+    The identity placement is the sensor's own grid."""
+
+    lattice_in_sensor: Pose2D = Pose2D(0.0, 0.0, 0.0)
+    row_offset: int = 0
+    col_offset: int = 0
+    raster_row_offset: int | None = None
+    raster_col_offset: int | None = None
+
+    @property
+    def raster_offsets(self) -> tuple[int, int]:
+        return (self.row_offset if self.raster_row_offset is None else self.raster_row_offset,
+                self.col_offset if self.raster_col_offset is None else self.raster_col_offset)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """The per-placement geometry of one grid: per-cell range, azimuth bin and observability
+    from the sensor, and the ground blocks tiling the raster."""
+
+    cell_range: np.ndarray      # (H * W,) float32
+    cell_bin: np.ndarray        # (H * W,) intp
+    observable: np.ndarray      # (H, W) bool
+    blocks: tuple[int, int]
+    block_of_cell: np.ndarray   # (raster rows * raster cols,) intp
+    block_map: tuple[np.ndarray, np.ndarray]
+
+
 class GridBuilder:
     """Scan -> :class:`GridFrame` for one ``GridSpec`` and configuration; reuse it across scans.
 
     Points are binned once into a *raster*: the grid's own cells, extended by the ground margin
     (and to the sensor, if the grid does not contain it). Ground blocks, the per-cell ground
-    height and occupancy all live on that raster, so each point needs one cell index."""
+    height and occupancy all live on that raster, so each point needs one cell index.
+
+    ``builder(points)`` builds the grid in the sensor's frame with the geometry computed once
+    here; ``builder.build(points, placement)`` builds it in another frame (a
+    :class:`GridPlacement`), computing that placement's geometry for the scan."""
 
     def __init__(self, spec: GridSpec, config: PreprocessConfig | None = None) -> None:
         self.spec = spec
         self.config = config = config if config is not None else PreprocessConfig()
         r = spec.resolution
         self._bin_scale = config.azimuth_bins / (2.0 * math.pi)
-
-        xc, yc = spec.cell_centers()
-        cell_range = np.hypot(xc, yc)
-        cell_az = np.arctan2(yc, xc)
-        self._cell_range = cell_range.astype(np.float32).ravel()
-        self._cell_bin = self._azimuth_bin(cell_az).ravel()
-        off_axis = np.abs((cell_az - math.radians(config.fov_center_deg) + math.pi)
-                          % (2.0 * math.pi) - math.pi)
-        in_fov = off_axis <= math.radians(config.fov_width_deg) / 2.0
-        self._observable = (in_fov & (cell_range >= config.blind_radius)
-                            & (cell_range <= config.max_range))
 
         # Raster padding in cells: the margin, plus whatever reaches the sensor (x = y = 0).
         m = math.ceil(config.ground_margin / r - 1e-9)
@@ -188,23 +219,48 @@ class GridBuilder:
                         self._pad_left + spec.cols + pad_right)
         self._hi_x = spec.x_max + self._pad_top * r
         self._hi_y = spec.y_max + self._pad_left * r
-        # The crop is a hair inside the raster so that float32 rounding cannot index past it.
-        eps = 1e-3 * r
-        self._crop = (self._hi_x - self._raster[0] * r + eps, self._hi_x - eps,
-                      self._hi_y - self._raster[1] * r + eps, self._hi_y - eps)
+        self._identity = self._layout(GridPlacement())
 
-        # Ground blocks tile the raster from its far/left corner; each raster cell belongs to the
-        # block holding its centre and samples the block map bilinearly (block centres at integers).
+    # --- per-placement geometry -----------------------------------------------------------------
+    def _layout(self, placement: GridPlacement) -> _Layout:
+        spec, config = self.spec, self.config
+        r = spec.resolution
+        # Cell centres from the lattice frame's integer cell indices, so that one lattice cell
+        # gets bit-identical geometry at every offset.
+        rows, cols = np.meshgrid(np.arange(spec.rows) - placement.row_offset,
+                                 np.arange(spec.cols) - placement.col_offset, indexing="ij")
+        xl, yl = spec.cell_to_metric(rows, cols)
+        p = placement.lattice_in_sensor
+        if p == Pose2D(0.0, 0.0, 0.0):
+            xc, yc = xl, yl
+        else:
+            c, s = math.cos(p.yaw), math.sin(p.yaw)
+            xc, yc = c * xl - s * yl + p.x, s * xl + c * yl + p.y
+        cell_range = np.hypot(xc, yc)
+        cell_az = np.arctan2(yc, xc)
+        off_axis = np.abs((cell_az - math.radians(config.fov_center_deg) + math.pi)
+                          % (2.0 * math.pi) - math.pi)
+        in_fov = off_axis <= math.radians(config.fov_width_deg) / 2.0
+        observable = (in_fov & (cell_range >= config.blind_radius)
+                      & (cell_range <= config.max_range))
+
+        # Ground blocks tile the lattice frame from its raster's far/left corner (so one lattice
+        # cell belongs to the same block at every raster offset); each raster cell belongs to the block
+        # holding its centre and samples the block map bilinearly (block centres at integers).
         b = config.ground_block_size
-        self._blocks = (max(2, math.ceil(self._raster[0] * r / b - 1e-9)),
-                        max(2, math.ceil(self._raster[1] * r / b - 1e-9)))
-        u = (np.arange(self._raster[0]) + 0.5) * (r / b)
-        v = (np.arange(self._raster[1]) + 0.5) * (r / b)
-        bu = np.minimum(u.astype(np.int64), self._blocks[0] - 1)
-        bv = np.minimum(v.astype(np.int64), self._blocks[1] - 1)
-        self._block_of_cell = (bu[:, None] * self._blocks[1] + bv[None, :]).astype(np.intp).ravel()
-        map_v, map_u = np.meshgrid((v - 0.5).astype(np.float32), (u - 0.5).astype(np.float32))
-        self._block_map = (map_v, map_u)
+        per = r / b
+        axes = []
+        for n, off in zip(self._raster, placement.raster_offsets):
+            first = math.floor(-off * per + 1e-9)
+            count = max(2, math.ceil((n - off) * per - 1e-9) - first)
+            u = (np.arange(n) - off + 0.5) * per
+            bu = np.minimum(np.floor(u).astype(np.int64) - first, count - 1)
+            axes.append((count, bu, (u - 0.5 - first).astype(np.float32)))
+        (nb0, bu, mu), (nb1, bv, mv) = axes
+        block_of_cell = (bu[:, None] * nb1 + bv[None, :]).astype(np.intp).ravel()
+        map_v, map_u = np.meshgrid(mv, mu)
+        return _Layout(cell_range.astype(np.float32).ravel(), self._azimuth_bin(cell_az).ravel(),
+                       observable, (nb0, nb1), block_of_cell, (map_v, map_u))
 
     def _azimuth_bin(self, az: np.ndarray) -> np.ndarray:
         b = ((az + math.pi) * self._bin_scale).astype(np.intp)
@@ -212,46 +268,76 @@ class GridBuilder:
         b[b >= self.config.azimuth_bins] = 0
         return b
 
+    # --- building -------------------------------------------------------------------------------
     def __call__(self, points: np.ndarray) -> GridFrame:
         validate_scan(points)
-        cfg, spec = self.config, self.spec
         # Contiguous coordinate rows: numpy runs several times faster on them than on columns.
         x, y, z = np.ascontiguousarray(points[:, :3].T)
+        return self._rasterise(x, y, z, x, y, (0, 0), (0, 0), self._identity)
+
+    def build(self, points: np.ndarray, placement: GridPlacement) -> GridFrame:
+        """The grid of ``points`` (in the sensor frame) laid out as ``placement`` says. Its
+        per-cell polar geometry is computed for this scan (the sensor is no longer at the grid's
+        bottom middle, nor aligned with it)."""
+        validate_scan(points)
+        if placement == GridPlacement():
+            return self(points)
+        x, y, z = np.ascontiguousarray(points[:, :3].T)
+        # Points in the lattice frame: p_lattice = T_lattice_sensor p_sensor (float32, as above).
+        inv = placement.lattice_in_sensor.inverse()
+        c, s = np.float32(math.cos(inv.yaw)), np.float32(math.sin(inv.yaw))
+        gx = c * x - s * y + np.float32(inv.x)
+        gy = s * x + c * y + np.float32(inv.y)
+        ro = placement.raster_offsets
+        return self._rasterise(x, y, z, gx, gy, ro,
+                               (placement.row_offset - ro[0], placement.col_offset - ro[1]),
+                               self._layout(placement))
+
+    def _rasterise(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, gx: np.ndarray,
+                   gy: np.ndarray, raster_offset: tuple[int, int], window: tuple[int, int],
+                   layout: _Layout) -> GridFrame:
+        """The pipeline of the module docstring. ``x, y``: the points in the sensor frame (range
+        and azimuth); ``gx, gy``: in the lattice frame, whose raster cell ``(i, j)`` is the
+        classification raster's cell ``(i, j) + raster_offset``; the grid is that raster's
+        window moved by ``window`` cells from the usual one."""
+        cfg, spec = self.config, self.spec
         r2 = x * x + y * y
-        lo_x, hi_x, lo_y, hi_y = self._crop
         in_range = (r2 >= cfg.blind_radius ** 2) & (r2 <= cfg.max_range ** 2)
-        in_crop = (x > lo_x) & (x < hi_x) & (y > lo_y) & (y < hi_y)
+        inv_r = 1.0 / spec.resolution
+        # Raster cells as integers first, cropped as integers: a whole-cell offset moves every
+        # point by exactly that many cells, and no rounding can index past the raster.
+        row = np.floor((self._hi_x - gx) * inv_r).astype(np.intp) + raster_offset[0]
+        col = np.floor((self._hi_y - gy) * inv_r).astype(np.intp) + raster_offset[1]
+        in_crop = (row >= 0) & (row < self._raster[0]) & (col >= 0) & (col < self._raster[1])
         keep = in_crop & in_range
         beyond = in_range & ~in_crop
         xb, yb, r2b = x[beyond], y[beyond], r2[beyond]
         x, y, z, r2 = x[keep], y[keep], z[keep], r2[keep]
-        inv_r = 1.0 / spec.resolution
-        cell = (((self._hi_x - x) * inv_r).astype(np.intp) * self._raster[1]
-                + ((self._hi_y - y) * inv_r).astype(np.intp))
+        cell = row[keep] * self._raster[1] + col[keep]
 
-        above = z - self._ground_height(cell, z)
+        above = z - self._ground_height(cell, z, layout)
         obstacle = (above >= cfg.height_min) & (above <= cfg.height_max)
         ground = above < cfg.height_min
 
-        occupied = self._occupied_cells(cell[obstacle])
+        occupied = self._occupied_cells(cell[obstacle], layout, window)
         free_to = np.concatenate([x[ground], xb]), np.concatenate([y[ground], yb]), \
             np.concatenate([r2[ground], r2b])
         reach = self._ray_reach(x[obstacle], y[obstacle], r2[obstacle], *free_to)
-        visible = (self._cell_range <= reach[self._cell_bin]).reshape(spec.shape)
-        visible &= self._observable
+        visible = (layout.cell_range <= reach[layout.cell_bin]).reshape(spec.shape)
+        visible &= layout.observable
         visible |= occupied
         return GridFrame(occupied, visible)
 
     # --- ground -------------------------------------------------------------------------------
-    def _ground_height(self, cell: np.ndarray, z: np.ndarray) -> np.ndarray | float:
+    def _ground_height(self, cell: np.ndarray, z: np.ndarray, layout: _Layout) -> np.ndarray | float:
         """Local ground height under each point (``cell``: raster indices)."""
         cfg = self.config
         if cfg.ground_method == "flat":
             return -cfg.sensor_height
-        lowest = np.full(self._blocks[0] * self._blocks[1], np.inf, dtype=np.float32)
-        np.minimum.at(lowest, self._block_of_cell[cell], z)
-        blocks = self._smooth_ground(lowest.reshape(self._blocks))
-        per_cell = cv2.remap(blocks, *self._block_map, interpolation=cv2.INTER_LINEAR,
+        lowest = np.full(layout.blocks[0] * layout.blocks[1], np.inf, dtype=np.float32)
+        np.minimum.at(lowest, layout.block_of_cell[cell], z)
+        blocks = self._smooth_ground(lowest.reshape(layout.blocks))
+        per_cell = cv2.remap(blocks, *layout.block_map, interpolation=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_REPLICATE)
         return per_cell.ravel()[cell]
 
@@ -275,13 +361,18 @@ class GridBuilder:
         return g
 
     # --- occupancy and rays -------------------------------------------------------------------
-    def _occupied_cells(self, cell: np.ndarray) -> np.ndarray:
+    def _occupied_cells(self, cell: np.ndarray, layout: _Layout,
+                        window: tuple[int, int] = (0, 0)) -> np.ndarray:
         spec = self.spec
         counts = np.bincount(cell, minlength=self._raster[0] * self._raster[1])
         counts = counts.reshape(self._raster)
-        counts = counts[self._pad_top:self._pad_top + spec.rows,
-                        self._pad_left:self._pad_left + spec.cols]
-        return (counts >= self.config.min_points_per_cell) & self._observable
+        top, left = self._pad_top - window[0], self._pad_left - window[1]
+        if (top, left) != (self._pad_top, self._pad_left):   # a window off the usual one
+            pad = max(abs(window[0]), abs(window[1]))
+            counts = np.pad(counts, pad)
+            top, left = top + pad, left + pad
+        counts = counts[top:top + spec.rows, left:left + spec.cols]
+        return (counts >= self.config.min_points_per_cell) & layout.observable
 
     def _ray_reach(self, xo: np.ndarray, yo: np.ndarray, r2o: np.ndarray,
                    xf: np.ndarray, yf: np.ndarray, r2f: np.ndarray) -> np.ndarray:
