@@ -13,12 +13,16 @@ import functools
 from pathlib import Path
 
 from ogm_infer.features import FarnebackParams
+from ogm_infer.formulation import ROLLING, Formulation
 from ogm_infer.geometry import GridSpec
 from ogm_infer.scan_to_grid import PreprocessConfig
 
 # 64 x 64 cells of 0.8 m: the paper's 51.2 m x 51.2 m area at a test-friendly size.
 SPEC = GridSpec.centered(64, 64, 0.8)
 GAIN = 3.0
+# The rolling formulation of the tiny streaming export: a 6 degree threshold re-anchors often on
+# a turning test drive.
+TINY_ROLLING = Formulation.make_rolling(stride_cells=4, reanchor_deg=6.0, reanchor_lag=2)
 
 
 def tiny_config(kind: str, features: str, rows: int = 64):
@@ -28,7 +32,8 @@ def tiny_config(kind: str, features: str, rows: int = 64):
 
 
 def write_checkpoint(path: Path, kind: str, features: str, spec: GridSpec = SPEC,
-                     metadata: dict | None = None, seed: int = 0) -> Path:
+                     metadata: dict | None = None, seed: int = 0,
+                     formulation: str = "segment") -> Path:
     import torch
     from ogm_models.checkpoint import save_checkpoint
     from ogm_models.nets import build_model
@@ -41,19 +46,24 @@ def write_checkpoint(path: Path, kind: str, features: str, spec: GridSpec = SPEC
     if metadata is None:
         metadata = {"grid_spec": spec.to_dict(), "preprocess": PreprocessConfig().to_dict(),
                     "farneback": FarnebackParams().to_dict(), "dt": 0.1}
+        if formulation == ROLLING:
+            metadata["formulation"] = TINY_ROLLING.to_dict()
     return save_checkpoint(path, model, metadata=metadata)
 
 
 @functools.lru_cache(maxsize=None)
-def _export(base: str, kind: str, features: str) -> Path:
+def _export(base: str, kind: str, features: str, formulation: str) -> Path:
     from ogm_export.export import export_checkpoint
 
     root = Path(base) / "tiny_exports"
     root.mkdir(parents=True, exist_ok=True)
-    ckpt = write_checkpoint(root / f"{kind}_{features}.pt", kind, features)
-    return export_checkpoint(ckpt, root / f"{kind}_{features}")
+    name = f"{kind}_{features}" + ("" if formulation == "segment" else f"_{formulation}")
+    ckpt = write_checkpoint(root / f"{name}.pt", kind, features, formulation=formulation)
+    return export_checkpoint(ckpt, root / name)
 
 
-def tiny_export(tmp_path_factory, kind: str = "diff2", features: str = "diff") -> Path:
-    """The export directory of a tiny ``kind``/``features`` model on :data:`SPEC`."""
-    return _export(str(tmp_path_factory.getbasetemp()), kind, features)
+def tiny_export(tmp_path_factory, kind: str = "diff2", features: str = "diff",
+                formulation: str = "segment") -> Path:
+    """The export directory of a tiny ``kind``/``features`` model on :data:`SPEC`, trained (so
+    its metadata says) in ``formulation`` (rolling: :data:`TINY_ROLLING`)."""
+    return _export(str(tmp_path_factory.getbasetemp()), kind, features, formulation)

@@ -1,0 +1,181 @@
+"""The rolling frame: a frame with fixed axes whose origin moves in whole lattice steps.
+
+Written once for the runtime's ``streaming`` mode, the whole-drive dataset builder and the
+training-side streaming rollout (the ``rolling`` formulation, :mod:`ogm_infer.formulation`).
+
+* An **anchor** is a sensor pose. Its lattice has the anchor's axes and points
+  ``anchor.xy + R(anchor.yaw) (i, j) * step`` with ``step = stride_cells * resolution``; lattice
+  cell ``(i, j)`` is the frame ``Pose2D(point, anchor.yaw)``, and the GridSpec is laid out in it
+  exactly as in a sensor frame (:mod:`ogm_infer.geometry`). A scan is observed in the lattice
+  cell nearest its sensor (:meth:`Anchor.cell_of`), so the sensor sits within half a step of the
+  grid's usual sensor point and within the re-anchor threshold of its heading.
+* Each scan is rasterised straight into its frame (:meth:`Anchor.placement`,
+  :meth:`ogm_infer.scan_to_grid.GridBuilder.build`); no grid is resampled.
+* Moving from cell ``a`` to cell ``b`` shifts every grid and every state tensor by whole cells of
+  its own resolution (:func:`shift_cells`, :func:`shift_state`): rows by
+  ``(b.i - a.i) * stride_cells`` cells of the grid, columns by ``(b.j - a.j) * stride_cells``
+  (things ahead come nearer as the frame moves forward). Cells shifted in from outside are 0:
+  the zero state, and "free or unknown" for grids.
+* :class:`FrameSchedule` decides, scan by scan, which anchor answers and when a re-anchor starts
+  (the heading has drifted past ``reanchor_deg`` from the anchor) and when the new anchor takes
+  over (``reanchor_lag`` received scans later). The new anchor is the trigger scan's pose; its
+  init-phase runs over the last ``tau_i`` scans re-rasterised in it, then steps through the
+  scans up to the switch, beside the old frame that keeps answering.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .formulation import RollingConfig
+from .geometry import GridSpec, Pose2D, wrap_angle
+from .scan_to_grid import GridPlacement
+
+Cell = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """An anchor pose and its lattice step (metres)."""
+
+    pose: Pose2D
+    step: float
+
+    def cell_of(self, pose: Pose2D) -> Cell:
+        """The lattice cell nearest ``pose``'s position (ties round up)."""
+        c, s = math.cos(self.pose.yaw), math.sin(self.pose.yaw)
+        dx, dy = pose.x - self.pose.x, pose.y - self.pose.y
+        u, v = (c * dx + s * dy) / self.step, (-s * dx + c * dy) / self.step
+        return math.floor(u + 0.5), math.floor(v + 0.5)
+
+    def frame_pose(self, cell: Cell) -> Pose2D:
+        """The world pose of lattice cell ``cell``'s frame."""
+        c, s = math.cos(self.pose.yaw), math.sin(self.pose.yaw)
+        u, v = cell[0] * self.step, cell[1] * self.step
+        return Pose2D(self.pose.x + c * u - s * v, self.pose.y + s * u + c * v, self.pose.yaw)
+
+    def placement(self, sensor: Pose2D, cell: Cell, stride_cells: int) -> GridPlacement:
+        """Where the grid of lattice cell ``cell`` lies for a scan taken at ``sensor``. The scan
+        is classified around its own nearest cell, whatever ``cell`` is asked for, so its grids
+        at any two cells are exact whole-cell shifts of each other."""
+        own = self.cell_of(sensor)
+        return GridPlacement(sensor.inverse().compose(self.pose), cell[0] * stride_cells,
+                             cell[1] * stride_cells, own[0] * stride_cells, own[1] * stride_cells)
+
+    def drift(self, pose: Pose2D) -> float:
+        """Heading of ``pose`` relative to the anchor's, in degrees (absolute)."""
+        return abs(math.degrees(float(wrap_angle(pose.yaw - self.pose.yaw))))
+
+
+def make_anchor(pose: Pose2D, spec: GridSpec, config: RollingConfig) -> Anchor:
+    return Anchor(pose, config.stride_cells * spec.resolution)
+
+
+def cell_shift(src: Cell, dst: Cell, stride_cells: int) -> tuple[int, int]:
+    """Rows and columns (grid cells) that content moves by when the frame goes from ``src`` to
+    ``dst``."""
+    return (dst[0] - src[0]) * stride_cells, (dst[1] - src[1]) * stride_cells
+
+
+def shift_cells(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """``out[..., r, c] = a[..., r - rows, c - cols]``, 0 where that lies outside ``a``."""
+    if rows == 0 and cols == 0:
+        return a.copy()
+    h, w = a.shape[-2:]
+    out = np.zeros_like(a)
+    if abs(rows) >= h or abs(cols) >= w:
+        return out
+    dst_r, src_r = (slice(rows, h), slice(0, h - rows)) if rows >= 0 else \
+        (slice(0, h + rows), slice(-rows, h))
+    dst_c, src_c = (slice(cols, w), slice(0, w - cols)) if cols >= 0 else \
+        (slice(0, w + cols), slice(-cols, w))
+    out[..., dst_r, dst_c] = a[..., src_r, src_c]
+    return out
+
+
+def state_shift(shape: tuple[int, int], grid_shape: tuple[int, int], rows: int,
+                cols: int) -> tuple[int, int]:
+    """A grid shift of ``rows, cols`` cells in cells of a tensor of spatial ``shape``; refuses a
+    shift that is not whole cells there."""
+    h, w = shape
+    H, W = grid_shape
+    if (rows * h) % H or (cols * w) % W:
+        raise ValueError(f"a shift of {rows}x{cols} grid cells is not whole cells of a {h}x{w} "
+                         f"tensor on a {H}x{W} grid")
+    return rows * h // H, cols * w // W
+
+
+def shift_state(state: dict[str, np.ndarray], grid_shape: tuple[int, int], rows: int,
+                cols: int) -> dict[str, np.ndarray]:
+    """Every ``(N, C, h, w)`` state tensor shifted by ``rows, cols`` grid cells, each in whole
+    cells of its own resolution, zero-filled."""
+    return {k: shift_cells(v, *state_shift(v.shape[-2:], grid_shape, rows, cols))
+            for k, v in state.items()}
+
+
+@dataclass(frozen=True)
+class ScanFrames:
+    """What :class:`FrameSchedule` says about one received scan.
+
+    ``answer`` is the anchor (index into the schedule's anchors) that observes the scan and
+    forecasts from it. ``trigger``: this scan starts a re-anchor; ``pending`` is the new anchor's
+    index while one runs (it observes this scan too, after its init-phase when ``trigger``);
+    ``switch``: the pending anchor takes over with this scan (then ``answer`` is it)."""
+
+    answer: int
+    pending: int | None = None
+    trigger: bool = False
+    switch: bool = False
+
+
+class FrameSchedule:
+    """The rolling frame's re-anchor rule as a state machine over received scans; the runtime
+    and the dataset builder step the same one, so they agree on every frame.
+
+    ``schedule.push(pose)`` returns the scan's :class:`ScanFrames`; ``schedule.anchors`` lists
+    every anchor so far (``anchors[k]`` started at received scan ``started[k]``)."""
+
+    def __init__(self, spec: GridSpec, config: RollingConfig) -> None:
+        self.spec = spec
+        self.config = config
+        self.anchors: list[Anchor] = []
+        self.started: list[int] = []
+        self.count = 0                  # scans received
+        self.active: int | None = None
+        self.pending: int | None = None
+
+    def copy(self) -> "FrameSchedule":
+        other = FrameSchedule(self.spec, self.config)
+        other.anchors, other.started = list(self.anchors), list(self.started)
+        other.count, other.active, other.pending = self.count, self.active, self.pending
+        return other
+
+    def _new(self, pose: Pose2D) -> int:
+        self.anchors.append(make_anchor(pose, self.spec, self.config))
+        self.started.append(self.count)
+        return len(self.anchors) - 1
+
+    def push(self, pose: Pose2D) -> ScanFrames:
+        if self.active is None:
+            self.active = self._new(pose)
+            out = ScanFrames(self.active)
+        elif self.pending is not None and self.count - self.started[self.pending] >= \
+                self.config.reanchor_lag:
+            self.active, self.pending = self.pending, None
+            out = ScanFrames(self.active, switch=True)
+        else:
+            out = ScanFrames(self.active, self.pending)
+        if self.pending is None and \
+                self.anchors[self.active].drift(pose) > self.config.reanchor_deg:
+            self.pending = self._new(pose)
+            out = ScanFrames(out.answer, self.pending, trigger=True, switch=out.switch)
+        self.count += 1
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"anchors": [a.pose.as_array().tolist() for a in self.anchors],
+                "started": list(self.started)}
