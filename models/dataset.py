@@ -1,5 +1,6 @@
 """Segments written by ``ogm-prepare`` as PyTorch datasets (format: ``ogm_infer.data.segments`` and
-docs/ARCHITECTURE.md).
+docs/ARCHITECTURE.md), and the whole-drive streams of the rolling formulation
+(``ogm_infer.data.streams``, :class:`StreamDataset`).
 
 Training uses random crops (the networks are fully convolutional; a crop side must be a
 multiple of 4, the encoder's downsampling, and the same window is cut from every frame of a
@@ -20,9 +21,14 @@ import torch
 from torch.utils.data import Dataset
 
 from ogm_infer.data.segments import DatasetError, SegmentRecord, read_dataset_manifest, read_segment
+from ogm_infer.data.streams import KIND as STREAMS_KIND
+from ogm_infer.data.streams import StreamRecord, read_stream
 from ogm_infer.features import FarnebackParams
+from ogm_infer.formulation import Formulation
+from ogm_infer.geometry import GridSpec
 
 from .config import DOWNSAMPLE
+from .streaming import StreamSample, droppable
 
 
 @dataclass(frozen=True)
@@ -133,3 +139,104 @@ class SegmentDataset(Dataset):
         return {"grids": torch.from_numpy(np.ascontiguousarray(ogm, dtype=np.float32)),
                 "visible": torch.from_numpy(np.ascontiguousarray(visible, dtype=np.float32)),
                 "index": index}
+
+
+# --- whole-drive streams (the rolling formulation) -----------------------------------------------
+
+@dataclass(frozen=True)
+class StreamDatasetInfo:
+    """A streams dataset (``ogm-prepare streams``): what training and its checkpoints need."""
+
+    root: Path
+    manifest: dict[str, Any]
+
+    @property
+    def records(self) -> list[StreamRecord]:
+        return [StreamRecord.from_dict(d) for d in self.manifest["streams"]]
+
+    @property
+    def grid_spec(self) -> GridSpec:
+        return GridSpec.from_dict(self.manifest["grid_spec"])
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        return self.grid_spec.shape
+
+    @property
+    def farneback(self) -> FarnebackParams:
+        return FarnebackParams.from_dict(self.manifest["farneback"])
+
+    @property
+    def formulation(self) -> Formulation:
+        return Formulation.from_dict(self.manifest["formulation"])
+
+    @property
+    def stream_length(self) -> int:
+        return int(self.manifest["stream_length"])
+
+    def preprocessing(self) -> dict[str, Any]:
+        """grid_spec, preprocess, farneback and the formulation: what the export records."""
+        return {k: self.manifest[k] for k in ("grid_spec", "preprocess", "farneback", "formulation")}
+
+
+def is_stream_dataset(root: str | Path) -> bool:
+    return read_dataset_manifest(Path(root)).get("kind") == STREAMS_KIND
+
+
+def open_stream_dataset(root: str | Path) -> StreamDatasetInfo:
+    root = Path(root)
+    manifest = read_dataset_manifest(root)
+    if manifest.get("kind") != STREAMS_KIND:
+        raise DatasetError(f"{root / 'manifest.json'}: not a streams dataset (ogm-prepare streams)")
+    for key in ("grid_spec", "preprocess", "farneback", "formulation", "tau_i", "tau_p",
+                "stream_length", "streams"):
+        if key not in manifest:
+            raise DatasetError(f"{root / 'manifest.json'}: lacks {key!r}")
+    if not manifest["streams"]:
+        raise DatasetError(f"{root / 'manifest.json'}: lists no streams")
+    return StreamDatasetInfo(root, manifest)
+
+
+class StreamDataset(Dataset):
+    """Items are :class:`~ogm_models.streaming.StreamSample` (collate with ``list``). ``crop``
+    cuts one random window (sides and corner multiples of the encoder's stride, so pooling stays
+    aligned and every state shift stays whole cells) from every grid of a stream; ``drop_prob``
+    drops runs of 1-3 scans (gaps of 2-4 periods) where the stream's frames allow it
+    (:func:`~ogm_models.streaming.droppable`), chosen with torch's RNG."""
+
+    def __init__(self, info: StreamDatasetInfo, records: list[StreamRecord],
+                 crop: tuple[int, int] | None = None, drop_prob: float = 0.0) -> None:
+        self.info = info
+        self.records = list(records)
+        if crop is not None and (min(crop) <= 0 or crop[0] % DOWNSAMPLE or crop[1] % DOWNSAMPLE):
+            raise ValueError(f"crop sides must be positive multiples of {DOWNSAMPLE}, got {crop}")
+        self.crop = crop
+        self.drop_prob = drop_prob
+        m = info.manifest
+        self._args = (info.grid_spec, info.formulation, int(m["tau_i"]), int(m["tau_p"]))
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, index: int) -> StreamSample:
+        s = read_stream(self.info.root / self.records[index].file, *self._args)
+        ogm, visible = s.ogm, s.visible
+        if self.crop is not None:
+            rows, cols = ogm.shape[1:]
+            cr, cc = self.crop
+            if cr > rows or cc > cols:
+                raise DatasetError(f"crop {cr}x{cc} larger than the {rows}x{cols} grid")
+            r0 = DOWNSAMPLE * int(torch.randint(0, (rows - cr) // DOWNSAMPLE + 1, ()))
+            c0 = DOWNSAMPLE * int(torch.randint(0, (cols - cc) // DOWNSAMPLE + 1, ()))
+            ogm, visible = ogm[:, r0:r0 + cr, c0:c0 + cc], visible[:, r0:r0 + cr, c0:c0 + cc]
+        drops: set[int] = set()
+        if self.drop_prob > 0:
+            for j in range(s.plan.tau_i, len(s.plan.frames) - 4):
+                if float(torch.rand(())) < self.drop_prob:
+                    run = range(j, j + int(torch.randint(1, 4, ())))
+                    if all(droppable(s.plan, k) and k - 1 not in drops for k in run):
+                        drops.update(run)
+        return StreamSample(s.plan, s.index,
+                            torch.from_numpy(np.ascontiguousarray(ogm, dtype=np.float32)),
+                            torch.from_numpy(np.ascontiguousarray(visible, dtype=np.float32)),
+                            frozenset(drops))

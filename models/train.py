@@ -11,6 +11,14 @@ row per logged step, ``<out>/train_config.json`` the resolved configuration. ``-
 continues from ``<out>/latest.pt`` (weights, optimizer, step; the data order restarts at that
 step's epoch). The model's grid size is taken from the dataset's ``grid_spec``.
 
+A streams dataset (``ogm-prepare streams``) trains the ``rolling`` formulation
+(``ogm_infer.formulation``): each sample is a whole stream of at least 50 scans run from zero
+state as the runtime's streaming mode runs it (``ogm_models.streaming``), with truncated
+backpropagation every ``tbptt`` scans, a prediction-phase branch every ``branch_every`` scans
+and dropped scans (``drop_prob``); the loss is the paper's cost over every step's one-period
+prediction and every branch's ``tau_p`` frames. The checkpoint records the formulation, so the
+export runs in streaming mode by default.
+
 Distributed: under ``torchrun`` (``WORLD_SIZE > 1``) each process trains on its
 ``DistributedSampler`` shard with DistributedDataParallel (gloo on CPU, nccl on CUDA); the
 batch size is per process, rank 0 writes the log and checkpoints, validation losses are
@@ -32,6 +40,7 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
+from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
@@ -43,9 +52,11 @@ from ogm_infer.features import KINDS as FEATURE_KINDS
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import ModelConfig
-from .dataset import DatasetInfo, SegmentDataset, open_dataset, split_records
+from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetInfo,
+                      is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .losses import LossConfig, LossTerms, ogm_loss
 from .nets import OGMNet, build_model
+from .streaming import Chunk, StreamSample, shift, streaming_rollout
 
 LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "lr", "samples_per_s",
               "val_loss", "elapsed_s")
@@ -101,6 +112,10 @@ class TrainConfig(DictConfig):
     threads: int | None = None
     workers: int = 0
     detach_feedback: bool = False
+    # Streams datasets (the rolling formulation) only:
+    tbptt: int = 10                  # scans between truncations of backpropagation
+    branch_every: int = 5            # scans between prediction-phase branches
+    drop_prob: float = 0.03          # chance per scan that a run of 1-3 scans is dropped
 
     def __post_init__(self) -> None:
         if self.crop is not None:
@@ -115,6 +130,9 @@ class TrainConfig(DictConfig):
             raise ConfigError(f"threads must be positive, got {self.threads}")
         if self.workers < 0:
             raise ConfigError(f"workers must be >= 0, got {self.workers}")
+        if self.tbptt <= 0 or self.branch_every <= 0 or not 0.0 <= self.drop_prob < 1.0:
+            raise ConfigError(f"need tbptt > 0, branch_every > 0, 0 <= drop_prob < 1; got "
+                              f"{self.tbptt}, {self.branch_every}, {self.drop_prob}")
 
 # --- distributed ---------------------------------------------------------------------------------
 
@@ -176,7 +194,101 @@ def validate(model: OGMNet, loader: DataLoader, cfg: TrainConfig, info: DatasetI
     return float(total[0] / total[1]) if total[1] > 0 else math.nan
 
 
+def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]
+                   ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None] | None:
+    """Every output of a chunk that has a target, as ``(1, S, H, W)`` logits, targets,
+    visibility, inputs and compensation (None for non-Diff models)."""
+    logits, targets, visible, inputs, comps = [], [], [], [], []
+
+    def add(b: int, logit: Tensor, x: Tensor, comp: Tensor | None, r: int, sh: tuple[int, int]):
+        s = samples[b]
+        logits.append(logit)
+        targets.append(shift(s.ogm[r], *sh))
+        visible.append(shift(s.visible[r], *sh))
+        inputs.append(x)
+        comps.append(comp)
+
+    for o in chunk.steps:
+        add(o.b, o.logit, o.inputs, o.compensation, o.target, o.shift)
+    for br in chunk.branches:
+        for k, tg in enumerate(br.targets):
+            if tg is not None:
+                add(br.b, br.logits[k], br.inputs[k],
+                    None if br.compensation is None else br.compensation[k], *tg)
+    if not logits:
+        return None
+    comp = None if comps[0] is None else torch.stack(comps)[None]
+    return (torch.stack(logits)[None], torch.stack(targets)[None], torch.stack(visible)[None],
+            torch.stack(inputs)[None], comp)
+
+
+def stream_loss(model: OGMNet, samples: list[StreamSample], cfg: TrainConfig,
+                info: StreamDatasetInfo, device: torch.device, backward: bool) -> LossTerms:
+    """The paper's cost over a batch of streams (see the module docstring); with ``backward``
+    each truncated chunk's share of the gradient is accumulated as the rollout goes. Returns
+    the terms averaged over chunks (detached)."""
+    samples = [StreamSample(s.plan, s.index, s.ogm.to(device), s.visible.to(device), s.drops)
+               for s in samples]
+    length = samples[0].length
+    chunks = math.ceil(length / cfg.tbptt)
+    sums: dict[str, float] = {}
+
+    def on_chunk(chunk: Chunk) -> None:
+        tensors = _chunk_tensors(chunk, samples)
+        if tensors is None:
+            return
+        logits, target, visible, inputs, comp = tensors
+        terms = ogm_loss(logits, target, visible, inputs=inputs if comp is not None else None,
+                         compensation=comp, config=cfg.loss)
+        if backward:
+            (terms.total / chunks).backward()
+        for k, v in terms.as_floats().items():
+            sums[k] = sums.get(k, 0.0) + v / chunks
+
+    streaming_rollout(model, samples, info.formulation.rolling.stride_cells,
+                      lambda j: j % cfg.branch_every == 0, info.farneback, cfg.tbptt, on_chunk)
+    t = {k: torch.tensor(v) for k, v in sums.items()}
+    return LossTerms(t.get("loss", torch.tensor(math.nan)), t.get("ce", torch.tensor(math.nan)),
+                     t.get("l2"), t.get("msssim"))
+
+
+@torch.no_grad()
+def validate_streams(model: OGMNet, loader: DataLoader, cfg: TrainConfig,
+                     info: StreamDatasetInfo, device: torch.device) -> float:
+    model.eval()
+    total, n = 0.0, 0
+    for batch in loader:
+        total += float(stream_loss(model, batch, cfg, info, device, False).total) * len(batch)
+        n += len(batch)
+    model.train()
+    return total / n if n else math.nan
+
+
 # --- the run -------------------------------------------------------------------------------------
+
+def _stream_datasets(cfg: TrainConfig, info: StreamDatasetInfo
+                     ) -> tuple[StreamDataset, StreamDataset]:
+    """Training and validation streams: ``val_data``'s, or the last ``val_fraction`` of the
+    drives (whole drives: streams of one drive overlap)."""
+    if cfg.val_data is not None:
+        val_info = open_stream_dataset(cfg.val_data)
+        if val_info.preprocessing() != info.preprocessing():
+            raise ConfigError(f"{cfg.val_data} was prepared with other grid/preprocessing/"
+                              f"formulation settings than {cfg.data}")
+        train, val, val_of = info.records, val_info.records, val_info
+    else:
+        drives = sorted({r.drive for r in info.records})
+        n_val = int(math.floor(cfg.val_fraction * len(drives) + 0.5)) if cfg.val_fraction else 0
+        if cfg.val_fraction and len(drives) > 1:
+            n_val = max(1, n_val)
+        held = set(drives[len(drives) - n_val:]) if n_val else set()
+        train = [r for r in info.records if r.drive not in held]
+        val = [r for r in info.records if r.drive in held]
+        val_of = info
+    if not train:
+        raise ConfigError(f"{cfg.data}: no training streams left after the validation split")
+    return (StreamDataset(info, train, cfg.crop, cfg.drop_prob), StreamDataset(val_of, val))
+
 
 def _loader(ds: SegmentDataset, cfg: TrainConfig, dist_info: DistInfo, shuffle: bool,
             generator: torch.Generator) -> tuple[DataLoader, DistributedSampler | None]:
@@ -209,29 +321,42 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed + dist_info.rank)  # crops differ per rank; DDP syncs the weights
-    info = open_dataset(cfg.data)
+    streams = is_stream_dataset(cfg.data)
+    info: DatasetInfo | StreamDatasetInfo
+    info = open_stream_dataset(cfg.data) if streams else open_dataset(cfg.data)
     rows, cols = info.grid_shape
     cfg = replace(cfg, model=replace(cfg.model, grid_rows=rows, grid_cols=cols))
-    if info.segment_length <= cfg.model.tau_i:
-        raise ConfigError(f"segments of {info.segment_length} frames leave no target after "
-                          f"tau_i = {cfg.model.tau_i}")
     out = Path(cfg.out)
-    if cfg.val_data is None:
-        train_recs, val_recs = split_records(info.records, cfg.val_fraction, info.segment_length)
-        val_root = info.root
-    else:
-        val_info = open_dataset(cfg.val_data)
-        if val_info.preprocessing() != info.preprocessing():
-            raise ConfigError(f"{cfg.val_data} was prepared with other grid/preprocessing settings "
-                              f"than {cfg.data}")
-        train_recs, val_recs, val_root = info.records, val_info.records, val_info.root
-    if not train_recs:
-        raise ConfigError(f"{cfg.data}: no training segments left after the validation split")
-    train_ds = SegmentDataset(info.root, train_recs, cfg.crop)
-    val_ds = SegmentDataset(val_root, val_recs, None)
     gen = torch.Generator().manual_seed(cfg.seed)
-    train_loader, train_sampler = _loader(train_ds, cfg, dist_info, True, gen)
-    val_loader, _ = _loader(val_ds, cfg, dist_info, False, gen)
+    if streams:
+        if dist_info.world > 1:
+            raise ConfigError("streams train in one process (the rollout is not under DDP)")
+        train_ds, val_ds = _stream_datasets(cfg, info)
+        train_recs, val_recs = train_ds.records, val_ds.records
+        train_loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True,
+                                  generator=gen, num_workers=cfg.workers, collate_fn=list)
+        val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=list)
+        train_sampler = None
+    else:
+        if info.segment_length <= cfg.model.tau_i:
+            raise ConfigError(f"segments of {info.segment_length} frames leave no target after "
+                              f"tau_i = {cfg.model.tau_i}")
+        if cfg.val_data is None:
+            train_recs, val_recs = split_records(info.records, cfg.val_fraction,
+                                                 info.segment_length)
+            val_root = info.root
+        else:
+            val_info = open_dataset(cfg.val_data)
+            if val_info.preprocessing() != info.preprocessing():
+                raise ConfigError(f"{cfg.val_data} was prepared with other grid/preprocessing "
+                                  f"settings than {cfg.data}")
+            train_recs, val_recs, val_root = info.records, val_info.records, val_info.root
+        if not train_recs:
+            raise ConfigError(f"{cfg.data}: no training segments left after the validation split")
+        train_ds = SegmentDataset(info.root, train_recs, cfg.crop)
+        val_ds = SegmentDataset(val_root, val_recs, None)
+        train_loader, train_sampler = _loader(train_ds, cfg, dist_info, True, gen)
+        val_loader, _ = _loader(val_ds, cfg, dist_info, False, gen)
 
     net = build_model(cfg.model).to(dist_info.device)
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -290,20 +415,27 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
             if train_sampler is not None:
                 train_sampler.set_epoch(epoch)
             for batch in train_loader:
-                terms = rollout_loss(model, batch, cfg, info, dist_info.device)
                 optimizer.zero_grad(set_to_none=True)
-                terms.total.backward()
+                if streams:   # the rollout accumulates each truncated chunk's gradient
+                    terms = stream_loss(net, batch, cfg, info, dist_info.device, True)
+                    n = len(batch)
+                else:
+                    terms = rollout_loss(model, batch, cfg, info, dist_info.device)
+                    terms.total.backward()
+                    n = batch["grids"].shape[0]
                 if cfg.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
                 optimizer.step()
                 step += 1
-                window_n += batch["grids"].shape[0] * dist_info.world
-                total_samples += batch["grids"].shape[0] * dist_info.world
+                window_n += n * dist_info.world
+                total_samples += n * dist_info.world
                 val_loss = math.nan
                 done = step >= cfg.steps
                 if step % cfg.val_every == 0 or done:
                     val_start = time.perf_counter()
-                    val_loss = validate(net, val_loader, cfg, info, dist_info) if len(val_ds) else math.nan
+                    val_loss = math.nan if not len(val_ds) else (
+                        validate_streams(net, val_loader, cfg, info, dist_info.device) if streams
+                        else validate(net, val_loader, cfg, info, dist_info))
                     checkpoint(val_loss)
                     # Throughput counts training only.
                     window_t += time.perf_counter() - val_start
@@ -372,6 +504,10 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=int, help="DataLoader worker processes")
     t.add_argument("--detach-feedback", action="store_true", default=None,
                    help="cut the gradient at the fed-back grid")
+    st = p.add_argument_group("streams (the rolling formulation)")
+    st.add_argument("--tbptt", type=int, help="scans between truncations of backpropagation")
+    st.add_argument("--branch-every", type=int, help="scans between prediction-phase branches")
+    st.add_argument("--drop-prob", type=float, help="chance per scan of dropping 1-3 scans")
     return p
 
 
@@ -394,7 +530,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             loss[key] = getattr(args, key)
     for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",
                 "val_fraction", "val_every", "log_every", "seed", "threads", "workers",
-                "detach_feedback"):
+                "detach_feedback", "tbptt", "branch_every", "drop_prob"):
         if getattr(args, key) is not None:
             d[key] = getattr(args, key)
     if args.crop is not None:

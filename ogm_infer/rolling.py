@@ -179,3 +179,56 @@ class FrameSchedule:
     def to_dict(self) -> dict[str, Any]:
         return {"anchors": [a.pose.as_array().tolist() for a in self.anchors],
                 "started": list(self.started)}
+
+
+@dataclass(frozen=True)
+class StreamPlan:
+    """A whole stream's frames, decided in advance from its poses (the dataset builder and the
+    training rollout; the runtime steps the same :class:`FrameSchedule` scan by scan).
+
+    ``frames[j]`` is scan ``j``'s :class:`ScanFrames`; anchor ``m`` started at scan
+    ``started[m]`` and answers from ``switch[m]`` (None: the stream ended before its switch, so
+    nothing it computes is ever used); ``cells[m][j]`` is the lattice cell of scan ``j`` in
+    anchor ``m`` for every scan that anchor needs: its init-phase history (the ``tau_i`` scans up
+    to its trigger), the scans it observes, and ``tau_p`` scans past its last answer (targets)."""
+
+    frames: tuple[ScanFrames, ...]
+    anchors: tuple[Anchor, ...]
+    started: tuple[int, ...]
+    switch: tuple[int | None, ...]
+    cells: tuple[dict[int, Cell], ...]
+    tau_i: int
+
+    def history(self, m: int) -> range:
+        """The scans anchor ``m``'s init-phase runs over (anchor 0 has none: it starts from zero
+        state at the stream's first scan)."""
+        if m == 0:
+            return range(0)
+        return range(max(0, self.started[m] - self.tau_i + 1), self.started[m] + 1)
+
+    def rasters(self) -> list[tuple[int, int]]:
+        """Every ``(anchor, scan)`` grid the stream needs, in order."""
+        return [(m, j) for m, cells in enumerate(self.cells) for j in sorted(cells)]
+
+
+def plan_stream(poses: list[Pose2D], spec: GridSpec, config: RollingConfig, tau_i: int,
+                tau_p: int) -> StreamPlan:
+    """The :class:`StreamPlan` of a stream of consecutive scans at ``poses``, from its start."""
+    schedule = FrameSchedule(spec, config)
+    frames = tuple(schedule.push(p) for p in poses)
+    n, count = len(poses), len(schedule.anchors)
+    switch: list[int | None] = [0] + [None] * (count - 1)
+    for j, f in enumerate(frames):
+        if f.switch:
+            switch[f.answer] = j
+    cells: list[dict[int, Cell]] = []
+    for m, anchor in enumerate(schedule.anchors):
+        if switch[m] is None:
+            cells.append({})
+            continue
+        first = 0 if m == 0 else max(0, schedule.started[m] - tau_i + 1)
+        nxt = next((switch[k] for k in range(m + 1, count) if switch[k] is not None), None)
+        last = n - 1 if nxt is None else min(n - 1, nxt - 1 + tau_p)
+        cells.append({j: anchor.cell_of(poses[j]) for j in range(first, last + 1)})
+    return StreamPlan(frames, tuple(schedule.anchors), tuple(schedule.started), tuple(switch),
+                      tuple(cells), tau_i)

@@ -1,4 +1,5 @@
-"""``ogm-prepare``: turn recorded or simulated drives into a dataset of 20-frame segments.
+"""``ogm-prepare``: turn recorded or simulated drives into a dataset of 20-frame segments
+(``kitti``), or of whole-drive streams in the rolling frame (``streams``).
 
     ogm-prepare kitti --root ROOT [--drive 0013 ...] [--date 2011_09_26] --out DIR
                       [--stride 20] [--workers N] [--rows 256 --cols 256 --resolution 0.2]
@@ -25,7 +26,7 @@ from ..scan_to_grid import PreprocessConfig
 from .segments import SEGMENT_LENGTH, build_dataset
 
 # Further subcommands (the simulator's ``synth``): modules with a ``register(subparsers)``.
-SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli",)
+SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli", "ogm_infer.data.streams")
 
 
 class CommandLineError(InputError):

@@ -1,0 +1,77 @@
+"""The training-side streaming rollout is the runtime's streaming mode: same forecasts (atol
+1e-4) over a turning drive with re-anchors and dropped scans, the same whole-cell shift bit for
+bit, and streams train into a model whose export runs in streaming mode by default."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from tiny_export import SPEC, TINY_ROLLING, tiny_export
+from turning_drive import TurningDrive
+
+from ogm_infer.data.segments import write_segment
+from ogm_infer.data.streams import build_stream, read_stream
+from ogm_infer.export_format import CHECKPOINT
+from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer.rolling import shift_cells
+from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
+from ogm_models.checkpoint import load_checkpoint
+from ogm_models.streaming import StreamSample, droppable, shift, streaming_rollout
+
+FRAMES = 44
+
+
+@pytest.fixture(scope="module")
+def export_dir(tmp_path_factory):
+    return tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return TurningDrive(FRAMES)
+
+
+@pytest.fixture(scope="module")
+def stream(drive, tmp_path_factory):
+    """The drive as a stream file of ogm-prepare streams, written and read back."""
+    path = tmp_path_factory.mktemp("streams") / "turn.npz"
+    write_segment(path, build_stream(drive, GridBuilder(SPEC, PreprocessConfig()), TINY_ROLLING,
+                                     0, FRAMES, 10, 10))
+    return read_stream(path, SPEC, TINY_ROLLING, 10, 10)
+
+
+def test_the_whole_cell_shift_is_the_same_copy_on_both_sides():
+    a = np.random.default_rng(0).normal(size=(2, 3, 16, 12)).astype(np.float32)
+    for rows, cols in [(4, 0), (-8, 4), (0, -12), (20, 1)]:
+        np.testing.assert_array_equal(shift(torch.from_numpy(a), rows, cols).numpy(),
+                                      shift_cells(a, rows, cols))
+
+
+def test_torch_streaming_rollout_gives_the_runtime_forecasts(export_dir, drive, stream, one_torch_thread):
+    drops = {j for j in (11, 13, 14, 15) if droppable(stream.plan, j)}
+    assert drops == {11, 13, 14, 15}, "the straight stretch leaves room for dropped scans"
+    assert len(stream.plan.anchors) >= 4, "the turn should re-anchor several times"
+    runtime = StreamingPredictor.from_export_dir(export_dir,
+                                                 config=StreamConfig(output_frame="rolling"))
+    assert runtime.mode_name == "streaming"
+    got = {}
+    for j in range(FRAMES):
+        if j in drops:
+            continue
+        r = runtime.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])
+        if r.forecast is not None:
+            got[j] = r.forecast
+    model = load_checkpoint(export_dir / CHECKPOINT).model.eval()
+    sample = StreamSample(stream.plan, stream.index, torch.from_numpy(stream.ogm.astype(np.float32)),
+                          torch.from_numpy(stream.visible.astype(np.float32)), frozenset(drops))
+    with torch.no_grad():
+        out = streaming_rollout(model, [sample], TINY_ROLLING.rolling.stride_cells, lambda j: True)
+    want = {br.scan: br for br in out.branches}
+    assert set(want) == set(got) and len(got) == FRAMES - len(drops) - 9   # 9: warming up
+    worst = 0.0
+    for j, f in got.items():
+        br = want[j]
+        assert f.frame_pose == stream.plan.anchors[br.anchor].frame_pose(br.cell)
+        worst = max(worst, float(np.abs(torch.sigmoid(br.logits).numpy() - f.raw_probs).max()))
+    assert worst < 1e-4
