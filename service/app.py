@@ -29,6 +29,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ogm_infer import __version__
+from ogm_infer.errors import ConfigMismatch
 
 from . import codec
 from .catalog import ModelCatalog, UnknownModel, classify
@@ -166,11 +167,15 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         except StreamLimitReached as e:
             raise ApiError(429, str(e), "stream_limit", settings.retry_after_s) from None
         try:
-            predictor = await scheduler.run_blocking(entry.new_predictor, mode)
+            predictor = await scheduler.run_blocking(entry.new_predictor, mode, body.output_frame)
+        except ConfigMismatch as e:   # a mode this model was not trained for
+            registry.release()
+            raise ApiError(409, str(e), "mode_mismatch") from None
         except BaseException:
             registry.release()
             raise
-        s = registry.add(entry.name, mode, body.frame_id or settings.frame_id, predictor)
+        s = registry.add(entry.name, predictor.mode_name, body.frame_id or settings.frame_id,
+                         predictor)
         metrics.active_streams.set(len(registry))
         return JSONResponse(info(s), status_code=201,
                             headers={"Location": f"/v1/streams/{s.id}"})
@@ -310,6 +315,7 @@ def _encode(s: Stream, scan: codec.Scan, out: Outcome, media: str) -> Response:
     doc: dict[str, Any] = {
         "stream_id": s.id, "status": out.status, "scan_timestamp": scan.timestamp,
         "frames_seen": out.frames_seen, "reset": res.reset, "reset_reason": res.reason,
+        "mode": s.mode, "steps": res.steps, "background_steps": res.background_steps,
         "timing": {"queue_s": out.queue_s, "inference_s": out.inference_s},
     }
     fc = None if out.superseded else res.forecast

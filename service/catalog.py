@@ -42,8 +42,10 @@ class ModelEntry:
         blob = "".join(f"{k}={files[k]};" for k in sorted(files))
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
-    def new_predictor(self, mode: str) -> rt.StreamingPredictor:
-        return self.prototype.new_stream(rt.StreamConfig(mode=mode))
+    def new_predictor(self, mode: str | None, output_frame: str = "ego") -> rt.StreamingPredictor:
+        """A stream in ``mode`` (None: the model's own); ConfigMismatch for a mode the model
+        was not trained for."""
+        return self.prototype.new_stream(rt.StreamConfig(mode=mode, output_frame=output_frame))
 
     def kserve_metadata(self) -> dict[str, Any]:
         m = self.prototype.model.metadata
@@ -62,7 +64,9 @@ class ModelEntry:
             "parameters": {"model_kind": m.model_kind, "features": m.features,
                            "feedback": m.feedback, "tau_i": m.tau_i, "tau_p": m.tau_p,
                            "dt": m.dt, "grid_spec": m.grid_spec.to_dict(),
-                           "preprocess": m.preprocess.to_dict(), "modes": list(rt.MODES),
+                           "preprocess": m.preprocess.to_dict(),
+                           "modes": list(m.formulation.modes),
+                           "formulation": m.formulation.to_dict(),
                            "calibration": None if m.calibration is None else m.calibration.to_dict(),
                            "package_version": m.package_version},
         }

@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "first is the default (OGM_MODEL_DIR, os.pathsep-separated; default: the "
                         "model shipped with ogm_infer)")
     p.add_argument("--mode", dest="default_mode", choices=MODES,
-                   help="default stream mode (default exact)")
+                   help="default stream mode (default: each model's own, from its formulation)")
     p.add_argument("--backend", help="runtime backend (default onnxruntime)")
     p.add_argument("--threads", type=int, help="onnxruntime threads per stream (default 1)")
     p.add_argument("--workers", type=int, help="inference threads (default 2)")

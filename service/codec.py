@@ -210,7 +210,8 @@ def _b64(a: np.ndarray) -> str:
 def forecast_header(fc: Any, frame_id: str) -> dict[str, Any]:
     """What every form of a forecast carries besides its grids."""
     return {"frame": {"frame_id": frame_id, "t0_pose": pose_dict(fc.t0_pose),
-                      "t0_timestamp": float(fc.t0_timestamp)},
+                      "t0_timestamp": float(fc.t0_timestamp), "kind": fc.frame,
+                      "grid_pose": pose_dict(fc.frame_pose)},
             "grid": fc.spec.to_dict(),
             "timestamps": [float(t) for t in fc.timestamps],
             "calibrated": bool(fc.calibrated)}

@@ -8,6 +8,8 @@ from prometheus_client import CONTENT_TYPE_LATEST
 
 # Loopback pushes of a KITTI scan take ~10 ms to ~1 s depending on the model, so buckets span both.
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+# Steps per scan: 1 (observe only), tau_p (streaming, incremental), tau_i + tau_p - 1 (exact).
+STEP_BUCKETS = (0, 1, 5, 10, 12, 15, 19, 25, 40)
 
 
 class ServiceMetrics:
@@ -37,6 +39,10 @@ class ServiceMetrics:
                              ("outcome",), registry=r)
         self.expired = Counter("ogm_streams_expired_total", "Streams closed by the idle TTL",
                                registry=r)
+        self.steps = Histogram(
+            "ogm_steps_per_scan", "Network steps a scan ran on the inference thread (where the "
+            "re-anchor worker ran its own: where=background), by mode", ("mode", "where"),
+            buckets=STEP_BUCKETS, registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

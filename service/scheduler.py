@@ -145,6 +145,9 @@ class InferenceScheduler:
             return
         stream.observed_timestamp = job.scan.timestamp
         stream.frames_seen = res.frames_seen
+        self._metrics.steps.labels(stream.mode, "caller").observe(res.steps)
+        if res.background_steps:
+            self._metrics.steps.labels(stream.mode, "background").observe(res.background_steps)
         if superseded:
             status = "superseded"
             stream.skipped += 1

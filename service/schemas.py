@@ -8,6 +8,12 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from ogm_infer.predictor import MODES, OUTPUT_FRAMES
+
+# Choices from the runtime's own constants.
+ModeName = Literal[tuple(MODES)]            # type: ignore[valid-type]
+OutputFrame = Literal[tuple(OUTPUT_FRAMES)]  # type: ignore[valid-type]
+
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -29,11 +35,16 @@ class Pose(Strict):
 class CreateStream(Strict):
     model: str | None = Field(None, description="Model name (GET /v2/models/{name}); default: "
                               "the service's first model")
-    mode: Literal["exact", "incremental"] | None = Field(
+    mode: ModeName | None = Field(
         None, description="exact: re-run the model over the last tau_I warped grids at every "
-        "scan; incremental: carry the recurrent state from scan to scan (warped)")
+        "scan; incremental: carry the recurrent state from scan to scan (warped); streaming: "
+        "one observed step per scan in a rolling frame (models trained for it); default: the "
+        "service's --mode, else the model's own mode. A mode the model was not trained for: 409")
     frame_id: str | None = Field(None, max_length=128,
                                  description="Name of the sensor frame, for ROS headers")
+    output_frame: OutputFrame = Field("ego", description="streaming mode: ego (grids in the "
+                                      "sensor frame at t0) or rolling (in the rolling frame, "
+                                      "the odometry-frame convention of ROS local costmaps)")
 
 
 class StreamInfo(BaseModel):
@@ -68,9 +79,15 @@ class BinaryScanHeader(Strict):
 
 
 class Frame(BaseModel):
-    frame_id: str = Field(description="The sensor frame at t0: every grid is expressed in it")
+    frame_id: str = Field(description="The sensor frame at t0: every grid is expressed in it "
+                          "(kind ego)")
     t0_pose: Pose = Field(description="Pose of that frame in the world frame")
     t0_timestamp: float = Field(description="Time of the newest observed scan")
+    kind: OutputFrame = Field(description="ego: grids in the sensor frame at t0; rolling "
+                              "(streaming streams opened with output_frame rolling): grids in the "
+                              "stream's rolling frame, fixed axes, whose pose is grid_pose")
+    grid_pose: Pose = Field(description="Pose in the world frame of the frame the grids are laid "
+                            "out in (the GridSpec as in a sensor frame); t0_pose for kind ego")
 
 
 class GridGeometry(BaseModel):
@@ -128,6 +145,10 @@ class PushResponse(BaseModel):
     frames_seen: int
     reset: bool = Field(description="The runtime dropped the history before this scan")
     reset_reason: str | None
+    mode: ModeName = Field(description="The stream's mode")
+    steps: int = Field(description="Network steps this scan ran on the inference thread")
+    background_steps: int = Field(description="Steps a re-anchor ran on the worker thread, "
+                                  "reported by the scan that switched to its frame (streaming)")
     timing: Timing
     forecast: ForecastBody | None
 

@@ -44,7 +44,7 @@ class ServiceSettings:
     # Empty: the shipped default export (ogm_infer.model_dir()). The first entry is the default
     # model of POST /v1/streams.
     models: tuple[ModelSource, ...] = ()
-    default_mode: str = "exact"
+    default_mode: str | None = None   # None: each model's native mode (its formulation's)
     backend: str = "onnxruntime"
     # onnxruntime intra-op threads of each stream's predictor.
     threads: int = 1
@@ -72,7 +72,7 @@ class ServiceSettings:
                 raise SettingsError(f"{name} must be positive, got {getattr(self, name)}")
         if not self.stream_ttl_s > 0:
             raise SettingsError(f"stream_ttl_s must be positive, got {self.stream_ttl_s}")
-        if self.default_mode not in MODES:
+        if self.default_mode is not None and self.default_mode not in MODES:
             raise SettingsError(f"default_mode must be one of {MODES}, got {self.default_mode!r}")
         if self.token is not None and not self.token.strip():
             raise SettingsError("token is empty; leave it unset to disable authentication")

@@ -51,7 +51,7 @@ class TurningDrive:
             cx, cy = r * math.sin(c), radius - r * math.cos(c)
             g = rng.uniform(-1.0, 1.0, (60, 2)) * [2.0, 0.9]
             world.append(np.stack([cx + g[:, 0], cy + g[:, 1], rng.uniform(-1.4, -0.3, 60)], 1))
-        gx, gy = np.meshgrid(np.arange(-50, 90, 0.7), np.arange(-40, 70, 0.7))
+        gx, gy = np.meshgrid(np.arange(-50, 90, 1.0), np.arange(-40, 70, 1.0))
         self._ground = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.73)], 1)
         self._static = np.concatenate(world)
 

@@ -1,7 +1,8 @@
 """``ogm-predict``: run a model on a drive, score its forecasts and draw them.
 
     ogm-predict [--drive PATH/<date>_drive_<nnnn>_sync | --kitti-root ROOT --drive 0013 [--date D]]
-                [--model-dir DIR] [--mode exact|incremental] [--out DIR] [--frames N] [--seed S]
+                [--model-dir DIR] [--mode exact|incremental|streaming] [--out DIR] [--frames N]
+                [--seed S]
                 [--images K] [--gif]
 
 Without a drive a short simulated drive is generated first (seeded, into
@@ -70,7 +71,7 @@ class PredictError(InputError):
 class PredictConfig(DictConfig):
     """What one run does, apart from where the drive and the model come from."""
 
-    mode: str = "exact"
+    mode: str | None = None          # None: the model's native mode (its formulation's)
     frames: int | None = None        # replay only the first N scans (simulated: generate N)
     seed: int = 0                    # simulated drive's seed
     sim_frames: int = 60             # length of the simulated demo drive without --frames
@@ -149,6 +150,8 @@ class Replay:
     resets: list[dict[str, Any]] = field(default_factory=list)
     grid_ms: list[float] = field(default_factory=list)      # scans that produced a forecast
     predict_ms: list[float] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)          # network steps of every push
+    background_steps: list[int] = field(default_factory=list)
     pictures: list[ScoredForecast] = field(default_factory=list)
 
 
@@ -179,19 +182,25 @@ def replay(drive: KittiDrive, predictor: StreamingPredictor, num_frames: int,
     def skip(reason: str) -> None:
         out.unscored[reason] = out.unscored.get(reason, 0) + 1
 
+    # Streaming mode rasterises each scan's points into its rolling frame itself (inside push).
+    scans = not predictor.mode.needs_grids
     for j in tqdm(range(num_frames), desc=f"ogm-predict {drive.name}", unit="scan",
                   disable=not progress):
         t = time.perf_counter()
         frame = grids.grids(range(max(0, j - length + 1), j + 1))[-1]
-        grid_ms = 1e3 * (time.perf_counter() - t)
+        points = drive.scan(j) if scans else None
+        grid_ms = 0.0 if scans else 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         try:
-            result = predictor.push_grid(frame, poses[j], float(stamps[j]))
+            result = (predictor.push(points, poses[j], float(stamps[j])) if scans
+                      else predictor.push_grid(frame, poses[j], float(stamps[j])))
         except StreamError as e:
             out.rejected.append({"frame": j, "error": type(e).__name__, "message": str(e)})
             broken.add(j)
         else:
             predict_ms = 1e3 * (time.perf_counter() - t)
+            out.steps.append(result.steps)
+            out.background_steps.append(result.background_steps)
             if result.reset:
                 out.resets.append({"frame": j, "reason": result.reason})
                 broken.add(j)
@@ -273,6 +282,11 @@ def report(run: Replay, drive: KittiDrive, source: str, predictor: StreamingPred
                   "features": md.features, "feedback": md.feedback, "tau_i": md.tau_i,
                   "tau_p": md.tau_p, "dt": md.dt, "grid_spec": md.grid_spec.to_dict()},
         "config": config.to_dict(),
+        "mode": predictor.mode_name,
+        "formulation": md.formulation.to_dict(),
+        "steps_per_scan": {"caller": _stats(run.steps), "max": max(run.steps, default=None),
+                           "background": _stats(run.background_steps),
+                           "background_max": max(run.background_steps, default=None)},
         "forecasts": run.forecasts,
         "scored_forecasts": len(run.scored),
         "step_horizons_s": [round(md.dt * (k + 1), 6) for k in range(md.tau_p)],
@@ -281,7 +295,9 @@ def report(run: Replay, drive: KittiDrive, source: str, predictor: StreamingPred
         "resets": run.resets,
         "latency_ms": {
             "what": "per scan that produced a forecast, on this machine: scan_to_grid is the grid "
-                    "builder, predict the stream's push_grid (warp, features, every step graph)",
+                    "builder, predict the stream's push_grid (warp, features, every step graph); "
+                    "in streaming mode predict is the whole push (rasterising the scan into its "
+                    "rolling frame included) and scan_to_grid 0",
             "threads": config.threads,
             "scan_to_grid": _stats(run.grid_ms), "predict": _stats(run.predict_ms),
             "total": _stats([a + b for a, b in zip(run.grid_ms, run.predict_ms)])},
@@ -306,7 +322,7 @@ def report(run: Replay, drive: KittiDrive, source: str, predictor: StreamingPred
 def summary_line(doc: dict[str, Any], out_dir: Path) -> str:
     lat = doc["latency_ms"]["total"]
     parts = [f"ogm-predict: {doc['drive']['name']} ({doc['drive']['source']}), "
-             f"{doc['model']['kind']}/{doc['model']['features']} {doc['config']['mode']}: "
+             f"{doc['model']['kind']}/{doc['model']['features']} {doc['mode']}: "
              f"{doc['scored_forecasts']} of {doc['forecasts']} forecasts scored"]
 
     def fmt(x: float | None) -> str:
@@ -367,7 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-dir", type=Path, help="export directory (default: the shipped model)")
     defaults = PredictConfig()
     p.add_argument("--mode", choices=tuple(MODES), default=defaults.mode,
-                   help="streaming mode (default %(default)s)")
+                   help="stream mode (default: the model's, from its formulation)")
     p.add_argument("--out", type=Path, default=Path("ogm-predict-out"),
                    help="output folder (default %(default)s)")
     p.add_argument("--frames", type=int, help="replay only the first N scans (simulated drive: "

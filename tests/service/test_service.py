@@ -123,7 +123,8 @@ def assert_same_forecast(doc: dict, fc, frame_id: str = "velodyne") -> None:
     assert np.array_equal(codec.decode_mask(f["no_evidence"]), fc.no_evidence)
     assert f["timestamps"] == [float(t) for t in fc.timestamps]
     assert f["frame"] == {"frame_id": frame_id, "t0_pose": codec.pose_dict(fc.t0_pose),
-                          "t0_timestamp": fc.t0_timestamp}
+                          "t0_timestamp": fc.t0_timestamp, "kind": fc.frame,
+                          "grid_pose": codec.pose_dict(fc.frame_pose)}
     assert f["grid"] == fc.spec.to_dict()
     assert f["calibrated"] is fc.calibrated
 

@@ -1,0 +1,236 @@
+"""Streaming mode and the rolling frame: rasterising into a shifted frame is shifting the grid,
+a step on shifted input and state is the shifted step away from a declared border strip, the
+formulation picks the mode, and the re-anchor, dropped-scan, gap, pose-jump and reset paths."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from tiny_export import SPEC, TINY_ROLLING, tiny_export
+from turning_drive import TurningDrive
+
+from ogm_infer.errors import ConfigMismatch
+from ogm_infer.exported_model import ExportedModel
+from ogm_infer.geometry import Pose2D
+from ogm_infer.predictor import (PoseJump, PushRequest, StreamConfig, StreamingPredictor,
+                                 push_batch)
+from ogm_infer.rolling import cell_shift, make_anchor, shift_cells, shift_state
+from ogm_infer.scan_to_grid import GridBuilder, GridPlacement, PreprocessConfig
+from ogm_infer.step_loop import step
+from ogm_infer.warp import BILINEAR, warp_to_frame
+
+ROLLING = TINY_ROLLING.rolling
+TAU_I, TAU_P = 10, 10
+# One step's reach in grid cells of the tiny Diff.2 (what a zero-padded border can change):
+# encoder 3x3 convolutions at full and half resolution (1 + 2), four 3x3 ConvLSTM layers at
+# quarter resolution (4 x 4), the two transposed convolutions (4 + 2), the classifier's 3x3
+# ConvLSTM (1).
+BORDER = 1 + 2 + 16 + 4 + 2 + 1
+
+
+@pytest.fixture(scope="module")
+def rolling_dir(tmp_path_factory):
+    return tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
+
+
+@pytest.fixture(scope="module")
+def segment_dir(tmp_path_factory):
+    return tiny_export(tmp_path_factory, "diff2", "diff")
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return TurningDrive(44)
+
+
+def _push_all(stream, drive, frames, skip=(), **kw):
+    out = []
+    for j in frames:
+        if j in skip:
+            continue
+        out.append((j, stream.push(drive.scan(j), drive.poses()[j], drive.timestamps[j], **kw)))
+    return out
+
+
+def test_rasterising_into_a_shifted_frame_equals_shifting_the_grid(drive):
+    builder = GridBuilder(SPEC, PreprocessConfig())
+    poses = drive.poses()
+    for j, yaw_off in ((5, 0.0), (30, 4.0), (40, -3.0)):
+        points, sensor = drive.scan(j), poses[j]
+        anchor = make_anchor(Pose2D(sensor.x - 2.0, sensor.y + 1.0, sensor.yaw + math.radians(yaw_off)),
+                             SPEC, ROLLING)
+        own = anchor.cell_of(sensor)
+        here = builder.build(points, anchor.placement(sensor, own, ROLLING.stride_cells))
+        assert here.visible.mean() > 0.05 and here.occupied.any()
+        for step_cells in ((1, 0), (0, 1), (2, -1), (-1, 3)):
+            cell = (own[0] + step_cells[0], own[1] + step_cells[1])
+            there = builder.build(points, anchor.placement(sensor, cell, ROLLING.stride_cells))
+            rows, cols = cell_shift(own, cell, ROLLING.stride_cells)
+            inside = shift_cells(np.ones(SPEC.shape, bool), rows, cols)
+            for name in ("occupied", "visible"):
+                moved = shift_cells(getattr(here, name), rows, cols)
+                assert np.array_equal(moved[inside], getattr(there, name)[inside]), (j, cell, name)
+            # Cells shifted in from outside are exactly the ones the new frame adds.
+            assert not np.array_equal(here.visible, there.visible)
+    # The identity placement is the sensor's own grid.
+    g = builder.build(drive.scan(3), GridPlacement())
+    assert np.array_equal(g.visible, builder(drive.scan(3)).visible)
+
+
+@pytest.mark.parametrize("rows,cols", [(4, 0), (0, -4)])
+def test_a_step_on_shifted_input_and_state_is_the_shifted_step_away_from_the_border(
+        segment_dir, drive, rows, cols):
+    model = ExportedModel.load(segment_dir)
+    builder = GridBuilder(SPEC, PreprocessConfig())
+    state, prev = model.zero_state(1), None
+    for j in range(4):
+        x = builder(drive.scan(j)).input_grid()[None]
+        out = step(model, x, prev, state)
+        state, prev = out.state, x
+    x = builder(drive.scan(4)).input_grid()[None]
+    here = step(model, x, prev, state)
+    there = step(model, shift_cells(x, rows, cols), shift_cells(prev, rows, cols),
+                 shift_state(state, SPEC.shape, rows, cols))
+    unshifted = step(model, shift_cells(x, rows, cols), shift_cells(prev, rows, cols), state)
+    H, W = SPEC.shape
+    inner = np.zeros(SPEC.shape, bool)
+    inner[BORDER + max(rows, 0):H - BORDER + min(rows, 0),
+          BORDER + max(cols, 0):W - BORDER + min(cols, 0)] = True
+    assert inner.sum() >= 64
+    moved = shift_cells(here.prob, rows, cols)
+    np.testing.assert_allclose(moved[0][inner], there.prob[0][inner], atol=1e-5)
+    for k, v in here.state.items():
+        r, c = np.array(v.shape[-2:]) * (rows, cols) // SPEC.shape
+        sub = inner[::H // v.shape[-2], ::W // v.shape[-1]]
+        np.testing.assert_allclose(shift_cells(v, r, c)[0][:, sub], there.state[k][0][:, sub],
+                                   atol=1e-5, err_msg=k)
+    # The strip is where the borders act, and the state must be shifted with the input.
+    assert np.abs(moved - there.prob)[0][~inner].max() > 1e-3
+    assert np.abs(moved - unshifted.prob)[0][inner].max() > 1e-3
+
+
+def test_the_formulation_picks_the_mode_and_refuses_others(segment_dir, rolling_dir):
+    assert StreamingPredictor.from_export_dir(segment_dir).mode_name == "exact"
+    assert StreamingPredictor.from_export_dir(rolling_dir).mode_name == "streaming"
+    assert StreamingPredictor.from_export_dir(rolling_dir, mode="exact").mode_name == "exact"
+    with pytest.raises(ConfigMismatch, match=r"'streaming' needs a model trained in the 'rolling'"
+                                             r".*'segment' formulation"):
+        StreamingPredictor.from_export_dir(segment_dir, mode="streaming")
+    with pytest.raises(ConfigMismatch, match=r"'incremental'.*this model was trained in the "
+                                             r"'rolling' formulation, which runs modes "
+                                             r"\['streaming', 'exact'\]"):
+        StreamingPredictor.from_export_dir(rolling_dir, mode="incremental")
+
+
+def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase(rolling_dir, drive):
+    """Async and in slices give the same forecasts; re-anchors start when the drift passes the
+    threshold and answer ``reanchor_lag`` scans later."""
+    a = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"))
+    b = a.new_stream(StreamConfig(output_frame="rolling", reanchor_async=False))
+    ra, rb = _push_all(a, drive, range(44)), _push_all(b, drive, range(44))
+    schedule = a._carry.schedule
+    assert len(schedule.anchors) >= 4
+    for m in range(1, len(schedule.anchors)):   # each re-anchor started past the threshold ...
+        trigger = schedule.started[m]
+        assert schedule.anchors[m - 1].drift(drive.poses()[trigger]) > ROLLING.reanchor_deg
+        assert schedule.anchors[m - 1].drift(drive.poses()[trigger - 1]) <= ROLLING.reanchor_deg \
+            or trigger - schedule.started[m - 1] <= ROLLING.reanchor_lag
+    switches = [j for j, r in ra if r.background_steps]
+    assert [j - ROLLING.reanchor_lag for j in switches] == list(schedule.started[1:len(switches) + 1])
+    # The worker ran the init-phase over tau_i scans and the catch-up; the caller never did.
+    assert all(r.background_steps == TAU_I + ROLLING.reanchor_lag - 1 for j, r in ra if j in switches)
+    assert max(r.steps for _, r in ra) == TAU_P
+    slices = -(-(TAU_I + ROLLING.reanchor_lag - 1) // (ROLLING.reanchor_lag + 1))
+    assert TAU_P < max(r.steps for _, r in rb) <= TAU_P + slices < TAU_I + TAU_P - 1
+    for (_, x), (_, y) in zip(ra, rb):
+        assert (x.forecast is None) == (y.forecast is None)
+        if x.forecast is not None:
+            np.testing.assert_array_equal(x.forecast.raw_probs, y.forecast.raw_probs)
+            assert x.forecast.frame_pose == y.forecast.frame_pose
+
+
+@pytest.mark.parametrize("periods", [2, 3, 4])
+def test_a_dropped_scan_is_predicted_then_the_late_one_observed(rolling_dir, drive, periods):
+    p = StreamingPredictor.from_export_dir(rolling_dir)
+    on_time = p.new_stream()
+    _push_all(p, drive, range(12))
+    _push_all(on_time, drive, range(12))
+    j = 11 + periods
+    late = p.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])
+    assert not late.reset and late.steps == TAU_P + periods - 1
+    # Pushed as if it were on time, the same scan gives another forecast: the fill steps matter.
+    ts = drive.timestamps[12]
+    r = on_time.push(drive.scan(j), drive.poses()[j], ts)
+    assert r.steps == TAU_P and not np.allclose(r.forecast.raw_probs, late.forecast.raw_probs)
+
+
+def test_a_gap_past_max_gap_s_restarts_the_stream_in_a_new_frame(rolling_dir, drive):
+    p = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(max_gap_s=0.45))
+    _push_all(p, drive, range(12))
+    fresh = p.new_stream()
+    j = 12 + 5   # 0.5 s after the last scan
+    r = p.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])
+    assert r.reset and "max_gap_s" in r.reason and r.frames_seen == 1 and r.steps == 1
+    got = _push_all(p, drive, range(j + 1, j + 10))
+    want = _push_all(fresh, drive, range(j, j + 10))[1:]
+    np.testing.assert_array_equal(got[-1][1].forecast.raw_probs, want[-1][1].forecast.raw_probs)
+
+
+def test_a_pose_jump_is_refused_and_the_stream_goes_on_unchanged(rolling_dir, drive):
+    p = StreamingPredictor.from_export_dir(rolling_dir)
+    ref = p.new_stream()
+    _push_all(p, drive, range(12))
+    _push_all(ref, drive, range(12))
+    pose = drive.poses()[12]
+    with pytest.raises(PoseJump):
+        p.push(drive.scan(12), Pose2D(pose.x + 30.0, pose.y, pose.yaw), drive.timestamps[12])
+    with pytest.raises(PoseJump):
+        p.push(drive.scan(12), Pose2D(pose.x, pose.y, pose.yaw + 1.0), drive.timestamps[12])
+    got, want = _push_all(p, drive, range(12, 16)), _push_all(ref, drive, range(12, 16))
+    for (_, x), (_, y) in zip(got, want):
+        np.testing.assert_array_equal(x.forecast.raw_probs, y.forecast.raw_probs)
+
+
+def test_reset_starts_over_and_observe_only_pushes_skip_the_prediction(rolling_dir, drive):
+    p = StreamingPredictor.from_export_dir(rolling_dir)
+    _push_all(p, drive, range(28))    # into the turn: a re-anchor is running
+    p.reset()
+    fresh = p.new_stream()
+    got, want = _push_all(p, drive, range(28, 40)), _push_all(fresh, drive, range(28, 40))
+    np.testing.assert_array_equal(got[-1][1].forecast.raw_probs, want[-1][1].forecast.raw_probs)
+    lean = p.new_stream()
+    quiet = _push_all(lean, drive, range(28, 39), forecast=False)
+    assert all(r.forecast is None and r.steps == 1 for _, r in quiet)
+    r = lean.push(drive.scan(39), drive.poses()[39], drive.timestamps[39])
+    np.testing.assert_array_equal(r.forecast.raw_probs, got[-1][1].forecast.raw_probs)
+
+
+def test_the_ego_frame_forecast_is_the_rolling_one_warped_once(rolling_dir, drive):
+    ego = StreamingPredictor.from_export_dir(rolling_dir)
+    rolling = ego.new_stream(StreamConfig(output_frame="rolling"))
+    [*_, (_, e)] = _push_all(ego, drive, range(14))
+    [*_, (_, r)] = _push_all(rolling, drive, range(14))
+    fe, fr = e.forecast, r.forecast
+    assert fe.frame == "ego" and fe.frame_pose == fe.t0_pose == drive.poses()[13]
+    assert fr.frame == "rolling" and fr.frame_pose != fr.t0_pose
+    # The sensor is within half a lattice step of its frame's origin.
+    step_m = ROLLING.stride_cells * SPEC.resolution
+    assert 0 < math.hypot(fr.frame_pose.x - fr.t0_pose.x, fr.frame_pose.y - fr.t0_pose.y) <= step_m / 2
+    np.testing.assert_allclose(
+        fe.raw_probs, warp_to_frame(fr.raw_probs, SPEC, fr.frame_pose, fe.t0_pose, BILINEAR), atol=1e-6)
+
+
+def test_push_batch_of_streaming_streams_equals_separate_pushes(rolling_dir, drive):
+    base = StreamingPredictor.from_export_dir(rolling_dir)
+    a, b = base.new_stream(), base.new_stream()
+    solo_a, solo_b = base.new_stream(), base.new_stream()
+    for j in range(26, 36):
+        k = j - 20
+        res = push_batch([PushRequest(a, drive.scan(j), drive.poses()[j], drive.timestamps[j]),
+                          PushRequest(b, drive.scan(k), drive.poses()[k], drive.timestamps[k])])
+        ra = solo_a.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])
+        rb = solo_b.push(drive.scan(k), drive.poses()[k], drive.timestamps[k])
+    np.testing.assert_array_equal(res[0].forecast.raw_probs, ra.forecast.raw_probs)
+    np.testing.assert_array_equal(res[1].forecast.raw_probs, rb.forecast.raw_probs)
