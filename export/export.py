@@ -11,6 +11,7 @@ onnxruntime load with every optimisation before the directory is written.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import shutil
@@ -25,6 +26,7 @@ import torch
 
 from ogm_infer.backends import SessionConfig, session_options
 from ogm_infer.export_format import CHECKPOINT, MANIFEST, GraphSpec, ModelMetadata, sha256_file
+from ogm_infer.formulation import Formulation
 from ogm_models.checkpoint import load_checkpoint
 
 from .metadata import ExportError, build_metadata
@@ -123,6 +125,27 @@ def set_metadata(path: Path, md: ModelMetadata, graph: str) -> None:
     for k, v in md.to_props(graph).items():
         proto.metadata_props.add(key=k, value=v)
     onnx.save(proto, str(path))
+
+
+def relabel_formulation(src: str | Path, out: str | Path, formulation: Formulation) -> Path:
+    """A copy of export ``src`` whose metadata records ``formulation``, the graphs unchanged (a
+    step does not depend on how its state was carried in training). For measurements and tests
+    that run one set of weights under both formulations (e.g. the segment-trained default model
+    in streaming mode, to see what an untrained-for carry does); a model trained in one
+    formulation and labelled with another runs out of its distribution."""
+    src, out = Path(src), Path(out)
+    manifest = json.loads((src / MANIFEST).read_text())
+    md = dataclasses.replace(ModelMetadata.from_dict(manifest["metadata"]), formulation=formulation)
+
+    def fill(tmp: Path) -> None:
+        for name in manifest["files"]:
+            shutil.copyfile(src / name, tmp / name)
+        for g in md.graphs:
+            set_metadata(tmp / g.file, md, g.name)
+
+    provenance = {**manifest.get("provenance", {}), "relabelled_from": str(src),
+                  "formulation_was": manifest["metadata"].get("formulation")}
+    return write_export_dir(out, md, fill, provenance, manifest.get("exporter", {}))
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | None = None,

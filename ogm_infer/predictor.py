@@ -608,6 +608,18 @@ class StreamingPredictor:
         """The mode this stream runs (the model's native one when none was asked for)."""
         return self.mode.name
 
+    def carried_state(self) -> dict[str, np.ndarray] | None:
+        """A copy of the recurrent state the stream carries to its next scan (incremental and
+        streaming modes; None for exact mode, or before the first scan): for monitoring, e.g.
+        that state norms stay bounded over a long drive."""
+        with self._lock:
+            c = self._carry
+            if isinstance(c, _RollingCarry):
+                return {k: v.copy() for k, v in c.track.state.items()}
+            if isinstance(c, _Carry):
+                return {k: v.copy() for k, v in c.state.items()}
+            return None
+
     @property
     def frames_seen(self) -> int:
         return self._frames_seen

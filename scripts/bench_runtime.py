@@ -1,6 +1,10 @@
 """Runtime benchmark: per-step latency (PyTorch eager vs onnxruntime, same threads), per-scan
-latency of both state modes on real KITTI scans (grid building and features included), and
-peak RSS per stream. Prints figures; not a test.
+latency of the stream modes (exact, incremental, streaming) on real KITTI scans (grid building
+and features included), steps per scan, and peak RSS per stream. Prints figures; not a test.
+
+Streaming runs a copy of each export relabelled with the rolling formulation (latency does not
+depend on the weights), along the drive with ``--turn`` degrees per scan added to its headings,
+so that it re-anchors as on a turning drive (the real sample itself hardly turns).
 
     python scripts/bench_runtime.py [--sizes paper,reduced,default] [--threads 2] [--scans 30]
 
@@ -90,24 +94,52 @@ def step_latency(export_dir: Path, threads: int, reps: int) -> dict[str, tuple[f
     return out
 
 
+MODES = ("exact", "incremental", "streaming")
+
+
+def mode_dir(export_dir: Path, mode: str, tmp: Path) -> Path:
+    """``export_dir``, or a copy relabelled with the formulation that runs ``mode``."""
+    from ogm_infer.formulation import MODES_OF, Formulation
+    md = ExportedModel.load(export_dir, session=SessionConfig(warmup=False)).metadata
+    if mode in md.formulation.modes:
+        return export_dir
+    from ogm_export.export import relabel_formulation
+    kind = next(k for k, modes in MODES_OF.items() if mode in modes)
+    out = tmp / f"{export_dir.name}_{kind}"
+    if not (out / MANIFEST).is_file():
+        relabel_formulation(export_dir, out, Formulation.make_rolling() if kind == "rolling"
+                            else Formulation())
+    return out
+
+
+def _poses(drive: KittiDrive, turn_deg: float) -> list:
+    from ogm_infer.geometry import Pose2D
+    return [Pose2D(p.x, p.y, p.yaw + np.radians(turn_deg) * i) for i, p in enumerate(drive.poses())]
+
+
 def scan_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int,
-                 scans: int) -> tuple[list[float], list[float]]:
+                 scans: int, turn_deg: float = 0.0
+                 ) -> tuple[list[float], list[float], list[int], list[int]]:
     """Wall-clock and process CPU ms per push of a real scan once the stream is warm (forecast
-    every scan). CPU time is what other processes on a shared machine cannot inflate."""
+    every scan), and the steps every push ran (on the caller's thread, on the re-anchor worker).
+    CPU time is what other processes on a shared machine cannot inflate; it counts the worker's
+    time too (this process)."""
     p = StreamingPredictor.from_export_dir(str(export_dir), threads=threads,
                                            config=StreamConfig(mode=mode))
-    poses, ts = drive.poses(), drive.timestamps
+    poses, ts = _poses(drive, turn_deg), drive.timestamps
     tau_i = p.model.metadata.tau_i
     n = min(drive.num_frames, tau_i + scans)
     data = [drive.scan(i) for i in range(n)]
-    wall, cpu = [], []
+    wall, cpu, steps, background = [], [], [], []
     for i in tqdm(range(n), desc=f"{mode} scans", leave=False):
         t, c = time.perf_counter(), time.process_time()
         r = p.push(data[i], poses[i], ts[i])
         if r.forecast is not None:
             wall.append((time.perf_counter() - t) * 1e3)
             cpu.append((time.process_time() - c) * 1e3)
-    return wall, cpu
+            steps.append(r.steps)
+            background.append(r.background_steps)
+    return wall, cpu, steps, background
 
 
 def batch_latency(export_dir: Path, drive: KittiDrive, mode: str, threads: int, streams: int,
@@ -172,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=20, help="timed steps per backend")
     ap.add_argument("--scans", type=int, default=30, help="timed scans per mode")
     ap.add_argument("--streams", type=int, default=4, help="streams for the RSS-per-stream figure")
+    ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--turn", type=float, default=2.0,
+                    help="degrees per scan added to the headings in streaming mode")
     a = ap.parse_args(argv)
 
     drive = KittiDrive.open(a.kitti_root, "2011_09_26", "0013")
@@ -203,15 +238,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f"per step, batch 1: PyTorch eager {tw:.1f} ms (CPU {tc:.0f}), onnxruntime "
                   f"{ow:.1f} ms (CPU {oc:.0f}); onnxruntime/PyTorch {ow / tw:.2f} wall, "
                   f"{oc / tc:.2f} CPU")
-            for mode in ("exact", "incremental"):
-                wall, cpu = scan_latency(d, drive, mode, a.threads, a.scans)
+            modes = a.modes.split(",")
+            for mode in modes:
+                turn = a.turn if mode == "streaming" else 0.0
+                wall, cpu, steps, bg = scan_latency(mode_dir(d, mode, Path(tmp)), drive, mode,
+                                                    a.threads, a.scans, turn)
                 print(f"per scan, {mode:11s}: {_stats(wall)}; CPU {np.median(cpu):.0f} ms "
-                      f"(all threads)")
-            for mode in ("exact", "incremental"):
-                ms = batch_latency(d, drive, mode, a.threads, a.streams, max(3, a.scans // 3))
+                      f"(all threads); steps mean {np.mean(steps):.1f} max {max(steps)}"
+                      + (f", re-anchors {sum(b > 0 for b in bg)} of up to {max(bg)} background "
+                         f"steps ({turn} deg/scan)" if mode == "streaming" else ""))
+            for mode in modes:
+                ms = batch_latency(mode_dir(d, mode, Path(tmp)), drive, mode, a.threads,
+                                   a.streams, max(3, a.scans // 3))
                 print(f"per scan and stream, {a.streams} streams in push_batch, {mode}: {_stats(ms)}")
-            for mode in ("exact", "incremental"):
-                peak, one, per = rss_mb(d, a.kitti_root, mode, a.streams)
+            for mode in modes:
+                peak, one, per = rss_mb(mode_dir(d, mode, Path(tmp)), a.kitti_root, mode, a.streams)
                 print(f"memory, {mode:11s}: RSS with 1 warm stream {one:.0f} MB, +{per:.1f} MB per "
                       f"further stream, peak {peak:.0f} MB with {a.streams} streams")
     return 0

@@ -1,97 +1,313 @@
-"""Accuracy of the incremental state mode against exact, on the real sample and simulated drives.
+"""Accuracy of the carried-state modes (streaming, incremental) against the same model's exact
+mode, paired on the same scans, on simulated drives and the real sample.
 
-    python scripts/compare_modes.py --model-dir DIR [--kitti-root ROOT] [--sim-seeds 1 2]
-                                    [--reanchor 0 5 2] [--frames 60]
+    python scripts/compare_modes.py --model-dir ROLLING_EXPORT [--model-dir SEGMENT_EXPORT ...]
+        [--sim-root ROOT | --sim-seeds 1 2 ...] [--frames 64] [--kitti-root ROOT]
+        [--reanchor 0 5] [--long-run ROOT_OF_ONE_LONG_DRIVE] [--out DIR]
 
-Every drive is replayed through ``exact`` and through ``incremental`` with each ``--reanchor``
-period (0 = never re-anchor), scored like ``ogm-predict`` (the same ``replay``: forecasts
-against the later observed grids, pooled over the predicted steps). Printed per drive and mode:
-%TP, %TN, S100, NLL and Brier on all visible cells, %TP on dynamic cells, the mean and max
-absolute probability difference to the exact forecast of the same scan, and the median
-latency per scan. Prints figures; not a test.
+Each model runs every mode its formulation allows (``ogm_infer.formulation``): a rolling model
+``streaming`` and ``exact``, a segment model ``exact`` and ``incremental`` (with each
+``--reanchor`` period). Every scan of a drive is pushed into all of a model's streams, so the
+modes see the same scans; each forecast whose future lies in the drive is scored like
+``ogm-predict`` (prediction frames 11..20 against the later observed grids, model input encoding,
+raw output at 0.5). Per mode, pooled over forecasts: %TP, %TN, S100 over the whole grid, the
+dynamic-cell balanced accuracy (TP + TN) / 2, NLL, and the mean and max |p - p_exact| of the
+raw output; and the paired difference to exact with a paired percentile bootstrap over drives
+(1000 resamples of whole drives, both modes' counts pooled per resample). The issue's target:
+every simulated-drive interval within +-1 point.
+
+``--long-run`` drives one long simulated route (600+ scans) in streaming and exact mode and
+reports the streaming-minus-exact gap over the first and the last 100 forecasts (paired, same
+scans, bootstrap over forecasts), the carried state's RMS over time, and plots both
+(``OUT/long_run.png``). Steps per scan (mean and max, with the re-anchors' background steps)
+are printed for every drive and mode. Prints figures and writes ``OUT/compare_modes.json``;
+not a test.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
-from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ogm_infer.evaluation.replay import demo_drive, replay
-from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.evaluation.metrics import summarize
-from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor
-from ogm_infer.data.segments import DriveGrids
+from ogm_infer.data.kitti import KittiDrive, find_drives
+from ogm_infer.data.segments import DriveGrids, build_segment
+from ogm_infer.evaluation.metrics import (FIELDS, REGIONS, MetricsConfig, SegmentCounts,
+                                          bootstrap, evaluate_predictions, measures)
+from ogm_infer.evaluation.replay import demo_drive
+from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]
+MEASURES = ("tp", "tn", "s100", "dyn_bal", "nll")
+_F = {n: i for i, n in enumerate(FIELDS)}
 
 
-def paired_forecasts(drive: KittiDrive, a: StreamingPredictor, b: StreamingPredictor,
-                     frames: int) -> Iterator[tuple[Forecast, Forecast]]:
-    """Both streams fed the same grids (built once, with ``a``'s preprocessing), scan by scan;
-    yields their two forecasts of every scan that gives one."""
-    grids = DriveGrids(drive, a.spec, a.model.preprocess)
-    for j in range(frames):
-        frame = grids.grids(range(j, j + 1))[0]
-        t = float(drive.timestamps[j])
-        fa = a.push_grid(frame, grids.poses[j], t).forecast
-        fb = b.push_grid(frame, grids.poses[j], t).forecast
-        if fa is not None:
-            yield fa, fb
+@dataclass
+class ModeRun:
+    """One mode on one drive: per-forecast counts of the prediction frames, |p - p_exact|,
+    steps per scan, and the carried state's RMS per scan."""
+
+    counts: list[np.ndarray] = field(default_factory=list)        # (R, K) each
+    reliability: list[np.ndarray] = field(default_factory=list)
+    t0s: list[int] = field(default_factory=list)
+    dp_mean: list[float] = field(default_factory=list)
+    dp_max: list[float] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)
+    background: list[int] = field(default_factory=list)
+    state_rms: list[float] = field(default_factory=list)
+
+    def pooled(self, idx: slice | None = None) -> np.ndarray:
+        c = self.counts if idx is None else self.counts[idx]
+        r = self.reliability if idx is None else self.reliability[idx]
+        return np.concatenate([np.sum(c, axis=0).ravel(), np.sum(r, axis=0).ravel()])
 
 
-def prob_difference(drive: KittiDrive, base: StreamingPredictor, cfg: StreamConfig,
-                    frames: int) -> tuple[float, float]:
-    """Mean and max |p_mode - p_exact| of the raw output over every forecast, scan by scan."""
-    d = np.stack([np.abs(a.raw_probs - b.raw_probs) for a, b in paired_forecasts(
-        drive, base.new_stream(StreamConfig()), base.new_stream(cfg), frames)])
-    return float(d.mean()), float(d.max())
+def _measures(pooled: np.ndarray, shape: tuple[int, int], rel_shape: tuple[int, ...]) -> np.ndarray:
+    """(N, D) pooled rows -> (N, len(MEASURES))."""
+    n = int(np.prod(shape))
+    c = pooled[:, :n].reshape(-1, *shape)
+    rel = pooled[:, n:].reshape(-1, *rel_shape)
+    m = measures(c, rel)
+    a, d = REGIONS.index("all"), REGIONS.index("dynamic")
+    return np.stack([m["tp"][:, a], m["tn"][:, a], m["s100"][:, a],
+                     0.5 * (m["tp"][:, d] + m["tn"][:, d]), m["nll"][:, a]], axis=1)
 
 
-def _v(m: dict, region: str, name: str) -> str:
-    x = m["regions"][region]["prediction"][name]["value"]
-    return "  n/a " if x is None else f"{x:6.2f}"
+def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames: int,
+              metrics: MetricsConfig, track_state: bool = False) -> dict[str, ModeRun]:
+    """Push every scan of ``drive`` into each stream (``streams["exact"]`` the reference) and
+    score every forecast whose ``tau_p`` future scans are in the drive."""
+    any_stream = next(iter(streams.values()))
+    md = any_stream.model.metadata
+    tau_i, tau_p = md.tau_i, md.tau_p
+    grids = DriveGrids(drive, any_stream.spec, any_stream.model.preprocess)
+    runs = {name: ModeRun() for name in streams}
+    pending: dict[int, dict[str, np.ndarray]] = {}
+    n = min(frames, drive.num_frames)
+    for j in range(n):
+        frame = grids.grids(range(max(0, j - tau_i - tau_p + 1), j + 1))[-1]
+        points = drive.scan(j)
+        pose, t = grids.poses[j], float(drive.timestamps[j])
+        out = {}
+        for name, s in streams.items():
+            r = s.push(points, pose, t) if not s.mode.needs_grids else s.push_grid(frame, pose, t)
+            runs[name].steps.append(r.steps)
+            runs[name].background.append(r.background_steps)
+            if track_state:
+                st = s.carried_state()
+                runs[name].state_rms.append(float(np.sqrt(np.mean(np.concatenate(
+                    [v.ravel() ** 2 for v in st.values()])))) if st else np.nan)
+            if r.forecast is not None:
+                out[name] = r.forecast.raw_probs
+        if out:
+            if set(out) != set(streams):
+                raise RuntimeError(f"scan {j}: only {sorted(out)} forecast")
+            pending[j] = out
+        i = j - tau_p
+        if i in pending and i - tau_i + 1 >= 0:
+            segment = build_segment(grids, i - tau_i + 1, tau_i + tau_p, tau_i - 1)
+            fc = pending.pop(i)
+            for name, probs in fc.items():
+                c: SegmentCounts = evaluate_predictions(probs, segment, metrics)
+                sel = c.horizon_frames("prediction")
+                runs[name].counts.append(c.counts[sel].sum(axis=0))
+                runs[name].reliability.append(c.reliability[sel].sum(axis=0))
+                runs[name].t0s.append(i)
+                d = np.abs(probs - fc["exact"])
+                runs[name].dp_mean.append(float(d.mean()))
+                runs[name].dp_max.append(float(d.max()))
+    return runs
+
+
+def paired(per_drive: list[tuple[np.ndarray, np.ndarray]], shape, rel_shape,
+           metrics: MetricsConfig) -> list[dict]:
+    """Paired bootstrap over drives of ``measure(mode) - measure(exact)``."""
+    rows = np.stack([np.concatenate([a, b]) for a, b in per_drive])
+    width = rows.shape[1] // 2
+
+    def stat(pooled: np.ndarray) -> np.ndarray:
+        return (_measures(pooled[:, :width], shape, rel_shape)
+                - _measures(pooled[:, width:], shape, rel_shape))
+
+    return [e.to_dict() for e in bootstrap(rows, stat, metrics)]
+
+
+def streams_for(base: StreamingPredictor, reanchor: list[int]) -> dict[str, StreamingPredictor]:
+    modes = base.model.metadata.formulation.modes
+    out = {"exact": base.new_stream(StreamConfig(mode="exact"))}
+    if "streaming" in modes:
+        out["streaming"] = base.new_stream(StreamConfig(mode="streaming"))
+    if "incremental" in modes:
+        for r in reanchor:
+            out["incremental" + (f"/re{r}" if r else "")] = base.new_stream(
+                StreamConfig(mode="incremental", reanchor_every=r))
+    return out
+
+
+def _fmt(e: dict) -> str:
+    if e["value"] is None:
+        return "   n/a"
+    return f"{e['value']:+6.2f} [{e['low']:+6.2f}, {e['high']:+6.2f}]"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model-dir", default=None)
+    ap.add_argument("--model-dir", action="append", required=True,
+                    help="an export directory; repeat for several models")
     ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
-    ap.add_argument("--sim-seeds", type=int, nargs="*", default=[1])
-    ap.add_argument("--frames", type=int, default=60, help="scans per simulated drive")
-    ap.add_argument("--reanchor", type=int, nargs="+", default=[0, 5, 2])
+    ap.add_argument("--sim-root", type=Path, help="simulated drives (ogm-prepare synth) to use")
+    ap.add_argument("--sim-seeds", type=int, nargs="*", default=[],
+                    help="or: demo drives of these seeds (simulated here)")
+    ap.add_argument("--frames", type=int, default=64, help="scans per drive")
+    ap.add_argument("--reanchor", type=int, nargs="+", default=[0, 5])
+    ap.add_argument("--long-run", type=Path, help="root holding one long simulated drive")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=Path("compare_modes_out"))
     a = ap.parse_args(argv)
-
-    base = StreamingPredictor.from_export_dir(a.model_dir)
-    md = base.model.metadata
-    print(f"model {base.model.export_dir}: {md.model_kind}/{md.features} "
-          f"{md.grid_spec.rows}x{md.grid_spec.cols}; prediction sequence, pooled over forecasts")
+    a.out.mkdir(parents=True, exist_ok=True)
+    metrics = MetricsConfig()
+    report: dict = {"models": {}}
     with tempfile.TemporaryDirectory() as tmp:
-        drives = [("kitti 0013", KittiDrive.open(a.kitti_root, "2011_09_26", "0013"))]
-        drives += [(f"sim seed {s}", KittiDrive(demo_drive(Path(tmp), s, a.frames, True)))
-                   for s in a.sim_seeds]
-        modes = [("exact", StreamConfig())] + [
-            (f"incremental/re{r}" if r else "incremental", StreamConfig(mode="incremental",
-                                                                        reanchor_every=r))
-            for r in a.reanchor]
-        print(f"{'drive':12s} {'mode':18s} {'TP':>6s} {'TN':>6s} {'S100':>6s} {'NLL':>6s} "
-              f"{'Brier':>6s} {'dynTP':>6s} {'mean|dp|':>9s} {'max|dp|':>8s} {'ms/scan':>8s}")
-        for name, drive in drives:
-            for mode, cfg in modes:
-                stream = base.new_stream(cfg)
-                run = replay(drive, stream, drive.num_frames, progress=False)
-                m = summarize(run.scored)
-                dmean, dmax = (0.0, 0.0) if mode == "exact" else \
-                    prob_difference(drive, base, cfg, drive.num_frames)
-                ms = np.median(np.add(run.grid_ms, run.predict_ms))
-                print(f"{name:12s} {mode:18s} {_v(m, 'all', 'tp')} {_v(m, 'all', 'tn')} "
-                      f"{_v(m, 'all', 's100')} {_v(m, 'all', 'nll')} {_v(m, 'all', 'brier')} "
-                      f"{_v(m, 'dynamic', 'tp')} {dmean:9.4f} {dmax:8.3f} {ms:8.1f}")
+        sim = find_drives(a.sim_root) if a.sim_root else []
+        sim += [demo_drive(Path(tmp), s, a.frames, False) for s in a.sim_seeds]
+        drives = [(f"sim {p.name.split('_drive_')[-1][:4]}", KittiDrive(p)) for p in sim]
+        kitti = a.kitti_root / "2011_09_26" / "2011_09_26_drive_0013_sync"
+        real = KittiDrive(kitti) if kitti.is_dir() else None
+        for model_dir in a.model_dir:
+            base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
+            md = base.model.metadata
+            names = list(streams_for(base, a.reanchor))
+            print(f"\nmodel {model_dir}: {md.model_kind}/{md.features} {md.grid_spec.rows}x"
+                  f"{md.grid_spec.cols}, formulation {md.formulation.kind}; modes {names}")
+            per_drive: dict[str, list[ModeRun]] = {n: [] for n in names}
+            real_runs = None
+            for label, drive in drives:
+                runs = run_drive(drive, streams_for(base, a.reanchor), a.frames, metrics)
+                for n in names:
+                    per_drive[n].append(runs[n])
+                print(f"  {label}: {len(runs['exact'].t0s)} forecasts scored")
+            if real is not None:
+                real_runs = run_drive(real, streams_for(base, a.reanchor), real.num_frames, metrics)
+            entry = _summarise(names, per_drive, real_runs, metrics)
+            report["models"][str(model_dir)] = entry
+            _print(entry)
+        if a.long_run is not None:
+            report["long_run"] = _long_run(a, metrics)
+    (a.out / "compare_modes.json").write_text(json.dumps(report, indent=1) + "\n")
     return 0
+
+
+def _summarise(names, per_drive, real_runs, metrics) -> dict:
+    first = per_drive["exact"][0] if per_drive["exact"] else real_runs["exact"]
+    shape, rel_shape = first.counts[0].shape, first.reliability[0].shape
+    entry: dict = {"drives": len(per_drive["exact"]), "modes": {}}
+    for n in names:
+        runs = per_drive[n]
+        e: dict = {}
+        if runs:
+            pooled = np.sum([r.pooled() for r in runs], axis=0)[None]
+            e["sim"] = dict(zip(MEASURES, _measures(pooled, shape, rel_shape)[0].tolist()))
+            e["sim"]["dp_mean"] = float(np.mean([np.mean(r.dp_mean) for r in runs]))
+            e["sim"]["dp_max"] = float(np.max([np.max(r.dp_max) for r in runs]))
+            e["sim"]["forecasts"] = int(sum(len(r.t0s) for r in runs))
+            steps = np.concatenate([r.steps for r in runs])
+            bg = np.concatenate([r.background for r in runs])
+            e["steps"] = {"mean": float(steps.mean()), "max": int(steps.max()),
+                          "background_mean": float(bg.mean()), "background_max": int(bg.max()),
+                          "reanchors": int((bg > 0).sum())}
+            if n != "exact":
+                e["paired_vs_exact"] = dict(zip(MEASURES, paired(
+                    [(r.pooled(), x.pooled()) for r, x in zip(runs, per_drive["exact"])],
+                    shape, rel_shape, metrics)))
+        if real_runs is not None:
+            r = real_runs[n]
+            e["real"] = dict(zip(MEASURES, _measures(r.pooled()[None], shape, rel_shape)[0].tolist()))
+            e["real"]["dp_mean"] = float(np.mean(r.dp_mean))
+            e["real"]["dp_max"] = float(np.max(r.dp_max))
+        entry["modes"][n] = e
+    return entry
+
+
+def _print(entry: dict) -> None:
+    print(f"  {'mode':16s} {'data':5s} {'TP':>6s} {'TN':>6s} {'S100':>6s} {'dynBA':>6s} "
+          f"{'NLL':>6s} {'mean|dp|':>9s} {'max|dp|':>8s} {'steps mean/max':>15s} {'bg max':>6s}")
+    for n, e in entry["modes"].items():
+        for data in ("sim", "real"):
+            if data not in e:
+                continue
+            v = e[data]
+            st = e.get("steps", {}) if data == "sim" else {}
+            steps = f"{st['mean']:.1f}/{st['max']}" if st else ""
+            bgm = str(st.get("background_max", "")) if st else ""
+            print(f"  {n:16s} {data:5s} " + " ".join(f"{v[m]:6.2f}" for m in MEASURES)
+                  + f" {v['dp_mean']:9.4f} {v['dp_max']:8.3f} {steps:>15s} {bgm:>6s}")
+        if "paired_vs_exact" in e:
+            p = e["paired_vs_exact"]
+            print(f"  {'':16s} paired {entry['drives']} drives, mode - exact, 95% CI: "
+                  + "; ".join(f"{m} {_fmt(p[m])}" for m in MEASURES))
+
+
+def _long_run(a, metrics: MetricsConfig) -> dict:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    [path] = find_drives(a.long_run)
+    drive = KittiDrive(path)
+    out: dict = {"drive": str(path), "scans": drive.num_frames, "models": {}}
+    for model_dir in a.model_dir:
+        base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
+        if "streaming" not in base.model.metadata.formulation.modes:
+            continue
+        streams = {"exact": base.new_stream(StreamConfig(mode="exact")),
+                   "streaming": base.new_stream(StreamConfig(mode="streaming"))}
+        runs = run_drive(drive, streams, drive.num_frames, metrics, track_state=True)
+        s, x = runs["streaming"], runs["exact"]
+        shape, rel_shape = s.counts[0].shape, s.reliability[0].shape
+        windows = {}
+        for name, idx in (("first_100", slice(0, 100)), ("last_100", slice(-100, None))):
+            per_forecast = [(np.concatenate([cs.ravel(), rs.ravel()]),
+                             np.concatenate([cx.ravel(), rx.ravel()]))
+                            for cs, rs, cx, rx in zip(s.counts[idx], s.reliability[idx],
+                                                      x.counts[idx], x.reliability[idx])]
+            windows[name] = dict(zip(MEASURES, paired(per_forecast, shape, rel_shape, metrics)))
+            windows[name]["dp_mean"] = float(np.mean(s.dp_mean[idx]))
+        rms = np.asarray(s.state_rms)
+        out["models"][str(model_dir)] = {
+            "windows": windows, "state_rms": {"first_100": float(np.nanmean(rms[:100])),
+                                              "last_100": float(np.nanmean(rms[-100:])),
+                                              "max": float(np.nanmax(rms))},
+            "steps": {"mean": float(np.mean(s.steps)), "max": int(np.max(s.steps)),
+                      "background_max": int(np.max(s.background)),
+                      "reanchors": int((np.asarray(s.background) > 0).sum())}}
+        fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+        t0 = np.asarray(s.t0s)
+        ax[0].plot(t0, s.dp_mean, lw=0.8)
+        ax[0].set_ylabel("mean |p - p_exact|")
+        tp = [_measures(np.concatenate([c.ravel(), r.ravel()])[None], shape, rel_shape)[0]
+              for c, r in zip(s.counts, s.reliability)]
+        tpx = [_measures(np.concatenate([c.ravel(), r.ravel()])[None], shape, rel_shape)[0]
+               for c, r in zip(x.counts, x.reliability)]
+        ax[1].plot(t0, [v[0] for v in tp], lw=0.8, label="streaming %TP")
+        ax[1].plot(t0, [v[0] for v in tpx], lw=0.8, label="exact %TP")
+        ax[1].legend()
+        ax[2].plot(np.arange(len(rms)), rms, lw=0.8)
+        ax[2].set_ylabel("carried state RMS")
+        ax[2].set_xlabel("scan")
+        fig.tight_layout()
+        fig.savefig(a.out / "long_run.png", dpi=110)
+        plt.close(fig)
+        w = windows
+        print(f"\nlong run {path.name} ({drive.num_frames} scans), {model_dir}: streaming - exact, "
+              f"first 100: " + "; ".join(f"{m} {_fmt(w['first_100'][m])}" for m in MEASURES)
+              + "\n  last 100: " + "; ".join(f"{m} {_fmt(w['last_100'][m])}" for m in MEASURES)
+              + f"\n  state RMS first/last 100 {out['models'][str(model_dir)]['state_rms']}")
+    return out
 
 
 if __name__ == "__main__":

@@ -58,32 +58,13 @@ def _export(base: str, kind: str, features: str, formulation: str) -> Path:
     root = Path(base) / "tiny_exports"
     root.mkdir(parents=True, exist_ok=True)
     if formulation != "segment":
-        return _relabel(_export(base, kind, features, "segment"), root / f"{kind}_{features}_"
-                        f"{formulation}", TINY_ROLLING)
+        # The graphs of a step do not depend on how the state was carried in training: one ONNX
+        # export (the slow part) serves both formulations' tests.
+        from ogm_export.export import relabel_formulation
+        return relabel_formulation(_export(base, kind, features, "segment"),
+                                   root / f"{kind}_{features}_{formulation}", TINY_ROLLING)
     ckpt = write_checkpoint(root / f"{kind}_{features}.pt", kind, features)
     return export_checkpoint(ckpt, root / f"{kind}_{features}")
-
-
-def _relabel(src: Path, dst: Path, formulation: Formulation) -> Path:
-    """A copy of an export whose metadata records ``formulation``: the graphs of a step do not
-    depend on how the state was carried in training, so one ONNX export (the slow part) serves
-    both formulations' tests."""
-    import dataclasses
-    import json
-    import shutil
-
-    from ogm_export.export import set_metadata
-    from ogm_infer.export_format import MANIFEST, ModelMetadata, sha256_file
-
-    shutil.copytree(src, dst)
-    manifest = json.loads((dst / MANIFEST).read_text())
-    md = dataclasses.replace(ModelMetadata.from_dict(manifest["metadata"]), formulation=formulation)
-    for g in md.graphs:
-        set_metadata(dst / g.file, md, g.name)
-    manifest["metadata"] = md.to_dict()
-    manifest["files"] = {f: sha256_file(dst / f) for f in manifest["files"]}
-    (dst / MANIFEST).write_text(json.dumps(manifest))
-    return dst
 
 
 def tiny_export(tmp_path_factory, kind: str = "diff2", features: str = "diff",
