@@ -64,7 +64,7 @@ from .features import FarnebackParams
 from .formulation import ROLLING, RollingConfig
 from .geometry import GridSpec, Pose2D, to_ros_occupancy, wrap_angle
 from .rolling import Anchor, Cell, FrameSchedule, cell_shift, shift_cells, shift_state
-from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig, validate_scan
+from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig, SensorSetup, validate_scan
 from .step_loop import PredictionPhase, observe, predict, rollout_exact, step
 from .warp import BILINEAR, NEAREST, frames_to_common_frame, warp_to_frame
 
@@ -561,15 +561,17 @@ class StreamingPredictor:
 
     def __init__(self, model: ExportedModel, config: StreamConfig = StreamConfig(),
                  preprocess: PreprocessConfig | None = None, spec: GridSpec | None = None,
-                 farneback: FarnebackParams | None = None, _workers: "_Workers | None" = None
-                 ) -> None:
+                 farneback: FarnebackParams | None = None,
+                 sensor: SensorSetup | None = None, _workers: "_Workers | None" = None) -> None:
         model.check_config(spec, preprocess, farneback)
         formulation = model.metadata.formulation
         mode = config.mode or formulation.default_mode
         formulation.check_mode(mode)
         self.model = model
         self.config = config
-        self._builder = GridBuilder(model.spec, model.preprocess)
+        self.sensor = sensor
+        self.preprocess = model.preprocess_for(sensor)
+        self._builder = GridBuilder(model.spec, self.preprocess)
         self._workers = _workers if _workers is not None else _Workers()
         self.mode: Mode = MODES[mode](config, self)
         self._lock = threading.Lock()
@@ -585,7 +587,9 @@ class StreamingPredictor:
 
         ``checks`` (``preprocess``, ``spec``, ``farneback``) are the caller's own configuration:
         it must match the model's metadata or :class:`~ogm_infer.errors.ConfigMismatch` is
-        raised."""
+        raised. ``sensor`` (a :class:`SensorSetup`: mounting height, field of view) builds the
+        grids for another sensor setup, if the model's sensor limits accept it
+        (:meth:`ExportedModel.preprocess_for`)."""
         session = session or SessionConfig(intra_op_threads=threads)
         config = config or StreamConfig(mode=mode)
         return cls(ExportedModel.load(path, backend=backend, session=session), config, **checks)
@@ -593,7 +597,8 @@ class StreamingPredictor:
     def new_stream(self, config: StreamConfig | None = None) -> "StreamingPredictor":
         """Another stream over the same loaded model (its inference sessions and re-anchor
         worker)."""
-        return StreamingPredictor(self.model, config or self.config, _workers=self._workers)
+        return StreamingPredictor(self.model, config or self.config, sensor=self.sensor,
+                                  _workers=self._workers)
 
     def _reanchor_worker(self) -> ThreadPoolExecutor:
         return self._workers.get()

@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from ogm_infer import predictor as rt
+from ogm_infer.backends import SessionConfig
 from ogm_infer.exported_model import resolve_export_dir
 
-from .codec import Scan
+from .scheduler import Step
 from .settings import ModelSource, ServiceSettings
 
 DEFAULT_NAME = "default"
@@ -49,6 +50,7 @@ class ModelEntry:
 
     def kserve_metadata(self) -> dict[str, Any]:
         m = self.prototype.model.metadata
+        backend = self.prototype.model.backend
         H, W = m.grid_spec.shape
         outputs = [{"name": "probs", "datatype": "FP32", "shape": [m.tau_p, H, W]},
                    {"name": "no_evidence", "datatype": "BOOL", "shape": [H, W]},
@@ -56,7 +58,7 @@ class ModelEntry:
         if m.is_diff:
             outputs.append({"name": "compensation", "datatype": "FP32", "shape": [m.tau_p, H, W]})
         return {
-            "name": self.name, "versions": [self.version], "platform": "onnxruntime_onnx",
+            "name": self.name, "versions": [self.version], "platform": f"{backend.name}_onnx",
             "inputs": [{"name": "points", "datatype": "FP32", "shape": [-1, 4]},
                        {"name": "pose", "datatype": "FP64", "shape": [3]},
                        {"name": "timestamp", "datatype": "FP64", "shape": [1]}],
@@ -68,7 +70,10 @@ class ModelEntry:
                            "modes": list(m.formulation.modes),
                            "formulation": m.formulation.to_dict(),
                            "calibration": None if m.calibration is None else m.calibration.to_dict(),
-                           "package_version": m.package_version},
+                           "package_version": m.package_version,
+                           # int8 is the export's (precision), bf16 a run-time choice (backend).
+                           "precision": m.precision, "backend": backend.name,
+                           "backend_precision": backend.precision},
         }
 
 
@@ -77,6 +82,7 @@ class ModelCatalog:
         self._sources = settings.models or (ModelSource(DEFAULT_NAME, ""),)
         self._threads = settings.threads
         self._backend = settings.backend
+        self._precision = settings.precision
         self._entries: dict[str, ModelEntry] = {}
 
     @property
@@ -95,8 +101,9 @@ class ModelCatalog:
         entries = {}
         for src in self._sources:
             path = resolve_export_dir(src.path or None)
-            proto = rt.StreamingPredictor.from_export_dir(str(path), threads=self._threads,
-                                                          backend=self._backend)
+            session = SessionConfig(intra_op_threads=self._threads, precision=self._precision)
+            proto = rt.StreamingPredictor.from_export_dir(str(path), backend=self._backend,
+                                                          session=session)
             entries[src.name] = ModelEntry(src.name, path, proto)
         self._entries = entries
 
@@ -110,17 +117,24 @@ class ModelCatalog:
             raise UnknownModel(name, self.names()) from None
 
     @staticmethod
-    def execute(predictor: rt.StreamingPredictor, scans: list[Scan]) -> list[Any]:
+    def execute(predictor: rt.StreamingPredictor, steps: list[Step]) -> list[Any]:
         """Push a stream's batch in order (see :mod:`ogm_service.scheduler`): per scan its
         PushResult, or the StreamError the runtime raised (which left the stream unchanged).
-        Only the newest scan is forecast; the older ones are observed only."""
+        A restart drops the history first: the scan was admitted as the start of a new clock
+        (``ogm_service.registry.admit_timestamp``), which the old history cannot be mixed with."""
         out: list[Any] = []
-        for i, s in enumerate(scans):
+        for st in steps:
+            if st.restart:
+                predictor.reset()
             try:
-                out.append(predictor.push(s.points, s.pose, s.timestamp,
-                                          forecast=i == len(scans) - 1))
+                res = predictor.push(st.scan.points, st.scan.pose, st.scan.timestamp,
+                                     forecast=st.forecast)
             except rt.StreamError as e:
                 out.append(e)
+                continue
+            if st.restart:
+                res.reset, res.reason = True, st.restart
+            out.append(res)
         return out
 
 

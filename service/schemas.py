@@ -1,50 +1,27 @@
-"""Pydantic models of the JSON bodies: they validate the small requests and document every shape
-in the OpenAPI schema (``/openapi.json``). Push bodies are parsed by :mod:`ogm_service.codec`
-(binary, or JSON too large for per-point validation); their models here are for the schema."""
+"""Pydantic models of the JSON answers, for the OpenAPI schema (``/openapi.json``). Request
+bodies are typed and parsed with limits by :mod:`ogm_service.codec`."""
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
-
-from ogm_infer.predictor import MODES, OUTPUT_FRAMES
-
-# Choices from the runtime's own constants.
-ModeName = Literal[tuple(MODES)]            # type: ignore[valid-type]
-OutputFrame = Literal[tuple(OUTPUT_FRAMES)]  # type: ignore[valid-type]
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+from pydantic import BaseModel, Field
 
 
 class ErrorBody(BaseModel):
     error: str = Field(description="What was wrong, in words")
+    retry_after_s: float | None = Field(
+        None, description="429/503: the server's estimate of when to try again (Retry-After is "
+        "the same, rounded up to whole seconds)")
 
 
-class Pose(Strict):
+class Pose(BaseModel):
     """The sensor's (Velodyne's) pose in a fixed world frame: ``p_world = R(yaw) p_sensor + (x, y)``
     (ogm_infer.geometry)."""
 
     x: float = Field(description="metres")
     y: float = Field(description="metres")
     yaw: float = Field(description="radians, counter-clockwise about +z")
-
-
-class CreateStream(Strict):
-    model: str | None = Field(None, description="Model name (GET /v2/models/{name}); default: "
-                              "the service's first model")
-    mode: ModeName | None = Field(
-        None, description="exact: re-run the model over the last tau_I warped grids at every "
-        "scan; incremental: carry the recurrent state from scan to scan (warped); streaming: "
-        "one observed step per scan in a rolling frame (models trained for it); default: the "
-        "service's --mode, else the model's own mode. A mode the model was not trained for: 409")
-    frame_id: str | None = Field(None, max_length=128,
-                                 description="Name of the sensor frame, for ROS headers")
-    output_frame: OutputFrame = Field("ego", description="streaming mode: ego (grids in the "
-                                      "sensor frame at t0) or rolling (in the rolling frame, "
-                                      "the odometry-frame convention of ROS local costmaps)")
 
 
 class StreamInfo(BaseModel):
@@ -55,27 +32,14 @@ class StreamInfo(BaseModel):
     frames_seen: int = Field(description="Scans observed so far (superseded ones included)")
     scans_superseded: int = Field(description="Scans observed without their own forecast "
                                   "because a newer scan was waiting (latest scan wins)")
-    last_timestamp: float | None = Field(description="A push must have a later timestamp")
+    scans_stale: int = Field(description="Scans observed without a forecast because they waited "
+                             "past their deadline (max_wait_s)")
+    last_timestamp: float | None = Field(description="A push must have a later timestamp (see "
+                                         "the README for the restart rules)")
     pending: int = Field(description="Scans queued or running")
     created_at: float = Field(description="Unix time")
     idle_s: float
     expires_in_s: float = Field(description="Seconds until the idle TTL closes the stream")
-
-
-class JsonScan(Strict):
-    """All-JSON push, for small clients. Binary pushes (application/octet-stream) carry the same
-    header fields with ``num_points`` instead of ``points``, then N x 4 little-endian float32."""
-
-    timestamp: float = Field(description="Seconds, strictly increasing within a stream")
-    pose: Pose
-    points: list[list[float]] = Field(description="N rows of [x, y, z, reflectance] in the "
-                                      "sensor frame (KITTI .bin layout)")
-
-
-class BinaryScanHeader(Strict):
-    timestamp: float
-    pose: Pose
-    num_points: int = Field(ge=0, description="N; exactly N * 16 bytes must follow the header")
 
 
 class Frame(BaseModel):
@@ -83,9 +47,10 @@ class Frame(BaseModel):
                           "(kind ego)")
     t0_pose: Pose = Field(description="Pose of that frame in the world frame")
     t0_timestamp: float = Field(description="Time of the newest observed scan")
-    kind: OutputFrame = Field(description="ego: grids in the sensor frame at t0; rolling "
-                              "(streaming streams opened with output_frame rolling): grids in the "
-                              "stream's rolling frame, fixed axes, whose pose is grid_pose")
+    kind: Literal["ego", "rolling"] = Field(
+        description="ego: grids in the sensor frame at t0; rolling (streaming streams opened "
+        "with output_frame rolling): grids in the stream's rolling frame, fixed axes, whose "
+        "pose is grid_pose")
     grid_pose: Pose = Field(description="Pose in the world frame of the frame the grids are laid "
                             "out in (the GridSpec as in a sensor frame); t0_pose for kind ego")
 
@@ -137,15 +102,18 @@ class Timing(BaseModel):
 
 class PushResponse(BaseModel):
     """``status``: forecast; warming_up (observed, history too short, forecast null);
-    superseded (observed, a newer scan of this stream was forecast instead, forecast null)."""
+    superseded (observed, a newer scan of this stream was forecast instead, forecast null);
+    stale (observed, not forecast: it waited for inference longer than its max_wait_s; do not
+    resend it)."""
 
     stream_id: str
-    status: Literal["forecast", "warming_up", "superseded"]
+    status: Literal["forecast", "warming_up", "superseded", "stale"]
     scan_timestamp: float
     frames_seen: int
-    reset: bool = Field(description="The runtime dropped the history before this scan")
+    reset: bool = Field(description="The stream's history was dropped before this scan (a gap "
+                        "over max_gap_s, a clock restart, or the client's reset)")
     reset_reason: str | None
-    mode: ModeName = Field(description="The stream's mode")
+    mode: str = Field(description="The stream's mode (exact | incremental | streaming)")
     steps: int = Field(description="Network steps this scan ran on the inference thread")
     background_steps: int = Field(description="Steps a re-anchor ran on the worker thread, "
                                   "reported by the scan that switched to its frame (streaming)")

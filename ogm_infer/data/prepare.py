@@ -19,14 +19,15 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..errors import InputError
+from ..errors import InputError, OGMError
 from ..geometry import GridSpec
 from .kitti import SensorGeometry, find_drives
 from ..scan_to_grid import PreprocessConfig
 from .segments import SEGMENT_LENGTH, build_dataset
 
-# Further subcommands (the simulator's ``synth``): modules with a ``register(subparsers)``.
-SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli", "ogm_infer.data.streams")
+# Further subcommands (the simulator's ``synth``, ``kitti2bag``, ``streams``): modules with a
+# ``register(subparsers)``.
+SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli", "ogm_infer.data.kitti2bag", "ogm_infer.data.streams")
 
 
 class CommandLineError(InputError):
@@ -60,7 +61,7 @@ def grid_from_args(args: argparse.Namespace) -> tuple[GridSpec, PreprocessConfig
     return spec, config
 
 
-def _kitti_drives(root: Path, dates: str | None, drives: list[str] | None) -> list[Path]:
+def select_kitti_drives(root: Path, dates: str | None, drives: list[str] | None) -> list[Path]:
     found = find_drives(root, dates)
     if not drives:
         if not found:
@@ -87,7 +88,7 @@ def _run_kitti(args: argparse.Namespace) -> int:
     spec, config = grid_from_args(args)
     geometry = (SensorGeometry.from_dict(_read_json(args.sensor_geometry, "sensor geometry"))
                 if args.sensor_geometry else None)
-    drives = _kitti_drives(args.root, args.date, args.drive)
+    drives = select_kitti_drives(args.root, args.date, args.drive)
     source = {"kind": "kitti_raw", "root": str(args.root.resolve())}
     if geometry is not None:
         source["sensor_geometry"] = geometry.to_dict()
@@ -135,7 +136,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as e:   # CommandLineError, KittiFormatError, DatasetError, bad configs
+    # CommandLineError, KittiFormatError, DatasetError, bad configs; RosSupportMissing (an ImportError)
+    except (ValueError, OGMError) as e:
         print(f"ogm-prepare: error: {e}", file=sys.stderr)
         return 2
 

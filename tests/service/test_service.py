@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -16,62 +15,16 @@ import httpx
 import numpy as np
 import pytest
 
-from conftest import KITTI_DATE, KITTI_DRIVE, REPO
+from conftest import KITTI_DATE, KITTI_DRIVE
 from ogm_infer.geometry import Pose2D, to_ros_occupancy
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
+from serving import NO_TORCH, Server, raw_request
 from tiny_export import tiny_export
 
 N_SCANS = 14          # tiny export: tau_i = tau_p = 10, so 5 forecasts in exact mode
 MAX_POINTS = 200_000
-# Loaded in the server process before anything else: the service must run without torch.
-NO_TORCH = "import sys; sys.modules['torch'] = None; from ogm_service.cli import main; sys.exit(main())"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """``ogm-serve`` in a subprocess with torch made unimportable."""
-
-    def __init__(self, log: Path, args: list[str], env: dict[str, str] | None = None) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = log
-        full_env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
-        full_env.update(env or {})
-        with open(log, "wb") as f:
-            self.proc = subprocess.Popen([sys.executable, "-c", NO_TORCH, "--port", str(self.port),
-                                          "--log-level", "warning", *args],
-                                         stdout=f, stderr=subprocess.STDOUT, env=full_env, cwd=REPO)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"ogm-serve exited with {self.proc.returncode}:\n{log.read_text()}")
-            try:
-                if httpx.get(self.url + "/v2/health/ready", timeout=1).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise RuntimeError(f"ogm-serve not ready after 60 s:\n{log.read_text()}")
-
-    def client(self, **kw) -> httpx.Client:
-        return httpx.Client(base_url=self.url, timeout=30, **kw)
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-
 
 @pytest.fixture(scope="module")
 def export_dir(tmp_path_factory) -> Path:
@@ -93,7 +46,9 @@ def scans(drive) -> list[tuple[np.ndarray, Pose2D, float]]:
 def server(export_dir, tmp_path_factory):
     s = Server(tmp_path_factory.mktemp("serve") / "server.log",
                ["--model-dir", f"tiny={export_dir}", "--max-points", str(MAX_POINTS),
-                "--max-body-bytes", str(4 * 1024 * 1024), "--max-pending-per-stream", "16"])
+                "--max-body-bytes", str(4 * 1024 * 1024), "--max-pending-per-stream", "16",
+                # Freshness is tested on its own; a loaded CI machine must not make scans stale.
+                "--max-wait-s", "60"])
     yield s
     s.stop()
 
@@ -190,25 +145,6 @@ def test_json_push_and_incremental_mode(server, export_dir, scans):
 
 
 # --- bad input: a clear 4xx, and the stream goes on as if it never came ----------------------------
-def raw_request(port: int, head: str, body: bytes = b"") -> tuple[int, bytes]:
-    """Send bytes as they are (httpx would fix a lying Content-Length); the status and reply."""
-    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
-        s.sendall(head.encode() + body)
-        reply = b""
-        while True:
-            head, sep, rest = reply.partition(b"\r\n\r\n")
-            if sep:
-                length = [int(line.split(b":")[1]) for line in head.split(b"\r\n")
-                          if line.lower().startswith(b"content-length:")]
-                if length and len(rest) >= length[0]:
-                    break
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            reply += chunk
-    return int(reply.split(b" ", 2)[1]), reply
-
-
 def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_dir, scans):
     good = scans[:N_SCANS - 1]
     expected = in_process(export_dir, good)
@@ -235,13 +171,13 @@ def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_di
             (400, "header length not a number", body, {**headers, codec.HEADER_LENGTH: "x"}),
             (400, "binary without header length", body, {"content-type": codec.BINARY}),
             (415, "wrong content type", body, {**headers, "Content-Type": "text/plain"}),
-            (400, "pose with the wrong fields", json.dumps(
+            (422, "pose with the wrong fields", json.dumps(
                 {"timestamp": ts, "pose": [1, 2, 3], "points": [[1, 2, 3, 4]]}).encode(),
              {"content-type": codec.JSON}),
-            (400, "non-finite pose in JSON", json.dumps(
+            (400, "non-finite pose in JSON (Infinity is no JSON)", json.dumps(
                 {"timestamp": ts, "pose": {"x": float("inf"), "y": 0, "yaw": 0},
                  "points": [[1, 2, 3, 4]]}).encode(), {"content-type": codec.JSON}),
-            (400, "points of 3 columns", json.dumps(
+            (422, "points of 3 columns", json.dumps(
                 {"timestamp": ts, "pose": codec.pose_dict(pose), "points": [[1, 2, 3]]}).encode(),
              {"content-type": codec.JSON}),
         ]
@@ -256,7 +192,7 @@ def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_di
         many_body, many_h = codec.encode_binary_scan(np.zeros((MAX_POINTS + 1, 4), np.float32), pose, ts)
         bad(413, "too many points", c.post(url, content=many_body, headers=many_h))
         empty_body, empty_h = codec.encode_binary_scan(np.zeros((0, 4), np.float32), pose, ts)
-        bad(422, "empty scan (the runtime's InvalidScan)", c.post(url, content=empty_body, headers=empty_h))
+        bad(422, "empty scan", c.post(url, content=empty_body, headers=empty_h))
         last_ts = good[4][2]
         same = codec.encode_binary_scan(pts, pose, last_ts)
         bad(409, "timestamp equal to the last", c.post(url, content=same[0], headers=same[1]))
@@ -273,7 +209,7 @@ def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_di
         status, reply = raw_request(server.port,
                                     f"POST {url} HTTP/1.1\r\nHost: x\r\nContent-Type: {codec.BINARY}\r\n"
                                     f"{codec.HEADER_LENGTH}: 10\r\nContent-Length: {10 ** 9}\r\n\r\n")
-        assert status == 413 and b"over the limit" in reply and time.perf_counter() - t < 5
+        assert status == 413 and b"over this route's limit" in reply and time.perf_counter() - t < 5
         # ... and without Content-Length (chunked), while streaming, once past the limit.
         def chunks():
             for _ in range(10):
@@ -293,7 +229,7 @@ def test_bad_inputs_are_refused_and_leave_the_stream_unchanged(server, export_di
         assert r.json()["frames_seen"] == len(good)
 
         m = c.get("/metrics").text
-        for reason in ("bad_body", "too_large", "non_monotonic", "PoseJump", "InvalidScan",
+        for reason in ("bad_body", "too_large", "non_monotonic", "PoseJump",
                        "not_acceptable", "unknown_stream"):
             assert f'ogm_rejected_requests_total{{reason="{reason}"}}' in m, reason
 
@@ -376,8 +312,7 @@ def strict_server(export_dir, tmp_path_factory):
     # Settings from the environment (OGM_*) and flags together; flags win.
     s = Server(d / "server.log", ["--max-streams", "2", "--stream-ttl-s", "1.0",
                                    "--token-file", str(d / "token")],
-               env={"OGM_MODEL_DIR": f"tiny={export_dir}", "OGM_MAX_STREAMS": "7",
-                    "OGM_RETRY_AFTER_S": "3"})
+               env={"OGM_MODEL_DIR": f"tiny={export_dir}", "OGM_MAX_STREAMS": "7"})
     yield s
     s.stop()
 
@@ -399,7 +334,9 @@ def test_stream_limit_and_ttl_expiry(strict_server, scans):
     with strict_server.client(headers={"authorization": "Bearer s3cret"}) as c:
         a, b = create(c), create(c)
         r = c.post("/v1/streams", json={})
-        assert r.status_code == 429 and r.headers["retry-after"] == "3" and "limit" in r.json()["error"]
+        # Retry-After: when the first idle stream would expire (TTL 1 s).
+        assert r.status_code == 429 and r.headers["retry-after"] == "1" and "limit" in r.json()["error"]
+        assert 0 < r.json()["retry_after_s"] <= 1.0
         assert c.delete(f"/v1/streams/{b}").status_code == 200
         assert c.delete(f"/v1/streams/{b}").status_code == 404
         b = create(c)
@@ -423,6 +360,10 @@ def test_bad_settings_stop_the_server_with_a_message(tmp_path):
     r = subprocess.run([sys.executable, "-c", NO_TORCH, "--max-streams", "0"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "max_streams must be positive" in r.stderr
+    # A token with a trailing space could never be presented: refused before anything loads.
+    r = subprocess.run([sys.executable, "-c", NO_TORCH], capture_output=True, text=True,
+                       timeout=60, env={**os.environ, "OGM_TOKEN": "s3cret "})
+    assert r.returncode == 2 and "OGM_TOKEN: the token has leading or trailing whitespace" in r.stderr
     r = subprocess.run([sys.executable, "-c", NO_TORCH, "--model-dir", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "manifest.json" in r.stderr
