@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "first is the default (OGM_MODEL_DIR, os.pathsep-separated; default: the "
                         "model shipped with ogm_infer)")
     p.add_argument("--mode", dest="default_mode", choices=MODES,
-                   help="default stream mode (default exact)")
+                   help="default stream mode (default: each model's own, from its formulation)")
     p.add_argument("--backend", help="runtime backend: onnxruntime (default), openvino, or auto "
                                      "(chosen from the CPU's features)")
     p.add_argument("--precision", choices=PRECISIONS,

@@ -18,6 +18,7 @@ import msgspec
 import numpy as np
 
 from ogm_infer.geometry import GridSpec, Pose2D, to_ros_occupancy
+from ogm_infer.predictor import MODES, OUTPUT_FRAMES
 
 HEADER_LENGTH = "Inference-Header-Content-Length"
 
@@ -92,12 +93,20 @@ class JsonScan(_ScanFields, kw_only=True):
     points: list[tuple[float, float, float, float]]
 
 
+# Choices from the runtime's own constants.
+ModeName = Literal[tuple(MODES)]            # type: ignore[valid-type]
+OutputFrame = Literal[tuple(OUTPUT_FRAMES)]  # type: ignore[valid-type]
+
+
 class CreateStream(msgspec.Struct, forbid_unknown_fields=True):
     """Body of ``POST /v1/streams`` (all optional)."""
 
     model: Annotated[str, msgspec.Meta(max_length=128)] | None = None
-    mode: Literal["exact", "incremental"] | None = None
+    # A mode the model was not trained for: 409; none: the service's --mode, else the model's.
+    mode: ModeName | None = None
     frame_id: Annotated[str, msgspec.Meta(max_length=128)] | None = None
+    # Streaming: forecasts in the ego frame at t0, or in the stream's rolling frame.
+    output_frame: OutputFrame = "ego"
 
 
 REQUEST_TYPES = (BinaryScanHeader, JsonScan, CreateStream)
@@ -247,7 +256,8 @@ def _b64(a: np.ndarray) -> str:
 def forecast_header(fc: Any, frame_id: str) -> dict[str, Any]:
     """What every form of a forecast carries besides its grids."""
     return {"frame": {"frame_id": frame_id, "t0_pose": pose_dict(fc.t0_pose),
-                      "t0_timestamp": float(fc.t0_timestamp)},
+                      "t0_timestamp": float(fc.t0_timestamp), "kind": fc.frame,
+                      "grid_pose": pose_dict(fc.frame_pose)},
             "grid": fc.spec.to_dict(),
             "timestamps": [float(t) for t in fc.timestamps],
             "calibrated": bool(fc.calibrated)}

@@ -43,9 +43,16 @@ class StreamInfo(BaseModel):
 
 
 class Frame(BaseModel):
-    frame_id: str = Field(description="The sensor frame at t0: every grid is expressed in it")
+    frame_id: str = Field(description="The sensor frame at t0: every grid is expressed in it "
+                          "(kind ego)")
     t0_pose: Pose = Field(description="Pose of that frame in the world frame")
     t0_timestamp: float = Field(description="Time of the newest observed scan")
+    kind: Literal["ego", "rolling"] = Field(
+        description="ego: grids in the sensor frame at t0; rolling (streaming streams opened "
+        "with output_frame rolling): grids in the stream's rolling frame, fixed axes, whose "
+        "pose is grid_pose")
+    grid_pose: Pose = Field(description="Pose in the world frame of the frame the grids are laid "
+                            "out in (the GridSpec as in a sensor frame); t0_pose for kind ego")
 
 
 class GridGeometry(BaseModel):
@@ -106,6 +113,10 @@ class PushResponse(BaseModel):
     reset: bool = Field(description="The stream's history was dropped before this scan (a gap "
                         "over max_gap_s, a clock restart, or the client's reset)")
     reset_reason: str | None
+    mode: str = Field(description="The stream's mode (exact | incremental | streaming)")
+    steps: int = Field(description="Network steps this scan ran on the inference thread")
+    background_steps: int = Field(description="Steps a re-anchor ran on the worker thread, "
+                                  "reported by the scan that switched to its frame (streaming)")
     timing: Timing
     forecast: ForecastBody | None
 

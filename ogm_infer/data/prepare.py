@@ -1,4 +1,5 @@
-"""``ogm-prepare``: turn recorded or simulated drives into a dataset of 20-frame segments.
+"""``ogm-prepare``: turn recorded or simulated drives into a dataset of 20-frame segments
+(``kitti``), or of whole-drive streams in the rolling frame (``streams``).
 
     ogm-prepare kitti --root ROOT [--drive 0013 ...] [--date 2011_09_26] --out DIR
                       [--stride 20] [--workers N] [--rows 256 --cols 256 --resolution 0.2]
@@ -24,9 +25,9 @@ from .kitti import SensorGeometry, find_drives
 from ..scan_to_grid import PreprocessConfig
 from .segments import SEGMENT_LENGTH, build_dataset
 
-# Further subcommands (the simulator's ``synth``, ``kitti2bag``): modules with a
+# Further subcommands (the simulator's ``synth``, ``kitti2bag``, ``streams``): modules with a
 # ``register(subparsers)``.
-SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli", "ogm_infer.data.kitti2bag")
+SUBCOMMAND_MODULES = ("ogm_infer.data.sim.cli", "ogm_infer.data.kitti2bag", "ogm_infer.data.streams")
 
 
 class CommandLineError(InputError):

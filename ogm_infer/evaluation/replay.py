@@ -2,7 +2,7 @@
 
     ogm-predict [--drive PATH/<date>_drive_<nnnn>_sync | --kitti-root ROOT --drive 0013 [--date D]
                  | --bag BAG [--cloud-topic T --odom-topic T --odom-frame F --sensor-frame F ...]]
-                [--model-dir DIR] [--mode exact|incremental] [--out DIR] [--frames N] [--seed S]
+                [--model-dir DIR] [--mode exact|incremental|streaming] [--out DIR] [--frames N] [--seed S]
                 [--images K] [--gif] [--bag-out BAG_OUT]
                 [--sensor-height M --fov-center-deg D --fov-width-deg D]
 
@@ -86,7 +86,7 @@ class PredictError(InputError):
 class PredictConfig(DictConfig):
     """What one run does, apart from where the drive and the model come from."""
 
-    mode: str = "exact"
+    mode: str | None = None          # None: the model's native mode (its formulation's)
     frames: int | None = None        # replay only the first N scans (simulated: generate N)
     seed: int = 0                    # simulated drive's seed
     sim_frames: int = 60             # length of the simulated demo drive without --frames
@@ -167,6 +167,8 @@ class Replay:
     resets: list[dict[str, Any]] = field(default_factory=list)
     grid_ms: list[float] = field(default_factory=list)      # scans that produced a forecast
     predict_ms: list[float] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)          # network steps of every push
+    background_steps: list[int] = field(default_factory=list)
     pictures: list[ScoredForecast] = field(default_factory=list)
 
 
@@ -199,19 +201,25 @@ def replay(drive: DriveSource, predictor: StreamingPredictor, num_frames: int,
     def skip(reason: str) -> None:
         out.unscored[reason] = out.unscored.get(reason, 0) + 1
 
+    # Streaming mode rasterises each scan's points into its rolling frame itself (inside push).
+    scans = not predictor.mode.needs_grids
     for j in tqdm(range(num_frames), desc=f"ogm-predict {drive.name}", unit="scan",
                   disable=not progress):
         t = time.perf_counter()
         frame = grids.grids(range(max(0, j - length + 1), j + 1))[-1]
-        grid_ms = 1e3 * (time.perf_counter() - t)
+        points = drive.scan(j) if scans else None
+        grid_ms = 0.0 if scans else 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         try:
-            result = predictor.push_grid(frame, poses[j], float(stamps[j]))
+            result = (predictor.push(points, poses[j], float(stamps[j])) if scans
+                      else predictor.push_grid(frame, poses[j], float(stamps[j])))
         except StreamError as e:
             out.rejected.append({"frame": j, "error": type(e).__name__, "message": str(e)})
             broken.add(j)
         else:
             predict_ms = 1e3 * (time.perf_counter() - t)
+            out.steps.append(result.steps)
+            out.background_steps.append(result.background_steps)
             if result.reset:
                 out.resets.append({"frame": j, "reason": result.reason})
                 broken.add(j)
@@ -299,6 +307,11 @@ def report(run: Replay, drive: DriveSource, source: str, predictor: StreamingPre
                     "precision": predictor.model.backend.precision,
                     "cpu": CpuFeatures.detect().to_dict()},
         "config": config.to_dict(),
+        "mode": predictor.mode_name,
+        "formulation": md.formulation.to_dict(),
+        "steps_per_scan": {"caller": _stats(run.steps), "max": max(run.steps, default=None),
+                           "background": _stats(run.background_steps),
+                           "background_max": max(run.background_steps, default=None)},
         "forecasts": run.forecasts,
         "scored_forecasts": len(run.scored),
         "step_horizons_s": [round(md.dt * (k + 1), 6) for k in range(md.tau_p)],
@@ -307,7 +320,9 @@ def report(run: Replay, drive: DriveSource, source: str, predictor: StreamingPre
         "resets": run.resets,
         "latency_ms": {
             "what": "per scan that produced a forecast, on this machine: scan_to_grid is the grid "
-                    "builder, predict the stream's push_grid (warp, features, every step graph)",
+                    "builder, predict the stream's push_grid (warp, features, every step graph); "
+                    "in streaming mode predict is the whole push (rasterising the scan into its "
+                    "rolling frame included) and scan_to_grid 0",
             "threads": config.threads,
             "scan_to_grid": _stats(run.grid_ms), "predict": _stats(run.predict_ms),
             "total": _stats([a + b for a, b in zip(run.grid_ms, run.predict_ms)])},
@@ -332,7 +347,7 @@ def report(run: Replay, drive: DriveSource, source: str, predictor: StreamingPre
 def summary_line(doc: dict[str, Any], out_dir: Path) -> str:
     lat = doc["latency_ms"]["total"]
     parts = [f"ogm-predict: {doc['drive']['name']} ({doc['drive']['source']}), "
-             f"{doc['model']['kind']}/{doc['model']['features']} {doc['config']['mode']}: "
+             f"{doc['model']['kind']}/{doc['model']['features']} {doc['mode']}: "
              f"{doc['scored_forecasts']} of {doc['forecasts']} forecasts scored"]
 
     def fmt(x: float | None) -> str:
@@ -393,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-dir", type=Path, help="export directory (default: the shipped model)")
     defaults = PredictConfig()
     p.add_argument("--mode", choices=tuple(MODES), default=defaults.mode,
-                   help="streaming mode (default %(default)s)")
+                   help="stream mode (default: the model's, from its formulation)")
     p.add_argument("--out", type=Path, default=Path("ogm-predict-out"),
                    help="output folder (default %(default)s)")
     p.add_argument("--frames", type=int, help="replay only the first N scans (simulated drive: "
