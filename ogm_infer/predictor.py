@@ -51,7 +51,7 @@ import math
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar, NamedTuple, Protocol
 
 import numpy as np
@@ -61,7 +61,7 @@ from .config_dict import DictConfig
 from .errors import ConfigError, ConfigMismatch, InputError, InvalidScan, StreamError
 from .exported_model import ExportedModel, StepOutput
 from .features import FarnebackParams
-from .formulation import ROLLING, RollingConfig
+from .formulation import RollingConfig
 from .geometry import GridSpec, Pose2D, to_ros_occupancy, wrap_angle
 from .rolling import Anchor, Cell, FrameSchedule, cell_shift, shift_cells, shift_state
 from .scan_to_grid import GridBuilder, GridFrame, PreprocessConfig, SensorSetup, validate_scan

@@ -46,7 +46,7 @@ from ogm_infer.predictor import state_spec, warp_state
 from ogm_infer.rolling import cell_shift, make_anchor, shift_state
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_infer.step_loop import observe
-from ogm_infer.warp import BILINEAR, frames_to_common_frame, pixel_map
+from ogm_infer.warp import frames_to_common_frame, pixel_map
 
 REPO = Path(__file__).resolve().parents[1]
 
