@@ -90,7 +90,9 @@ def droppable(plan: StreamPlan, j: int) -> bool:
 @dataclass
 class Scored:
     """One output to score: sample ``b``'s logit ``(H, W)`` (and the step's input and
-    compensation, Diff models) against grid ``target`` of that sample shifted by ``shift``."""
+    compensation, Diff models) against grid ``target`` of that sample shifted by ``shift``.
+    ``source``: the grid of the scan the step's input stands for (observed or fed back), and its
+    shift into the step's frame: its visibility is the input's (the optional difference term)."""
 
     b: int
     logit: Tensor
@@ -98,12 +100,14 @@ class Scored:
     compensation: Tensor | None
     target: int
     shift: tuple[int, int]
+    source: tuple[int, tuple[int, int]] | None = None
 
 
 @dataclass
 class Branch:
     """A prediction phase: sample ``b`` at scan ``scan``, ``logits`` ``(tau_p, H, W)`` in the
-    frame of anchor ``anchor``'s cell ``cell``, with the targets it has (None past the end)."""
+    frame of anchor ``anchor``'s cell ``cell``, with the targets it has (None past the end) and,
+    per step, the grid its input stands for (:class:`Scored`'s ``source``)."""
 
     b: int
     scan: int
@@ -113,6 +117,7 @@ class Branch:
     inputs: Tensor
     compensation: Tensor | None
     targets: list[tuple[int, tuple[int, int]] | None]
+    sources: list[tuple[int, tuple[int, int]] | None] = field(default_factory=list)
 
 
 @dataclass
@@ -149,8 +154,9 @@ class _Runner:
     def _features(self, prevs: list[Tensor | None], x: Tensor) -> Tensor | None:
         if not self.cfg.uses_features:
             return None
-        prev_np = [None if p is None else p[0].detach().cpu().numpy() for p in prevs]
-        feats = batch_motion_features(self.cfg.features, prev_np, x.detach().cpu().numpy(),
+        # float() first: bf16 (training under autocast) has no numpy dtype.
+        prev_np = [None if p is None else p[0].detach().float().cpu().numpy() for p in prevs]
+        feats = batch_motion_features(self.cfg.features, prev_np, x.detach().float().cpu().numpy(),
                                       self.farneback)
         return torch.from_numpy(feats).to(x.device, x.dtype)
 
@@ -189,7 +195,7 @@ class _Runner:
         tg = self.target(b, t, j)
         if tg is not None:
             self.chunk.steps.append(Scored(b, t.logit[0], t.prev[0], None if t.comp is None
-                                           else t.comp[0], *tg))
+                                           else t.comp[0], *tg, self.target(b, t, j - 1)))
 
     def observe(self, items: list[tuple[int, _Track, int]]) -> list[_Track]:
         """Observe scan ``j`` in each ``(b, track, j)`` (moved to the scan's cell), batched."""
@@ -229,8 +235,9 @@ class _Runner:
         C = None if comps[0] is None else torch.stack(comps, 1)
         for i, (b, t, j) in enumerate(items):
             targets = [self.target(b, t, j + k) for k in range(1, tau_p + 1)]
+            sources = [self.target(b, t, j + k - 1) for k in range(1, tau_p + 1)]
             self.chunk.branches.append(Branch(b, j, t.anchor, t.cell, L[i], X[i],
-                                              None if C is None else C[i], targets))
+                                              None if C is None else C[i], targets, sources))
 
 
 def _detach(t: _Track) -> _Track:

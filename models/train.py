@@ -58,8 +58,11 @@ from .losses import LossConfig, LossTerms, ogm_loss
 from .nets import OGMNet, build_model
 from .streaming import Chunk, StreamSample, shift, streaming_rollout
 
-LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "lr", "samples_per_s",
-              "val_loss", "elapsed_s")
+LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr", "teacher_forcing",
+              "samples_per_s", "val_loss", "elapsed_s")
+# Autocast dtypes of the training rollout; the loss and validation always run in float32.
+PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -112,6 +115,24 @@ class TrainConfig(DictConfig):
     threads: int | None = None
     workers: int = 0
     detach_feedback: bool = False
+    # Throughput (docs/TRAINING.md, "Throughput"): autocast precision of the rollout, NHWC
+    # tensors for oneDNN's convolutions, torch.compile of the step modules, and the observed
+    # grids' motion features computed by the data loader rather than inside the step
+    # (loader_features None: on for segment datasets; streams compute them in the rollout, where
+    # each step's previous input is the shifted one, so True with a streams dataset is an error).
+    precision: str = "fp32"
+    channels_last: bool = False
+    compile: bool = False
+    loader_features: bool | None = None
+    # Learning-rate schedule: linear warm-up over warmup_steps, then constant or a cosine decay
+    # to min_lr_fraction * lr at the last step.
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    min_lr_fraction: float = 0.0
+    # Scheduled sampling: probability of feeding a fed-back step the observed grid instead,
+    # decaying linearly from teacher_forcing at step 0 to 0 at teacher_forcing_steps.
+    teacher_forcing: float = 0.0
+    teacher_forcing_steps: int = 0
     # Streams datasets (the rolling formulation) only:
     tbptt: int = 10                  # scans between truncations of backpropagation
     branch_every: int = 5            # scans between prediction-phase branches
@@ -133,6 +154,33 @@ class TrainConfig(DictConfig):
         if self.tbptt <= 0 or self.branch_every <= 0 or not 0.0 <= self.drop_prob < 1.0:
             raise ConfigError(f"need tbptt > 0, branch_every > 0, 0 <= drop_prob < 1; got "
                               f"{self.tbptt}, {self.branch_every}, {self.drop_prob}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision {self.precision!r} unknown; expected one of {tuple(PRECISIONS)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"lr_schedule {self.lr_schedule!r} unknown; expected one of {LR_SCHEDULES}")
+        if self.warmup_steps < 0 or not 0.0 <= self.min_lr_fraction <= 1.0:
+            raise ConfigError(f"need warmup_steps >= 0 and min_lr_fraction in [0, 1], got "
+                              f"{self.warmup_steps}, {self.min_lr_fraction}")
+        if not 0.0 <= self.teacher_forcing <= 1.0 or self.teacher_forcing_steps < 0:
+            raise ConfigError(f"need teacher_forcing in [0, 1] and teacher_forcing_steps >= 0, got "
+                              f"{self.teacher_forcing}, {self.teacher_forcing_steps}")
+
+    def learning_rate(self, step: int) -> float:
+        """The learning rate of optimizer step ``step`` (0-based)."""
+        if self.warmup_steps and step < self.warmup_steps:
+            return self.lr * (step + 1) / self.warmup_steps
+        if self.lr_schedule == "constant":
+            return self.lr
+        span = max(1, self.steps - self.warmup_steps)
+        progress = min(1.0, (step - self.warmup_steps) / span)
+        floor = self.min_lr_fraction
+        return self.lr * (floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+    def teacher_forcing_at(self, step: int) -> float:
+        """Scheduled sampling's probability at optimizer step ``step``."""
+        if self.teacher_forcing == 0.0 or step >= self.teacher_forcing_steps:
+            return 0.0
+        return self.teacher_forcing * (1.0 - step / self.teacher_forcing_steps)
 
 # --- distributed ---------------------------------------------------------------------------------
 
@@ -166,15 +214,24 @@ def setup_distributed() -> DistInfo:
 # --- one step / validation -----------------------------------------------------------------------
 
 def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: TrainConfig,
-                 info: DatasetInfo, device: torch.device) -> LossTerms:
+                 info: DatasetInfo, device: torch.device, precision: str = "fp32",
+                 teacher_forcing: float = 0.0, generator: torch.Generator | None = None) -> LossTerms:
     """Roll the model over a batch and score frames 2..T against the observed grids.
-    ``model`` is an :class:`OGMNet` or its DDP wrapper (whose forward is the rollout)."""
+    ``model`` is an :class:`OGMNet` or its DDP wrapper (whose forward is the rollout). The
+    rollout runs under ``precision``'s autocast; the loss is always float32 (MS-SSIM's constants
+    C1 = 1e-4, C2 = 9e-4 are below bf16's resolution near 1)."""
     grids = batch["grids"].to(device)
     visible = batch["visible"].to(device)
-    out = model(grids, cfg.model.tau_i, farneback=info.farneback,
-                detach_feedback=cfg.detach_feedback)
-    return ogm_loss(out.logits, grids[:, 1:], visible[:, 1:], inputs=out.inputs,
-                    compensation=out.compensation, config=cfg.loss)
+    features = batch.get("features")
+    dtype = PRECISIONS[precision]
+    with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        out = model(grids, cfg.model.tau_i, farneback=info.farneback,
+                    detach_feedback=cfg.detach_feedback,
+                    features=None if features is None else features.to(device),
+                    teacher_forcing=teacher_forcing, generator=generator)
+    comp = None if out.compensation is None else out.compensation.float()
+    return ogm_loss(out.logits.float(), grids[:, 1:], visible[:, 1:], inputs=out.inputs.float(),
+                    compensation=comp, config=cfg.loss, input_visible=visible[:, :-1])
 
 
 @torch.no_grad()
@@ -195,61 +252,72 @@ def validate(model: OGMNet, loader: DataLoader, cfg: TrainConfig, info: DatasetI
 
 
 def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]
-                   ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None] | None:
-    """Every output of a chunk that has a target, as ``(1, S, H, W)`` logits, targets,
-    visibility, inputs and compensation (None for non-Diff models)."""
-    logits, targets, visible, inputs, comps = [], [], [], [], []
+                   ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None, Tensor] | None:
+    """Every output of a chunk that has a target, as ``(1, S, H, W)`` float32 logits, targets,
+    visibility, inputs, compensation (None for non-Diff models) and the visibility of each
+    step's input frame (zero where that grid is not in the stream)."""
+    logits, targets, visible, inputs, comps, input_vis = [], [], [], [], [], []
 
-    def add(b: int, logit: Tensor, x: Tensor, comp: Tensor | None, r: int, sh: tuple[int, int]):
+    def add(b: int, logit: Tensor, x: Tensor, comp: Tensor | None, r: int, sh: tuple[int, int],
+            source: tuple[int, tuple[int, int]] | None):
         s = samples[b]
-        logits.append(logit)
+        logits.append(logit.float())
         targets.append(shift(s.ogm[r], *sh))
         visible.append(shift(s.visible[r], *sh))
-        inputs.append(x)
-        comps.append(comp)
+        inputs.append(x.float())
+        comps.append(None if comp is None else comp.float())
+        input_vis.append(torch.zeros_like(s.visible[r]) if source is None
+                         else shift(s.visible[source[0]], *source[1]))
 
     for o in chunk.steps:
-        add(o.b, o.logit, o.inputs, o.compensation, o.target, o.shift)
+        add(o.b, o.logit, o.inputs, o.compensation, o.target, o.shift, o.source)
     for br in chunk.branches:
         for k, tg in enumerate(br.targets):
             if tg is not None:
                 add(br.b, br.logits[k], br.inputs[k],
-                    None if br.compensation is None else br.compensation[k], *tg)
+                    None if br.compensation is None else br.compensation[k], *tg,
+                    br.sources[k] if br.sources else None)
     if not logits:
         return None
     comp = None if comps[0] is None else torch.stack(comps)[None]
     return (torch.stack(logits)[None], torch.stack(targets)[None], torch.stack(visible)[None],
-            torch.stack(inputs)[None], comp)
+            torch.stack(inputs)[None], comp, torch.stack(input_vis)[None])
 
 
 def stream_loss(model: OGMNet, samples: list[StreamSample], cfg: TrainConfig,
-                info: StreamDatasetInfo, device: torch.device, backward: bool) -> LossTerms:
+                info: StreamDatasetInfo, device: torch.device, backward: bool,
+                precision: str = "fp32") -> LossTerms:
     """The paper's cost over a batch of streams (see the module docstring); with ``backward``
     each truncated chunk's share of the gradient is accumulated as the rollout goes. Returns
-    the terms averaged over chunks (detached)."""
+    the terms averaged over chunks (detached). As in :func:`rollout_loss`, the rollout runs
+    under ``precision``'s autocast and each chunk's loss (and its backward) in float32."""
     samples = [StreamSample(s.plan, s.index, s.ogm.to(device), s.visible.to(device), s.drops)
                for s in samples]
     length = samples[0].length
     chunks = math.ceil(length / cfg.tbptt)
     sums: dict[str, float] = {}
 
+    dtype = PRECISIONS[precision]
+
     def on_chunk(chunk: Chunk) -> None:
-        tensors = _chunk_tensors(chunk, samples)
-        if tensors is None:
-            return
-        logits, target, visible, inputs, comp = tensors
-        terms = ogm_loss(logits, target, visible, inputs=inputs if comp is not None else None,
-                         compensation=comp, config=cfg.loss)
-        if backward:
-            (terms.total / chunks).backward()
+        with torch.autocast(device.type, enabled=False):   # the loss and backward in float32
+            tensors = _chunk_tensors(chunk, samples)
+            if tensors is None:
+                return
+            logits, target, visible, inputs, comp, input_visible = tensors
+            terms = ogm_loss(logits, target, visible, inputs=inputs if comp is not None else None,
+                             compensation=comp, config=cfg.loss, input_visible=input_visible)
+            if backward:
+                (terms.total / chunks).backward()
         for k, v in terms.as_floats().items():
             sums[k] = sums.get(k, 0.0) + v / chunks
 
-    streaming_rollout(model, samples, info.formulation.rolling.stride_cells,
-                      lambda j: j % cfg.branch_every == 0, info.farneback, cfg.tbptt, on_chunk)
+    with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        streaming_rollout(model, samples, info.formulation.rolling.stride_cells,
+                          lambda j: j % cfg.branch_every == 0, info.farneback, cfg.tbptt, on_chunk)
     t = {k: torch.tensor(v) for k, v in sums.items()}
     return LossTerms(t.get("loss", torch.tensor(math.nan)), t.get("ce", torch.tensor(math.nan)),
-                     t.get("l2"), t.get("msssim"))
+                     t.get("l2"), t.get("msssim"), t.get("difference"))
 
 
 @torch.no_grad()
@@ -298,8 +366,12 @@ def _loader(ds: SegmentDataset, cfg: TrainConfig, dist_info: DistInfo, shuffle: 
                                      shuffle=shuffle, seed=cfg.seed, drop_last=False)
     else:
         sampler = RandomSampler(ds, generator=generator) if shuffle else None
+    # Persistent workers with a deep prefetch queue: the step never waits for the next batch,
+    # not even at an epoch boundary.
+    extra: dict[str, Any] = ({"persistent_workers": True, "prefetch_factor": 4}
+                             if cfg.workers > 0 else {})
     loader = DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
-                        drop_last=False)
+                        drop_last=False, **extra)
     return loader, sampler if isinstance(sampler, DistributedSampler) else None
 
 
@@ -331,6 +403,15 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
     if streams:
         if dist_info.world > 1:
             raise ConfigError("streams train in one process (the rollout is not under DDP)")
+        # Options of the segment rollout that the streaming rollout does not have: refused, not
+        # ignored.
+        if cfg.loader_features:
+            raise ConfigError(f"{cfg.data} is a streams dataset: loader_features does not apply "
+                              "(the streaming rollout computes each step's motion features from "
+                              "its shifted previous input); leave it unset or false")
+        if cfg.teacher_forcing > 0:
+            raise ConfigError(f"{cfg.data} is a streams dataset: teacher_forcing (scheduled "
+                              "sampling) is implemented for the segment rollout only")
         train_ds, val_ds = _stream_datasets(cfg, info)
         train_recs, val_recs = train_ds.records, val_ds.records
         train_loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True,
@@ -353,8 +434,11 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
             train_recs, val_recs, val_root = info.records, val_info.records, val_info.root
         if not train_recs:
             raise ConfigError(f"{cfg.data}: no training segments left after the validation split")
-        train_ds = SegmentDataset(info.root, train_recs, cfg.crop)
-        val_ds = SegmentDataset(val_root, val_recs, None)
+        loader_features = cfg.model.features if cfg.loader_features is not False else "none"
+        train_ds = SegmentDataset(info.root, train_recs, cfg.crop, loader_features,
+                                  cfg.model.tau_i, info.farneback)
+        val_ds = SegmentDataset(val_root, val_recs, None, loader_features, cfg.model.tau_i,
+                                info.farneback)
         train_loader, train_sampler = _loader(train_ds, cfg, dist_info, True, gen)
         val_loader, _ = _loader(val_ds, cfg, dist_info, False, gen)
 
@@ -371,9 +455,17 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         step = ck.step
         stored_best = ck.metadata.get("best_val_loss")
         best = math.inf if stored_best is None else float(stored_best)
+    if cfg.channels_last:
+        net = net.to(memory_format=torch.channels_last)
+    if cfg.compile:
+        # In place, per step module: the rollout's Python loop and numpy features stay eager,
+        # and the state_dict keeps its names (checkpoints load into an uncompiled model).
+        for m in net.step_modules().values():
+            m.compile(dynamic=False)
     model: torch.nn.Module = net
     if dist_info.world > 1:
         model = DistributedDataParallel(net)
+    tf_gen = torch.Generator().manual_seed(cfg.seed * 1000 + dist_info.rank)
 
     metadata = {**info.preprocessing(), "dataset": str(info.root), "train_config": cfg.to_dict(),
                 "train_segments": len(train_recs), "val_segments": len(val_recs)}
@@ -415,12 +507,17 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
             if train_sampler is not None:
                 train_sampler.set_epoch(epoch)
             for batch in train_loader:
+                lr, forcing = cfg.learning_rate(step), cfg.teacher_forcing_at(step)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
                 optimizer.zero_grad(set_to_none=True)
                 if streams:   # the rollout accumulates each truncated chunk's gradient
-                    terms = stream_loss(net, batch, cfg, info, dist_info.device, True)
+                    terms = stream_loss(net, batch, cfg, info, dist_info.device, True,
+                                        cfg.precision)
                     n = len(batch)
                 else:
-                    terms = rollout_loss(model, batch, cfg, info, dist_info.device)
+                    terms = rollout_loss(model, batch, cfg, info, dist_info.device, cfg.precision,
+                                         forcing, tf_gen)
                     terms.total.backward()
                     n = batch["grids"].shape[0]
                 if cfg.grad_clip > 0:
@@ -444,7 +541,7 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
                     now = time.perf_counter()
                     samples_per_s = window_n / max(now - window_t, 1e-9)
                     window_t, window_n = now, 0
-                    row = {"step": step, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
+                    row = {"step": step, "epoch": epoch, "lr": lr, "teacher_forcing": forcing,
                            "samples_per_s": round(samples_per_s, 3),
                            "val_loss": "" if math.isnan(val_loss) else val_loss,
                            "elapsed_s": round(now - start, 2), **terms.as_floats()}
@@ -467,6 +564,10 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
 
 # --- command line --------------------------------------------------------------------------------
 
+# Defaults shown in --help, read from the dataclass itself (data and out are required there).
+_DEFAULTS = TrainConfig(data="", out="")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ogm-train", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -488,6 +589,9 @@ def _parser() -> argparse.ArgumentParser:
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)
     lo.add_argument("--msssim-scales", type=int, help="1..5; default: as many as the crop allows")
+    lo.add_argument("--difference-weight", type=float,
+                    help="weight of the compensation's balanced difference target (not in the "
+                         "paper; default 0, see ogm_models.losses)")
     t = p.add_argument_group("training")
     t.add_argument("--steps", type=int)
     t.add_argument("--batch-size", type=int, help="per process")
@@ -504,10 +608,33 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=int, help="DataLoader worker processes")
     t.add_argument("--detach-feedback", action="store_true", default=None,
                    help="cut the gradient at the fed-back grid")
+    t.add_argument("--lr-schedule", choices=LR_SCHEDULES,
+                   help=f"default {_DEFAULTS.lr_schedule}")
+    t.add_argument("--warmup-steps", type=int, help=f"linear LR warm-up (default {_DEFAULTS.warmup_steps})")
+    t.add_argument("--min-lr-fraction", type=float,
+                   help=f"cosine floor as a fraction of --lr (default {_DEFAULTS.min_lr_fraction})")
+    t.add_argument("--teacher-forcing", type=float,
+                   help="scheduled sampling: initial probability of feeding a fed-back step the "
+                        f"observed grid (default {_DEFAULTS.teacher_forcing})")
+    t.add_argument("--teacher-forcing-steps", type=int,
+                   help=f"steps over which it decays to 0 (default {_DEFAULTS.teacher_forcing_steps})")
+    f = p.add_argument_group("throughput")
+    f.add_argument("--precision", choices=tuple(PRECISIONS),
+                   help=f"autocast dtype of the rollout (default {_DEFAULTS.precision})")
+    f.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"NHWC convolutions (default {_DEFAULTS.channels_last})")
+    f.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"torch.compile the step modules (default {_DEFAULTS.compile})")
+    f.add_argument("--loader-features", action=argparse.BooleanOptionalAction, default=None,
+                   help="observed grids' motion features computed by the data loader "
+                        "(default: on for segment datasets; not with a streams dataset)")
     st = p.add_argument_group("streams (the rolling formulation)")
-    st.add_argument("--tbptt", type=int, help="scans between truncations of backpropagation")
-    st.add_argument("--branch-every", type=int, help="scans between prediction-phase branches")
-    st.add_argument("--drop-prob", type=float, help="chance per scan of dropping 1-3 scans")
+    st.add_argument("--tbptt", type=int,
+                    help=f"scans between truncations of backpropagation (default {_DEFAULTS.tbptt})")
+    st.add_argument("--branch-every", type=int,
+                    help=f"scans between prediction-phase branches (default {_DEFAULTS.branch_every})")
+    st.add_argument("--drop-prob", type=float,
+                    help=f"chance per scan of dropping 1-3 scans (default {_DEFAULTS.drop_prob})")
     return p
 
 
@@ -525,12 +652,14 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                      ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i")):
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
-    for key in ("l2_weight", "msssim_weight", "msssim_scales"):
+    for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight"):
         if getattr(args, key) is not None:
             loss[key] = getattr(args, key)
     for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",
                 "val_fraction", "val_every", "log_every", "seed", "threads", "workers",
-                "detach_feedback", "tbptt", "branch_every", "drop_prob"):
+                "detach_feedback", "lr_schedule", "warmup_steps", "min_lr_fraction",
+                "teacher_forcing", "teacher_forcing_steps", "precision", "channels_last",
+                "compile", "loader_features", "tbptt", "branch_every", "drop_prob"):
         if getattr(args, key) is not None:
             d[key] = getattr(args, key)
     if args.crop is not None:

@@ -44,18 +44,20 @@ def _files(drive: Path) -> dict[str, bytes]:
 
 @pytest.fixture(scope="module")
 def traffic_drive(tmp_path_factory):
-    """A short drive with traffic (seed 9 shows moving cars whole), written and read back."""
+    """A short drive with traffic, written and read back: on a road of two lanes a way with
+    traffic keeping pace a lane over, so that moving cars are seen whole."""
     out = tmp_path_factory.mktemp("sim")
-    cfg = SimConfig(frames=12, lidar=FAST_LIDAR)
-    truth = simulate_drive(cfg, seed=9, drive=1, out_root=out)
+    cfg = SimConfig(frames=12, lidar=FAST_LIDAR, road=RoadConfig(p_two_lanes=1.0),
+                    traffic=TrafficConfig(alongside=2.0), ego=EgoConfig(p_start_standing=0.0))
+    truth = simulate_drive(cfg, seed=7, drive=1, out_root=out)
     return cfg, truth, KittiDrive(truth.path)
 
 
 def test_same_seed_same_files_other_seed_other_drive(tmp_path, traffic_drive):
     cfg, truth, _ = traffic_drive
-    again = simulate_drive(cfg, seed=9, drive=1, out_root=tmp_path / "a")
+    again = simulate_drive(cfg, seed=7, drive=1, out_root=tmp_path / "a")
     assert _files(again.path) == _files(truth.path)
-    other = simulate_drive(cfg, seed=10, drive=1, out_root=tmp_path / "b")
+    other = simulate_drive(cfg, seed=8, drive=1, out_root=tmp_path / "b")
     a = np.fromfile(truth.path / "velodyne_points/data/0000000000.bin", dtype=np.float32)
     b = np.fromfile(other.path / "velodyne_points/data/0000000000.bin", dtype=np.float32)
     assert a.shape != b.shape or not np.array_equal(a, b)

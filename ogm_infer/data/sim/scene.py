@@ -31,14 +31,14 @@ class SceneConfig(DictConfig):
 
     # urban, residential, open, field. The real sample looks over a field on one side: streets
     # lined on both sides see too few far returns and too few visible cells.
-    frontage_weights: tuple[float, ...] = (0.15, 0.25, 0.2, 0.4)
+    frontage_weights: tuple[float, ...] = (0.15, 0.35, 0.2, 0.3)
     block_min: float = 30.0
     block_max: float = 90.0
     sidewalk_min: float = 2.0
     sidewalk_max: float = 5.0
     pole_spacing_min: float = 18.0
     pole_spacing_max: float = 40.0
-    parked_occupancy: float = 0.3      # share of parking slots holding a car
+    parked_occupancy: float = 0.4      # share of parking slots holding a car
     furniture_spacing: float = 25.0     # mean metres between bins, bollards, signs, benches
     corridor: float = 130.0             # structure farther than this from the ego's track is skipped
     # The ground's small-scale shape (:mod:`ogm_infer.data.sim.surface`); per drive, camber and
@@ -210,7 +210,7 @@ def _frontage(rng, road: Road, side: int, s0: float, s1: float, edge: float, kin
         _row_of_buildings(rng, road, side, s0, s1, edge + house,
                           (7.0, 15.0), (4.0, 9.0), (3.0, 10.0), boxes)
         _trees(rng, road, side, s0, s1, edge + 0.6, (6.0, 14.0), cyls)
-        _shrubbery(rng, road, side, s0, s1, edge + 2.5, edge + house - 1.0, cyls, per_metre=0.6)
+        _shrubbery(rng, road, side, s0, s1, edge + 2.5, edge + house - 1.0, cyls, per_metre=0.8)
     elif kind == "open":
         _trees(rng, road, side, s0, s1, edge + float(rng.uniform(8.0, 20.0)), (6.0, 20.0), cyls)
         if rng.random() < 0.3:
