@@ -412,6 +412,10 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         if cfg.teacher_forcing > 0:
             raise ConfigError(f"{cfg.data} is a streams dataset: teacher_forcing (scheduled "
                               "sampling) is implemented for the segment rollout only")
+        m = info.manifest
+        if (int(m["tau_i"]), int(m["tau_p"])) != (cfg.model.tau_i, cfg.model.tau_p):
+            raise ConfigError(f"{cfg.data}: streams planned for tau_i, tau_p = {m['tau_i']}, "
+                              f"{m['tau_p']}; the model has {cfg.model.tau_i}, {cfg.model.tau_p}")
         train_ds, val_ds = _stream_datasets(cfg, info)
         train_recs, val_recs = train_ds.records, val_ds.records
         train_loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True,

@@ -1,0 +1,102 @@
+"""ogm-train on a streams dataset (the rolling formulation): the TBPTT streaming rollout trains
+with main's throughput and recipe options where they apply (bf16 autocast, channels-last, the
+cosine schedule, the difference term), records the formulation in its checkpoint, and refuses
+the segment-only options (loader features, teacher forcing) with a ConfigError."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+import torch
+from tiny_export import SPEC, TINY_ROLLING
+from turning_drive import TurningDrive
+
+from ogm_infer.data.segments import write_segment
+from ogm_infer.data.streams import KIND, StreamRecord, build_stream, stream_file_name
+from ogm_infer.features import FarnebackParams
+from ogm_infer.formulation import Formulation
+from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
+from ogm_models.checkpoint import load_checkpoint
+from ogm_models.dataset import StreamDataset, open_stream_dataset
+from ogm_models.train import main
+
+# Short streams keep the test cheap (ogm-prepare streams writes 50 or more scans; the reader and
+# the rollout take any length): 10 init-phase scans, then branches, the turn from scan 24.
+LENGTH = 30
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def streams_root(tmp_path_factory):
+    """Two drives' streams in ogm-prepare streams' layout (manifest as build_streams writes)."""
+    root = tmp_path_factory.mktemp("streams_ds")
+    builder = GridBuilder(SPEC, PreprocessConfig())
+    records = []
+    for seed, name in ((0, "a"), (1, "b")):
+        rec = StreamRecord(stream_file_name(name, 0), name, 0)
+        write_segment(root / rec.file, build_stream(TurningDrive(LENGTH, seed), builder,
+                                                    TINY_ROLLING, 0, LENGTH, 10, 10))
+        records.append(rec.to_dict())
+    manifest = {"version": 1, "kind": KIND, "source": {"kind": "test turning drives"},
+                "grid_spec": SPEC.to_dict(), "preprocess": PreprocessConfig().to_dict(),
+                "farneback": FarnebackParams().to_dict(), "formulation": TINY_ROLLING.to_dict(),
+                "tau_i": 10, "tau_p": 10, "stream_length": LENGTH, "streams": records}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+def _args(root, out, steps=2):
+    return ["--data", str(root), "--out", str(out), "--kind", "diff2", "--features", "diff",
+            "--encoder-channels", "4", "8", "--core-channels", "8", "--classifier-channels", "4",
+            "--steps", str(steps), "--batch-size", "1", "--crop", "32", "--val-fraction", "0.5",
+            "--val-every", str(steps), "--log-every", "1", "--threads", "1", "--no-progress",
+            "--tbptt", "10", "--branch-every", "5"]
+
+
+def test_stream_dataset_crops_on_the_stride_lattice(streams_root):
+    info = open_stream_dataset(streams_root)
+    assert info.formulation == TINY_ROLLING and isinstance(info.formulation, Formulation)
+    torch.manual_seed(0)
+    item = StreamDataset(info, info.records, crop=(32, 32), drop_prob=0.5)[0]
+    assert item.ogm.shape[1:] == (32, 32) and item.length == LENGTH
+    assert item.drops, "a drop chance of one half drops some scans on the straight stretch"
+    with pytest.raises(ValueError, match="multiples"):
+        StreamDataset(info, info.records, crop=(30, 32))
+
+
+def test_ogm_train_on_streams_with_bf16_channels_last_cosine_and_the_difference_term(
+        streams_root, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(_args(streams_root, out) + ["--precision", "bf16", "--channels-last",
+                                            "--lr-schedule", "cosine",
+                                            "--difference-weight", "0.5"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["steps"] == 2 and math.isfinite(summary["best_val_loss"])
+    rows = list(csv.DictReader((out / "train_log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2]
+    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-3, 5e-4])   # the cosine, half way
+    for r in rows:
+        assert all(math.isfinite(float(r[k])) for k in ("loss", "ce", "l2", "msssim", "difference"))
+    ck = load_checkpoint(out / "latest.pt")
+    assert Formulation.from_dict(ck.metadata["formulation"]) == TINY_ROLLING
+    cfg = json.loads((out / "train_config.json").read_text())
+    assert cfg["precision"] == "bf16" and cfg["channels_last"] is True
+    assert cfg["loader_features"] is None
+    assert next(ck.model.parameters()).dtype == torch.float32
+
+
+@pytest.mark.parametrize("extra, what", [
+    (["--loader-features"], "loader_features"),
+    (["--teacher-forcing", "0.5", "--teacher-forcing-steps", "4"], "teacher_forcing"),
+    (["--tau-i", "6"], "tau_i"),
+])
+def test_ogm_train_refuses_segment_only_options_on_streams(streams_root, tmp_path, capsys, extra,
+                                                           what):
+    assert main(_args(streams_root, tmp_path / "run") + extra) == 2
+    err = capsys.readouterr().err
+    assert "ogm-train: error" in err and what in err
+    assert not (tmp_path / "run" / "latest.pt").exists()
