@@ -190,14 +190,14 @@ def build_streams(drive_dirs: list[Path], out_dir: str | Path, spec: GridSpec,
 
 def register(subparsers: Any) -> None:
     """``ogm-prepare streams``."""
-    from .prepare import _kitti_drives, add_grid_arguments, grid_from_args, _read_json
+    from .prepare import _read_json, add_grid_arguments, grid_from_args, select_kitti_drives
     from ..formulation import RollingConfig
 
     def run(args: Any) -> int:
         spec, config = grid_from_args(args)
         rolling = (RollingConfig.from_dict(_read_json(args.rolling, "rolling configuration"))
                    if args.rolling else RollingConfig())
-        drives = _kitti_drives(args.root, args.date, args.drive)
+        drives = select_kitti_drives(args.root, args.date, args.drive)
         manifest = build_streams(drives, args.out, spec, config, Formulation(kind="rolling",
                                  rolling=rolling), {"kind": "kitti_raw", "root": str(args.root.resolve())},
                                  args.length, args.stride)

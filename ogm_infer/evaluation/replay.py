@@ -20,7 +20,9 @@ with :func:`ogm_infer.evaluation.metrics.evaluate_predictions`, and so is the pe
 same observed grids. For a Diff model the compensation of each scored forecast's last init-phase
 step (input the observed grid of ``t0``, target the grid observed at ``t0 + 1``) enters the
 compensation measure (:func:`ogm_infer.evaluation.metrics.compensation_counts`, ``compensation``
-in the report). A forecast is not scored when a scan in its window was rejected, the stream
+in the report; in streaming mode that compensation was computed in the rolling frame and warped
+bilinearly into ``t0``'s frame with the forecast, so the measure is approximate there). A
+forecast is not scored when a scan in its window was rejected, the stream
 restarted inside it, or the future scans are not ``dt`` apart (the forecast's own timestamps).
 
 The model's raw output (``Forecast.raw_probs``, the paper's class-balanced decision at 0.5) is
