@@ -54,6 +54,9 @@ from .geometry import GridSpec, Pose2D
 GROUND_METHODS = ("blocks", "flat")
 
 
+# Cell coordinates beyond this are clipped before the integer cast (any grid is far smaller).
+_FAR_CELLS = float(2 ** 30)
+
 @dataclass(frozen=True)
 class PreprocessConfig(DictConfig):
     """Every knob of scan -> grid. Defaults are KITTI's (Velodyne HDL-64E on the roof, camera 2).
@@ -360,13 +363,19 @@ class GridBuilder:
         classification raster's cell ``(i, j) + raster_offset``; the grid is that raster's
         window moved by ``window`` cells from the usual one."""
         cfg, spec = self.config, self.spec
-        r2 = x * x + y * y
+        # Huge finite coordinates (validate_scan lets them through) overflow to inf here and
+        # fall out of range: no warning for them.
+        with np.errstate(over="ignore"):
+            r2 = x * x + y * y
         in_range = (r2 >= cfg.blind_radius ** 2) & (r2 <= cfg.max_range ** 2)
         inv_r = 1.0 / spec.resolution
         # Raster cells as integers first, cropped as integers: a whole-cell offset moves every
-        # point by exactly that many cells, and no rounding can index past the raster.
-        row = np.floor((self._hi_x - gx) * inv_r).astype(np.intp) + raster_offset[0]
-        col = np.floor((self._hi_y - gy) * inv_r).astype(np.intp) + raster_offset[1]
+        # point by exactly that many cells, and no rounding can index past the raster. The
+        # clip keeps the cast defined for far points (they stay outside the crop).
+        row = np.floor(np.clip((self._hi_x - gx) * inv_r, -_FAR_CELLS, _FAR_CELLS)
+                       ).astype(np.intp) + raster_offset[0]
+        col = np.floor(np.clip((self._hi_y - gy) * inv_r, -_FAR_CELLS, _FAR_CELLS)
+                       ).astype(np.intp) + raster_offset[1]
         in_crop = (row >= 0) & (row < self._raster[0]) & (col >= 0) & (col < self._raster[1])
         keep = in_crop & in_range
         beyond = in_range & ~in_crop
