@@ -324,13 +324,19 @@ def test_loader_features_and_teacher_forcing_in_the_rollout():
         rollout(model, grids, features=feats[:, :2])
 
 
-def test_ogm_train_throughput_options_bf16_channels_last_loader(tmp_path, capsys):
+def test_ogm_train_throughput_options_bf16_channels_last_loader(tmp_path):
     root = write_box_dataset(tmp_path / "ds", {"a": 4, "b": 4})
     out = tmp_path / "run"
-    assert main(_cli_args(root, out, 2) + ["--precision", "bf16", "--channels-last", "--workers", "1",
-                                           "--lr-schedule", "cosine", "--teacher-forcing", "0.5",
-                                           "--teacher-forcing-steps", "2"]) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # In a process of its own: the DataLoader worker is forked, and the suite's process has by
+    # now loaded onnxruntime's and OpenVINO's thread pools; forking that process with
+    # persistent workers killed the whole pytest run with SIGSEGV (after tests/export).
+    cmd = [sys.executable, "-m", "ogm_models.train", *_cli_args(root, out, 2),
+           "--precision", "bf16", "--channels-last", "--workers", "1", "--lr-schedule", "cosine",
+           "--teacher-forcing", "0.5", "--teacher-forcing-steps", "2"]
+    proc = subprocess.run(cmd, env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True,
+                          text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["steps"] == 2
     rows = list(csv.DictReader((out / "train_log.csv").open()))
     assert float(rows[0]["teacher_forcing"]) == 0.5 and float(rows[1]["teacher_forcing"]) == 0.25
