@@ -17,7 +17,11 @@ state as the runtime's streaming mode runs it (``ogm_models.streaming``), with t
 backpropagation every ``tbptt`` scans, a prediction-phase branch every ``branch_every`` scans
 and dropped scans (``drop_prob``); the loss is the paper's cost over every step's one-period
 prediction and every branch's ``tau_p`` frames. The checkpoint records the formulation, so the
-export runs in streaming mode by default.
+export runs in streaming mode by default. ``precision`` (autocast of the rollout; each chunk's
+loss and backward in float32), ``channels_last``, ``compile``, the learning-rate schedule and
+the loss options (``difference_weight`` included) apply to streams as to segments;
+``loader_features`` and ``teacher_forcing`` belong to the segment rollout and raise
+ConfigError with a streams dataset, as do DDP and a model tau_i/tau_p other than the streams'.
 
 Distributed: under ``torchrun`` (``WORLD_SIZE > 1``) each process trains on its
 ``DistributedSampler`` shard with DistributedDataParallel (gloo on CPU, nccl on CUDA); the
