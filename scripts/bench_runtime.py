@@ -1,8 +1,14 @@
 """Runtime benchmark: one table from one run. Per size x backend/precision: per-step latency
 (p50/p95 wall, CPU), achieved GFLOP/s (FLOPs counted from the graphs), the ratio to PyTorch
-eager at the same thread count, per-scan latency of both state modes on real KITTI scans (grid
-building, warps, features and every step counted), peak RSS; the roofline of the same backend
-and precision beside it. Prints figures; not a test.
+eager at the same thread count, per-scan latency of the stream modes (exact, incremental,
+streaming) on real KITTI scans (grid building, warps, features and every step counted), peak RSS;
+the roofline of the same backend and precision beside it. Prints figures; not a test.
+
+Streaming runs the same sessions with the metadata relabelled as the rolling formulation
+(latency does not depend on how the weights were trained), along the drive with ``--turn``
+degrees per scan added to its headings, so that it re-anchors as on a turning drive (the real
+sample hardly turns); its note gives the steps per scan (mean, max on the caller's thread, and
+the re-anchors' steps on the worker). Its CPU time includes the worker's.
 
     python scripts/bench_runtime.py [--sizes paper,reduced] [--threads 2] [--scans 10]
         [--configs onnxruntime:fp32,openvino:fp32,openvino:bf16,onnxruntime:int8,openvino:int8]
@@ -31,7 +37,7 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
+from dataclasses import dataclass, field, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -92,6 +98,8 @@ def int8_export(tmp: Path, src: Path, drive_dir: Path, whole_step: bool) -> Path
 class Timing:
     wall: list[float]
     cpu: list[float]
+    steps: list[int] = field(default_factory=list)
+    background: list[int] = field(default_factory=list)
 
     def p(self, q: float) -> float:
         return float(np.percentile(self.wall, q))
@@ -147,7 +155,21 @@ def scan_timings(models: dict[str, ExportedModel], scans: list, poses, ts,
                 assert r.forecast is not None
                 out[k].wall.append((time.perf_counter() - t) * 1e3)
                 out[k].cpu.append((time.process_time() - c) * 1e3)
+                out[k].steps.append(r.steps)
+                out[k].background.append(r.background_steps)
     return out
+
+
+def as_rolling(m: ExportedModel) -> ExportedModel:
+    """The same sessions, labelled with the rolling formulation, to time streaming mode."""
+    from ogm_infer.formulation import Formulation
+    md = replace(m.metadata, formulation=Formulation.make_rolling())
+    return ExportedModel(m.export_dir, md, m.manifest, m.backend)
+
+
+def turned(poses: list, deg_per_scan: float) -> list:
+    from ogm_infer.geometry import Pose2D
+    return [Pose2D(p.x, p.y, p.yaw + np.radians(deg_per_scan) * i) for i, p in enumerate(poses)]
 
 
 def batch_timing(model: ExportedModel, scans: list, poses, ts, mode: str, streams: int) -> Timing:
@@ -253,6 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
     ap.add_argument("--scans", type=int, default=10, help="timed scans per mode")
     ap.add_argument("--no-roofline", action="store_true")
+    ap.add_argument("--turn", type=float, default=2.0,
+                    help="degrees per scan added to the headings in streaming mode")
     ap.add_argument("--streams", type=int, default=0, help="also time N streams in one push_batch "
                     "(the first configuration), per scan and stream")
     a = ap.parse_args(argv)
@@ -300,19 +324,27 @@ def main(argv: list[str] | None = None) -> int:
             ts_ = steps.pop("torch")
             rows.append(f"| {label} | PyTorch eager fp32 | {ts_.p(50):.1f} / {ts_.p(95):.1f} "
                         f"| {ts_.cpu50:.0f} | {step_flops / ts_.p(50) / 1e6:.0f} | 1.00 "
-                        f"| - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
+                        f"| - | - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
             exact = scan_timings(models, scans, poses, ts, "exact")
             incr = scan_timings(models, scans, poses, ts, "incremental")
+            strm = scan_timings({k: as_rolling(m) for k, m in models.items()}, scans,
+                                turned(poses, a.turn), ts, "streaming")
             for cfg, m in models.items():
                 backend, precision = cfg.split(":")
                 d, run_precision = dirs[cfg]
-                st, ex, inc = steps[cfg], exact[cfg], incr[cfg]
+                st, ex, inc, sm = steps[cfg], exact[cfg], incr[cfg], strm[cfg]
+                notes.append(f"{label}, {cfg}, streaming along a {a.turn} deg/scan turn: steps per "
+                             f"scan mean {np.mean(sm.steps):.1f}, max {max(sm.steps)} (exact "
+                             f"{max(ex.steps)}, incremental {max(inc.steps)}); "
+                             f"{sum(b > 0 for b in sm.background)} re-anchors of up to "
+                             f"{max(sm.background)} steps on the worker")
                 rss = peak_rss_mb(d, a.kitti_root, backend, run_precision, a.threads)
                 rows.append(
                     f"| {label} | {backend} {precision} | {st.p(50):.1f} / {st.p(95):.1f} | {st.cpu50:.0f} "
                     f"| {step_flops / st.p(50) / 1e6:.0f} | {st.p(50) / ts_.p(50):.2f} "
                     f"| {ex.p(50):.0f} / {ex.p(95):.0f} (CPU {ex.cpu50:.0f}) "
-                    f"| {inc.p(50):.0f} / {inc.p(95):.0f} (CPU {inc.cpu50:.0f}) | {rss:.0f} "
+                    f"| {inc.p(50):.0f} / {inc.p(95):.0f} (CPU {inc.cpu50:.0f}) "
+                    f"| {sm.p(50):.0f} / {sm.p(95):.0f} (CPU {sm.cpu50:.0f}) | {rss:.0f} "
                     f"| {feat} | {os.getloadavg()[0]:.1f} |")
                 if not a.no_roofline and not precision.startswith("int8"):
                     roof.append(f"{label}, {backend} {precision} (load average "
@@ -328,11 +360,11 @@ def main(argv: list[str] | None = None) -> int:
             models.clear()
     print("\n| grid | backend, precision | per step p50 / p95 ms | step CPU ms | GFLOP/s "
           "| / PyTorch | per scan exact p50 / p95 ms | per scan incremental p50 / p95 ms "
-          "| peak RSS MB | CPU features | load |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "| per scan streaming p50 / p95 ms | peak RSS MB | CPU features | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))
-    print("streaming mode: not in the runtime yet (the streaming issue); int8 rows compare with "
-          "PyTorch fp32; GFLOP/s = FLOPs counted from the graphs / p50 wall.")
+    print("int8 rows compare with PyTorch fp32; GFLOP/s = FLOPs counted from the graphs / p50 "
+          "wall.")
     for n in notes:
         print(n)
     if roof:

@@ -39,6 +39,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ogm_infer import __version__
+from ogm_infer.errors import ConfigMismatch
 
 from . import codec, kserve
 from .auth import Authenticator
@@ -196,8 +197,9 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
                                 f"{stream_id!r}; the front routes by it, so they must agree",
                            "route_key")
 
-    async def open_stream(owner: str, model: str, mode: str, frame_id: str,
-                          stream_id: str | None = None) -> Stream:
+    async def open_stream(owner: str, model: str, mode: str | None, frame_id: str,
+                          output_frame: str = "ego", stream_id: str | None = None) -> Stream:
+        """``mode`` None: the model's native mode (its formulation's)."""
         _require_ready(ready)
         entry = _model(model)
         try:
@@ -205,7 +207,10 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         except StreamLimitReached as e:
             raise ApiError(429, str(e), "stream_limit", e.retry_after_s) from None
         try:
-            predictor = await scheduler.run_blocking(entry.new_predictor, mode)
+            predictor = await scheduler.run_blocking(entry.new_predictor, mode, output_frame)
+        except ConfigMismatch as e:   # a mode this model was not trained for
+            registry.release(owner)
+            raise ApiError(409, str(e), "mode_mismatch") from None
         except BaseException:
             registry.release(owner)
             raise
@@ -214,7 +219,7 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
             registry.release(owner)
             raise ApiError(409, f"stream {stream_id!r} was opened by a concurrent request",
                            "stream_exists")
-        s = registry.add(owner, entry.name, mode, frame_id, predictor, stream_id)
+        s = registry.add(owner, entry.name, predictor.mode_name, frame_id, predictor, stream_id)
         metrics.active_streams.set(len(registry))
         return s
 
@@ -269,7 +274,7 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         body = codec.decode(codec.CreateStream, raw, "body") if raw.strip() else codec.CreateStream()
         s = await open_stream(request.scope[PRINCIPAL_KEY], body.model or catalog.default_name,
                               body.mode or settings.default_mode,
-                              body.frame_id or settings.frame_id)
+                              body.frame_id or settings.frame_id, body.output_frame)
         return JSONResponse(info(s), status_code=201,
                             headers={"Location": f"/v1/streams/{s.id}"})
 
@@ -294,7 +299,8 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
         if s is not None:
             differ = [f"{k} is {have!r}, not {want!r}" for k, have, want in
                       (("model", s.model, body.model), ("mode", s.mode, body.mode),
-                       ("frame_id", s.frame_id, body.frame_id))
+                       ("frame_id", s.frame_id, body.frame_id),
+                       ("output_frame", s.predictor.config.output_frame, body.output_frame))
                       if want is not None and want != have]
             if differ:
                 raise ApiError(409, f"stream {stream_id!r} is open with other settings: "
@@ -303,7 +309,8 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
             return JSONResponse(info(s), status_code=200)
         s = await open_stream(owner, body.model or catalog.default_name,
                               body.mode or settings.default_mode,
-                              body.frame_id or settings.frame_id, stream_id)
+                              body.frame_id or settings.frame_id, body.output_frame,
+                              stream_id=stream_id)
         return JSONResponse(info(s), status_code=201,
                             headers={"Location": f"/v1/streams/{s.id}"})
 
@@ -404,7 +411,7 @@ def create_app(settings: ServiceSettings, catalog: ModelCatalog | None = None) -
                                     "its idle TTL, or its replica restarted): send this request "
                                     "again with sequence_start=true", "unknown_stream")
             s = await open_stream(owner, entry.name, settings.default_mode, settings.frame_id,
-                                  sid)
+                                  stream_id=sid)
         elif req.sequence_start:
             registry.touch(s)
             scan = dataclasses.replace(scan, reset=True)
@@ -473,6 +480,7 @@ def _encode(s: Stream, scan: codec.Scan, out: Outcome, media: str) -> Response:
     doc: dict[str, Any] = {
         "stream_id": s.id, "status": out.status, "scan_timestamp": scan.timestamp,
         "frames_seen": out.frames_seen, "reset": res.reset, "reset_reason": res.reason,
+        "mode": s.mode, "steps": res.steps, "background_steps": res.background_steps,
         "timing": {"queue_s": out.queue_s, "inference_s": out.inference_s},
     }
     fc = res.forecast if out.status == "forecast" else None

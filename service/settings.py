@@ -47,7 +47,7 @@ class ServiceSettings:
     # Empty: the shipped default export (ogm_infer.model_dir()). The first entry is the default
     # model of POST /v1/streams.
     models: tuple[ModelSource, ...] = ()
-    default_mode: str = "exact"
+    default_mode: str | None = None   # None: each model's native mode (its formulation's)
     backend: str = "onnxruntime"
     # Run-time precision: None = fp32 (auto with backend "auto"); "fp32" | "bf16" | "auto".
     precision: str | None = None
@@ -98,7 +98,7 @@ class ServiceSettings:
         for name in ("stream_ttl_s", "body_timeout_s", "max_wait_s", "max_abs_timestamp_s"):
             if not getattr(self, name) > 0:
                 raise SettingsError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.default_mode not in MODES:
+        if self.default_mode is not None and self.default_mode not in MODES:
             raise SettingsError(f"default_mode must be one of {MODES}, got {self.default_mode!r}")
         names = [m.name for m in self.models]
         if len(set(names)) != len(names):
