@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from ogm_models.losses import LossConfig
+
 HORIZONS = ("whole", "prediction")
 MEASURES = ("tp", "tn", "s100")
 
@@ -38,9 +40,16 @@ def _value(row: dict[str, Any], region: str, horizon: str, measure: str) -> floa
 def _group_key(row: dict[str, Any]) -> str:
     train = (row.get("config") or {}).get("train_config") or {}
     loss = train.get("loss")
-    name = row["name"]
-    if loss and loss.get("difference_weight"):
-        name += f" (difference {loss['difference_weight']:g})"
+    # ogm-eval tells rows of one configuration apart by appending their checkpoint to the name.
+    name = f"{row['model']} {row['cfg']}" if row["cfg"] != "-" else row["model"]
+    if loss:
+        # Loss weights that differ from the paper's cost tell recipes apart.
+        paper = LossConfig()
+        changed = [f"{k.removesuffix('_weight')} {loss[k]:g}"
+                   for k in ("l2_weight", "msssim_weight", "difference_weight")
+                   if k in loss and loss[k] != getattr(paper, k)]
+        if changed:
+            name += f" ({', '.join(changed)})"
     return name
 
 
@@ -58,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     second = report["second_region"]
     cols = _columns(second)
     groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for row in report["rows"]:
+    for row in report["predictors"]:
         groups[_group_key(row)].append(row)
 
     lines = [f"Dataset: `{report['dataset']['root']}`, {report['dataset']['segments']} segments; "
