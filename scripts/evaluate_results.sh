@@ -3,10 +3,10 @@
 # the twelve reduced-scale models (ogm-table) and the default model against the baselines, on
 # the simulated test drives and on the real KITTI sample; and t/f through onnxruntime.
 #
-#   scripts/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/data /work/runs
+#   scripts/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/ogm_data /work/runs
 #   PARTS=table scripts/evaluate_results.sh                 # only the twelve (or default, long)
 set -euo pipefail
-DATA=${1:-/work/data}
+DATA=${1:-/work/ogm_data}
 RUNS=${2:-/work/runs}
 HERE=$(cd "$(dirname "$0")" && pwd)
 THREADS=${THREADS:-1}

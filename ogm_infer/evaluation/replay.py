@@ -76,7 +76,7 @@ from ..export_format import ExportFormatError
 from ..predictor import MODES, Forecast, StreamingPredictor
 from ..scan_to_grid import GridFrame
 from ..data.segments import DriveGrids, DriveSource, build_segment
-from ..data.sim.drive import SimConfig, simulate_drive
+from ..data.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
@@ -129,7 +129,8 @@ def kitti_drive_dir(root: Path, drive: str, date: str | None = None) -> Path:
 def demo_drive(out_root: Path, seed: int, frames: int, progress: bool = True) -> Path:
     """Drive 1 of ``seed``, ``frames`` scans long, in the KITTI raw layout under
     ``out_root/seed<S>_<F>frames`` (one folder per seed and length, so no stale scans of another
-    length mix in); reused when its ``synth.json`` records the same seed and configuration."""
+    length mix in); reused when its ``synth.json`` records the same simulator version, seed and
+    configuration (a drive cached by an older simulator is simulated again)."""
     cfg = SimConfig(frames=frames)
     root = out_root / f"seed{seed}_{frames}frames"
     drive_dir = root / cfg.date / f"{cfg.date}_drive_0001_sync"
@@ -137,7 +138,8 @@ def demo_drive(out_root: Path, seed: int, frames: int, progress: bool = True) ->
         meta = json.loads((drive_dir / "synth.json").read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         meta = {}
-    if meta.get("seed") == seed and meta.get("config") == cfg.to_dict():
+    if (meta.get("simulator_version") == SIMULATOR_VERSION and meta.get("seed") == seed
+            and meta.get("config") == cfg.to_dict()):
         return drive_dir
     with tqdm(total=frames, desc="simulating a demo drive", unit="scan", disable=not progress) as bar:
         truth = simulate_drive(cfg, seed, 1, root, on_frame=lambda _f: bar.update(1))

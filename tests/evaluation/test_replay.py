@@ -113,6 +113,14 @@ def test_without_a_drive_a_seeded_simulated_drive_is_generated_and_reused(export
     assert again.returncode == 0, again.stderr
     assert scans[0].stat().st_mtime_ns == stamp  # the same seed and length: not simulated again
     assert json.loads((out / "metrics.json").read_text())["comparison"] == doc["comparison"]
+    # A drive cached by another simulator version is not reused.
+    synth = next((out / "sim").rglob("synth.json"))
+    meta = json.loads(synth.read_text())
+    synth.write_text(json.dumps({**meta, "simulator_version": meta["simulator_version"] - 1}))
+    from ogm_infer.evaluation.replay import demo_drive
+    demo_drive(out / "sim", seed=3, frames=20, progress=False)
+    assert scans[0].stat().st_mtime_ns != stamp
+    assert json.loads(synth.read_text())["simulator_version"] == meta["simulator_version"]
 
 
 def test_forecasts_are_scored_against_the_frames_they_predict(export_dir, kitti_root):
