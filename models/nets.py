@@ -209,13 +209,19 @@ class DiffNet(OGMNet):
         super().__init__(config)
         self.diff_learner = RecurrentEncoderDecoder(config, head="compensation")
         self.classifier = ConvClassifier(config) if config.kind == "diff1" else ConvLSTMClassifier(config)
+        # Training only (``ogm-train --detach-compensation``): the classifier's loss stops at the
+        # compensation, so the learner answers to its own terms (L2, MS-SSIM, difference) alone
+        # and cannot become a bias the classifier leans on (docs/TRAINING.md). Forward values,
+        # and so the exported graphs, are the same either way.
+        self.detach_compensation = False
 
     def step_modules(self) -> dict[str, StepModule]:
         return {"diff_learner": self.diff_learner, "classifier": self.classifier}
 
     def step(self, grid, features, state):
         comp, *dl_state = self.diff_learner(grid, *self._feature_args(features), *state["diff_learner"])
-        logit, *cl_state = self.classifier(grid + comp, *state["classifier"])
+        seen = comp.detach() if self.detach_compensation else comp
+        logit, *cl_state = self.classifier(grid + seen, *state["classifier"])
         return StepResult(logit, comp, {"diff_learner": tuple(dl_state), "classifier": tuple(cl_state)})
 
 

@@ -59,7 +59,7 @@ from .config import ModelConfig
 from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetInfo,
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .losses import LossConfig, LossTerms, ogm_loss
-from .nets import OGMNet, build_model
+from .nets import DiffNet, OGMNet, build_model
 from .streaming import Chunk, StreamSample, shift, streaming_rollout
 
 LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr", "teacher_forcing",
@@ -119,6 +119,7 @@ class TrainConfig(DictConfig):
     threads: int | None = None
     workers: int = 0
     detach_feedback: bool = False
+    detach_compensation: bool = False   # Diff models: the classifier's loss stops at the compensation
     # Throughput (docs/TRAINING.md, "Throughput"): autocast precision of the rollout, NHWC
     # tensors for oneDNN's convolutions, torch.compile of the step modules, and the observed
     # grids' motion features computed by the data loader rather than inside the step
@@ -158,6 +159,8 @@ class TrainConfig(DictConfig):
         if self.tbptt <= 0 or self.branch_every <= 0 or not 0.0 <= self.drop_prob < 1.0:
             raise ConfigError(f"need tbptt > 0, branch_every > 0, 0 <= drop_prob < 1; got "
                               f"{self.tbptt}, {self.branch_every}, {self.drop_prob}")
+        if self.detach_compensation and not self.model.is_diff:
+            raise ConfigError(f"detach_compensation: {self.model.name} has no compensation matrix")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision {self.precision!r} unknown; expected one of {tuple(PRECISIONS)}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -463,6 +466,8 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         step = ck.step
         stored_best = ck.metadata.get("best_val_loss")
         best = math.inf if stored_best is None else float(stored_best)
+    if isinstance(net, DiffNet):
+        net.detach_compensation = cfg.detach_compensation
     if cfg.channels_last:
         net = net.to(memory_format=torch.channels_last)
     if cfg.compile:
@@ -616,6 +621,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=int, help="DataLoader worker processes")
     t.add_argument("--detach-feedback", action="store_true", default=None,
                    help="cut the gradient at the fed-back grid")
+    t.add_argument("--detach-compensation", action="store_true", default=None,
+                   help="Diff models: cut the classifier's gradient at the compensation")
     t.add_argument("--lr-schedule", choices=LR_SCHEDULES,
                    help=f"default {_DEFAULTS.lr_schedule}")
     t.add_argument("--warmup-steps", type=int, help=f"linear LR warm-up (default {_DEFAULTS.warmup_steps})")
@@ -665,7 +672,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             loss[key] = getattr(args, key)
     for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",
                 "val_fraction", "val_every", "log_every", "seed", "threads", "workers",
-                "detach_feedback", "lr_schedule", "warmup_steps", "min_lr_fraction",
+                "detach_feedback", "detach_compensation", "lr_schedule", "warmup_steps", "min_lr_fraction",
                 "teacher_forcing", "teacher_forcing_steps", "precision", "channels_last",
                 "compile", "loader_features", "tbptt", "branch_every", "drop_prob"):
         if getattr(args, key) is not None:

@@ -347,3 +347,38 @@ def test_ogm_train_throughput_options_bf16_channels_last_loader(tmp_path):
     x = torch.rand(1, 6, SIZE, SIZE)
     with torch.no_grad():
         assert torch.isfinite(load_checkpoint(out / "latest.pt").model(x).logits).all()
+
+
+def test_detach_compensation_cuts_only_the_classifier_gradient_into_the_learner():
+    from ogm_infer.errors import ConfigError
+    torch.manual_seed(0)
+    seg = box_segment(3)
+    grids = torch.from_numpy(seg["ogm"]).float()[None]
+    visible = torch.from_numpy(seg["visible"]).float()[None]
+    model = build_model(tiny_model("diff2", "diff"))
+
+    def learner_grads(detach: bool, ce_only: bool) -> list[torch.Tensor]:
+        model.zero_grad()
+        model.detach_compensation = detach
+        out = model(grids, 4)
+        terms = ogm_loss(out.logits, grids[:, 1:], visible[:, 1:], out.inputs, out.compensation)
+        (terms.ce if ce_only else terms.total).backward()
+        return [p.grad.clone() if p.grad is not None else torch.zeros_like(p)
+                for p in model.diff_learner.parameters()]
+
+    with torch.no_grad():
+        model.detach_compensation = False
+        plain = model(grids, 4).logits
+        model.detach_compensation = True
+        assert torch.equal(model(grids, 4).logits, plain)   # same forward values
+    # The classifier's cross-entropy still reaches the learner through the fed-back grid in the
+    # prediction phase, so compare on the init phase only: there it is cut to zero.
+    model.zero_grad()
+    model.detach_compensation = True
+    out = model(grids, 4)
+    ogm_loss(out.logits[:, :3], grids[:, 1:4], visible[:, 1:4]).ce.backward()
+    assert all(p.grad is None or float(p.grad.abs().max()) == 0.0 for p in model.diff_learner.parameters())
+    assert any(float(g.abs().max()) > 0 for g in learner_grads(False, ce_only=True))
+    assert any(float(g.abs().max()) > 0 for g in learner_grads(True, ce_only=False))  # own terms
+    with pytest.raises(ConfigError):
+        TrainConfig(data="d", out="o", model=tiny_model("ed", "none"), detach_compensation=True)
