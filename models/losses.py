@@ -158,6 +158,10 @@ class LossConfig(DictConfig):
     msssim_scales: int | None = None
     msssim_window: int = 11
     difference_weight: float = 0.0
+    # MS-SSIM over the steps with an observed input only: fed-back inputs are the classifier's
+    # class-balanced probabilities, and on those the learner learns to subtract their inflation
+    # instead of carrying motion (docs/TRAINING.md).
+    msssim_observed_only: bool = False
 
     def __post_init__(self) -> None:
         if self.l2_weight < 0 or self.msssim_weight < 0 or self.difference_weight < 0:
@@ -197,7 +201,7 @@ def difference_term(inputs: Tensor, compensation: Tensor, target: Tensor, both_v
 
 def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | None = None,
              compensation: Tensor | None = None, config: LossConfig = LossConfig(),
-             input_visible: Tensor | None = None) -> LossTerms:
+             input_visible: Tensor | None = None, observed_steps: int | None = None) -> LossTerms:
     """The paper's cost for one rollout: ``logits``, ``target``, ``visible`` (and for Diff
     models ``inputs``, ``compensation``; with ``difference_weight``, ``input_visible``, the
     visibility of each step's input frame) all ``(N, S, H, W)``, step ``j`` predicting
@@ -211,8 +215,13 @@ def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | N
     if inputs is None or inputs.shape != compensation.shape or compensation.shape != target.shape:
         raise ValueError("Diff losses need inputs and compensation shaped like the target")
     l2 = compensation.square().mean()
-    n, s, h, w = target.shape
-    value = ms_ssim((inputs + compensation).reshape(n * s, 1, h, w), target.reshape(n * s, 1, h, w),
+    shown, wanted = inputs + compensation, target
+    if config.msssim_observed_only:
+        if observed_steps is None:
+            raise ValueError("msssim_observed_only needs observed_steps (the init-phase steps)")
+        shown, wanted = shown[:, :observed_steps], wanted[:, :observed_steps]
+    n, s, h, w = wanted.shape
+    value = ms_ssim(shown.reshape(n * s, 1, h, w), wanted.reshape(n * s, 1, h, w),
                     scales=config.msssim_scales, window=config.msssim_window).mean()
     total = ce + config.l2_weight * l2 + config.msssim_weight * (1.0 - value)
     difference = None

@@ -238,7 +238,8 @@ def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: Tr
                     teacher_forcing=teacher_forcing, generator=generator)
     comp = None if out.compensation is None else out.compensation.float()
     return ogm_loss(out.logits.float(), grids[:, 1:], visible[:, 1:], inputs=out.inputs.float(),
-                    compensation=comp, config=cfg.loss, input_visible=visible[:, :-1])
+                    compensation=comp, config=cfg.loss, input_visible=visible[:, :-1],
+                    observed_steps=cfg.model.tau_i)
 
 
 @torch.no_grad()
@@ -419,6 +420,9 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         if cfg.teacher_forcing > 0:
             raise ConfigError(f"{cfg.data} is a streams dataset: teacher_forcing (scheduled "
                               "sampling) is implemented for the segment rollout only")
+        if cfg.loss.msssim_observed_only:
+            raise ConfigError(f"{cfg.data} is a streams dataset: msssim_observed_only is "
+                              "implemented for the segment rollout only")
         m = info.manifest
         if (int(m["tau_i"]), int(m["tau_p"])) != (cfg.model.tau_i, cfg.model.tau_p):
             raise ConfigError(f"{cfg.data}: streams planned for tau_i, tau_p = {m['tau_i']}, "
@@ -602,6 +606,8 @@ def _parser() -> argparse.ArgumentParser:
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)
     lo.add_argument("--msssim-scales", type=int, help="1..5; default: as many as the crop allows")
+    lo.add_argument("--msssim-observed-only", action="store_true", default=None,
+                    help="MS-SSIM over the init-phase (observed-input) steps only (not in the paper)")
     lo.add_argument("--difference-weight", type=float,
                     help="weight of the compensation's balanced difference target (not in the "
                          "paper; default 0, see ogm_models.losses)")
@@ -667,7 +673,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                      ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i")):
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
-    for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight"):
+    for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight",
+                "msssim_observed_only"):
         if getattr(args, key) is not None:
             loss[key] = getattr(args, key)
     for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",
