@@ -13,10 +13,20 @@ from pathlib import Path
 
 import httpx
 
-from conftest import REPO
+from conftest import KITTI_DATE, KITTI_DRIVE, REPO
+from ogm_infer.data.kitti import KittiDrive
 
 # Loaded in the server process before anything else: the service must run without torch.
 NO_TORCH = "import sys; sys.modules['torch'] = None; from ogm_service.cli import main; sys.exit(main())"
+
+
+def kitti_scans(kitti_root, step: int, count: int | None = None) -> list:
+    """The real sample's first ``count`` scans (all by default), every ``step``-th point of each
+    (small bodies, the same code paths), as ``(points, pose, timestamp)`` pushes."""
+    d = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
+    poses = d.poses()
+    n = d.num_frames if count is None else count
+    return [(d.scan(i)[::step].copy(), poses[i], float(d.timestamps[i])) for i in range(n)]
 
 
 def free_port() -> int:

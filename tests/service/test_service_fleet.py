@@ -20,11 +20,9 @@ import numpy as np
 import pytest
 import tritonclient.http as httpclient
 
-from conftest import KITTI_DATE, KITTI_DRIVE
-from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
-from serving import NO_TORCH, Server, free_ports
+from serving import NO_TORCH, Server, free_ports, kitti_scans
 from tiny_export import tiny_export
 
 N_VEHICLES = 8
@@ -39,9 +37,7 @@ def export_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scans(kitti_root):
-    d = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
-    poses = d.poses()
-    return [(d.scan(i)[::STEP].copy(), poses[i], float(d.timestamps[i])) for i in range(40)]
+    return kitti_scans(kitti_root, STEP, 40)
 
 
 @pytest.fixture(scope="module")

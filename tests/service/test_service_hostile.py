@@ -18,12 +18,10 @@ import httpx
 import numpy as np
 import pytest
 
-from conftest import KITTI_DATE, KITTI_DRIVE
-from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.geometry import Pose2D
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
-from serving import Server, closed_by_peer, raw_request, read_reply, rss_mb, status_of
+from serving import Server, closed_by_peer, kitti_scans, raw_request, read_reply, rss_mb, status_of
 from tiny_export import tiny_export
 
 TOKENS = {"car-a": "token-of-car-a", "car-b": "token-of-car-b"}
@@ -39,9 +37,7 @@ def export_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scans(kitti_root) -> list[tuple[np.ndarray, Pose2D, float]]:
-    d = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
-    poses = d.poses()
-    return [(d.scan(i)[::STEP].copy(), poses[i], float(d.timestamps[i])) for i in range(d.num_frames)]
+    return kitti_scans(kitti_root, STEP)
 
 
 @pytest.fixture(scope="module")

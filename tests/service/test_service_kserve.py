@@ -13,11 +13,9 @@ import pytest
 import tritonclient.http as httpclient
 from tritonclient.utils import InferenceServerException
 
-from conftest import KITTI_DATE, KITTI_DRIVE
-from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
-from serving import Server
+from serving import Server, kitti_scans
 from tiny_export import tiny_export
 
 TOKENS = {"alice": "token-of-alice", "bob": "token-of-bob"}
@@ -32,9 +30,7 @@ def export_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scans(kitti_root):
-    d = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
-    poses = d.poses()
-    return [(d.scan(i)[::STEP].copy(), poses[i], float(d.timestamps[i])) for i in range(24)]
+    return kitti_scans(kitti_root, STEP, 24)
 
 
 @pytest.fixture(scope="module")
