@@ -40,7 +40,7 @@ from ogm_infer.evaluation.metrics import compensation_counts, compensation_measu
 
 from .checkpoint import load_checkpoint
 from .dataset import open_dataset
-from .losses import LossConfig, balanced_bce, difference_term, ms_ssim
+from .losses import LossConfig, balanced_bce, ogm_loss
 from .nets import DiffNet
 from .rollout import rollout
 
@@ -80,18 +80,15 @@ class _Capture:
         self.pre.clear()
 
 
-def _terms(out: Any, grids: Tensor, visible: Tensor, loss: LossConfig) -> dict[str, Tensor]:
-    n, s, h, w = out.logits.shape
-    target = grids[:, 1:]
-    ce = balanced_bce(out.logits, target, visible[:, 1:])
-    l2 = out.compensation.square().mean()
-    ssim = ms_ssim((out.inputs + out.compensation).reshape(n * s, 1, h, w),
-                   target.reshape(n * s, 1, h, w), scales=loss.msssim_scales,
-                   window=loss.msssim_window).mean()
-    terms = {"ce": ce, "l2": loss.l2_weight * l2, "msssim": loss.msssim_weight * (1.0 - ssim)}
-    if loss.difference_weight > 0:
-        terms["difference"] = loss.difference_weight * difference_term(
-            out.inputs, out.compensation, target, visible[:, :-1] * visible[:, 1:])
+def _terms(out: Any, grids: Tensor, visible: Tensor, loss: LossConfig, tau_i: int) -> dict[str, Tensor]:
+    """Each term of the training cost (:func:`ogm_loss`, so every option of ``loss`` applies) as
+    it enters the total: weighted, and MS-SSIM as ``1 - MS-SSIM``."""
+    t = ogm_loss(out.logits, grids[:, 1:], visible[:, 1:], inputs=out.inputs,
+                 compensation=out.compensation, config=loss, input_visible=visible[:, :-1],
+                 observed_steps=tau_i)
+    terms = {"ce": t.ce, "l2": loss.l2_weight * t.l2, "msssim": loss.msssim_weight * (1.0 - t.msssim)}
+    if t.difference is not None:
+        terms["difference"] = loss.difference_weight * t.difference
     return terms
 
 
@@ -122,7 +119,7 @@ def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | N
     cap.reset()
     out = rollout(net, grids, tau_i, farneback=_farneback(ck.metadata))
     comps = list(cap.comps)
-    terms = _terms(out, grids, visible, loss)
+    terms = _terms(out, grids, visible, loss, tau_i)
     groups = {"learner": list(net.diff_learner.parameters()),
               "classifier": list(net.classifier.parameters())}
     grad_report: dict[str, Any] = {}
@@ -176,7 +173,7 @@ def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | N
             cap.reset()
             cap.edit = fn
             o = rollout(net, grids, tau_i, farneback=_farneback(ck.metadata))
-            t = _terms(o, grids, visible, loss)
+            t = _terms(o, grids, visible, loss, tau_i)
             absorb[name] = {k: float(v) for k, v in t.items()}
             absorb[name]["total"] = float(sum(t.values()))
             absorb[name]["ce_init"] = float(balanced_bce(o.logits[:, :tau_i], grids[:, 1:tau_i + 1],

@@ -235,11 +235,15 @@ def table_columns(second: str) -> list[tuple[str, str, str]]:
     return [(r, h, m) for r in ("all", second) for h in HORIZONS for m in TABLE_MEASURES]
 
 
+def table_sum(row: dict[str, Any], second: str) -> float:
+    """The sum of a report row's twelve table values (TP, TN, S100), the score Ord. ranks."""
+    return sum(v for v in (row["summary"]["regions"][r][h][m]["value"]
+                           for r, h, m in table_columns(second)) if v is not None)
+
+
 def order(rows: list[dict[str, Any]], second: str) -> list[int]:
     """Ord.: 1 for the largest sum of the table's TP, TN and S100 values."""
-    cols = table_columns(second)
-    scores = [sum(v for v in (row["summary"]["regions"][r][h][m]["value"] for r, h, m in cols)
-                  if v is not None) for row in rows]
+    scores = [table_sum(row, second) for row in rows]
     ranked = sorted(range(len(rows)), key=lambda i: -scores[i])
     out = [0] * len(rows)
     for rank, i in enumerate(ranked, start=1):

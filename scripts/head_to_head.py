@@ -23,15 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from ogm_models.evaluate import table_columns, table_sum
 from ogm_models.losses import LossConfig
-
-HORIZONS = ("whole", "prediction")
-MEASURES = ("tp", "tn", "s100")
-
-
-def _columns(second: str) -> list[tuple[str, str, str]]:
-    return [(r, h, m) for r in ("all", second) for h in HORIZONS for m in MEASURES]
-
 
 def _value(row: dict[str, Any], region: str, horizon: str, measure: str) -> float | None:
     return row["summary"]["regions"][region][horizon][measure]["value"]
@@ -65,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     report = json.loads(args.report.read_text())
     second = report["second_region"]
-    cols = _columns(second)
+    cols = table_columns(second)
     groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for row in report["predictors"]:
         groups[_group_key(row)].append(row)
@@ -88,8 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         label = f"{r} {h} %{m.upper()}" if m != "s100" else f"{r} {h} S100"
         lines.append(f"| {label} | " + " | ".join(
             cell([_value(row, r, h, m) for row in rows]) for rows in groups.values()) + " |")
-    sums = {k: [sum(x for x in (_value(row, *c) for c in cols) if x is not None) for row in rows]
-            for k, rows in groups.items()}
+    sums = {k: [table_sum(row, second) for row in rows] for k, rows in groups.items()}
     lines.append("| **sum of the twelve (Ord.)** | " + " | ".join(cell(s) for s in sums.values()) + " |")
     for field, digits in (("ratio", 2), ("changed_mean", 3), ("unchanged_mean", 3)):
         vals = []
