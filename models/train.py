@@ -142,6 +142,10 @@ class TrainConfig(DictConfig):
     tbptt: int = 10                  # scans between truncations of backpropagation
     branch_every: int = 5            # scans between prediction-phase branches
     drop_prob: float = 0.03          # chance per scan that a run of 1-3 scans is dropped
+    # Warm start: the weights (not the optimizer, step or schedule) of another run's checkpoint
+    # of the same architecture, e.g. a segment-trained model fine-tuned on streams. A resumed
+    # run loads its own latest.pt instead.
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.crop is not None:
@@ -470,6 +474,14 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
         step = ck.step
         stored_best = ck.metadata.get("best_val_loss")
         best = math.inf if stored_best is None else float(stored_best)
+    init_step = None
+    if cfg.init_from is not None and step == 0:
+        ck = load_checkpoint(cfg.init_from, map_location=dist_info.device)
+        if ck.config != cfg.model:
+            raise ConfigError(f"--init-from {cfg.init_from} holds {ck.config}, this run is "
+                              f"{cfg.model}")
+        net.load_state_dict(ck.model.state_dict())
+        init_step = ck.step
     if isinstance(net, DiffNet):
         net.detach_compensation = cfg.detach_compensation
     if cfg.channels_last:
@@ -486,6 +498,8 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
 
     metadata = {**info.preprocessing(), "dataset": str(info.root), "train_config": cfg.to_dict(),
                 "train_segments": len(train_recs), "val_segments": len(val_recs)}
+    if init_step is not None:
+        metadata["init_from"] = {"checkpoint": str(cfg.init_from), "step": init_step}
     log_file = writer = None
     if dist_info.is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -639,6 +653,9 @@ def _parser() -> argparse.ArgumentParser:
                         f"observed grid (default {_DEFAULTS.teacher_forcing})")
     t.add_argument("--teacher-forcing-steps", type=int,
                    help=f"steps over which it decays to 0 (default {_DEFAULTS.teacher_forcing_steps})")
+    t.add_argument("--init-from", type=Path, metavar="CKPT",
+                   help="start from this checkpoint's weights (same architecture; not its "
+                        "optimizer or step)")
     f = p.add_argument_group("throughput")
     f.add_argument("--precision", choices=tuple(PRECISIONS),
                    help=f"autocast dtype of the rollout (default {_DEFAULTS.precision})")
@@ -681,9 +698,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                 "val_fraction", "val_every", "log_every", "seed", "threads", "workers",
                 "detach_feedback", "detach_compensation", "lr_schedule", "warmup_steps", "min_lr_fraction",
                 "teacher_forcing", "teacher_forcing_steps", "precision", "channels_last",
-                "compile", "loader_features", "tbptt", "branch_every", "drop_prob"):
+                "compile", "loader_features", "tbptt", "branch_every", "drop_prob", "init_from"):
         if getattr(args, key) is not None:
-            d[key] = getattr(args, key)
+            d[key] = str(getattr(args, key)) if key == "init_from" else getattr(args, key)
     if args.crop is not None:
         if args.crop == [0]:
             d["crop"] = None

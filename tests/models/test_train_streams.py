@@ -100,3 +100,28 @@ def test_ogm_train_refuses_segment_only_options_on_streams(streams_root, tmp_pat
     err = capsys.readouterr().err
     assert "ogm-train: error" in err and what in err
     assert not (tmp_path / "run" / "latest.pt").exists()
+
+
+def test_ogm_train_init_from_starts_from_another_runs_weights(streams_root, tmp_path, capsys):
+    """A segment- or stream-trained checkpoint warm-starts a run (weights only): with a learning
+    rate too small to move them, the new run's weights are the source's; another architecture is
+    refused."""
+    src = tmp_path / "src"
+    assert main(_args(streams_root, src)) == 0
+    source = load_checkpoint(src / "latest.pt")
+    fresh = tmp_path / "fresh"
+    warm = tmp_path / "warm"
+    for out, extra in ((fresh, []), (warm, ["--init-from", str(src / "latest.pt")])):
+        assert main(_args(streams_root, out, steps=1) + ["--lr", "1e-12", "--seed", "5"] + extra) == 0
+    capsys.readouterr()
+    a = source.model.state_dict()
+    w = load_checkpoint(warm / "latest.pt")
+    f = load_checkpoint(fresh / "latest.pt").model.state_dict()
+    assert all(torch.allclose(w.model.state_dict()[k], a[k], atol=1e-8) for k in a)
+    assert not all(torch.allclose(f[k], a[k], atol=1e-3) for k in a)
+    assert w.metadata["init_from"] == {"checkpoint": str(src / "latest.pt"), "step": 2}
+    assert w.step == 1   # the step count, schedule and optimizer start afresh
+
+    assert main(_args(streams_root, tmp_path / "other", steps=1)
+                + ["--core-channels", "4", "--init-from", str(src / "latest.pt")]) == 2
+    assert "--init-from" in capsys.readouterr().err
