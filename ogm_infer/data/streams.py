@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -132,7 +133,7 @@ def read_stream(path: str | Path, spec: GridSpec, formulation: Formulation, tau_
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise DatasetError(f"{path}: stream file missing") from None
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, zipfile.BadZipFile) as e:   # a truncated .npz is a BadZipFile
         raise DatasetError(f"{path}: not a readable stream file ({e})") from None
     missing = set(ARRAYS) - set(data)
     if missing:

@@ -7,9 +7,11 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from conftest import KITTI_DRIVE
 
 from ogm_infer.data import prepare
+from ogm_infer.data.segments import DatasetError
 from ogm_infer.data.streams import KIND, MIN_LENGTH, read_stream
 from ogm_infer.formulation import Formulation
 from ogm_infer.geometry import GridSpec
@@ -34,6 +36,11 @@ def test_ogm_prepare_streams_writes_streams_that_read_back(kitti_root, tmp_path,
     # Every scan has its grid in the first anchor's frame, and the grids see something.
     assert all((0, j) in s.index for j in range(MIN_LENGTH))
     assert s.visible.mean() > 0.05 and np.all(s.ogm <= s.visible)
+    # A file cut short (a copy interrupted) is a DatasetError naming it, not a zipfile error.
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes((out / rec["file"]).read_bytes()[:2000])
+    with pytest.raises(DatasetError, match="cut.npz: not a readable stream file"):
+        read_stream(cut, spec, formulation, manifest["tau_i"], manifest["tau_p"])
 
 
 def test_ogm_prepare_streams_refuses_short_streams(kitti_root, tmp_path, capsys):
