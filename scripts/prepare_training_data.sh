@@ -11,31 +11,43 @@
 #
 # Each split's drives are simulated once, into DATA_ROOT/sim_raw/<split>, and segmented drive
 # by drive as they finish (`ogm-prepare synth --segments`), so every dataset's manifest records
-# the simulator version, seed and configuration in its source. The raw drives stay until the
-# last scale is built from them (about 2 MB a scan). A re-run skips what is done.
+# the simulator version, seed and configuration in its source. Each split is also cut into
+# whole-drive streams (`ogm-prepare streams`, STREAM_LENGTH scans, the rolling formulation's
+# training data) as DATA_ROOT/<split>_streams<rows>. The raw drives stay until the last scale's
+# segments and streams are built from them (about 2 MB a scan). A re-run skips what is done.
 set -euo pipefail
 DATA=${1:-/work/ogm_data}
 KITTI=${OGM_KITTI_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)/shared/data/kitti_raw}
 WORKERS=${WORKERS:-1}
 TRAIN_DRIVES=${TRAIN_DRIVES:-24}
+STREAM_LENGTH=${STREAM_LENGTH:-60}
 read -r -a SCALE_LIST <<< "${SCALES:-128 0.4 256 0.2}"
 
-# split seed drives frames stride: overlapping training segments (stride 5) for more samples;
-# evaluation segments do not overlap. Evaluation splits first: they are small and every
+# split seed drives frames stride stream-stride: overlapping training segments (stride 5) and
+# streams (stride 20) for more samples; evaluation segments do not overlap, evaluation streams
+# overlap by half (a 120-scan drive holds three). Evaluation splits first: they are small and every
 # training run needs them. A drive is the same whatever else is built, so a later run with
 # more training drives only adds drives.
-SPLITS=("val 202 3 120 40" "test 303 4 120 20" "train 101 $TRAIN_DRIVES 200 5")
+SPLITS=("val 202 3 120 40 30" "test 303 4 120 20 30" "train 101 $TRAIN_DRIVES 200 5 20")
 
 for ((k = 0; k < ${#SCALE_LIST[@]}; k += 2)); do
     n=${SCALE_LIST[k]} res=${SCALE_LIST[k + 1]}
-    keep=--keep-drives
-    if ((k + 2 >= ${#SCALE_LIST[@]})); then keep=; fi
     for split in "${SPLITS[@]}"; do
-        read -r name seed drives frames stride <<< "$split"
+        read -r name seed drives frames stride stream_stride <<< "$split"
         echo "== $name at $n x $n, $res m ($(date -u +%H:%M:%S))"
         ogm-prepare synth --out "$DATA/sim_raw/$name" --drives "$drives" --frames "$frames" \
             --seed "$seed" --workers "$WORKERS" --segments "$DATA/$name$n" --stride "$stride" \
-            --rows "$n" --cols "$n" --resolution "$res" $keep
+            --rows "$n" --cols "$n" --resolution "$res" --keep-drives
+        streams="$DATA/${name}_streams$n"
+        if [[ ! -f "$streams/manifest.json" ]]; then
+            echo "== $name streams at $n x $n ($(date -u +%H:%M:%S))"
+            ogm-prepare streams --root "$DATA/sim_raw/$name" --out "$streams" \
+                --length "$STREAM_LENGTH" --stride "$stream_stride" --rows "$n" --cols "$n" \
+                --resolution "$res"
+        fi
+        if ((k + 2 >= ${#SCALE_LIST[@]})); then
+            rm -rf "$DATA/sim_raw/$name"/*/*_drive_*_sync   # the last scale is built from them
+        fi
     done
     echo "== kitti at $n x $n, $res m ($(date -u +%H:%M:%S))"
     ogm-prepare kitti --root "$KITTI" --out "$DATA/kitti$n" --stride 10 --rows "$n" --cols "$n" \
