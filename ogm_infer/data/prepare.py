@@ -61,6 +61,32 @@ def grid_from_args(args: argparse.Namespace) -> tuple[GridSpec, PreprocessConfig
     return spec, config
 
 
+def drives_source(root: Path, drives: list[Path]) -> dict[str, Any]:
+    """The ``source`` record of a dataset built from ``drives``: recorded KITTI, or, when every
+    drive carries the simulator's ``synth.json``, the simulator version, seed and configuration
+    they share (so the manifest says which simulator made its data). Drives of several
+    versions, seeds or configurations are refused: they would pass for one dataset."""
+    source: dict[str, Any] = {"kind": "kitti_raw", "root": str(root.resolve())}
+    records = []
+    for d in drives:
+        try:
+            records.append(json.loads((d / "synth.json").read_text()))
+        except FileNotFoundError:
+            records.append(None)
+        except json.JSONDecodeError as e:
+            raise CommandLineError(f"{d / 'synth.json'}: not valid JSON ({e})") from None
+    if all(r is None for r in records):
+        return source
+    keys = ("generator", "simulator_version", "seed", "config")
+    kinds = {tuple(json.dumps(r.get(k), sort_keys=True) for k in keys) if r else None for r in records}
+    if len(kinds) > 1:
+        raise CommandLineError(f"{root}: the drives come from several simulator versions, seeds or "
+                               "configurations (or some are recorded, some simulated); prepare "
+                               "them into separate datasets")
+    first = records[0]
+    return {"kind": "synthetic", "root": source["root"], **{k: first.get(k) for k in keys}}
+
+
 def select_kitti_drives(root: Path, dates: str | None, drives: list[str] | None) -> list[Path]:
     found = find_drives(root, dates)
     if not drives:
@@ -89,7 +115,7 @@ def _run_kitti(args: argparse.Namespace) -> int:
     geometry = (SensorGeometry.from_dict(_read_json(args.sensor_geometry, "sensor geometry"))
                 if args.sensor_geometry else None)
     drives = select_kitti_drives(args.root, args.date, args.drive)
-    source = {"kind": "kitti_raw", "root": str(args.root.resolve())}
+    source = drives_source(args.root, drives)
     if geometry is not None:
         source["sensor_geometry"] = geometry.to_dict()
     manifest = build_dataset(drives, args.out, spec, config, source, stride=args.stride,

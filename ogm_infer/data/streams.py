@@ -191,7 +191,8 @@ def build_streams(drive_dirs: list[Path], out_dir: str | Path, spec: GridSpec,
 
 def register(subparsers: Any) -> None:
     """``ogm-prepare streams``."""
-    from .prepare import _read_json, add_grid_arguments, grid_from_args, select_kitti_drives
+    from .prepare import (_read_json, add_grid_arguments, drives_source, grid_from_args,
+                          select_kitti_drives)
     from ..formulation import RollingConfig
 
     def run(args: Any) -> int:
@@ -200,7 +201,7 @@ def register(subparsers: Any) -> None:
                    if args.rolling else RollingConfig())
         drives = select_kitti_drives(args.root, args.date, args.drive)
         manifest = build_streams(drives, args.out, spec, config, Formulation(kind="rolling",
-                                 rolling=rolling), {"kind": "kitti_raw", "root": str(args.root.resolve())},
+                                 rolling=rolling), drives_source(args.root, drives),
                                  args.length, args.stride)
         print(f"{len(manifest['streams'])} streams of {args.length} scans from {len(drives)} "
               f"drive(s) in {args.out}")

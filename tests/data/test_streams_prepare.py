@@ -47,3 +47,28 @@ def test_ogm_prepare_streams_refuses_short_streams(kitti_root, tmp_path, capsys)
     assert prepare.main(["streams", "--root", str(kitti_root), "--drive", KITTI_DRIVE,
                          "--out", str(tmp_path / "s"), "--length", "20", *GRID]) == 2
     assert "at least 50" in capsys.readouterr().err
+
+
+def test_dataset_source_records_the_simulator_that_made_the_drives(tmp_path):
+    """Segments and streams built from simulated drives record the simulator version, seed and
+    configuration in their manifest's source (from each drive's synth.json); recorded drives
+    say kitti_raw; a mix of simulator runs is refused rather than passed off as one dataset."""
+    record = {"generator": "ogm_infer.data.sim", "simulator_version": 2, "seed": 101,
+              "drive": 1, "config": {"frames": 200}}
+    drives = []
+    for k, seed in enumerate((101, 101, 7), start=1):
+        d = tmp_path / f"2001_01_01_drive_{k:04d}_sync"
+        d.mkdir()
+        (d / "synth.json").write_text(json.dumps(dict(record, drive=k, seed=seed)))
+        drives.append(d)
+    src = prepare.drives_source(tmp_path, drives[:2])
+    assert src == {"kind": "synthetic", "root": str(tmp_path.resolve()),
+                   "generator": "ogm_infer.data.sim", "simulator_version": 2, "seed": 101,
+                   "config": {"frames": 200}}
+    with pytest.raises(prepare.CommandLineError, match="several simulator versions, seeds"):
+        prepare.drives_source(tmp_path, drives)
+    real = tmp_path / "real"
+    real.mkdir()
+    assert prepare.drives_source(tmp_path, [real])["kind"] == "kitti_raw"
+    with pytest.raises(prepare.CommandLineError, match="several"):
+        prepare.drives_source(tmp_path, [drives[0], real])
