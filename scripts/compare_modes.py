@@ -14,7 +14,9 @@ raw output at 0.5). Per mode, pooled over forecasts: %TP, %TN, S100 over the who
 dynamic-cell balanced accuracy (TP + TN) / 2, NLL, and the mean and max |p - p_exact| of the
 raw output; and the paired difference to exact with a paired percentile bootstrap over drives
 (1000 resamples of whole drives, both modes' counts pooled per resample). The issue's target:
-every simulated-drive interval within +-1 point.
+every simulated-drive interval within +-1 point. Every later ``--model-dir``'s modes are also
+paired with the first model's exact mode (e.g. a streaming-trained model against the
+segment-trained one it was fine-tuned from), on the same scans.
 
 ``--long-run`` drives one long simulated route (600+ scans) in streaming and exact mode and
 reports the streaming-minus-exact gap over the first and the last 100 forecasts (paired, same
@@ -37,8 +39,15 @@ import numpy as np
 
 from ogm_infer.data.kitti import KittiDrive, find_drives
 from ogm_infer.data.segments import DriveGrids, build_segment
-from ogm_infer.evaluation.metrics import (FIELDS, REGIONS, MetricsConfig, SegmentCounts,
-                                          bootstrap, evaluate_predictions, measures)
+from ogm_infer.evaluation.metrics import (
+    FIELDS,
+    REGIONS,
+    MetricsConfig,
+    SegmentCounts,
+    bootstrap,
+    evaluate_predictions,
+    measures,
+)
 from ogm_infer.evaluation.replay import demo_drive
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
@@ -178,7 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         drives = [(f"sim {p.name.split('_drive_')[-1][:4]}", KittiDrive(p)) for p in sim]
         kitti = a.kitti_root / "2011_09_26" / "2011_09_26_drive_0013_sync"
         real = KittiDrive(kitti) if kitti.is_dir() else None
-        for model_dir in a.model_dir:
+        reference = None   # the first model's exact mode, per drive
+        # With neither drives nor the real sample (a --long-run alone) only the long run runs.
+        for model_dir in a.model_dir if drives or real is not None else []:
             base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
             md = base.model.metadata
             names = list(streams_for(base, a.reanchor))
@@ -194,8 +205,22 @@ def main(argv: list[str] | None = None) -> int:
             if real is not None:
                 real_runs = run_drive(real, streams_for(base, a.reanchor), real.num_frames, metrics)
             entry = _summarise(names, per_drive, real_runs, metrics)
+            if reference is None:
+                reference = (str(model_dir), per_drive["exact"])
+            elif reference[1]:
+                ref = reference[1][0]
+                entry["paired_vs_reference"] = {"reference": reference[0] + " exact", **{
+                    n: dict(zip(MEASURES, paired(
+                        [(r.pooled(), x.pooled()) for r, x in zip(per_drive[n], reference[1])],
+                        ref.counts[0].shape, ref.reliability[0].shape, metrics)))
+                    for n in names if per_drive[n]}}
             report["models"][str(model_dir)] = entry
             _print(entry)
+            for n, p in entry.get("paired_vs_reference", {}).items():
+                if n != "reference":
+                    print(f"  {n:16s} paired {entry['drives']} drives, mode - "
+                          f"{entry['paired_vs_reference']['reference']}, 95% CI: "
+                          + "; ".join(f"{m} {_fmt(p[m])}" for m in MEASURES))
         if a.long_run is not None:
             report["long_run"] = _long_run(a, metrics)
     (a.out / "compare_modes.json").write_text(json.dumps(report, indent=1) + "\n")
