@@ -21,6 +21,7 @@ not list; with no mode asked for, a stream runs the formulation's native mode.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from .config_dict import DictConfig
 from .errors import ConfigError, ConfigMismatch
@@ -39,6 +40,10 @@ class RollingConfig(DictConfig):
     stride_cells: int = 4        # lattice step in grid cells: a multiple of the encoder's stride
     reanchor_deg: float = 15.0   # heading drift from the anchor that triggers a re-anchor
     reanchor_lag: int = 2        # scans from the trigger until the new frame answers (>= 1)
+    # Also re-anchor when the answering anchor has observed this many scans (None: never). The
+    # carried state is then never older than max_age + reanchor_lag scans: a long stop or a
+    # straight road no longer carries one state past the stream lengths it was trained on.
+    max_age: int | None = None
 
     def __post_init__(self) -> None:
         if self.stride_cells < 1:
@@ -47,6 +52,16 @@ class RollingConfig(DictConfig):
             raise ConfigError(f"reanchor_deg must be in (0, 180), got {self.reanchor_deg}")
         if self.reanchor_lag < 1:
             raise ConfigError(f"reanchor_lag must be at least 1, got {self.reanchor_lag}")
+        if self.max_age is not None and self.max_age <= self.reanchor_lag:
+            raise ConfigError(f"max_age must exceed reanchor_lag ({self.reanchor_lag}), got "
+                              f"{self.max_age}")
+
+    def to_dict(self) -> dict[str, Any]:
+        # max_age only when set: records written before it existed stay equal to today's, and
+        # a runtime that does not know it refuses (unknown key) only a model that needs it.
+        d = {"stride_cells": self.stride_cells, "reanchor_deg": self.reanchor_deg,
+             "reanchor_lag": self.reanchor_lag}
+        return d if self.max_age is None else {**d, "max_age": self.max_age}
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,9 @@ training-side streaming rollout (the ``rolling`` formulation, :mod:`ogm_infer.fo
   (things ahead come nearer as the frame moves forward). Cells shifted in from outside are 0:
   the zero state, and "free or unknown" for grids.
 * :class:`FrameSchedule` decides, scan by scan, which anchor answers and when a re-anchor starts
-  (the heading has drifted past ``reanchor_deg`` from the anchor) and when the new anchor takes
-  over (``reanchor_lag`` received scans later). The new anchor is the trigger scan's pose; its
+  (the heading has drifted past ``reanchor_deg`` from the anchor, or, with ``max_age``, the
+  anchor has seen that many scans) and when the new anchor takes over (``reanchor_lag`` received
+  scans later). The new anchor is the trigger scan's pose; its
   init-phase runs over the last ``tau_i`` scans re-rasterised in it, then steps through the
   scans up to the switch, beside the old frame that keeps answering.
 """
@@ -169,8 +170,10 @@ class FrameSchedule:
             out = ScanFrames(self.active, switch=True)
         else:
             out = ScanFrames(self.active, self.pending)
-        if self.pending is None and \
-                self.anchors[self.active].drift(pose) > self.config.reanchor_deg:
+        age = self.count - self.started[self.active]   # scans the answering anchor has seen
+        if self.pending is None and (
+                self.anchors[self.active].drift(pose) > self.config.reanchor_deg
+                or (self.config.max_age is not None and age >= self.config.max_age)):
             self.pending = self._new(pose)
             out = ScanFrames(out.answer, self.pending, trigger=True, switch=out.switch)
         self.count += 1

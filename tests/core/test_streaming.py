@@ -234,3 +234,17 @@ def test_push_batch_of_streaming_streams_equals_separate_pushes(rolling_dir, dri
         rb = solo_b.push(drive.scan(k), drive.poses()[k], drive.timestamps[k])
     np.testing.assert_array_equal(res[0].forecast.raw_probs, ra.forecast.raw_probs)
     np.testing.assert_array_equal(res[1].forecast.raw_probs, rb.forecast.raw_probs)
+
+
+def test_the_age_bound_is_optional_and_checked():
+    """Records written before ``max_age`` existed read back equal; a bound the re-anchor lag
+    could not honour is refused."""
+    from ogm_infer.errors import ConfigError
+    from ogm_infer.formulation import Formulation, RollingConfig
+
+    old = {"kind": "rolling", "rolling": {"stride_cells": 4, "reanchor_deg": 15.0, "reanchor_lag": 2}}
+    assert Formulation.from_dict(old).to_dict() == old
+    aged = Formulation.make_rolling(max_age=30)
+    assert Formulation.from_dict(aged.to_dict()) == aged and aged.rolling.max_age == 30
+    with pytest.raises(ConfigError, match="max_age must exceed reanchor_lag"):
+        RollingConfig(reanchor_lag=2, max_age=2)

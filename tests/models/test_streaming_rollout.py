@@ -75,3 +75,37 @@ def test_torch_streaming_rollout_gives_the_runtime_forecasts(export_dir, drive, 
         assert f.frame_pose == stream.plan.anchors[br.anchor].frame_pose(br.cell)
         worst = max(worst, float(np.abs(torch.sigmoid(br.logits).numpy() - f.raw_probs).max()))
     assert worst < 1e-4
+
+
+def test_an_age_bound_reanchors_on_both_sides_alike(export_dir, drive, tmp_path, one_torch_thread):
+    """With ``max_age`` the schedule also re-anchors every ``max_age`` scans on the straight
+    stretch (no heading drift), so no carried state outlives it; the runtime and the torch
+    rollout still agree forecast for forecast (atol 1e-4)."""
+    from ogm_export.export import relabel_formulation
+    from ogm_infer.formulation import Formulation
+
+    aged = Formulation.make_rolling(stride_cells=4, reanchor_deg=6.0, reanchor_lag=2, max_age=8)
+    src = relabel_formulation(export_dir, tmp_path / "aged", aged)
+    path = tmp_path / "aged.npz"
+    write_segment(path, build_stream(drive, GridBuilder(SPEC, PreprocessConfig()), aged, 0, FRAMES,
+                                     10, 10))
+    stream = read_stream(path, SPEC, aged, 10, 10)
+    started = stream.plan.started
+    # The straight stretch (heading fixed until the turn) re-anchors by age alone.
+    assert started[1] == 8 and drive.poses()[8].yaw == drive.poses()[0].yaw
+    assert all(b - a <= 8 for a, b in zip(started, started[1:]))
+    runtime = StreamingPredictor.from_export_dir(src, config=StreamConfig(output_frame="rolling"))
+    got = {}
+    for j in range(FRAMES):
+        r = runtime.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])
+        if r.forecast is not None:
+            got[j] = r.forecast.raw_probs
+    assert list(runtime._carry.schedule.started) == list(started)
+    model = load_checkpoint(export_dir / CHECKPOINT).model.eval()
+    sample = StreamSample(stream.plan, stream.index, torch.from_numpy(stream.ogm.astype(np.float32)),
+                          torch.from_numpy(stream.visible.astype(np.float32)))
+    with torch.no_grad():
+        out = streaming_rollout(model, [sample], aged.rolling.stride_cells, lambda j: True)
+    want = {br.scan: torch.sigmoid(br.logits).numpy() for br in out.branches}
+    assert set(want) == set(got)
+    assert max(float(np.abs(want[j] - got[j]).max()) for j in got) < 1e-4
