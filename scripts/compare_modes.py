@@ -21,7 +21,7 @@ segment-trained one it was fine-tuned from), on the same scans.
 ``--long-run`` drives one long simulated route (600+ scans) in streaming and exact mode and
 reports the streaming-minus-exact gap over the first and the last 100 forecasts (paired, same
 scans, bootstrap over forecasts), the carried state's RMS over time, and plots both
-(``OUT/long_run.png``). Steps per scan (mean and max, with the re-anchors' background steps)
+(``OUT/long_run_<model>.png``). Steps per scan (mean and max, with the re-anchors' background steps)
 are printed for every drive and mode. Prints figures and writes ``OUT/compare_modes.json``;
 not a test.
 """
@@ -324,8 +324,9 @@ def _long_run(a, metrics: MetricsConfig) -> dict:
         ax[2].plot(np.arange(len(rms)), rms, lw=0.8)
         ax[2].set_ylabel("carried state RMS")
         ax[2].set_xlabel("scan")
+        fig.suptitle(f"{Path(model_dir).name}: {path.name}, {drive.num_frames} scans")
         fig.tight_layout()
-        fig.savefig(a.out / "long_run.png", dpi=110)
+        fig.savefig(a.out / f"long_run_{Path(model_dir).name}.png", dpi=110)
         plt.close(fig)
         w = windows
         print(f"\nlong run {path.name} ({drive.num_frames} scans), {model_dir}: streaming - exact, "
