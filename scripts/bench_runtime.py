@@ -160,10 +160,11 @@ def scan_timings(models: dict[str, ExportedModel], scans: list, poses, ts,
     return out
 
 
-def as_rolling(m: ExportedModel) -> ExportedModel:
-    """The same sessions, labelled with the rolling formulation, to time streaming mode."""
+def as_rolling(m: ExportedModel, max_age: int | None = None) -> ExportedModel:
+    """The same sessions, labelled with the rolling formulation (with its state-age bound), to
+    time streaming mode."""
     from ogm_infer.formulation import Formulation
-    md = replace(m.metadata, formulation=Formulation.make_rolling())
+    md = replace(m.metadata, formulation=Formulation.make_rolling(max_age=max_age))
     return ExportedModel(m.export_dir, md, m.manifest, m.backend)
 
 
@@ -275,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
     ap.add_argument("--scans", type=int, default=10, help="timed scans per mode")
     ap.add_argument("--no-roofline", action="store_true")
+    ap.add_argument("--max-age", type=int, help="streaming: the rolling formulation's state-age "
+                    "bound in scans (default: none)")
     ap.add_argument("--turn", type=float, default=2.0,
                     help="degrees per scan added to the headings in streaming mode")
     ap.add_argument("--streams", type=int, default=0, help="also time N streams in one push_batch "
@@ -327,13 +330,14 @@ def main(argv: list[str] | None = None) -> int:
                         f"| - | - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
             exact = scan_timings(models, scans, poses, ts, "exact")
             incr = scan_timings(models, scans, poses, ts, "incremental")
-            strm = scan_timings({k: as_rolling(m) for k, m in models.items()}, scans,
+            strm = scan_timings({k: as_rolling(m, a.max_age) for k, m in models.items()}, scans,
                                 turned(poses, a.turn), ts, "streaming")
             for cfg, m in models.items():
                 backend, precision = cfg.split(":")
                 d, run_precision = dirs[cfg]
                 st, ex, inc, sm = steps[cfg], exact[cfg], incr[cfg], strm[cfg]
-                notes.append(f"{label}, {cfg}, streaming along a {a.turn} deg/scan turn: steps per "
+                notes.append(f"{label}, {cfg}, streaming (max_age {a.max_age}) along a {a.turn} "
+                             f"deg/scan turn: steps per "
                              f"scan mean {np.mean(sm.steps):.1f}, max {max(sm.steps)} (exact "
                              f"{max(ex.steps)}, incremental {max(inc.steps)}); "
                              f"{sum(b > 0 for b in sm.background)} re-anchors of up to "
