@@ -110,6 +110,9 @@ def open_fleet(c: httpx.Client, fleet: Server, prefix: str, export_dir, scans) -
     """Eight vehicles, at least two on each replica. Where an id lands depends on the replicas'
     addresses (free ports, new each run), so 16 candidates are opened and 8 kept."""
     names = [f"{prefix}-{k}" for k in range(2 * N_VEHICLES)]
+    # The tests share one nginx: a connection error in an earlier test marks a replica failed
+    # for FAIL_TIMEOUT_S, and meanwhile the hash sends its ids to the other replica.
+    time.sleep(FAIL_TIMEOUT_S + 0.2)
     for n in names:
         assert c.put(f"/v1/streams/{n}", json={}).status_code == 201
     on = [held_by(fleet, i) for i in range(2)]
@@ -195,8 +198,15 @@ def test_a_rolling_update_by_one_reload_moves_each_vehicle_once(fleet, export_di
             reload(text)
             # The reload is a signal: wait until nginx's new workers answer (the new replicas
             # hold none of the vans' streams yet).
+            # An old worker closes its idle keep-alive connection as it exits, so a poll can
+            # meet a closed socket: a GET is idempotent, and a client retries it on a new one.
             deadline = time.monotonic() + 10
-            while c.get(f"/v1/streams/{vans[0].name}").status_code != 404:
+            while True:
+                try:
+                    if c.get(f"/v1/streams/{vans[0].name}").status_code == 404:
+                        break
+                except httpx.TransportError:
+                    pass
                 assert time.monotonic() < deadline, "nginx did not reload"
                 time.sleep(0.1)
             status = drive(c, vans, scans, range(3, 14))
