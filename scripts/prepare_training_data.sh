@@ -21,6 +21,9 @@ KITTI=${OGM_KITTI_ROOT:-$(cd "$(dirname "$0")/../.." && pwd)/shared/data/kitti_r
 WORKERS=${WORKERS:-1}
 TRAIN_DRIVES=${TRAIN_DRIVES:-24}
 STREAM_LENGTH=${STREAM_LENGTH:-60}
+# A RollingConfig JSON file for the streams (e.g. {"max_age": 15}, docs/TRAINING.md's recipe);
+# default: RollingConfig's defaults.
+ROLLING=${ROLLING:-}
 read -r -a SCALE_LIST <<< "${SCALES:-128 0.4 256 0.2}"
 
 # split seed drives frames stride stream-stride: overlapping training segments (stride 5) and
@@ -43,7 +46,7 @@ for ((k = 0; k < ${#SCALE_LIST[@]}; k += 2)); do
             echo "== $name streams at $n x $n ($(date -u +%H:%M:%S))"
             ogm-prepare streams --root "$DATA/sim_raw/$name" --out "$streams" \
                 --length "$STREAM_LENGTH" --stride "$stream_stride" --rows "$n" --cols "$n" \
-                --resolution "$res"
+                --resolution "$res" ${ROLLING:+--rolling "$ROLLING"}
         fi
         if ((k + 2 >= ${#SCALE_LIST[@]})); then
             rm -rf "$DATA/sim_raw/$name"/*/*_drive_*_sync   # the last scale is built from them
