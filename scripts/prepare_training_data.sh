@@ -42,7 +42,9 @@ for ((k = 0; k < ${#SCALE_LIST[@]}; k += 2)); do
             --seed "$seed" --workers "$WORKERS" --segments "$DATA/$name$n" --stride "$stride" \
             --rows "$n" --cols "$n" --resolution "$res" --keep-drives
         streams="$DATA/${name}_streams$n"
-        if [[ ! -f "$streams/manifest.json" ]]; then
+        # Every drive still on disk (a re-run skips its finished streams and keeps the
+        # manifest's records of drives already deleted); none left: nothing to add.
+        if compgen -G "$DATA/sim_raw/$name/*/*_drive_*_sync" > /dev/null; then
             echo "== $name streams at $n x $n ($(date -u +%H:%M:%S))"
             ogm-prepare streams --root "$DATA/sim_raw/$name" --out "$streams" \
                 --length "$STREAM_LENGTH" --stride "$stream_stride" --rows "$n" --cols "$n" \
