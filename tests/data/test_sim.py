@@ -55,7 +55,13 @@ def traffic_drive(tmp_path_factory):
 
 def test_same_seed_same_files_other_seed_other_drive(tmp_path, traffic_drive):
     cfg, truth, _ = traffic_drive
-    again = simulate_drive(cfg, seed=7, drive=1, out_root=tmp_path / "a")
+    # ... whatever OpenCV thread count the calling process has (one thread made other bytes).
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(1 if previous != 1 else 4)
+    try:
+        again = simulate_drive(cfg, seed=7, drive=1, out_root=tmp_path / "a")
+    finally:
+        cv2.setNumThreads(previous)
     assert _files(again.path) == _files(truth.path)
     other = simulate_drive(cfg, seed=8, drive=1, out_root=tmp_path / "b")
     a = np.fromfile(truth.path / "velodyne_points/data/0000000000.bin", dtype=np.float32)

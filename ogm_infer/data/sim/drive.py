@@ -16,6 +16,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from ...config_dict import DictConfig
@@ -90,9 +91,26 @@ def drive_rng(seed: int, drive: int, stream: int = 0) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(drive), int(stream)])
 
 
+# OpenCV splits cv2.remap (the ground surface's lookups) into stripes when it has more than one
+# thread and runs it whole with one, and the two differ in the last bits; so the drive of a seed
+# would depend on the thread count of the process that simulates it. Every drive is simulated
+# with this many, the striped path every multi-core machine takes by default.
+OPENCV_THREADS = 2
+
+
 def simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path | None,
                    on_frame: Callable[[int], None] | None = None) -> DriveTruth:
     """Simulate drive number ``drive`` (>= 1) and write it under ``out_root`` (not if None)."""
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(OPENCV_THREADS)
+    try:
+        return _simulate_drive(cfg, seed, drive, out_root, on_frame)
+    finally:
+        cv2.setNumThreads(previous)
+
+
+def _simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path | None,
+                    on_frame: Callable[[int], None] | None) -> DriveTruth:
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if not isinstance(drive, (int, np.integer)) or not 1 <= drive <= 9999:
