@@ -653,7 +653,7 @@ def _parser() -> argparse.ArgumentParser:
                         f"observed grid (default {_DEFAULTS.teacher_forcing})")
     t.add_argument("--teacher-forcing-steps", type=int,
                    help=f"steps over which it decays to 0 (default {_DEFAULTS.teacher_forcing_steps})")
-    t.add_argument("--init-from", type=Path, metavar="CKPT",
+    t.add_argument("--init-from", metavar="CKPT",
                    help="start from this checkpoint's weights (same architecture; not its "
                         "optimizer or step)")
     f = p.add_argument_group("throughput")
@@ -700,7 +700,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                 "teacher_forcing", "teacher_forcing_steps", "precision", "channels_last",
                 "compile", "loader_features", "tbptt", "branch_every", "drop_prob", "init_from"):
         if getattr(args, key) is not None:
-            d[key] = str(getattr(args, key)) if key == "init_from" else getattr(args, key)
+            d[key] = getattr(args, key)
     if args.crop is not None:
         if args.crop == [0]:
             d["crop"] = None

@@ -20,6 +20,7 @@ not list; with no mode asked for, a stream runs the formulation's native mode.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,9 +60,8 @@ class RollingConfig(DictConfig):
     def to_dict(self) -> dict[str, Any]:
         # max_age only when set: records written before it existed stay equal to today's, and
         # a runtime that does not know it refuses (unknown key) only a model that needs it.
-        d = {"stride_cells": self.stride_cells, "reanchor_deg": self.reanchor_deg,
-             "reanchor_lag": self.reanchor_lag}
-        return d if self.max_age is None else {**d, "max_age": self.max_age}
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if not (f.name == "max_age" and self.max_age is None)}
 
 
 @dataclass(frozen=True)

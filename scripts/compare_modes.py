@@ -146,6 +146,13 @@ def paired(per_drive: list[tuple[np.ndarray, np.ndarray]], shape, rel_shape,
     return [e.to_dict() for e in bootstrap(rows, stat, metrics)]
 
 
+def paired_with(runs: list[ModeRun], reference: list[ModeRun], metrics: MetricsConfig) -> dict:
+    """Each measure of ``runs`` minus ``reference`` (the same drives, in order), paired."""
+    ref = reference[0]
+    return dict(zip(MEASURES, paired([(r.pooled(), x.pooled()) for r, x in zip(runs, reference)],
+                                     ref.counts[0].shape, ref.reliability[0].shape, metrics)))
+
+
 def streams_for(base: StreamingPredictor, reanchor: list[int]) -> dict[str, StreamingPredictor]:
     modes = base.model.metadata.formulation.modes
     out = {"exact": base.new_stream(StreamConfig(mode="exact"))}
@@ -208,11 +215,8 @@ def main(argv: list[str] | None = None) -> int:
             if reference is None:
                 reference = (str(model_dir), per_drive["exact"])
             elif reference[1]:
-                ref = reference[1][0]
                 entry["paired_vs_reference"] = {"reference": reference[0] + " exact", **{
-                    n: dict(zip(MEASURES, paired(
-                        [(r.pooled(), x.pooled()) for r, x in zip(per_drive[n], reference[1])],
-                        ref.counts[0].shape, ref.reliability[0].shape, metrics)))
+                    n: paired_with(per_drive[n], reference[1], metrics)
                     for n in names if per_drive[n]}}
             report["models"][str(model_dir)] = entry
             _print(entry)
@@ -246,9 +250,7 @@ def _summarise(names, per_drive, real_runs, metrics) -> dict:
                           "background_mean": float(bg.mean()), "background_max": int(bg.max()),
                           "reanchors": int((bg > 0).sum())}
             if n != "exact":
-                e["paired_vs_exact"] = dict(zip(MEASURES, paired(
-                    [(r.pooled(), x.pooled()) for r, x in zip(runs, per_drive["exact"])],
-                    shape, rel_shape, metrics)))
+                e["paired_vs_exact"] = paired_with(runs, per_drive["exact"], metrics)
         if real_runs is not None:
             r = real_runs[n]
             e["real"] = dict(zip(MEASURES, _measures(r.pooled()[None], shape, rel_shape)[0].tolist()))
