@@ -7,8 +7,8 @@
 # --secret id=pipcert,src=/path/ca.crt); it is mounted for the install step only and stays out
 # of the image. scripts/docker_check.sh builds and checks the image end to end.
 #
-# Model: the export shipped inside the package (ogm_infer/default_model) when the build context
-# has one; or mount an export directory and point OGM_MODEL_DIR at it:
+# Models: the exports shipped inside the package (ogm_infer/shipped_models/: default, realtime),
+# all served unless OGM_MODEL_DIR names others; or mount an export directory and point OGM_MODEL_DIR at it:
 #   docker run -v /path/export:/models/m:ro -e OGM_MODEL_DIR=/models/m -p 8000:8000 ogm-serve
 ARG BASE=python:3.11-slim
 

@@ -19,6 +19,12 @@ intervals are defined in :mod:`ogm_infer.evaluation.metrics`. Outputs in ``--out
   frames, Figure 6 (``*_sequence.png``) and Figure 7 (``*_last.png``) layouts, plus
   ``reliability.png`` and ``per_frame.png`` over all segments.
 
+``--coarse CKPT=DATA`` scores a model of a coarser grid over the same range (the real-time
+profile, 128 x 128 at 0.4 m, beside the default's 256 x 256 at 0.2 m) on this dataset's targets:
+it runs on ``DATA``'s segments of the same names (the same scans gridded at its scale), and each
+of its cells' probabilities is given to the fine cells it covers. Its compensation is not
+scored here, being on another grid; score it with ``--data DATA --checkpoint CKPT``.
+
 ``t/f`` is the wall-clock time of a rollout divided by its output frames (``T - 1 = 19``; motion
 features included, as in the paper), in milliseconds, after one untimed warm-up run, averaged
 over segments with a bootstrap interval; it depends on ``--threads`` and ``--device``.
@@ -70,6 +76,21 @@ class EvaluationError(InputError):
 
 
 @dataclass(frozen=True)
+class CoarseModel(DictConfig):
+    """A checkpoint of a coarser grid and the dataset of the same segments at its scale."""
+
+    checkpoint: str
+    data: str
+
+    @classmethod
+    def parse(cls, text: str) -> "CoarseModel":
+        ckpt, sep, data = text.partition("=")
+        if not sep or not ckpt or not data:
+            raise EvaluationError(f"--coarse must be CKPT=DATA, got {text!r}")
+        return cls(ckpt, data)
+
+
+@dataclass(frozen=True)
 class EvalConfig(DictConfig):
     """One ``ogm-eval`` run. ``val_fraction`` restricts scoring to the validation split that
     ``ogm-train`` computes with the same fraction; None scores every segment."""
@@ -77,6 +98,7 @@ class EvalConfig(DictConfig):
     data: str
     out: str
     checkpoints: tuple[str, ...] = ()
+    coarse: tuple[CoarseModel, ...] = ()
     baselines: bool = False
     figures: int = 0
     threads: int | None = None
@@ -88,8 +110,9 @@ class EvalConfig(DictConfig):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "checkpoints", tuple(str(c) for c in self.checkpoints))
-        if not self.checkpoints and not self.baselines:
-            raise EvaluationError("nothing to evaluate: give --checkpoint CKPT ... and/or --baselines")
+        if not self.checkpoints and not self.coarse and not self.baselines:
+            raise EvaluationError("nothing to evaluate: give --checkpoint CKPT ..., --coarse "
+                                  "CKPT=DATA and/or --baselines")
         if self.figures < 0 or (self.limit is not None and self.limit <= 0):
             raise EvaluationError("--figures must be >= 0 and --limit > 0")
         if self.threads is not None and self.threads <= 0:
@@ -116,6 +139,11 @@ class Predictor:
     run: Callable[[np.ndarray, int], Prediction]
     source: str | None = None
     config: dict[str, Any] = field(default_factory=dict)
+    # The grids it reads for a segment when they are not the dataset's own (a coarse model).
+    inputs: Callable[[SegmentRecord], np.ndarray] | None = None
+
+    def predict(self, record: SegmentRecord, grids: np.ndarray, t0_index: int) -> Prediction:
+        return self.run(grids if self.inputs is None else self.inputs(record), t0_index)
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, "model": self.model, "cfg": self.cfg, "kind": self.kind,
@@ -184,6 +212,51 @@ def model_predictors(ck: Checkpoint, path: str, info: DatasetInfo,
     return [raw, Predictor(name=f"{ck.config.name} calibrated", model=model_name,
                            cfg=f"{cfg_name} cal.", kind="model", run=run_calibrated,
                            source=str(path), config={**config, "calibration": cal.to_dict()})]
+
+
+def coarse_predictors(coarse: CoarseModel, info: DatasetInfo, device: torch.device,
+                      allow_mismatch: bool) -> list[Predictor]:
+    """``coarse.checkpoint`` run on ``coarse.data``'s segments named like ``info``'s, its
+    forecasts upsampled to ``info``'s cells (see the module docstring)."""
+    fine, lo = info, open_dataset(coarse.data)
+    fs, cs = fine.manifest["grid_spec"], lo.manifest["grid_spec"]
+    factor = fs["rows"] // cs["rows"]
+    same_range = (fs["x_min"], fs["y_min"]) == (cs["x_min"], cs["y_min"])
+    if (factor < 1 or fs["rows"] != factor * cs["rows"] or fs["cols"] != factor * cs["cols"]
+            or abs(cs["resolution"] - factor * fs["resolution"]) > 1e-9 or not same_range):
+        raise EvaluationError(f"{lo.root}: grid {cs} is not {info.root}'s grid {fs} coarsened by "
+                              "a whole factor over the same range")
+    if fine.manifest.get("source") != lo.manifest.get("source"):
+        raise EvaluationError(f"{lo.root} and {info.root} were built from different drives")
+    if (lo.segment_length, lo.manifest.get("t0_index")) != (fine.segment_length,
+                                                           fine.manifest.get("t0_index")):
+        raise EvaluationError(f"{lo.root}: segments of {lo.segment_length} frames, "
+                              f"{info.root}: {fine.segment_length}")
+    by_file = {r.file: r for r in lo.records}
+    missing = [r.file for r in fine.records if r.file not in by_file]
+    if missing:
+        raise EvaluationError(f"{lo.root} lacks {len(missing)} of {info.root}'s segments, "
+                              f"e.g. {missing[0]}")
+
+    def inputs(record: SegmentRecord) -> np.ndarray:
+        own = by_file[record.file]
+        if own != record:
+            raise EvaluationError(f"{lo.root}/{record.file} is {own}, {info.root}'s is {record}")
+        return load_checked_segment(lo, own)["ogm"].astype(np.float32)
+
+    def upsampled(p: Predictor) -> Predictor:
+        def run(grids: np.ndarray, t0_index: int) -> Prediction:
+            pred = p.run(grids, t0_index)
+            probs = pred.probs.repeat(factor, axis=1).repeat(factor, axis=2)
+            return Prediction(probs, None, pred.seconds)
+        rows, cols = cs["rows"], cs["cols"]
+        return Predictor(name=f"{p.name} ({rows}x{cols} upsampled)", model=p.model,
+                         cfg=f"{p.cfg} {rows}", kind=p.kind, run=run, source=p.source,
+                         config={**p.config, "coarse_data": str(lo.root), "upsample": factor},
+                         inputs=inputs)
+
+    ck = checked_checkpoint(coarse.checkpoint, lo, device, allow_mismatch)
+    return [upsampled(p) for p in model_predictors(ck, coarse.checkpoint, lo, device)]
 
 
 def _baseline(fn: Callable[[np.ndarray, int], np.ndarray]) -> Callable[[np.ndarray, int], Prediction]:
@@ -361,7 +434,7 @@ def _figures(cfg: EvalConfig, info: DatasetInfo, records: list[SegmentRecord],
         t0 = int(seg["t0_index"])
         panels = []
         for p in predictors:
-            pred = p.run(grids, t0)
+            pred = p.predict(records[i], grids, t0)
             panels.append(PanelSet(p.name, pred.probs, pred.compensation))
         stem = Path(records[i].file).stem
         written.append(sequence_figure(seg, panels, fig_dir / f"{stem}_sequence.png", title=stem))
@@ -392,13 +465,15 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         raise EvaluationError(f"no segments to evaluate in {info.root}")
     predictors = [p for c in cfg.checkpoints for p in model_predictors(
         checked_checkpoint(c, info, device, cfg.allow_preprocessing_mismatch), c, info, device)]
+    for c in cfg.coarse:
+        predictors += coarse_predictors(c, info, device, cfg.allow_preprocessing_mismatch)
     if cfg.baselines:
         predictors += baseline_predictors(info.farneback)
     _unique_names(predictors)
 
     first = load_checked_segment(info, records[0])
     for p in predictors:  # warm-up: allocator, thread pools, lazy initialisation
-        p.run(first["ogm"].astype(np.float32), int(first["t0_index"]))
+        p.predict(records[0], first["ogm"].astype(np.float32), int(first["t0_index"]))
     counts: dict[str, list[SegmentCounts]] = {p.name: [] for p in predictors}
     ms: dict[str, list[float]] = {p.name: [] for p in predictors}
     comp: dict[str, list[np.ndarray]] = {p.name: [] for p in predictors}
@@ -409,7 +484,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         grids = seg["ogm"].astype(np.float32)
         t0 = int(seg["t0_index"])
         for p in predictors:
-            pred = p.run(grids, t0)
+            pred = p.predict(record, grids, t0)
             counts[p.name].append(evaluate_predictions(pred.probs, seg, cfg.metrics))
             ms[p.name].append(1000.0 * pred.seconds / len(pred.probs))
             if pred.compensation is not None and len(pred.compensation) == len(grids) - 1:
@@ -459,6 +534,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset folder written by ogm-prepare")
     p.add_argument("--checkpoint", nargs="*", default=[], metavar="CKPT",
                    help="checkpoints written by ogm-train")
+    p.add_argument("--coarse", nargs="*", default=[], metavar="CKPT=DATA",
+                   help="a checkpoint of a coarser grid over the same range, run on DATA (the same "
+                        "segments at its scale) and scored upsampled on --data's targets")
     p.add_argument("--baselines", action="store_true", help="also score persistence and constant velocity")
     p.add_argument("--out", required=True, help="folder for report.json, table.md and figures/")
     p.add_argument("--figures", type=int, default=0, metavar="N",
@@ -481,6 +559,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         cfg = EvalConfig(data=args.data, out=args.out, checkpoints=tuple(args.checkpoint),
+                         coarse=tuple(CoarseModel.parse(c) for c in args.coarse),
                          baselines=args.baselines, figures=args.figures, threads=args.threads,
                          device=args.device, limit=args.limit, val_fraction=args.val_fraction,
                          allow_preprocessing_mismatch=args.allow_preprocessing_mismatch,

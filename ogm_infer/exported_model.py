@@ -20,21 +20,46 @@ from .features import FarnebackParams
 from .geometry import GridSpec
 from .scan_to_grid import PreprocessConfig, SensorSetup
 
-DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "default_model"
+# Exports that ship inside the package, one directory per name (``default``, ``realtime``).
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parent / "shipped_models"
+DEFAULT_MODEL = "default"
+DEFAULT_MODEL_DIR = SHIPPED_MODELS_DIR / DEFAULT_MODEL
 
 
 class InvalidModelInput(InputError):
     """A tensor fed to a step graph with the wrong name, shape or dtype."""
 
 
-def resolve_export_dir(path: str | Path | None = None) -> Path:
-    """``path`` as an export directory, or the shipped default (``ogm_infer/default_model``)
-    when ``path`` is None."""
-    d = DEFAULT_MODEL_DIR if path is None else Path(path)
-    if not (d / MANIFEST).is_file():
-        what = "the shipped default model" if path is None else "export directory"
-        raise ExportFormatError(f"{d}: {what} has no {MANIFEST} (run ogm-export CHECKPOINT --out {d})")
-    return d
+class UnknownModelError(ExportFormatError):
+    """A model named that is neither an export directory nor a shipped model."""
+
+
+def shipped_models() -> list[str]:
+    """Names of the exports shipped in the package, the default first."""
+    names = sorted(p.name for p in SHIPPED_MODELS_DIR.iterdir() if (p / MANIFEST).is_file()) \
+        if SHIPPED_MODELS_DIR.is_dir() else []
+    return sorted(names, key=lambda n: n != DEFAULT_MODEL)
+
+
+def resolve_export_dir(model: str | Path | None = None) -> Path:
+    """The export directory of ``model``: a path to one, or the name of a shipped model
+    (:func:`shipped_models`); None is the shipped ``default``.
+
+    A path that holds an export wins over a shipped name, so ``./default`` with a manifest is
+    that directory, as a local folder wins over a hub name elsewhere."""
+    if model is None:
+        model = DEFAULT_MODEL
+    d = Path(model)
+    if (d / MANIFEST).is_file():
+        return d
+    shipped = SHIPPED_MODELS_DIR / str(model)
+    if d.name == str(model) and (shipped / MANIFEST).is_file():
+        return shipped
+    if d.is_dir():
+        raise ExportFormatError(f"{d}: export directory has no {MANIFEST} "
+                                f"(run ogm-export CHECKPOINT --out {d})")
+    raise UnknownModelError(f"{model}: no such export directory, and not a shipped model "
+                            f"(shipped: {', '.join(shipped_models()) or 'none'})")
 
 
 @dataclass

@@ -12,7 +12,7 @@
 #
 #   scripts/docker_check.sh            # from the repository root or anywhere
 #
-# Model: the one shipped in ogm_infer/default_model (baked into the image) when present, else a
+# Model: the one shipped in ogm_infer/shipped_models/default (baked into the image) when present, else a
 # tiny untrained export made here with ogm-export and mounted read-only (needs torch on the host).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -104,8 +104,8 @@ say "image size $("$DOCKER" image inspect -f '{{.Size}}' "$IMAGE" | awk '{printf
 
 # --- model -------------------------------------------------------------------------------------
 RUN_MODEL=()
-if [ -f ogm_infer/default_model/manifest.json ]; then
-    MODEL_DIR=$REPO/ogm_infer/default_model
+if [ -f ogm_infer/shipped_models/default/manifest.json ]; then
+    MODEL_DIR=$REPO/ogm_infer/shipped_models/default
     MODEL_NAME=default
     say "model: the shipped default, baked into the image"
 else

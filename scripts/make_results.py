@@ -120,7 +120,7 @@ def main() -> None:
     out += [data_line(runs / "table" / "ed_none") + " Training drives are simulator seed 101, "
             "validation seed 202, test seed 303; drives 1-3 of the training set are left out at "
             "this scale because they were re-simulated with a later simulator version "
-            "(`docs/MODEL_CARD.md`).", "", "| run | training |", "|---|---|"]
+            "(`docs/models/default.md`).", "", "| run | training |", "|---|---|"]
     for run in sorted((runs / "table").iterdir()):
         if (run / "train_log.csv").is_file():
             out.append(f"| `{run.name}` | {run_summary(run)} |")
@@ -177,7 +177,7 @@ def main() -> None:
             "(256 x 256 of 0.2 m)", ""]
     default = runs / "default_diff2_diff"
     if (default / "train_log.csv").is_file():
-        out += [f"Training: {run_summary(default)} (see `docs/MODEL_CARD.md`).", "",
+        out += [f"Training: {run_summary(default)} (see `docs/models/default.md`).", "",
                 data_line(default), ""]
     paper_ed = runs / "paper_ed_none"
     if (paper_ed / "train_log.csv").is_file():

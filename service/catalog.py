@@ -13,13 +13,10 @@ from typing import Any
 
 from ogm_infer import predictor as rt
 from ogm_infer.backends import SessionConfig
-from ogm_infer.exported_model import resolve_export_dir
+from ogm_infer.exported_model import SHIPPED_MODELS_DIR, resolve_export_dir, shipped_models
 
 from .scheduler import Step
 from .settings import ModelSource, ServiceSettings
-
-DEFAULT_NAME = "default"
-
 
 class UnknownModel(KeyError):
     def __init__(self, name: str, known: list[str]) -> None:
@@ -79,7 +76,10 @@ class ModelEntry:
 
 class ModelCatalog:
     def __init__(self, settings: ServiceSettings) -> None:
-        self._sources = settings.models or (ModelSource(DEFAULT_NAME, ""),)
+        # Shipped models by their directories, not their names: a folder called "default" in
+        # the working directory must not stand in for the shipped one.
+        self._sources = settings.models or tuple(
+            ModelSource(n, str(SHIPPED_MODELS_DIR / n)) for n in shipped_models())
         self._threads = settings.threads
         self._backend = settings.backend
         self._precision = settings.precision
@@ -100,7 +100,7 @@ class ModelCatalog:
             return
         entries = {}
         for src in self._sources:
-            path = resolve_export_dir(src.path or None)
+            path = resolve_export_dir(src.path)
             session = SessionConfig(intra_op_threads=self._threads, precision=self._precision)
             proto = rt.StreamingPredictor.from_export_dir(str(path), backend=self._backend,
                                                           session=session)

@@ -31,10 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     # Defaults are None so that an absent flag leaves the environment's value in place.
     p.add_argument("--host", help="bind address (default 127.0.0.1: loopback only)")
     p.add_argument("--port", type=int, help="TCP port (default 8000)")
-    p.add_argument("--model-dir", action="append", metavar="[NAME=]DIR",
-                   help="export directory of ogm-export; repeat to serve several models, the "
-                        "first is the default (OGM_MODEL_DIR, os.pathsep-separated; default: the "
-                        "model shipped with ogm_infer)")
+    p.add_argument("--model", "--model-dir", dest="model_dir", action="append",
+                   metavar="[NAME=]DIR|SHIPPED",
+                   help="export directory of ogm-export, or a shipped model's name (default, "
+                        "realtime); repeat to serve several models, the first is the default "
+                        "(OGM_MODEL_DIR, os.pathsep-separated; default: every shipped model, "
+                        "'default' first)")
     p.add_argument("--mode", dest="default_mode", choices=MODES,
                    help="default stream mode (default: each model's own, from its formulation)")
     p.add_argument("--backend", help="runtime backend: onnxruntime (default), openvino, or auto "

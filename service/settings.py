@@ -44,8 +44,8 @@ class ModelSource:
 class ServiceSettings:
     host: str = "127.0.0.1"
     port: int = 8000
-    # Empty: the shipped default export (ogm_infer.model_dir()). The first entry is the default
-    # model of POST /v1/streams.
+    # Empty: every shipped model (ogm_infer.exported_model.shipped_models()), "default" first.
+    # The first entry is the default model of POST /v1/streams.
     models: tuple[ModelSource, ...] = ()
     default_mode: str | None = None   # None: each model's native mode (its formulation's)
     backend: str = "onnxruntime"

@@ -2,14 +2,14 @@
 
     ogm-predict [--drive PATH/<date>_drive_<nnnn>_sync | --kitti-root ROOT --drive 0013 [--date D]
                  | --bag BAG [--cloud-topic T --odom-topic T --odom-frame F --sensor-frame F ...]]
-                [--model-dir DIR] [--mode exact|incremental|streaming] [--out DIR] [--frames N] [--seed S]
+                [--model NAME|DIR] [--mode exact|incremental|streaming] [--out DIR] [--frames N] [--seed S]
                 [--images K] [--gif] [--bag-out BAG_OUT]
                 [--sensor-height M --fov-center-deg D --fov-width-deg D]
 
 Without a drive a short simulated drive is generated first (seeded, into
 ``OUT/sim/seed<S>_<F>frames``, reused by a later run with the same seed and length), so a machine
-without data still gets real predictions. Without ``--model-dir`` the model shipped in
-``ogm_infer/default_model`` runs.
+without data still gets real predictions. ``--model`` takes an export directory or
+the name of a shipped model (``default``, ``realtime``); without it ``default`` runs.
 
 The drive is replayed scan by scan through :class:`~ogm_infer.predictor.StreamingPredictor`, as a
 car would feed it. Each forecast made at ``t0`` whose ``tau_P`` future scans exist in the drive is
@@ -73,6 +73,7 @@ from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts
                       evaluate_predictions, measures, summarize, summarize_compensation)
 from ..errors import ConfigMismatch, StreamError
 from ..export_format import ExportFormatError
+from ..exported_model import DEFAULT_MODEL, shipped_models
 from ..predictor import MODES, Forecast, StreamingPredictor
 from ..scan_to_grid import GridFrame
 from ..data.segments import DriveGrids, DriveSource, build_segment
@@ -430,7 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "drive number (e.g. 0013); without it a simulated drive")
     p.add_argument("--kitti-root", type=Path, help="KITTI raw root holding <date>/<date>_drive_*_sync")
     p.add_argument("--date", help="with --kitti-root: the date folder, when a number is ambiguous")
-    p.add_argument("--model-dir", type=Path, help="export directory (default: the shipped model)")
+    p.add_argument("--model", "--model-dir", dest="model", metavar="NAME|DIR",
+                   help="export directory, or a shipped model's name "
+                        f"({', '.join(shipped_models())}; default {DEFAULT_MODEL})")
     defaults = PredictConfig()
     p.add_argument("--mode", choices=tuple(MODES), default=defaults.mode,
                    help="stream mode (default: the model's, from its formulation)")
@@ -514,7 +517,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     # Load the model first: a missing model must fail before minutes of simulation.
     loaded = StreamingPredictor.from_export_dir(
-        args.model_dir, mode=config.mode, backend=config.backend,
+        args.model, mode=config.mode, backend=config.backend,
         session=SessionConfig(intra_op_threads=config.threads, precision=config.precision))
     drive, source = _open_drive(args, config, out_dir)
     try:

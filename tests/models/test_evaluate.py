@@ -117,3 +117,73 @@ def test_eval_config_round_trip_and_validation():
     assert EvalConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(EvaluationError, match="val-fraction"):
         EvalConfig(data="d", out="o", baselines=True, val_fraction=1.5)
+
+
+def _coarsened(fine, root):
+    """``fine``'s segments gridded at half the cells over the same range: a cell is occupied
+    (visible) when any of the 2 x 2 fine cells it covers is."""
+    root.mkdir()
+    manifest = json.loads((fine / "manifest.json").read_text())
+    for rec in manifest["segments"]:
+        seg = dict(np.load(fine / rec["file"]))
+        for key in ("ogm", "visible", "objects"):
+            if key in seg:
+                a = seg[key]
+                seg[key] = a.reshape(a.shape[0], a.shape[1] // 2, 2, a.shape[2] // 2, 2).max(axis=(2, 4))
+        np.savez_compressed(root / rec["file"], **seg)
+    spec = manifest["grid_spec"]
+    manifest["grid_spec"] = dict(spec, rows=spec["rows"] // 2, cols=spec["cols"] // 2,
+                                 resolution=2 * spec["resolution"])
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    return root
+
+
+def test_ogm_eval_scores_a_coarse_model_upsampled_on_the_fine_targets(tmp_path, capsys):
+    import torch
+    from ogm_infer.evaluation.metrics import evaluate_predictions, summarize
+    from ogm_models.checkpoint import load_checkpoint, save_checkpoint
+    from ogm_models.config import ModelConfig
+    from ogm_models.nets import build_model
+    from ogm_models.rollout import rollout
+
+    fine = write_toy_dataset(tmp_path / "fine", with_objects=False)
+    coarse = _coarsened(fine, tmp_path / "coarse")
+    cmeta = dict(toy_metadata(), grid_spec=json.loads((coarse / "manifest.json").read_text())["grid_spec"])
+    torch.manual_seed(0)
+    ck = save_checkpoint(tmp_path / "c.pt", build_model(ModelConfig(
+        kind="ed", features="none", grid_rows=16, grid_cols=16, encoder_channels=(4, 4),
+        core_channels=4, core_layers=2)), metadata=cmeta)
+    out = tmp_path / "eval"
+    metrics = MetricsConfig(bootstrap_resamples=20)
+    assert main(["--data", str(fine), "--coarse", f"{ck}={coarse}", "--baselines", "--out", str(out),
+                 "--bootstrap", "20", "--threads", "1", "--no-progress"]) == 0
+    rows = json.loads((out / "report.json").read_text())["predictors"]
+    assert [r["name"] for r in rows] == ["ED Base (16x16 upsampled)", "Persistence", "Constant velocity"]
+    # The same numbers by hand: the coarse model on the coarse segment, each cell's probability
+    # repeated over the 2 x 2 fine cells it covers, scored against the fine segment.
+    net = load_checkpoint(ck).model.eval()
+    counts = []
+    for rec in json.loads((fine / "manifest.json").read_text())["segments"]:
+        lo, hi = np.load(coarse / rec["file"]), dict(np.load(fine / rec["file"]))
+        with torch.no_grad():
+            p = rollout(net, torch.from_numpy(lo["ogm"][None].astype(np.float32)), tau_i=10,
+                        farneback=FarnebackParams()).probs[0].numpy()
+        counts.append(evaluate_predictions(np.kron(p, np.ones((1, 2, 2), np.float32)), hi, metrics))
+    want = summarize(counts, metrics)["regions"]["all"]["prediction"]
+    got = rows[0]["summary"]["regions"]["all"]["prediction"]
+    assert got["cells"] == rows[1]["summary"]["regions"]["all"]["prediction"]["cells"] == want["cells"]
+    for m in ("tp", "tn", "s100"):
+        assert got[m]["value"] == pytest.approx(want[m]["value"], abs=1e-9)
+
+    # A coarse dataset must be the same segments over the same range at a whole factor.
+    m = json.loads((coarse / "manifest.json").read_text())
+    bad = {"factor": dict(m, grid_spec=dict(m["grid_spec"], resolution=0.5)),
+           "drives": dict(m, source={"kind": "other"}),
+           "segments": dict(m, segments=m["segments"][:2])}
+    for what, manifest in bad.items():
+        (coarse / "manifest.json").write_text(json.dumps(manifest))
+        assert main(["--data", str(fine), "--coarse", f"{ck}={coarse}", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert {"factor": "whole factor", "drives": "different drives", "segments": "lacks 1"}[what] in err
+    assert main(["--data", str(fine), "--coarse", str(ck), "--out", str(out)]) == 2
+    assert "CKPT=DATA" in capsys.readouterr().err

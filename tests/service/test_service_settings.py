@@ -96,3 +96,13 @@ def test_accept_negotiation():
     assert codec.negotiate(f"text/html, {codec.BINARY};q=0.1") == codec.BINARY
     assert codec.negotiate("text/html, image/png") is None
     assert codec.negotiate(f"{codec.BINARY};q=0") is None
+
+
+def test_service_offers_every_shipped_model_by_default_and_one_by_name():
+    from ogm_service.catalog import ModelCatalog
+
+    assert ModelCatalog(settings_from([], {})).names() == ["default", "realtime"]
+    catalog = ModelCatalog(settings_from(["--model", "realtime"], {}))
+    assert catalog.names() == ["realtime"] and catalog.default_name == "realtime"
+    catalog.load()
+    assert catalog.get("realtime").prototype.model.metadata.grid_spec.shape == (128, 128)
