@@ -58,17 +58,20 @@ _F = {n: i for i, n in enumerate(FIELDS)}
 
 @dataclass
 class ModeRun:
-    """One mode on one drive: per-forecast counts of the prediction frames, |p - p_exact|,
-    steps per scan, and the carried state's RMS per scan."""
+    """One mode on one drive: per-forecast counts of the prediction frames, |p - p_ref| and the
+    share of cells on the other side of 0.5 than the reference's, steps per scan, and the
+    carried state's RMS per scan (and its distance to the reference's state)."""
 
     counts: list[np.ndarray] = field(default_factory=list)        # (R, K) each
     reliability: list[np.ndarray] = field(default_factory=list)
     t0s: list[int] = field(default_factory=list)
     dp_mean: list[float] = field(default_factory=list)
     dp_max: list[float] = field(default_factory=list)
+    flips: list[float] = field(default_factory=list)
     steps: list[int] = field(default_factory=list)
     background: list[int] = field(default_factory=list)
     state_rms: list[float] = field(default_factory=list)
+    state_drift: list[float] = field(default_factory=list)   # RMS of state - reference state
 
     def pooled(self, idx: slice | None = None) -> np.ndarray:
         c = self.counts if idx is None else self.counts[idx]
@@ -87,9 +90,15 @@ def _measures(pooled: np.ndarray, shape: tuple[int, int], rel_shape: tuple[int, 
                      0.5 * (m["tp"][:, d] + m["tn"][:, d]), m["nll"][:, a]], axis=1)
 
 
+def _flat_state(s: StreamingPredictor) -> np.ndarray | None:
+    st = s.carried_state()
+    return np.concatenate([st[k].ravel() for k in sorted(st)]) if st else None
+
+
 def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames: int,
-              metrics: MetricsConfig, track_state: bool = False) -> dict[str, ModeRun]:
-    """Push every scan of ``drive`` into each stream (``streams["exact"]`` the reference) and
+              metrics: MetricsConfig, track_state: bool = False,
+              reference: str = "exact") -> dict[str, ModeRun]:
+    """Push every scan of ``drive`` into each stream (``streams[reference]`` the reference) and
     score every forecast whose ``tau_p`` future scans are in the drive."""
     any_stream = next(iter(streams.values()))
     md = any_stream.model.metadata
@@ -102,17 +111,21 @@ def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames:
         frame = grids.grids(range(max(0, j - tau_i - tau_p + 1), j + 1))[-1]
         points = drive.scan(j)
         pose, t = grids.poses[j], float(drive.timestamps[j])
-        out = {}
+        out, states = {}, {}
         for name, s in streams.items():
             r = s.push(points, pose, t) if not s.mode.needs_grids else s.push_grid(frame, pose, t)
             runs[name].steps.append(r.steps)
             runs[name].background.append(r.background_steps)
             if track_state:
-                st = s.carried_state()
-                runs[name].state_rms.append(float(np.sqrt(np.mean(np.concatenate(
-                    [v.ravel() ** 2 for v in st.values()])))) if st else np.nan)
+                states[name] = _flat_state(s)
+                st = states[name]
+                runs[name].state_rms.append(np.nan if st is None else float(np.sqrt(np.mean(st ** 2))))
             if r.forecast is not None:
                 out[name] = r.forecast.raw_probs
+        for name in states:
+            st, ref = states[name], states[reference]
+            same = st is not None and ref is not None and st.shape == ref.shape
+            runs[name].state_drift.append(float(np.sqrt(np.mean((st - ref) ** 2))) if same else np.nan)
         if out:
             if set(out) != set(streams):
                 raise RuntimeError(f"scan {j}: only {sorted(out)} forecast")
@@ -127,9 +140,10 @@ def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames:
                 runs[name].counts.append(c.counts[sel].sum(axis=0))
                 runs[name].reliability.append(c.reliability[sel].sum(axis=0))
                 runs[name].t0s.append(i)
-                d = np.abs(probs - fc["exact"])
+                d = np.abs(probs - fc[reference])
                 runs[name].dp_mean.append(float(d.mean()))
                 runs[name].dp_max.append(float(d.max()))
+                runs[name].flips.append(float(np.mean((probs >= 0.5) != (fc[reference] >= 0.5))))
     return runs
 
 
