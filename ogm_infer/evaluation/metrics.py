@@ -80,6 +80,10 @@ FIELDS = ("tp", "fn", "tn", "fp", "cells", "ssim_sum", "nll_sum", "brier_sum")
 REGIONS = ("all", "objects", "dynamic")
 HORIZONS = ("whole", "prediction")
 MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
+# Per horizon, from the measures above: the whole grid's TP + TN + S100 (the one-region share of
+# the paper's Ord. sum) and the dynamic cells' balanced accuracy (TP + TN) / 2, which unlike
+# %TP or %TN alone cannot be won by calling every changing cell occupied (or free).
+DERIVED = ("sum_all", "dynamic_balanced")
 _F = {name: i for i, name in enumerate(FIELDS)}
 
 
@@ -383,16 +387,19 @@ def summarize(segments: Sequence[SegmentCounts], config: MetricsConfig = Metrics
     width = R * K + R * B * 3
 
     def statistic(pooled: np.ndarray) -> np.ndarray:
-        cols = []
+        cols, derived = [], []
         for hi in range(len(horizons)):
             base = hi * width
             c = pooled[:, base:base + R * K].reshape(-1, R, K)
             rel = pooled[:, base + R * K:base + width].reshape(-1, R, B, 3)
             m = measures(c, rel)
             cols.append(np.stack([m[name] for name in MEASURES], axis=-1).reshape(len(pooled), -1))
-        return np.concatenate(cols, axis=1)
+            derived.append(_derived(m))
+        # The derived measures come after every horizon's MEASURES.
+        return np.concatenate(cols + derived, axis=1)
 
     estimates = bootstrap(per_segment, statistic, config)
+    n_base = len(horizons) * R * len(MEASURES)
     pooled = per_segment.sum(axis=0)
     regions: dict[str, Any] = {}
     for ri, region in enumerate(REGIONS):
@@ -427,7 +434,17 @@ def summarize(segments: Sequence[SegmentCounts], config: MetricsConfig = Metrics
             "pooling": "pooled counts over frames and segments; percentile bootstrap over segments",
             "config": config.to_dict(),
             "regions": regions,
+            "derived": {h: {name: estimates[n_base + hi * len(DERIVED) + di].to_dict()
+                            for di, name in enumerate(DERIVED)}
+                        for hi, h in enumerate(horizons)},
             "per_frame": per_frame}
+
+
+def _derived(m: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, len(DERIVED)) from ``measures``' (N, R) arrays of one horizon."""
+    a, d = REGIONS.index("all"), REGIONS.index("dynamic")
+    return np.stack([m["tp"][:, a] + m["tn"][:, a] + m["s100"][:, a],
+                     0.5 * (m["tp"][:, d] + m["tn"][:, d])], axis=1)
 
 
 # --- the compensation measure ---------------------------------------------------------------

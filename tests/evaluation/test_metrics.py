@@ -236,6 +236,15 @@ def test_summary_pools_counts_rather_than_averaging_rates():
     assert tp["low"] <= tp["value"] <= tp["high"]
     assert s["per_frame"]["all"]["tp"] == pytest.approx([90.0, 90.0, 90.0])
     assert s["regions"]["all"]["whole"]["segments_with_cells"] == 2
+    # The derived measures are the pooled values combined, with intervals of their own.
+    for h in ("whole", "prediction"):
+        r, d = s["regions"]["all"][h], s["regions"]["dynamic"][h]
+        total = s["derived"][h]["sum_all"]
+        assert total["value"] == pytest.approx(r["tp"]["value"] + r["tn"]["value"] + r["s100"]["value"])
+        assert total["low"] <= total["value"] <= total["high"]
+        bal = s["derived"][h]["dynamic_balanced"]
+        if d["tp"]["value"] is not None and d["tn"]["value"] is not None:
+            assert bal["value"] == pytest.approx((d["tp"]["value"] + d["tn"]["value"]) / 2)
 
 
 def test_config_round_trip_and_validation():
@@ -320,3 +329,16 @@ def test_compensation_summary_pools_and_bootstraps_over_segments():
     assert s["changed_cells"] == 8 and s["n_segments"] == 2
     zero = summarize_compensation([np.array([0.0, 4, 0.0, 10])])
     assert zero["ratio"]["value"] is None and zero["changed_mean"]["value"] == 0.0
+
+
+def test_dynamic_balanced_accuracy_cannot_be_won_by_one_class():
+    # A cell that empties and one that fills after t0: a model that calls everything free gets
+    # %TN 100 on dynamic cells, %TP 0, and a balanced accuracy of 50, not 100.
+    ogm = np.zeros((4, 12, 12), np.uint8)
+    ogm[:2, 2, 2] = 1
+    ogm[2:, 8, 8] = 1
+    s = summarize([evaluate_predictions(np.zeros((3, 12, 12)), _segment(ogm, t0_index=1))],
+                  MetricsConfig(bootstrap_resamples=20))
+    d = s["regions"]["dynamic"]["prediction"]
+    assert (d["tp"]["value"], d["tn"]["value"]) == (0.0, 100.0)
+    assert s["derived"]["prediction"]["dynamic_balanced"]["value"] == 50.0
