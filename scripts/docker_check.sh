@@ -12,7 +12,8 @@
 #
 #   scripts/docker_check.sh            # from the repository root or anywhere
 #
-# Model: the one shipped in ogm_infer/shipped_models/default (baked into the image) when present, else a
+# Model: the ones shipped in ogm_infer/shipped_models (baked into the image; default checked,
+# realtime's presence too) when present, else a
 # tiny untrained export made here with ogm-export and mounted read-only (needs torch on the host).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -169,6 +170,9 @@ while True:
     time.sleep(0.5)
 c = httpx.Client(base_url=url, timeout=60)
 md = c.get(f"/v2/models/{name}").json()
+if name == "default":  # the baked image serves every shipped model
+    r = c.get("/v2/models/realtime")
+    assert r.status_code == 200, f"the image does not serve the shipped realtime model: {r.text}"
 tau_i, tau_p = md["parameters"]["tau_i"], md["parameters"]["tau_p"]
 drive = KittiDrive.open(kitti, "2011_09_26", "0013")
 poses = drive.poses()
