@@ -24,6 +24,7 @@ from ..geometry import GridSpec
 from .kitti import SensorGeometry, find_drives
 from ..scan_to_grid import PreprocessConfig
 from .segments import SEGMENT_LENGTH, build_dataset
+from .sim.record import SOURCE_KEYS, SynthRecordError, read_synth_record, synthetic_source
 
 # Further subcommands (the simulator's ``synth``, ``kitti2bag``, ``streams``): modules with a
 # ``register(subparsers)``.
@@ -66,25 +67,21 @@ def drives_source(root: Path, drives: list[Path]) -> dict[str, Any]:
     drive carries the simulator's ``synth.json``, the simulator version, seed and configuration
     they share (so the manifest says which simulator made its data). Drives of several
     versions, seeds or configurations are refused: they would pass for one dataset."""
-    source: dict[str, Any] = {"kind": "kitti_raw", "root": str(root.resolve())}
     records = []
     for d in drives:
         try:
-            records.append(json.loads((d / "synth.json").read_text()))
-        except FileNotFoundError:
-            records.append(None)
-        except json.JSONDecodeError as e:
-            raise CommandLineError(f"{d / 'synth.json'}: not valid JSON ({e})") from None
+            records.append(read_synth_record(d))
+        except SynthRecordError as e:
+            raise CommandLineError(str(e)) from None
     if all(r is None for r in records):
-        return source
-    keys = ("generator", "simulator_version", "seed", "config")
-    kinds = {tuple(json.dumps(r.get(k), sort_keys=True) for k in keys) if r else None for r in records}
+        return {"kind": "kitti_raw", "root": str(root.resolve())}
+    kinds = {tuple(json.dumps(r.get(k), sort_keys=True) for k in SOURCE_KEYS) if r else None
+             for r in records}
     if len(kinds) > 1:
         raise CommandLineError(f"{root}: the drives come from several simulator versions, seeds or "
                                "configurations (or some are recorded, some simulated); prepare "
                                "them into separate datasets")
-    first = records[0]
-    return {"kind": "synthetic", "root": source["root"], **{k: first.get(k) for k in keys}}
+    return synthetic_source(root.resolve(), records[0])
 
 
 def select_kitti_drives(root: Path, dates: str | None, drives: list[str] | None) -> list[Path]:

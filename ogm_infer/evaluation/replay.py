@@ -78,6 +78,7 @@ from ..predictor import MODES, Forecast, StreamingPredictor
 from ..scan_to_grid import GridFrame
 from ..data.segments import DriveGrids, DriveSource, build_segment
 from ..data.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
+from ..data.sim.record import made_with
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
@@ -135,12 +136,7 @@ def demo_drive(out_root: Path, seed: int, frames: int, progress: bool = True) ->
     cfg = SimConfig(frames=frames)
     root = out_root / f"seed{seed}_{frames}frames"
     drive_dir = root / cfg.date / f"{cfg.date}_drive_0001_sync"
-    try:
-        meta = json.loads((drive_dir / "synth.json").read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        meta = {}
-    if (meta.get("simulator_version") == SIMULATOR_VERSION and meta.get("seed") == seed
-            and meta.get("config") == cfg.to_dict()):
+    if made_with(drive_dir, SIMULATOR_VERSION, seed, cfg.to_dict()):
         return drive_dir
     with tqdm(total=frames, desc="simulating a demo drive", unit="scan", disable=not progress) as bar:
         truth = simulate_drive(cfg, seed, 1, root, on_frame=lambda _f: bar.update(1))

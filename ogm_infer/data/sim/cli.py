@@ -29,6 +29,7 @@ from ...errors import InputError
 from ..prepare import add_grid_arguments, grid_from_args
 from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_dataset_manifest
 from .drive import SIMULATOR_VERSION, SimConfig, simulate_drive
+from .record import made_with, read_synth_record, synthetic_source
 
 
 class SynthArgumentError(InputError):
@@ -117,12 +118,7 @@ def _drive_dir(out: Path, cfg: SimConfig, drive: int) -> Path:
 def _simulated(out: Path, cfg: SimConfig, seed: int, drive: int) -> bool:
     """The drive's files are there, made by this simulator version with this seed and
     configuration."""
-    try:
-        d = json.loads((_drive_dir(out, cfg, drive) / "synth.json").read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return False
-    return (d.get("simulator_version") == SIMULATOR_VERSION and d.get("seed") == seed
-            and d.get("config") == cfg.to_dict())
+    return made_with(_drive_dir(out, cfg, drive), SIMULATOR_VERSION, seed, cfg.to_dict())
 
 
 def _segmented(dataset: Path | None, cfg: SimConfig, seed: int) -> set[str]:
@@ -154,13 +150,11 @@ class _Segmenter:
     def __init__(self, args: argparse.Namespace, cfg: SimConfig) -> None:
         self.args, self.cfg = args, cfg
         self.spec, self.config = grid_from_args(args)
-        self.source = {"kind": "synthetic", "generator": "ogm_infer.data.sim",
-                       "simulator_version": SIMULATOR_VERSION, "root": str(args.out),
-                       "seed": args.seed, "config": cfg.to_dict()}
 
     def __call__(self, drive: int) -> None:
         path = _drive_dir(self.args.out, self.cfg, drive)
-        build_dataset([path], self.args.segments, self.spec, self.config, self.source,
+        source = synthetic_source(self.args.out, read_synth_record(path))
+        build_dataset([path], self.args.segments, self.spec, self.config, source,
                       stride=self.args.stride, progress=False)
         if not self.args.keep_drives:
             shutil.rmtree(path)

@@ -9,7 +9,6 @@ depend on the sensor's settings nor the sensor on the surface's.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -27,6 +26,7 @@ from ..tracklets import Tracklet
 from .kitti_writer import DriveWriter, kitti_T_velo_imu, oxts_packets
 from .lidar import Lidar, LidarConfig
 from .primitives import BoxSet, CylinderSet
+from .record import write_synth_record
 from .roads import RoadConfig, RoadNetwork, build_network
 from .scene import SceneConfig, StaticScene, build_static
 from .surface import Ground, Surface, build_surface
@@ -199,9 +199,7 @@ def _simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path 
         records = [_tracklet(a, np.array(boxes_per_agent[k]), np.array(occlusion[k]), fov)
                    for k, a in enumerate(agents) if boxes_per_agent[k]]
         writer.finish(start + frame_times, 0.5 * period, packets, records)
-        (writer.path / "synth.json").write_text(json.dumps(
-            {"generator": "ogm_infer.data.sim", "simulator_version": SIMULATOR_VERSION,
-             "seed": int(seed), "drive": int(drive), "config": cfg.to_dict()}, indent=1))
+        write_synth_record(writer.path, SIMULATOR_VERSION, seed, drive, cfg.to_dict())
     return DriveTruth(writer.path if writer else None, start + frame_times, velo_k, imu_k, origin,
                       oxts_velo, net, terrain, surface, static, ego, agents, npts)
 
