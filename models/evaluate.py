@@ -251,7 +251,7 @@ def coarse_predictors(coarse: CoarseModel, info: DatasetInfo, device: torch.devi
             return Prediction(probs, None, pred.seconds)
         rows, cols = cs["rows"], cs["cols"]
         return Predictor(name=f"{p.name} ({rows}x{cols} upsampled)", model=p.model,
-                         cfg=f"{p.cfg} {rows}", kind=p.kind, run=run, source=p.source,
+                         cfg=f"{p.cfg} @{rows}", kind=p.kind, run=run, source=p.source,
                          config={**p.config, "coarse_data": str(lo.root), "upsample": factor},
                          inputs=inputs)
 
