@@ -1,11 +1,15 @@
-"""Assemble docs/results.md from the outputs of scripts/evaluate_results.sh.
+"""Assemble docs/results.md from the outputs of scripts/evaluate_results.sh: the shipped models.
 
-    python scripts/make_results.py --runs /work/runs --out docs/results.md --img docs/img/results
+    python scripts/make_results.py --runs /work/ogm_runs --out docs/results.md --img docs/img/results
 
-Copies the Table 2 layouts and calibration tables that ``ogm-eval`` wrote, adds the onnxruntime
-t/f of every model, the declared training budget and wall time of each run, the ordering of the
-twelve next to the paper's "Ord." column (with Spearman's rank correlation), and the figures.
-Discussion text is kept in ``docs/results_discussion.md`` and appended as it is.
+Copies the Table 2 layouts, intervals, calibration and compensation tables that ``ogm-eval``
+wrote for the shipped models on the paper's grid (``eval_shipped_<set>``: default, ED Base
+trained the same way, the real-time profile upsampled, the baselines) and for the real-time
+profile on its own grid (``eval_realtime_<set>``). Adds each row's whole-grid sum over the
+prediction frames and its dynamic-cell balanced accuracy (TP + TN) / 2, with their bootstrap
+intervals from ``report.json``, each training stage's steps and wall time, and the figures.
+Discussion text is kept in ``docs/results_discussion.md`` and appended as it is. The first
+models' results (simulator version 1) are archived in ``docs/results_v1.md``.
 """
 
 from __future__ import annotations
@@ -15,192 +19,110 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
-
 from ogm_models.train import read_train_log
 
-# The paper's Table 2 "Ord." column (1 = best).
-PAPER_ORDER = {
-    ("ED", "Base"): 11, ("ED", "Ext1"): 12, ("ED", "Ext2"): 5,
-    ("ED-Di", "Base"): 9, ("ED-Di", "Ext1"): 7, ("ED-Di", "Ext2"): 10,
-    ("Diff.1", "Base"): 6, ("Diff.1", "Ext1"): 3, ("Diff.1", "Ext2"): 4,
-    ("Diff.2", "Base"): 8, ("Diff.2", "Ext1"): 1, ("Diff.2", "Ext2"): 2,
-}
-MEASURES = ("tp", "tn", "s100")
+SETS = (("test256", "Simulated test drives"), ("kitti256", "Real KITTI sample"))
+OWN_SETS = (("test128", "Simulated test drives"), ("kitti128", "Real KITTI sample"))
 
 
-def section(md: str, title: str) -> str:
+def section(md: str, title: str) -> str | None:
     """The body of a ``## title`` section of a Markdown file written by ogm-eval."""
-    start = md.index(f"## {title}")
+    start = md.find(f"## {title}")
+    if start < 0:
+        return None
     end = md.find("\n## ", start + 1)
     return md[start:end if end >= 0 else None].split("\n", 1)[1].strip()
 
 
-def score(pred: dict, second: str) -> float:
-    regions = pred["summary"]["regions"]
-    total = 0.0
-    for region in ("all", second):
-        for horizon in ("whole", "prediction"):
-            for m in MEASURES:
-                v = regions[region][horizon][m]["value"]
-                total += 0.0 if v is None else v
-    return total
-
-
-def ranks(values: list[float]) -> np.ndarray:
-    order = np.argsort(-np.asarray(values))
-    r = np.empty(len(values))
-    r[order] = np.arange(1, len(values) + 1)
-    return r
-
-
-def ordering_table(report: dict) -> tuple[list[str], float]:
-    second = report["second_region"]
-    models = [p for p in report["predictors"] if p["kind"] != "baseline"]
-    ours = ranks([score(p, second) for p in models])
-    paper = [PAPER_ORDER[(p["model"], p["cfg"])] for p in models]
-    rho = float(np.corrcoef(ours, ranks([-x for x in paper]))[0, 1])
-    lines = ["| Model | Cfg. | our Ord. (of 12) | paper's Ord. |", "|---|---|---:|---:|"]
-    for p, o, q in sorted(zip(models, ours, paper), key=lambda t: t[1]):
-        lines.append(f"| {p['model']} | {p['cfg']} | {int(o)} | {q} |")
-    return lines, rho
-
-
-def onnx_times(path: Path) -> dict[str, dict]:
-    if not path.is_file():
-        return {}
-    return {Path(d["export"]).name: d for d in map(json.loads, path.read_text().splitlines())}
-
-
-def run_summary(run: Path) -> str:
+def stage_summary(run: Path) -> str:
     log = read_train_log(run / "train_log.csv")
-    vals = [float(r["val_loss"]) for r in log.rows if r["val_loss"]]
-    text = f"{log.rows[-1]['step']} steps, {log.wall_s / 60:.1f} min"
-    if log.attempts > 1:
-        text += f" over {log.attempts} resumed attempts"
-    return text + (f", best validation loss {min(vals):.4f}" if vals else "")
-
-
-def data_line(run: Path) -> str:
-    """What a run trained and validated on, from its train_config.json and the datasets' manifests."""
     cfg = json.loads((run / "train_config.json").read_text())
-    parts = []
-    for key, what in (("data", "training"), ("val_data", "validation")):
-        if not cfg.get(key):
-            continue
-        segs = json.loads((Path(cfg[key]) / "manifest.json").read_text())["segments"]
-        drives = sorted({s["drive"] for s in segs})
-        parts.append(f"{what} `{cfg[key]}`: {len(segs)} segments of {len(drives)} drives "
-                     f"({drives[0]} .. {drives[-1]})")
-    return "Data: " + "; ".join(parts) + "."
+    vals = [(int(r["step"]), float(r["val_loss"])) for r in log.rows if r["val_loss"]]
+    best = min(vals, key=lambda v: v[1]) if vals else None
+    text = (f"`{run.name}`: {log.rows[-1]['step']} steps on `{Path(cfg['data']).name}`, "
+            f"{log.wall_s / 60:.0f} min")
+    if log.attempts > 1:
+        text += f" over {log.attempts} attempts"
+    if best:
+        text += f", best validation loss {best[1]:.4f} at step {best[0]}"
+    return text
+
+
+def _ci(e: dict) -> str:
+    return f"{e['value']:.1f} [{e['low']:.1f}, {e['high']:.1f}]"
+
+
+def derived_table(report: dict) -> list[str]:
+    """Per row: the prediction frames' whole-grid sum TP + TN + S100 and the dynamic cells'
+    balanced accuracy, each with its bootstrap interval (``ogm-eval``'s ``derived``)."""
+    lines = ["| predictor | TP + TN + S100, whole grid | dynamic cells (TP + TN) / 2 |",
+             "|---|---:|---:|"]
+    for p in report["predictors"]:
+        d = p["summary"]["derived"]["prediction"]
+        lines.append(f"| {p['name']} | {_ci(d['sum_all'])} | {_ci(d['dynamic_balanced'])} |")
+    return lines
+
+
+def eval_block(d: Path, title: str, prefix: str, img: Path) -> list[str]:
+    md = (d / "table.md").read_text()
+    report = json.loads((d / "report.json").read_text())
+    out = [f"### {title} ({report['dataset']['segments']} segments)", "", md.split("\n")[2], "",
+           section(md, "Accuracy (Table 2 layout)") or "", "",
+           "Prediction frames 11..20, with 95 % bootstrap intervals over segments:", "",
+           *derived_table(report), "", "95 % bootstrap intervals of the Table 2 values:", "",
+           section(md, "95% bootstrap intervals") or "", ""]
+    for name in ("Dynamic cells", "Compensation measure", "Calibration over visible cells"):
+        body = next((section(md, t) for t in [l[3:] for l in md.splitlines() if l.startswith("## ")]
+                     if t.startswith(name)), None)
+        if body:
+            out += [f"{name}:", "", body, ""]
+    for fig in sorted((d / "figures").glob("*.png")):
+        dst = f"{prefix}_{fig.name}"
+        shutil.copy(fig, img / dst)
+        out.append(f"![{fig.stem}](img/results/{dst})")
+    return out + [""]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", type=Path, default=Path("/work/runs"))
+    ap.add_argument("--runs", type=Path, default=Path("/work/ogm_runs"))
     ap.add_argument("--out", type=Path, default=Path("docs/results.md"))
     ap.add_argument("--img", type=Path, default=Path("docs/img/results"))
     ap.add_argument("--discussion", type=Path, default=Path("docs/results_discussion.md"))
+    ap.add_argument("--default-runs", nargs="+", default=["p256_d2e2", "p256_d2e2_rl"])
+    ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase", "p256_edbase_rl"])
+    ap.add_argument("--realtime-runs", nargs="+", default=["d2_l2w10_s0", "rl_ft_l2w10_s0"])
     args = ap.parse_args()
     runs = args.runs
     args.img.mkdir(parents=True, exist_ok=True)
-    out = ["# Results: the paper's Table 2 on our data", "",
+    out = ["# Results: the shipped models", "",
            "Generated by `python scripts/make_results.py` from the outputs of "
            "`scripts/prepare_training_data.sh`, the training runs and "
            "`scripts/evaluate_results.sh`; every figure below is measured, on the 2-core CPU "
-           "development machine. Measures, pooling and intervals: `ogm_infer/evaluation/metrics.py` and the "
-           "README.", ""]
-
-    budget = json.loads((runs / "table" / "budget.json").read_text())
-    out += ["## The twelve models at a reduced scale", "",
-            "All twelve configurations of Table 1 trained with one declared budget "
-            f"(`ogm-table --steps {budget['steps']} --crop {budget['crop']}`): "
-            f"`{json.dumps(budget)}`, on 128 x 128 grids of 0.4 m (the paper's 51.2 m x 51.2 m "
-            "at half the resolution), random crops for training, full grids for evaluation.", ""]
-    out += [data_line(runs / "table" / "ed_none") + " Training drives are simulator seed 101, "
-            "validation seed 202, test seed 303; drives 1-3 of the training set are left out at "
-            "this scale because they were re-simulated with a later simulator version "
-            "(`docs/models/default.md`).", "", "| run | training |", "|---|---|"]
-    for run in sorted((runs / "table").iterdir()):
-        if (run / "train_log.csv").is_file():
-            out.append(f"| `{run.name}` | {run_summary(run)} |")
-    out.append("")
-    times = onnx_times(runs / "onnx_times_table.jsonl")
-    for dataset, title in (("test128", "Simulated test drives"), ("kitti128", "Real KITTI sample")):
-        d = runs / f"eval_table_{dataset}"
-        if not (d / "table.md").is_file():
-            continue
-        md = (d / "table.md").read_text()
-        report = json.loads((d / "report.json").read_text())
-        out += [f"### {title} ({report['dataset']['segments']} segments)", "",
-                md.split("\n")[2], "", section(md, "Accuracy (Table 2 layout)"), "",
-                "95% bootstrap intervals:", "", section(md, "95% bootstrap intervals"), "",
-                "Calibration:", "", section(md, "Calibration over visible cells (NLL in nats per cell)"), ""]
-        order, rho = ordering_table(report)
-        out += ["Ordering of the twelve (by the sum of the twelve TP, TN, S100 values) next to "
-                f"the paper's; Spearman's rank correlation {rho:+.2f}:", ""] + order + [""]
-        for fig in sorted((d / "figures").glob("*.png")):
-            name = f"table_{dataset}_{fig.name}"
-            shutil.copy(fig, args.img / name)
-            out.append(f"![{fig.stem}](img/results/{name})")
-        out.append("")
-    if times:
-        out += ["### t/f through onnxruntime (1 thread, batch 1, 128 x 128)", "",
-                "| run | ms per predicted frame, median | p95 |", "|---|---:|---:|"]
-        for name, t in sorted(times.items()):
-            out.append(f"| `{name}` | {t['ms_per_frame_median']:.1f} | {t['ms_per_frame_p95']:.1f} |")
-        out.append("")
-
-    long_runs = runs / "table_long"
-    if long_runs.is_dir():
-        long_budget = json.loads((long_runs / "budget.json").read_text())
-        out += ["## ED Base against Diff.2 Ext2 with three times the budget", "",
-                "The two models issue 7 compares, continued from their table runs to "
-                f"{long_budget['steps']} steps with everything else of the table's budget "
-                "unchanged (`ogm-table --out RUNS/table_long --steps "
-                f"{long_budget['steps']} --only ed_none diff2_diff` on copies of the two runs; the "
-                "learning rate is constant, so this equals training them that long from the "
-                "start, up to the order of the data).", "", "| run | training |", "|---|---|"]
-        for run in sorted(long_runs.iterdir()):
-            if (run / "train_log.csv").is_file():
-                out.append(f"| `{run.name}` | {run_summary(run)} |")
-        out.append("")
-        for dataset, title in (("test128", "Simulated test drives"), ("kitti128", "Real KITTI sample")):
-            d = runs / f"eval_long_{dataset}"
-            if (d / "table.md").is_file():
-                md = (d / "table.md").read_text()
-                out += [f"### {title}", "", md.split("\n")[2], "",
-                        section(md, "Accuracy (Table 2 layout)"), "", "95% bootstrap intervals:", "",
-                        section(md, "95% bootstrap intervals"), ""]
-
-    out += ["## The default deployment model (Diff.2 Ext2) and ED Base at the paper's size "
-            "(256 x 256 of 0.2 m)", ""]
-    default = runs / "default_diff2_diff"
-    if (default / "train_log.csv").is_file():
-        out += [f"Training: {run_summary(default)} (see `docs/models/default.md`).", "",
-                data_line(default), ""]
-    paper_ed = runs / "paper_ed_none"
-    if (paper_ed / "train_log.csv").is_file():
-        out += ["ED Base at the same size, trained with the same command but `--kind ed --features "
-                f"none` (`{paper_ed}`): {run_summary(paper_ed)}.", ""]
-    for dataset, title in (("test256", "Simulated test drives"), ("kitti256", "Real KITTI sample")):
-        d = runs / f"eval_default_{dataset}"
-        if not (d / "table.md").is_file():
-            continue
-        md = (d / "table.md").read_text()
-        out += [f"### {title}", "", md.split("\n")[2], "", section(md, "Accuracy (Table 2 layout)"),
-                "", "95% bootstrap intervals:", "", section(md, "95% bootstrap intervals"), "",
-                "Calibration:", "", section(md, "Calibration over visible cells (NLL in nats per cell)"), ""]
-        for fig in sorted((d / "figures").glob("*.png")):
-            name = f"default_{dataset}_{fig.name}"
-            shutil.copy(fig, args.img / name)
-            out.append(f"![{fig.stem}](img/results/{name})")
-        out.append("")
-    dt = onnx_times(runs / "onnx_times_default.jsonl")
-    if dt:
-        t = next(iter(dt.values()))
-        out += [f"t/f through onnxruntime (1 thread, batch 1, 256 x 256): median "
-                f"{t['ms_per_frame_median']:.1f} ms, p95 {t['ms_per_frame_p95']:.1f} ms per predicted frame.", ""]
+           "development machine. Measures, pooling and intervals: `ogm_infer/evaluation/metrics.py` "
+           "and the README. The first models' results (simulator version 1, the twelve at reduced "
+           "scale) are archived in `docs/results_v1.md`.", "",
+           "## Training", "", "Each model's stages, in order (the model cards in `docs/models/` "
+           "have the commands):", ""]
+    for label, names in (("`default` (Diff.2 Ext2, 256 x 256, the paper's widths)", args.default_runs),
+                         ("ED Base at the same size and budget (not shipped)", args.ed_runs),
+                         ("`realtime` (Diff.2 Ext2, 128 x 128, narrower)", args.realtime_runs)):
+        stages = [stage_summary(runs / n) for n in names if (runs / n / "train_log.csv").is_file()]
+        out.append(f"- {label}: " + "; then ".join(stages) + ".")
+    out += ["", "## The shipped models on the paper's grid (256 x 256 cells of 0.2 m)", "",
+            "`realtime` runs on the same scans gridded at 128 x 128 of 0.4 m (`test128`, "
+            "`kitti128`: the same segments) and each of its cells' probabilities is given to the "
+            "four cells it covers (`ogm-eval --coarse`), so all rows are scored on one grid. Its "
+            "compensation is on its own grid and is scored in the next section.", ""]
+    for dataset, title in SETS:
+        d = runs / f"eval_shipped_{dataset}"
+        if (d / "table.md").is_file():
+            out += eval_block(d, title, f"shipped_{dataset}", args.img)
+    out += ["## The real-time profile on its own grid (128 x 128 cells of 0.4 m)", ""]
+    for dataset, title in OWN_SETS:
+        d = runs / f"eval_realtime_{dataset}"
+        if (d / "table.md").is_file():
+            out += eval_block(d, title, f"realtime_{dataset}", args.img)
     if args.discussion.is_file():
         out += [args.discussion.read_text().strip(), ""]
     args.out.write_text("\n".join(out))
