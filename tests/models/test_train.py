@@ -199,12 +199,14 @@ def test_torchrun_two_gloo_processes(tmp_path):
 
 
 DDP_SYNC = """
+import os
 import torch, torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from ogm_models.config import ModelConfig
 from ogm_models.nets import build_model
 dist.init_process_group("gloo")
-torch.manual_seed(dist.get_rank())  # different weights and data per rank before DDP
+dist_rank = dist.get_rank()
+torch.manual_seed(dist_rank)  # different weights and data per rank before DDP
 net = build_model(ModelConfig(kind="diff2", features="diff", grid_rows=16, grid_cols=16,
                               encoder_channels=(4, 8), core_channels=8, classifier_channels=4, tau_i=2))
 ddp = DistributedDataParallel(net)
@@ -215,11 +217,15 @@ s = torch.stack([p.detach().sum() for p in net.parameters()])
 both = [torch.zeros_like(s) for _ in range(2)]
 dist.all_gather(both, s)
 assert torch.equal(both[0], both[1]), "ranks diverged: gradients were not averaged"
-# Tear down DDP's reducer before its process group, and leave together: otherwise gloo's
-# threads can be destroyed while still joinable ("terminate called without an active exception").
+# Tear down DDP's reducer before its process group, and leave together. Even so, gloo's threads
+# can still be joinable when the interpreter's C++ destructors run and abort the process
+# ("terminate called without an active exception", seen in CI under load) after the check has
+# passed, so each rank leaves without running them. A failed assert above still exits 1.
 del ddp
 dist.barrier()
 dist.destroy_process_group()
+print(f"rank {dist_rank} ok", flush=True)
+os._exit(0)
 """
 
 
@@ -231,6 +237,7 @@ def test_ddp_rollout_averages_gradients(tmp_path):
                           env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True, text=True,
                           timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "rank 0 ok" in proc.stdout and "rank 1 ok" in proc.stdout, proc.stdout
 
 
 def test_config_file_and_flag_overrides(tmp_path):
