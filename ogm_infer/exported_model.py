@@ -36,9 +36,10 @@ class UnknownModelError(ExportFormatError):
 
 def shipped_models() -> list[str]:
     """Names of the exports shipped in the package, the default first."""
-    names = sorted(p.name for p in SHIPPED_MODELS_DIR.iterdir() if (p / MANIFEST).is_file()) \
-        if SHIPPED_MODELS_DIR.is_dir() else []
-    return sorted(names, key=lambda n: n != DEFAULT_MODEL)
+    if not SHIPPED_MODELS_DIR.is_dir():
+        return []
+    names = [p.name for p in SHIPPED_MODELS_DIR.iterdir() if (p / MANIFEST).is_file()]
+    return sorted(names, key=lambda n: (n != DEFAULT_MODEL, n))
 
 
 def resolve_export_dir(model: str | Path | None = None) -> Path:
@@ -46,10 +47,9 @@ def resolve_export_dir(model: str | Path | None = None) -> Path:
     (:func:`shipped_models`); None is the shipped ``default``.
 
     A path that holds an export wins over a shipped name, so ``./default`` with a manifest is
-    that directory, as a local folder wins over a hub name elsewhere."""
-    if model is None:
-        model = DEFAULT_MODEL
-    d = Path(model)
+    that directory, as a local folder wins over a hub name elsewhere. None never looks in the
+    working directory."""
+    d = DEFAULT_MODEL_DIR if model is None else Path(model)
     if (d / MANIFEST).is_file():
         return d
     shipped = SHIPPED_MODELS_DIR / str(model)
@@ -58,7 +58,7 @@ def resolve_export_dir(model: str | Path | None = None) -> Path:
     if d.is_dir():
         raise ExportFormatError(f"{d}: export directory has no {MANIFEST} "
                                 f"(run ogm-export CHECKPOINT --out {d})")
-    raise UnknownModelError(f"{model}: no such export directory, and not a shipped model "
+    raise UnknownModelError(f"{d}: no such export directory, and not a shipped model "
                             f"(shipped: {', '.join(shipped_models()) or 'none'})")
 
 

@@ -50,6 +50,9 @@ def test_models_are_found_by_name_and_a_path_wins_over_a_name(tmp_path, monkeypa
     monkeypatch.chdir(tmp_path)
     shutil.copytree(DEFAULT_MODEL_DIR, tmp_path / "realtime")
     assert resolve_export_dir("realtime") == Path("realtime")
+    shutil.copytree(DEFAULT_MODEL_DIR, tmp_path / "default")
+    assert resolve_export_dir("default") == Path("default")
+    assert resolve_export_dir(None) == DEFAULT_MODEL_DIR   # no name: always the shipped one
     (tmp_path / "half").mkdir()
     with pytest.raises(ExportFormatError, match="half: export directory has no manifest"):
         resolve_export_dir("half")
