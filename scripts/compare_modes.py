@@ -160,6 +160,18 @@ def paired(per_drive: list[tuple[np.ndarray, np.ndarray]], shape, rel_shape,
     return [e.to_dict() for e in bootstrap(rows, stat, metrics)]
 
 
+def pooled_row(runs: list[ModeRun], shape, rel_shape) -> dict:
+    """Every measure over ``runs`` (drives of one mode) pooled, with |p - p_ref|, the share of
+    cells crossing 0.5 against the reference, and the number of forecasts."""
+    pooled = np.sum([r.pooled() for r in runs], axis=0)[None]
+    row = dict(zip(MEASURES, _measures(pooled, shape, rel_shape)[0].tolist()))
+    row["dp_mean"] = float(np.mean([np.mean(r.dp_mean) for r in runs]))
+    row["dp_max"] = float(np.max([np.max(r.dp_max) for r in runs]))
+    row["crossed_0.5"] = float(np.mean([np.mean(r.flips) for r in runs]))
+    row["forecasts"] = int(sum(len(r.t0s) for r in runs))
+    return row
+
+
 def paired_with(runs: list[ModeRun], reference: list[ModeRun], metrics: MetricsConfig) -> dict:
     """Each measure of ``runs`` minus ``reference`` (the same drives, in order), paired."""
     ref = reference[0]
@@ -253,11 +265,7 @@ def _summarise(names, per_drive, real_runs, metrics) -> dict:
         runs = per_drive[n]
         e: dict = {}
         if runs:
-            pooled = np.sum([r.pooled() for r in runs], axis=0)[None]
-            e["sim"] = dict(zip(MEASURES, _measures(pooled, shape, rel_shape)[0].tolist()))
-            e["sim"]["dp_mean"] = float(np.mean([np.mean(r.dp_mean) for r in runs]))
-            e["sim"]["dp_max"] = float(np.max([np.max(r.dp_max) for r in runs]))
-            e["sim"]["forecasts"] = int(sum(len(r.t0s) for r in runs))
+            e["sim"] = pooled_row(runs, shape, rel_shape)
             steps = np.concatenate([r.steps for r in runs])
             bg = np.concatenate([r.background for r in runs])
             e["steps"] = {"mean": float(steps.mean()), "max": int(steps.max()),
@@ -266,10 +274,7 @@ def _summarise(names, per_drive, real_runs, metrics) -> dict:
             if n != "exact":
                 e["paired_vs_exact"] = paired_with(runs, per_drive["exact"], metrics)
         if real_runs is not None:
-            r = real_runs[n]
-            e["real"] = dict(zip(MEASURES, _measures(r.pooled()[None], shape, rel_shape)[0].tolist()))
-            e["real"]["dp_mean"] = float(np.mean(r.dp_mean))
-            e["real"]["dp_max"] = float(np.max(r.dp_max))
+            e["real"] = pooled_row([real_runs[n]], shape, rel_shape)
         entry["modes"][n] = e
     return entry
 

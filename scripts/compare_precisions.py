@@ -38,7 +38,7 @@ from ogm_infer.data.kitti import KittiDrive, find_drives
 from ogm_infer.evaluation.metrics import MetricsConfig
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
-from compare_modes import MEASURES, _fmt, _measures, paired_with, run_drive  # scripts/ on sys.path
+from compare_modes import MEASURES, _fmt, paired_with, pooled_row, run_drive  # scripts/ on sys.path
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = "fp32"
@@ -69,16 +69,6 @@ class Variant:
 
 def _streams(protos: dict[str, StreamingPredictor], mode: str) -> dict[str, StreamingPredictor]:
     return {n: p.new_stream(StreamConfig(mode=mode)) for n, p in protos.items()}
-
-
-def _row(runs: list, shape, rel_shape) -> dict:
-    pooled = np.sum([r.pooled() for r in runs], axis=0)[None]
-    row = dict(zip(MEASURES, _measures(pooled, shape, rel_shape)[0].tolist()))
-    row["dp_mean"] = float(np.mean([np.mean(r.dp_mean) for r in runs]))
-    row["dp_max"] = float(np.max([np.max(r.dp_max) for r in runs]))
-    row["crossed_0.5"] = float(np.mean([np.mean(r.flips) for r in runs]))
-    row["forecasts"] = int(sum(len(r.t0s) for r in runs))
-    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,11 +117,11 @@ def main(argv: list[str] | None = None) -> int:
     for v in variants:
         e: dict = {}
         if sim:
-            e["sim"] = _row(per_drive[v.name], shape, rel_shape)
+            e["sim"] = pooled_row(per_drive[v.name], shape, rel_shape)
             if v.name != REFERENCE:
                 e["paired_vs_fp32"] = paired_with(per_drive[v.name], per_drive[REFERENCE], metrics)
         if real is not None:
-            e["real"] = _row([real[v.name]], shape, rel_shape)
+            e["real"] = pooled_row([real[v.name]], shape, rel_shape)
         report["variants"][v.name].update(e)
         for data in ("sim", "real"):
             if data in e:
