@@ -26,7 +26,8 @@ OWN_SETS = (("test128", "Simulated test drives"), ("kitti128", "Real KITTI sampl
 
 
 def section(md: str, title: str) -> str | None:
-    """The body of a ``## title`` section of a Markdown file written by ogm-eval."""
+    """The body of the first ``## title...`` section (a heading that starts with ``title``) of a
+    Markdown file written by ogm-eval, or None."""
     start = md.find(f"## {title}")
     if start < 0:
         return None
@@ -39,12 +40,14 @@ def stage_summary(run: Path) -> str:
     cfg = json.loads((run / "train_config.json").read_text())
     vals = [(int(r["step"]), float(r["val_loss"])) for r in log.rows if r["val_loss"]]
     best = min(vals, key=lambda v: v[1]) if vals else None
-    text = (f"`{run.name}`: {log.rows[-1]['step']} steps on `{Path(cfg['data']).name}`, "
+    # The log can run past the last checkpoint (an attempt stopped between validations), so
+    # the step of the checkpoint the model was taken from is said beside it.
+    text = (f"`{run.name}`: {log.rows[-1]['step']} steps logged on `{Path(cfg['data']).name}`, "
             f"{log.wall_s / 60:.0f} min")
     if log.attempts > 1:
         text += f" over {log.attempts} attempts"
     if best:
-        text += f", best validation loss {best[1]:.4f} at step {best[0]}"
+        text += f", best validation loss {best[1]:.4f} at step {best[0]} (the checkpoint used)"
     return text
 
 
@@ -72,8 +75,7 @@ def eval_block(d: Path, title: str, prefix: str, img: Path) -> list[str]:
            *derived_table(report), "", "95 % bootstrap intervals of the Table 2 values:", "",
            section(md, "95% bootstrap intervals") or "", ""]
     for name in ("Dynamic cells", "Compensation measure", "Calibration over visible cells"):
-        body = next((section(md, t) for t in [l[3:] for l in md.splitlines() if l.startswith("## ")]
-                     if t.startswith(name)), None)
+        body = section(md, name)   # titles go on after these words, e.g. "Dynamic cells (...)"
         if body:
             out += [f"{name}:", "", body, ""]
     for fig in sorted((d / "figures").glob("*.png")):
