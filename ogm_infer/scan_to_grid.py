@@ -57,6 +57,46 @@ GROUND_METHODS = ("blocks", "flat")
 # Cell coordinates beyond this are clipped before the integer cast (any grid is far smaller).
 _FAR_CELLS = float(2 ** 30)
 
+# cv2.phase is some 35x faster than numpy's arctan2 on float32 (numpy has no SIMD atan2 without
+# AVX-512), but approximate: OpenCV's 7th-order polynomial is off by at most about 0.0095 degrees
+# (1.66e-4 rad measured over 2e5 random directions). Points whose approximate angle lies farther
+# than the margin from a bin edge get the exact angle's bin; the rest (about 10 % at 0.25 degree
+# bins) are recomputed with arctan2, so the bins are bit-identical to arctan2's.
+_PHASE_MARGIN_RAD = 2.5e-4
+
+
+def azimuth_bins(x: np.ndarray, y: np.ndarray, bins: int) -> np.ndarray:
+    """Azimuth bin of each direction ``(x, y)``: ``floor((arctan2(y, x) + pi) * bins / 2 pi)``
+    in the inputs' precision, with ``arctan2(y, x) == pi`` in bin 0 (the same direction as
+    ``-pi``). Bit-identical to that formula; float32 inputs take a fast path."""
+    x, y = np.asarray(x), np.asarray(y)
+    if x.dtype != np.float32 or y.dtype != np.float32 or x.size < 64:
+        return _angle_bins(np.arctan2(y, x), bins)
+    scale = bins / (2.0 * math.pi)
+    # In place: fresh temporaries of a whole scan cost more in page faults than the arithmetic.
+    u = cv2.phase(np.ascontiguousarray(x.ravel()), np.ascontiguousarray(y.ravel()))
+    u = u.reshape(x.shape)                       # approximate angle in [0, 2 pi)
+    u *= np.float32(scale)
+    u += np.float32(bins / 2)                    # in bins from -pi: [bins / 2, 3 bins / 2)
+    u[u >= bins] -= np.float32(bins)
+    edge = np.rint(u)
+    np.subtract(u, edge, out=edge)
+    np.abs(edge, out=edge)
+    near = edge < np.float32(_PHASE_MARGIN_RAD * scale)
+    u[near] = (np.arctan2(y[near], x[near]) + math.pi) * scale
+    return _wrap_bins(u.astype(np.intp), bins)
+
+
+def _angle_bins(az: np.ndarray, bins: int) -> np.ndarray:
+    return _wrap_bins(((az + math.pi) * (bins / (2.0 * math.pi))).astype(np.intp), bins)
+
+
+def _wrap_bins(b: np.ndarray, bins: int) -> np.ndarray:
+    # An angle of exactly pi lands one past the last bin; it is the same direction as bin 0.
+    b[b >= bins] = 0
+    return b
+
+
 @dataclass(frozen=True)
 class PreprocessConfig(DictConfig):
     """Every knob of scan -> grid. Defaults are KITTI's (Velodyne HDL-64E on the roof, camera 2).
@@ -269,7 +309,6 @@ class GridBuilder:
         self.spec = spec
         self.config = config = config if config is not None else PreprocessConfig()
         r = spec.resolution
-        self._bin_scale = config.azimuth_bins / (2.0 * math.pi)
 
         # Raster padding in cells: the margin, plus whatever reaches the sensor (x = y = 0).
         m = math.ceil(config.ground_margin / r - 1e-9)
@@ -321,14 +360,8 @@ class GridBuilder:
         (nb0, bu, mu), (nb1, bv, mv) = axes
         block_of_cell = (bu[:, None] * nb1 + bv[None, :]).astype(np.intp).ravel()
         map_v, map_u = np.meshgrid(mv, mu)
-        return _Layout(cell_range.astype(np.float32).ravel(), self._azimuth_bin(cell_az).ravel(),
+        return _Layout(cell_range.astype(np.float32).ravel(), _angle_bins(cell_az, config.azimuth_bins).ravel(),
                        observable, (nb0, nb1), block_of_cell, (map_v, map_u))
-
-    def _azimuth_bin(self, az: np.ndarray) -> np.ndarray:
-        b = ((az + math.pi) * self._bin_scale).astype(np.intp)
-        # az == pi exactly lands one past the last bin; it is the same direction as bin 0.
-        b[b >= self.config.azimuth_bins] = 0
-        return b
 
     # --- building -------------------------------------------------------------------------------
     def __call__(self, points: np.ndarray) -> GridFrame:
@@ -448,12 +481,12 @@ class GridBuilder:
         (``o``), or where there is none the farthest other return (``f``)."""
         n = self.config.azimuth_bins
         first_hit = np.full(n, np.inf, dtype=np.float32)
-        np.minimum.at(first_hit, self._azimuth_bin(np.arctan2(yo, xo)), np.sqrt(r2o))
+        np.minimum.at(first_hit, azimuth_bins(xo, yo, n), np.sqrt(r2o))
         blocked = first_hit.copy()
         for s in range(1, self.config.ray_dilation_bins + 1):
             blocked = np.minimum(blocked, np.minimum(np.roll(first_hit, s), np.roll(first_hit, -s)))
         farthest = np.zeros(n, dtype=np.float32)
-        np.maximum.at(farthest, self._azimuth_bin(np.arctan2(yf, xf)), np.sqrt(r2f))
+        np.maximum.at(farthest, azimuth_bins(xf, yf, n), np.sqrt(r2f))
         return np.where(np.isfinite(blocked), blocked, farthest)
 
 

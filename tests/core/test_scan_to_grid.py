@@ -4,6 +4,7 @@ with known geometry and on the real KITTI sample."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import pytest
 from ogm_infer.geometry import GridSpec
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.errors import ConfigError
-from ogm_infer.scan_to_grid import (GridBuilder, GridFrame, InvalidScan, PreprocessConfig,
+from ogm_infer.scan_to_grid import (GridBuilder, azimuth_bins, GridFrame, InvalidScan, PreprocessConfig,
                                     scan_to_grid)
 
 from conftest import KITTI_DATE, KITTI_DRIVE
@@ -263,3 +264,20 @@ def test_real_sample_road_ahead_is_free_and_ground_leaves_no_rings(drive):
     assert occ_local < 0.06
     assert occ_flat > 5 * occ_local
     assert vis_local > 1.5 * vis_flat     # false obstacles also shadow the road behind them
+
+
+def test_fast_azimuth_bins_are_arctan2s_bit_for_bit():
+    """The float32 fast path (OpenCV's approximate phase, arctan2 only near bin edges) must give
+    the bins of the arctan2 formula exactly, on the axes, at +-pi and at every bin edge too."""
+    rng = np.random.default_rng(7)
+    for bins in (1440, 720, 8):
+        edges = np.arange(bins) * 2 * np.pi / bins
+        x = np.concatenate([rng.standard_normal(200_000) * 30, [0, 0, 1, -1, -1, 1e-30, -1e-30],
+                            np.cos(edges) * 10, np.cos(edges + 1e-6) * 50]).astype(np.float32)
+        y = np.concatenate([rng.standard_normal(200_000) * 30, [0, 1, 0, 0, -0.0, 0, -0.0],
+                            np.sin(edges) * 10, np.sin(edges + 1e-6) * 50]).astype(np.float32)
+        want = ((np.arctan2(y, x) + math.pi) * (bins / (2 * math.pi))).astype(np.intp)
+        want[want >= bins] = 0
+        got = azimuth_bins(x, y, bins)
+        np.testing.assert_array_equal(got, want)
+        assert got.min() >= 0 and got.max() < bins
