@@ -76,6 +76,22 @@ def test_apply_is_monotone_per_step_and_maps_the_rollout():
     np.testing.assert_array_equal(r[3], out[1])
 
 
+
+def test_float32_apply_matches_the_float64_formula_over_the_whole_range():
+    """The runtime computes in float32 for speed; it must stay the float64 mapping to within a few
+    ulps of its float32 output, at saturated outputs (0, 1, beyond EPS) and steep slopes too."""
+    rng = np.random.default_rng(3)
+    p = np.concatenate([rng.random(20_000), 10.0 ** -rng.uniform(0, 12, 5_000),
+                        1 - 10.0 ** -rng.uniform(0, 8, 5_000), [0.0, 1.0, 1e-30, 0.5]])
+    p = p.astype(np.float32)
+    for slope, intercept in ((1.0, 0.0), (0.3, -2.0), (4.0, 3.5), (25.0, -40.0)):
+        cal = Calibration(slope=(slope,), intercept=(intercept,))
+        got = cal.apply(p.reshape(1, 1, -1)).ravel()
+        q = np.clip(p.astype(np.float64), 1e-7, 1 - 1e-7)
+        want = 1.0 / (1.0 + np.exp(-(slope * (np.log(q) - np.log1p(-q)) + intercept)))
+        assert np.all(np.isfinite(got)) and got.min() >= 0 and got.max() <= 1
+        np.testing.assert_allclose(got, want, rtol=2e-6 * max(1.0, slope), atol=1e-30)
+
 def test_bad_calibrations_are_refused():
     with pytest.raises(CalibrationError, match="positive"):
         Calibration(slope=(1.0, -0.1), intercept=(0.0, 0.0))
