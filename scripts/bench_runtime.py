@@ -42,6 +42,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from ogm_infer.allocator import keep_freed_memory  # noqa: E402
 from ogm_infer.backends import SessionConfig  # noqa: E402
 from ogm_infer.cpu_features import CpuFeatures  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
@@ -283,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--streams", type=int, default=0, help="also time N streams in one push_batch "
                     "(the first configuration), per scan and stream")
     a = ap.parse_args(argv)
+    keep_freed_memory()   # as ogm-predict and ogm-serve run (ogm_infer.allocator)
 
     cpu = CpuFeatures.detect()
     feat = " ".join(cpu.flags) or "-"

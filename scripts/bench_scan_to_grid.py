@@ -8,7 +8,12 @@ Per grid spec (256 x 256 @ 0.2 m, the paper's; 128 x 128 @ 0.4 m, the real-time 
 mode: ``exact`` warps the last tau_i = 10 grids (occupancy and visibility, nearest) and computes
 two-channel difference features for the 19 steps; ``incremental`` warps one grid pair and the
 recurrent state of a paper-width Diff.2 (bilinear, each tensor at its own resolution) and computes
-features for 10 steps. The goal (issue 16): at most 10 ms per scan at 128 x 128 and 20 ms at
+features for 10 steps. ``streaming`` runs the shipped model of the grid spec (``default`` at 256,
+``realtime`` at 128) through the runtime itself, re-anchors in slices on the caller's thread,
+and subtracts the time its backend spends in the networks: what is left is everything else a
+scan costs in that mode (rasterising into the rolling frame, the whole-cell shifts, features,
+the re-anchors' re-rasterised history, the warp of the answer into the ego frame, calibration).
+The goal (issue 16): at most 10 ms per scan at 128 x 128 and 20 ms at
 256 x 256. Threads are pinned to one before numpy and OpenCV load, so every figure is a single
 core's; CPU time is the thread's (other processes on a shared machine do not inflate it).
 """
@@ -27,11 +32,14 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ogm_infer.allocator import keep_freed_memory  # noqa: E402
+
 from ogm_infer.calibration import Calibration  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.features import motion_features  # noqa: E402
-from ogm_infer.geometry import GridSpec  # noqa: E402
-from ogm_infer.predictor import Forecast, warp_state  # noqa: E402
+from ogm_infer.exported_model import resolve_export_dir  # noqa: E402
+from ogm_infer.geometry import GridSpec, Pose2D  # noqa: E402
+from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor, warp_state  # noqa: E402
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig  # noqa: E402
 from ogm_infer.warp import frames_to_common_frame  # noqa: E402
 
@@ -55,14 +63,54 @@ def _fmt(wall: np.ndarray, cpu: np.ndarray) -> str:
             f"{np.median(cpu):6.2f} ms CPU")
 
 
+class _NetworkClock:
+    """Wraps a backend and adds up the wall and thread-CPU time its ``run`` takes."""
+
+    def __init__(self, backend) -> None:
+        self.backend, self.wall, self.cpu = backend, 0.0, 0.0
+
+    def __getattr__(self, name):
+        return getattr(self.backend, name)
+
+    def run(self, graph, feeds):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        try:
+            return self.backend.run(graph, feeds)
+        finally:
+            self.wall += time.perf_counter() - t0
+            self.cpu += time.thread_time() - c0
+
+
+def _streaming_outside(model_name: str, scans, poses, timestamps, repeats: int):
+    """Per-scan wall and CPU ms of a streaming push minus its network time (shipped model)."""
+    stream = StreamingPredictor.from_export_dir(
+        str(resolve_export_dir(model_name)), config=StreamConfig(reanchor_async=False))
+    clock = _NetworkClock(stream.model.backend)
+    stream.model.backend = clock
+    wall, cpu = [], []
+    for r in range(repeats):
+        stream.reset()
+        for i, (p, pose) in enumerate(zip(scans, poses)):
+            t0, c0, nw, nc = time.perf_counter(), time.thread_time(), clock.wall, clock.cpu
+            res = stream.push(p, pose, float(timestamps[i]))
+            if res.forecast is not None:  # warm-up scans run no prediction phase: not counted
+                wall.append(time.perf_counter() - t0 - (clock.wall - nw))
+                cpu.append(time.thread_time() - c0 - (clock.cpu - nc))
+    return 1e3 * np.asarray(wall), 1e3 * np.asarray(cpu), stream.model.spec
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", default=str(REPO.parent / "shared" / "data" / "kitti_raw"))
     ap.add_argument("--date", default="2011_09_26")
     ap.add_argument("--drive", default="0013")
     ap.add_argument("--repeats", type=int, default=3, help="timed passes over the drive")
+    ap.add_argument("--malloc-default", action="store_true",
+                    help="leave glibc's malloc as it is (ogm_infer.allocator not applied)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    allocator = "glibc default" if args.malloc_default else (
+        "keep_freed_memory" if keep_freed_memory() else "keep_freed_memory unavailable")
     from ogm_service import codec
 
     drive = KittiDrive.open(args.root, args.date, args.drive)
@@ -70,12 +118,13 @@ def main() -> None:
     config = PreprocessConfig(fov_center_deg=center, fov_width_deg=width)
     scans = [drive.scan(i) for i in range(drive.num_frames)]
     poses = drive.poses()
-    print(f"{drive.name}: {len(scans)} scans, {args.repeats} passes, 1 thread, load average "
-          f"{os.getloadavg()[0]:.2f}")
+    print(f"{drive.name}: {len(scans)} scans, {args.repeats} passes, 1 thread, malloc: "
+          f"{allocator}, load average {os.getloadavg()[0]:.2f}")
+    timestamps = np.asarray(drive.timestamps, dtype=np.float64) - float(drive.timestamps[0])
     calib = Calibration(slope=tuple(np.linspace(0.5, 0.9, TAU)),
                         intercept=tuple(np.linspace(-1.0, -0.5, TAU)), source="bench", cells=1)
     rng = np.random.default_rng(0)
-    for rows, res in ((128, 0.4), (256, 0.2)):
+    for rows, res, shipped in ((128, 0.4, "realtime"), (256, 0.2, "default")):
         spec = GridSpec.centered(rows, rows, res)
         builder = GridBuilder(spec, config)
         for p in scans[:5]:
@@ -139,6 +188,10 @@ def main() -> None:
             cpu = sum(float(np.median(parts[n][1])) for n in names)
             print(f"  total per scan, {mode:11s}         {wall:6.2f} ms wall (sum of medians), "
                   f"{cpu:6.2f} ms CPU")
+        w, c, model_spec = _streaming_outside(shipped, scans, poses, timestamps, args.repeats)
+        if model_spec != spec:
+            raise SystemExit(f"shipped model {shipped!r} is {model_spec}, not {spec}")
+        print(f"  total per scan, streaming ({shipped}) {_fmt(w, c)}  (a push minus its networks)")
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
 

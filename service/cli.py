@@ -99,6 +99,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .app import create_app
     from .catalog import ModelCatalog
     from .guard import raise_fd_limit
+    from ogm_infer.allocator import keep_freed_memory
 
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -106,6 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not settings.principals:
         log.warning("no token: every route is open, and all clients share one principal")
     connections = raise_fd_limit(settings.max_connections)
+    # This process is ours: keep each request's large temporaries in the heap (ogm_infer.allocator).
+    keep_freed_memory()
     # Load the models before binding, so that a bad model directory is a clear message and exit
     # status 2 rather than a failed ASGI startup.
     catalog = ModelCatalog(settings)

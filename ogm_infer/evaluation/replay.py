@@ -59,6 +59,7 @@ from typing import Any, Callable, Collection, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from ..allocator import keep_freed_memory
 from ..config_dict import DictConfig
 from ..backends import PRECISIONS, SessionConfig
 from ..cpu_features import CpuFeatures
@@ -582,6 +583,7 @@ def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    keep_freed_memory()   # our own process: see ogm_infer.allocator
     try:
         return run(args)
     except (PredictError, KittiFormatError, ExportFormatError, ConfigMismatch, ConfigError,
