@@ -87,17 +87,16 @@ class Calibration:
         b = np.asarray(self.intercept)[k][:, None, None]
         # 1 / (1 + exp(-(a * logit(p) + b))) in float32, in place: float64 logs and tanh cost
         # four times as much, and fresh temporaries of a (10, 256, 256) forecast cost more in
-        # page faults than the arithmetic. 1 - p is exact in float32 for p >= 0.5, so clipping
-        # it (not p) at EPS keeps saturated outputs at logit(1 - EPS); this form has no
-        # cancellation at either end. Against float64 the result is within 2e-6 relative.
+        # page faults than the arithmetic. -logit(p) = log((1 - p) / p), one log; 1 - p is exact
+        # in float32 for p >= 0.5, so clipping it (not p) at EPS keeps saturated outputs at
+        # logit(1 - EPS); this form has no cancellation at either end. Against float64 the
+        # result is within 2e-6 relative (times the slope).
         eps = np.float32(EPS)
         probs = probs.astype(np.float32, copy=False)
-        q = np.subtract(np.float32(1.0), probs)
-        np.maximum(q, eps, out=q)
-        np.log(q, out=q)
-        z = np.maximum(probs, eps)
-        np.log(z, out=z)
-        np.subtract(q, z, out=z)                          # -logit(p)
+        z = np.subtract(np.float32(1.0), probs)
+        np.maximum(z, eps, out=z)
+        z /= np.maximum(probs, eps)
+        np.log(z, out=z)                                  # -logit(p)
         z *= a.astype(np.float32)
         z -= b.astype(np.float32)
         with np.errstate(over="ignore"):                   # exp -> inf: the output is 0

@@ -41,12 +41,15 @@ def _check_pair(prev: np.ndarray, curr: np.ndarray) -> None:
         raise ValueError(f"features need two (H, W) grids of one shape, got {prev.shape} and {curr.shape}")
 
 
-def two_channel_difference(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
+def two_channel_difference(prev: np.ndarray, curr: np.ndarray,
+                           out: np.ndarray | None = None) -> np.ndarray:
     """Channel 0: positive part of ``curr - prev`` (cells becoming occupied); channel 1: magnitude
-    of its negative part (cells becoming free)."""
+    of its negative part (cells becoming free). Written into ``out`` (``(2, H, W)`` float32)
+    when given."""
     _check_pair(prev, curr)
     # In place in the output: three passes over memory instead of seven, the same arithmetic.
-    out = np.empty((2, *curr.shape), dtype=np.float32)
+    if out is None:
+        out = np.empty((2, *curr.shape), dtype=np.float32)
     np.subtract(curr, prev, out=out[0], dtype=np.float32)
     np.negative(out[0], out=out[1])
     np.maximum(out, 0.0, out=out)
@@ -82,8 +85,14 @@ def batch_motion_features(kind: str, prev: np.ndarray | Sequence[np.ndarray | No
     prevs = [None] * curr.shape[0] if prev is None else prev
     if len(prevs) != curr.shape[0]:
         raise ValueError(f"{len(prevs)} previous grids for a batch of {curr.shape[0]}")
-    return np.stack([motion_features(kind, prevs[i], curr[i], farneback)
-                     for i in range(curr.shape[0])])
+    # Each sample's features straight into the batch: no per-step stack copy of the whole batch.
+    out = np.empty((curr.shape[0], 2, *curr.shape[1:]), dtype=np.float32)
+    for i in range(curr.shape[0]):
+        if kind == "diff" and prevs[i] is not None:
+            two_channel_difference(prevs[i], curr[i], out=out[i])
+        else:
+            out[i] = motion_features(kind, prevs[i], curr[i], farneback)
+    return out
 
 
 def motion_features(kind: str, prev: np.ndarray | None, curr: np.ndarray,

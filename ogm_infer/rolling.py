@@ -87,14 +87,18 @@ def shift_cells(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
     if rows == 0 and cols == 0:
         return a.copy()
     h, w = a.shape[-2:]
-    out = np.zeros_like(a)
     if abs(rows) >= h or abs(cols) >= w:
-        return out
+        return np.zeros_like(a)
     dst_r, src_r = (slice(rows, h), slice(0, h - rows)) if rows >= 0 else \
         (slice(0, h + rows), slice(-rows, h))
     dst_c, src_c = (slice(cols, w), slice(0, w - cols)) if cols >= 0 else \
         (slice(0, w + cols), slice(-cols, w))
+    # One pass: copy the kept block, zero only the strips shifted in (the state tensors are
+    # megabytes; zero-filling all of it first doubled the memory traffic).
+    out = np.empty_like(a)
     out[..., dst_r, dst_c] = a[..., src_r, src_c]
+    out[..., slice(0, rows) if rows >= 0 else slice(h + rows, h), :] = 0
+    out[..., :, slice(0, cols) if cols >= 0 else slice(w + cols, w)] = 0
     return out
 
 

@@ -87,6 +87,31 @@ def azimuth_bins(x: np.ndarray, y: np.ndarray, bins: int) -> np.ndarray:
     return _wrap_bins(u.astype(np.intp), bins)
 
 
+def _cell_directions(xc: np.ndarray, yc: np.ndarray, config: "PreprocessConfig"
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Each cell centre's azimuth bin and whether it lies in the camera's field of view, from
+    float64 coordinates in the sensor frame: bit-identical to computing them from
+    ``arctan2(yc, xc)``, which is computed only for cells near a bin edge or the field of view's
+    edge (the approximate phase decides the rest; in streaming mode this runs for every scan)."""
+    bins = config.azimuth_bins
+    scale = bins / (2.0 * math.pi)
+    centre, half = math.radians(config.fov_center_deg), math.radians(config.fov_width_deg) / 2.0
+    approx = cv2.phase(xc, yc)                                     # [0, 2 pi), approximate
+    approx[approx > math.pi] -= 2.0 * math.pi                      # (-pi, pi]
+    u = (approx + math.pi) * scale
+    off = approx - centre
+    off -= (2.0 * math.pi) * np.rint(off / (2.0 * math.pi))        # about [-pi, pi]
+    np.abs(off, out=off)
+    near = (np.abs(u - np.rint(u)) < _PHASE_MARGIN_RAD * scale) | \
+        (np.abs(off - half) < _PHASE_MARGIN_RAD)
+    cell_bin = _wrap_bins(u.astype(np.intp), bins)
+    in_fov = off <= half
+    az = np.arctan2(yc[near], xc[near])
+    cell_bin[near] = _angle_bins(az, bins)
+    in_fov[near] = np.abs((az - centre + math.pi) % (2.0 * math.pi) - math.pi) <= half
+    return cell_bin, in_fov
+
+
 def _angle_bins(az: np.ndarray, bins: int) -> np.ndarray:
     return _wrap_bins(((az + math.pi) * (bins / (2.0 * math.pi))).astype(np.intp), bins)
 
@@ -338,10 +363,7 @@ class GridBuilder:
             c, s = math.cos(p.yaw), math.sin(p.yaw)
             xc, yc = c * xl - s * yl + p.x, s * xl + c * yl + p.y
         cell_range = np.hypot(xc, yc)
-        cell_az = np.arctan2(yc, xc)
-        off_axis = np.abs((cell_az - math.radians(config.fov_center_deg) + math.pi)
-                          % (2.0 * math.pi) - math.pi)
-        in_fov = off_axis <= math.radians(config.fov_width_deg) / 2.0
+        cell_bin, in_fov = _cell_directions(xc, yc, config)
         observable = (in_fov & (cell_range >= config.blind_radius)
                       & (cell_range <= config.max_range))
 
@@ -360,7 +382,7 @@ class GridBuilder:
         (nb0, bu, mu), (nb1, bv, mv) = axes
         block_of_cell = (bu[:, None] * nb1 + bv[None, :]).astype(np.intp).ravel()
         map_v, map_u = np.meshgrid(mv, mu)
-        return _Layout(cell_range.astype(np.float32).ravel(), _angle_bins(cell_az, config.azimuth_bins).ravel(),
+        return _Layout(cell_range.astype(np.float32).ravel(), cell_bin.ravel(),
                        observable, (nb0, nb1), block_of_cell, (map_v, map_u))
 
     # --- building -------------------------------------------------------------------------------

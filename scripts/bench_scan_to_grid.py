@@ -9,12 +9,12 @@ mode: ``exact`` warps the last tau_i = 10 grids (occupancy and visibility, neare
 two-channel difference features for the 19 steps; ``incremental`` warps one grid pair and the
 recurrent state of a paper-width Diff.2 (bilinear, each tensor at its own resolution) and computes
 features for 10 steps. ``streaming`` runs the shipped model of the grid spec (``default`` at 256,
-``realtime`` at 128) through the runtime itself, re-anchors in slices on the caller's thread,
-and subtracts the time its backend spends in the networks: what is left is everything else a
+``realtime`` at 128) through the runtime itself and subtracts the time its backend spends in the networks: what is left is everything else a
 scan costs in that mode (rasterising into the rolling frame, the whole-cell shifts, features,
-the re-anchors' re-rasterised history, the warp of the answer into the ego frame, calibration).
-The goal (issue 16): at most 10 ms per scan at 128 x 128 and 20 ms at
-256 x 256. Threads are pinned to one before numpy and OpenCV load, so every figure is a single
+the re-anchors' re-rasterised history, the warp of the answer into the ego frame, calibration),
+once with re-anchors in slices on the pushing thread (all of it on one core) and once on their
+worker thread (the default: what the pushing thread pays). The goal (issue 16): at most 10 ms
+per scan at 128 x 128 and 20 ms at 256 x 256. Threads are pinned to one before numpy and OpenCV load, so every figure is a single
 core's; CPU time is the thread's (other processes on a shared machine do not inflate it).
 """
 
@@ -26,6 +26,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import threading  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -64,15 +65,19 @@ def _fmt(wall: np.ndarray, cpu: np.ndarray) -> str:
 
 
 class _NetworkClock:
-    """Wraps a backend and adds up the wall and thread-CPU time its ``run`` takes."""
+    """Wraps a backend and adds up the wall and thread-CPU time its ``run`` takes on the thread
+    that created it (a re-anchor worker's steps are its own thread's)."""
 
     def __init__(self, backend) -> None:
         self.backend, self.wall, self.cpu = backend, 0.0, 0.0
+        self.thread = threading.get_ident()
 
     def __getattr__(self, name):
         return getattr(self.backend, name)
 
     def run(self, graph, feeds):
+        if threading.get_ident() != self.thread:
+            return self.backend.run(graph, feeds)
         t0, c0 = time.perf_counter(), time.thread_time()
         try:
             return self.backend.run(graph, feeds)
@@ -81,18 +86,19 @@ class _NetworkClock:
             self.cpu += time.thread_time() - c0
 
 
-def _streaming_outside(model_name: str, scans, poses, timestamps, repeats: int):
-    """Per-scan wall and CPU ms of a streaming push minus its network time (shipped model)."""
+def _streaming_outside(model_name: str, scans, poses, timestamps, repeats: int, worker: bool):
+    """Per-scan wall and CPU ms on the pushing thread of a streaming push minus its network time
+    (shipped model); re-anchors on their worker thread (``worker``) or in slices on this one."""
     stream = StreamingPredictor.from_export_dir(
-        str(resolve_export_dir(model_name)), config=StreamConfig(reanchor_async=False))
+        str(resolve_export_dir(model_name)), config=StreamConfig(reanchor_async=worker))
     clock = _NetworkClock(stream.model.backend)
     stream.model.backend = clock
     wall, cpu = [], []
-    for r in range(repeats):
+    for _ in range(repeats):
         stream.reset()
-        for i, (p, pose) in enumerate(zip(scans, poses)):
+        for p, pose, t in zip(scans, poses, timestamps):
             t0, c0, nw, nc = time.perf_counter(), time.thread_time(), clock.wall, clock.cpu
-            res = stream.push(p, pose, float(timestamps[i]))
+            res = stream.push(p, pose, float(t))
             if res.forecast is not None:  # warm-up scans run no prediction phase: not counted
                 wall.append(time.perf_counter() - t0 - (clock.wall - nw))
                 cpu.append(time.thread_time() - c0 - (clock.cpu - nc))
@@ -188,10 +194,13 @@ def main() -> None:
             cpu = sum(float(np.median(parts[n][1])) for n in names)
             print(f"  total per scan, {mode:11s}         {wall:6.2f} ms wall (sum of medians), "
                   f"{cpu:6.2f} ms CPU")
-        w, c, model_spec = _streaming_outside(shipped, scans, poses, timestamps, args.repeats)
-        if model_spec != spec:
-            raise SystemExit(f"shipped model {shipped!r} is {model_spec}, not {spec}")
-        print(f"  total per scan, streaming ({shipped}) {_fmt(w, c)}  (a push minus its networks)")
+        for worker, where in ((False, "re-anchors in slices here"),
+                              (True, "re-anchors on the worker, not counted")):
+            w, c, model_spec = _streaming_outside(shipped, scans, poses, timestamps,
+                                                  args.repeats, worker)
+            if model_spec != spec:
+                raise SystemExit(f"shipped model {shipped!r} is {model_spec}, not {spec}")
+            print(f"  streaming ({shipped}), {where}: push minus networks {_fmt(w, c)}")
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
 

@@ -54,6 +54,18 @@ def _push_all(stream, drive, frames, skip=(), **kw):
     return out
 
 
+def test_shift_cells_moves_content_and_zero_fills_what_comes_in():
+    a = np.random.default_rng(0).standard_normal((2, 3, 7, 9)).astype(np.float32)
+    for rows in range(-8, 9):
+        for cols in range(-10, 11):
+            want = np.zeros_like(a)
+            for r in range(7):
+                for c in range(9):
+                    if 0 <= r - rows < 7 and 0 <= c - cols < 9:
+                        want[..., r, c] = a[..., r - rows, c - cols]
+            np.testing.assert_array_equal(shift_cells(a, rows, cols), want)
+
+
 def test_rasterising_into_a_shifted_frame_equals_shifting_the_grid(drive):
     builder = GridBuilder(SPEC, PreprocessConfig())
     poses = drive.poses()
