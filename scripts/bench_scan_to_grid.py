@@ -39,7 +39,7 @@ from ogm_infer.calibration import Calibration  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.features import motion_features  # noqa: E402
 from ogm_infer.exported_model import resolve_export_dir  # noqa: E402
-from ogm_infer.geometry import GridSpec, Pose2D  # noqa: E402
+from ogm_infer.geometry import GridSpec  # noqa: E402
 from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor, warp_state  # noqa: E402
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig  # noqa: E402
 from ogm_infer.warp import frames_to_common_frame  # noqa: E402

@@ -9,11 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from ogm_infer.geometry import GridSpec
+from ogm_infer.geometry import GridSpec, Pose2D
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.errors import ConfigError
-from ogm_infer.scan_to_grid import (GridBuilder, azimuth_bins, GridFrame, InvalidScan, PreprocessConfig,
-                                    scan_to_grid)
+from ogm_infer.scan_to_grid import (GridBuilder, GridFrame, GridPlacement, InvalidScan,
+                                    PreprocessConfig, azimuth_bins, scan_to_grid)
 
 from conftest import KITTI_DATE, KITTI_DRIVE
 
@@ -281,3 +281,20 @@ def test_fast_azimuth_bins_are_arctan2s_bit_for_bit():
         got = azimuth_bins(x, y, bins)
         np.testing.assert_array_equal(got, want)
         assert got.min() >= 0 and got.max() < bins
+
+
+@pytest.mark.parametrize("center,width", [(-0.49, 81.43), (60.0, 50.0), (-30.0, 10.0)])
+def test_casting_rays_only_in_the_cameras_wedge_changes_no_cell(drive, center, width):
+    """Returns outside the field of view are left out of the ray casting for speed; the grids
+    must be those of casting every return, own frame and placed."""
+    config = PreprocessConfig(fov_center_deg=center, fov_width_deg=width)
+    fast = GridBuilder(GridSpec.centered(128, 128, 0.4), config)
+    every = GridBuilder(GridSpec.centered(128, 128, 0.4), config)
+    every._wedge = None
+    placement = GridPlacement(Pose2D(0.7, -0.3, 0.2), 2, -1, 3, 0)
+    for j in (0, 31, 63):
+        points = drive.scan(j)
+        for a, b in ((fast(points), every(points)),
+                     (fast.build(points, placement), every.build(points, placement))):
+            assert np.array_equal(a.occupied, b.occupied) and np.array_equal(a.visible, b.visible)
+            assert a.visible.any()
