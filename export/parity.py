@@ -26,7 +26,8 @@ from ogm_models.rollout import rollout
 
 ATOL = 1e-4
 # Largest scaled difference (see ParityReport) allowed over a full fed-back rollout, per run-time
-# precision, for any backend. fp32: onnxruntime stays below 1e-5 on the test models, OpenVINO f32
+# precision, for any backend. fp32: onnxruntime stays below 1e-5 on the test models on Intel CPUs
+# but reached 3.1e-4 in a state of the Farneback model on an AMD EPYC (AVX2); OpenVINO f32
 # (other kernels, Winograd convolutions) reached 3.4e-4 in a state of the Farneback model, whose
 # features are a discontinuous function of the fed-back grid. bf16 keeps 8 bits of mantissa and 9
 # fed-back steps amplify its rounding: OpenVINO bf16 (emulated on an AVX-512 CPU without BF16:

@@ -15,7 +15,7 @@ from tiny_export import SPEC, tiny_export, write_checkpoint
 
 from ogm_export.export import main as export_main
 from ogm_export.metadata import ExportError
-from ogm_export.parity import ATOL, parity
+from ogm_export.parity import ATOL, TOLERANCE, parity
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.errors import ConfigMismatch
 from ogm_infer.export_format import MANIFEST, ExportFormatError, ModelMetadata
@@ -67,7 +67,13 @@ def test_parity_full_rollout_on_real_grids(tmp_path_factory, sample_grids, kind,
     assert report.steps == 19
     expected = {"probs"} | ({"compensation"} if kind.startswith("diff") else set())
     assert expected <= set(report.max_abs) and len(report.max_abs) > len(expected)
-    assert report.ok(ATOL), report.max_abs
+    # Farneback features are a discontinuous function of the fed-back grid (uint8 rounding): an
+    # output 1e-6 apart can flip a rounding and move the flow. On an AMD EPYC (AVX2) that put
+    # a state 3.1e-4 apart (scaled), where the Intel machines stayed below 1e-5; such a model
+    # gets the fp32 tolerance that `python -m ogm_export.parity` applies. The continuous models
+    # keep the tight bound (below 5e-6 there).
+    atol = TOLERANCE["fp32"] if features == "farneback" else ATOL
+    assert report.ok(atol), report.scaled()
 
 
 def test_any_batch_size_runs_and_rows_are_independent(tmp_path_factory):
