@@ -45,17 +45,21 @@ def warp_to_frame(grid: np.ndarray, spec: GridSpec, src_pose: Pose2D, dst_pose: 
     # last) rounds bilinear weights differently for more than 4 channels, so it is not used.
     out = np.empty_like(grid)
     for c in range(len(grid)):
-        out[c] = _warp(grid[c], M, spec, interpolation, border_value)
+        _warp(grid[c], M, spec, interpolation, border_value, out=out[c])
     return out
 
 
 def _warp(grid: np.ndarray, M: np.ndarray, spec: GridSpec, interpolation: int,
-          border_value: float) -> np.ndarray:
+          border_value: float, out: np.ndarray | None = None) -> np.ndarray:
+    """One channel; written into ``out`` (a contiguous ``(H, W)`` of the grid's dtype) if given."""
     src = grid.view(np.uint8) if grid.dtype == bool else grid
-    out = cv2.warpAffine(src, M, (spec.cols, spec.rows),
+    dst = None if out is None else (out.view(np.uint8) if out.dtype == bool else out)
+    res = cv2.warpAffine(src, M, (spec.cols, spec.rows), dst=dst,
                          flags=interpolation | cv2.WARP_INVERSE_MAP,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=float(border_value))
-    return out.view(bool) if grid.dtype == bool else out
+    if out is not None:
+        return out
+    return res.view(bool) if grid.dtype == bool else res
 
 
 def warp_sequence(grids: np.ndarray, spec: GridSpec, poses: list[Pose2D], dst_pose: Pose2D,
