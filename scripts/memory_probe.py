@@ -2,9 +2,10 @@
 """Where a stream's memory goes: RSS of an in-process stream of the shipped model over N pushes
 of the real KITTI scans (a new stream per lap of the drive), under one allocator setting.
 
-    python scripts/memory_probe.py MODE N      # MODE: base | trim | noarena | trace
+    python scripts/memory_probe.py MODE N      # MODE: base | keep | trim | noarena | trace
 
-* ``base``: as the runtime runs;
+* ``base``: the runtime with glibc's malloc as it is (a process that embeds it);
+* ``keep``: with ``ogm_infer.allocator.keep_freed_memory()``, as ogm-predict and ogm-serve run;
 * ``trim``: glibc ``malloc_trim(0)`` after every push (what freed heap glibc keeps);
 * ``noarena``: onnxruntime sessions with ``enable_cpu_mem_arena = False``;
 * ``trace``: ``tracemalloc`` on, printing the Python-side total and, at the end, the largest
@@ -23,11 +24,12 @@ import tracemalloc
 from pathlib import Path
 
 import ogm_infer.backends as backends
+from ogm_infer.allocator import keep_freed_memory
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]
-MODES = ("base", "trim", "noarena", "trace")
+MODES = ("base", "keep", "trim", "noarena", "trace")
 MAX_PUSHES = 2000
 
 
@@ -52,6 +54,8 @@ def main() -> int:
             return so
         backends.session_options = no_arena
     libc = ctypes.CDLL("libc.so.6") if mode == "trim" else None
+    if mode == "keep" and not keep_freed_memory():
+        sys.exit("keep_freed_memory: this C library does not take the setting")
     root = os.environ.get("OGM_KITTI_ROOT", str(REPO.parent / "shared" / "data" / "kitti_raw"))
     drive = KittiDrive.open(root, "2011_09_26", "0013")
     poses = drive.poses()
