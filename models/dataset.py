@@ -213,16 +213,22 @@ class StreamDataset(Dataset):
     cuts one random window (sides and corner multiples of the encoder's stride, so pooling stays
     aligned and every state shift stays whole cells) from every grid of a stream; ``drop_prob``
     drops runs of 1-3 scans (gaps of 2-4 periods) where the stream's frames allow it
-    (:func:`~ogm_models.streaming.droppable`), chosen with torch's RNG."""
+    (:func:`~ogm_models.streaming.droppable`), chosen with torch's RNG. ``far_edge_prob`` is the
+    chance that a crop starts at row 0, the far edge, where the rolling frame's new cells enter
+    (otherwise the row is uniform like the column)."""
 
     def __init__(self, info: StreamDatasetInfo, records: list[StreamRecord],
-                 crop: tuple[int, int] | None = None, drop_prob: float = 0.0) -> None:
+                 crop: tuple[int, int] | None = None, drop_prob: float = 0.0,
+                 far_edge_prob: float = 0.0) -> None:
         self.info = info
         self.records = list(records)
         if crop is not None and (min(crop) <= 0 or crop[0] % DOWNSAMPLE or crop[1] % DOWNSAMPLE):
             raise ValueError(f"crop sides must be positive multiples of {DOWNSAMPLE}, got {crop}")
+        if not 0.0 <= far_edge_prob <= 1.0:
+            raise ValueError(f"far_edge_prob must be a probability, got {far_edge_prob}")
         self.crop = crop
         self.drop_prob = drop_prob
+        self.far_edge_prob = far_edge_prob
         m = info.manifest
         self._args = (info.grid_spec, info.formulation, int(m["tau_i"]), int(m["tau_p"]))
 
@@ -239,6 +245,8 @@ class StreamDataset(Dataset):
                 raise DatasetError(f"crop {cr}x{cc} larger than the {rows}x{cols} grid")
             r0 = DOWNSAMPLE * int(torch.randint(0, (rows - cr) // DOWNSAMPLE + 1, ()))
             c0 = DOWNSAMPLE * int(torch.randint(0, (cols - cc) // DOWNSAMPLE + 1, ()))
+            if self.far_edge_prob > 0 and float(torch.rand(())) < self.far_edge_prob:
+                r0 = 0
             ogm, visible = ogm[:, r0:r0 + cr, c0:c0 + cc], visible[:, r0:r0 + cr, c0:c0 + cc]
         drops: set[int] = set()
         if self.drop_prob > 0:

@@ -142,6 +142,9 @@ class TrainConfig(DictConfig):
     tbptt: int = 10                  # scans between truncations of backpropagation
     branch_every: int = 5            # scans between prediction-phase branches
     drop_prob: float = 0.03          # chance per scan that a run of 1-3 scans is dropped
+    # Chance that a stream's crop starts at row 0, the far edge, where the rolling frame's new
+    # cells enter with zero state (uniform crops hold it once in (rows - crop) / 4 + 1).
+    far_edge_crop: float = 0.0
     # Warm start: the weights (not the optimizer, step or schedule) of another run's checkpoint
     # of the same architecture, e.g. a segment-trained model fine-tuned on streams. A resumed
     # run loads its own latest.pt instead.
@@ -158,6 +161,8 @@ class TrainConfig(DictConfig):
                               f"{self.lr}, {self.weight_decay}, {self.grad_clip}")
         if self.threads is not None and self.threads <= 0:
             raise ConfigError(f"threads must be positive, got {self.threads}")
+        if not 0.0 <= self.far_edge_crop <= 1.0:
+            raise ConfigError(f"far_edge_crop must be a probability, got {self.far_edge_crop}")
         if self.workers < 0:
             raise ConfigError(f"workers must be >= 0, got {self.workers}")
         if self.tbptt <= 0 or self.branch_every <= 0 or not 0.0 <= self.drop_prob < 1.0:
@@ -367,7 +372,8 @@ def _stream_datasets(cfg: TrainConfig, info: StreamDatasetInfo
         val_of = info
     if not train:
         raise ConfigError(f"{cfg.data}: no training streams left after the validation split")
-    return (StreamDataset(info, train, cfg.crop, cfg.drop_prob), StreamDataset(val_of, val))
+    return (StreamDataset(info, train, cfg.crop, cfg.drop_prob, cfg.far_edge_crop),
+            StreamDataset(val_of, val))
 
 
 def _loader(ds: SegmentDataset, cfg: TrainConfig, dist_info: DistInfo, shuffle: bool,
@@ -653,6 +659,9 @@ def _parser() -> argparse.ArgumentParser:
                         f"observed grid (default {_DEFAULTS.teacher_forcing})")
     t.add_argument("--teacher-forcing-steps", type=int,
                    help=f"steps over which it decays to 0 (default {_DEFAULTS.teacher_forcing_steps})")
+    t.add_argument("--far-edge-crop", type=float, metavar="P",
+                   help="streams: chance that a crop starts at the far edge (row 0), where new "
+                        "cells enter the rolling frame (default: uniform crops)")
     t.add_argument("--init-from", metavar="CKPT",
                    help="start from this checkpoint's weights (same architecture; not its "
                         "optimizer or step)")
@@ -698,7 +707,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                 "val_fraction", "val_every", "log_every", "seed", "threads", "workers",
                 "detach_feedback", "detach_compensation", "lr_schedule", "warmup_steps", "min_lr_fraction",
                 "teacher_forcing", "teacher_forcing_steps", "precision", "channels_last",
-                "compile", "loader_features", "tbptt", "branch_every", "drop_prob", "init_from"):
+                "compile", "loader_features", "tbptt", "branch_every", "drop_prob", "far_edge_crop",
+                "init_from"):
         if getattr(args, key) is not None:
             d[key] = getattr(args, key)
     if args.crop is not None:

@@ -123,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="default")
     ap.add_argument("--sim-seeds", type=int, nargs="+", default=[21, 22, 23, 24])
     ap.add_argument("--frames", type=int, default=64)
-    ap.add_argument("--blank-steps", type=int, nargs="+", default=[10],
-                    help="one blank-fill variant per count of blank steps")
+    ap.add_argument("--blank-steps", type=int, nargs="*", default=[10],
+                    help="one blank-fill variant per count of blank steps (none: no such variant)")
     ap.add_argument("--no-exact", action="store_true", help="skip exact mode (the slowest)")
     ap.add_argument("--no-max-age", action="store_true", help="skip the max_age 5 variant")
     ap.add_argument("--threads", type=int, default=2)

@@ -68,6 +68,27 @@ def test_stream_dataset_crops_on_the_stride_lattice(streams_root):
         StreamDataset(info, info.records, crop=(30, 32))
 
 
+def test_far_edge_crops_start_at_row_zero_as_often_as_asked(streams_root):
+    """The far edge (row 0) is where the rolling frame's new cells enter; uniform crops of 32 on
+    a 64-row grid start there once in 9, --far-edge-crop 0.5 about half the time."""
+    info = open_stream_dataset(streams_root)
+    full = StreamDataset(info, info.records)[0].ogm
+    def at_edge(prob: float, n: int = 120) -> float:
+        torch.manual_seed(1)
+        ds = StreamDataset(info, info.records[:1], crop=(32, 32), far_edge_prob=prob)
+        hits = 0
+        for _ in range(n):
+            crop = ds[0].ogm
+            # A crop at row 0 is the top 32 rows of some 32 columns of the full grid.
+            hits += any(torch.equal(crop, full[:, :32, c:c + 32]) for c in range(0, 33, 4))
+        return hits / n
+    assert at_edge(1.0) == 1.0
+    assert 0.4 < at_edge(0.5) < 0.7
+    assert at_edge(0.0) < 0.3
+    with pytest.raises(ValueError, match="probability"):
+        StreamDataset(info, info.records, crop=(32, 32), far_edge_prob=1.5)
+
+
 def test_ogm_train_on_streams_with_bf16_channels_last_cosine_and_the_difference_term(
         streams_root, tmp_path, capsys):
     out = tmp_path / "run"
