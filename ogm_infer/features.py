@@ -88,23 +88,27 @@ def batch_motion_features(kind: str, prev: np.ndarray | Sequence[np.ndarray | No
     # Each sample's features straight into the batch: no per-step stack copy of the whole batch.
     out = np.empty((curr.shape[0], 2, *curr.shape[1:]), dtype=np.float32)
     for i in range(curr.shape[0]):
-        if kind == "diff" and prevs[i] is not None:
-            two_channel_difference(prevs[i], curr[i], out=out[i])
-        else:
-            out[i] = motion_features(kind, prevs[i], curr[i], farneback)
+        motion_features(kind, prevs[i], curr[i], farneback, out=out[i])
     return out
 
 
 def motion_features(kind: str, prev: np.ndarray | None, curr: np.ndarray,
-                    farneback: FarnebackParams = FarnebackParams()) -> np.ndarray | None:
+                    farneback: FarnebackParams = FarnebackParams(),
+                    out: np.ndarray | None = None) -> np.ndarray | None:
     """The features a model configured with ``kind`` ("none", "farneback", "diff") needs at a step
-    whose previous input grid is ``prev`` (None at the first step) and current input is ``curr``."""
+    whose previous input grid is ``prev`` (None at the first step) and current input is ``curr``;
+    written into ``out`` (``(2, H, W)`` float32) when given."""
     if kind == "none":
         return None
+    if kind == "diff" and prev is not None:
+        return two_channel_difference(prev, curr, out=out)
     if prev is None:
-        return zero_features(curr.shape)
-    if kind == "diff":
-        return two_channel_difference(prev, curr)
-    if kind == "farneback":
-        return farneback_flow(prev, curr, farneback)
-    raise ValueError(f"unknown motion feature kind {kind!r}; expected one of {KINDS}")
+        features = zero_features(curr.shape)
+    elif kind == "farneback":
+        features = farneback_flow(prev, curr, farneback)
+    else:
+        raise ValueError(f"unknown motion feature kind {kind!r}; expected one of {KINDS}")
+    if out is None:
+        return features
+    out[...] = features
+    return out
