@@ -10,7 +10,8 @@ holding the process's peak heap.
 This is process-wide, so the library never does it on its own: the runtime's entry points
 (``ogm-predict``, ``ogm-serve``, the benchmarks) call :func:`keep_freed_memory`, and a planner
 embedding the runtime decides for its own process (the call, or glibc's environment variables
-``MALLOC_MMAP_THRESHOLD_`` and ``MALLOC_TRIM_THRESHOLD_``, as in the Dockerfile).
+``MALLOC_MMAP_THRESHOLD_`` and ``MALLOC_TRIM_THRESHOLD_`` set before it starts). The Docker
+image runs ``ogm-serve``, which makes the call.
 """
 
 from __future__ import annotations

@@ -70,6 +70,8 @@ def azimuth_bins(x: np.ndarray, y: np.ndarray, bins: int) -> np.ndarray:
     in the inputs' precision, with ``arctan2(y, x) == pi`` in bin 0 (the same direction as
     ``-pi``). Bit-identical to that formula; float32 inputs take a fast path."""
     x, y = np.asarray(x), np.asarray(y)
+    # The fast path is float32's; for a handful of directions its extra passes cost more than
+    # arctan2 saves.
     if x.dtype != np.float32 or y.dtype != np.float32 or x.size < 64:
         return _angle_bins(np.arctan2(y, x), bins)
     scale = bins / (2.0 * math.pi)

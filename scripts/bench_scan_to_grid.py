@@ -9,12 +9,14 @@ mode: ``exact`` warps the last tau_i = 10 grids (occupancy and visibility, neare
 two-channel difference features for the 19 steps; ``incremental`` warps one grid pair and the
 recurrent state of a paper-width Diff.2 (bilinear, each tensor at its own resolution) and computes
 features for 10 steps. ``streaming`` runs the shipped model of the grid spec (``default`` at 256,
-``realtime`` at 128) through the runtime itself and subtracts the time its backend spends in the networks: what is left is everything else a
-scan costs in that mode (rasterising into the rolling frame, the whole-cell shifts, features,
-the re-anchors' re-rasterised history, the warp of the answer into the ego frame, calibration),
-once with re-anchors in slices on the pushing thread (all of it on one core) and once on their
-worker thread (the default: what the pushing thread pays). The goal (issue 16): at most 10 ms
-per scan at 128 x 128 and 20 ms at 256 x 256. Threads are pinned to one before numpy and OpenCV load, so every figure is a single
+``realtime`` at 128) through the runtime itself and subtracts the time its backend spends in
+the networks: what is left is everything else a scan costs in that mode (rasterising into the
+rolling frame, the whole-cell shifts, features, the re-anchors' re-rasterised history, the warp
+of the answer into the ego frame, calibration), once with re-anchors in slices on the pushing
+thread (all of it on one core) and once on their worker thread (the default: what the pushing
+thread pays). The goal (issue 16): at most 10 ms per scan at 128 x 128 and 20 ms at 256 x 256.
+``--malloc-default`` leaves glibc's malloc as it is (``ogm_infer.allocator``). Threads are
+pinned to one before numpy and OpenCV load, so every figure is a single
 core's; CPU time is the thread's (other processes on a shared machine do not inflate it).
 """
 
@@ -34,11 +36,10 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ogm_infer.allocator import keep_freed_memory  # noqa: E402
-
 from ogm_infer.calibration import Calibration  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
-from ogm_infer.features import motion_features  # noqa: E402
 from ogm_infer.exported_model import resolve_export_dir  # noqa: E402
+from ogm_infer.features import motion_features  # noqa: E402
 from ogm_infer.geometry import GridSpec  # noqa: E402
 from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor, warp_state  # noqa: E402
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig  # noqa: E402
