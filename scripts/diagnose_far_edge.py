@@ -3,7 +3,8 @@ negatives by distance ahead, per variant of how a rolling frame fills the state 
 enter it. Prints figures and draws ``OUT/far_edge.png``; not a test.
 
     python scripts/diagnose_far_edge.py [--model default] [--sim-seeds 21 22 23 24]
-        [--frames 64] [--blank-steps 10] [--no-exact] [--no-max-age] [--out far_edge_out]
+        [--frames 64] [--blank-steps 10] [--no-exact] [--no-max-age] [--label NAME]
+        [--out far_edge_out]
     python scripts/diagnose_far_edge.py --plot-from RUN1/far_edge.json RUN2/far_edge.json --out OUT
 
 In the rolling frame the far edge (row 0, 51.2 m ahead) is where cells enter as the car moves,
@@ -20,7 +21,8 @@ enough to see them. The variants, pushed the same scans of the same drives:
 
 Per variant, pooled over every forecast's prediction frames: the false-positive rate
 (predicted occupied among visible free cells) and false-negative rate by 16-row band (3.2 m at
-0.2 m), and %TP / %TN over the whole grid. Simulated drives only: the real sample is not used
+0.2 m), and %TP / %TN over the whole grid. The far band's rates and %TP / %TN also get 95 %
+percentile bootstrap intervals over blocks of 10 consecutive forecasts of one drive. Simulated drives only: the real sample is not used
 here, since what this finds may choose the runtime's fill.
 """
 
@@ -38,12 +40,14 @@ from ogm_infer import predictor as predictor_module
 from ogm_infer.allocator import keep_freed_memory
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.data.segments import DriveGrids, build_segment
+from ogm_infer.evaluation.metrics import bootstrap
 from ogm_infer.evaluation.replay import demo_drive
 from ogm_infer.exported_model import resolve_export_dir
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 from ogm_infer.rolling import shift_state
 
 BAND = 16
+BLOCK = 10   # forecasts per bootstrap block (1 s of scans)
 
 
 def blank_state(stream: StreamingPredictor, steps: int) -> dict[str, np.ndarray]:
@@ -71,27 +75,41 @@ def filled_shift(blank: dict[str, np.ndarray]):
 
 
 class _Tally:
-    def __init__(self, rows: int) -> None:
-        self.fp, self.free = np.zeros(rows // BAND), np.zeros(rows // BAND)
-        self.fn, self.occ = np.zeros(rows // BAND), np.zeros(rows // BAND)
+    """Counts per 16-row band, kept per block of ``BLOCK`` consecutive forecasts of one drive:
+    consecutive forecasts share most of their future frames, so a block, not a forecast, is
+    the unit the bootstrap resamples."""
 
-    def add(self, probs: np.ndarray, occupied: np.ndarray, visible: np.ndarray) -> None:
+    def __init__(self, rows: int) -> None:
+        self.rows = rows
+        self.blocks: dict[tuple[int, int], np.ndarray] = {}   # (4, bands): fp, free, fn, occ
+
+    def add(self, probs: np.ndarray, occupied: np.ndarray, visible: np.ndarray,
+            block: tuple[int, int]) -> None:
         pred = probs >= 0.5
         bands = lambda m: m.reshape(m.shape[0], -1, BAND, m.shape[-1]).sum(axis=(0, 2, 3))  # noqa: E731
-        self.fp += bands(pred & ~occupied & visible)
-        self.free += bands(~occupied & visible)
-        self.fn += bands(~pred & occupied & visible)
-        self.occ += bands(occupied & visible)
+        counts = self.blocks.setdefault(block, np.zeros((4, self.rows // BAND)))
+        counts += np.stack([bands(pred & ~occupied & visible), bands(~occupied & visible),
+                            bands(~pred & occupied & visible), bands(occupied & visible)])
 
     def summary(self) -> dict:
-        return {"fp_rate": (self.fp / np.maximum(self.free, 1)).tolist(),
-                "fn_rate": (self.fn / np.maximum(self.occ, 1)).tolist(),
-                "tp": 100 * (1 - self.fn.sum() / self.occ.sum()),
-                "tn": 100 * (1 - self.fp.sum() / self.free.sum())}
+        per_block = np.stack(list(self.blocks.values()))
+        fp, free, fn, occ = per_block.sum(axis=0)
+        # Far band (the first, row 0 side), then the whole grid: fp, free, fn, occ each.
+        additive = np.concatenate([per_block[:, :, 0], per_block.sum(axis=2)], axis=1)
+
+        def rates(s: np.ndarray) -> np.ndarray:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return 100 * np.stack([s[:, 0] / s[:, 1], s[:, 2] / s[:, 3],
+                                       1 - s[:, 6] / s[:, 7], 1 - s[:, 4] / s[:, 5]], axis=1)
+        far_fp, far_fn, tp, tn = (e.to_dict() for e in bootstrap(additive, rates))
+        return {"fp_rate": (fp / np.maximum(free, 1)).tolist(),
+                "fn_rate": (fn / np.maximum(occ, 1)).tolist(),
+                "tp": tp["value"], "tn": tn["value"], "blocks": len(per_block),
+                "intervals": {"far_band_fp": far_fp, "far_band_fn": far_fn, "tp": tp, "tn": tn}}
 
 
 def run(drive: KittiDrive, streams: dict[str, StreamingPredictor], fills: dict, frames: int,
-        tallies: dict[str, _Tally]) -> None:
+        tallies: dict[str, _Tally], drive_id: int) -> None:
     any_stream = next(iter(streams.values()))
     md = any_stream.model.metadata
     grids = DriveGrids(drive, any_stream.spec, any_stream.model.preprocess)
@@ -115,7 +133,7 @@ def run(drive: KittiDrive, streams: dict[str, StreamingPredictor], fills: dict, 
             seg = build_segment(grids, i - md.tau_i + 1, md.tau_i + md.tau_p, md.tau_i - 1)
             occ, vis = seg["ogm"][md.tau_i:].astype(bool), seg["visible"][md.tau_i:]
             for name, probs in pending.pop(i).items():
-                tallies[name].add(probs, occ, vis)
+                tallies[name].add(probs, occ, vis, (drive_id, i // BLOCK))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="one blank-fill variant per count of blank steps (none: no such variant)")
     ap.add_argument("--no-exact", action="store_true", help="skip exact mode (the slowest)")
     ap.add_argument("--no-max-age", action="store_true", help="skip the max_age 5 variant")
+    ap.add_argument("--label", default="",
+                    help="prefix of every variant's name, to tell models apart under --plot-from")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("far_edge_out"))
     ap.add_argument("--plot-from", type=Path, nargs="+",
@@ -158,17 +178,21 @@ def main(argv: list[str] | None = None) -> int:
             if "streaming, max_age 5" in streams:
                 # max_age lives in the model's formulation: this stream's mode gets a copy.
                 streams["streaming, max_age 5"].mode.rolling = replace(rolling, max_age=5)
-            run(drive, streams, fills, a.frames, tallies)
+            run(drive, streams, fills, a.frames, tallies, seed)
             print(f"seed {seed}: done")
-    report = {n: t.summary() for n, t in tallies.items()}
+    report = {a.label + n: t.summary() for n, t in tallies.items()}
     metres = base.spec.x_max - (np.arange(base.spec.rows // BAND) + 0.5) * BAND * base.spec.resolution
     print(f"\n{'band ahead (m)':>16s} " + " ".join(f"{m:6.1f}" for m in metres))
     for n, r in report.items():
         print(f"{n + ' FP %':>28s} " + " ".join(f"{100 * v:6.2f}" for v in r["fp_rate"]))
     for n, r in report.items():
         print(f"{n + ' FN %':>28s} " + " ".join(f"{100 * v:6.1f}" for v in r["fn_rate"]))
+    print(f"\n95 % intervals: percentile bootstrap over blocks of {BLOCK} consecutive forecasts")
     for n, r in report.items():
-        print(f"{n:28s} %TP {r['tp']:.1f}  %TN {r['tn']:.1f}")
+        iv = r["intervals"]
+        cell = lambda e: f"{e['value']:5.1f} [{e['low']:5.1f}, {e['high']:5.1f}]"  # noqa: E731
+        print(f"{n:28s} far-band FP {cell(iv['far_band_fp'])}  FN {cell(iv['far_band_fn'])}  "
+              f"%TP {cell(iv['tp'])}  %TN {cell(iv['tn'])}  ({r['blocks']} blocks)")
     (a.out / "far_edge.json").write_text(json.dumps({"metres": metres.tolist(), **report}, indent=1))
     _plot(metres, report, a.out / "far_edge.png")
     return 0
