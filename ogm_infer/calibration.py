@@ -83,27 +83,32 @@ class Calibration:
         if steps.shape != (len(probs),) or (len(steps) and steps.min() < 1):
             raise CalibrationError(f"need one forecast step >= 1 per grid, got {steps}")
         k = np.minimum(steps, self.steps) - 1
-        a = np.asarray(self.slope)[k][:, None, None]
-        b = np.asarray(self.intercept)[k][:, None, None]
-        # 1 / (1 + exp(-(a * logit(p) + b))) in float32, in place: float64 logs and tanh cost
-        # four times as much, and fresh temporaries of a (10, 256, 256) forecast cost more in
-        # page faults than the arithmetic. -logit(p) = log((1 - p) / p), one log; 1 - p is exact
-        # in float32 for p >= 0.5, so clipping it (not p) at EPS keeps saturated outputs at
-        # logit(1 - EPS); this form has no cancellation at either end. Against float64 the
-        # result is within 2e-6 relative (times the slope).
-        eps = np.float32(EPS)
+        slope = np.asarray(self.slope, dtype=np.float32)[k]
+        intercept = np.asarray(self.intercept, dtype=np.float32)[k]
+        # 1 / (1 + exp(-(a * logit(p) + b))) in float32, one grid at a time: float64 logs and
+        # tanh cost four times as much, and a whole (10, 256, 256) forecast per pass falls out
+        # of the core's cache between the eight passes (one grid at a time is twice as fast).
+        # -logit(p) = log((1 - p) / p), one log; 1 - p is exact in float32 for p >= 0.5, so
+        # clipping it (not p) at EPS keeps saturated outputs at logit(1 - EPS); this form has no
+        # cancellation at either end. Against float64 the result is within 2e-6 relative (times
+        # the slope).
+        eps, one = np.float32(EPS), np.float32(1.0)
         probs = probs.astype(np.float32, copy=False)
-        z = np.subtract(np.float32(1.0), probs)
-        np.maximum(z, eps, out=z)
-        z /= np.maximum(probs, eps)
-        np.log(z, out=z)                                  # -logit(p)
-        z *= a.astype(np.float32)
-        z -= b.astype(np.float32)
-        with np.errstate(over="ignore"):                   # exp -> inf: the output is 0
-            np.exp(z, out=z)
-        z += np.float32(1.0)
-        np.reciprocal(z, out=z)
-        return z
+        out = np.empty(probs.shape, np.float32)
+        clipped = np.empty(probs.shape[1:], np.float32)
+        for i, (a, b) in enumerate(zip(slope, intercept)):
+            z = out[i]
+            np.subtract(one, probs[i], out=z)
+            np.maximum(z, eps, out=z)
+            z /= np.maximum(probs[i], eps, out=clipped)
+            np.log(z, out=z)                              # -logit(p)
+            z *= a
+            z -= b
+            with np.errstate(over="ignore"):               # exp -> inf: the output is 0
+                np.exp(z, out=z)
+            z += one
+            np.reciprocal(z, out=z)
+        return out
 
     def apply_rollout(self, probs: np.ndarray, t0_index: int) -> np.ndarray:
         """Calibrate a whole rollout (frames 2..T, as ``ogm-eval`` scores it): the init-phase
