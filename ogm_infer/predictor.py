@@ -47,6 +47,7 @@ re-anchor ran on the worker, reported by the push that switched to its frame).
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 from collections.abc import Callable, Sequence
@@ -149,7 +150,10 @@ class Forecast:
     t0_timestamp: float
     timestamps: np.ndarray            # (tau_p,) float64
     spec: GridSpec
-    compensation: np.ndarray | None   # (tau_p, H, W) for Diff models
+    # (tau_p, H, W) for Diff models. A zero-argument callable that returns it is accepted too:
+    # it is called on the first read and its result kept (streaming mode defers the warp of the
+    # compensation into the ego frame this way).
+    compensation: np.ndarray | Callable[[], np.ndarray] | None
     frame: str = "ego"
     frame_pose: Pose2D | None = None  # the grids' frame in the world; None: t0_pose
 
@@ -160,6 +164,21 @@ class Forecast:
     def ros_occupancy(self) -> np.ndarray:
         """``(tau_p, W, H)`` int8 in ``nav_msgs/OccupancyGrid`` layout, -1 without evidence."""
         return to_ros_occupancy(self.probs, self.no_evidence, self.spec)
+
+
+def _read_compensation(fc: Forecast) -> np.ndarray | None:
+    value = fc.__dict__["_compensation"]
+    if callable(value):
+        value = fc.__dict__["_compensation"] = value()
+    return value
+
+
+def _write_compensation(fc: Forecast, value: np.ndarray | Callable[[], np.ndarray] | None) -> None:
+    fc.__dict__["_compensation"] = value
+
+
+# After @dataclass, so that its __init__, repr and eq go through the property.
+Forecast.compensation = property(_read_compensation, _write_compensation)  # type: ignore[assignment]
 
 
 @dataclass
@@ -524,8 +543,11 @@ class StreamingMode:
         if self.config.output_frame == "ego":
             # Into the ego frame at t0: once per returned grid, never inside the feedback loop.
             raw = warp_to_frame(raw, self.spec, rolling_pose, frame.pose, BILINEAR, 0.0)
-            comp = None if comp is None else warp_to_frame(comp, self.spec, rolling_pose,
-                                                           frame.pose, BILINEAR, 0.0)
+            if comp is not None:
+                # Deferred to its first read: a planner or a ROS answer never reads it, and
+                # its warp is 10 grids of resampling per scan.
+                comp = functools.partial(warp_to_frame, comp, self.spec, rolling_pose,
+                                         frame.pose, BILINEAR, 0.0)
             no_evidence = ~warp_to_frame(~no_evidence, self.spec, rolling_pose, frame.pose, NEAREST)
             out_pose = frame.pose
         probs = raw if m.calibration is None else m.calibration.apply(raw)

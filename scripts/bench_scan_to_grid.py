@@ -12,7 +12,8 @@ features for 10 steps. ``streaming`` runs the shipped model of the grid spec (``
 ``realtime`` at 128) through the runtime itself and subtracts the time its backend spends in
 the networks: what is left is everything else a scan costs in that mode (rasterising into the
 rolling frame, the whole-cell shifts, features, the re-anchors' re-rasterised history, the warp
-of the answer into the ego frame, calibration), once with re-anchors in slices on the pushing
+of the answer into the ego frame, calibration; not the compensation's warp, which runs when the
+compensation is first read and is printed beside), once with re-anchors in slices on the pushing
 thread (all of it on one core) and once on their worker thread (the default: what the pushing
 thread pays). The goal (issue 16): at most 10 ms per scan at 128 x 128 and 20 ms at 256 x 256.
 ``--malloc-default`` leaves glibc's malloc as it is (``ogm_infer.allocator``). Threads are
@@ -94,7 +95,7 @@ def _streaming_outside(model_name: str, scans, poses, timestamps, repeats: int, 
         str(resolve_export_dir(model_name)), config=StreamConfig(reanchor_async=worker))
     clock = _NetworkClock(stream.model.backend)
     stream.model.backend = clock
-    wall, cpu = [], []
+    wall, cpu, comp_cpu = [], [], []
     for _ in range(repeats):
         stream.reset()
         for p, pose, t in zip(scans, poses, timestamps):
@@ -103,7 +104,10 @@ def _streaming_outside(model_name: str, scans, poses, timestamps, repeats: int, 
             if res.forecast is not None:  # warm-up scans run no prediction phase: not counted
                 wall.append(time.perf_counter() - t0 - (clock.wall - nw))
                 cpu.append(time.thread_time() - c0 - (clock.cpu - nc))
-    return 1e3 * np.asarray(wall), 1e3 * np.asarray(cpu), stream.model.spec
+                c0 = time.thread_time()
+                res.forecast.compensation    # its warp into the ego frame runs on first read
+                comp_cpu.append(time.thread_time() - c0)
+    return 1e3 * np.asarray(wall), 1e3 * np.asarray(cpu), 1e3 * np.asarray(comp_cpu), stream.model.spec
 
 
 def main() -> None:
@@ -197,11 +201,12 @@ def main() -> None:
                   f"{cpu:6.2f} ms CPU")
         for worker, where in ((False, "re-anchors in slices here"),
                               (True, "re-anchors on the worker, not counted")):
-            w, c, model_spec = _streaming_outside(shipped, scans, poses, timestamps,
-                                                  args.repeats, worker)
+            w, c, comp, model_spec = _streaming_outside(shipped, scans, poses, timestamps,
+                                                        args.repeats, worker)
             if model_spec != spec:
                 raise SystemExit(f"shipped model {shipped!r} is {model_spec}, not {spec}")
-            print(f"  streaming ({shipped}), {where}: push minus networks {_fmt(w, c)}")
+            print(f"  streaming ({shipped}), {where}: push minus networks {_fmt(w, c)}; "
+                  f"+ {np.median(comp):.2f} ms CPU to read the compensation")
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
 

@@ -232,6 +232,14 @@ def test_the_ego_frame_forecast_is_the_rolling_one_warped_once(rolling_dir, driv
     assert 0 < math.hypot(fr.frame_pose.x - fr.t0_pose.x, fr.frame_pose.y - fr.t0_pose.y) <= step_m / 2
     np.testing.assert_allclose(
         fe.raw_probs, warp_to_frame(fr.raw_probs, SPEC, fr.frame_pose, fe.t0_pose, BILINEAR), atol=1e-6)
+    # The compensation's warp is deferred to its first read: read after the stream has moved
+    # on, it is still this forecast's, and it is computed once.
+    _push_all(ego, drive, range(14, 20))
+    comp = fe.compensation
+    assert comp is fe.compensation and comp.shape == fr.compensation.shape
+    np.testing.assert_allclose(
+        comp, warp_to_frame(fr.compensation, SPEC, fr.frame_pose, fe.t0_pose, BILINEAR), atol=1e-6)
+    assert np.abs(comp).max() > 0
 
 
 def test_push_batch_of_streaming_streams_equals_separate_pushes(rolling_dir, drive):
