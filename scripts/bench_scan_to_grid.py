@@ -2,7 +2,7 @@
 scan -> grid, the warps into the current frame, the motion features of every step, the forecast's
 calibration and no-evidence mask, and the JSON answer's encoding. Prints figures; not a test.
 
-    python scripts/bench_scan_to_grid.py [--root ../shared/data/kitti_raw] [--repeats 3]
+    python scripts/bench_scan_to_grid.py [--root ../shared/data/kitti_raw] [--repeats 3] [--sizes 128 256]
 
 Per grid spec (256 x 256 @ 0.2 m, the paper's; 128 x 128 @ 0.4 m, the real-time profile) and
 mode: ``exact`` warps the last tau_i = 10 grids (occupancy and visibility, nearest) and computes
@@ -116,6 +116,8 @@ def main() -> None:
     ap.add_argument("--date", default="2011_09_26")
     ap.add_argument("--drive", default="0013")
     ap.add_argument("--repeats", type=int, default=3, help="timed passes over the drive")
+    ap.add_argument("--sizes", type=int, nargs="+", choices=(128, 256), default=[128, 256],
+                    help="grid sizes to run (128: the real-time profile, 256: the paper's)")
     ap.add_argument("--malloc-default", action="store_true",
                     help="leave glibc's malloc as it is (ogm_infer.allocator not applied)")
     args = ap.parse_args()
@@ -136,6 +138,8 @@ def main() -> None:
                         intercept=tuple(np.linspace(-1.0, -0.5, TAU)), source="bench", cells=1)
     rng = np.random.default_rng(0)
     for rows, res, shipped in ((128, 0.4, "realtime"), (256, 0.2, "default")):
+        if rows not in args.sizes:
+            continue
         spec = GridSpec.centered(rows, rows, res)
         builder = GridBuilder(spec, config)
         for p in scans[:5]:
