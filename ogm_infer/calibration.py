@@ -86,8 +86,9 @@ class Calibration:
         slope = np.asarray(self.slope, dtype=np.float32)[k]
         intercept = np.asarray(self.intercept, dtype=np.float32)[k]
         # 1 / (1 + exp(-(a * logit(p) + b))) in float32, one grid at a time: float64 logs and
-        # tanh cost four times as much, and a whole (10, 256, 256) forecast per pass falls out
-        # of the core's cache between the eight passes (one grid at a time is twice as fast).
+        # tanh cost four times as much, and whole-forecast temporaries are, with glibc's default
+        # thresholds, fresh mmaps that fault in on every call (one grid at a time is twice as
+        # fast then; as fast as whole-forecast passes under ogm_infer.allocator).
         # -logit(p) = log((1 - p) / p), one log; 1 - p is exact in float32 for p >= 0.5, so
         # clipping it (not p) at EPS keeps saturated outputs at logit(1 - EPS); this form has no
         # cancellation at either end. Against float64 the result is within 2e-6 relative (times
