@@ -6,12 +6,12 @@
 # models are calibrated on their validation segments first; ED Base is scored raw.
 #
 #   scripts/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/ogm_data /work/ogm_runs
-#   DEFAULT_RUN=p256_d2e2_rl ED_RUN=p256_edbase_rl REALTIME_RUN=rl_ft_l2w10_s0 scripts/evaluate_results.sh
+#   DEFAULT_RUN=p256_d2e2_rl2 ED_RUN=p256_edbase_rl REALTIME_RUN=rl_ft_l2w10_s0 scripts/evaluate_results.sh
 set -euo pipefail
 DATA=${1:-/work/ogm_data}
 RUNS=${2:-/work/ogm_runs}
 THREADS=${THREADS:-1}
-DEFAULT_RUN=$RUNS/${DEFAULT_RUN:-p256_d2e2_rl}
+DEFAULT_RUN=$RUNS/${DEFAULT_RUN:-p256_d2e2_rl2}
 ED_RUN=$RUNS/${ED_RUN:-p256_edbase_rl}
 REALTIME_RUN=$RUNS/${REALTIME_RUN:-rl_ft_l2w10_s0}
 
@@ -22,9 +22,12 @@ calibrate() {   # RUN VAL_SET
 calibrate "$DEFAULT_RUN" val256
 calibrate "$REALTIME_RUN" val128
 
+# ED Base is scored when its run is there (runs live outside git; a rebuilt machine may lack it).
+ED_CKPT=()
+[[ -f $ED_RUN/best.pt ]] && ED_CKPT=("$ED_RUN/best.pt") || echo "no $ED_RUN/best.pt: ED Base not scored"
 # The two sets run side by side, one thread each.
 for set in test256 kitti256; do
-    ogm-eval --data "$DATA/$set" --checkpoint "$DEFAULT_RUN/calibrated.pt" "$ED_RUN/best.pt" \
+    ogm-eval --data "$DATA/$set" --checkpoint "$DEFAULT_RUN/calibrated.pt" "${ED_CKPT[@]}" \
         --coarse "$REALTIME_RUN/calibrated.pt=$DATA/${set/256/128}" --baselines \
         --out "$RUNS/eval_shipped_$set" --figures 1 --threads "$THREADS" --no-progress &
 done
