@@ -22,8 +22,9 @@ enough to see them. The variants, pushed the same scans of the same drives:
 Per variant, pooled over every forecast's prediction frames: the false-positive rate
 (predicted occupied among visible free cells) and false-negative rate by 16-row band (3.2 m at
 0.2 m), and %TP / %TN over the whole grid. The far band's rates and %TP / %TN also get 95 %
-percentile bootstrap intervals over blocks of 10 consecutive forecasts of one drive. Simulated drives only: the real sample is not used
-here, since what this finds may choose the runtime's fill.
+percentile bootstrap intervals over blocks of 10 consecutive forecasts of one drive. Simulated
+drives only: the real sample is not used here, since what this finds may choose the runtime's
+fill.
 """
 
 from __future__ import annotations
