@@ -17,6 +17,14 @@
   ``grid + compensation`` in principle, but its gradient on the 1 % of cells that change is
   small beside what the classifier can absorb (``ogm_models.diagnose``); balancing gives the
   changed cells half of the term whatever their share.
+* Not in the paper, off by default (``dynamic_weight``): ``dynamic_weight *`` the class-balanced
+  cross-entropy over the **dynamic cells** alone, the cells visible in both the target and the
+  step's reference grid whose occupancy differs between them. The reference is the last
+  observed grid before the target (the step's input in the init phase, the last observed grid
+  in the prediction phase), the definition of ``ogm_infer.evaluation.metrics``'s dynamic
+  region. Those cells are about 1 % of the visible ones, so in the whole-grid cross-entropy they
+  weigh almost nothing, and a model that repeats what it saw loses little; persistence is
+  wrong on every one of them.
 
 MS-SSIM (Wang, Simoncelli, Bovik 2003): Gaussian window (11 cells, sigma 1.5, "valid"
 convolution), ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2`` with data range ``L = 1``, contrast-
@@ -162,9 +170,11 @@ class LossConfig(DictConfig):
     # class-balanced probabilities, and on those the learner learns to subtract their inflation
     # instead of carrying motion (docs/TRAINING.md).
     msssim_observed_only: bool = False
+    dynamic_weight: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.l2_weight < 0 or self.msssim_weight < 0 or self.difference_weight < 0:
+        if min(self.l2_weight, self.msssim_weight, self.difference_weight,
+               self.dynamic_weight) < 0:
             raise ConfigError(f"loss weights must be non-negative, got {self}")
         if self.msssim_scales is not None and not 1 <= self.msssim_scales <= 5:
             raise ConfigError(f"msssim_scales must be 1..5 or null, got {self.msssim_scales}")
@@ -179,11 +189,13 @@ class LossTerms:
     l2: Tensor | None
     msssim: Tensor | None   # the MS-SSIM value (the cost term is 1 - msssim)
     difference: Tensor | None = None
+    dynamic: Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
         return {k: float(v.detach()) for k, v in (("loss", self.total), ("ce", self.ce),
                                                    ("l2", self.l2), ("msssim", self.msssim),
-                                                   ("difference", self.difference))
+                                                   ("difference", self.difference),
+                                                   ("dynamic", self.dynamic))
                 if v is not None}
 
 
@@ -199,19 +211,37 @@ def difference_term(inputs: Tensor, compensation: Tensor, target: Tensor, both_v
     return (0.5 * (ch + un)).mean()
 
 
+def dynamic_cells(target: Tensor, visible: Tensor, reference: Tensor,
+                  reference_visible: Tensor) -> Tensor:
+    """1.0 on the cells visible in both grids whose occupancy differs, else 0.0."""
+    changed = (target > 0.5) != (reference > 0.5)
+    return visible * reference_visible * changed.to(visible.dtype)
+
+
 def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | None = None,
              compensation: Tensor | None = None, config: LossConfig = LossConfig(),
-             input_visible: Tensor | None = None, observed_steps: int | None = None) -> LossTerms:
+             input_visible: Tensor | None = None, observed_steps: int | None = None,
+             reference: Tensor | None = None, reference_visible: Tensor | None = None) -> LossTerms:
     """The paper's cost for one rollout: ``logits``, ``target``, ``visible`` (and for Diff
     models ``inputs``, ``compensation``; with ``difference_weight``, ``input_visible``, the
-    visibility of each step's input frame) all ``(N, S, H, W)``, step ``j`` predicting
-    ``target[:, j]``."""
+    visibility of each step's input frame; with ``dynamic_weight``, ``reference`` and
+    ``reference_visible``, each step's last observed grid) all ``(N, S, H, W)``, step ``j``
+    predicting ``target[:, j]``."""
     if not (logits.shape == target.shape == visible.shape):
         raise ValueError(f"logits {tuple(logits.shape)}, target {tuple(target.shape)} and visible "
                          f"{tuple(visible.shape)} must have one shape")
     ce = balanced_bce(logits, target, visible)
+    dynamic = None
+    if config.dynamic_weight > 0:
+        if (reference is None or reference_visible is None or reference.shape != target.shape
+                or reference_visible.shape != target.shape):
+            raise ValueError("the dynamic-cell term needs reference and reference_visible "
+                             "shaped like the target")
+        dynamic = balanced_bce(logits, target,
+                               dynamic_cells(target, visible, reference, reference_visible))
+    extra = 0.0 if dynamic is None else config.dynamic_weight * dynamic
     if compensation is None:
-        return LossTerms(ce, ce, None, None)
+        return LossTerms(ce + extra, ce, None, None, dynamic=dynamic)
     if inputs is None or inputs.shape != compensation.shape or compensation.shape != target.shape:
         raise ValueError("Diff losses need inputs and compensation shaped like the target")
     l2 = compensation.square().mean()
@@ -223,11 +253,11 @@ def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | N
     n, s, h, w = wanted.shape
     value = ms_ssim(shown.reshape(n * s, 1, h, w), wanted.reshape(n * s, 1, h, w),
                     scales=config.msssim_scales, window=config.msssim_window).mean()
-    total = ce + config.l2_weight * l2 + config.msssim_weight * (1.0 - value)
+    total = ce + extra + config.l2_weight * l2 + config.msssim_weight * (1.0 - value)
     difference = None
     if config.difference_weight > 0:
         if input_visible is None or input_visible.shape != target.shape:
             raise ValueError("the difference term needs input_visible shaped like the target")
         difference = difference_term(inputs, compensation, target, input_visible * visible)
         total = total + config.difference_weight * difference
-    return LossTerms(total, ce, l2, value, difference)
+    return LossTerms(total, ce, l2, value, difference, dynamic)

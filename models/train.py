@@ -19,7 +19,7 @@ and dropped scans (``drop_prob``); the loss is the paper's cost over every step'
 prediction and every branch's ``tau_p`` frames. The checkpoint records the formulation, so the
 export runs in streaming mode by default. ``precision`` (autocast of the rollout; each chunk's
 loss and backward in float32), ``channels_last``, ``compile``, the learning-rate schedule and
-the loss options (``difference_weight`` included) apply to streams as to segments;
+the loss options (``difference_weight`` and ``dynamic_weight`` included) apply to streams as to segments;
 ``loader_features`` and ``teacher_forcing`` belong to the segment rollout and raise
 ConfigError with a streams dataset, as do DDP and a model tau_i/tau_p other than the streams'.
 
@@ -63,7 +63,7 @@ from .nets import DiffNet, OGMNet, build_model
 from .streaming import Chunk, StreamSample, shift, streaming_rollout
 
 LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr", "teacher_forcing",
-              "samples_per_s", "val_loss", "elapsed_s")
+              "samples_per_s", "val_loss", "elapsed_s", "dynamic")
 # Autocast dtypes of the training rollout; the loss and validation always run in float32.
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 LR_SCHEDULES = ("constant", "cosine")
@@ -246,9 +246,12 @@ def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: Tr
                     features=None if features is None else features.to(device),
                     teacher_forcing=teacher_forcing, generator=generator)
     comp = None if out.compensation is None else out.compensation.float()
+    # Step j predicts frame j + 1 from the last observed grid, frame min(j, tau_i - 1).
+    ref = torch.arange(grids.shape[1] - 1, device=grids.device).clamp(max=cfg.model.tau_i - 1)
     return ogm_loss(out.logits.float(), grids[:, 1:], visible[:, 1:], inputs=out.inputs.float(),
                     compensation=comp, config=cfg.loss, input_visible=visible[:, :-1],
-                    observed_steps=cfg.model.tau_i)
+                    observed_steps=cfg.model.tau_i, reference=grids[:, ref],
+                    reference_visible=visible[:, ref])
 
 
 @torch.no_grad()
@@ -268,37 +271,61 @@ def validate(model: OGMNet, loader: DataLoader, cfg: TrainConfig, info: DatasetI
     return float(total[0] / total[1]) if total[1] > 0 else math.nan
 
 
-def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]
-                   ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None, Tensor] | None:
-    """Every output of a chunk that has a target, as ``(1, S, H, W)`` float32 logits, targets,
-    visibility, inputs, compensation (None for non-Diff models) and the visibility of each
-    step's input frame (zero where that grid is not in the stream)."""
-    logits, targets, visible, inputs, comps, input_vis = [], [], [], [], [], []
+@dataclass
+class _ChunkTensors:
+    """Every output of a chunk that has a target, each ``(1, S, H, W)`` float32: logits,
+    targets, visibility, inputs, compensation (None for non-Diff models), the visibility of each
+    step's input frame, and the last observed grid before each target with its visibility (the
+    dynamic-cell term's reference; zero where that grid is not in the stream)."""
+
+    logits: Tensor
+    target: Tensor
+    visible: Tensor
+    inputs: Tensor
+    compensation: Tensor | None
+    input_visible: Tensor
+    reference: Tensor
+    reference_visible: Tensor
+
+
+def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]) -> _ChunkTensors | None:
+    logits, targets, visible, inputs, comps, input_vis, refs, ref_vis = ([] for _ in range(8))
+
+    def grid(b: int, r: int, source: tuple[int, tuple[int, int]] | None) -> tuple[Tensor, Tensor]:
+        s = samples[b]
+        if source is None:
+            return torch.zeros_like(s.ogm[r]), torch.zeros_like(s.visible[r])
+        return shift(s.ogm[source[0]], *source[1]), shift(s.visible[source[0]], *source[1])
 
     def add(b: int, logit: Tensor, x: Tensor, comp: Tensor | None, r: int, sh: tuple[int, int],
-            source: tuple[int, tuple[int, int]] | None):
+            source: tuple[int, tuple[int, int]] | None,
+            reference: tuple[int, tuple[int, int]] | None):
         s = samples[b]
         logits.append(logit.float())
         targets.append(shift(s.ogm[r], *sh))
         visible.append(shift(s.visible[r], *sh))
         inputs.append(x.float())
         comps.append(None if comp is None else comp.float())
-        input_vis.append(torch.zeros_like(s.visible[r]) if source is None
-                         else shift(s.visible[source[0]], *source[1]))
+        input_vis.append(grid(b, r, source)[1])
+        ref, rv = grid(b, r, reference)
+        refs.append(ref)
+        ref_vis.append(rv)
 
     for o in chunk.steps:
-        add(o.b, o.logit, o.inputs, o.compensation, o.target, o.shift, o.source)
+        add(o.b, o.logit, o.inputs, o.compensation, o.target, o.shift, o.source, o.source)
     for br in chunk.branches:
+        # A branch's first step reads the last observed scan: every step's reference.
+        last_observed = br.sources[0] if br.sources else None
         for k, tg in enumerate(br.targets):
             if tg is not None:
                 add(br.b, br.logits[k], br.inputs[k],
                     None if br.compensation is None else br.compensation[k], *tg,
-                    br.sources[k] if br.sources else None)
+                    br.sources[k] if br.sources else None, last_observed)
     if not logits:
         return None
     comp = None if comps[0] is None else torch.stack(comps)[None]
-    return (torch.stack(logits)[None], torch.stack(targets)[None], torch.stack(visible)[None],
-            torch.stack(inputs)[None], comp, torch.stack(input_vis)[None])
+    return _ChunkTensors(*(torch.stack(t)[None] for t in (logits, targets, visible, inputs)),
+                         comp, *(torch.stack(t)[None] for t in (input_vis, refs, ref_vis)))
 
 
 def stream_loss(model: OGMNet, samples: list[StreamSample], cfg: TrainConfig,
@@ -318,12 +345,14 @@ def stream_loss(model: OGMNet, samples: list[StreamSample], cfg: TrainConfig,
 
     def on_chunk(chunk: Chunk) -> None:
         with torch.autocast(device.type, enabled=False):   # the loss and backward in float32
-            tensors = _chunk_tensors(chunk, samples)
-            if tensors is None:
+            t = _chunk_tensors(chunk, samples)
+            if t is None:
                 return
-            logits, target, visible, inputs, comp, input_visible = tensors
-            terms = ogm_loss(logits, target, visible, inputs=inputs if comp is not None else None,
-                             compensation=comp, config=cfg.loss, input_visible=input_visible)
+            terms = ogm_loss(t.logits, t.target, t.visible,
+                             inputs=t.inputs if t.compensation is not None else None,
+                             compensation=t.compensation, config=cfg.loss,
+                             input_visible=t.input_visible, reference=t.reference,
+                             reference_visible=t.reference_visible)
             if backward:
                 (terms.total / chunks).backward()
         for k, v in terms.as_floats().items():
@@ -334,7 +363,7 @@ def stream_loss(model: OGMNet, samples: list[StreamSample], cfg: TrainConfig,
                           lambda j: j % cfg.branch_every == 0, info.farneback, cfg.tbptt, on_chunk)
     t = {k: torch.tensor(v) for k, v in sums.items()}
     return LossTerms(t.get("loss", torch.tensor(math.nan)), t.get("ce", torch.tensor(math.nan)),
-                     t.get("l2"), t.get("msssim"), t.get("difference"))
+                     t.get("l2"), t.get("msssim"), t.get("difference"), t.get("dynamic"))
 
 
 @torch.no_grad()
@@ -631,6 +660,10 @@ def _parser() -> argparse.ArgumentParser:
     lo.add_argument("--difference-weight", type=float,
                     help="weight of the compensation's balanced difference target (not in the "
                          "paper; default 0, see ogm_models.losses)")
+    lo.add_argument("--dynamic-weight", type=float,
+                    help="weight of the class-balanced cross-entropy over the dynamic cells, "
+                         "those whose occupancy differs from the last observed grid (not in the "
+                         "paper; default 0, see ogm_models.losses)")
     t = p.add_argument_group("training")
     t.add_argument("--steps", type=int)
     t.add_argument("--batch-size", type=int, help="per process")
@@ -700,7 +733,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
     for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight",
-                "msssim_observed_only"):
+                "msssim_observed_only", "dynamic_weight"):
         if getattr(args, key) is not None:
             loss[key] = getattr(args, key)
     for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",

@@ -187,3 +187,38 @@ def test_msssim_observed_only_scores_the_init_phase_steps_alone():
     assert float(observed.msssim) == pytest.approx(1.0) and float(whole.msssim) < 0.9
     with pytest.raises(ValueError, match="observed_steps"):
         ogm_loss(logits, target, visible, inputs, comp, config=LossConfig(msssim_observed_only=True))
+
+
+def test_dynamic_term_scores_only_cells_that_change_from_the_reference():
+    from ogm_models.losses import dynamic_cells
+    reference = torch.zeros(1, 2, 16, 16)
+    reference[..., 4, 4] = 1.0                   # left by its occupant in the target
+    target = torch.zeros_like(reference)
+    target[..., 4, 5] = 1.0                      # entered
+    visible = torch.ones_like(target)
+    mask = dynamic_cells(target, visible, reference, visible)
+    assert mask.sum() == 4 and mask[0, 0, 4, 4] == 1 and mask[0, 0, 4, 5] == 1
+    # Persistence (the reference, as near-certain logits) is wrong on both classes of dynamic
+    # cell; the whole-grid cross-entropy barely sees them, the dynamic term is all about them.
+    persistence = 12.0 * (2 * reference - 1)
+    cfg = LossConfig(dynamic_weight=1.0)
+    terms = ogm_loss(persistence, target, visible, config=cfg, reference=reference,
+                     reference_visible=visible)
+    assert float(terms.dynamic) == pytest.approx(12.0, rel=1e-3)
+    assert float(terms.total) == pytest.approx(float(terms.ce) + float(terms.dynamic))
+    right = ogm_loss(12.0 * (2 * target - 1), target, visible, config=cfg, reference=reference,
+                     reference_visible=visible)
+    assert float(right.dynamic) < 1e-4
+    # A cell hidden in the reference is not dynamic; no reference, no term.
+    hidden = visible.clone()
+    hidden[..., 4, 4] = 0.0
+    assert dynamic_cells(target, visible, reference, hidden).sum() == 2
+    with pytest.raises(ValueError, match="reference"):
+        ogm_loss(persistence, target, visible, config=cfg)
+    # The Diff models' cost adds it the same way.
+    diff = ogm_loss(persistence, target, visible, inputs=reference,
+                    compensation=torch.zeros_like(target), config=cfg, reference=reference,
+                    reference_visible=visible)
+    plain = ogm_loss(persistence, target, visible, inputs=reference,
+                     compensation=torch.zeros_like(target))
+    assert float(diff.total) == pytest.approx(float(plain.total) + float(diff.dynamic))

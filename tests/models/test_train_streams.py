@@ -89,19 +89,21 @@ def test_far_edge_crops_start_at_row_zero_as_often_as_asked(streams_root):
         StreamDataset(info, info.records, crop=(32, 32), far_edge_prob=1.5)
 
 
-def test_ogm_train_on_streams_with_bf16_channels_last_cosine_and_the_difference_term(
+def test_ogm_train_on_streams_with_bf16_channels_last_cosine_and_the_extra_terms(
         streams_root, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(_args(streams_root, out) + ["--precision", "bf16", "--channels-last",
                                             "--lr-schedule", "cosine",
-                                            "--difference-weight", "0.5"]) == 0
+                                            "--difference-weight", "0.5",
+                                            "--dynamic-weight", "1"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["steps"] == 2 and math.isfinite(summary["best_val_loss"])
     rows = list(csv.DictReader((out / "train_log.csv").open()))
     assert [int(r["step"]) for r in rows] == [1, 2]
     assert [float(r["lr"]) for r in rows] == pytest.approx([1e-3, 5e-4])   # the cosine, half way
     for r in rows:
-        assert all(math.isfinite(float(r[k])) for k in ("loss", "ce", "l2", "msssim", "difference"))
+        assert all(math.isfinite(float(r[k]))
+                   for k in ("loss", "ce", "l2", "msssim", "difference", "dynamic"))
     ck = load_checkpoint(out / "latest.pt")
     assert Formulation.from_dict(ck.metadata["formulation"]) == TINY_ROLLING
     cfg = json.loads((out / "train_config.json").read_text())
