@@ -91,9 +91,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("docs/results.md"))
     ap.add_argument("--img", type=Path, default=Path("docs/img/results"))
     ap.add_argument("--discussion", type=Path, default=Path("docs/results_discussion.md"))
-    ap.add_argument("--default-runs", nargs="+", default=["p256_d2e2", "p256_d2e2_rl", "p256_d2e2_rl2"])
+    ap.add_argument("--default-runs", nargs="+", default=["p256_d2e2", "p256_d2e2_rl", "p256_d2e2_rl2",
+                                                                 "p256_dyn03"])
     ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase", "p256_edbase_rl"])
-    ap.add_argument("--realtime-runs", nargs="+", default=["d2_l2w10_s0", "rl_ft_l2w10_s0"])
+    ap.add_argument("--realtime-runs", nargs="+", default=["d2_l2w10_s0", "rl_ft_l2w10_s0", "rt_dyn01"])
     args = ap.parse_args()
     runs = args.runs
     args.img.mkdir(parents=True, exist_ok=True)
@@ -111,7 +112,7 @@ def main() -> None:
                          ("`realtime` (Diff.2 Ext2, 128 x 128, narrower)", args.realtime_runs)):
         # A stage whose run folder is gone (runs live outside git) is named, not dropped.
         stages = [stage_summary(runs / n) if (runs / n / "train_log.csv").is_file() else
-                  f"`{n}`: its log was not kept (the model card has its command and figures)"
+                  f"`{Path(n).name}`: its log was not kept (the model card has its command and figures)"
                   for n in names]
         out.append(f"- {label}: " + "; then ".join(stages) + ".")
     out += ["", "## The shipped models on the paper's grid (256 x 256 cells of 0.2 m)", "",
