@@ -213,7 +213,8 @@ def difference_term(inputs: Tensor, compensation: Tensor, target: Tensor, both_v
 
 def dynamic_cells(target: Tensor, visible: Tensor, reference: Tensor,
                   reference_visible: Tensor) -> Tensor:
-    """1.0 on the cells visible in both grids whose occupancy differs, else 0.0."""
+    """1.0 on the cells visible in both grids whose occupancy differs, else 0.0: the torch twin
+    of ``ogm_infer.evaluation.metrics.dynamic_mask``, so that training and scoring agree."""
     changed = (target > 0.5) != (reference > 0.5)
     return visible * reference_visible * changed.to(visible.dtype)
 

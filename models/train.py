@@ -246,12 +246,15 @@ def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: Tr
                     features=None if features is None else features.to(device),
                     teacher_forcing=teacher_forcing, generator=generator)
     comp = None if out.compensation is None else out.compensation.float()
-    # Step j predicts frame j + 1 from the last observed grid, frame min(j, tau_i - 1).
-    ref = torch.arange(grids.shape[1] - 1, device=grids.device).clamp(max=cfg.model.tau_i - 1)
+    reference = reference_visible = None
+    if cfg.loss.dynamic_weight > 0:
+        # Step j predicts frame j + 1 from the last observed grid, frame min(j, tau_i - 1).
+        ref = torch.arange(grids.shape[1] - 1, device=grids.device).clamp(max=cfg.model.tau_i - 1)
+        reference, reference_visible = grids[:, ref], visible[:, ref]
     return ogm_loss(out.logits.float(), grids[:, 1:], visible[:, 1:], inputs=out.inputs.float(),
                     compensation=comp, config=cfg.loss, input_visible=visible[:, :-1],
-                    observed_steps=cfg.model.tau_i, reference=grids[:, ref],
-                    reference_visible=visible[:, ref])
+                    observed_steps=cfg.model.tau_i, reference=reference,
+                    reference_visible=reference_visible)
 
 
 @torch.no_grad()
@@ -306,8 +309,10 @@ def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]) -> _ChunkTensors |
         visible.append(shift(s.visible[r], *sh))
         inputs.append(x.float())
         comps.append(None if comp is None else comp.float())
-        input_vis.append(grid(b, r, source)[1])
-        ref, rv = grid(b, r, reference)
+        seen = grid(b, r, source)
+        input_vis.append(seen[1])
+        # An observed step's reference is its own input: shift it once.
+        ref, rv = seen if reference == source else grid(b, r, reference)
         refs.append(ref)
         ref_vis.append(rv)
 

@@ -91,8 +91,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("docs/results.md"))
     ap.add_argument("--img", type=Path, default=Path("docs/img/results"))
     ap.add_argument("--discussion", type=Path, default=Path("docs/results_discussion.md"))
-    ap.add_argument("--default-runs", nargs="+", default=["p256_d2e2", "p256_d2e2_rl", "p256_d2e2_rl2",
-                                                                 "p256_dyn03"])
+    ap.add_argument("--default-runs", nargs="+",
+                    default=["p256_d2e2", "p256_d2e2_rl", "p256_d2e2_rl2", "p256_dyn03"])
     ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase", "p256_edbase_rl"])
     ap.add_argument("--realtime-runs", nargs="+", default=["d2_l2w10_s0", "rl_ft_l2w10_s0", "rt_dyn01"])
     args = ap.parse_args()
