@@ -28,6 +28,12 @@ class ModelConfig(DictConfig):
     encoder has the same widths), ``core_channels`` the width of each of the ``core_layers``
     ConvLSTM layers, ``classifier_channels`` the hidden width of the Diff classifier (two convs
     for Diff.1, one full-resolution ConvLSTM for Diff.2).
+
+    ``learner_skip`` (not in the paper) gives the Diff learner's decoder a full-resolution skip:
+    its last upsampling keeps ``encoder_channels[0]`` channels, the step's own grid and motion
+    features are stacked onto them, and two 3x3 convolutions make the compensation. Without it
+    the compensation is drawn from a stride-4 state alone, which cannot place a signed field one
+    cell wide (docs/TRAINING.md, "A skip connection in the learner").
     """
 
     kind: str = "diff2"
@@ -42,6 +48,7 @@ class ModelConfig(DictConfig):
     classifier_kernel: int = 3
     tau_i: int = 10
     tau_p: int = 10
+    learner_skip: bool = False
 
     def __post_init__(self) -> None:
         # Accept lists (from JSON) for the tuple field while staying frozen.
@@ -59,6 +66,8 @@ class ModelConfig(DictConfig):
         for name in ("core_channels", "core_layers", "classifier_channels", "tau_i", "tau_p"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.learner_skip and self.kind not in ("diff1", "diff2"):
+            raise ConfigError(f"learner_skip is a Diff learner's option; kind {self.kind!r} has none")
         for name in ("kernel_size", "classifier_kernel"):
             v = getattr(self, name)
             if v <= 0 or v % 2 == 0:

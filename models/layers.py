@@ -67,6 +67,31 @@ class Decoder(nn.Module):
         return self.layers(x)
 
 
+class SkipDecoder(nn.Module):
+    """:class:`Decoder` with a full-resolution skip: ``(N, in, H/4, W/4), (N, s, H, W) ->
+    (N, out, H, W)``. Both upsamplings keep ``hidden_channels``; the skip tensor is stacked on
+    and two 3x3 convolutions (ReLU between) read the two together, so the output can follow
+    the skip's cells while the coarse path says where."""
+
+    def __init__(self, in_channels: int, hidden_channels: int, skip_channels: int,
+                 out_channels: int) -> None:
+        super().__init__()
+        self.up = nn.Sequential(
+            nn.ConvTranspose2d(in_channels, hidden_channels, 4, stride=2, padding=1),
+            nn.ReLU(inplace=True),
+            nn.ConvTranspose2d(hidden_channels, hidden_channels, 4, stride=2, padding=1),
+            nn.ReLU(inplace=True),
+        )
+        self.refine = nn.Sequential(
+            nn.Conv2d(hidden_channels + skip_channels, hidden_channels, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(hidden_channels, out_channels, 3, padding=1),
+        )
+
+    def forward(self, x: Tensor, skip: Tensor) -> Tensor:
+        return self.refine(torch.cat([self.up(x), skip], dim=1))
+
+
 class CoreRNN(nn.Module):
     """A stack of ConvLSTM layers; layer k has dilation ``dilations[k]``. State is the flat
     tuple ``(h_0, c_0, h_1, c_1, ...)``."""

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from .config import DOWNSAMPLE, ModelConfig
-from .layers import ConvLSTMCell, CoreRNN, Decoder, Encoder
+from .layers import ConvLSTMCell, CoreRNN, Decoder, Encoder, SkipDecoder
 from .rollout import RolloutOutput, rollout
 
 
@@ -84,8 +84,13 @@ class RecurrentEncoderDecoder(StepModule):
         self.feature_encoder = Encoder(2, config.encoder_channels, k) if self.uses_features else None
         core_in = enc_out * (2 if self.uses_features else 1)
         self.core = CoreRNN(core_in, config.core_channels, config.dilations, k)
-        self.decoder = Decoder(config.core_channels, config.encoder_channels[0],
-                               2 if head == "logit" else 1)
+        out_channels = 2 if head == "logit" else 1
+        self.skip = config.learner_skip and head == "compensation"
+        if self.skip:
+            self.decoder = SkipDecoder(config.core_channels, config.encoder_channels[0],
+                                       1 + (2 if self.uses_features else 0), out_channels)
+        else:
+            self.decoder = Decoder(config.core_channels, config.encoder_channels[0], out_channels)
 
     def state_names(self) -> tuple[str, ...]:
         return tuple(f"{p}_{k}" for k in range(self.core_layers) for p in ("h", "c"))
@@ -99,10 +104,13 @@ class RecurrentEncoderDecoder(StepModule):
             features, state = inputs[0], inputs[1:]
             z = torch.cat([self.encoder(grid), self.feature_encoder(features)], dim=1)
         else:
-            state = inputs
+            features, state = None, inputs
             z = self.encoder(grid)
         y, new_state = self.core(z, state)
-        out = self.decoder(y)
+        if self.skip:
+            out = self.decoder(y, grid if features is None else torch.cat([grid, features], dim=1))
+        else:
+            out = self.decoder(y)
         if self.head == "logit":
             out = out[:, 1:2] - out[:, 0:1]
         else:

@@ -656,6 +656,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--core-channels", type=int)
     m.add_argument("--classifier-channels", type=int)
     m.add_argument("--tau-i", type=int)
+    m.add_argument("--learner-skip", action="store_true", default=None,
+                   help="Diff learner with a full-resolution skip into its decoder (not in the paper)")
     lo = p.add_argument_group("loss")
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)
@@ -734,7 +736,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     loss = dict(d.get("loss", {}))
     for arg, key in (("kind", "kind"), ("features", "features"),
                      ("encoder_channels", "encoder_channels"), ("core_channels", "core_channels"),
-                     ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i")):
+                     ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i"),
+                     ("learner_skip", "learner_skip")):
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
     for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight",

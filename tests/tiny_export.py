@@ -25,21 +25,22 @@ GAIN = 3.0
 TINY_ROLLING = Formulation.make_rolling(stride_cells=4, reanchor_deg=6.0, reanchor_lag=2)
 
 
-def tiny_config(kind: str, features: str, rows: int = 64):
+def tiny_config(kind: str, features: str, rows: int = 64, **model_options):
     from ogm_models.config import ModelConfig
     return ModelConfig(kind=kind, features=features, grid_rows=rows, grid_cols=rows,
-                       encoder_channels=(4, 8), core_channels=8, classifier_channels=4)
+                       encoder_channels=(4, 8), core_channels=8, classifier_channels=4,
+                       **model_options)
 
 
 def write_checkpoint(path: Path, kind: str, features: str, spec: GridSpec = SPEC,
                      metadata: dict | None = None, seed: int = 0,
-                     formulation: str = "segment") -> Path:
+                     formulation: str = "segment", **model_options) -> Path:
     import torch
     from ogm_models.checkpoint import save_checkpoint
     from ogm_models.nets import build_model
 
     torch.manual_seed(seed)
-    model = build_model(tiny_config(kind, features, spec.rows))
+    model = build_model(tiny_config(kind, features, spec.rows, **model_options))
     with torch.no_grad():
         for p in model.parameters():
             p.mul_(GAIN)

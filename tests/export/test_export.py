@@ -76,6 +76,19 @@ def test_parity_full_rollout_on_real_grids(tmp_path_factory, sample_grids, kind,
     assert report.ok(atol), report.scaled()
 
 
+def test_skip_learner_exports_with_the_same_contract_and_parity(tmp_path, sample_grids):
+    from ogm_export.export import export_checkpoint
+
+    ckpt = write_checkpoint(tmp_path / "skip.pt", "diff2", "diff", learner_skip=True)
+    d = export_checkpoint(ckpt, tmp_path / "skip")
+    plain = ModelMetadata.from_dict(json.loads((d / MANIFEST).read_text())["metadata"])
+    assert [g.file for g in plain.graphs] == ["diff_learner.onnx", "classifier.onnx"]
+    assert plain.graph("diff_learner").state_names == tuple(
+        f"{p}_{k}" for k in range(4) for p in ("h", "c"))
+    report = parity(d, sample_grids)
+    assert report.steps == 19 and report.ok(ATOL), report.scaled()
+
+
 def test_any_batch_size_runs_and_rows_are_independent(tmp_path_factory):
     model = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"))
     rng = np.random.default_rng(0)

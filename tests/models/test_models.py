@@ -177,3 +177,54 @@ def test_diff_classifier_sees_unclamped_grid_plus_compensation():
         logit, *_ = model.classifier(grid + comp, *state["classifier"])
     assert torch.equal(res.compensation, comp) and torch.equal(res.logit, logit)
     assert (grid + comp).max() > 1.0 or (grid + comp).min() < 0.0  # not clamped to [0, 1]
+
+
+def test_learner_skip_is_a_diff_option_that_round_trips():
+    cfg = tiny("diff2", "diff", learner_skip=True)
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    # Checkpoints written before the option existed read as the paper's learner.
+    d = tiny("diff2", "diff").to_dict()
+    d.pop("learner_skip")
+    assert ModelConfig.from_dict(d).learner_skip is False
+    with pytest.raises(ConfigError, match="learner_skip"):
+        tiny("ed", "diff", learner_skip=True)
+
+
+@pytest.mark.parametrize("kind,features", [("diff1", "none"), ("diff2", "diff")])
+def test_skip_learner_runs_the_same_contract(kind, features):
+    torch.manual_seed(0)
+    model = build_model(tiny(kind, features, learner_skip=True))
+    out = model(moving_box())
+    assert out.compensation.shape == (2, 5, 32, 32) and out.compensation.abs().max() <= 1.0
+    out.logits.square().mean().backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+
+
+def _fit_one_cell_motion(skip: bool, steps: int = 80) -> float:
+    """Train a learner alone to continue each cell's motion by one cell (a signed field one cell
+    wide, from the grid and its difference features); the final loss over the target's own
+    mean square."""
+    torch.manual_seed(0)
+    learner = build_model(tiny("diff1", "diff", learner_skip=skip)).diff_learner
+    opt = torch.optim.Adam(learner.parameters(), lr=3e-3)
+    state = learner.init_state(8, grid_shape=(32, 32))
+    g = torch.Generator().manual_seed(1)
+    for _ in range(steps):
+        grid = (torch.rand(8, 1, 32, 32, generator=g) < 0.1).float()
+        prev = torch.roll(grid, 1, dims=3)
+        features = torch.cat([(grid - prev).clamp(min=0), (prev - grid).clamp(min=0)], 1)
+        target = torch.roll(grid, -1, dims=3) - grid
+        comp, *_ = learner(grid, features, *state)
+        loss = (comp - target).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return loss.item() / target.square().mean().item()
+
+
+def test_skip_learner_can_place_a_signed_field_one_cell_wide():
+    # Why the option exists (docs/TRAINING.md): behind the stride-4 encoder alone the learner
+    # cannot beat a zero field on this task; with the skip it fits most of it.
+    assert _fit_one_cell_motion(skip=False) > 0.9
+    assert _fit_one_cell_motion(skip=True) < 0.3
