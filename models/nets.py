@@ -22,6 +22,7 @@ data-dependent control flow.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import torch
@@ -231,6 +232,21 @@ class DiffNet(OGMNet):
         seen = comp.detach() if self.detach_compensation else comp
         logit, *cl_state = self.classifier(grid + seen, *state["classifier"])
         return StepResult(logit, comp, {"diff_learner": tuple(dl_state), "classifier": tuple(cl_state)})
+
+
+def load_into_skip_learner(model: OGMNet, plain: OGMNet) -> list[str]:
+    """Warm-start ``model`` (``learner_skip``) from ``plain``, the same network with the paper's
+    learner: every tensor they share, the learner decoder's first upsampling included, is copied;
+    the rest of the decoder stays freshly initialised. Returns the names left fresh."""
+    if not (model.config.learner_skip and not plain.config.learner_skip
+            and dataclasses.replace(plain.config, learner_skip=True) == model.config):
+        raise ValueError(f"{plain.config} is not {model.config} without learner_skip")
+    own = model.state_dict()
+    given = {k.replace("diff_learner.decoder.layers.0.", "diff_learner.decoder.up.0."): v
+             for k, v in plain.state_dict().items()}
+    shared = {k: v for k, v in given.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(shared, strict=False)
+    return sorted(set(own) - set(shared))
 
 
 def build_model(config: ModelConfig) -> OGMNet:

@@ -59,7 +59,7 @@ from .config import ModelConfig
 from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetInfo,
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .losses import LossConfig, LossTerms, ogm_loss
-from .nets import DiffNet, OGMNet, build_model
+from .nets import DiffNet, OGMNet, build_model, load_into_skip_learner
 from .streaming import Chunk, StreamSample, shift, streaming_rollout
 
 LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr", "teacher_forcing",
@@ -517,10 +517,17 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
     init_step = None
     if cfg.init_from is not None and step == 0:
         ck = load_checkpoint(cfg.init_from, map_location=dist_info.device)
-        if ck.config != cfg.model:
+        fresh: list[str] = []
+        if (cfg.model.learner_skip and not ck.config.learner_skip
+                and replace(ck.config, learner_skip=True) == cfg.model):
+            # A paper-learner model grows the skip: all it has is kept, the decoder's new
+            # layers start fresh (docs/TRAINING.md, "A skip connection in the learner").
+            fresh = load_into_skip_learner(net, ck.model)
+        elif ck.config != cfg.model:
             raise ConfigError(f"--init-from {cfg.init_from} holds {ck.config}, this run is "
                               f"{cfg.model}")
-        net.load_state_dict(ck.model.state_dict())
+        else:
+            net.load_state_dict(ck.model.state_dict())
         init_step = ck.step
     if isinstance(net, DiffNet):
         net.detach_compensation = cfg.detach_compensation
@@ -539,7 +546,8 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
     metadata = {**info.preprocessing(), "dataset": str(info.root), "train_config": cfg.to_dict(),
                 "train_segments": len(train_recs), "val_segments": len(val_recs)}
     if init_step is not None:
-        metadata["init_from"] = {"checkpoint": str(cfg.init_from), "step": init_step}
+        metadata["init_from"] = {"checkpoint": str(cfg.init_from), "step": init_step,
+                                 "fresh": fresh}
     log_file = writer = None
     if dist_info.is_main:
         out.mkdir(parents=True, exist_ok=True)

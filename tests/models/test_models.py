@@ -228,3 +228,21 @@ def test_skip_learner_can_place_a_signed_field_one_cell_wide():
     # cannot beat a zero field on this task; with the skip it fits most of it.
     assert _fit_one_cell_motion(skip=False) > 0.9
     assert _fit_one_cell_motion(skip=True) < 0.3
+
+
+def test_a_plain_model_warm_starts_a_skip_learner():
+    from ogm_models.nets import load_into_skip_learner
+
+    torch.manual_seed(0)
+    plain = build_model(tiny("diff2", "diff"))
+    skip = build_model(tiny("diff2", "diff", learner_skip=True))
+    fresh = load_into_skip_learner(skip, plain)
+    assert fresh and all(n.startswith("diff_learner.decoder.") for n in fresh)
+    own = skip.state_dict()
+    for name, value in plain.state_dict().items():
+        name = name.replace("decoder.layers.0.", "decoder.up.0.")
+        if name in own and name not in fresh:
+            assert torch.equal(own[name], value), name
+    assert torch.equal(own["classifier.cell.conv.weight"], plain.state_dict()["classifier.cell.conv.weight"])
+    with pytest.raises(ValueError, match="learner_skip"):
+        load_into_skip_learner(build_model(tiny("diff1", "diff", learner_skip=True)), plain)
