@@ -35,6 +35,8 @@ def _group_key(row: dict[str, Any]) -> str:
     loss = train.get("loss")
     # ogm-eval tells rows of one configuration apart by appending their checkpoint to the name.
     name = f"{row['model']} {row['cfg']}" if row["cfg"] != "-" else row["model"]
+    if ((row.get("config") or {}).get("model") or {}).get("learner_skip"):
+        name += " skip learner"
     if loss:
         # Loss weights that differ from the paper's cost tell recipes apart.
         paper = LossConfig()
