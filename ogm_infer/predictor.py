@@ -361,12 +361,7 @@ class _Track:
 class _Reanchor:
     """A new frame's init-phase and catch-up, run off the caller's thread when there is a worker
     (else in slices by the pushes until the switch). Items run in order; each advances
-    :attr:`track`. The stream submits an item only for a validated scan.
-
-    With a worker, items are held until :meth:`release`, which the push calls once its own
-    forecast is made: submitted at once, they would share the cores with that push's prediction
-    phase and lengthen the very answer the caller waits for, where after it they use the time
-    until the next scan arrives."""
+    :attr:`track`. The stream submits an item only for a validated scan."""
 
     def __init__(self, mode: "StreamingMode", model: ExportedModel, track: _Track) -> None:
         self._mode, self._model = mode, model
@@ -374,7 +369,6 @@ class _Reanchor:
         self.steps = 0              # every step it ran
         self.worker_steps = 0       # those the worker ran
         self._queue: list[Callable[[], None]] = []
-        self._held: list[Callable[[bool], None]] = []
         self._futures: list[Future] = []
         self._lock = threading.Lock()
 
@@ -383,14 +377,12 @@ class _Reanchor:
             track, steps = self._mode.advance(self._model, self.track, frame, fill)
             self.track, self.steps = track, self.steps + steps
             self.worker_steps += steps if on_worker else 0
-        with self._lock:
-            (self._held if self._mode.worker is not None else self._queue).append(item)
-
-    def release(self) -> None:
-        """Hand the held items to the worker (no worker: nothing is held)."""
-        with self._lock:
-            held, self._held = self._held, []
-        self._futures.extend(self._mode.worker.submit(item, True) for item in held)
+        worker = self._mode.worker
+        if worker is not None:
+            self._futures.append(worker.submit(item, True))
+        else:
+            with self._lock:
+                self._queue.append(item)
 
     def run_some(self, n: int) -> int:
         """Run up to ``n`` queued items on this thread; returns the steps they took."""
@@ -408,15 +400,12 @@ class _Reanchor:
     def finish(self) -> tuple[_Track, int]:
         """Wait for the worker (or run what is left here); returns the track and the steps run
         here (0 when a worker ran them)."""
-        self.release()
         for f in self._futures:
             f.result()
         ran = self.run_some(len(self._queue))
         return self.track, ran
 
     def cancel(self) -> None:
-        with self._lock:
-            self._held = []
         for f in self._futures:
             f.cancel()
 
@@ -498,9 +487,6 @@ class StreamingMode:
     def run(self, model: ExportedModel, plans: list[_Plan]) -> None:
         for p in plans:
             self._run_one(model, p)
-        for p in plans:
-            if p.carry is not None and p.carry.reanchor is not None:
-                p.carry.reanchor.release()
 
     def _run_one(self, model: ExportedModel, p: _Plan) -> None:
         m = model.metadata

@@ -163,29 +163,6 @@ def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase
             assert x.forecast.frame_pose == y.forecast.frame_pose
 
 
-def test_a_reanchor_reaches_the_worker_only_after_the_push_has_its_forecast(
-        rolling_dir, drive, monkeypatch):
-    """Submitted at the trigger, the init-phase would share the cores with the same push's
-    prediction phase; it is held until that is done."""
-    import ogm_infer.predictor as predictor_module
-    stream = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"))
-    pool, predict = stream._reanchor_worker(), predictor_module.predict
-    events: list[str] = []
-    submit = pool.submit
-    monkeypatch.setattr(pool, "submit", lambda fn, *a: (events.append("submit"), submit(fn, *a))[1])
-    monkeypatch.setattr(predictor_module, "predict",
-                        lambda *a, **k: (events.append("predict"), predict(*a, **k))[1])
-    submitting = 0
-    for j in range(44):
-        events.clear()
-        r = stream.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])
-        if "submit" in events:
-            submitting += 1
-            assert "predict" not in events[events.index("submit"):], (j, events)
-            assert (r.forecast is not None) == ("predict" in events)
-    assert submitting >= 3   # this drive re-anchors three times or more (test above)
-
-
 @pytest.mark.parametrize("periods", [2, 3, 4])
 def test_a_dropped_scan_is_predicted_then_the_late_one_observed(rolling_dir, drive, periods):
     p = StreamingPredictor.from_export_dir(rolling_dir)
