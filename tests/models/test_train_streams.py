@@ -142,7 +142,7 @@ def test_ogm_train_init_from_starts_from_another_runs_weights(streams_root, tmp_
     f = load_checkpoint(fresh / "latest.pt").model.state_dict()
     assert all(torch.allclose(w.model.state_dict()[k], a[k], atol=1e-8) for k in a)
     assert not all(torch.allclose(f[k], a[k], atol=1e-3) for k in a)
-    assert w.metadata["init_from"] == {"checkpoint": str(src / "latest.pt"), "step": 2}
+    assert w.metadata["init_from"] == {"checkpoint": str(src / "latest.pt"), "step": 2, "fresh": []}
     assert w.step == 1   # the step count, schedule and optimizer start afresh
 
     assert main(_args(streams_root, tmp_path / "other", steps=1)
