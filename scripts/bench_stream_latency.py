@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ogm_infer.backends import SessionConfig
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
@@ -37,13 +38,15 @@ def main() -> None:
     ap.add_argument("--passes", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--backend", default="onnxruntime")
+    ap.add_argument("--spin", action="store_true",
+                    help="let idle intra-op threads spin (SessionConfig.allow_spinning)")
     args = ap.parse_args()
 
     drive = KittiDrive(args.drive)
     scans = [drive.scan(i) for i in range(drive.num_frames)]
     poses, stamps = drive.poses(), drive.timestamps
-    stream = StreamingPredictor.from_export_dir(args.model, threads=args.threads,
-                                                backend=args.backend)
+    session = SessionConfig(intra_op_threads=args.threads, allow_spinning=args.spin)
+    stream = StreamingPredictor.from_export_dir(args.model, backend=args.backend, session=session)
     tau_i = stream.model.metadata.tau_i
     period = 1.0 / args.hz if args.hz > 0 else 0.0
     wall, cpu, overruns, pushes = [], [], 0, 0
@@ -66,7 +69,7 @@ def main() -> None:
                 cpu.append(dc * 1e3)
     w, c = np.array(wall), np.array(cpu)
     print(f"# {CpuFeatures.detect().describe()}; load avg {os.getloadavg()[0]:.2f}; model "
-          f"{args.model}, {args.backend}, {args.threads} threads, "
+          f"{args.model}, {args.backend}, {args.threads} threads{' spinning' if args.spin else ''}, "
           f"{'back to back' if not period else f'{args.hz:g} Hz'}")
     print("| forecasts | wall p50 / p95 / max ms | CPU p50 / p95 ms | pushes over their slot |")
     print("|---:|---|---|---:|")
