@@ -234,12 +234,17 @@ class DiffNet(OGMNet):
         return StepResult(logit, comp, {"diff_learner": tuple(dl_state), "classifier": tuple(cl_state)})
 
 
+def grows_skip(plain: ModelConfig, skip: ModelConfig) -> bool:
+    """Whether ``skip`` is ``plain`` (the paper's learner) with ``learner_skip`` added."""
+    return (skip.learner_skip and not plain.learner_skip
+            and dataclasses.replace(plain, learner_skip=True) == skip)
+
+
 def load_into_skip_learner(model: OGMNet, plain: OGMNet) -> list[str]:
     """Warm-start ``model`` (``learner_skip``) from ``plain``, the same network with the paper's
     learner: every tensor they share, the learner decoder's first upsampling included, is copied;
     the rest of the decoder stays freshly initialised. Returns the names left fresh."""
-    if not (model.config.learner_skip and not plain.config.learner_skip
-            and dataclasses.replace(plain.config, learner_skip=True) == model.config):
+    if not grows_skip(plain.config, model.config):
         raise ValueError(f"{plain.config} is not {model.config} without learner_skip")
     own = model.state_dict()
     given = {k.replace("diff_learner.decoder.layers.0.", "diff_learner.decoder.up.0."): v

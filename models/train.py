@@ -59,7 +59,7 @@ from .config import ModelConfig
 from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetInfo,
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .losses import LossConfig, LossTerms, ogm_loss
-from .nets import DiffNet, OGMNet, build_model, load_into_skip_learner
+from .nets import DiffNet, OGMNet, build_model, grows_skip, load_into_skip_learner
 from .streaming import Chunk, StreamSample, shift, streaming_rollout
 
 LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr", "teacher_forcing",
@@ -518,8 +518,7 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
     if cfg.init_from is not None and step == 0:
         ck = load_checkpoint(cfg.init_from, map_location=dist_info.device)
         fresh: list[str] = []
-        if (cfg.model.learner_skip and not ck.config.learner_skip
-                and replace(ck.config, learner_skip=True) == cfg.model):
+        if grows_skip(ck.config, cfg.model):
             # A paper-learner model grows the skip: all it has is kept, the decoder's new
             # layers start fresh (docs/TRAINING.md, "A skip connection in the learner").
             fresh = load_into_skip_learner(net, ck.model)

@@ -94,7 +94,7 @@ def main() -> None:
     ap.add_argument("--default-runs", nargs="+",
                     default=["p256_d2e2", "p256_d2e2_rl", "p256_d2e2_rl2", "p256_dyn03"])
     ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase", "p256_edbase_rl"])
-    ap.add_argument("--realtime-runs", nargs="+", default=["d2_l2w10_s0", "rl_ft_l2w10_s0", "rt_dyn01"])
+    ap.add_argument("--realtime-runs", nargs="+", default=["sk_d2_diff1_s0", "rt_skip_dyn03"])
     args = ap.parse_args()
     runs = args.runs
     args.img.mkdir(parents=True, exist_ok=True)

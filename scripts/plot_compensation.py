@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from ogm_infer.data.images import compensation_image  # noqa: E402
+from ogm_infer.evaluation.metrics import compensation_counts, compensation_measures  # noqa: E402
 from ogm_infer.features import FarnebackParams  # noqa: E402
 from ogm_models.checkpoint import load_checkpoint  # noqa: E402
 from ogm_models.dataset import open_dataset  # noqa: E402
@@ -93,8 +94,10 @@ def main() -> None:
             out = rollout(ck.model.eval(), torch.from_numpy(grids[None]), tau_i=t0 + 1,
                           farneback=farneback)
         comp = out.compensation[0, t0].numpy()
-        ratio = np.abs(comp[changed]).mean() / max(np.abs(comp[visible & ~changed]).mean(), 1e-9)
-        panels.append((f"{label}: |c| changed {np.abs(comp[changed]).mean():.3f}, ratio {ratio:.1f}",
+        # ogm-eval's measure on this one step (1-based step t0 + 1: input frame t0, target t0 + 1).
+        ratio, changed_mean, _ = compensation_measures(
+            compensation_counts(comp[None], grids, seg["visible"], [t0 + 1]))[0]
+        panels.append((f"{label}: |c| changed {changed_mean:.3f}, ratio {ratio:.1f}",
                        compensation_image(comp)))
 
     fig, axes = plt.subplots(2, len(panels), figsize=(4.2 * len(panels), 8.4), squeeze=False)
