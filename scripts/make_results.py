@@ -92,7 +92,7 @@ def main() -> None:
     ap.add_argument("--img", type=Path, default=Path("docs/img/results"))
     ap.add_argument("--discussion", type=Path, default=Path("docs/results_discussion.md"))
     ap.add_argument("--default-runs", nargs="+",
-                    default=["p256_d2e2", "p256_d2e2_rl", "p256_d2e2_rl2", "p256_dyn03"])
+                    default=["p256_skip", "p256_skip_dyn03"])
     ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase", "p256_edbase_rl"])
     ap.add_argument("--realtime-runs", nargs="+", default=["sk_d2_diff1_s0", "rt_skip_dyn03"])
     args = ap.parse_args()
@@ -107,9 +107,10 @@ def main() -> None:
            "scale) are archived in `docs/results_v1.md`.", "",
            "## Training", "", "Each model's stages, in order (the model cards in `docs/models/` "
            "have the commands):", ""]
-    for label, names in (("`default` (Diff.2 Ext2, 256 x 256, the paper's widths)", args.default_runs),
-                         ("ED Base at the same size and budget (not shipped)", args.ed_runs),
-                         ("`realtime` (Diff.2 Ext2, 128 x 128, narrower)", args.realtime_runs)):
+    for label, names in (
+            ("`default` (Diff.2 Ext2, skip learner, 256 x 256, the paper's widths)", args.default_runs),
+            ("ED Base at the same size and budget (not shipped)", args.ed_runs),
+            ("`realtime` (Diff.2 Ext2, skip learner, 128 x 128, narrower)", args.realtime_runs)):
         # A stage whose run folder is gone (runs live outside git) is named, not dropped.
         stages = [stage_summary(runs / n) if (runs / n / "train_log.csv").is_file() else
                   f"`{Path(n).name}`: its log was not kept (the model card has its command and figures)"
