@@ -12,12 +12,15 @@ the re-anchors' steps on the worker). Its CPU time includes the worker's.
 
     python scripts/bench_runtime.py [--sizes paper,reduced] [--threads 2] [--scans 10]
         [--configs onnxruntime:fp32,openvino:fp32,openvino:bf16,onnxruntime:int8,openvino:int8]
+    python scripts/bench_runtime.py --models default,realtime ...    # the shipped exports
 
 ``paper`` is a Diff.2 Ext2 network at the paper's sizes (256 x 256 grid of 0.2 m,
 ``ModelConfig()`` widths), ``reduced`` the same widths on a 128 x 128 grid of 0.4 m (the
 real-time profile, the same 51.2 m area); both with random weights (latency does not depend on
 the weights). int8 is ``ogm_export.quantize`` of that export (Core RNN convolutions; ``int8all``
-the classifier's too), calibrated on real-sample segments of its grid spec. A configuration the backend refuses on this CPU gets
+the classifier's too), calibrated on real-sample segments of its grid spec. ``--models`` times
+export directories or shipped models by name instead (their own weights and widths; a rolling
+export streams with its own state-age bound). A configuration the backend refuses on this CPU gets
 a line saying why. Every line names the CPU features and the load average when it finished:
 other processes on the machine move wall-clock figures; CPU times move less.
 """
@@ -47,7 +50,7 @@ from ogm_infer.backends import SessionConfig  # noqa: E402
 from ogm_infer.cpu_features import CpuFeatures  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.errors import BackendUnavailable  # noqa: E402
-from ogm_infer.exported_model import ExportedModel  # noqa: E402
+from ogm_infer.exported_model import ExportedModel, resolve_export_dir  # noqa: E402
 from ogm_infer.predictor import (PushRequest, StreamConfig, StreamingPredictor,  # noqa: E402
                                  push_batch)
 
@@ -163,8 +166,10 @@ def scan_timings(models: dict[str, ExportedModel], scans: list, poses, ts,
 
 def as_rolling(m: ExportedModel, max_age: int | None = None) -> ExportedModel:
     """The same sessions, labelled with the rolling formulation (with its state-age bound), to
-    time streaming mode."""
+    time streaming mode. A model trained rolling keeps its own formulation."""
     from ogm_infer.formulation import Formulation
+    if m.metadata.formulation.kind == "rolling" and max_age is None:
+        return m
     md = replace(m.metadata, formulation=Formulation.make_rolling(max_age=max_age))
     return ExportedModel(m.export_dir, md, m.manifest, m.backend)
 
@@ -268,7 +273,10 @@ def graph_ms(model: ExportedModel, reps: int) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="paper,reduced")
+    ap.add_argument("--sizes", default="paper,reduced",
+                    help="random-weight Diff.2 Ext2 exports at the paper's widths")
+    ap.add_argument("--models", help="instead of --sizes: export directories or shipped model "
+                    "names, comma-separated (e.g. default,realtime)")
     ap.add_argument("--configs", default=DEFAULT_CONFIGS, help="backend:precision, comma-separated; "
                     "int8 runs the int8 export (Core RNN quantised), int8all the one with the "
                     "classifier quantised too, both at the backend's fp32")
@@ -298,9 +306,16 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         from ogm_export.graph_cost import graph_cost
 
-        for size in a.sizes.split(","):
-            rows_n, label = SIZES[size]
-            fp32_dir = random_export(Path(tmp), size, rows_n)
+        if a.models:
+            targets = [(name, resolve_export_dir(name)) for name in a.models.split(",")]
+        else:
+            targets = [(SIZES[s][1], random_export(Path(tmp), s, SIZES[s][0]))
+                       for s in a.sizes.split(",")]
+        for label, fp32_dir in targets:
+            if a.models:
+                spec = ExportedModel.load(fp32_dir, session=SessionConfig(warmup=False)
+                                          ).metadata.grid_spec
+                label = f"{label} ({spec.rows}x{spec.cols} @ {spec.resolution} m)"
             step_flops = sum(graph_cost(fp32_dir / f"{g}.onnx").flops
                              for g in ("diff_learner", "classifier"))
             int8_dirs: dict[str, Path] = {}
@@ -331,25 +346,31 @@ def main(argv: list[str] | None = None) -> int:
                         f"| {ts_.cpu50:.0f} | {step_flops / ts_.p(50) / 1e6:.0f} | 1.00 "
                         f"| - | - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
             exact = scan_timings(models, scans, poses, ts, "exact")
-            incr = scan_timings(models, scans, poses, ts, "incremental")
-            strm = scan_timings({k: as_rolling(m, a.max_age) for k, m in models.items()}, scans,
-                                turned(poses, a.turn), ts, "streaming")
+            # A model trained rolling does not run incremental (Formulation.check_mode).
+            segment_models = {k: m for k, m in models.items()
+                              if "incremental" in m.metadata.formulation.modes}
+            incr = (scan_timings(segment_models, scans, poses, ts, "incremental")
+                    if segment_models else {})
+            rolling = {k: as_rolling(m, a.max_age) for k, m in models.items()}
+            strm = scan_timings(rolling, scans, turned(poses, a.turn), ts, "streaming")
             for cfg, m in models.items():
                 backend, precision = cfg.split(":")
                 d, run_precision = dirs[cfg]
-                st, ex, inc, sm = steps[cfg], exact[cfg], incr[cfg], strm[cfg]
-                notes.append(f"{label}, {cfg}, streaming (max_age {a.max_age}) along a {a.turn} "
+                st, ex, inc, sm = steps[cfg], exact[cfg], incr.get(cfg), strm[cfg]
+                max_age = rolling[cfg].metadata.formulation.rolling.max_age
+                notes.append(f"{label}, {cfg}, streaming (max_age {max_age}) along a {a.turn} "
                              f"deg/scan turn: steps per "
                              f"scan mean {np.mean(sm.steps):.1f}, max {max(sm.steps)} (exact "
-                             f"{max(ex.steps)}, incremental {max(inc.steps)}); "
+                             f"{max(ex.steps)}, incremental {max(inc.steps) if inc else '-'}); "
                              f"{sum(b > 0 for b in sm.background)} re-anchors of up to "
                              f"{max(sm.background)} steps on the worker")
                 rss = peak_rss_mb(d, a.kitti_root, backend, run_precision, a.threads)
+                inc_cell = (f"{inc.p(50):.0f} / {inc.p(95):.0f} (CPU {inc.cpu50:.0f})" if inc
+                            else "- (a rolling model)")
                 rows.append(
                     f"| {label} | {backend} {precision} | {st.p(50):.1f} / {st.p(95):.1f} | {st.cpu50:.0f} "
                     f"| {step_flops / st.p(50) / 1e6:.0f} | {st.p(50) / ts_.p(50):.2f} "
-                    f"| {ex.p(50):.0f} / {ex.p(95):.0f} (CPU {ex.cpu50:.0f}) "
-                    f"| {inc.p(50):.0f} / {inc.p(95):.0f} (CPU {inc.cpu50:.0f}) "
+                    f"| {ex.p(50):.0f} / {ex.p(95):.0f} (CPU {ex.cpu50:.0f}) | {inc_cell} "
                     f"| {sm.p(50):.0f} / {sm.p(95):.0f} (CPU {sm.cpu50:.0f}) | {rss:.0f} "
                     f"| {feat} | {os.getloadavg()[0]:.1f} |")
                 if not a.no_roofline and not precision.startswith("int8"):
