@@ -50,6 +50,7 @@ from ogm_infer.backends import SessionConfig  # noqa: E402
 from ogm_infer.cpu_features import CpuFeatures  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.errors import BackendUnavailable  # noqa: E402
+from ogm_infer.export_format import ModelMetadata, read_export_manifest  # noqa: E402
 from ogm_infer.exported_model import ExportedModel, resolve_export_dir  # noqa: E402
 from ogm_infer.predictor import (PushRequest, StreamConfig, StreamingPredictor,  # noqa: E402
                                  push_batch)
@@ -80,6 +81,14 @@ def random_export(tmp: Path, name: str, rows: int) -> Path:
         "preprocess": PreprocessConfig().to_dict(), "farneback": FarnebackParams().to_dict(),
         "dt": 0.1})
     return export_checkpoint(ckpt, tmp / name)
+
+
+def export_target(name: str) -> tuple[str, Path]:
+    """A table label and the directory of an export given by name or path; the grid comes from
+    its manifest, so no backend is started for it."""
+    d = resolve_export_dir(name)
+    spec = ModelMetadata.from_dict(read_export_manifest(d)["metadata"]).grid_spec
+    return f"{name} ({spec.rows}x{spec.cols} @ {spec.resolution} m)", d
 
 
 def int8_export(tmp: Path, src: Path, drive_dir: Path, whole_step: bool) -> Path:
@@ -167,8 +176,8 @@ def scan_timings(models: dict[str, ExportedModel], scans: list, poses, ts,
 def as_rolling(m: ExportedModel, max_age: int | None = None) -> ExportedModel:
     """The same sessions, labelled with the rolling formulation (with its state-age bound), to
     time streaming mode. A model trained rolling keeps its own formulation."""
-    from ogm_infer.formulation import Formulation
-    if m.metadata.formulation.kind == "rolling" and max_age is None:
+    from ogm_infer.formulation import ROLLING, Formulation
+    if m.metadata.formulation.kind == ROLLING and max_age is None:
         return m
     md = replace(m.metadata, formulation=Formulation.make_rolling(max_age=max_age))
     return ExportedModel(m.export_dir, md, m.manifest, m.backend)
@@ -307,15 +316,11 @@ def main(argv: list[str] | None = None) -> int:
         from ogm_export.graph_cost import graph_cost
 
         if a.models:
-            targets = [(name, resolve_export_dir(name)) for name in a.models.split(",")]
+            targets = [export_target(name) for name in a.models.split(",")]
         else:
             targets = [(SIZES[s][1], random_export(Path(tmp), s, SIZES[s][0]))
                        for s in a.sizes.split(",")]
         for label, fp32_dir in targets:
-            if a.models:
-                spec = ExportedModel.load(fp32_dir, session=SessionConfig(warmup=False)
-                                          ).metadata.grid_spec
-                label = f"{label} ({spec.rows}x{spec.cols} @ {spec.resolution} m)"
             step_flops = sum(graph_cost(fp32_dir / f"{g}.onnx").flops
                              for g in ("diff_learner", "classifier"))
             int8_dirs: dict[str, Path] = {}
