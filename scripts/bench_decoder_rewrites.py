@@ -2,7 +2,7 @@
 against the form that ships, at the shipped models' shapes. Neither is used: this is the
 measurement that says so (README, "Runtime performance").
 
-    python scripts/bench_decoder_rewrites.py [--threads 1] [--rounds 20]
+    python scripts/bench_decoder_rewrites.py [--threads 1] [--rounds 20] [--backend onnxruntime]
 
 * ``ConvTranspose2d(k=4, s=2, p=1)`` as a 3x3 convolution to 4x the channels and a
   ``PixelShuffle(2)`` (ONNX ``DepthToSpace``): the same math on ordinary convolution kernels, at
@@ -11,21 +11,26 @@ measurement that says so (README, "Runtime performance").
   realtime's size, 19 at the default's) is not a multiple of the 8-channel blocks of
   onnxruntime's NCHWc kernels, with the skip zero-padded (ONNX ``Pad``) to 16, 24 or 32.
 
-Outputs are checked equal (to float rounding) before anything is timed; the forms run in turns,
-round after round, and the medians are printed with their ratio.
+Every form runs through the runtime's own backend (``ogm_infer.backends.make_backend``, fp32, the
+session settings the runtime uses). Outputs are checked equal (to float rounding) before anything
+is timed; the forms run in turns, round after round, and the medians are printed with their
+ratio.
 """
 
 from __future__ import annotations
 
 import argparse
-import io
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from ogm_infer.backends import Backend, SessionConfig, make_backend
 
 
 class SubPixelConvTranspose(nn.Module):
@@ -81,29 +86,33 @@ class Refine(nn.Module):
         return self.c2(torch.relu(self.c1(torch.cat([up, skip], 1))))
 
 
-def session(module: nn.Module, args: tuple[torch.Tensor, ...], threads: int) -> ort.InferenceSession:
-    f = io.BytesIO()
+def exported(forms: dict[str, nn.Module], args: tuple[torch.Tensor, ...], backend: str,
+             threads: int, where: Path) -> Backend:
+    """``forms`` exported to ONNX (one graph each, named by its key, output ``y``) in ``where``,
+    loaded into one backend."""
     names = [f"x{i}" for i in range(len(args))]
-    torch.onnx.export(module.eval(), args, f, opset_version=17, dynamo=False, input_names=names)
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    return ort.InferenceSession(f.getvalue(), opts, providers=["CPUExecutionProvider"])
+    for k, m in forms.items():
+        torch.onnx.export(m.eval(), args, str(where / f"{k}.onnx"), opset_version=17,
+                          dynamo=False, input_names=names, output_names=["y"])
+    return make_backend(backend, where, list(forms),
+                        SessionConfig(intra_op_threads=threads, precision="fp32", warmup=False))
 
 
-def race(label: str, forms: dict[str, nn.Module], args: tuple[torch.Tensor, ...], threads: int,
-         rounds: int) -> None:
+def race(label: str, forms: dict[str, nn.Module], args: tuple[torch.Tensor, ...], backend: str,
+         threads: int, rounds: int) -> None:
     feeds = {f"x{i}": a.numpy() for i, a in enumerate(args)}
-    sessions = {k: session(m, args, threads) for k, m in forms.items()}
-    outs = {k: s.run(None, feeds)[0] for k, s in sessions.items()}
-    first = next(iter(outs.values()))
-    err = max(float(np.abs(o - first).max()) for o in outs.values())
-    times: dict[str, list[float]] = {k: [] for k in sessions}
-    for _ in range(rounds):
-        for k, s in sessions.items():
-            t0 = time.perf_counter()
-            for _ in range(5):
-                s.run(None, feeds)
-            times[k].append((time.perf_counter() - t0) / 5 * 1e3)
+    with tempfile.TemporaryDirectory() as tmp:
+        be = exported(forms, args, backend, threads, Path(tmp))
+        outs = {k: be.run(k, feeds)["y"] for k in forms}
+        first = next(iter(outs.values()))
+        err = max(float(np.abs(o - first).max()) for o in outs.values())
+        times: dict[str, list[float]] = {k: [] for k in forms}
+        for _ in range(rounds):
+            for k in forms:
+                t0 = time.perf_counter()
+                for _ in range(5):
+                    be.run(k, feeds)
+                times[k].append((time.perf_counter() - t0) / 5 * 1e3)
     base = float(np.median(times[next(iter(times))]))
     cells = "  ".join(f"{k} {np.median(t):.3f} ms ({np.median(t) / base:.2f}x)"
                       for k, t in times.items())
@@ -114,22 +123,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rounds", type=int, default=20)
+    ap.add_argument("--backend", default="onnxruntime")
     args = ap.parse_args()
     torch.manual_seed(0)
-    print(f"onnxruntime {ort.__version__}, {args.threads} thread(s), median of {args.rounds} rounds")
+    print(f"{args.backend} (onnxruntime {ort.__version__}), {args.threads} thread(s), median of "
+          f"{args.rounds} rounds")
     # (in, out, input side) of each model's two upsamplings; realtime then default.
     for cin, cout, side in ((16, 8, 32), (8, 8, 64), (32, 16, 64), (16, 16, 128)):
         ct = nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1)
         race(f"ConvTranspose {cin}->{cout} at {side}x{side}",
              {"transposed": ct, "sub-pixel": SubPixelConvTranspose(ct)},
-             (torch.randn(1, cin, side, side),), args.threads, args.rounds)
+             (torch.randn(1, cin, side, side),), args.backend, args.threads, args.rounds)
     for hidden, side, pads in ((8, 128, (16,)), (16, 256, (24, 32))):
         plain = Refine(hidden, 3)
         forms: dict[str, nn.Module] = {"as shipped": plain}
         forms |= {f"padded to {p}": Refine(hidden, 3, p).padded_like(plain) for p in pads}
         race(f"refine {hidden}+3 -> {hidden} -> 1 at {side}x{side}", forms,
              (torch.randn(1, hidden, side, side), torch.randn(1, 3, side, side)),
-             args.threads, args.rounds)
+             args.backend, args.threads, args.rounds)
 
 
 if __name__ == "__main__":
