@@ -92,8 +92,8 @@ def main() -> None:
     ap.add_argument("--img", type=Path, default=Path("docs/img/results"))
     ap.add_argument("--discussion", type=Path, default=Path("docs/results_discussion.md"))
     ap.add_argument("--default-runs", nargs="+",
-                    default=["p256_skip", "p256_skip_dyn03"])
-    ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase", "p256_edbase_rl"])
+                    default=["p256_skip2400", "p256_skip2400_dyn03"])
+    ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase2400", "p256_edbase2400_rl"])
     ap.add_argument("--realtime-runs", nargs="+", default=["sk_d2_diff1_s0", "rt_skip_dyn03"])
     args = ap.parse_args()
     runs = args.runs
