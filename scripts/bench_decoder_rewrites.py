@@ -32,6 +32,9 @@ from torch import nn
 
 from ogm_infer.backends import Backend, SessionConfig, make_backend
 
+# The forms are the same function; float32 reassociation alone moves outputs by ~1e-6.
+EQUAL_ATOL = 1e-4
+
 
 class SubPixelConvTranspose(nn.Module):
     """``ct`` (``ConvTranspose2d(k=4, s=2, p=1)``) as conv3x3 -> PixelShuffle(2).
@@ -106,6 +109,9 @@ def race(label: str, forms: dict[str, nn.Module], args: tuple[torch.Tensor, ...]
         outs = {k: be.run(k, feeds)["y"] for k in forms}
         first = next(iter(outs.values()))
         err = max(float(np.abs(o - first).max()) for o in outs.values())
+        if err > EQUAL_ATOL:
+            raise SystemExit(f"{label}: the forms differ by {err:.1e} (> {EQUAL_ATOL:g}); "
+                             "nothing timed")
         times: dict[str, list[float]] = {k: [] for k in forms}
         for _ in range(rounds):
             for k in forms:
