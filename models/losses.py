@@ -24,7 +24,10 @@
   in the prediction phase), the definition of ``ogm_infer.evaluation.metrics``'s dynamic
   region. Those cells are about 1 % of the visible ones, so in the whole-grid cross-entropy they
   weigh almost nothing, and a model that repeats what it saw loses little; persistence is
-  wrong on every one of them.
+  wrong on every one of them. ``dynamic_enter_share`` is the share of that term given to the
+  cells a mover enters (occupied in the target, free in the reference); the rest goes to the
+  cells it leaves. At the default 0.5 the two count alike. A model that only clears what moves
+  away scores half of the term, so a larger share asks it to place the mover where it goes.
 
 MS-SSIM (Wang, Simoncelli, Bovik 2003): Gaussian window (11 cells, sigma 1.5, "valid"
 convolution), ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2`` with data range ``L = 1``, contrast-
@@ -147,14 +150,16 @@ def ms_ssim(x: Tensor, y: Tensor, scales: int | None = 5, window: int = 11, sigm
     return result
 
 
-def balanced_bce(logits: Tensor, target: Tensor, visible: Tensor) -> Tensor:
-    """Class-balanced, visibility-masked BCE averaged over frames (``(..., H, W)`` inputs)."""
+def balanced_bce(logits: Tensor, target: Tensor, visible: Tensor,
+                 occupied_share: float = 0.5) -> Tensor:
+    """Class-balanced, visibility-masked BCE averaged over frames (``(..., H, W)`` inputs): the
+    mean over occupied cells weighs ``occupied_share``, the mean over free cells the rest."""
     bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
     occ = visible * target
     free = visible * (1.0 - target)
     occ_term = (bce * occ).sum(dim=(-2, -1)) / occ.sum(dim=(-2, -1)).clamp(min=1.0)
     free_term = (bce * free).sum(dim=(-2, -1)) / free.sum(dim=(-2, -1)).clamp(min=1.0)
-    return (0.5 * (occ_term + free_term)).mean()
+    return (occupied_share * occ_term + (1.0 - occupied_share) * free_term).mean()
 
 
 @dataclass(frozen=True)
@@ -171,11 +176,14 @@ class LossConfig(DictConfig):
     # instead of carrying motion (docs/TRAINING.md).
     msssim_observed_only: bool = False
     dynamic_weight: float = 0.0
+    dynamic_enter_share: float = 0.5
 
     def __post_init__(self) -> None:
         if min(self.l2_weight, self.msssim_weight, self.difference_weight,
                self.dynamic_weight) < 0:
             raise ConfigError(f"loss weights must be non-negative, got {self}")
+        if not 0.0 <= self.dynamic_enter_share <= 1.0:
+            raise ConfigError(f"dynamic_enter_share must be in [0, 1], got {self.dynamic_enter_share}")
         if self.msssim_scales is not None and not 1 <= self.msssim_scales <= 5:
             raise ConfigError(f"msssim_scales must be 1..5 or null, got {self.msssim_scales}")
         if self.msssim_window <= 0 or self.msssim_window % 2 == 0:
@@ -239,7 +247,8 @@ def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | N
             raise ValueError("the dynamic-cell term needs reference and reference_visible "
                              "shaped like the target")
         dynamic = balanced_bce(logits, target,
-                               dynamic_cells(target, visible, reference, reference_visible))
+                               dynamic_cells(target, visible, reference, reference_visible),
+                               occupied_share=config.dynamic_enter_share)
     extra = 0.0 if dynamic is None else config.dynamic_weight * dynamic
     if compensation is None:
         return LossTerms(ce + extra, ce, None, None, dynamic=dynamic)

@@ -678,6 +678,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="weight of the class-balanced cross-entropy over the dynamic cells, "
                          "those whose occupancy differs from the last observed grid (not in the "
                          "paper; default 0, see ogm_models.losses)")
+    lo.add_argument("--dynamic-enter-share", type=float,
+                    help="share of the dynamic-cell term given to the cells a mover enters, the "
+                         "rest to those it leaves (default 0.5)")
     t = p.add_argument_group("training")
     t.add_argument("--steps", type=int)
     t.add_argument("--batch-size", type=int, help="per process")
@@ -748,7 +751,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
     for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight",
-                "msssim_observed_only", "dynamic_weight"):
+                "msssim_observed_only", "dynamic_weight", "dynamic_enter_share"):
         if getattr(args, key) is not None:
             loss[key] = getattr(args, key)
     for key in ("data", "val_data", "out", "steps", "batch_size", "lr", "weight_decay", "grad_clip",

@@ -222,3 +222,24 @@ def test_dynamic_term_scores_only_cells_that_change_from_the_reference():
     plain = ogm_loss(persistence, target, visible, inputs=reference,
                      compensation=torch.zeros_like(target))
     assert float(diff.total) == pytest.approx(float(plain.total) + float(diff.dynamic))
+
+
+def test_dynamic_enter_share_weighs_the_cells_a_mover_enters():
+    reference = torch.zeros(1, 2, 16, 16)
+    reference[..., 4, 4] = 1.0                   # left
+    target = torch.zeros_like(reference)
+    target[..., 4, 5] = 1.0                      # entered
+    visible = torch.ones_like(target)
+    # A model that clears what moves away and does not place it where it goes: right on the
+    # cell left, persistence on the cell entered.
+    clears_only = torch.full_like(target, -12.0)
+    wrong_on_entered = 12.0
+    def term(share):
+        cfg = LossConfig(dynamic_weight=1.0, dynamic_enter_share=share)
+        return float(ogm_loss(clears_only, target, visible, config=cfg, reference=reference,
+                              reference_visible=visible).dynamic)
+    assert term(0.5) == pytest.approx(0.5 * wrong_on_entered, rel=1e-3)
+    assert term(0.8) == pytest.approx(0.8 * wrong_on_entered, rel=1e-3)
+    assert term(0.0) < 1e-4
+    with pytest.raises(ConfigError, match="dynamic_enter_share"):
+        LossConfig(dynamic_enter_share=1.5)
