@@ -57,8 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         ax.set_xlabel("dynamic cells (TP + TN) / 2, prediction frames")
         ax.set_ylabel("whole grid TP + TN + S100, prediction frames")
         ax.grid(alpha=0.3)
-    axes[0][-1].legend(fontsize=8, loc="lower left")
-    fig.tight_layout()
+    # Below the panels, where it cannot cover a point.
+    handles, names = axes[0][0].get_legend_handles_labels()
+    rows = -(-len(names) // 4)
+    fig.legend(handles, names, fontsize=8, loc="lower center", ncol=min(4, len(names)))
+    fig.tight_layout(rect=(0, 0.05 * rows, 1, 1))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")
