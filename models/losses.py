@@ -27,7 +27,7 @@
   wrong on every one of them. ``dynamic_enter_share`` is the share of that term given to the
   cells a mover enters (occupied in the target, free in the reference); the rest goes to the
   cells it leaves. At the default 0.5 the two count alike. A model that only clears what moves
-  away scores half of the term, so a larger share asks it to place the mover where it goes.
+  away pays the entering cells' part, so a larger share asks it to place the mover where it goes.
 
 MS-SSIM (Wang, Simoncelli, Bovik 2003): Gaussian window (11 cells, sigma 1.5, "valid"
 convolution), ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2`` with data range ``L = 1``, contrast-
