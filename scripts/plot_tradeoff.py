@@ -59,8 +59,9 @@ def main(argv: list[str] | None = None) -> int:
         ax.grid(alpha=0.3)
     # Below the panels, where it cannot cover a point.
     handles, names = axes[0][0].get_legend_handles_labels()
-    rows = -(-len(names) // 4)
-    fig.legend(handles, names, fontsize=8, loc="lower center", ncol=min(4, len(names)))
+    ncol = min(4, len(names))
+    rows = -(-len(names) // ncol)
+    fig.legend(handles, names, fontsize=8, loc="lower center", ncol=ncol)
     fig.tight_layout(rect=(0, 0.05 * rows, 1, 1))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
