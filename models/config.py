@@ -34,6 +34,12 @@ class ModelConfig(DictConfig):
     features are stacked onto them, and two 3x3 convolutions make the compensation. Without it
     the compensation is drawn from a stride-4 state alone, which cannot place a signed field one
     cell wide (docs/TRAINING.md, "A skip connection in the learner").
+
+    ``compensated_feedback`` (not in the paper, Diff models, a training-side probe): a fed-back
+    step's input is the previous step's input plus its compensation, clipped to [0, 1], instead
+    of the classifier's probability, so that the learner's difference chain runs on its own
+    extrapolated grid (docs/TRAINING.md, "Where a mover is lost"). Segments only: the stream
+    trainer and ``ogm-export`` refuse it until the runtime's step loop has it.
     """
 
     kind: str = "diff2"
@@ -49,6 +55,7 @@ class ModelConfig(DictConfig):
     tau_i: int = 10
     tau_p: int = 10
     learner_skip: bool = False
+    compensated_feedback: bool = False
 
     def __post_init__(self) -> None:
         # Accept lists (from JSON) for the tuple field while staying frozen.
@@ -68,6 +75,8 @@ class ModelConfig(DictConfig):
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.learner_skip and self.kind not in ("diff1", "diff2"):
             raise ConfigError(f"learner_skip is a Diff learner's option; kind {self.kind!r} has none")
+        if self.compensated_feedback and self.kind not in ("diff1", "diff2"):
+            raise ConfigError(f"compensated_feedback needs a compensation; kind {self.kind!r} has none")
         for name in ("kernel_size", "classifier_kernel"):
             v = getattr(self, name)
             if v <= 0 or v % 2 == 0:

@@ -126,7 +126,8 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
         if source is StepInput.OBSERVED:
             x = grids[:, j]
         elif source is StepInput.FED_BACK:
-            x = torch.sigmoid(logits[-1][:, 0])
+            x = ((inputs[-1] + comps[-1]).clamp(0.0, 1.0) if cfg.compensated_feedback
+                 else torch.sigmoid(logits[-1][:, 0]))
             if detach_feedback:
                 x = x.detach()
             if teacher_forcing > 0.0:

@@ -246,3 +246,37 @@ def test_a_plain_model_warm_starts_a_skip_learner():
     assert torch.equal(own["classifier.cell.conv.weight"], plain.state_dict()["classifier.cell.conv.weight"])
     with pytest.raises(ValueError, match="learner_skip"):
         load_into_skip_learner(build_model(tiny("diff1", "diff", learner_skip=True)), plain)
+
+
+def test_compensated_feedback_feeds_the_learners_own_extrapolation_back():
+    torch.manual_seed(0)
+    model = build_model(tiny("diff2", "diff", compensated_feedback=True)).eval()
+    grids = moving_box()
+    with torch.no_grad():
+        out = rollout(model, grids)
+    tau_i = model.config.tau_i
+    # Observed steps take the grids; every fed-back step takes the previous input plus its
+    # compensation, clipped, and never the classifier's probability.
+    torch.testing.assert_close(out.inputs[:, :tau_i], grids[:, :tau_i])
+    for j in range(tau_i, grids.shape[1] - 1):
+        expected = (out.inputs[:, j - 1] + out.compensation[:, j - 1]).clamp(0.0, 1.0)
+        torch.testing.assert_close(out.inputs[:, j], expected)
+        assert not torch.allclose(out.inputs[:, j], out.probs[:, j - 1])
+    with pytest.raises(ConfigError, match="compensated_feedback"):
+        tiny("ed", "diff", compensated_feedback=True)
+
+
+def test_a_compensated_feedback_model_is_refused_by_the_stream_trainer_and_the_exporter(tmp_path):
+    from tiny_export import write_checkpoint
+
+    from ogm_export.export import export_checkpoint
+    from ogm_export.metadata import ExportError
+    from ogm_models.streaming import streaming_rollout
+
+    ckpt = write_checkpoint(tmp_path / "cf.pt", "diff2", "diff", compensated_feedback=True)
+    with pytest.raises(ExportError, match="compensated_feedback"):
+        export_checkpoint(ckpt, tmp_path / "cf")
+    assert not (tmp_path / "cf").exists()
+    model = build_model(tiny("diff2", "diff", compensated_feedback=True))
+    with pytest.raises(RolloutError, match="compensated_feedback"):
+        streaming_rollout(model, [object()], 4, lambda j: False)
