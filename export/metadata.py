@@ -63,10 +63,10 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
         raise ExportError(f"{source}: the checkpoint records no {missing}; pass --dataset with the "
                           f"manifest of the data it was trained on")
     cfg = ckpt.config
-    if cfg.compensated_feedback:
-        raise ExportError(f"{source}: compensated_feedback is a training-side probe; the runtime's "
-                          f"step loop feeds back the classifier's probability, so this model "
-                          f"cannot run there")
+    if cfg.fed_back_input != "probability":
+        raise ExportError(f"{source}: fed_back_input {cfg.fed_back_input!r} is a training-side "
+                          f"probe; the runtime's step loop feeds back the classifier's "
+                          f"probability, so this model cannot run there")
     try:
         spec = GridSpec.from_dict(meta["grid_spec"])
         preprocess = PreprocessConfig.from_dict(meta["preprocess"])

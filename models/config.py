@@ -16,6 +16,7 @@ from ogm_infer.export_format import MODEL_KINDS
 from ogm_infer.features import KINDS as FEATURE_KINDS
 
 DOWNSAMPLE = 4  # two conv + max-pool layers of stride 2
+FED_BACK_INPUTS = ("probability", "compensated", "advected")
 
 
 @dataclass(frozen=True)
@@ -35,11 +36,15 @@ class ModelConfig(DictConfig):
     the compensation is drawn from a stride-4 state alone, which cannot place a signed field one
     cell wide (docs/TRAINING.md, "A skip connection in the learner").
 
-    ``compensated_feedback`` (not in the paper, Diff models, a training-side probe): a fed-back
-    step's input is the previous step's input plus its compensation, clipped to [0, 1], instead
-    of the classifier's probability, so that the learner's difference chain runs on its own
-    extrapolated grid (docs/TRAINING.md, "Where a mover is lost"). Segments only: the stream
-    trainer and ``ogm-export`` refuse it until the runtime's step loop has it.
+    ``fed_back_input`` (Diff models; anything but ``probability`` is a training-side probe, not
+    in the paper) is what a fed-back step takes: ``probability``, the classifier's previous
+    output (the paper's eq. 8); ``compensated``, the previous step's input plus its compensation,
+    clipped to [0, 1], so that the learner's difference chain runs on its own extrapolated grid;
+    ``advected``, constant-velocity extrapolation of the last observed grid by the Farneback flow
+    of the last observed pair (``ogm_infer.evaluation.baselines``), so that the networks refine
+    a motion instead of having to produce one (docs/TRAINING.md, "Where a mover is lost").
+    The probes run on segments only: the stream trainer and ``ogm-export`` refuse them until the
+    runtime's step loop has them.
     """
 
     kind: str = "diff2"
@@ -55,7 +60,7 @@ class ModelConfig(DictConfig):
     tau_i: int = 10
     tau_p: int = 10
     learner_skip: bool = False
-    compensated_feedback: bool = False
+    fed_back_input: str = "probability"
 
     def __post_init__(self) -> None:
         # Accept lists (from JSON) for the tuple field while staying frozen.
@@ -75,8 +80,12 @@ class ModelConfig(DictConfig):
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         if self.learner_skip and self.kind not in ("diff1", "diff2"):
             raise ConfigError(f"learner_skip is a Diff learner's option; kind {self.kind!r} has none")
-        if self.compensated_feedback and self.kind not in ("diff1", "diff2"):
-            raise ConfigError(f"compensated_feedback needs a compensation; kind {self.kind!r} has none")
+        if self.fed_back_input not in FED_BACK_INPUTS:
+            raise ConfigError(f"fed_back_input {self.fed_back_input!r} unknown; expected one of "
+                              f"{FED_BACK_INPUTS}")
+        if self.fed_back_input != "probability" and self.kind not in ("diff1", "diff2"):
+            raise ConfigError(f"fed_back_input {self.fed_back_input!r} is a Diff model's probe; "
+                              f"kind {self.kind!r} has none")
         for name in ("kernel_size", "classifier_kernel"):
             v = getattr(self, name)
             if v <= 0 or v % 2 == 0:

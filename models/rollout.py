@@ -31,7 +31,8 @@ import torch
 from torch import Tensor
 
 from ogm_infer.errors import InputError
-from ogm_infer.features import FarnebackParams, batch_motion_features, motion_features
+from ogm_infer.evaluation.baselines import advect
+from ogm_infer.features import FarnebackParams, batch_motion_features, farneback_flow, motion_features
 from ogm_infer.timing import StepInput, step_input
 
 from .config import DOWNSAMPLE, ModelConfig
@@ -87,6 +88,20 @@ def observed_features(kind: str, grids: np.ndarray, tau_i: int,
                      for k in range(tau_i)])
 
 
+def _fed_back_input(rule: str, logits: list[Tensor], comps: list[Tensor], inputs: list[Tensor],
+                    grids: Tensor, tau_i: int, n: int, farneback: FarnebackParams) -> Tensor:
+    """The input of the ``n``-th fed-back step under ``ModelConfig.fed_back_input``."""
+    if rule == "probability":
+        return torch.sigmoid(logits[-1][:, 0])
+    if rule == "compensated":
+        return (inputs[-1] + comps[-1]).clamp(0.0, 1.0)
+    # "advected": constant velocity from the observed grids only, so it carries no gradient.
+    last = grids[:, tau_i - 1].detach().float().cpu().numpy()
+    before = grids[:, tau_i - 2].detach().float().cpu().numpy() if tau_i >= 2 else last
+    moved = np.stack([advect(c, farneback_flow(b, c, farneback), n) for b, c in zip(before, last)])
+    return torch.from_numpy(moved).to(grids.device, grids.dtype)
+
+
 def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
             farneback: FarnebackParams = FarnebackParams(),
             detach_feedback: bool = False, features: Tensor | None = None,
@@ -126,8 +141,8 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
         if source is StepInput.OBSERVED:
             x = grids[:, j]
         elif source is StepInput.FED_BACK:
-            x = ((inputs[-1] + comps[-1]).clamp(0.0, 1.0) if cfg.compensated_feedback
-                 else torch.sigmoid(logits[-1][:, 0]))
+            x = _fed_back_input(cfg.fed_back_input, logits, comps, inputs, grids, tau_i,
+                                j + 1 - tau_i, farneback)
             if detach_feedback:
                 x = x.detach()
             if teacher_forcing > 0.0:

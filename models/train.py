@@ -55,7 +55,7 @@ from ogm_infer.export_format import MODEL_KINDS
 from ogm_infer.features import KINDS as FEATURE_KINDS
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .config import ModelConfig
+from .config import FED_BACK_INPUTS, ModelConfig
 from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetInfo,
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .losses import LossConfig, LossTerms, ogm_loss
@@ -522,8 +522,8 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
             # A paper-learner model grows the skip: all it has is kept, the decoder's new
             # layers start fresh (docs/TRAINING.md, "A skip connection in the learner").
             fresh = load_into_skip_learner(net, ck.model)
-        elif replace(ck.config, compensated_feedback=cfg.model.compensated_feedback) != cfg.model:
-            # compensated_feedback changes what a step is fed, not the weights.
+        elif replace(ck.config, fed_back_input=cfg.model.fed_back_input) != cfg.model:
+            # fed_back_input changes what a step is fed, not the weights.
             raise ConfigError(f"--init-from {cfg.init_from} holds {ck.config}, this run is "
                               f"{cfg.model}")
         else:
@@ -666,9 +666,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--tau-i", type=int)
     m.add_argument("--learner-skip", action="store_true", default=None,
                    help="Diff learner with a full-resolution skip into its decoder (not in the paper)")
-    m.add_argument("--compensated-feedback", action="store_true", default=None,
-                   help="fed-back input = previous input + compensation, clipped (a probe, not in "
-                        "the paper; segments only, not exportable yet)")
+    m.add_argument("--fed-back-input", choices=FED_BACK_INPUTS,
+                   help="what a Diff model's fed-back step takes (default probability, eq. 8; the "
+                        "others are segment-only probes, not exportable)")
     lo = p.add_argument_group("loss")
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)
@@ -752,7 +752,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                      ("encoder_channels", "encoder_channels"), ("core_channels", "core_channels"),
                      ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i"),
                      ("learner_skip", "learner_skip"),
-                     ("compensated_feedback", "compensated_feedback")):
+                     ("fed_back_input", "fed_back_input")):
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
     for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight",

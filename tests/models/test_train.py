@@ -391,14 +391,14 @@ def test_detach_compensation_cuts_only_the_classifier_gradient_into_the_learner(
         TrainConfig(data="d", out="o", model=tiny_model("ed", "none"), detach_compensation=True)
 
 
-def test_init_from_carries_weights_into_a_compensated_feedback_run(tmp_path, capsys):
+def test_init_from_carries_weights_into_a_fed_back_input_probe_run(tmp_path, capsys):
     root = write_box_dataset(tmp_path / "ds", {"a": 3})
     src, probe = tmp_path / "plain", tmp_path / "probe"
     assert main(_cli_args(root, src, 1)) == 0
     # One Adam step at lr 1e-12 moves each weight by about 1e-12: it keeps what it started from.
-    assert main(_cli_args(root, probe, 1) + ["--compensated-feedback", "--lr", "1e-12",
+    assert main(_cli_args(root, probe, 1) + ["--fed-back-input", "compensated", "--lr", "1e-12",
                                               "--init-from", str(src / "latest.pt")]) == 0
     plain, warm = load_checkpoint(src / "latest.pt"), load_checkpoint(probe / "latest.pt")
-    assert warm.config.compensated_feedback and not plain.config.compensated_feedback
+    assert (warm.config.fed_back_input, plain.config.fed_back_input) == ("compensated", "probability")
     for name, value in plain.model.state_dict().items():
         torch.testing.assert_close(warm.model.state_dict()[name], value, msg=name)
