@@ -63,10 +63,10 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
         raise ExportError(f"{source}: the checkpoint records no {missing}; pass --dataset with the "
                           f"manifest of the data it was trained on")
     cfg = ckpt.config
-    if cfg.fed_back_input != "probability":
-        raise ExportError(f"{source}: fed_back_input {cfg.fed_back_input!r} is a training-side "
-                          f"probe; the runtime's step loop feeds back the classifier's "
-                          f"probability, so this model cannot run there")
+    if cfg.feedback_probe:
+        raise ExportError(f"{source}: {cfg.feedback_probe} is a training-side probe; the "
+                          f"runtime's step loop feeds back the classifier's probability and its "
+                          f"features, so this model cannot run there")
     try:
         spec = GridSpec.from_dict(meta["grid_spec"])
         preprocess = PreprocessConfig.from_dict(meta["preprocess"])

@@ -43,6 +43,10 @@ class ModelConfig(DictConfig):
     ``advected``, constant-velocity extrapolation of the last observed grid by the Farneback flow
     of the last observed pair (``ogm_infer.evaluation.baselines``), so that the networks refine
     a motion instead of having to produce one (docs/TRAINING.md, "Where a mover is lost").
+    ``fed_back_features`` (Diff Ext2 models, a probe as well): ``input``, the two-channel
+    difference of the fed-back inputs (the paper); ``advected``, constant velocity's change from
+    a fed-back step's input frame to its target frame, so that the learner is handed where the
+    mover goes while the classifier still gets its own probability back.
     The probes run on segments only: the stream trainer and ``ogm-export`` refuse them until the
     runtime's step loop has them.
     """
@@ -61,6 +65,7 @@ class ModelConfig(DictConfig):
     tau_p: int = 10
     learner_skip: bool = False
     fed_back_input: str = "probability"
+    fed_back_features: str = "input"
 
     def __post_init__(self) -> None:
         # Accept lists (from JSON) for the tuple field while staying frozen.
@@ -83,6 +88,12 @@ class ModelConfig(DictConfig):
         if self.fed_back_input not in FED_BACK_INPUTS:
             raise ConfigError(f"fed_back_input {self.fed_back_input!r} unknown; expected one of "
                               f"{FED_BACK_INPUTS}")
+        if self.fed_back_features not in ("input", "advected"):
+            raise ConfigError(f"fed_back_features must be 'input' or 'advected', got "
+                              f"{self.fed_back_features!r}")
+        if self.fed_back_features == "advected" and (self.features != "diff" or not self.is_diff):
+            raise ConfigError("fed_back_features 'advected' is a Diff Ext2 (two-channel "
+                              "difference) probe")
         if self.fed_back_input != "probability" and self.kind not in ("diff1", "diff2"):
             raise ConfigError(f"fed_back_input {self.fed_back_input!r} is a Diff model's probe; "
                               f"kind {self.kind!r} has none")
@@ -90,6 +101,15 @@ class ModelConfig(DictConfig):
             v = getattr(self, name)
             if v <= 0 or v % 2 == 0:
                 raise ConfigError(f"{name} must be a positive odd number, got {v}")
+
+    @property
+    def feedback_probe(self) -> str | None:
+        """The feedback probe this model was trained with (``fed_back_input`` /
+        ``fed_back_features`` other than the paper's), None for the paper's rule."""
+        probes = [f"fed_back_input={self.fed_back_input!r}"] if self.fed_back_input != "probability" else []
+        if self.fed_back_features != "input":
+            probes.append(f"fed_back_features={self.fed_back_features!r}")
+        return ", ".join(probes) or None
 
     @property
     def is_diff(self) -> bool:

@@ -23,6 +23,7 @@ the recurrent state still carries gradients across all steps).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -88,18 +89,28 @@ def observed_features(kind: str, grids: np.ndarray, tau_i: int,
                      for k in range(tau_i)])
 
 
+class _ConstantVelocity:
+    """The constant-velocity grids of a batch (``ogm_infer.evaluation.baselines``): the last
+    observed grid moved ``n`` frames by the Farneback flow of the last observed pair. Built from
+    observed grids only, so it carries no gradient; the flow is computed once per rollout."""
+
+    def __init__(self, grids: Tensor, tau_i: int, farneback: FarnebackParams) -> None:
+        self.last = grids[:, tau_i - 1].detach().float().cpu().numpy()
+        before = grids[:, tau_i - 2].detach().float().cpu().numpy() if tau_i >= 2 else self.last
+        self.flows = [farneback_flow(b, c, farneback) for b, c in zip(before, self.last)]
+
+    def grid(self, n: int) -> np.ndarray:
+        return np.stack([advect(c, f, n) for c, f in zip(self.last, self.flows)])
+
+
 def _fed_back_input(rule: str, logits: list[Tensor], comps: list[Tensor], inputs: list[Tensor],
-                    grids: Tensor, tau_i: int, n: int, farneback: FarnebackParams) -> Tensor:
+                    cv: Callable[[], _ConstantVelocity], n: int) -> Tensor:
     """The input of the ``n``-th fed-back step under ``ModelConfig.fed_back_input``."""
     if rule == "probability":
         return torch.sigmoid(logits[-1][:, 0])
     if rule == "compensated":
         return (inputs[-1] + comps[-1]).clamp(0.0, 1.0)
-    # "advected": constant velocity from the observed grids only, so it carries no gradient.
-    last = grids[:, tau_i - 1].detach().float().cpu().numpy()
-    before = grids[:, tau_i - 2].detach().float().cpu().numpy() if tau_i >= 2 else last
-    moved = np.stack([advect(c, farneback_flow(b, c, farneback), n) for b, c in zip(before, last)])
-    return torch.from_numpy(moved).to(grids.device, grids.dtype)
+    return torch.from_numpy(cv().grid(n)).to(logits[-1].device, logits[-1].dtype)
 
 
 def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
@@ -136,13 +147,20 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
     comps: list[Tensor] = []
     inputs: list[Tensor] = []
     prev_np: np.ndarray | None = None
+    cv: list[_ConstantVelocity] = []
+
+    def constant_velocity() -> _ConstantVelocity:
+        if not cv:
+            cv.append(_ConstantVelocity(grids, tau_i, farneback))
+        return cv[0]
+
     for j in range(t - 1):  # step k = j + 1
         source = step_input(j + 1, tau_i, cfg.feedback)
         if source is StepInput.OBSERVED:
             x = grids[:, j]
         elif source is StepInput.FED_BACK:
-            x = _fed_back_input(cfg.fed_back_input, logits, comps, inputs, grids, tau_i,
-                                j + 1 - tau_i, farneback)
+            x = _fed_back_input(cfg.fed_back_input, logits, comps, inputs, constant_velocity,
+                                j + 1 - tau_i)
             if detach_feedback:
                 x = x.detach()
             if teacher_forcing > 0.0:
@@ -157,6 +175,12 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
             curr_np = x.detach().float().cpu().numpy()
             if features is not None and source is StepInput.OBSERVED:
                 feats = features[:, j].to(grids.device, grids.dtype)
+            elif cfg.fed_back_features == "advected" and source is StepInput.FED_BACK:
+                # Constant velocity's change from this step's input frame to its target frame.
+                m = j + 1 - tau_i
+                feats = torch.from_numpy(batch_motion_features(
+                    "diff", constant_velocity().grid(m), constant_velocity().grid(m + 1))
+                ).to(grids.device, grids.dtype)
             else:
                 feats = torch.from_numpy(batch_motion_features(cfg.features, prev_np, curr_np,
                                                                farneback)).to(grids.device, grids.dtype)

@@ -522,8 +522,9 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
             # A paper-learner model grows the skip: all it has is kept, the decoder's new
             # layers start fresh (docs/TRAINING.md, "A skip connection in the learner").
             fresh = load_into_skip_learner(net, ck.model)
-        elif replace(ck.config, fed_back_input=cfg.model.fed_back_input) != cfg.model:
-            # fed_back_input changes what a step is fed, not the weights.
+        elif replace(ck.config, fed_back_input=cfg.model.fed_back_input,
+                     fed_back_features=cfg.model.fed_back_features) != cfg.model:
+            # The feedback probes change what a step is fed, not the weights.
             raise ConfigError(f"--init-from {cfg.init_from} holds {ck.config}, this run is "
                               f"{cfg.model}")
         else:
@@ -669,6 +670,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--fed-back-input", choices=FED_BACK_INPUTS,
                    help="what a Diff model's fed-back step takes (default probability, eq. 8; the "
                         "others are segment-only probes, not exportable)")
+    m.add_argument("--fed-back-features", choices=("input", "advected"),
+                   help="a Diff Ext2 model's features on fed-back steps (default input, the paper; "
+                        "advected: constant velocity's change, a segment-only probe)")
     lo = p.add_argument_group("loss")
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)
@@ -752,7 +756,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                      ("encoder_channels", "encoder_channels"), ("core_channels", "core_channels"),
                      ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i"),
                      ("learner_skip", "learner_skip"),
-                     ("fed_back_input", "fed_back_input")):
+                     ("fed_back_input", "fed_back_input"),
+                     ("fed_back_features", "fed_back_features")):
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
     for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight",

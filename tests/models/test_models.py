@@ -285,6 +285,31 @@ def test_advected_feedback_feeds_constant_velocity_of_the_observed_grids():
     assert float(out.inputs[:, tau_i:].sum()) > 0
 
 
+def test_advected_features_hand_a_fed_back_step_constant_velocitys_change():
+    from ogm_infer.evaluation.baselines import constant_velocity
+    from ogm_infer.features import two_channel_difference
+
+    torch.manual_seed(0)
+    model = build_model(tiny("diff2", "diff", fed_back_features="advected")).eval()
+    seen: list[torch.Tensor] = []
+    model.diff_learner.register_forward_pre_hook(lambda m, args: seen.append(args[1].clone()))
+    grids = moving_box(t=8)
+    with torch.no_grad():
+        out = rollout(model, grids)
+    tau_i = model.config.tau_i
+    for k in range(tau_i + 1, grids.shape[1]):   # fed-back steps: input frame k, target k + 1
+        torch.testing.assert_close(out.inputs[:, k - 1], out.probs[:, k - 2])  # still eq. 8
+        for i in range(len(grids)):
+            cv = constant_velocity(grids[i, :tau_i].numpy(), grids.shape[1] - tau_i)
+            # constant_velocity's index m is frame m + 2 (frame tau_i is the last observed grid).
+            frame = (lambda f: grids[i, tau_i - 1].numpy() if f == tau_i else cv[f - 2])
+            np.testing.assert_allclose(seen[k - 1][i].numpy(),
+                                       two_channel_difference(frame(k), frame(k + 1)), atol=1e-6)
+    assert any(float(seen[k - 1].abs().sum()) > 0 for k in range(tau_i + 1, grids.shape[1]))
+    with pytest.raises(ConfigError, match="fed_back_features"):
+        tiny("diff2", "none", fed_back_features="advected")
+
+
 def test_a_probe_feedback_model_is_refused_by_the_stream_trainer_and_the_exporter(tmp_path):
     from tiny_export import write_checkpoint
 
