@@ -17,6 +17,7 @@ from ogm_infer.features import KINDS as FEATURE_KINDS
 
 DOWNSAMPLE = 4  # two conv + max-pool layers of stride 2
 FED_BACK_INPUTS = ("probability", "compensated", "advected")
+FED_BACK_FEATURES = ("input", "advected")
 
 
 @dataclass(frozen=True)
@@ -88,13 +89,13 @@ class ModelConfig(DictConfig):
         if self.fed_back_input not in FED_BACK_INPUTS:
             raise ConfigError(f"fed_back_input {self.fed_back_input!r} unknown; expected one of "
                               f"{FED_BACK_INPUTS}")
-        if self.fed_back_features not in ("input", "advected"):
-            raise ConfigError(f"fed_back_features must be 'input' or 'advected', got "
-                              f"{self.fed_back_features!r}")
+        if self.fed_back_features not in FED_BACK_FEATURES:
+            raise ConfigError(f"fed_back_features {self.fed_back_features!r} unknown; expected "
+                              f"one of {FED_BACK_FEATURES}")
         if self.fed_back_features == "advected" and (self.features != "diff" or not self.is_diff):
             raise ConfigError("fed_back_features 'advected' is a Diff Ext2 (two-channel "
                               "difference) probe")
-        if self.fed_back_input != "probability" and self.kind not in ("diff1", "diff2"):
+        if self.fed_back_input != "probability" and not self.is_diff:
             raise ConfigError(f"fed_back_input {self.fed_back_input!r} is a Diff model's probe; "
                               f"kind {self.kind!r} has none")
         for name in ("kernel_size", "classifier_kernel"):

@@ -47,7 +47,9 @@ from .rollout import rollout
 SATURATED = 2.0  # |z| beyond which tanh'(z) < 0.071
 
 
-def _load(data: str, count: int) -> tuple[Tensor, Tensor, int]:
+def load_segments(data: str, count: int) -> tuple[Tensor, Tensor, int]:
+    """``count`` segments spread evenly over a dataset: grids and visibility ``(N, T, H, W)``
+    float32, and ``tau_i`` (the observed steps)."""
     info = open_dataset(data)
     recs = info.records
     picks = np.unique(np.linspace(0, len(recs) - 1, min(count, len(recs))).round().astype(int))
@@ -103,7 +105,7 @@ def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | N
     train_cfg = ck.metadata.get("train_config", {})
     if loss is None:
         loss = LossConfig.from_dict(train_cfg.get("loss", {}))
-    grids, visible, tau_i = _load(data, segments)
+    grids, visible, tau_i = load_segments(data, segments)
     cap = _Capture(net)
     ogm_np, vis_np = grids.numpy().astype(bool), visible.numpy().astype(bool)
     steps = grids.shape[1] - 1
@@ -117,7 +119,7 @@ def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | N
 
     # 1. Gradient of each term with respect to each step's compensation and the parameters.
     cap.reset()
-    out = rollout(net, grids, tau_i, farneback=_farneback(ck.metadata))
+    out = rollout(net, grids, tau_i, farneback=farneback_params(ck.metadata))
     comps = list(cap.comps)
     terms = _terms(out, grids, visible, loss, tau_i)
     groups = {"learner": list(net.diff_learner.parameters()),
@@ -172,7 +174,7 @@ def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | N
         for name, fn in variants.items():
             cap.reset()
             cap.edit = fn
-            o = rollout(net, grids, tau_i, farneback=_farneback(ck.metadata))
+            o = rollout(net, grids, tau_i, farneback=farneback_params(ck.metadata))
             t = _terms(o, grids, visible, loss, tau_i)
             absorb[name] = {k: float(v) for k, v in t.items()}
             absorb[name]["total"] = float(sum(t.values()))
@@ -194,7 +196,8 @@ def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | N
                                      "unchanged_mean": float(un)}}
 
 
-def _farneback(metadata: dict[str, Any]):
+def farneback_params(metadata: dict[str, Any]):
+    """The Farneback parameters a checkpoint was trained with (the defaults if it records none)."""
     from ogm_infer.features import FarnebackParams
     return FarnebackParams.from_dict(metadata["farneback"]) if "farneback" in metadata else FarnebackParams()
 

@@ -23,7 +23,6 @@ the recurrent state still carries gradients across all steps).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -92,25 +91,36 @@ def observed_features(kind: str, grids: np.ndarray, tau_i: int,
 class _ConstantVelocity:
     """The constant-velocity grids of a batch (``ogm_infer.evaluation.baselines``): the last
     observed grid moved ``n`` frames by the Farneback flow of the last observed pair. Built from
-    observed grids only, so it carries no gradient; the flow is computed once per rollout."""
+    observed grids only, so it carries no gradient. Nothing is computed until a probe asks; the
+    flow is computed once per rollout and each grid once."""
 
     def __init__(self, grids: Tensor, tau_i: int, farneback: FarnebackParams) -> None:
-        self.last = grids[:, tau_i - 1].detach().float().cpu().numpy()
-        before = grids[:, tau_i - 2].detach().float().cpu().numpy() if tau_i >= 2 else self.last
-        self.flows = [farneback_flow(b, c, farneback) for b, c in zip(before, self.last)]
+        self._grids, self._tau_i, self._farneback = grids, tau_i, farneback
+        self._moved: dict[int, Tensor] = {}
+        self._last: np.ndarray | None = None
+        self._flows: list[np.ndarray] = []
 
-    def grid(self, n: int) -> np.ndarray:
-        return np.stack([advect(c, f, n) for c, f in zip(self.last, self.flows)])
+    def grid(self, n: int) -> Tensor:
+        if n not in self._moved:
+            if self._last is None:
+                g, k = self._grids, self._tau_i
+                self._last = g[:, k - 1].detach().float().cpu().numpy()
+                before = g[:, k - 2].detach().float().cpu().numpy() if k >= 2 else self._last
+                self._flows = [farneback_flow(b, c, self._farneback)
+                               for b, c in zip(before, self._last)]
+            moved = np.stack([advect(c, f, n) for c, f in zip(self._last, self._flows)])
+            self._moved[n] = torch.from_numpy(moved).to(self._grids.device, self._grids.dtype)
+        return self._moved[n]
 
 
 def _fed_back_input(rule: str, logits: list[Tensor], comps: list[Tensor], inputs: list[Tensor],
-                    cv: Callable[[], _ConstantVelocity], n: int) -> Tensor:
+                    cv: _ConstantVelocity, n: int) -> Tensor:
     """The input of the ``n``-th fed-back step under ``ModelConfig.fed_back_input``."""
     if rule == "probability":
         return torch.sigmoid(logits[-1][:, 0])
     if rule == "compensated":
         return (inputs[-1] + comps[-1]).clamp(0.0, 1.0)
-    return torch.from_numpy(cv().grid(n)).to(logits[-1].device, logits[-1].dtype)
+    return cv.grid(n)
 
 
 def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
@@ -147,13 +157,7 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
     comps: list[Tensor] = []
     inputs: list[Tensor] = []
     prev_np: np.ndarray | None = None
-    cv: list[_ConstantVelocity] = []
-
-    def constant_velocity() -> _ConstantVelocity:
-        if not cv:
-            cv.append(_ConstantVelocity(grids, tau_i, farneback))
-        return cv[0]
-
+    constant_velocity = _ConstantVelocity(grids, tau_i, farneback)
     for j in range(t - 1):  # step k = j + 1
         source = step_input(j + 1, tau_i, cfg.feedback)
         if source is StepInput.OBSERVED:
@@ -179,8 +183,8 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
                 # Constant velocity's change from this step's input frame to its target frame.
                 m = j + 1 - tau_i
                 feats = torch.from_numpy(batch_motion_features(
-                    "diff", constant_velocity().grid(m), constant_velocity().grid(m + 1))
-                ).to(grids.device, grids.dtype)
+                    "diff", constant_velocity.grid(m).cpu().numpy(),
+                    constant_velocity.grid(m + 1).cpu().numpy())).to(grids.device, grids.dtype)
             else:
                 feats = torch.from_numpy(batch_motion_features(cfg.features, prev_np, curr_np,
                                                                farneback)).to(grids.device, grids.dtype)

@@ -55,7 +55,7 @@ from ogm_infer.export_format import MODEL_KINDS
 from ogm_infer.features import KINDS as FEATURE_KINDS
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .config import FED_BACK_INPUTS, ModelConfig
+from .config import FED_BACK_FEATURES, FED_BACK_INPUTS, ModelConfig
 from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetInfo,
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .losses import LossConfig, LossTerms, ogm_loss
@@ -670,7 +670,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--fed-back-input", choices=FED_BACK_INPUTS,
                    help="what a Diff model's fed-back step takes (default probability, eq. 8; the "
                         "others are segment-only probes, not exportable)")
-    m.add_argument("--fed-back-features", choices=("input", "advected"),
+    m.add_argument("--fed-back-features", choices=FED_BACK_FEATURES,
                    help="a Diff Ext2 model's features on fed-back steps (default input, the paper; "
                         "advected: constant velocity's change, a segment-only probe)")
     lo = p.add_argument_group("loss")

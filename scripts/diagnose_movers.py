@@ -38,14 +38,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from ogm_infer.data.segments import read_segment
 from ogm_infer.features import FarnebackParams, batch_motion_features
 from ogm_models.checkpoint import load_checkpoint
-from ogm_models.dataset import open_dataset
+from ogm_models.diagnose import farneback_params, load_segments
 from ogm_models.nets import DiffNet
 from ogm_models.rollout import rollout
 
@@ -53,8 +51,8 @@ Edit = Callable[[int, Tensor, Tensor], Tensor]   # (step j, step input, learned 
 
 
 class _FieldSwap:
-    """Hooks on the learner that record each step's input and learned field and hand the
-    classifier ``edit(j, input, learned)`` instead. With ``threshold_from`` set, the steps from
+    """Hooks on the learner that record each step's input, its learned field and the field
+    handed to the classifier: ``edit(j, input, learned)``, or the learned one. With ``threshold_from`` set, the steps from
     that one on see their fed-back input thresholded at 0.5, the learner (grid and motion
     features) and the classifier alike, as if it were an observed grid."""
 
@@ -63,6 +61,7 @@ class _FieldSwap:
         self.edit: Edit | None = None
         self.inputs: list[Tensor] = []
         self.learned: list[Tensor] = []
+        self.given: list[Tensor] = []
         self.feature_kind, self.farneback = feature_kind, farneback
         self.threshold_from = threshold_from
         self._shift: Tensor | None = None
@@ -93,6 +92,7 @@ class _FieldSwap:
         self.learned.append(comp.detach())
         if self.edit is not None:
             comp = self.edit(j, x, comp)
+        self.given.append(comp.detach())
         return (comp, *outputs[1:])
 
     def _classifier_input(self, module: Any, args: tuple[Tensor, ...]):
@@ -102,16 +102,7 @@ class _FieldSwap:
     def reset(self) -> None:
         self.inputs.clear()
         self.learned.clear()
-
-
-def _segments(data: str, count: int) -> tuple[Tensor, Tensor, int]:
-    info = open_dataset(data)
-    picks = np.unique(np.linspace(0, len(info.records) - 1, min(count, len(info.records)))
-                      .round().astype(int))
-    segs = [read_segment(info.root / info.records[i].file) for i in picks]
-    grids = torch.from_numpy(np.stack([s["ogm"] for s in segs]).astype(np.float32))
-    visible = torch.from_numpy(np.stack([s["visible"] for s in segs]).astype(np.float32))
-    return grids, visible, int(segs[0]["t0_index"]) + 1
+        self.given.clear()
 
 
 def _region_means(mask: Tensor, **values: Tensor) -> dict[str, Any]:
@@ -131,9 +122,8 @@ def diagnose_movers(checkpoint: str, data: str, segments: int,
     net = ck.model.eval()
     if not isinstance(net, DiffNet):
         raise SystemExit(f"{checkpoint}: {ck.config.name} has no compensation")
-    farneback = (FarnebackParams.from_dict(ck.metadata["farneback"])
-                 if "farneback" in ck.metadata else FarnebackParams())
-    grids, visible, tau_i = _segments(data, segments)
+    farneback = farneback_params(ck.metadata)
+    grids, visible, tau_i = load_segments(data, segments)
     t0 = tau_i - 1                       # index of the last observed frame
     steps = slice(t0, grids.shape[1] - 1)  # steps predicting frames t0 + 1 .. T (0-based t0 + 1..)
     target = grids[:, t0 + 1:]
@@ -166,8 +156,7 @@ def diagnose_movers(checkpoint: str, data: str, segments: int,
             swap.edit = edit
             out = rollout(net, grids, tau_i, farneback=farneback)
             x = torch.stack(swap.inputs[steps], dim=1)[:, :, 0]
-            field = torch.stack([edit(j, swap.inputs[j], swap.learned[j]) if edit else swap.learned[j]
-                                 for j in range(steps.start, steps.stop)], dim=1)[:, :, 0]
+            field = torch.stack(swap.given[steps], dim=1)[:, :, 0]
             p = out.probs[:, steps]
             hit = (p >= 0.5).float()
             r = {"entered": _region_means(entered, input=x, compensation=field, prob=p, occupied=hit),
