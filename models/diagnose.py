@@ -40,9 +40,10 @@ from ogm_infer.evaluation.metrics import compensation_counts, compensation_measu
 
 from .checkpoint import load_checkpoint
 from .dataset import open_dataset
-from .losses import LossConfig, balanced_bce, ogm_loss
+from .losses import LossConfig, balanced_bce
 from .nets import DiffNet
 from .rollout import rollout
+from .train import segment_loss
 
 SATURATED = 2.0  # |z| beyond which tanh'(z) < 0.071
 
@@ -85,12 +86,12 @@ class _Capture:
 def _terms(out: Any, grids: Tensor, visible: Tensor, loss: LossConfig, tau_i: int) -> dict[str, Tensor]:
     """Each term of the training cost (:func:`ogm_loss`, so every option of ``loss`` applies) as
     it enters the total: weighted, and MS-SSIM as ``1 - MS-SSIM``."""
-    t = ogm_loss(out.logits, grids[:, 1:], visible[:, 1:], inputs=out.inputs,
-                 compensation=out.compensation, config=loss, input_visible=visible[:, :-1],
-                 observed_steps=tau_i)
+    t = segment_loss(out, grids, visible, loss, tau_i)
     terms = {"ce": t.ce, "l2": loss.l2_weight * t.l2, "msssim": loss.msssim_weight * (1.0 - t.msssim)}
     if t.difference is not None:
         terms["difference"] = loss.difference_weight * t.difference
+    if t.dynamic is not None:
+        terms["dynamic"] = loss.dynamic_weight * t.dynamic
     return terms
 
 

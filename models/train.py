@@ -60,6 +60,7 @@ from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetI
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .losses import LossConfig, LossTerms, ogm_loss
 from .nets import DiffNet, OGMNet, build_model, grows_skip, load_into_skip_learner
+from .rollout import RolloutOutput
 from .streaming import Chunk, StreamSample, shift, streaming_rollout
 
 LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr", "teacher_forcing",
@@ -245,16 +246,22 @@ def rollout_loss(model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: Tr
                     detach_feedback=cfg.detach_feedback,
                     features=None if features is None else features.to(device),
                     teacher_forcing=teacher_forcing, generator=generator)
+    return segment_loss(out, grids, visible, cfg.loss, cfg.model.tau_i)
+
+
+def segment_loss(out: RolloutOutput, grids: torch.Tensor, visible: torch.Tensor,
+                 loss: LossConfig, tau_i: int) -> LossTerms:
+    """:func:`ogm_loss` of a rollout over segments ``grids`` / ``visible`` ``(N, T, H, W)``,
+    frames 2..T, in float32."""
     comp = None if out.compensation is None else out.compensation.float()
     reference = reference_visible = None
-    if cfg.loss.dynamic_weight > 0:
+    if loss.dynamic_weight > 0:
         # Step j predicts frame j + 1 from the last observed grid, frame min(j, tau_i - 1).
-        ref = torch.arange(grids.shape[1] - 1, device=grids.device).clamp(max=cfg.model.tau_i - 1)
+        ref = torch.arange(grids.shape[1] - 1, device=grids.device).clamp(max=tau_i - 1)
         reference, reference_visible = grids[:, ref], visible[:, ref]
     return ogm_loss(out.logits.float(), grids[:, 1:], visible[:, 1:], inputs=out.inputs.float(),
-                    compensation=comp, config=cfg.loss, input_visible=visible[:, :-1],
-                    observed_steps=cfg.model.tau_i, reference=reference,
-                    reference_visible=reference_visible)
+                    compensation=comp, config=loss, input_visible=visible[:, :-1],
+                    observed_steps=tau_i, reference=reference, reference_visible=reference_visible)
 
 
 @torch.no_grad()
