@@ -65,8 +65,8 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
     cfg = ckpt.config
     if cfg.feedback_probe:
         raise ExportError(f"{source}: {cfg.feedback_probe} is a training-side probe; the "
-                          f"runtime's step loop feeds back the classifier's probability and its "
-                          f"features, so this model cannot run there")
+                          f"runtime's step loop feeds back the classifier's probability, so "
+                          f"this model cannot run there")
     try:
         spec = GridSpec.from_dict(meta["grid_spec"])
         preprocess = PreprocessConfig.from_dict(meta["preprocess"])
@@ -102,7 +102,8 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
             preprocess=preprocess, farneback=farneback,
             model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
             package_version=ogm_infer.__version__, calibration=calibration,
-            formulation=formulation, sensor_limits=sensor_limits)
+            formulation=formulation, sensor_limits=sensor_limits,
+            fed_back_features=cfg.fed_back_features)
     except ExportFormatError as e:
         raise ExportError(f"{source}: {e}") from None
     return md, {"checkpoint": source, "step": ckpt.step, "origin": origin}

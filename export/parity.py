@@ -20,7 +20,7 @@ import torch
 from ogm_infer.backends import PRECISIONS, SessionConfig
 from ogm_infer.export_format import CHECKPOINT
 from ogm_infer.exported_model import ExportedModel
-from ogm_infer.step_loop import observe, predict
+from ogm_infer.step_loop import rollout_exact
 from ogm_models.checkpoint import load_checkpoint
 from ogm_models.rollout import rollout
 
@@ -77,8 +77,7 @@ def parity(export_dir: str | Path, grids: np.ndarray, threads: int = 1,
         ref = rollout(net, torch.from_numpy(grids), tau_i, model.metadata.farneback)
 
     trace: list = []
-    last, last_input = observe(model, grids[:, :tau_i], model.zero_state(len(grids)), trace=trace)
-    pred = predict(model, last, last_input)
+    pred, _, _ = rollout_exact(model, grids[:, :tau_i], trace=trace)
     # trace[-1] is the last init step, whose output is already the forecast's first frame.
     probs = np.concatenate([np.stack([o.prob for o in trace[:-1]], axis=1), pred.probs], axis=1) \
         if tau_i > 1 else pred.probs

@@ -34,7 +34,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from ogm_infer.backends import SessionConfig
 from ogm_infer.export_format import MANIFEST, read_export_manifest
 from ogm_infer.exported_model import ExportedModel
-from ogm_infer.step_loop import observe, predict
+from ogm_infer.step_loop import rollout_exact
 from ogm_models.dataset import DatasetError, open_dataset, spread_grids
 
 from .export import check_graph, set_metadata, write_export_dir
@@ -71,8 +71,7 @@ def calibration_feeds(model: ExportedModel, grids: np.ndarray, limit: int = MAX_
     try:
         tau_i = model.metadata.tau_i
         for seq in grids:
-            last, last_input = observe(model, seq[None, :tau_i], model.zero_state(1))
-            predict(model, last, last_input)
+            rollout_exact(model, seq[None, :tau_i])
     finally:
         model.backend = rec.backend
     out = {}

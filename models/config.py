@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ogm_infer.advection import FED_BACK_FEATURES
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
 from ogm_infer.export_format import MODEL_KINDS
@@ -17,7 +18,6 @@ from ogm_infer.features import KINDS as FEATURE_KINDS
 
 DOWNSAMPLE = 4  # two conv + max-pool layers of stride 2
 FED_BACK_INPUTS = ("probability", "compensated", "advected")
-FED_BACK_FEATURES = ("input", "advected")
 
 
 @dataclass(frozen=True)
@@ -44,12 +44,13 @@ class ModelConfig(DictConfig):
     ``advected``, constant-velocity extrapolation of the last observed grid by the Farneback flow
     of the last observed pair (``ogm_infer.evaluation.baselines``), so that the networks refine
     a motion instead of having to produce one (docs/TRAINING.md, "Where a mover is lost").
-    ``fed_back_features`` (Diff Ext2 models, a probe as well): ``input``, the two-channel
-    difference of the fed-back inputs (the paper); ``advected``, constant velocity's change from
-    a fed-back step's input frame to its target frame, so that the learner is handed where the
-    mover goes while the classifier still gets its own probability back.
-    The probes run on segments only: the stream trainer and ``ogm-export`` refuse them until the
-    runtime's step loop has them.
+    The ``fed_back_input`` probes run on segments only: the stream trainer and ``ogm-export``
+    refuse them, since the runtime's step loop feeds back the probability.
+    ``fed_back_features`` (Diff Ext2 models, not in the paper; :mod:`ogm_infer.advection`):
+    ``input``, the two-channel difference of the fed-back inputs (the paper); ``advected``,
+    constant velocity's change from a fed-back step's input frame to its target frame, so that
+    the learner is handed where the mover goes while the classifier still gets its own
+    probability back. The runtime runs both (the export records it).
     """
 
     kind: str = "diff2"
@@ -94,7 +95,7 @@ class ModelConfig(DictConfig):
                               f"one of {FED_BACK_FEATURES}")
         if self.fed_back_features == "advected" and (self.features != "diff" or not self.is_diff):
             raise ConfigError("fed_back_features 'advected' is a Diff Ext2 (two-channel "
-                              "difference) probe")
+                              "difference) model's option")
         if self.fed_back_input != "probability" and not self.is_diff:
             raise ConfigError(f"fed_back_input {self.fed_back_input!r} is a Diff model's probe; "
                               f"kind {self.kind!r} has none")
@@ -105,12 +106,11 @@ class ModelConfig(DictConfig):
 
     @property
     def feedback_probe(self) -> str | None:
-        """The feedback probe this model was trained with (``fed_back_input`` /
-        ``fed_back_features`` other than the paper's), None for the paper's rule."""
-        probes = [f"fed_back_input={self.fed_back_input!r}"] if self.fed_back_input != "probability" else []
-        if self.fed_back_features != "input":
-            probes.append(f"fed_back_features={self.fed_back_features!r}")
-        return ", ".join(probes) or None
+        """The training-side feedback probe this model was trained with (a ``fed_back_input``
+        other than the paper's probability), None when the runtime can run it."""
+        if self.fed_back_input == "probability":
+            return None
+        return f"fed_back_input={self.fed_back_input!r}"
 
     @property
     def is_diff(self) -> bool:

@@ -31,8 +31,8 @@ import torch
 from torch import Tensor
 
 from ogm_infer.errors import InputError
-from ogm_infer.evaluation.baselines import advect
-from ogm_infer.features import FarnebackParams, batch_motion_features, farneback_flow, motion_features
+from ogm_infer.advection import ConstantVelocity, batch_change, batch_constant_velocity
+from ogm_infer.features import FarnebackParams, batch_motion_features, motion_features
 from ogm_infer.timing import StepInput, step_input
 
 from .config import DOWNSAMPLE, ModelConfig
@@ -89,28 +89,31 @@ def observed_features(kind: str, grids: np.ndarray, tau_i: int,
 
 
 class _ConstantVelocity:
-    """The constant-velocity grids of a batch (``ogm_infer.evaluation.baselines``): the last
-    observed grid moved ``n`` frames by the Farneback flow of the last observed pair. Built from
-    observed grids only, so it carries no gradient. Nothing is computed until a probe asks; the
-    flow is computed once per rollout and each grid once."""
+    """The constant-velocity extrapolations of a batch (:class:`ogm_infer.advection.
+    ConstantVelocity`: the last observed grid moved by the Farneback flow of the last observed
+    pair), as tensors. Built from observed grids only, so it carries no gradient; nothing is
+    computed until a step asks."""
 
     def __init__(self, grids: Tensor, tau_i: int, farneback: FarnebackParams) -> None:
         self._grids, self._tau_i, self._farneback = grids, tau_i, farneback
-        self._moved: dict[int, Tensor] = {}
-        self._last: np.ndarray | None = None
-        self._flows: list[np.ndarray] = []
+        self._cvs: list[ConstantVelocity] | None = None
+
+    def _batch(self) -> list[ConstantVelocity]:
+        if self._cvs is None:
+            g, k = self._grids, self._tau_i
+            before = g[:, k - 2].detach().float().cpu().numpy() if k >= 2 else None
+            self._cvs = batch_constant_velocity(g[:, k - 1].detach().float().cpu().numpy(), before,
+                                                self._farneback)
+        return self._cvs
+
+    def _tensor(self, a: np.ndarray) -> Tensor:
+        return torch.from_numpy(a).to(self._grids.device, self._grids.dtype)
 
     def grid(self, n: int) -> Tensor:
-        if n not in self._moved:
-            if self._last is None:
-                g, k = self._grids, self._tau_i
-                self._last = g[:, k - 1].detach().float().cpu().numpy()
-                before = g[:, k - 2].detach().float().cpu().numpy() if k >= 2 else self._last
-                self._flows = [farneback_flow(b, c, self._farneback)
-                               for b, c in zip(before, self._last)]
-            moved = np.stack([advect(c, f, n) for c, f in zip(self._last, self._flows)])
-            self._moved[n] = torch.from_numpy(moved).to(self._grids.device, self._grids.dtype)
-        return self._moved[n]
+        return self._tensor(np.stack([cv.grid(n) for cv in self._batch()]))
+
+    def change(self, n: int) -> Tensor:
+        return self._tensor(batch_change(self._batch(), n))
 
 
 def _fed_back_input(rule: str, logits: list[Tensor], comps: list[Tensor], inputs: list[Tensor],
@@ -181,10 +184,7 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
                 feats = features[:, j].to(grids.device, grids.dtype)
             elif cfg.fed_back_features == "advected" and source is StepInput.FED_BACK:
                 # Constant velocity's change from this step's input frame to its target frame.
-                m = j + 1 - tau_i
-                feats = torch.from_numpy(batch_motion_features(
-                    "diff", constant_velocity.grid(m).cpu().numpy(),
-                    constant_velocity.grid(m + 1).cpu().numpy())).to(grids.device, grids.dtype)
+                feats = constant_velocity.change(j + 1 - tau_i)
             else:
                 feats = torch.from_numpy(batch_motion_features(cfg.features, prev_np, curr_np,
                                                                farneback)).to(grids.device, grids.dtype)

@@ -12,7 +12,9 @@ A stream (``ogm_infer.data.streams``: whole-drive grids rasterised in the rollin
 * a dropped scan (``StreamSample.drops``) is a fed-back step in the frame of the last observed
   one (the runtime's ``g - 1`` fill steps);
 * at the branch scans the prediction phase runs from the answering track's last step
-  (``tau_p - 1`` steps on its own output, :func:`ogm_infer.timing.step_input`).
+  (``tau_p - 1`` steps on its own output, :func:`ogm_infer.timing.step_input`), with the
+  runtime's prediction-phase features (``fed_back_features = "advected"``: constant velocity's
+  change from the last observed pair, :mod:`ogm_infer.advection`).
 
 Every step's output is scored against the grid of the scan one period later, in that step's
 frame (the target's grid shifted from its cell to the step's: exact, both are rasters of one
@@ -28,10 +30,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ogm_infer.advection import batch_change, batch_constant_velocity
 from ogm_infer.features import FarnebackParams, batch_motion_features
 from ogm_infer.rolling import Cell, StreamPlan, cell_shift, state_shift
 from ogm_infer.timing import StepInput, step_input
@@ -137,6 +141,7 @@ class _Track:
     logit: Tensor | None         # (1, H, W) last output
     comp: Tensor | None
     observed: int
+    before: Tensor | None = None  # (1, H, W) the input of the step before the last
 
 
 class _Runner:
@@ -160,27 +165,31 @@ class _Runner:
                                       self.farneback)
         return torch.from_numpy(feats).to(x.device, x.dtype)
 
-    def step(self, tracks: list[_Track], xs: list[Tensor]) -> list[_Track]:
-        """One batched step of ``tracks`` on inputs ``xs`` (each ``(1, H, W)``)."""
+    def step(self, tracks: list[_Track], xs: list[Tensor], feats: Tensor | None = None
+             ) -> list[_Track]:
+        """One batched step of ``tracks`` on inputs ``xs`` (each ``(1, H, W)``); ``feats``: the
+        step's motion features when they are not the inputs' own."""
         x = torch.cat(xs)
         state = {k: tuple(torch.cat([t.state[k][i] for t in tracks]) for i in range(len(v)))
                  for k, v in tracks[0].state.items()}
-        out = self.model.step(x[:, None], self._features([t.prev for t in tracks], x), state)
+        if feats is None:
+            feats = self._features([t.prev for t in tracks], x)
+        out = self.model.step(x[:, None], feats, state)
         new = []
         for b, t in enumerate(tracks):
             st = {k: tuple(s[b:b + 1] for s in v) for k, v in out.state.items()}
             comp = None if out.compensation is None else out.compensation[b:b + 1, 0]
             new.append(_Track(t.anchor, t.cell, st, x[b:b + 1], out.logit[b:b + 1, 0], comp,
-                              t.observed))
+                              t.observed, t.prev))
         return new
 
     def move(self, t: _Track, cell: Cell) -> _Track:
         rows, cols = cell_shift(t.cell, cell, self.stride)
         if (rows, cols) == (0, 0):
             return t
+        moved = (lambda g: None if g is None else shift(g, rows, cols))
         return _Track(t.anchor, cell, shift_state(t.state, self.grid_shape, rows, cols),
-                      None if t.prev is None else shift(t.prev, rows, cols), t.logit, t.comp,
-                      t.observed)
+                      moved(t.prev), t.logit, t.comp, t.observed, moved(t.before))
 
     def target(self, b: int, t: _Track, j: int) -> tuple[int, tuple[int, int]] | None:
         """Grid of scan ``j`` in track ``t``'s anchor, and its shift into ``t``'s cell."""
@@ -222,11 +231,21 @@ class _Runner:
         logits, inputs = [torch.cat([t.logit for t in tracks])], [torch.cat([t.prev for t in tracks])]
         comps = [None if tracks[0].comp is None else torch.cat([t.comp for t in tracks])]
         cur = tracks
+        cvs = None
+        if self.cfg.fed_back_features == "advected":
+            # float() first: bf16 (autocast) has no numpy dtype.
+            to_np = (lambda g: None if g is None else g[0].detach().float().cpu().numpy())
+            cvs = batch_constant_velocity(np.stack([to_np(t.prev) for t in tracks]),
+                                          [to_np(t.before) for t in tracks], self.farneback)
+        like = tracks[0].prev
         for k in range(tau_i + 1, tau_i + tau_p):
             src = step_input(k, tau_i, self.cfg.feedback)
             xs = [torch.sigmoid(t.logit) if src is StepInput.FED_BACK else torch.zeros_like(t.logit)
                   for t in cur]
-            cur = self.step(cur, xs)
+            feats = None
+            if cvs is not None and src is StepInput.FED_BACK:
+                feats = torch.from_numpy(batch_change(cvs, k - tau_i)).to(like.device, like.dtype)
+            cur = self.step(cur, xs, feats)
             logits.append(torch.cat([t.logit for t in cur]))
             inputs.append(torch.cat([t.prev for t in cur]))
             comps.append(None if cur[0].comp is None else torch.cat([t.comp for t in cur]))
@@ -243,7 +262,7 @@ class _Runner:
 def _detach(t: _Track) -> _Track:
     d = (lambda x: None if x is None else x.detach())
     return _Track(t.anchor, t.cell, {k: tuple(s.detach() for s in v) for k, v in t.state.items()},
-                  d(t.prev), d(t.logit), d(t.comp), t.observed)
+                  d(t.prev), d(t.logit), d(t.comp), t.observed, d(t.before))
 
 
 def streaming_rollout(model: SteppedModel, samples: list[StreamSample], stride_cells: int,

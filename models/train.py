@@ -49,13 +49,14 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
+from ogm_infer.advection import FED_BACK_FEATURES
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
 from ogm_infer.export_format import MODEL_KINDS
 from ogm_infer.features import KINDS as FEATURE_KINDS
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .config import FED_BACK_FEATURES, FED_BACK_INPUTS, ModelConfig
+from .config import FED_BACK_INPUTS, ModelConfig
 from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetInfo,
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .losses import LossConfig, LossTerms, ogm_loss
@@ -531,7 +532,7 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
             fresh = load_into_skip_learner(net, ck.model)
         elif replace(ck.config, fed_back_input=cfg.model.fed_back_input,
                      fed_back_features=cfg.model.fed_back_features) != cfg.model:
-            # The feedback probes change what a step is fed, not the weights.
+            # The feedback rules change what a step is fed, not the weights.
             raise ConfigError(f"--init-from {cfg.init_from} holds {ck.config}, this run is "
                               f"{cfg.model}")
         else:
@@ -679,7 +680,7 @@ def _parser() -> argparse.ArgumentParser:
                         "others are segment-only probes, not exportable)")
     m.add_argument("--fed-back-features", choices=FED_BACK_FEATURES,
                    help="a Diff Ext2 model's features on fed-back steps (default input, the paper; "
-                        "advected: constant velocity's change, a segment-only probe)")
+                        "advected: constant velocity's change, ogm_infer.advection)")
     lo = p.add_argument_group("loss")
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)

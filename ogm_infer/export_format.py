@@ -32,6 +32,10 @@ ogm.formulation        ``Formulation.to_dict()`` (JSON, :mod:`ogm_infer.formulat
                        state was carried in training (``segment`` | ``rolling`` + its lattice
                        and re-anchor rule), so which modes may run the model; empty:
                        segment (format 1.3)
+ogm.fed_back_features  a Diff Ext2 model's motion features on prediction-phase fed-back steps:
+                       ``input`` (the paper: the difference of the fed-back inputs) or
+                       ``advected`` (constant velocity's change, :mod:`ogm_infer.advection`);
+                       empty: ``input`` (format 1.4)
 ogm.graphs             the graphs of the model, comma-joined, in execution order
 ogm.graph              this graph's name
 ogm.inputs/outputs     this graph's tensor names in order, comma-joined
@@ -46,14 +50,14 @@ Versions and keys a runtime does not know (the compatibility rule):
 * A runtime reads every export of its own major version. A newer major version is refused with
   a message naming the version this runtime reads and the one the export needs.
 * A minor version only adds keys. Keys added after 1.0 that change what the runtime must do
-  (``precision``, ``calibration`` in 1.1, ``formulation`` in 1.3, and whatever later issues
-  add) are
-  listed in ``ogm.requires`` by the exporter: a runtime that does not know one of them refuses
+  (``precision``, ``calibration`` in 1.1, ``formulation`` in 1.3, ``fed_back_features`` in
+  1.4, and whatever later issues add) are listed in ``ogm.requires`` by the exporter: a runtime that does not know one of them refuses
   the export and names the key, so a new export fails clearly on an old runtime.
 * Any other ``ogm.*`` key the runtime does not know is informational: it is ignored (and listed
   in :attr:`ModelMetadata.ignored_keys` for the caller who wants to know).
 * Exports written before a key existed read its default (format 1.0: fp32, no calibration;
-  before 1.2: no sensor limits; before 1.3: the segment formulation).
+  before 1.2: no sensor limits; before 1.3: the segment formulation; before 1.4: the paper's
+  fed-back features).
 
 ``sensor_limits`` (1.2) is informational, not listed in ``ogm.requires``: it only widens what a
 runtime that knows it may accept (a caller's own sensor setup), and a runtime that ignores it
@@ -74,6 +78,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from .advection import FED_BACK_FEATURES
 from .calibration import Calibration
 from .config_dict import DictConfig, from_dict
 from .errors import ConfigError, FormatError
@@ -85,7 +90,7 @@ from .scan_to_grid import PreprocessConfig, SensorLimits
 from .timing import FEEDBACKS
 
 FORMAT_MAJOR = 1
-FORMAT_MINOR = 3
+FORMAT_MINOR = 4
 FORMAT_VERSION = f"{FORMAT_MAJOR}.{FORMAT_MINOR}"
 MANIFEST = "manifest.json"
 # The training checkpoint, copied into an export for provenance and the torch backend (optional).
@@ -103,13 +108,13 @@ OUTPUT_MEANING = ("prob (N,1,H,W): probability that each cell is occupied one st
 MODEL_KEYS = ("format_version", "requires", "package_version", "model_kind", "features",
               "feedback", "tau_i", "tau_p", "dt", "grid_spec", "preprocess", "farneback",
               "model_config", "unknown_encoding", "output_meaning", "precision", "calibration",
-              "sensor_limits", "formulation", "graphs")
+              "sensor_limits", "formulation", "fed_back_features", "graphs")
 GRAPH_KEYS = ("graph", "inputs", "outputs", "state_names", "state_shapes")
 # Keys a 1.0 export may lack, with the value they had then.
 LATER_KEYS = {"requires": "", "precision": "fp32", "calibration": "", "sensor_limits": "",
-              "formulation": ""}
+              "formulation": "", "fed_back_features": ""}
 # Keys added after 1.0 that change what a runtime must do: an exporter lists them in `requires`.
-MUST_UNDERSTAND = ("precision", "calibration", "formulation")
+MUST_UNDERSTAND = ("precision", "calibration", "formulation", "fed_back_features")
 
 
 class ExportFormatError(FormatError):
@@ -168,6 +173,7 @@ class ModelMetadata(DictConfig):
     calibration: Calibration | None = None
     sensor_limits: SensorLimits | None = None
     formulation: Formulation = Formulation()
+    fed_back_features: str = "input"
     format_version: str = FORMAT_VERSION
     requires: tuple[str, ...] = MUST_UNDERSTAND
     unknown_encoding: str = UNKNOWN_ENCODING
@@ -186,6 +192,12 @@ class ModelMetadata(DictConfig):
                                     f"a newer ogm-infer may read it")
         if self.feedback not in FEEDBACKS:
             raise ExportFormatError(f"feedback {self.feedback!r} is not one of {FEEDBACKS}")
+        if self.fed_back_features not in FED_BACK_FEATURES:
+            raise ExportFormatError(f"fed_back_features {self.fed_back_features!r} is not one of "
+                                    f"{FED_BACK_FEATURES}; a newer ogm-infer may read it")
+        if self.fed_back_features == "advected" and not (self.is_diff and self.features == "diff"):
+            raise ExportFormatError("fed_back_features 'advected' needs a Diff model with the "
+                                    "two-channel difference features")
         if self.tau_i < 1 or self.tau_p < 1 or not self.dt > 0:
             raise ExportFormatError(f"bad timing tau_i={self.tau_i} tau_p={self.tau_p} dt={self.dt}")
         if self.calibration is not None and self.calibration.steps != self.tau_p:
@@ -242,6 +254,7 @@ class ModelMetadata(DictConfig):
             "sensor_limits": ("" if self.sensor_limits is None
                               else json.dumps(self.sensor_limits.to_dict(), sort_keys=True)),
             "formulation": json.dumps(self.formulation.to_dict(), sort_keys=True),
+            "fed_back_features": self.fed_back_features,
             "graphs": ",".join(x.name for x in self.graphs),
             "graph": g.name,
             "inputs": ",".join(g.inputs),
@@ -309,6 +322,7 @@ class ModelMetadata(DictConfig):
                                       if first["sensor_limits"] else None),
                        formulation=(Formulation.from_dict(json.loads(first["formulation"]))
                                     if first["formulation"] else Formulation()),
+                       fed_back_features=first["fed_back_features"] or "input",
                        format_version=first["format_version"], requires=requires,
                        unknown_encoding=first["unknown_encoding"],
                        output_meaning=first["output_meaning"], ignored_keys=ignored)

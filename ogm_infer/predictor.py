@@ -333,7 +333,8 @@ class IncrementalMode:
         xs = np.stack([p.x[-1] for p in plans])
         last, _ = observe(model, xs[:, None], _stack(states), prevs)
         ready = [j for j, p in enumerate(plans) if p.ready(tau_i) and p.want_forecast]
-        pred = predict(model, _take(last, ready), xs[ready]) if ready else None
+        pred = (predict(model, _take(last, ready), xs[ready], [prevs[j] for j in ready])
+                if ready else None)
         for j, p in enumerate(plans):
             since = (0 if p.carry is None else p.carry.since_anchor) + 1
             p.carry = _Carry(_take_state(last.state, j), since)
@@ -356,6 +357,7 @@ class _Track:
     visible: tuple[np.ndarray, ...]          # the last tau_i observed visibility masks
     observed: int                            # observed steps since its zero state
     out: StepOutput | None = None            # the last observed step's output, for a forecast
+    before: np.ndarray | None = None         # (1, H, W) the input of the step before the last
 
 
 class _Reanchor:
@@ -471,7 +473,7 @@ class StreamingMode:
         out = step(model, x, prev, state)
         tau_i = model.metadata.tau_i
         return _Track(track.anchor, cell, out.state, x, out.prob, (visible + (grid.visible,))[-tau_i:],
-                      track.observed + 1, out), steps + 1
+                      track.observed + 1, out, prev), steps + 1
 
     def fresh(self, model: ExportedModel, anchor: Anchor, frame: _Frame) -> _Track:
         cell = anchor.cell_of(frame.pose)
@@ -527,7 +529,7 @@ class StreamingMode:
         if not (p.want_forecast and track.observed >= m.tau_i):
             p.finish(None)
             return
-        pred = predict(model, track.out, track.prev)
+        pred = predict(model, track.out, track.prev, track.before)
         p.steps += m.tau_p - 1
         p.finish(self._forecast(p, track, pred))
 

@@ -2,9 +2,11 @@
 
 The timing and the per-step input rule are :mod:`ogm_infer.timing`'s, the same the training-side
 rollout (``ogm_models.rollout``) uses; motion features are
-:func:`ogm_infer.features.batch_motion_features`, zero at the first step of a sequence. The
-forecast is the output of the last observed step and of the ``tau_p - 1`` prediction steps
-after it.
+:func:`ogm_infer.features.batch_motion_features`, zero at the first step of a sequence, except on
+the prediction phase's fed-back steps of a model exported with ``fed_back_features = "advected"``:
+there they are constant velocity's change (:mod:`ogm_infer.advection`) from the last observed
+pair, the step's input and the one before it. The forecast is the output of the last observed
+step and of the ``tau_p - 1`` prediction steps after it.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .advection import batch_change, batch_constant_velocity
 from .exported_model import ExportedModel, StepOutput
 from .features import batch_motion_features
 from .timing import StepInput, step_input
@@ -57,28 +60,38 @@ class PredictionPhase:
     final_state: dict[str, np.ndarray]  # after the last prediction step
 
 
-def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray) -> PredictionPhase:
+def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
+            before: PrevGrids = None) -> PredictionPhase:
     """The prediction phase after the last observed step: ``tau_p - 1`` steps whose inputs
     :func:`~ogm_infer.timing.step_input` chooses, starting from ``last`` (its prob is the first
-    forecast frame). ``last.state`` is not modified."""
+    forecast frame). ``last_input`` was that step's input and ``before`` the input of the step
+    before it (as :func:`step`'s ``prev``; read only by a model with advected fed-back
+    features). ``last.state`` is not modified."""
     m = model.metadata
     probs, comps = [last.prob], [last.compensation]
     out, prev = last, last_input
+    cvs = (batch_constant_velocity(np.asarray(last_input, dtype=np.float32), before, m.farneback)
+           if m.fed_back_features == "advected" else None)
     for k in range(m.tau_i + 1, m.tau_i + m.tau_p):
         source = step_input(k, m.tau_i, m.feedback)
-        x = out.prob if source is StepInput.FED_BACK else np.zeros_like(out.prob)
-        out = step(model, x, prev, out.state)
-        prev = np.ascontiguousarray(x, dtype=np.float32)
+        x = np.ascontiguousarray(out.prob if source is StepInput.FED_BACK
+                                 else np.zeros_like(out.prob), dtype=np.float32)
+        if cvs is not None and source is StepInput.FED_BACK:
+            out = model.step(x, batch_change(cvs, k - m.tau_i), out.state)
+        else:
+            out = step(model, x, prev, out.state)
+        prev = x
         probs.append(out.prob)
         comps.append(out.compensation)
     comp = None if comps[0] is None else np.stack(comps, axis=1)
     return PredictionPhase(np.stack(probs, axis=1), comp, out.state)
 
 
-def rollout_exact(model: ExportedModel, grids: np.ndarray
+def rollout_exact(model: ExportedModel, grids: np.ndarray, trace: list[StepOutput] | None = None
                   ) -> tuple[PredictionPhase, StepOutput, np.ndarray]:
     """The paper's semantics: init-phase over ``grids`` ``(N, tau_i, H, W)`` from zero state, then
     the prediction phase. Also returns the last observed step and input (the incremental mode's
-    anchor)."""
-    last, last_input = observe(model, grids, model.zero_state(grids.shape[0]), None)
-    return predict(model, last, last_input), last, last_input
+    anchor); ``trace`` as :func:`observe`'s."""
+    last, last_input = observe(model, grids, model.zero_state(grids.shape[0]), None, trace)
+    before = grids[:, -2] if grids.shape[1] >= 2 else None
+    return predict(model, last, last_input, before), last, last_input

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..features import FarnebackParams, farneback_flow
+from ..advection import ConstantVelocity
+from ..features import FarnebackParams
 
 
 def _check_observed(observed: np.ndarray, tau_p: int) -> np.ndarray:
@@ -32,36 +33,6 @@ def persistence(observed: np.ndarray, tau_p: int) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([observed, held]), dtype=np.float32)
 
 
-def advect(grid: np.ndarray, flow: np.ndarray, steps: float) -> np.ndarray:
-    """Move every cell of ``grid`` forward by ``steps`` frames of its own per-frame velocity
-    ``flow`` ((2, H, W), cells, channel 0 along columns), splatting its value bilinearly onto the
-    four cells around its destination; overlapping contributions add up to at most 1, and cells
-    nothing lands on are 0 (free or unknown, like the model input encoding).
-
-    Forward splatting, not backward sampling (``cv2.remap``): backward sampling looks up the
-    flow where a cell lands, and the Farneback flow of a sparse grid is zero a few cells ahead
-    of a moving object, so a remapped object stops (and fades) once it has moved past the flow's
-    support, typically after 4 to 6 frames."""
-    if steps < 0:
-        raise ValueError(f"advect needs a non-negative number of steps, got {steps}")
-    H, W = grid.shape
-    rows, cols = np.nonzero(grid > 0)
-    value = grid[rows, cols].astype(np.float64)
-    tu = cols + steps * flow[0, rows, cols].astype(np.float64)
-    tv = rows + steps * flow[1, rows, cols].astype(np.float64)
-    u0, v0 = np.floor(tu), np.floor(tv)
-    a, b = tu - u0, tv - v0
-    u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
-    out = np.zeros(H * W)
-    for du, dv, weight in ((0, 0, (1 - a) * (1 - b)), (1, 0, a * (1 - b)),
-                           (0, 1, (1 - a) * b), (1, 1, a * b)):
-        uu, vv = u0 + du, v0 + dv
-        inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-        out += np.bincount(vv[inside] * W + uu[inside], weights=(value * weight)[inside],
-                           minlength=H * W)
-    return np.clip(out.reshape(H, W), 0.0, 1.0).astype(np.float32)
-
-
 def constant_velocity(observed: np.ndarray, tau_p: int,
                       params: FarnebackParams = FarnebackParams()) -> np.ndarray:
     """Constant-velocity extrapolation of the last Farneback flow.
@@ -74,11 +45,9 @@ def constant_velocity(observed: np.ndarray, tau_p: int,
     Returns ``(tau_I + tau_p - 1, H, W)`` float32 grids for frames ``2..tau_I + tau_p``."""
     observed = _check_observed(observed, tau_p)
     out = [observed[0]]
-    flow = None
+    cv = ConstantVelocity(observed[0], None, params)
     for k in range(1, len(observed)):
-        flow = farneback_flow(observed[k - 1], observed[k], params)
-        out.append(advect(observed[k], flow, 1))
-    last = observed[-1]
-    for n in range(2, tau_p + 1):
-        out.append(last if flow is None else advect(last, flow, n))
+        cv = ConstantVelocity(observed[k], observed[k - 1], params)
+        out.append(cv.grid(1))
+    out.extend(cv.grid(n) for n in range(2, tau_p + 1))
     return np.ascontiguousarray(np.stack(out), dtype=np.float32)

@@ -135,7 +135,10 @@ def test_a_time_gap_restarts_the_stream_and_says_so(export_dir, sample):
     assert not r.reset and r.frames_seen == 2
 
 
-def test_incremental_matches_exact_without_motion_and_reanchors(export_dir, sample):
+@pytest.mark.parametrize("fed_back_features", ["input", "advected"])
+def test_incremental_matches_exact_without_motion_and_reanchors(tmp_path_factory, sample,
+                                                                 fed_back_features):
+    export_dir = tiny_export(tmp_path_factory, "diff2", "diff", fed_back_features=fed_back_features)
     frames, _, ts, _ = sample
     still = Pose2D(3.0, -2.0, 0.4)
     ex = StreamingPredictor.from_export_dir(export_dir)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ogm_infer.evaluation.baselines import advect, constant_velocity, persistence
+from ogm_infer.advection import advect
+from ogm_infer.evaluation.baselines import constant_velocity, persistence
 from ogm_infer.evaluation.metrics import MetricsConfig, evaluate_predictions, summarize
 
 T, TAU_I, TAU_P, H, W = 20, 10, 10, 48, 48

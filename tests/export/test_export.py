@@ -186,3 +186,44 @@ def test_sessions_are_configured_for_embedding(tmp_path_factory):
     assert so.intra_op_num_threads == 2 and so.inter_op_num_threads == 1
     assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
     assert so.graph_optimization_level.name == "ORT_ENABLE_ALL"
+
+
+def test_advected_fed_back_features_export_and_match_the_torch_rollout(tmp_path, sample_grids):
+    """A model trained with constant velocity's change as its prediction-phase features exports
+    that rule (a key an older runtime must refuse) and the runtime follows it step for step;
+    the same graphs read with the paper's rule forecast something else, so the key matters."""
+    from tiny_export import with_metadata
+
+    from ogm_export.export import export_checkpoint
+    from ogm_infer.step_loop import rollout_exact
+
+    ckpt = write_checkpoint(tmp_path / "adv.pt", "diff2", "diff", fed_back_features="advected")
+    d = export_checkpoint(ckpt, tmp_path / "adv")
+    md = ModelMetadata.from_dict(json.loads((d / MANIFEST).read_text())["metadata"])
+    assert md.fed_back_features == "advected" and "fed_back_features" in md.requires
+    props = {p.key: p.value for p in onnx.load(d / "classifier.onnx").metadata_props}
+    assert props["ogm.fed_back_features"] == "advected"
+    report = parity(d, sample_grids)
+    assert report.steps == 19 and report.ok(ATOL), report.scaled()
+    paper = with_metadata(d, tmp_path / "paper", dataclasses.replace(md, fed_back_features="input"))
+    x = sample_grids[:, :md.tau_i]
+    moved = rollout_exact(ExportedModel.load(d), x)[0].probs
+    plain = rollout_exact(ExportedModel.load(paper), x)[0].probs
+    np.testing.assert_array_equal(moved[:, 0], plain[:, 0])   # the last observed step's output
+    assert float(np.abs(moved[:, 1:] - plain[:, 1:]).max()) > 1e-3
+
+
+def test_an_export_before_format_1_4_reads_the_papers_fed_back_features(tmp_path_factory):
+    md = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff")).metadata
+    props = {k: v for k, v in md.to_props("classifier").items() if k != "ogm.fed_back_features"}
+    props["ogm.format_version"] = "1.3"
+    props["ogm.requires"] = "precision,calibration,formulation"
+    learner = {**props, "ogm.graph": "diff_learner", **{
+        k: v for k, v in md.to_props("diff_learner").items()
+        if k in ("ogm.inputs", "ogm.outputs", "ogm.state_names", "ogm.state_shapes")}}
+    old = ModelMetadata.from_props({"diff_learner": learner, "classifier": props}, "old")
+    assert old.fed_back_features == "input"
+    with pytest.raises(ExportFormatError, match="fed_back_features"):
+        dataclasses.replace(md, fed_back_features="oracle")
+    with pytest.raises(ExportFormatError, match="two-channel"):
+        dataclasses.replace(md, features="farneback", fed_back_features="advected")

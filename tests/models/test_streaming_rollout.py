@@ -28,6 +28,13 @@ def export_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def advected_export_dir(tmp_path_factory):
+    """A rolling model whose prediction-phase features are constant velocity's change."""
+    return tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling",
+                       fed_back_features="advected")
+
+
+@pytest.fixture(scope="module")
 def drive():
     return TurningDrive(FRAMES)
 
@@ -48,7 +55,12 @@ def test_the_whole_cell_shift_is_the_same_copy_on_both_sides():
                                       shift_cells(a, rows, cols))
 
 
-def test_torch_streaming_rollout_gives_the_runtime_forecasts(export_dir, drive, stream, one_torch_thread):
+@pytest.mark.parametrize("which", ["export_dir", "advected_export_dir"])
+def test_torch_streaming_rollout_gives_the_runtime_forecasts(which, request, drive, stream,
+                                                             one_torch_thread):
+    """Both prediction-phase feature rules: the paper's and constant velocity's change (whose
+    flow comes from the track's last two inputs, shifted with it and past dropped scans)."""
+    export_dir = request.getfixturevalue(which)
     drops = {j for j in (11, 13, 14, 15) if droppable(stream.plan, j)}
     assert drops == {11, 13, 14, 15}, "the straight stretch leaves room for dropped scans"
     assert len(stream.plan.anchors) >= 4, "the turn should re-anchor several times"

@@ -1,0 +1,91 @@
+"""Constant velocity: a grid moved along the Farneback flow of its last observed pair.
+
+Written once for the constant-velocity baseline (:mod:`ogm_infer.evaluation.baselines`) and for
+the Diff Ext2 models whose prediction-phase motion features are constant velocity's predicted
+change (``fed_back_features = "advected"``): the runtime's step loop and both training-side
+rollouts compute those features here, so that training and the runtime agree bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .features import FarnebackParams, farneback_flow, two_channel_difference
+
+# What a prediction-phase (fed-back) step of a Diff Ext2 model takes as motion features:
+# ``input``, the two-channel difference of its fed-back inputs (the paper); ``advected``,
+# :meth:`ConstantVelocity.change` from its input frame to its target frame.
+FED_BACK_FEATURES = ("input", "advected")
+
+
+def advect(grid: np.ndarray, flow: np.ndarray, steps: float) -> np.ndarray:
+    """Move every cell of ``grid`` forward by ``steps`` frames of its own per-frame velocity
+    ``flow`` ((2, H, W), cells, channel 0 along columns), splatting its value bilinearly onto the
+    four cells around its destination; overlapping contributions add up to at most 1, and cells
+    nothing lands on are 0 (free or unknown, like the model input encoding).
+
+    Forward splatting, not backward sampling (``cv2.remap``): backward sampling looks up the
+    flow where a cell lands, and the Farneback flow of a sparse grid is zero a few cells ahead
+    of a moving object, so a remapped object stops (and fades) once it has moved past the flow's
+    support, typically after 4 to 6 frames."""
+    if steps < 0:
+        raise ValueError(f"advect needs a non-negative number of steps, got {steps}")
+    H, W = grid.shape
+    rows, cols = np.nonzero(grid > 0)
+    value = grid[rows, cols].astype(np.float64)
+    tu = cols + steps * flow[0, rows, cols].astype(np.float64)
+    tv = rows + steps * flow[1, rows, cols].astype(np.float64)
+    u0, v0 = np.floor(tu), np.floor(tv)
+    a, b = tu - u0, tv - v0
+    u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
+    out = np.zeros(H * W)
+    for du, dv, weight in ((0, 0, (1 - a) * (1 - b)), (1, 0, a * (1 - b)),
+                           (0, 1, (1 - a) * b), (1, 1, a * b)):
+        uu, vv = u0 + du, v0 + dv
+        inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+        out += np.bincount(vv[inside] * W + uu[inside], weights=(value * weight)[inside],
+                           minlength=H * W)
+    return np.clip(out.reshape(H, W), 0.0, 1.0).astype(np.float32)
+
+
+class ConstantVelocity:
+    """One sample's constant-velocity extrapolation: ``last`` (the last observed step's input,
+    ``(H, W)``) moved ``n`` frames by the flow from ``before`` (the input of the step before it;
+    None: no motion, i.e. persistence). ``grid(n)`` is constant velocity's grid ``n`` frames
+    after ``last``, the baseline's prediction-phase grid. The flow is computed once, each grid
+    once and only when asked."""
+
+    def __init__(self, last: np.ndarray, before: np.ndarray | None,
+                 farneback: FarnebackParams = FarnebackParams()) -> None:
+        self._last = np.asarray(last, dtype=np.float32)
+        self._flow = None if before is None else farneback_flow(
+            np.asarray(before, dtype=np.float32), self._last, farneback)
+        self._grids: dict[int, np.ndarray] = {0: self._last}
+
+    def grid(self, n: int) -> np.ndarray:
+        if n not in self._grids:
+            self._grids[n] = self._last if self._flow is None else advect(self._last, self._flow, n)
+        return self._grids[n]
+
+    def change(self, n: int) -> np.ndarray:
+        """The two-channel difference from ``grid(n)`` to ``grid(n + 1)`` (``(2, H, W)``): the
+        motion features of the ``n``-th prediction-phase step under ``advected``."""
+        return two_channel_difference(self.grid(n), self.grid(n + 1))
+
+
+def batch_constant_velocity(last: np.ndarray, before: np.ndarray | Sequence[np.ndarray | None] | None,
+                            farneback: FarnebackParams = FarnebackParams()) -> list[ConstantVelocity]:
+    """One :class:`ConstantVelocity` per sample of ``last`` ``(N, H, W)``; ``before`` as
+    :func:`~ogm_infer.features.batch_motion_features`'s ``prev`` (None, ``(N, H, W)`` or one
+    grid or None per sample)."""
+    befores = [None] * len(last) if before is None else before
+    if len(befores) != len(last):
+        raise ValueError(f"{len(befores)} earlier grids for a batch of {len(last)}")
+    return [ConstantVelocity(x, b, farneback) for x, b in zip(last, befores)]
+
+
+def batch_change(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
+    """``(N, 2, H, W)``: :meth:`ConstantVelocity.change` of every sample."""
+    return np.stack([cv.change(n) for cv in cvs])
