@@ -103,7 +103,8 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
             model_config=cfg.to_dict(), graphs=graph_specs(ckpt.model),
             package_version=ogm_infer.__version__, calibration=calibration,
             formulation=formulation, sensor_limits=sensor_limits,
-            fed_back_features=cfg.fed_back_features)
+            fed_back_features=cfg.fed_back_features,
+            compensation_prior=cfg.compensation_prior)
     except ExportFormatError as e:
         raise ExportError(f"{source}: {e}") from None
     return md, {"checkpoint": source, "step": ckpt.step, "origin": origin}

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ogm_infer.advection import FED_BACK_FEATURES
+from ogm_infer.advection import COMPENSATION_PRIORS, FED_BACK_FEATURES
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
 from ogm_infer.export_format import MODEL_KINDS
@@ -51,6 +51,12 @@ class ModelConfig(DictConfig):
     constant velocity's change from a fed-back step's input frame to its target frame, so that
     the learner is handed where the mover goes while the classifier still gets its own
     probability back. The runtime runs both (the export records it).
+    ``compensation_prior`` (Diff models, not in the paper): ``constant_velocity`` adds constant
+    velocity's signed change from each step's input frame to its target frame to the learned
+    compensation (clipped to [-1, 1]) before the classifier, on every step after the first: from
+    the step's input and the one before it on observed steps, from the last observed pair on
+    fed-back steps (:mod:`ogm_infer.advection`); the learner then only corrects a motion. A
+    dropped scan's fill step (streams) gets none. The runtime runs it (the export records it).
     """
 
     kind: str = "diff2"
@@ -68,6 +74,7 @@ class ModelConfig(DictConfig):
     learner_skip: bool = False
     fed_back_input: str = "probability"
     fed_back_features: str = "input"
+    compensation_prior: str = "none"
 
     def __post_init__(self) -> None:
         # Accept lists (from JSON) for the tuple field while staying frozen.
@@ -96,6 +103,12 @@ class ModelConfig(DictConfig):
         if self.fed_back_features == "advected" and (self.features != "diff" or not self.is_diff):
             raise ConfigError("fed_back_features 'advected' is a Diff Ext2 (two-channel "
                               "difference) model's option")
+        if self.compensation_prior not in COMPENSATION_PRIORS:
+            raise ConfigError(f"compensation_prior {self.compensation_prior!r} unknown; expected "
+                              f"one of {COMPENSATION_PRIORS}")
+        if self.compensation_prior != "none" and not self.is_diff:
+            raise ConfigError(f"compensation_prior is a Diff model's option; kind {self.kind!r} "
+                              f"has no compensation")
         if self.fed_back_input != "probability" and not self.is_diff:
             raise ConfigError(f"fed_back_input {self.fed_back_input!r} is a Diff model's probe; "
                               f"kind {self.kind!r} has none")

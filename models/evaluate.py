@@ -126,6 +126,7 @@ class Prediction:
     probs: np.ndarray                # (T - 1, H, W) float32, frames 2..T
     compensation: np.ndarray | None  # likewise, Diff models only
     seconds: float
+    prior: np.ndarray | None = None  # the compensation prior inside ``compensation``, or None
 
 
 @dataclass
@@ -184,7 +185,8 @@ def model_predictors(ck: Checkpoint, path: str, info: DatasetInfo,
                 torch.cuda.synchronize(device)
             seconds = time.perf_counter() - start
         comp = None if out.compensation is None else out.compensation[0].cpu().numpy()
-        return Prediction(out.probs[0].cpu().numpy(), comp, seconds)
+        prior = None if out.prior is None else out.prior[0].cpu().numpy()
+        return Prediction(out.probs[0].cpu().numpy(), comp, seconds, prior)
 
     model_name, cfg_name = ck.config.name.split(" ")
     # The training configuration (seed, loss weights) tells several runs of one model apart.
@@ -412,11 +414,14 @@ def markdown_report(report: dict[str, Any]) -> str:
                   "", "| Model | Cfg. | ratio changed / unchanged | mean abs. on changed | "
                   "mean abs. on unchanged | changed cells |", "|---|---|---:|---:|---:|---:|"]
         for row in diff_rows:
-            c = row["compensation"]
-            lines.append(" | ".join([f"| {row['model']}", row["cfg"],
-                                     *[f"{_fmt(c[m]['value'], 3)} ({_fmt_ci(c[m], 3)})"
-                                       for m in ("ratio", "changed_mean", "unchanged_mean")],
-                                     str(c["changed_cells"])]) + " |")
+            for key, label in (("compensation", row["cfg"]),
+                               ("learned_compensation", f"{row['cfg']}, learned share (without the prior)")):
+                c = row.get(key)
+                if c:
+                    lines.append(" | ".join([f"| {row['model']}", label,
+                                             *[f"{_fmt(c[m]['value'], 3)} ({_fmt_ci(c[m], 3)})"
+                                               for m in ("ratio", "changed_mean", "unchanged_mean")],
+                                             str(c["changed_cells"])]) + " |")
     if report["figures"]:
         lines += ["", "## Figures", ""] + [f"* `{f}`" for f in report["figures"]]
     return "\n".join(lines) + "\n"
@@ -477,6 +482,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     counts: dict[str, list[SegmentCounts]] = {p.name: [] for p in predictors}
     ms: dict[str, list[float]] = {p.name: [] for p in predictors}
     comp: dict[str, list[np.ndarray]] = {p.name: [] for p in predictors}
+    learned: dict[str, list[np.ndarray]] = {p.name: [] for p in predictors}
     with_objects = 0
     for record in tqdm(records, desc="ogm-eval", unit="segment", disable=not progress):
         seg = load_checked_segment(info, record)
@@ -491,6 +497,10 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
                 # Init-phase steps 1..t0+1: observed input, observed target.
                 comp[p.name].append(compensation_counts(pred.compensation[:t0 + 1], seg["ogm"],
                                                         seg["visible"], range(1, t0 + 2)))
+                if pred.prior is not None:   # the learner's own share of the field
+                    learned[p.name].append(compensation_counts(
+                        (pred.compensation - pred.prior)[:t0 + 1], seg["ogm"], seg["visible"],
+                        range(1, t0 + 2)))
 
     rows = []
     for p in predictors:
@@ -498,7 +508,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         rows.append({**p.describe(), "ms_per_frame": e.to_dict(),
                      "summary": summarize(counts[p.name], cfg.metrics),
                      "compensation": (summarize_compensation(comp[p.name], cfg.metrics)
-                                      if comp[p.name] else None)})
+                                      if comp[p.name] else None),
+                     "learned_compensation": (summarize_compensation(learned[p.name], cfg.metrics)
+                                              if learned[p.name] else None)})
     second = "objects" if with_objects else "dynamic"
     for row, rank in zip(rows, order(rows, second)):
         row["order"] = rank

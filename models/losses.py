@@ -230,12 +230,14 @@ def dynamic_cells(target: Tensor, visible: Tensor, reference: Tensor,
 def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | None = None,
              compensation: Tensor | None = None, config: LossConfig = LossConfig(),
              input_visible: Tensor | None = None, observed_steps: int | None = None,
-             reference: Tensor | None = None, reference_visible: Tensor | None = None) -> LossTerms:
+             reference: Tensor | None = None, reference_visible: Tensor | None = None,
+             prior: Tensor | None = None) -> LossTerms:
     """The paper's cost for one rollout: ``logits``, ``target``, ``visible`` (and for Diff
     models ``inputs``, ``compensation``; with ``difference_weight``, ``input_visible``, the
     visibility of each step's input frame; with ``dynamic_weight``, ``reference`` and
     ``reference_visible``, each step's last observed grid) all ``(N, S, H, W)``, step ``j``
-    predicting ``target[:, j]``."""
+    predicting ``target[:, j]``. ``prior``: the compensation prior inside ``compensation``
+    (``ModelConfig.compensation_prior``); the L2 term then covers the learner's share alone."""
     if not (logits.shape == target.shape == visible.shape):
         raise ValueError(f"logits {tuple(logits.shape)}, target {tuple(target.shape)} and visible "
                          f"{tuple(visible.shape)} must have one shape")
@@ -254,7 +256,8 @@ def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | N
         return LossTerms(ce + extra, ce, None, None, dynamic=dynamic)
     if inputs is None or inputs.shape != compensation.shape or compensation.shape != target.shape:
         raise ValueError("Diff losses need inputs and compensation shaped like the target")
-    l2 = compensation.square().mean()
+    # The L2 term keeps the learner's own field small, not a prior it is handed.
+    l2 = (compensation if prior is None else compensation - prior).square().mean()
     shown, wanted = inputs + compensation, target
     if config.msssim_observed_only:
         if observed_steps is None:

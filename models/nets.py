@@ -182,8 +182,10 @@ class OGMNet(nn.Module):
         return {name: m.init_state(batch, device, dtype, grid_shape)
                 for name, m in self.step_modules().items()}
 
-    def step(self, grid: Tensor, features: Tensor | None,
-             state: dict[str, tuple[Tensor, ...]]) -> StepResult:
+    def step(self, grid: Tensor, features: Tensor | None, state: dict[str, tuple[Tensor, ...]],
+             prior: Tensor | None = None) -> StepResult:
+        """One step; ``prior`` (Diff models, ``ModelConfig.compensation_prior``) is added to the
+        learner's compensation, clipped to [-1, 1], before the classifier."""
         raise NotImplementedError
 
     def forward(self, grids: Tensor, tau_i: int | None = None, **kwargs) -> RolloutOutput:
@@ -206,7 +208,9 @@ class EDNet(OGMNet):
     def step_modules(self) -> dict[str, StepModule]:
         return {"net": self.net}
 
-    def step(self, grid, features, state):
+    def step(self, grid, features, state, prior=None):
+        if prior is not None:
+            raise ValueError("an ED model has no compensation to add a prior to")
         logit, *new = self.net(grid, *self._feature_args(features), *state["net"])
         return StepResult(logit, None, {"net": tuple(new)})
 
@@ -227,8 +231,11 @@ class DiffNet(OGMNet):
     def step_modules(self) -> dict[str, StepModule]:
         return {"diff_learner": self.diff_learner, "classifier": self.classifier}
 
-    def step(self, grid, features, state):
+    def step(self, grid, features, state, prior=None):
         comp, *dl_state = self.diff_learner(grid, *self._feature_args(features), *state["diff_learner"])
+        if prior is not None:
+            # The field the classifier is handed, and what the step reports as its compensation.
+            comp = (comp + prior).clamp(-1.0, 1.0)
         seen = comp.detach() if self.detach_compensation else comp
         logit, *cl_state = self.classifier(grid + seen, *state["classifier"])
         return StepResult(logit, comp, {"diff_learner": tuple(dl_state), "classifier": tuple(cl_state)})

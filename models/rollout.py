@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from ogm_infer.errors import InputError
-from ogm_infer.advection import ConstantVelocity, batch_change, batch_constant_velocity
+from ogm_infer.advection import ConstantVelocity, batch_change, batch_constant_velocity, batch_delta
 from ogm_infer.features import FarnebackParams, batch_motion_features, motion_features
 from ogm_infer.timing import StepInput, step_input
 
@@ -58,8 +58,8 @@ class SteppedModel(Protocol):
                    dtype: torch.dtype = torch.float32,
                    grid_shape: tuple[int, int] | None = None) -> dict[str, tuple[Tensor, ...]]: ...
 
-    def step(self, grid: Tensor, features: Tensor | None,
-             state: dict[str, tuple[Tensor, ...]]) -> StepResultLike: ...
+    def step(self, grid: Tensor, features: Tensor | None, state: dict[str, tuple[Tensor, ...]],
+             prior: Tensor | None = None) -> StepResultLike: ...
 
 
 @dataclass
@@ -67,13 +67,15 @@ class RolloutOutput:
     """Per-step outputs, index ``j = k - 1`` holds step ``k``, i.e. the prediction of frame
     ``j + 2``: ``logits``/``probs`` ``(N, T - 1, H, W)`` for frames 2..T; ``compensation``
     likewise for Diff models, else None; ``inputs`` the grid ``x_k`` each step was given;
-    ``final_state`` the state after the last step, per step module."""
+    ``final_state`` the state after the last step, per step module; ``prior`` the compensation
+    prior each step added (``ModelConfig.compensation_prior``; zero where none), else None."""
 
     logits: Tensor
     probs: Tensor
     compensation: Tensor | None
     inputs: Tensor
     final_state: dict[str, tuple[Tensor, ...]]
+    prior: Tensor | None = None
 
 
 def observed_features(kind: str, grids: np.ndarray, tau_i: int,
@@ -114,6 +116,17 @@ class _ConstantVelocity:
 
     def change(self, n: int) -> Tensor:
         return self._tensor(batch_change(self._batch(), n))
+
+    def delta(self, n: int) -> Tensor:
+        return self._tensor(batch_delta(self._batch(), n))
+
+
+def _observed_delta(x: Tensor, before: Tensor, farneback: FarnebackParams) -> Tensor:
+    """Constant velocity's signed one-frame change of each observed input ``x`` ``(N, H, W)``
+    by the flow from the input before it (``ModelConfig.compensation_prior``); no gradient."""
+    as_np = (lambda t: t.detach().float().cpu().numpy())
+    cvs = batch_constant_velocity(as_np(x), as_np(before), farneback)
+    return torch.from_numpy(batch_delta(cvs, 0)).to(x.device, x.dtype)
 
 
 def _fed_back_input(rule: str, logits: list[Tensor], comps: list[Tensor], inputs: list[Tensor],
@@ -159,6 +172,7 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
     logits: list[Tensor] = []
     comps: list[Tensor] = []
     inputs: list[Tensor] = []
+    priors: list[Tensor] = []
     prev_np: np.ndarray | None = None
     constant_velocity = _ConstantVelocity(grids, tau_i, farneback)
     for j in range(t - 1):  # step k = j + 1
@@ -189,7 +203,13 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
                 feats = torch.from_numpy(batch_motion_features(cfg.features, prev_np, curr_np,
                                                                farneback)).to(grids.device, grids.dtype)
             prev_np = curr_np
-        out = model.step(x[:, None], feats, state)
+        prior = None
+        if cfg.compensation_prior == "constant_velocity" and j > 0 and source is not StepInput.BLANK:
+            prior = (constant_velocity.delta(j + 1 - tau_i) if source is StepInput.FED_BACK
+                     else _observed_delta(x, inputs[-1], farneback))[:, None]
+        out = model.step(x[:, None], feats, state, prior=prior)
+        if cfg.compensation_prior != "none":
+            priors.append(torch.zeros_like(x) if prior is None else prior[:, 0])
         state = out.state
         inputs.append(x)
         logits.append(out.logit)
@@ -203,4 +223,5 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
         compensation=torch.stack(comps, dim=1) if comps else None,
         inputs=torch.stack(inputs, dim=1),
         final_state=state,
+        prior=torch.stack(priors, dim=1) if priors else None,
     )

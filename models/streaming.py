@@ -14,7 +14,9 @@ A stream (``ogm_infer.data.streams``: whole-drive grids rasterised in the rollin
 * at the branch scans the prediction phase runs from the answering track's last step
   (``tau_p - 1`` steps on its own output, :func:`ogm_infer.timing.step_input`), with the
   runtime's prediction-phase features (``fed_back_features = "advected"``: constant velocity's
-  change from the last observed pair, :mod:`ogm_infer.advection`).
+  change from the last observed pair, :mod:`ogm_infer.advection`) and its compensation prior
+  (``compensation_prior``: on observed steps from the track's previous input, on the branch's
+  fed-back steps from the last observed pair, none on a dropped scan's fill step).
 
 Every step's output is scored against the grid of the scan one period later, in that step's
 frame (the target's grid shifted from its cell to the step's: exact, both are rasters of one
@@ -35,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ogm_infer.advection import batch_change, batch_constant_velocity
+from ogm_infer.advection import ConstantVelocity, batch_change, batch_constant_velocity, batch_delta
 from ogm_infer.features import FarnebackParams, batch_motion_features
 from ogm_infer.rolling import Cell, StreamPlan, cell_shift, state_shift
 from ogm_infer.timing import StepInput, step_input
@@ -105,6 +107,7 @@ class Scored:
     target: int
     shift: tuple[int, int]
     source: tuple[int, tuple[int, int]] | None = None
+    prior: Tensor | None = None   # the compensation prior inside ``compensation``
 
 
 @dataclass
@@ -122,6 +125,7 @@ class Branch:
     compensation: Tensor | None
     targets: list[tuple[int, tuple[int, int]] | None]
     sources: list[tuple[int, tuple[int, int]] | None] = field(default_factory=list)
+    prior: Tensor | None = None   # (tau_p, H, W) the compensation prior of each step, or None
 
 
 @dataclass
@@ -142,6 +146,7 @@ class _Track:
     comp: Tensor | None
     observed: int
     before: Tensor | None = None  # (1, H, W) the input of the step before the last
+    prior: Tensor | None = None   # (1, H, W) the compensation prior of the last step
 
 
 class _Runner:
@@ -165,22 +170,36 @@ class _Runner:
                                       self.farneback)
         return torch.from_numpy(feats).to(x.device, x.dtype)
 
-    def step(self, tracks: list[_Track], xs: list[Tensor], feats: Tensor | None = None
-             ) -> list[_Track]:
+    def _observed_prior(self, tracks: list[_Track], x: Tensor) -> Tensor | None:
+        """The compensation prior of an observed step (``ogm_infer.step_loop.step``'s): constant
+        velocity's one-frame change of each input by the flow from the track's previous input."""
+        if self.cfg.compensation_prior == "none" or all(t.prev is None for t in tracks):
+            return None
+        xs = x.detach().float().cpu().numpy()
+        prior = np.stack([np.zeros_like(xi) if t.prev is None else
+                          ConstantVelocity(xi, t.prev[0].detach().float().cpu().numpy(),
+                                           self.farneback).delta(0)
+                          for xi, t in zip(xs, tracks)])
+        return torch.from_numpy(prior).to(x.device, x.dtype)
+
+    def step(self, tracks: list[_Track], xs: list[Tensor], feats: Tensor | None = None,
+             prior: Tensor | None = None) -> list[_Track]:
         """One batched step of ``tracks`` on inputs ``xs`` (each ``(1, H, W)``); ``feats``: the
-        step's motion features when they are not the inputs' own."""
+        step's motion features when they are not the inputs' own; ``prior`` ``(N, H, W)``: the
+        compensation prior."""
         x = torch.cat(xs)
         state = {k: tuple(torch.cat([t.state[k][i] for t in tracks]) for i in range(len(v)))
                  for k, v in tracks[0].state.items()}
         if feats is None:
             feats = self._features([t.prev for t in tracks], x)
-        out = self.model.step(x[:, None], feats, state)
+        out = self.model.step(x[:, None], feats, state,
+                              prior=None if prior is None else prior[:, None])
         new = []
         for b, t in enumerate(tracks):
             st = {k: tuple(s[b:b + 1] for s in v) for k, v in out.state.items()}
             comp = None if out.compensation is None else out.compensation[b:b + 1, 0]
             new.append(_Track(t.anchor, t.cell, st, x[b:b + 1], out.logit[b:b + 1, 0], comp,
-                              t.observed, t.prev))
+                              t.observed, t.prev, None if prior is None else prior[b:b + 1]))
         return new
 
     def move(self, t: _Track, cell: Cell) -> _Track:
@@ -189,7 +208,7 @@ class _Runner:
             return t
         moved = (lambda g: None if g is None else shift(g, rows, cols))
         return _Track(t.anchor, cell, shift_state(t.state, self.grid_shape, rows, cols),
-                      moved(t.prev), t.logit, t.comp, t.observed, moved(t.before))
+                      moved(t.prev), t.logit, t.comp, t.observed, moved(t.before), t.prior)
 
     def target(self, b: int, t: _Track, j: int) -> tuple[int, tuple[int, int]] | None:
         """Grid of scan ``j`` in track ``t``'s anchor, and its shift into ``t``'s cell."""
@@ -204,14 +223,15 @@ class _Runner:
         tg = self.target(b, t, j)
         if tg is not None:
             self.chunk.steps.append(Scored(b, t.logit[0], t.prev[0], None if t.comp is None
-                                           else t.comp[0], *tg, self.target(b, t, j - 1)))
+                                           else t.comp[0], *tg, self.target(b, t, j - 1),
+                                           None if t.prior is None else t.prior[0]))
 
     def observe(self, items: list[tuple[int, _Track, int]]) -> list[_Track]:
         """Observe scan ``j`` in each ``(b, track, j)`` (moved to the scan's cell), batched."""
         moved = [self.move(t, self.samples[b].cell(t.anchor, j)) for b, t, j in items]
         xs = [self.samples[b].ogm[self.samples[b].index[(t.anchor, j)]][None]
               for (b, _, j), t in zip(items, moved)]
-        out = self.step(moved, xs)
+        out = self.step(moved, xs, prior=self._observed_prior(moved, torch.cat(xs)))
         for (b, _, j), t in zip(items, out):
             t.observed += 1
             self.score(b, t, j + 1)
@@ -230,39 +250,48 @@ class _Runner:
         tracks = [t for _, t, _ in items]
         logits, inputs = [torch.cat([t.logit for t in tracks])], [torch.cat([t.prev for t in tracks])]
         comps = [None if tracks[0].comp is None else torch.cat([t.comp for t in tracks])]
+        zero = torch.zeros_like(logits[0])
+        given = [torch.cat([zero[i:i + 1] if t.prior is None else t.prior for i, t in enumerate(tracks)])]
         cur = tracks
-        cvs = None
-        if self.cfg.fed_back_features == "advected":
+        moved = None
+        if self.cfg.fed_back_features == "advected" or self.cfg.compensation_prior != "none":
             # float() first: bf16 (autocast) has no numpy dtype.
             to_np = (lambda g: None if g is None else g[0].detach().float().cpu().numpy())
-            cvs = batch_constant_velocity(np.stack([to_np(t.prev) for t in tracks]),
-                                          [to_np(t.before) for t in tracks], self.farneback)
+            moved = batch_constant_velocity(np.stack([to_np(t.prev) for t in tracks]),
+                                            [to_np(t.before) for t in tracks], self.farneback)
+        cvs = moved if self.cfg.fed_back_features == "advected" else None
+        priors = moved if self.cfg.compensation_prior != "none" else None
         like = tracks[0].prev
         for k in range(tau_i + 1, tau_i + tau_p):
             src = step_input(k, tau_i, self.cfg.feedback)
             xs = [torch.sigmoid(t.logit) if src is StepInput.FED_BACK else torch.zeros_like(t.logit)
                   for t in cur]
-            feats = None
+            feats = prior = None
             if cvs is not None and src is StepInput.FED_BACK:
                 feats = torch.from_numpy(batch_change(cvs, k - tau_i)).to(like.device, like.dtype)
-            cur = self.step(cur, xs, feats)
+            if priors is not None and src is StepInput.FED_BACK:
+                prior = torch.from_numpy(batch_delta(priors, k - tau_i)).to(like.device, like.dtype)
+            cur = self.step(cur, xs, feats, prior)
+            given.append(zero if prior is None else prior)
             logits.append(torch.cat([t.logit for t in cur]))
             inputs.append(torch.cat([t.prev for t in cur]))
             comps.append(None if cur[0].comp is None else torch.cat([t.comp for t in cur]))
         L = torch.stack(logits, 1)
         X = torch.stack(inputs, 1)
         C = None if comps[0] is None else torch.stack(comps, 1)
+        P = torch.stack(given, 1) if self.cfg.compensation_prior != "none" else None
         for i, (b, t, j) in enumerate(items):
             targets = [self.target(b, t, j + k) for k in range(1, tau_p + 1)]
             sources = [self.target(b, t, j + k - 1) for k in range(1, tau_p + 1)]
             self.chunk.branches.append(Branch(b, j, t.anchor, t.cell, L[i], X[i],
-                                              None if C is None else C[i], targets, sources))
+                                              None if C is None else C[i], targets, sources,
+                                              None if P is None else P[i]))
 
 
 def _detach(t: _Track) -> _Track:
     d = (lambda x: None if x is None else x.detach())
     return _Track(t.anchor, t.cell, {k: tuple(s.detach() for s in v) for k, v in t.state.items()},
-                  d(t.prev), d(t.logit), d(t.comp), t.observed, d(t.before))
+                  d(t.prev), d(t.logit), d(t.comp), t.observed, d(t.before), d(t.prior))
 
 
 def streaming_rollout(model: SteppedModel, samples: list[StreamSample], stride_cells: int,

@@ -49,7 +49,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
-from ogm_infer.advection import FED_BACK_FEATURES
+from ogm_infer.advection import COMPENSATION_PRIORS, FED_BACK_FEATURES
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
 from ogm_infer.export_format import MODEL_KINDS
@@ -262,7 +262,8 @@ def segment_loss(out: RolloutOutput, grids: torch.Tensor, visible: torch.Tensor,
         reference, reference_visible = grids[:, ref], visible[:, ref]
     return ogm_loss(out.logits.float(), grids[:, 1:], visible[:, 1:], inputs=out.inputs.float(),
                     compensation=comp, config=loss, input_visible=visible[:, :-1],
-                    observed_steps=tau_i, reference=reference, reference_visible=reference_visible)
+                    observed_steps=tau_i, reference=reference, reference_visible=reference_visible,
+                    prior=None if out.prior is None else out.prior.float())
 
 
 @torch.no_grad()
@@ -287,7 +288,8 @@ class _ChunkTensors:
     """Every output of a chunk that has a target, each ``(1, S, H, W)`` float32: logits,
     targets, visibility, inputs, compensation (None for non-Diff models), the visibility of each
     step's input frame, and the last observed grid before each target with its visibility (the
-    dynamic-cell term's reference; zero where that grid is not in the stream)."""
+    dynamic-cell term's reference; zero where that grid is not in the stream), and the
+    compensation prior inside each compensation (zero where none)."""
 
     logits: Tensor
     target: Tensor
@@ -297,10 +299,12 @@ class _ChunkTensors:
     input_visible: Tensor
     reference: Tensor
     reference_visible: Tensor
+    prior: Tensor
 
 
 def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]) -> _ChunkTensors | None:
     logits, targets, visible, inputs, comps, input_vis, refs, ref_vis = ([] for _ in range(8))
+    priors: list[Tensor] = []
 
     def grid(b: int, r: int, source: tuple[int, tuple[int, int]] | None) -> tuple[Tensor, Tensor]:
         s = samples[b]
@@ -310,9 +314,10 @@ def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]) -> _ChunkTensors |
 
     def add(b: int, logit: Tensor, x: Tensor, comp: Tensor | None, r: int, sh: tuple[int, int],
             source: tuple[int, tuple[int, int]] | None,
-            reference: tuple[int, tuple[int, int]] | None):
+            reference: tuple[int, tuple[int, int]] | None, prior: Tensor | None):
         s = samples[b]
         logits.append(logit.float())
+        priors.append(torch.zeros_like(logit, dtype=torch.float32) if prior is None else prior.float())
         targets.append(shift(s.ogm[r], *sh))
         visible.append(shift(s.visible[r], *sh))
         inputs.append(x.float())
@@ -325,7 +330,7 @@ def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]) -> _ChunkTensors |
         ref_vis.append(rv)
 
     for o in chunk.steps:
-        add(o.b, o.logit, o.inputs, o.compensation, o.target, o.shift, o.source, o.source)
+        add(o.b, o.logit, o.inputs, o.compensation, o.target, o.shift, o.source, o.source, o.prior)
     for br in chunk.branches:
         # A branch's first step reads the last observed scan: every step's reference.
         last_observed = br.sources[0] if br.sources else None
@@ -333,12 +338,14 @@ def _chunk_tensors(chunk: Chunk, samples: list[StreamSample]) -> _ChunkTensors |
             if tg is not None:
                 add(br.b, br.logits[k], br.inputs[k],
                     None if br.compensation is None else br.compensation[k], *tg,
-                    br.sources[k] if br.sources else None, last_observed)
+                    br.sources[k] if br.sources else None, last_observed,
+                    None if br.prior is None else br.prior[k])
     if not logits:
         return None
     comp = None if comps[0] is None else torch.stack(comps)[None]
     return _ChunkTensors(*(torch.stack(t)[None] for t in (logits, targets, visible, inputs)),
-                         comp, *(torch.stack(t)[None] for t in (input_vis, refs, ref_vis)))
+                         comp, *(torch.stack(t)[None] for t in (input_vis, refs, ref_vis)),
+                         torch.stack(priors)[None])
 
 
 def stream_loss(model: OGMNet, samples: list[StreamSample], cfg: TrainConfig,
@@ -365,7 +372,8 @@ def stream_loss(model: OGMNet, samples: list[StreamSample], cfg: TrainConfig,
                              inputs=t.inputs if t.compensation is not None else None,
                              compensation=t.compensation, config=cfg.loss,
                              input_visible=t.input_visible, reference=t.reference,
-                             reference_visible=t.reference_visible)
+                             reference_visible=t.reference_visible,
+                             prior=t.prior if cfg.model.compensation_prior != "none" else None)
             if backward:
                 (terms.total / chunks).backward()
         for k, v in terms.as_floats().items():
@@ -531,7 +539,8 @@ def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) 
             # layers start fresh (docs/TRAINING.md, "A skip connection in the learner").
             fresh = load_into_skip_learner(net, ck.model)
         elif replace(ck.config, fed_back_input=cfg.model.fed_back_input,
-                     fed_back_features=cfg.model.fed_back_features) != cfg.model:
+                     fed_back_features=cfg.model.fed_back_features,
+                     compensation_prior=cfg.model.compensation_prior) != cfg.model:
             # The feedback rules change what a step is fed, not the weights.
             raise ConfigError(f"--init-from {cfg.init_from} holds {ck.config}, this run is "
                               f"{cfg.model}")
@@ -681,6 +690,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--fed-back-features", choices=FED_BACK_FEATURES,
                    help="a Diff Ext2 model's features on fed-back steps (default input, the paper; "
                         "advected: constant velocity's change, ogm_infer.advection)")
+    m.add_argument("--compensation-prior", choices=COMPENSATION_PRIORS,
+                   help="a Diff model's compensation plus constant velocity's change before the "
+                        "classifier (default none, the paper; a segment-only probe)")
     lo = p.add_argument_group("loss")
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)
@@ -765,7 +777,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                      ("classifier_channels", "classifier_channels"), ("tau_i", "tau_i"),
                      ("learner_skip", "learner_skip"),
                      ("fed_back_input", "fed_back_input"),
-                     ("fed_back_features", "fed_back_features")):
+                     ("fed_back_features", "fed_back_features"),
+                     ("compensation_prior", "compensation_prior")):
         if getattr(args, arg) is not None:
             model[key] = getattr(args, arg)
     for key in ("l2_weight", "msssim_weight", "msssim_scales", "difference_weight",

@@ -18,6 +18,10 @@ from .features import FarnebackParams, farneback_flow, two_channel_difference
 # ``input``, the two-channel difference of its fed-back inputs (the paper); ``advected``,
 # :meth:`ConstantVelocity.change` from its input frame to its target frame.
 FED_BACK_FEATURES = ("input", "advected")
+# What a Diff model adds to its learned compensation before the classifier: nothing (the
+# paper), or ``constant_velocity``: :meth:`ConstantVelocity.delta` from the step's input frame
+# to its target frame, on every step after the first but a dropped scan's fill step.
+COMPENSATION_PRIORS = ("none", "constant_velocity")
 
 
 def advect(grid: np.ndarray, flow: np.ndarray, steps: float) -> np.ndarray:
@@ -69,6 +73,10 @@ class ConstantVelocity:
             self._grids[n] = self._last if self._flow is None else advect(self._last, self._flow, n)
         return self._grids[n]
 
+    def delta(self, n: int) -> np.ndarray:
+        """The signed change ``grid(n + 1) - grid(n)`` (``(H, W)``)."""
+        return self.grid(n + 1) - self.grid(n)
+
     def change(self, n: int) -> np.ndarray:
         """The two-channel difference from ``grid(n)`` to ``grid(n + 1)`` (``(2, H, W)``): the
         motion features of the ``n``-th prediction-phase step under ``advected``."""
@@ -89,3 +97,8 @@ def batch_constant_velocity(last: np.ndarray, before: np.ndarray | Sequence[np.n
 def batch_change(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
     """``(N, 2, H, W)``: :meth:`ConstantVelocity.change` of every sample."""
     return np.stack([cv.change(n) for cv in cvs])
+
+
+def batch_delta(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
+    """``(N, H, W)``: :meth:`ConstantVelocity.delta` of every sample."""
+    return np.stack([cv.delta(n) for cv in cvs])

@@ -36,6 +36,9 @@ ogm.fed_back_features  a Diff Ext2 model's motion features on prediction-phase f
                        ``input`` (the paper: the difference of the fed-back inputs) or
                        ``advected`` (constant velocity's change, :mod:`ogm_infer.advection`);
                        empty: ``input`` (format 1.4)
+ogm.compensation_prior a Diff model's prior added to its learned compensation before the
+                       classifier: ``none`` or ``constant_velocity`` (:mod:`ogm_infer.advection`);
+                       empty: ``none`` (format 1.4)
 ogm.graphs             the graphs of the model, comma-joined, in execution order
 ogm.graph              this graph's name
 ogm.inputs/outputs     this graph's tensor names in order, comma-joined
@@ -50,14 +53,14 @@ Versions and keys a runtime does not know (the compatibility rule):
 * A runtime reads every export of its own major version. A newer major version is refused with
   a message naming the version this runtime reads and the one the export needs.
 * A minor version only adds keys. Keys added after 1.0 that change what the runtime must do
-  (``precision``, ``calibration`` in 1.1, ``formulation`` in 1.3, ``fed_back_features`` in
-  1.4, and whatever later issues add) are listed in ``ogm.requires`` by the exporter: a runtime that does not know one of them refuses
+  (``precision``, ``calibration`` in 1.1, ``formulation`` in 1.3, ``fed_back_features`` and
+  ``compensation_prior`` in 1.4, and whatever later issues add) are listed in ``ogm.requires`` by the exporter: a runtime that does not know one of them refuses
   the export and names the key, so a new export fails clearly on an old runtime.
 * Any other ``ogm.*`` key the runtime does not know is informational: it is ignored (and listed
   in :attr:`ModelMetadata.ignored_keys` for the caller who wants to know).
 * Exports written before a key existed read its default (format 1.0: fp32, no calibration;
   before 1.2: no sensor limits; before 1.3: the segment formulation; before 1.4: the paper's
-  fed-back features).
+  fed-back features and no compensation prior).
 
 ``sensor_limits`` (1.2) is informational, not listed in ``ogm.requires``: it only widens what a
 runtime that knows it may accept (a caller's own sensor setup), and a runtime that ignores it
@@ -78,7 +81,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from .advection import FED_BACK_FEATURES
+from .advection import COMPENSATION_PRIORS, FED_BACK_FEATURES
 from .calibration import Calibration
 from .config_dict import DictConfig, from_dict
 from .errors import ConfigError, FormatError
@@ -108,13 +111,14 @@ OUTPUT_MEANING = ("prob (N,1,H,W): probability that each cell is occupied one st
 MODEL_KEYS = ("format_version", "requires", "package_version", "model_kind", "features",
               "feedback", "tau_i", "tau_p", "dt", "grid_spec", "preprocess", "farneback",
               "model_config", "unknown_encoding", "output_meaning", "precision", "calibration",
-              "sensor_limits", "formulation", "fed_back_features", "graphs")
+              "sensor_limits", "formulation", "fed_back_features", "compensation_prior", "graphs")
 GRAPH_KEYS = ("graph", "inputs", "outputs", "state_names", "state_shapes")
 # Keys a 1.0 export may lack, with the value they had then.
 LATER_KEYS = {"requires": "", "precision": "fp32", "calibration": "", "sensor_limits": "",
-              "formulation": "", "fed_back_features": ""}
+              "formulation": "", "fed_back_features": "", "compensation_prior": ""}
 # Keys added after 1.0 that change what a runtime must do: an exporter lists them in `requires`.
-MUST_UNDERSTAND = ("precision", "calibration", "formulation", "fed_back_features")
+MUST_UNDERSTAND = ("precision", "calibration", "formulation", "fed_back_features",
+                   "compensation_prior")
 
 
 class ExportFormatError(FormatError):
@@ -174,6 +178,7 @@ class ModelMetadata(DictConfig):
     sensor_limits: SensorLimits | None = None
     formulation: Formulation = Formulation()
     fed_back_features: str = "input"
+    compensation_prior: str = "none"
     format_version: str = FORMAT_VERSION
     requires: tuple[str, ...] = MUST_UNDERSTAND
     unknown_encoding: str = UNKNOWN_ENCODING
@@ -198,6 +203,11 @@ class ModelMetadata(DictConfig):
         if self.fed_back_features == "advected" and not (self.is_diff and self.features == "diff"):
             raise ExportFormatError("fed_back_features 'advected' needs a Diff model with the "
                                     "two-channel difference features")
+        if self.compensation_prior not in COMPENSATION_PRIORS:
+            raise ExportFormatError(f"compensation_prior {self.compensation_prior!r} is not one of "
+                                    f"{COMPENSATION_PRIORS}; a newer ogm-infer may read it")
+        if self.compensation_prior != "none" and not self.is_diff:
+            raise ExportFormatError("a compensation prior needs a Diff model")
         if self.tau_i < 1 or self.tau_p < 1 or not self.dt > 0:
             raise ExportFormatError(f"bad timing tau_i={self.tau_i} tau_p={self.tau_p} dt={self.dt}")
         if self.calibration is not None and self.calibration.steps != self.tau_p:
@@ -255,6 +265,7 @@ class ModelMetadata(DictConfig):
                               else json.dumps(self.sensor_limits.to_dict(), sort_keys=True)),
             "formulation": json.dumps(self.formulation.to_dict(), sort_keys=True),
             "fed_back_features": self.fed_back_features,
+            "compensation_prior": self.compensation_prior,
             "graphs": ",".join(x.name for x in self.graphs),
             "graph": g.name,
             "inputs": ",".join(g.inputs),
@@ -323,6 +334,7 @@ class ModelMetadata(DictConfig):
                        formulation=(Formulation.from_dict(json.loads(first["formulation"]))
                                     if first["formulation"] else Formulation()),
                        fed_back_features=first["fed_back_features"] or "input",
+                       compensation_prior=first["compensation_prior"] or "none",
                        format_version=first["format_version"], requires=requires,
                        unknown_encoding=first["unknown_encoding"],
                        output_meaning=first["output_meaning"], ignored_keys=ignored)

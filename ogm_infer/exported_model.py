@@ -164,8 +164,10 @@ class ExportedModel:
             raise InvalidModelInput(f"{name}: expected shape {shape}, got {a.shape}")
 
     def step(self, grid: np.ndarray, features: np.ndarray | None,
-             state: dict[str, np.ndarray]) -> StepOutput:
-        """One time step: ``grid`` ``(N, H, W)``, ``features`` ``(N, 2, H, W)`` or None."""
+             state: dict[str, np.ndarray], prior: np.ndarray | None = None) -> StepOutput:
+        """One time step: ``grid`` ``(N, H, W)``, ``features`` ``(N, 2, H, W)`` or None;
+        ``prior`` ``(N, H, W)`` (Diff models) is added to the learner's compensation, clipped to
+        [-1, 1], before the classifier (the step reports that sum as its compensation)."""
         m = self.metadata
         H, W = self.spec.shape
         if grid.ndim != 3:
@@ -192,8 +194,13 @@ class ExportedModel:
         out = self.backend.run(first.name, feeds)
         new_state.update({f"{first.name}/{n_}": out[f"new_{n_}"] for n_ in first.state_names})
         if not m.is_diff:
+            if prior is not None:
+                raise InvalidModelInput("an ED model has no compensation to add a prior to")
             return StepOutput(out["prob"][:, 0], None, new_state)
         comp = out["compensation"]
+        if prior is not None:
+            self._check("prior", prior, (n, H, W))
+            comp = np.clip(comp + prior[:, None], -1.0, 1.0)
         cls_g = m.graphs[1]
         feeds = {"grid": g4, "compensation": comp}
         feeds.update({n_: state[f"{cls_g.name}/{n_}"] for n_ in cls_g.state_names})

@@ -459,7 +459,7 @@ class StreamingMode:
         the scan's lattice cell and observe it. Returns the new track and the steps run."""
         state, prev, prob, steps = track.state, track.prev, track.prob, 0
         for _ in range(fill if prob is not None else 0):
-            out = step(model, prob, prev, state)
+            out = step(model, prob, prev, state, fill=True)
             state, prev, prob, steps = out.state, prob, out.prob, steps + 1
         cell = track.anchor.cell_of(frame.pose)
         rows, cols = cell_shift(track.cell, cell, self.rolling.stride_cells)

@@ -5,7 +5,10 @@ rollout (``ogm_models.rollout``) uses; motion features are
 :func:`ogm_infer.features.batch_motion_features`, zero at the first step of a sequence, except on
 the prediction phase's fed-back steps of a model exported with ``fed_back_features = "advected"``:
 there they are constant velocity's change (:mod:`ogm_infer.advection`) from the last observed
-pair, the step's input and the one before it. The forecast is the output of the last observed
+pair, the step's input and the one before it. A model with ``compensation_prior =
+"constant_velocity"`` adds constant velocity's signed change to its learned compensation on every
+step after the first (observed steps: by the flow from the previous input; fed-back steps: from
+the last observed pair), but a dropped scan's fill step. The forecast is the output of the last observed
 step and of the ``tau_p - 1`` prediction steps after it.
 """
 
@@ -16,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .advection import batch_change, batch_constant_velocity
+from .advection import ConstantVelocity, batch_change, batch_constant_velocity, batch_delta
 from .exported_model import ExportedModel, StepOutput
 from .features import batch_motion_features
 from .timing import StepInput, step_input
@@ -25,11 +28,21 @@ PrevGrids = np.ndarray | Sequence[np.ndarray | None] | None
 
 
 def step(model: ExportedModel, x: np.ndarray, prev: PrevGrids,
-         state: dict[str, np.ndarray]) -> StepOutput:
-    """One step on input ``x`` ``(N, H, W)`` whose previous inputs were ``prev``."""
+         state: dict[str, np.ndarray], fill: bool = False) -> StepOutput:
+    """One step on input ``x`` ``(N, H, W)`` whose previous inputs were ``prev``. ``fill``: a
+    fed-back step standing in for a dropped scan, which gets no compensation prior."""
     m = model.metadata
     x = np.ascontiguousarray(x, dtype=np.float32)
-    return model.step(x, batch_motion_features(m.features, prev, x, m.farneback), state)
+    prior = None
+    if m.compensation_prior == "constant_velocity" and not fill and prev is not None:
+        prevs = list(prev)
+        if any(p is not None for p in prevs):
+            # Constant velocity's one-frame change of this input by its own last flow (0 for a
+            # stream without a previous input: the first step of its sequence).
+            prior = np.stack([np.zeros_like(xi) if p is None
+                              else ConstantVelocity(xi, p, m.farneback).delta(0)
+                              for xi, p in zip(x, prevs)])
+    return model.step(x, batch_motion_features(m.features, prev, x, m.farneback), state, prior)
 
 
 def observe(model: ExportedModel, grids: np.ndarray, state: dict[str, np.ndarray],
@@ -65,21 +78,25 @@ def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
     """The prediction phase after the last observed step: ``tau_p - 1`` steps whose inputs
     :func:`~ogm_infer.timing.step_input` chooses, starting from ``last`` (its prob is the first
     forecast frame). ``last_input`` was that step's input and ``before`` the input of the step
-    before it (as :func:`step`'s ``prev``; read only by a model with advected fed-back
-    features). ``last.state`` is not modified."""
+    before it (as :func:`step`'s ``prev``; read by a model with advected fed-back features or
+    a constant-velocity compensation prior). ``last.state`` is not modified."""
     m = model.metadata
     probs, comps = [last.prob], [last.compensation]
     out, prev = last, last_input
-    cvs = (batch_constant_velocity(np.asarray(last_input, dtype=np.float32), before, m.farneback)
-           if m.fed_back_features == "advected" else None)
+    moved = None
+    if m.fed_back_features == "advected" or m.compensation_prior == "constant_velocity":
+        moved = batch_constant_velocity(np.asarray(last_input, dtype=np.float32), before,
+                                        m.farneback)
+    cvs = moved if m.fed_back_features == "advected" else None
+    priors = moved if m.compensation_prior == "constant_velocity" else None
     for k in range(m.tau_i + 1, m.tau_i + m.tau_p):
-        source = step_input(k, m.tau_i, m.feedback)
-        x = np.ascontiguousarray(out.prob if source is StepInput.FED_BACK
-                                 else np.zeros_like(out.prob), dtype=np.float32)
-        if cvs is not None and source is StepInput.FED_BACK:
-            out = model.step(x, batch_change(cvs, k - m.tau_i), out.state)
-        else:
-            out = step(model, x, prev, out.state)
+        fed_back = step_input(k, m.tau_i, m.feedback) is StepInput.FED_BACK
+        x = np.ascontiguousarray(out.prob if fed_back else np.zeros_like(out.prob), dtype=np.float32)
+        n = k - m.tau_i
+        feats = (batch_change(cvs, n) if cvs is not None and fed_back
+                 else batch_motion_features(m.features, prev, x, m.farneback))
+        prior = batch_delta(priors, n) if priors is not None and fed_back else None
+        out = model.step(x, feats, out.state, prior)
         prev = x
         probs.append(out.prob)
         comps.append(out.compensation)

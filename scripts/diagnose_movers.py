@@ -23,7 +23,12 @@ through the trained classifier:
 * ``oracle first step only``: the oracle on the first prediction step (whose input is the last
   observed grid), the learned field after it; whether the chain carries a mover on once it has
   been placed once;
-* ``zero``: no compensation; what the classifier's own state carries.
+* ``zero``: no compensation; what the classifier's own state carries;
+* ``constant velocity's change``: constant velocity's signed change from the step's input frame
+  to its target frame (:class:`ogm_infer.advection.ConstantVelocity`, from the last two observed
+  grids only, so a predictor could use it); ``learned + constant velocity's change``: both added,
+  clipped to [-1, 1]; ``constant velocity's grid``: ``clip(cv - input, -1, 1)``, the field that
+  hands the classifier constant velocity's grid of the target frame.
 
 If the oracle places the mover and the learned field does not, the learner is what fails; if the
 oracle does not either, the classifier does not follow its input there.
@@ -38,9 +43,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from ogm_infer.advection import batch_constant_velocity
 from ogm_infer.features import FarnebackParams, batch_motion_features
 from ogm_models.checkpoint import load_checkpoint
 from ogm_models.diagnose import farneback_params, load_segments
@@ -137,6 +144,14 @@ def diagnose_movers(checkpoint: str, data: str, segments: int,
     def oracle(j: int, x: Tensor, learned: Tensor) -> Tensor:
         return (grids[:, j + 1:j + 2] - x).clamp(-1.0, 1.0)
 
+    cvs = batch_constant_velocity(grids[:, t0].numpy(), grids[:, t0 - 1].numpy() if t0 else None,
+                                  farneback)
+    cv_grid = [torch.from_numpy(np.stack([cv.grid(n) for cv in cvs]))[:, None]
+               for n in range(grids.shape[1] - t0)]
+
+    def cv_change(j: int) -> Tensor:
+        return cv_grid[j - t0 + 1] - cv_grid[j - t0]
+
     predicting = lambda j: j >= t0  # noqa: E731 - steps whose target is a prediction frame
     variants: dict[str, Edit | None] = {
         "learned": None,
@@ -145,6 +160,11 @@ def diagnose_movers(checkpoint: str, data: str, segments: int,
                                                  if predicting(j) else c),
         "oracle first step only": lambda j, x, c: oracle(j, x, c) if j == t0 else c,
         "zero": lambda j, x, c: torch.zeros_like(c) if predicting(j) else c,
+        "constant velocity's change": lambda j, x, c: cv_change(j) if predicting(j) else c,
+        "learned + constant velocity's change": lambda j, x, c: ((c + cv_change(j)).clamp(-1.0, 1.0)
+                                                                 if predicting(j) else c),
+        "constant velocity's grid": lambda j, x, c: ((cv_grid[j - t0 + 1] - x).clamp(-1.0, 1.0)
+                                                     if predicting(j) else c),
     }
     swap = _FieldSwap(net, ck.config.features, farneback, t0 + 1 if threshold_feedback else None)
     report: dict[str, Any] = {"checkpoint": str(checkpoint), "model": ck.config.name,
@@ -173,17 +193,17 @@ def diagnose_movers(checkpoint: str, data: str, segments: int,
 def _print(rep: dict[str, Any]) -> None:
     print(f"{rep['label']}: {rep['model']} on {rep['segments']} segments of {rep['data']}, "
           f"prediction frames" + (", fed-back inputs thresholded" if rep["threshold_feedback"] else ""))
-    print(f"{'field':22s} {'region':16s} {'cells':>7s} {'input':>7s} {'comp':>7s} {'prob':>7s} "
+    print(f"{'field':36s} {'region':16s} {'cells':>7s} {'input':>7s} {'comp':>7s} {'prob':>7s} "
           f"{'occ@0.5':>8s}")
     for name, r in rep["variants"].items():
         for region in ("entered", "left", "static occupied"):
             m = r[region]
-            print(f"{name:22s} {region:16s} {m['cells']:7d} {m['input']:7.3f} {m['compensation']:+7.3f} "
+            print(f"{name:36s} {region:16s} {m['cells']:7d} {m['input']:7.3f} {m['compensation']:+7.3f} "
                   f"{m['prob']:7.3f} {100 * m['occupied']:7.1f}%")
         for region in ("entered", "left"):
-            print(f"{'':22s} {region + ' comp per step':24s}"
+            print(f"{'':36s} {region + ' comp per step':24s}"
                   + " ".join(f"{c:+.2f}" for c in r[region]["compensation per step"]))
-        print(f"{name:22s} dynamic %TP {r['dynamic %TP']:.1f} %TN {r['dynamic %TN']:.1f} "
+        print(f"{name:36s} dynamic %TP {r['dynamic %TP']:.1f} %TN {r['dynamic %TN']:.1f} "
               f"balanced {r['dynamic balanced']:.1f}")
 
 

@@ -53,30 +53,30 @@ def write_checkpoint(path: Path, kind: str, features: str, spec: GridSpec = SPEC
 
 
 @functools.lru_cache(maxsize=None)
-def _export(base: str, kind: str, features: str, formulation: str, fed_back_features: str) -> Path:
+def _export(base: str, kind: str, features: str, formulation: str,
+            options: tuple[tuple[str, str], ...]) -> Path:
     from ogm_export.export import export_checkpoint
 
     root = Path(base) / "tiny_exports"
     root.mkdir(parents=True, exist_ok=True)
-    name = f"{kind}_{features}" + ("" if fed_back_features == "input" else f"_{fed_back_features}")
+    name = "_".join([kind, features, *(v for _, v in options)])
     if formulation != "segment":
         # The graphs of a step do not depend on how the state was carried in training: one ONNX
         # export (the slow part) serves both formulations' tests.
         from ogm_export.export import relabel_formulation
-        return relabel_formulation(_export(base, kind, features, "segment", fed_back_features),
+        return relabel_formulation(_export(base, kind, features, "segment", options),
                                    root / f"{name}_{formulation}", TINY_ROLLING)
-    ckpt = write_checkpoint(root / f"{name}.pt", kind, features,
-                            fed_back_features=fed_back_features)
+    ckpt = write_checkpoint(root / f"{name}.pt", kind, features, **dict(options))
     return export_checkpoint(ckpt, root / name)
 
 
 def tiny_export(tmp_path_factory, kind: str = "diff2", features: str = "diff",
-                formulation: str = "segment", fed_back_features: str = "input") -> Path:
+                formulation: str = "segment", **options: str) -> Path:
     """The export directory of a tiny ``kind``/``features`` model on :data:`SPEC`, trained (so
-    its metadata says) in ``formulation`` (rolling: :data:`TINY_ROLLING`), with
-    ``fed_back_features`` (``ogm_infer.advection``) on its prediction-phase steps."""
+    its metadata says) in ``formulation`` (rolling: :data:`TINY_ROLLING`), with the string
+    ``ModelConfig`` options ``options`` (e.g. ``fed_back_features="advected"``)."""
     return _export(str(tmp_path_factory.getbasetemp()), kind, features, formulation,
-                   fed_back_features)
+                   tuple(sorted(options.items())))
 
 
 def with_metadata(src: Path, dst: Path, md) -> Path:

@@ -135,10 +135,10 @@ def test_a_time_gap_restarts_the_stream_and_says_so(export_dir, sample):
     assert not r.reset and r.frames_seen == 2
 
 
-@pytest.mark.parametrize("fed_back_features", ["input", "advected"])
-def test_incremental_matches_exact_without_motion_and_reanchors(tmp_path_factory, sample,
-                                                                 fed_back_features):
-    export_dir = tiny_export(tmp_path_factory, "diff2", "diff", fed_back_features=fed_back_features)
+@pytest.mark.parametrize("options", [{}, {"fed_back_features": "advected"},
+                                     {"compensation_prior": "constant_velocity"}])
+def test_incremental_matches_exact_without_motion_and_reanchors(tmp_path_factory, sample, options):
+    export_dir = tiny_export(tmp_path_factory, "diff2", "diff", **options)
     frames, _, ts, _ = sample
     still = Pose2D(3.0, -2.0, 0.4)
     ex = StreamingPredictor.from_export_dir(export_dir)

@@ -227,3 +227,27 @@ def test_an_export_before_format_1_4_reads_the_papers_fed_back_features(tmp_path
         dataclasses.replace(md, fed_back_features="oracle")
     with pytest.raises(ExportFormatError, match="two-channel"):
         dataclasses.replace(md, features="farneback", fed_back_features="advected")
+
+
+def test_a_compensation_prior_exports_and_matches_the_torch_rollout(tmp_path, tmp_path_factory,
+                                                                    sample_grids):
+    from tiny_export import with_metadata
+
+    from ogm_export.export import export_checkpoint
+    from ogm_infer.step_loop import rollout_exact
+
+    ckpt = write_checkpoint(tmp_path / "cv.pt", "diff2", "diff", compensation_prior="constant_velocity")
+    d = export_checkpoint(ckpt, tmp_path / "cv")
+    md = ModelMetadata.from_dict(json.loads((d / MANIFEST).read_text())["metadata"])
+    assert md.compensation_prior == "constant_velocity" and "compensation_prior" in md.requires
+    report = parity(d, sample_grids)
+    assert report.steps == 19 and report.ok(ATOL), report.scaled()
+    paper = with_metadata(d, tmp_path / "paper", dataclasses.replace(md, compensation_prior="none"))
+    x = sample_grids[:, :md.tau_i]
+    with_prior = rollout_exact(ExportedModel.load(d), x)[0]
+    plain = rollout_exact(ExportedModel.load(paper), x)[0]
+    assert float(np.abs(with_prior.probs - plain.probs).max()) > 1e-3
+    assert float(np.abs(with_prior.compensation - plain.compensation).max()) > 0.1
+    with pytest.raises(ExportFormatError, match="Diff"):
+        dataclasses.replace(ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none")).metadata,
+                            compensation_prior="constant_velocity")

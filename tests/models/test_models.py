@@ -324,3 +324,39 @@ def test_a_probe_feedback_model_is_refused_by_the_stream_trainer_and_the_exporte
     model = build_model(tiny("diff2", "diff", fed_back_input="compensated"))
     with pytest.raises(RolloutError, match="fed_back_input"):
         streaming_rollout(model, [object()], 4, lambda j: False)
+
+
+def test_a_constant_velocity_prior_is_added_to_the_learned_field_on_every_step_after_the_first():
+    from ogm_infer.advection import ConstantVelocity
+    from ogm_models.losses import LossConfig
+    from ogm_models.train import segment_loss
+
+    torch.manual_seed(0)
+    plain = build_model(tiny("diff2", "diff")).eval()
+    model = build_model(tiny("diff2", "diff", compensation_prior="constant_velocity")).eval()
+    model.load_state_dict(plain.state_dict())
+    learned: list[torch.Tensor] = []
+    model.diff_learner.register_forward_hook(lambda m, a, out: learned.append(out[0][:, 0].clone()))
+    grids = moving_box(t=8)
+    with torch.no_grad():
+        out = rollout(model, grids)
+    tau_i, steps = model.config.tau_i, grids.shape[1] - 1
+    for j in range(steps):
+        for i in range(len(grids)):
+            if j == 0:
+                want = np.zeros(grids.shape[-2:], np.float32)
+            elif j < tau_i:   # observed: the step's input moved one frame by its own last flow
+                want = ConstantVelocity(grids[i, j].numpy(), grids[i, j - 1].numpy()).delta(0)
+            else:             # fed back: from the last observed pair
+                want = ConstantVelocity(grids[i, tau_i - 1].numpy(),
+                                        grids[i, tau_i - 2].numpy()).delta(j + 1 - tau_i)
+            np.testing.assert_allclose(out.prior[i, j].numpy(), want, atol=1e-6)
+            np.testing.assert_allclose(out.compensation[i, j].numpy(),
+                                       np.clip(learned[j][i].numpy() + want, -1, 1), atol=1e-6)
+    assert float(out.prior[:, 1:].abs().sum()) > 0
+    # The L2 term is the learner's share: the prior alone costs nothing.
+    terms = segment_loss(out, grids, torch.ones_like(grids), LossConfig(l2_weight=1.0), tau_i)
+    share = (out.compensation - out.prior).square().mean()
+    torch.testing.assert_close(terms.l2, share)
+    with pytest.raises(ConfigError, match="compensation_prior"):
+        tiny("ed", "diff", compensation_prior="constant_velocity")

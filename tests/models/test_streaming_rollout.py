@@ -55,11 +55,19 @@ def test_the_whole_cell_shift_is_the_same_copy_on_both_sides():
                                       shift_cells(a, rows, cols))
 
 
-@pytest.mark.parametrize("which", ["export_dir", "advected_export_dir"])
+@pytest.fixture(scope="module")
+def prior_export_dir(tmp_path_factory):
+    """A rolling model with constant velocity's change added to its compensation."""
+    return tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling",
+                       compensation_prior="constant_velocity")
+
+
+@pytest.mark.parametrize("which", ["export_dir", "advected_export_dir", "prior_export_dir"])
 def test_torch_streaming_rollout_gives_the_runtime_forecasts(which, request, drive, stream,
                                                              one_torch_thread):
-    """Both prediction-phase feature rules: the paper's and constant velocity's change (whose
-    flow comes from the track's last two inputs, shifted with it and past dropped scans)."""
+    """The paper's model, one with constant velocity's change as prediction-phase features and
+    one with it as a compensation prior (whose flows come from the track's last two inputs,
+    shifted with it, past dropped scans)."""
     export_dir = request.getfixturevalue(which)
     drops = {j for j in (11, 13, 14, 15) if droppable(stream.plan, j)}
     assert drops == {11, 13, 14, 15}, "the straight stretch leaves room for dropped scans"
