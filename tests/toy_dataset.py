@@ -46,9 +46,9 @@ def write_toy_dataset(root: Path, with_objects: bool) -> Path:
     return root
 
 
-def toy_checkpoint(path: Path, kind: str, features: str, metadata: dict) -> Path:
+def toy_checkpoint(path: Path, kind: str, features: str, metadata: dict, **options) -> Path:
     cfg = ModelConfig(kind=kind, features=features, grid_rows=N, grid_cols=N, encoder_channels=(4, 4),
-                      core_channels=4, core_layers=2, classifier_channels=4)
+                      core_channels=4, core_layers=2, classifier_channels=4, **options)
     return save_checkpoint(path, build_model(cfg), metadata=metadata)
 
 

@@ -187,3 +187,18 @@ def test_ogm_eval_scores_a_coarse_model_upsampled_on_the_fine_targets(tmp_path, 
         assert {"factor": "whole factor", "drives": "different drives", "segments": "lacks 1"}[what] in err
     assert main(["--data", str(fine), "--coarse", str(ck), "--out", str(out)]) == 2
     assert "CKPT=DATA" in capsys.readouterr().err
+
+
+def test_ogm_eval_reports_the_learners_share_of_a_prior_models_compensation(tmp_path):
+    data = write_toy_dataset(tmp_path / "data", with_objects=True)
+    ck = toy_checkpoint(tmp_path / "cv" / "best.pt", "diff2", "diff", toy_metadata(),
+                        compensation_prior="constant_velocity")
+    out = tmp_path / "eval"
+    assert main(["--data", str(data), "--checkpoint", str(ck), "--out", str(out), "--figures", "0",
+                 "--bootstrap", "50", "--threads", "1", "--no-progress"]) == 0
+    [row] = json.loads((out / "report.json").read_text())["predictors"]
+    whole, learned = row["compensation"], row["learned_compensation"]
+    assert learned["changed_cells"] == whole["changed_cells"] > 0
+    # The toy boxes move: constant velocity's change lands on the changed cells.
+    assert whole["changed_mean"]["value"] > learned["changed_mean"]["value"]
+    assert "learned share (without the prior)" in (out / "table.md").read_text()
