@@ -64,11 +64,15 @@ def resolve_export_dir(model: str | Path | None = None) -> Path:
 
 @dataclass
 class StepOutput:
-    """One model step for a batch: ``prob`` and ``compensation`` are ``(N, H, W)``."""
+    """One model step for a batch: ``prob`` and ``compensation`` are ``(N, H, W)``. ``motion``:
+    the constant-velocity extrapolation of each input (``ogm_infer.advection.ConstantVelocity``)
+    when the step computed one for its compensation prior, so that the prediction phase after
+    it reuses the flow instead of computing it again."""
 
     prob: np.ndarray
     compensation: np.ndarray | None
     state: dict[str, np.ndarray] = field(default_factory=dict)
+    motion: tuple[Any, ...] | None = None
 
 
 class ExportedModel:

@@ -836,7 +836,8 @@ def _take_state(state: dict[str, np.ndarray], j: int) -> dict[str, np.ndarray]:
 
 def _take(out: StepOutput, idx: list[int]) -> StepOutput:
     return StepOutput(out.prob[idx], None if out.compensation is None else out.compensation[idx],
-                      {k: v[idx] for k, v in out.state.items()})
+                      {k: v[idx] for k, v in out.state.items()},
+                      None if out.motion is None else tuple(out.motion[i] for i in idx))
 
 
 def _forecast(plan: _Plan, pred: PredictionPhase, i: int) -> Forecast:

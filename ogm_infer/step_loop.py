@@ -15,11 +15,11 @@ step and of the ``tau_p - 1`` prediction steps after it.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .advection import ConstantVelocity, batch_change, batch_constant_velocity, batch_delta
+from .advection import batch_change, batch_constant_velocity, batch_delta
 from .exported_model import ExportedModel, StepOutput
 from .features import batch_motion_features
 from .timing import StepInput, step_input
@@ -33,16 +33,14 @@ def step(model: ExportedModel, x: np.ndarray, prev: PrevGrids,
     fed-back step standing in for a dropped scan, which gets no compensation prior."""
     m = model.metadata
     x = np.ascontiguousarray(x, dtype=np.float32)
-    prior = None
-    if m.compensation_prior == "constant_velocity" and not fill and prev is not None:
-        prevs = list(prev)
-        if any(p is not None for p in prevs):
-            # Constant velocity's one-frame change of this input by its own last flow (0 for a
-            # stream without a previous input: the first step of its sequence).
-            prior = np.stack([np.zeros_like(xi) if p is None
-                              else ConstantVelocity(xi, p, m.farneback).delta(0)
-                              for xi, p in zip(x, prevs)])
-    return model.step(x, batch_motion_features(m.features, prev, x, m.farneback), state, prior)
+    if m.compensation_prior != "constant_velocity" or fill or prev is None:
+        return model.step(x, batch_motion_features(m.features, prev, x, m.farneback), state)
+    # Constant velocity's one-frame change of each input by its own last flow (none for a
+    # stream without a previous input: the first step of its sequence).
+    motion = tuple(batch_constant_velocity(x, prev, m.farneback))
+    out = model.step(x, batch_motion_features(m.features, prev, x, m.farneback), state,
+                     batch_delta(motion, 0))
+    return replace(out, motion=motion)
 
 
 def observe(model: ExportedModel, grids: np.ndarray, state: dict[str, np.ndarray],
@@ -83,8 +81,9 @@ def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
     m = model.metadata
     probs, comps = [last.prob], [last.compensation]
     out, prev = last, last_input
-    moved = None
-    if m.fed_back_features == "advected" or m.compensation_prior == "constant_velocity":
+    moved = last.motion   # the last observed step's extrapolation, when it made one
+    if moved is None and (m.fed_back_features == "advected"
+                          or m.compensation_prior == "constant_velocity"):
         moved = batch_constant_velocity(np.asarray(last_input, dtype=np.float32), before,
                                         m.farneback)
     cvs = moved if m.fed_back_features == "advected" else None
