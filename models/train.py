@@ -692,7 +692,7 @@ def _parser() -> argparse.ArgumentParser:
                         "advected: constant velocity's change, ogm_infer.advection)")
     m.add_argument("--compensation-prior", choices=COMPENSATION_PRIORS,
                    help="a Diff model's compensation plus constant velocity's change before the "
-                        "classifier (default none, the paper; a segment-only probe)")
+                        "classifier (default none, the paper; ogm_infer.advection)")
     lo = p.add_argument_group("loss")
     lo.add_argument("--l2-weight", type=float)
     lo.add_argument("--msssim-weight", type=float)
