@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ogm_infer.advection import COMPENSATION_PRIORS, FED_BACK_FEATURES
+from ogm_infer.advection import rule_conflict
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
 from ogm_infer.export_format import MODEL_KINDS
@@ -97,18 +97,10 @@ class ModelConfig(DictConfig):
         if self.fed_back_input not in FED_BACK_INPUTS:
             raise ConfigError(f"fed_back_input {self.fed_back_input!r} unknown; expected one of "
                               f"{FED_BACK_INPUTS}")
-        if self.fed_back_features not in FED_BACK_FEATURES:
-            raise ConfigError(f"fed_back_features {self.fed_back_features!r} unknown; expected "
-                              f"one of {FED_BACK_FEATURES}")
-        if self.fed_back_features == "advected" and (self.features != "diff" or not self.is_diff):
-            raise ConfigError("fed_back_features 'advected' is a Diff Ext2 (two-channel "
-                              "difference) model's option")
-        if self.compensation_prior not in COMPENSATION_PRIORS:
-            raise ConfigError(f"compensation_prior {self.compensation_prior!r} unknown; expected "
-                              f"one of {COMPENSATION_PRIORS}")
-        if self.compensation_prior != "none" and not self.is_diff:
-            raise ConfigError(f"compensation_prior is a Diff model's option; kind {self.kind!r} "
-                              f"has no compensation")
+        conflict = rule_conflict(self.is_diff, self.features, self.fed_back_features,
+                                 self.compensation_prior)
+        if conflict:
+            raise ConfigError(conflict)
         if self.fed_back_input != "probability" and not self.is_diff:
             raise ConfigError(f"fed_back_input {self.fed_back_input!r} is a Diff model's probe; "
                               f"kind {self.kind!r} has none")

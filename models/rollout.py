@@ -120,13 +120,15 @@ class _ConstantVelocity:
     def delta(self, n: int) -> Tensor:
         return self._tensor(batch_delta(self._batch(), n))
 
-
-def _observed_delta(x: Tensor, before: Tensor, farneback: FarnebackParams) -> Tensor:
-    """Constant velocity's signed one-frame change of each observed input ``x`` ``(N, H, W)``
-    by the flow from the input before it (``ModelConfig.compensation_prior``); no gradient."""
-    as_np = (lambda t: t.detach().float().cpu().numpy())
-    cvs = batch_constant_velocity(as_np(x), as_np(before), farneback)
-    return torch.from_numpy(batch_delta(cvs, 0)).to(x.device, x.dtype)
+    def observed_delta(self, j: int, x: Tensor, before: Tensor) -> Tensor:
+        """Constant velocity's signed one-frame change of observed step ``j``'s input ``x`` by
+        the flow from the input ``before`` it (``ModelConfig.compensation_prior``). The last
+        observed step's pair is the fed-back steps' one: kept, so its flow is computed once."""
+        as_np = (lambda t: t.detach().float().cpu().numpy())
+        cvs = batch_constant_velocity(as_np(x), as_np(before), self._farneback)
+        if j == self._tau_i - 1:
+            self._cvs = cvs
+        return self._tensor(batch_delta(cvs, 0))
 
 
 def _fed_back_input(rule: str, logits: list[Tensor], comps: list[Tensor], inputs: list[Tensor],
@@ -206,7 +208,7 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
         prior = None
         if cfg.compensation_prior == "constant_velocity" and j > 0 and source is not StepInput.BLANK:
             prior = (constant_velocity.delta(j + 1 - tau_i) if source is StepInput.FED_BACK
-                     else _observed_delta(x, inputs[-1], farneback))[:, None]
+                     else constant_velocity.observed_delta(j, x, inputs[-1]))[:, None]
         out = model.step(x[:, None], feats, state, prior=prior)
         if cfg.compensation_prior != "none":
             priors.append(torch.zeros_like(x) if prior is None else prior[:, 0])

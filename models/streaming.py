@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ogm_infer.advection import ConstantVelocity, batch_change, batch_constant_velocity, batch_delta
+from ogm_infer.advection import batch_change, batch_constant_velocity, batch_delta
 from ogm_infer.features import FarnebackParams, batch_motion_features
 from ogm_infer.rolling import Cell, StreamPlan, cell_shift, state_shift
 from ogm_infer.timing import StepInput, step_input
@@ -175,12 +175,10 @@ class _Runner:
         velocity's one-frame change of each input by the flow from the track's previous input."""
         if self.cfg.compensation_prior == "none" or all(t.prev is None for t in tracks):
             return None
-        xs = x.detach().float().cpu().numpy()
-        prior = np.stack([np.zeros_like(xi) if t.prev is None else
-                          ConstantVelocity(xi, t.prev[0].detach().float().cpu().numpy(),
-                                           self.farneback).delta(0)
-                          for xi, t in zip(xs, tracks)])
-        return torch.from_numpy(prior).to(x.device, x.dtype)
+        befores = [None if t.prev is None else t.prev[0].detach().float().cpu().numpy()
+                   for t in tracks]
+        moved = batch_constant_velocity(x.detach().float().cpu().numpy(), befores, self.farneback)
+        return torch.from_numpy(batch_delta(moved, 0)).to(x.device, x.dtype)
 
     def step(self, tracks: list[_Track], xs: list[Tensor], feats: Tensor | None = None,
              prior: Tensor | None = None) -> list[_Track]:

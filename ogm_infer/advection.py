@@ -24,6 +24,23 @@ FED_BACK_FEATURES = ("input", "advected")
 COMPENSATION_PRIORS = ("none", "constant_velocity")
 
 
+def rule_conflict(is_diff: bool, features: str, fed_back_features: str,
+                  compensation_prior: str) -> str | None:
+    """Why a model of this kind and motion features cannot take these constant-velocity rules,
+    or None: the one statement of it for the training config and the export format, which
+    raise their own error types."""
+    if fed_back_features not in FED_BACK_FEATURES:
+        return f"fed_back_features {fed_back_features!r} is not one of {FED_BACK_FEATURES}"
+    if compensation_prior not in COMPENSATION_PRIORS:
+        return f"compensation_prior {compensation_prior!r} is not one of {COMPENSATION_PRIORS}"
+    if fed_back_features == "advected" and not (is_diff and features == "diff"):
+        return ("fed_back_features 'advected' needs a Diff model with the two-channel "
+                "difference features")
+    if compensation_prior != "none" and not is_diff:
+        return "compensation_prior needs a Diff model: there is no compensation to add it to"
+    return None
+
+
 def advect(grid: np.ndarray, flow: np.ndarray, steps: float) -> np.ndarray:
     """Move every cell of ``grid`` forward by ``steps`` frames of its own per-frame velocity
     ``flow`` ((2, H, W), cells, channel 0 along columns), splatting its value bilinearly onto the

@@ -81,7 +81,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from .advection import COMPENSATION_PRIORS, FED_BACK_FEATURES
+from .advection import rule_conflict
 from .calibration import Calibration
 from .config_dict import DictConfig, from_dict
 from .errors import ConfigError, FormatError
@@ -197,17 +197,10 @@ class ModelMetadata(DictConfig):
                                     f"a newer ogm-infer may read it")
         if self.feedback not in FEEDBACKS:
             raise ExportFormatError(f"feedback {self.feedback!r} is not one of {FEEDBACKS}")
-        if self.fed_back_features not in FED_BACK_FEATURES:
-            raise ExportFormatError(f"fed_back_features {self.fed_back_features!r} is not one of "
-                                    f"{FED_BACK_FEATURES}; a newer ogm-infer may read it")
-        if self.fed_back_features == "advected" and not (self.is_diff and self.features == "diff"):
-            raise ExportFormatError("fed_back_features 'advected' needs a Diff model with the "
-                                    "two-channel difference features")
-        if self.compensation_prior not in COMPENSATION_PRIORS:
-            raise ExportFormatError(f"compensation_prior {self.compensation_prior!r} is not one of "
-                                    f"{COMPENSATION_PRIORS}; a newer ogm-infer may read it")
-        if self.compensation_prior != "none" and not self.is_diff:
-            raise ExportFormatError("a compensation prior needs a Diff model")
+        conflict = rule_conflict(self.is_diff, self.features, self.fed_back_features,
+                                 self.compensation_prior)
+        if conflict:
+            raise ExportFormatError(conflict)
         if self.tau_i < 1 or self.tau_p < 1 or not self.dt > 0:
             raise ExportFormatError(f"bad timing tau_i={self.tau_i} tau_p={self.tau_p} dt={self.dt}")
         if self.calibration is not None and self.calibration.steps != self.tau_p:
