@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ogm_infer.advection import batch_change, batch_constant_velocity, batch_delta
+from ogm_infer.advection import ConstantVelocity, batch_change, batch_constant_velocity, batch_delta
 from ogm_infer.features import FarnebackParams, batch_motion_features
 from ogm_infer.rolling import Cell, StreamPlan, cell_shift, state_shift
 from ogm_infer.timing import StepInput, step_input
@@ -147,6 +147,9 @@ class _Track:
     observed: int
     before: Tensor | None = None  # (1, H, W) the input of the step before the last
     prior: Tensor | None = None   # (1, H, W) the compensation prior of the last step
+    # Constant velocity of (prev, before) when the last step computed it (an observed step with
+    # the prior): a branch from this track reuses its flow, as the runtime's StepOutput.motion.
+    cv: ConstantVelocity | None = None
 
 
 class _Runner:
@@ -170,21 +173,23 @@ class _Runner:
                                       self.farneback)
         return torch.from_numpy(feats).to(x.device, x.dtype)
 
-    def _observed_prior(self, tracks: list[_Track], x: Tensor) -> Tensor | None:
+    def _observed_prior(self, tracks: list[_Track], x: Tensor
+                        ) -> tuple[Tensor | None, list[ConstantVelocity] | None]:
         """The compensation prior of an observed step (``ogm_infer.step_loop.step``'s): constant
-        velocity's one-frame change of each input by the flow from the track's previous input."""
+        velocity's one-frame change of each input by the flow from the track's previous input,
+        with the per-track constant velocity it came from."""
         if self.cfg.compensation_prior == "none" or all(t.prev is None for t in tracks):
-            return None
+            return None, None
         befores = [None if t.prev is None else t.prev[0].detach().float().cpu().numpy()
                    for t in tracks]
         moved = batch_constant_velocity(x.detach().float().cpu().numpy(), befores, self.farneback)
-        return torch.from_numpy(batch_delta(moved, 0)).to(x.device, x.dtype)
+        return torch.from_numpy(batch_delta(moved, 0)).to(x.device, x.dtype), moved
 
     def step(self, tracks: list[_Track], xs: list[Tensor], feats: Tensor | None = None,
-             prior: Tensor | None = None) -> list[_Track]:
+             prior: Tensor | None = None, cvs: list[ConstantVelocity] | None = None) -> list[_Track]:
         """One batched step of ``tracks`` on inputs ``xs`` (each ``(1, H, W)``); ``feats``: the
         step's motion features when they are not the inputs' own; ``prior`` ``(N, H, W)``: the
-        compensation prior."""
+        compensation prior, ``cvs`` the constant velocity of each input it came from."""
         x = torch.cat(xs)
         state = {k: tuple(torch.cat([t.state[k][i] for t in tracks]) for i in range(len(v)))
                  for k, v in tracks[0].state.items()}
@@ -197,7 +202,8 @@ class _Runner:
             st = {k: tuple(s[b:b + 1] for s in v) for k, v in out.state.items()}
             comp = None if out.compensation is None else out.compensation[b:b + 1, 0]
             new.append(_Track(t.anchor, t.cell, st, x[b:b + 1], out.logit[b:b + 1, 0], comp,
-                              t.observed, t.prev, None if prior is None else prior[b:b + 1]))
+                              t.observed, t.prev, None if prior is None else prior[b:b + 1],
+                              None if cvs is None else cvs[b]))
         return new
 
     def move(self, t: _Track, cell: Cell) -> _Track:
@@ -229,7 +235,8 @@ class _Runner:
         moved = [self.move(t, self.samples[b].cell(t.anchor, j)) for b, t, j in items]
         xs = [self.samples[b].ogm[self.samples[b].index[(t.anchor, j)]][None]
               for (b, _, j), t in zip(items, moved)]
-        out = self.step(moved, xs, prior=self._observed_prior(moved, torch.cat(xs)))
+        prior, cvs = self._observed_prior(moved, torch.cat(xs))
+        out = self.step(moved, xs, prior=prior, cvs=cvs)
         for (b, _, j), t in zip(items, out):
             t.observed += 1
             self.score(b, t, j + 1)
@@ -252,7 +259,9 @@ class _Runner:
         given = [torch.cat([zero[i:i + 1] if t.prior is None else t.prior for i, t in enumerate(tracks)])]
         cur = tracks
         moved = None
-        if self.cfg.fed_back_features == "advected" or self.cfg.compensation_prior != "none":
+        if all(t.cv is not None for t in tracks):
+            moved = [t.cv for t in tracks]
+        elif self.cfg.fed_back_features == "advected" or self.cfg.compensation_prior != "none":
             # float() first: bf16 (autocast) has no numpy dtype.
             to_np = (lambda g: None if g is None else g[0].detach().float().cpu().numpy())
             moved = batch_constant_velocity(np.stack([to_np(t.prev) for t in tracks]),
@@ -289,7 +298,7 @@ class _Runner:
 def _detach(t: _Track) -> _Track:
     d = (lambda x: None if x is None else x.detach())
     return _Track(t.anchor, t.cell, {k: tuple(s.detach() for s in v) for k, v in t.state.items()},
-                  d(t.prev), d(t.logit), d(t.comp), t.observed, d(t.before), d(t.prior))
+                  d(t.prev), d(t.logit), d(t.comp), t.observed, d(t.before), d(t.prior), t.cv)
 
 
 def streaming_rollout(model: SteppedModel, samples: list[StreamSample], stride_cells: int,

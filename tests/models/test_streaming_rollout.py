@@ -97,6 +97,32 @@ def test_torch_streaming_rollout_gives_the_runtime_forecasts(which, request, dri
     assert worst < 1e-4
 
 
+def test_a_branch_reuses_the_observed_steps_flow(prior_export_dir, stream, monkeypatch,
+                                                 one_torch_thread):
+    """With the compensation prior, the observed step has already computed the Farneback flow
+    of the track's last two inputs; the prediction phase after it takes that flow, so
+    branching after every scan costs no flow beyond the observed steps' own."""
+    import ogm_infer.advection as advection
+
+    model = load_checkpoint(prior_export_dir / CHECKPOINT).model.eval()
+    sample = StreamSample(stream.plan, stream.index, torch.from_numpy(stream.ogm.astype(np.float32)),
+                          torch.from_numpy(stream.visible.astype(np.float32)))
+    flows = []
+    real = advection.farneback_flow
+    monkeypatch.setattr(advection, "farneback_flow", lambda *a, **k: flows.append(1) or real(*a, **k))
+
+    def count(branch_at):
+        flows.clear()
+        with torch.no_grad():
+            out = streaming_rollout(model, [sample], TINY_ROLLING.rolling.stride_cells, branch_at)
+        return len(flows), len(out.branches)
+
+    plain, none = count(lambda j: False)
+    branched, branches = count(lambda j: True)
+    assert none == 0 and branches > 20 and plain > 0
+    assert branched == plain
+
+
 def test_an_age_bound_reanchors_on_both_sides_alike(export_dir, drive, tmp_path, one_torch_thread):
     """With ``max_age`` the schedule also re-anchors every ``max_age`` scans on the straight
     stretch (no heading drift), so no carried state outlives it; the runtime and the torch
