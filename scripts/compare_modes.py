@@ -18,6 +18,11 @@ every simulated-drive interval within +-1 point. Every later ``--model-dir``'s m
 paired with the first model's exact mode (e.g. a streaming-trained model against the
 segment-trained one it was fine-tuned from), on the same scans.
 
+``--baseline`` also scores constant velocity (``ogm_infer.evaluation.baselines``, from the same
+segment's last two observed grids, the model's Farneback settings) on exactly the forecasts
+the modes are scored on, and pairs every mode with it: the model in its own mode against
+constant velocity, like for like, where ``ogm-eval`` compares exact-mode rollouts only.
+
 ``--long-run`` drives one long simulated route (600+ scans) in streaming and exact mode and
 reports the streaming-minus-exact gap over the first and the last 100 forecasts (paired, same
 scans, bootstrap over forecasts), the carried state's RMS over time, and plots both
@@ -48,11 +53,13 @@ from ogm_infer.evaluation.metrics import (
     evaluate_predictions,
     measures,
 )
+from ogm_infer.evaluation.baselines import constant_velocity
 from ogm_infer.evaluation.replay import demo_drive
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]
 MEASURES = ("tp", "tn", "s100", "dyn_bal", "nll")
+CV = "constant velocity"   # the baseline's row, beside the modes' (``--baseline``)
 _F = {n: i for i, n in enumerate(FIELDS)}
 
 
@@ -97,14 +104,15 @@ def _flat_state(s: StreamingPredictor) -> np.ndarray | None:
 
 def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames: int,
               metrics: MetricsConfig, track_state: bool = False,
-              reference: str = "exact") -> dict[str, ModeRun]:
+              reference: str = "exact", baseline: bool = False) -> dict[str, ModeRun]:
     """Push every scan of ``drive`` into each stream (``streams[reference]`` the reference) and
-    score every forecast whose ``tau_p`` future scans are in the drive."""
+    score every forecast whose ``tau_p`` future scans are in the drive; with ``baseline``, also
+    constant velocity's forecast from the same observed grids (``runs[CV]``)."""
     any_stream = next(iter(streams.values()))
     md = any_stream.model.metadata
     tau_i, tau_p = md.tau_i, md.tau_p
     grids = DriveGrids(drive, any_stream.spec, any_stream.model.preprocess)
-    runs = {name: ModeRun() for name in streams}
+    runs = {name: ModeRun() for name in [*streams, *([CV] if baseline else [])]}
     pending: dict[int, dict[str, np.ndarray]] = {}
     n = min(frames, drive.num_frames)
     for j in range(n):
@@ -134,6 +142,9 @@ def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames:
         if i in pending and i - tau_i + 1 >= 0:
             segment = build_segment(grids, i - tau_i + 1, tau_i + tau_p, tau_i - 1)
             fc = pending.pop(i)
+            if baseline:
+                observed = segment["ogm"][:tau_i].astype(np.float32)
+                fc[CV] = constant_velocity(observed, tau_p, md.farneback)[-tau_p:]
             for name, probs in fc.items():
                 c: SegmentCounts = evaluate_predictions(probs, segment, metrics)
                 sel = c.horizon_frames("prediction")
@@ -207,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="or: demo drives of these seeds (simulated here)")
     ap.add_argument("--frames", type=int, default=64, help="scans per drive")
     ap.add_argument("--reanchor", type=int, nargs="+", default=[0, 5])
+    ap.add_argument("--baseline", action="store_true",
+                    help="also score constant velocity on the same forecasts, paired with each mode")
     ap.add_argument("--long-run", type=Path, help="root holding one long simulated drive")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=Path("compare_modes_out"))
@@ -225,18 +238,20 @@ def main(argv: list[str] | None = None) -> int:
         for model_dir in a.model_dir if drives or real is not None else []:
             base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
             md = base.model.metadata
-            names = list(streams_for(base, a.reanchor))
+            names = list(streams_for(base, a.reanchor)) + ([CV] if a.baseline else [])
             print(f"\nmodel {model_dir}: {md.model_kind}/{md.features} {md.grid_spec.rows}x"
                   f"{md.grid_spec.cols}, formulation {md.formulation.kind}; modes {names}")
             per_drive: dict[str, list[ModeRun]] = {n: [] for n in names}
             real_runs = None
             for label, drive in drives:
-                runs = run_drive(drive, streams_for(base, a.reanchor), a.frames, metrics)
+                runs = run_drive(drive, streams_for(base, a.reanchor), a.frames, metrics,
+                                 baseline=a.baseline)
                 for n in names:
                     per_drive[n].append(runs[n])
                 print(f"  {label}: {len(runs['exact'].t0s)} forecasts scored")
             if real is not None:
-                real_runs = run_drive(real, streams_for(base, a.reanchor), real.num_frames, metrics)
+                real_runs = run_drive(real, streams_for(base, a.reanchor), real.num_frames, metrics,
+                                      baseline=a.baseline)
             entry = _summarise(names, per_drive, real_runs, metrics)
             if reference is None:
                 reference = (str(model_dir), per_drive["exact"])
@@ -268,11 +283,14 @@ def _summarise(names, per_drive, real_runs, metrics) -> dict:
             e["sim"] = pooled_row(runs, shape, rel_shape)
             steps = np.concatenate([r.steps for r in runs])
             bg = np.concatenate([r.background for r in runs])
-            e["steps"] = {"mean": float(steps.mean()), "max": int(steps.max()),
-                          "background_mean": float(bg.mean()), "background_max": int(bg.max()),
-                          "reanchors": int((bg > 0).sum())}
+            if n != CV:   # the baseline takes no network steps
+                e["steps"] = {"mean": float(steps.mean()), "max": int(steps.max()),
+                              "background_mean": float(bg.mean()), "background_max": int(bg.max()),
+                              "reanchors": int((bg > 0).sum())}
             if n != "exact":
                 e["paired_vs_exact"] = paired_with(runs, per_drive["exact"], metrics)
+            if CV in per_drive and n != CV:
+                e["paired_vs_baseline"] = paired_with(runs, per_drive[CV], metrics)
         if real_runs is not None:
             e["real"] = pooled_row([real_runs[n]], shape, rel_shape)
         entry["modes"][n] = e
@@ -292,10 +310,11 @@ def _print(entry: dict) -> None:
             bgm = str(st.get("background_max", "")) if st else ""
             print(f"  {n:16s} {data:5s} " + " ".join(f"{v[m]:6.2f}" for m in MEASURES)
                   + f" {v['dp_mean']:9.4f} {v['dp_max']:8.3f} {steps:>15s} {bgm:>6s}")
-        if "paired_vs_exact" in e:
-            p = e["paired_vs_exact"]
-            print(f"  {'':16s} paired {entry['drives']} drives, mode - exact, 95% CI: "
-                  + "; ".join(f"{m} {_fmt(p[m])}" for m in MEASURES))
+        for key, other in (("paired_vs_exact", "exact"), ("paired_vs_baseline", CV)):
+            if key in e:
+                p = e[key]
+                print(f"  {'':16s} paired {entry['drives']} drives, mode - {other}, 95% CI: "
+                      + "; ".join(f"{m} {_fmt(p[m])}" for m in MEASURES))
 
 
 def _long_run(a, metrics: MetricsConfig) -> dict:
