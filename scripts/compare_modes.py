@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             elif reference[1]:
                 entry["paired_vs_reference"] = {"reference": reference[0] + " exact", **{
                     n: paired_with(per_drive[n], reference[1], metrics)
-                    for n in names if per_drive[n]}}
+                    for n in names if per_drive[n] and n != CV}}   # the baseline is every model's
             report["models"][str(model_dir)] = entry
             _print(entry)
             for n, p in entry.get("paired_vs_reference", {}).items():
@@ -281,9 +281,9 @@ def _summarise(names, per_drive, real_runs, metrics) -> dict:
         e: dict = {}
         if runs:
             e["sim"] = pooled_row(runs, shape, rel_shape)
-            steps = np.concatenate([r.steps for r in runs])
-            bg = np.concatenate([r.background for r in runs])
             if n != CV:   # the baseline takes no network steps
+                steps = np.concatenate([r.steps for r in runs])
+                bg = np.concatenate([r.background for r in runs])
                 e["steps"] = {"mean": float(steps.mean()), "max": int(steps.max()),
                               "background_mean": float(bg.mean()), "background_max": int(bg.max()),
                               "reanchors": int((bg > 0).sum())}
