@@ -6,14 +6,14 @@
 # models are calibrated on their validation segments first; ED Base is scored raw.
 #
 #   scripts/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/ogm_data /work/ogm_runs
-#   DEFAULT_RUN=p256_skip2400_dyn03 ED_RUN=p256_edbase2400_rl REALTIME_RUN=rt_skip_dyn03 scripts/evaluate_results.sh
+#   DEFAULT_RUN=X1_adv ED_RUN=p256_edbase2400_rl REALTIME_RUN=Wa_rt_advected scripts/evaluate_results.sh
 set -euo pipefail
 DATA=${1:-/work/ogm_data}
 RUNS=${2:-/work/ogm_runs}
 THREADS=${THREADS:-1}
-DEFAULT_RUN=$RUNS/${DEFAULT_RUN:-p256_skip2400_dyn03}
+DEFAULT_RUN=$RUNS/${DEFAULT_RUN:-X1_adv}
 ED_RUN=$RUNS/${ED_RUN:-p256_edbase2400_rl}
-REALTIME_RUN=$RUNS/${REALTIME_RUN:-rt_skip_dyn03}
+REALTIME_RUN=$RUNS/${REALTIME_RUN:-Wa_rt_advected}
 
 calibrate() {   # RUN VAL_SET
     [[ -f $1/calibrated.pt ]] || ogm-calibrate "$1/best.pt" --data "$DATA/$2" --out "$1/calibrated.pt" \

@@ -103,9 +103,10 @@ def main() -> None:
     ap.add_argument("--img", type=Path, default=Path("docs/img/results"))
     ap.add_argument("--discussion", type=Path, default=Path("docs/results_discussion.md"))
     ap.add_argument("--default-runs", nargs="+",
-                    default=["p256_skip2400", "p256_skip2400_dyn03"])
+                    default=["p256_skip2400", "p256_skip2400_dyn03", "U_stream_cvprior", "X1_adv"])
     ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase2400", "p256_edbase2400_rl"])
-    ap.add_argument("--realtime-runs", nargs="+", default=["sk_d2_diff1_s0", "rt_skip_dyn03"])
+    ap.add_argument("--realtime-runs", nargs="+", default=["sk_d2_diff1_s0", "rt_skip_dyn03",
+                                                           "Urt_stream_cvprior128", "Wa_rt_advected"])
     args = ap.parse_args()
     runs = args.runs
     args.img.mkdir(parents=True, exist_ok=True)
