@@ -24,6 +24,9 @@ from ogm_models.train import read_train_log
 
 SETS = (("test256", "Simulated test drives"), ("kitti256", "Real KITTI sample"))
 OWN_SETS = (("test128", "Simulated test drives"), ("kitti128", "Real KITTI sample"))
+# A model's stages are joined into one line with this, which kept_summary reads back.
+STAGE_SEPARATOR = "; then "
+LOG_NOT_KEPT = "its log was not kept (the model card has its command and figures)"
 
 
 def section(md: str, title: str) -> str | None:
@@ -56,10 +59,10 @@ def kept_summary(previous: str, name: str) -> str:
     """The summary of a stage whose run folder is gone (runs live outside git): the one the
     results file being replaced gave it, since it was written from that run's log; else a line
     that names the stage, so that it is not dropped."""
-    m = re.search(rf"`{re.escape(name)}`: (.+?)(?=; then |\.$)", previous, re.M)
-    if m and "its log was not kept" not in m.group(1):
+    m = re.search(rf"`{re.escape(name)}`: (.+?)(?={re.escape(STAGE_SEPARATOR)}|\.$)", previous, re.M)
+    if m and LOG_NOT_KEPT not in m.group(1):
         return f"`{name}`: {m.group(1)}"
-    return f"`{name}`: its log was not kept (the model card has its command and figures)"
+    return f"`{name}`: {LOG_NOT_KEPT}"
 
 
 def _ci(e: dict) -> str:
@@ -126,7 +129,7 @@ def main() -> None:
             ("`realtime` (Diff.2 Ext2, skip learner, 128 x 128, narrower)", args.realtime_runs)):
         stages = [stage_summary(runs / n) if (runs / n / "train_log.csv").is_file() else
                   kept_summary(previous, Path(n).name) for n in names]
-        out.append(f"- {label}: " + "; then ".join(stages) + ".")
+        out.append(f"- {label}: " + STAGE_SEPARATOR.join(stages) + ".")
     out += ["", "## The shipped models on the paper's grid (256 x 256 cells of 0.2 m)", "",
             "`realtime` runs on the same scans gridded at 128 x 128 of 0.4 m (`test128`, "
             "`kitti128`: the same segments) and each of its cells' probabilities is given to the "
