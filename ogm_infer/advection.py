@@ -51,24 +51,38 @@ def advect(grid: np.ndarray, flow: np.ndarray, steps: float) -> np.ndarray:
     flow where a cell lands, and the Farneback flow of a sparse grid is zero a few cells ahead
     of a moving object, so a remapped object stops (and fades) once it has moved past the flow's
     support, typically after 4 to 6 frames."""
-    if steps < 0:
-        raise ValueError(f"advect needs a non-negative number of steps, got {steps}")
-    H, W = grid.shape
-    rows, cols = np.nonzero(grid > 0)
-    value = grid[rows, cols].astype(np.float64)
-    tu = cols + steps * flow[0, rows, cols].astype(np.float64)
-    tv = rows + steps * flow[1, rows, cols].astype(np.float64)
-    u0, v0 = np.floor(tu), np.floor(tv)
-    a, b = tu - u0, tv - v0
-    u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
-    out = np.zeros(H * W)
-    for du, dv, weight in ((0, 0, (1 - a) * (1 - b)), (1, 0, a * (1 - b)),
-                           (0, 1, (1 - a) * b), (1, 1, a * b)):
-        uu, vv = u0 + du, v0 + dv
-        inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-        out += np.bincount(vv[inside] * W + uu[inside], weights=(value * weight)[inside],
-                           minlength=H * W)
-    return np.clip(out.reshape(H, W), 0.0, 1.0).astype(np.float32)
+    return _Splat(grid, flow).advect(steps)
+
+
+class _Splat:
+    """The occupied cells of one grid and their velocities, gathered once: a constant-velocity
+    rollout advects the same grid by the same flow for every step of the prediction phase."""
+
+    def __init__(self, grid: np.ndarray, flow: np.ndarray) -> None:
+        self.shape = grid.shape
+        rows, cols = np.nonzero(grid > 0)
+        self.rows, self.cols = rows, cols
+        self.value = grid[rows, cols].astype(np.float64)
+        self.du = flow[0, rows, cols].astype(np.float64)
+        self.dv = flow[1, rows, cols].astype(np.float64)
+
+    def advect(self, steps: float) -> np.ndarray:
+        if steps < 0:
+            raise ValueError(f"advect needs a non-negative number of steps, got {steps}")
+        H, W = self.shape
+        tu = self.cols + steps * self.du
+        tv = self.rows + steps * self.dv
+        u0, v0 = np.floor(tu), np.floor(tv)
+        a, b = tu - u0, tv - v0
+        u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
+        out = np.zeros(H * W)
+        for du, dv, weight in ((0, 0, (1 - a) * (1 - b)), (1, 0, a * (1 - b)),
+                               (0, 1, (1 - a) * b), (1, 1, a * b)):
+            uu, vv = u0 + du, v0 + dv
+            inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+            out += np.bincount(vv[inside] * W + uu[inside], weights=(self.value * weight)[inside],
+                               minlength=H * W)
+        return np.clip(out.reshape(H, W), 0.0, 1.0).astype(np.float32)
 
 
 class ConstantVelocity:
@@ -84,10 +98,15 @@ class ConstantVelocity:
         self._flow = None if before is None else farneback_flow(
             np.asarray(before, dtype=np.float32), self._last, farneback)
         self._grids: dict[int, np.ndarray] = {0: self._last}
+        self._splat: _Splat | None = None
 
     def grid(self, n: int) -> np.ndarray:
         if n not in self._grids:
-            self._grids[n] = self._last if self._flow is None else advect(self._last, self._flow, n)
+            if self._flow is None:
+                self._grids[n] = self._last
+            else:
+                self._splat = self._splat or _Splat(self._last, self._flow)
+                self._grids[n] = self._splat.advect(n)
         return self._grids[n]
 
     def delta(self, n: int) -> np.ndarray:
