@@ -8,7 +8,10 @@ Per grid spec (256 x 256 @ 0.2 m, the paper's; 128 x 128 @ 0.4 m, the real-time 
 mode: ``exact`` warps the last tau_i = 10 grids (occupancy and visibility, nearest) and computes
 two-channel difference features for the 19 steps; ``incremental`` warps one grid pair and the
 recurrent state of a paper-width Diff.2 (bilinear, each tensor at its own resolution) and computes
-features for 10 steps. ``streaming`` runs the shipped model of the grid spec (``default`` at 256,
+features for 10 steps. Both shipped models also add constant velocity's change to their
+compensation and show it to their learner on fed-back steps (``ogm_infer.advection``): a
+Farneback flow per observed step and an advection per prediction step; the ``prior`` rows time
+that on the same grids, and the totals are given without and with it. ``streaming`` runs the shipped model of the grid spec (``default`` at 256,
 ``realtime`` at 128) through the runtime itself and subtracts the time its backend spends in
 the networks: what is left is everything else a scan costs in that mode (rasterising into the
 rolling frame, the whole-cell shifts, features, the re-anchors' re-rasterised history, the warp
@@ -36,6 +39,7 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ogm_infer.advection import ConstantVelocity  # noqa: E402
 from ogm_infer.allocator import keep_freed_memory  # noqa: E402
 from ogm_infer.calibration import Calibration  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
@@ -183,6 +187,21 @@ def main() -> None:
         print(f"  diff features, 10 steps (incr.)     {_fmt(w, c)}")
         parts["features_incremental"] = (w, c)
 
+        def prior(observed_pairs: int) -> None:
+            """The prior's flows for the last ``observed_pairs`` observed steps, then the last
+            one's advections for the prediction phase (its deltas and advected features)."""
+            for k in range(TAU - observed_pairs, TAU):
+                cv = ConstantVelocity(x[k], x[k - 1])
+                cv.delta(0)
+            for n in range(1, TAU):
+                cv.delta(n), cv.change(n)
+        w, c = _time(prior, [(TAU - 1,)] * (2 * args.repeats))
+        print(f"  prior, 9 flows + 9 advections (exact) {_fmt(w, c)}")
+        parts["prior_exact"] = (w, c)
+        w, c = _time(prior, [(1,)] * (10 * args.repeats))
+        print(f"  prior, 1 flow + 9 advections (incr.) {_fmt(w, c)}")
+        parts["prior_incremental"] = (w, c)
+
         def forecast() -> Forecast:
             return Forecast(probs=calib.apply(probs), raw_probs=probs, calibrated=True,
                             no_evidence=~vis.any(axis=0), t0_pose=poses[TAU - 1], t0_timestamp=0.0,
@@ -203,6 +222,9 @@ def main() -> None:
             cpu = sum(float(np.median(parts[n][1])) for n in names)
             print(f"  total per scan, {mode:11s}         {wall:6.2f} ms wall (sum of medians), "
                   f"{cpu:6.2f} ms CPU")
+            p_wall, p_cpu = (float(np.median(a)) for a in parts[f"prior_{mode}"])
+            print(f"  total per scan, {mode:11s}, prior {wall + p_wall:6.2f} ms wall (sum of medians), "
+                  f"{cpu + p_cpu:6.2f} ms CPU")
         for worker, where in ((False, "re-anchors in slices here"),
                               (True, "re-anchors on the worker, not counted")):
             w, c, comp, model_spec = _streaming_outside(shipped, scans, poses, timestamps,
