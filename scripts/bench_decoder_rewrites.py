@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ogm_infer.backends import Backend, SessionConfig, make_backend
+from ogm_infer.cpu_features import CpuFeatures
 
 # The forms are the same function; float32 reassociation alone moves outputs by ~1e-6.
 EQUAL_ATOL = 1e-4
@@ -132,7 +133,8 @@ def main() -> None:
     ap.add_argument("--backend", default="onnxruntime")
     args = ap.parse_args()
     torch.manual_seed(0)
-    print(f"{args.backend} (onnxruntime {ort.__version__}), {args.threads} thread(s), median of "
+    print(f"{CpuFeatures.detect().describe()}; {args.backend} (onnxruntime {ort.__version__}), "
+          f"{args.threads} thread(s), median of "
           f"{args.rounds} rounds")
     # (in, out, input side) of each model's two upsamplings; realtime then default.
     for cin, cout, side in ((16, 8, 32), (8, 8, 64), (32, 16, 64), (16, 16, 128)):

@@ -42,6 +42,7 @@ import numpy as np  # noqa: E402
 from ogm_infer.advection import ConstantVelocity  # noqa: E402
 from ogm_infer.allocator import keep_freed_memory  # noqa: E402
 from ogm_infer.calibration import Calibration  # noqa: E402
+from ogm_infer.cpu_features import CpuFeatures  # noqa: E402
 from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.exported_model import resolve_export_dir  # noqa: E402
 from ogm_infer.features import motion_features  # noqa: E402
@@ -135,7 +136,8 @@ def main() -> None:
     config = PreprocessConfig(fov_center_deg=center, fov_width_deg=width)
     scans = [drive.scan(i) for i in range(drive.num_frames)]
     poses = drive.poses()
-    print(f"{drive.name}: {len(scans)} scans, {args.repeats} passes, 1 thread, malloc: "
+    print(f"{CpuFeatures.detect().describe()}; {drive.name}: {len(scans)} scans, "
+          f"{args.repeats} passes, 1 thread, malloc: "
           f"{allocator}, load average {os.getloadavg()[0]:.2f}")
     timestamps = np.asarray(drive.timestamps, dtype=np.float64) - float(drive.timestamps[0])
     calib = Calibration(slope=tuple(np.linspace(0.5, 0.9, TAU)),

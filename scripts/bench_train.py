@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ogm_infer.cpu_features import CpuFeatures
+
 
 def steady_samples_per_s(log: Path, batch: int, world: int) -> float:
     """Samples per second over every logged window but the first, from ogm-train's own rows."""
@@ -141,10 +143,12 @@ def main() -> int:
         print(f"| {name} | `{extra}` | {', '.join(f'{x:.3f}' for x in v)} | {med:.3f} | "
               f"{med / ref:.2f} | {cpu:.3f} | {cpu / ref_cpu:.2f} |")
     loads = [x["load_before"] for rs in results.values() for x in rs]
+    cpu_features = CpuFeatures.detect().describe()
     print(f"\nload average (1 min) before the runs: median {np.median(loads):.1f}, "
-          f"range {min(loads):.1f}-{max(loads):.1f}; {os.cpu_count()} CPUs")
+          f"range {min(loads):.1f}-{max(loads):.1f}; {os.cpu_count()} CPUs, {cpu_features}")
     (args.out / "bench.json").write_text(json.dumps({"steps": args.steps, "rounds": args.rounds,
-                                                      "model": args.model, "settings": summary},
+                                                      "model": args.model, "cpu": cpu_features,
+                                                      "settings": summary},
                                                      indent=1) + "\n")
     return 0
 

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from ogm_infer.backends import SessionConfig
+from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.data.segments import read_dataset_manifest, read_segment
 from ogm_infer.step_loop import rollout_exact
@@ -47,6 +48,7 @@ def main() -> None:
             if i:  # the first run warms up
                 times.append((time.perf_counter() - start) / frames * 1e3)
         print(json.dumps({"export": str(export), "threads": args.threads,
+                          "cpu": CpuFeatures.detect().describe(),
                           "ms_per_frame_median": float(np.median(times)),
                           "ms_per_frame_p95": float(np.percentile(times, 95)),
                           "segments": len(times)}))
