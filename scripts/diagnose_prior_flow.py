@@ -1,12 +1,18 @@
-"""Does the constant-velocity prior work with a cheaper flow? ``ogm-eval`` with the flow that
-``ogm_infer.advection`` computes for the prior, the advected features and the constant-velocity
-baseline replaced; the weights and every other input are unchanged. Writes ogm-eval's report;
-not a test.
+"""Does the constant-velocity prior work with a cheaper flow? ``ogm-eval`` (or, with
+``--train``, ``ogm-train``) with the flow that ``ogm_infer.advection`` computes for the prior, the
+advected features and the constant-velocity baseline replaced; everything else is unchanged.
+Writes what the wrapped command writes; not a test.
 
     python scripts/diagnose_prior_flow.py --flow coarse:2 -- --data val256 \
         --checkpoint ogm_infer/shipped_models/default/checkpoint.pt --threads 1 --out OUT
     python scripts/diagnose_prior_flow.py --flow dis:medium -- --data val256 --baselines --out OUT
     python scripts/diagnose_prior_flow.py --flow farneback -- ...   # the flow as shipped
+    python scripts/diagnose_prior_flow.py --flow dis:medium --train -- --data train_streams256 \
+        --val-data val_streams256 --init-from ogm_infer/shipped_models/default/checkpoint.pt ...
+
+A checkpoint trained with ``--train`` records Farneback parameters like any other, but its
+weights expect the flow it was trained with: score it with the same ``--flow``. It is a probe:
+the export format has no setting for another flow, so such a model cannot be exported as it is.
 
 Flows: ``farneback`` (as shipped, the model's ``ogm.farneback`` parameters); ``coarse:N``, the
 same on each grid pair downscaled by N (area averaging), resized back (bilinear) and multiplied
@@ -72,14 +78,19 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--flow", type=parse_flow, required=True,
                     help="farneback (as shipped), coarse:N or dis:PRESET")
-    ap.add_argument("eval_args", nargs=argparse.REMAINDER, help="-- then ogm-eval's arguments")
+    ap.add_argument("--train", action="store_true", help="wrap ogm-train instead of ogm-eval")
+    ap.add_argument("tool_args", nargs=argparse.REMAINDER,
+                    help="-- then the wrapped command's arguments")
     args = ap.parse_args()
     if args.flow is not None:
         # The training-side rollout that ogm-eval runs and the baseline take their flow here.
         advection.farneback_flow = args.flow
-    from ogm_models.evaluate import main as evaluate
-    rest = args.eval_args[1:] if args.eval_args[:1] == ["--"] else args.eval_args
-    return evaluate(rest)
+    if args.train:
+        from ogm_models.train import main as tool
+    else:
+        from ogm_models.evaluate import main as tool
+    rest = args.tool_args[1:] if args.tool_args[:1] == ["--"] else args.tool_args
+    return tool(rest)
 
 
 if __name__ == "__main__":
