@@ -75,6 +75,12 @@ class StepOutput:
     motion: tuple[Any, ...] | None = None
 
 
+def with_prior(compensation: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """The classifier's compensation input: the learner's ``(N, 1, H, W)`` plus a prior
+    ``(N, H, W)``, clipped to the learner's own range [-1, 1]."""
+    return np.clip(compensation + prior[:, None], -1.0, 1.0)
+
+
 class ExportedModel:
     """A loaded export directory behind one backend; runs one time step for a batch.
 
@@ -189,14 +195,10 @@ class ExportedModel:
         for k, s in shapes.items():
             self._check(k, state[k], (n, *s))
         g4 = grid[:, None]
-        new_state: dict[str, np.ndarray] = {}
-        first = m.graphs[0]
         feeds = {"grid": g4}
         if features is not None:
             feeds["features"] = features
-        feeds.update({n_: state[f"{first.name}/{n_}"] for n_ in first.state_names})
-        out = self.backend.run(first.name, feeds)
-        new_state.update({f"{first.name}/{n_}": out[f"new_{n_}"] for n_ in first.state_names})
+        out, new_state = self.run_graph(0, feeds, state)
         if not m.is_diff:
             if prior is not None:
                 raise InvalidModelInput("an ED model has no compensation to add a prior to")
@@ -204,13 +206,17 @@ class ExportedModel:
         comp = out["compensation"]
         if prior is not None:
             self._check("prior", prior, (n, H, W))
-            comp = np.clip(comp + prior[:, None], -1.0, 1.0)
-        cls_g = m.graphs[1]
-        feeds = {"grid": g4, "compensation": comp}
-        feeds.update({n_: state[f"{cls_g.name}/{n_}"] for n_ in cls_g.state_names})
-        out2 = self.backend.run(cls_g.name, feeds)
-        new_state.update({f"{cls_g.name}/{n_}": out2[f"new_{n_}"] for n_ in cls_g.state_names})
-        return StepOutput(out2["prob"][:, 0], comp[:, 0], new_state)
+            comp = with_prior(comp, prior)
+        out2, classifier_state = self.run_graph(1, {"grid": g4, "compensation": comp}, state)
+        return StepOutput(out2["prob"][:, 0], comp[:, 0], {**new_state, **classifier_state})
+
+    def run_graph(self, index: int, feeds: dict[str, np.ndarray], state: dict[str, np.ndarray]
+                  ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Step graph ``index`` on ``feeds`` and its part of ``state``, unchecked (:meth:`step`
+        checks them): its outputs, and its new state keyed as ``state`` is."""
+        g = self.metadata.graphs[index]
+        out = self.backend.run(g.name, {**feeds, **{n: state[f"{g.name}/{n}"] for n in g.state_names}})
+        return out, {f"{g.name}/{n}": out[f"new_{n}"] for n in g.state_names}
 
     def warmup(self) -> None:
         """One step at batch 2 so first-call allocation and kernel selection happen at load."""

@@ -33,7 +33,7 @@ from ogm_infer.advection import batch_constant_velocity, batch_delta
 from ogm_infer.backends import SessionConfig
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.data.segments import read_dataset_manifest, read_segment
-from ogm_infer.exported_model import ExportedModel
+from ogm_infer.exported_model import ExportedModel, with_prior
 from ogm_infer.features import batch_motion_features
 
 
@@ -60,23 +60,16 @@ class _Chains:
 
     def __init__(self, model: ExportedModel) -> None:
         self.model = model
-        self.learner, self.classifier = model.metadata.graphs
 
     def learner_step(self, x, feats, prior, state):
         feeds = {"grid": x[:, None], **({"features": feats} if feats is not None else {})}
-        feeds.update({n: state[f"{self.learner.name}/{n}"] for n in self.learner.state_names})
-        out = self.model.backend.run(self.learner.name, feeds)
+        out, new_state = self.model.run_graph(0, feeds, state)
         comp = out["compensation"]
-        if prior is not None:
-            comp = np.clip(comp + prior[:, None], -1.0, 1.0)
-        return comp, {f"{self.learner.name}/{n}": out[f"new_{n}"] for n in self.learner.state_names}
+        return (comp if prior is None else with_prior(comp, prior)), new_state
 
     def classifier_step(self, x, comp, state):
-        feeds = {"grid": x[:, None], "compensation": comp}
-        feeds.update({n: state[f"{self.classifier.name}/{n}"] for n in self.classifier.state_names})
-        out = self.model.backend.run(self.classifier.name, feeds)
-        return out["prob"], {f"{self.classifier.name}/{n}": out[f"new_{n}"]
-                             for n in self.classifier.state_names}
+        out, new_state = self.model.run_graph(1, {"grid": x[:, None], "compensation": comp}, state)
+        return out["prob"], new_state
 
     def sequential(self, steps) -> np.ndarray:
         state = self.model.zero_state(1)

@@ -11,8 +11,8 @@ recurrent state of a paper-width Diff.2 (bilinear, each tensor at its own resolu
 features for 10 steps. Both shipped models also add constant velocity's change to their
 compensation and show it to their learner on fed-back steps (``ogm_infer.advection``): a
 Farneback flow per observed step and an advection per prediction step; the ``prior`` rows time
-that on the same grids, and the totals are given without and with it. ``streaming`` runs the shipped model of the grid spec (``default`` at 256,
-``realtime`` at 128) through the runtime itself and subtracts the time its backend spends in
+that on the same grids, and the totals are given without and with it. ``streaming`` runs the
+shipped model of the grid spec (``default`` at 256, ``realtime`` at 128) through the runtime itself and subtracts the time its backend spends in
 the networks: what is left is everything else a scan costs in that mode (rasterising into the
 rolling frame, the whole-cell shifts, features, the re-anchors' re-rasterised history, the warp
 of the answer into the ego frame, calibration; not the compensation's warp, which runs when the

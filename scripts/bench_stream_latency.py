@@ -14,8 +14,8 @@ first pass's first ``tau_i`` pushes (start-up) are left out. ``--forecast-every 
 forecast on every N-th scan and only observes the others (``push(..., forecast=False)``: one
 step instead of ``tau_p``), what a planner that needs forecasts at a lower rate than its sensor's
 does; those pushes get a line of their own, and the mean push over all scans (warm-up left
-out) says whether the stream keeps up with the sensor on average. Run it on a quiet machine; load moves p95 more than
-anything measured here.
+out) says whether the stream keeps up with the sensor on average. Run it on a quiet machine;
+load moves p95 more than anything measured here.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def main() -> None:
     stream = StreamingPredictor.from_export_dir(args.model, backend=args.backend, session=session)
     tau_i = stream.model.metadata.tau_i
     period = 1.0 / args.hz if args.hz > 0 else 0.0
-    wall, cpu, observed, every, overruns, pushes = [], [], [], [], 0, 0
+    wall, cpu, observed, warm, overruns, pushes = [], [], [], [], 0, 0
     slot = time.perf_counter()
     for k in range(args.passes):
         stream.reset()
@@ -75,7 +75,7 @@ def main() -> None:
                 slot = time.perf_counter()   # a late sensor slot does not pile up
             pushes += 1
             if not r.warming_up:
-                every.append(dt * 1e3)
+                warm.append(dt * 1e3)   # every push after the warm-up
                 if not want:
                     observed.append(dt * 1e3)
             if r.forecast is not None and (k or i >= tau_i):
@@ -95,7 +95,7 @@ def main() -> None:
         o = np.array(observed)
         print(f"observe-only pushes: {len(o)}, wall p50 / p95 / max {np.median(o):.1f} / "
               f"{np.percentile(o, 95):.1f} / {o.max():.1f} ms; mean push over all scans "
-              f"{np.mean(every):.1f} ms" + (f" against a {1e3 * period:.0f} ms period" if period else ""))
+              f"{np.mean(warm):.1f} ms" + (f" against a {1e3 * period:.0f} ms period" if period else ""))
 
 
 if __name__ == "__main__":
