@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ogm_infer.geometry import GridSpec
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]

@@ -42,7 +42,7 @@ class ModelConfig(DictConfig):
     output (the paper's eq. 8); ``compensated``, the previous step's input plus its compensation,
     clipped to [0, 1], so that the learner's difference chain runs on its own extrapolated grid;
     ``advected``, constant-velocity extrapolation of the last observed grid by the Farneback flow
-    of the last observed pair (``ogm_infer.evaluation.baselines``), so that the networks refine
+    of the last observed pair (``ogm_evaluation.baselines``), so that the networks refine
     a motion instead of having to produce one (docs/TRAINING.md, "Where a mover is lost").
     The ``fed_back_input`` probes run on segments only: the stream trainer and ``ogm-export``
     refuse them, since the runtime's step loop feeds back the probability.

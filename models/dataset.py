@@ -1,6 +1,6 @@
-"""Segments written by ``ogm-prepare`` as PyTorch datasets (format: ``ogm_infer.data.segments`` and
+"""Segments written by ``ogm-prepare`` as PyTorch datasets (format: ``ogm_datasets.segments`` and
 docs/ARCHITECTURE.md), and the whole-drive streams of the rolling formulation
-(``ogm_infer.data.streams``, :class:`StreamDataset`).
+(``ogm_datasets.streams``, :class:`StreamDataset`).
 
 Training uses random crops (the networks are fully convolutional; a crop side must be a
 multiple of 4, the encoder's downsampling, and the same window is cut from every frame of a
@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ogm_infer.data.segments import DatasetError, SegmentRecord, read_dataset_manifest, read_segment
-from ogm_infer.data.streams import KIND as STREAMS_KIND
-from ogm_infer.data.streams import StreamRecord, read_stream
+from ogm_datasets.segments import DatasetError, SegmentRecord, read_dataset_manifest, read_segment
+from ogm_datasets.streams import KIND as STREAMS_KIND
+from ogm_datasets.streams import StreamRecord, read_stream
 from ogm_infer.features import FarnebackParams
 from ogm_infer.formulation import Formulation
 from ogm_infer.geometry import GridSpec

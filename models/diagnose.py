@@ -35,8 +35,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ogm_infer.data.segments import read_segment
-from ogm_infer.evaluation.metrics import compensation_counts, compensation_measures
+from ogm_datasets.segments import read_segment
+from ogm_evaluation.metrics import compensation_counts, compensation_measures
 
 from .checkpoint import load_checkpoint
 from .dataset import open_dataset

@@ -5,15 +5,15 @@
 
 Every predictor runs on the full grids of every segment (batch 1, ``torch.no_grad``): a model
 through :func:`ogm_models.rollout.rollout` with ``tau_i = t0_index + 1`` observed frames, the
-baselines through :mod:`ogm_infer.evaluation.baselines`. The measures, their pooling and their bootstrap
-intervals are defined in :mod:`ogm_infer.evaluation.metrics`. Outputs in ``--out``:
+baselines through :mod:`ogm_evaluation.baselines`. The measures, their pooling and their bootstrap
+intervals are defined in :mod:`ogm_evaluation.metrics`. Outputs in ``--out``:
 
 * ``report.json``: configuration, dataset, and per predictor the full summary (every region,
   horizon and measure with its interval, reliability bins, per-frame values) and ``t/f``;
 * ``table.md``: the paper's Table 2 layout (whole OGM / objects only, or dynamic cells when no
   segment has ``objects`` masks; whole / prediction sequence; %TP, %TN, S100; t/f; Ord.), the
   same with 95% intervals, calibration (NLL, Brier, ECE) and, for Diff models, the compensation
-  measure (:func:`ogm_infer.evaluation.metrics.compensation_counts` over the init-phase steps
+  measure (:func:`ogm_evaluation.metrics.compensation_counts` over the init-phase steps
   ``1..t0_index + 1``; ``compensation`` in each row of ``report.json``);
 * ``figures/``: for the ``--figures N`` segments with the most dynamic cells in the prediction
   frames, Figure 6 (``*_sequence.png``) and Figure 7 (``*_last.png``) layouts, plus
@@ -50,13 +50,13 @@ from tqdm import tqdm
 
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import InputError
-from ogm_infer.evaluation.baselines import constant_velocity, persistence
+from ogm_evaluation.baselines import constant_velocity, persistence
 from ogm_infer.calibration import Calibration
 from ogm_infer.features import FarnebackParams
-from ogm_infer.evaluation.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
+from ogm_evaluation.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
                                bootstrap_mean, compensation_counts, evaluate_predictions, summarize,
                                summarize_compensation)
-from ogm_infer.data.segments import DatasetError, SegmentRecord, read_segment
+from ogm_datasets.segments import DatasetError, SegmentRecord, read_segment
 
 from .checkpoint import Checkpoint, load_checkpoint
 from .dataset import DatasetInfo, open_dataset, split_records
@@ -353,7 +353,7 @@ def markdown_report(report: dict[str, Any]) -> str:
              f"{ds['segments']} segments ({ds['segments_with_objects']} with objects masks), "
              f"target frames 2..{ds['segment_length']} (whole seq.) and "
              f"{ds['t0_index'] + 2}..{ds['segment_length']} (prediction seq.). "
-             "Counts pooled over frames and segments (ogm_infer.evaluation.metrics); "
+             "Counts pooled over frames and segments (ogm_evaluation.metrics); "
              f"{100 * mc['confidence']:.0f}% percentile bootstrap over segments, "
              f"{mc['bootstrap_resamples']} resamples, seed {mc['seed']}. "
              f"t/f: ms per output frame, {report['timing']['device']}, "

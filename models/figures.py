@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from ogm_infer.data.images import compensation_image, observed_image, outcome_image
+from ogm_datasets.images import compensation_image, observed_image, outcome_image
 
 
 @dataclass(frozen=True)

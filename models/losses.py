@@ -21,7 +21,7 @@
   cross-entropy over the **dynamic cells** alone, the cells visible in both the target and the
   step's reference grid whose occupancy differs between them. The reference is the last
   observed grid before the target (the step's input in the init phase, the last observed grid
-  in the prediction phase), the definition of ``ogm_infer.evaluation.metrics``'s dynamic
+  in the prediction phase), the definition of ``ogm_evaluation.metrics``'s dynamic
   region. Those cells are about 1 % of the visible ones, so in the whole-grid cross-entropy they
   weigh almost nothing, and a model that repeats what it saw loses little; persistence is
   wrong on every one of them. ``dynamic_enter_share`` is the share of that term given to the
@@ -222,7 +222,7 @@ def difference_term(inputs: Tensor, compensation: Tensor, target: Tensor, both_v
 def dynamic_cells(target: Tensor, visible: Tensor, reference: Tensor,
                   reference_visible: Tensor) -> Tensor:
     """1.0 on the cells visible in both grids whose occupancy differs, else 0.0: the torch twin
-    of ``ogm_infer.evaluation.metrics.dynamic_mask``, so that training and scoring agree."""
+    of ``ogm_evaluation.metrics.dynamic_mask``, so that training and scoring agree."""
     changed = (target > 0.5) != (reference > 0.5)
     return visible * reference_visible * changed.to(visible.dtype)
 

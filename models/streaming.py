@@ -1,6 +1,6 @@
 """The training-side streaming rollout: the runtime's ``streaming`` mode on torch tensors.
 
-A stream (``ogm_infer.data.streams``: whole-drive grids rasterised in the rolling frame, and the
+A stream (``ogm_datasets.streams``: whole-drive grids rasterised in the rolling frame, and the
 :class:`~ogm_infer.rolling.StreamPlan` recomputed from its poses) runs exactly as the runtime's
 :class:`~ogm_infer.predictor.StreamingMode` runs it, step for step:
 

@@ -1,6 +1,6 @@
 """Constant velocity: a grid moved along the Farneback flow of its last observed pair.
 
-Written once for the constant-velocity baseline (:mod:`ogm_infer.evaluation.baselines`) and for
+Written once for the constant-velocity baseline (:mod:`ogm_evaluation.baselines`) and for
 the Diff Ext2 models whose prediction-phase motion features are constant velocity's predicted
 change (``fed_back_features = "advected"``): the runtime's step loop and both training-side
 rollouts compute those features here, so that training and the runtime agree bit for bit.

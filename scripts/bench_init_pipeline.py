@@ -32,7 +32,7 @@ import numpy as np
 from ogm_infer.advection import batch_constant_velocity, batch_delta
 from ogm_infer.backends import SessionConfig
 from ogm_infer.cpu_features import CpuFeatures
-from ogm_infer.data.segments import read_dataset_manifest, read_segment
+from ogm_datasets.segments import read_dataset_manifest, read_segment
 from ogm_infer.exported_model import ExportedModel, with_prior
 from ogm_infer.features import batch_motion_features
 

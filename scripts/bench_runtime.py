@@ -48,7 +48,7 @@ import numpy as np  # noqa: E402
 from ogm_infer.allocator import keep_freed_memory  # noqa: E402
 from ogm_infer.backends import SessionConfig  # noqa: E402
 from ogm_infer.cpu_features import CpuFeatures  # noqa: E402
-from ogm_infer.data.kitti import KittiDrive  # noqa: E402
+from ogm_datasets.kitti import KittiDrive  # noqa: E402
 from ogm_infer.errors import BackendUnavailable  # noqa: E402
 from ogm_infer.export_format import ModelMetadata, read_export_manifest  # noqa: E402
 from ogm_infer.exported_model import ExportedModel, resolve_export_dir  # noqa: E402
@@ -95,7 +95,7 @@ def int8_export(tmp: Path, src: Path, drive_dir: Path, whole_step: bool) -> Path
     """``ogm_export.quantize`` of ``src`` (the Core RNN, or with ``whole_step`` the classifier
     too), calibrated on two real-sample segments of its spec."""
     from ogm_export.quantize import quantize_export
-    from ogm_infer.data.segments import build_dataset
+    from ogm_datasets.segments import build_dataset
 
     md = ExportedModel.load(src, session=SessionConfig(warmup=False)).metadata
     data = tmp / f"{src.name}_calib"
@@ -206,7 +206,7 @@ def batch_timing(model: ExportedModel, scans: list, poses, ts, mode: str, stream
 RSS_SCRIPT = """
 import sys
 from ogm_infer.backends import SessionConfig
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
 export_dir, root, backend, precision, threads = sys.argv[1:6]

@@ -43,7 +43,7 @@ from ogm_infer.advection import ConstantVelocity  # noqa: E402
 from ogm_infer.allocator import keep_freed_memory  # noqa: E402
 from ogm_infer.calibration import Calibration  # noqa: E402
 from ogm_infer.cpu_features import CpuFeatures  # noqa: E402
-from ogm_infer.data.kitti import KittiDrive  # noqa: E402
+from ogm_datasets.kitti import KittiDrive  # noqa: E402
 from ogm_infer.exported_model import resolve_export_dir  # noqa: E402
 from ogm_infer.features import motion_features  # noqa: E402
 from ogm_infer.geometry import GridSpec  # noqa: E402

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from ogm_infer.data.sim.drive import SimConfig, simulate_drive
+from ogm_datasets.sim.drive import SimConfig, simulate_drive
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,7 +18,7 @@ every simulated-drive interval within +-1 point. Every later ``--model-dir``'s m
 paired with the first model's exact mode (e.g. a streaming-trained model against the
 segment-trained one it was fine-tuned from), on the same scans.
 
-``--baseline`` also scores constant velocity (``ogm_infer.evaluation.baselines``, from the same
+``--baseline`` also scores constant velocity (``ogm_evaluation.baselines``, from the same
 segment's last two observed grids, the model's Farneback settings) on exactly the forecasts
 the modes are scored on, and pairs every mode with it: the model in its own mode against
 constant velocity, like for like, where ``ogm-eval`` compares exact-mode rollouts only.
@@ -42,9 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ogm_infer.data.kitti import KittiDrive, find_drives
-from ogm_infer.data.segments import DriveGrids, build_segment
-from ogm_infer.evaluation.metrics import (
+from ogm_datasets.kitti import KittiDrive, find_drives
+from ogm_datasets.segments import DriveGrids, build_segment
+from ogm_evaluation.metrics import (
     FIELDS,
     REGIONS,
     MetricsConfig,
@@ -53,8 +53,8 @@ from ogm_infer.evaluation.metrics import (
     evaluate_predictions,
     measures,
 )
-from ogm_infer.evaluation.baselines import constant_velocity
-from ogm_infer.evaluation.replay import demo_drive
+from ogm_evaluation.baselines import constant_velocity
+from ogm_evaluation.replay import demo_drive
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]

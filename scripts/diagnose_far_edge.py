@@ -39,10 +39,10 @@ import numpy as np
 
 from ogm_infer import predictor as predictor_module
 from ogm_infer.allocator import keep_freed_memory
-from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.data.segments import DriveGrids, build_segment
-from ogm_infer.evaluation.metrics import bootstrap
-from ogm_infer.evaluation.replay import demo_drive
+from ogm_datasets.kitti import KittiDrive
+from ogm_datasets.segments import DriveGrids, build_segment
+from ogm_evaluation.metrics import bootstrap
+from ogm_evaluation.replay import demo_drive
 from ogm_infer.exported_model import resolve_export_dir
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 from ogm_infer.rolling import shift_state

@@ -4,7 +4,7 @@
         --segments 12 --out movers.json --plot movers.png
 
 On full grids of ``--segments`` segments of a dataset (validation drives only), over the
-prediction frames and their dynamic cells (``ogm_infer.evaluation.metrics``: visible in the
+prediction frames and their dynamic cells (``ogm_evaluation.metrics``: visible in the
 target and in the last observed grid, occupancy differs), split into the cells a mover
 *enters* (occupied in the target, free in the last observed grid) and the cells it *leaves*
 (the reverse), it prints what each stage of a step does there:

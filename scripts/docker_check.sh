@@ -153,7 +153,7 @@ timeout 120 python3 - "http://127.0.0.1:$PORT" "$MODEL_NAME" "$MODEL_DIR" "$KITT
 import sys, time
 import httpx
 import numpy as np
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
 

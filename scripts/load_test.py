@@ -50,7 +50,7 @@ import httpx
 import numpy as np
 from tqdm import tqdm
 
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
 

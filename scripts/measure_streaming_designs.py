@@ -38,7 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.formulation import RollingConfig
 from ogm_infer.geometry import GridSpec, Pose2D

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import ogm_infer.backends as backends
 from ogm_infer.allocator import keep_freed_memory
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]

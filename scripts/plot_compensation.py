@@ -24,8 +24,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from ogm_infer.data.images import compensation_image  # noqa: E402
-from ogm_infer.evaluation.metrics import compensation_counts, compensation_measures  # noqa: E402
+from ogm_datasets.images import compensation_image  # noqa: E402
+from ogm_evaluation.metrics import compensation_counts, compensation_measures  # noqa: E402
 from ogm_infer.features import FarnebackParams  # noqa: E402
 from ogm_models.checkpoint import load_checkpoint  # noqa: E402
 from ogm_models.dataset import open_dataset  # noqa: E402

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Compare simulated drives with the real KITTI sample, scans and grids side by side.
 
-Both go through the same path: :class:`ogm_infer.data.kitti.KittiDrive` reads the files,
+Both go through the same path: :class:`ogm_datasets.kitti.KittiDrive` reads the files,
 :class:`ogm_infer.scan_to_grid.GridBuilder` builds the grids, :func:`ogm_infer.warp.warp_to_frame`
 compensates egomotion. The real sample's scans lack the points behind the car (x < -5 m), so
 the simulated scans get the same cut first. Prints a Markdown table: per measure the real and
@@ -26,9 +26,9 @@ import numpy as np
 from tqdm import tqdm
 
 from ogm_infer.geometry import GridSpec
-from ogm_infer.data.kitti import KittiDrive, find_drives
+from ogm_datasets.kitti import KittiDrive, find_drives
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
-from ogm_infer.data.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
+from ogm_datasets.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 from ogm_infer.warp import NEAREST, warp_to_frame
 
 REPO = Path(__file__).resolve().parents[1]

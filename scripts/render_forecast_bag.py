@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Draw an ``ogm-predict`` forecast bag from above, from its messages alone: one forecast placed
 by its OccupancyGrid origin in the odometry frame beside the grid observed at the time it
-predicts, with the car's path from /tf (``ogm_infer.evaluation.forecast_bag.top_view``).
+predicts, with the car's path from /tf (``ogm_evaluation.forecast_bag.top_view``).
 
     python scripts/render_forecast_bag.py OUT/forecast_bag --out docs/img/bag_forecast.png
                                           [--forecast I] [--step K] [--scale PX_PER_CELL]
@@ -13,9 +13,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from ogm_infer.data.bags import BagError
-from ogm_infer.evaluation.forecast_bag import top_view
-from ogm_infer.evaluation.forecast_images import write_png
+from ogm_datasets.bags import BagError
+from ogm_evaluation.forecast_bag import top_view
+from ogm_evaluation.forecast_images import write_png
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,7 +21,7 @@ import numpy as np
 from ogm_infer.backends import SessionConfig
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.exported_model import ExportedModel
-from ogm_infer.data.segments import read_dataset_manifest, read_segment
+from ogm_datasets.segments import read_dataset_manifest, read_segment
 from ogm_infer.step_loop import rollout_exact
 
 

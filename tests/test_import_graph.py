@@ -10,26 +10,25 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-ROOTS = {"ogm_infer": REPO / "ogm_infer", "ogm_models": REPO / "models",
+ROOTS = {"ogm_infer": REPO / "ogm_infer", "ogm_datasets": REPO / "datasets",
+         "ogm_evaluation": REPO / "evaluation", "ogm_models": REPO / "models",
          "ogm_export": REPO / "export", "ogm_service": REPO / "service"}
+LAYERS = {"ogm_infer": "core", "ogm_datasets": "datasets", "ogm_evaluation": "evaluation",
+          "ogm_models": "models", "ogm_export": "export", "ogm_service": "service"}
 
-# Layer of a module, and the layers each layer may import (besides itself).
+# The layers each layer may import (besides itself).
 ALLOWED = {
     "core": set(),
-    "data": {"core"},
-    "evaluation": {"data", "core"},
-    "models": {"evaluation", "data", "core"},
+    "datasets": {"core"},
+    "evaluation": {"datasets", "core"},
+    "models": {"evaluation", "datasets", "core"},
     "export": {"models", "core"},
     "service": {"core"},
 }
 
 
 def layer(module: str) -> str:
-    top = module.split(".")[0]
-    if top == "ogm_infer":
-        parts = module.split(".")
-        return parts[1] if len(parts) > 1 and parts[1] in ("data", "evaluation") else "core"
-    return {"ogm_models": "models", "ogm_export": "export", "ogm_service": "service"}[top]
+    return LAYERS[module.split(".")[0]]
 
 
 def modules() -> dict[str, Path]:
@@ -109,5 +108,5 @@ def test_the_graph_sees_the_imports_it_must_see():
     # The checker itself: a relative, a function-level and a TYPE_CHECKING import are found.
     g = graph()
     assert "ogm_infer.export_format" in g["ogm_infer.exported_model"]
-    assert "ogm_infer.data.segments" in g["ogm_infer.data.prepare"]
-    assert layer("ogm_infer.data.sim.lidar") == "data" and layer("ogm_infer.warp") == "core"
+    assert "ogm_datasets.segments" in g["ogm_datasets.prepare"]
+    assert layer("ogm_datasets.sim.lidar") == "datasets" and layer("ogm_infer.warp") == "core"

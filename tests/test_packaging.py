@@ -6,7 +6,8 @@ import tomllib
 
 from conftest import REPO
 
-PREFIX = {"ogm_infer": "ogm_infer", "models": "ogm_models", "export": "ogm_export", "service": "ogm_service"}
+PREFIX = {"ogm_infer": "ogm_infer", "datasets": "ogm_datasets", "evaluation": "ogm_evaluation",
+          "models": "ogm_models", "export": "ogm_export", "service": "ogm_service"}
 
 
 def _pyproject() -> dict:

@@ -1,5 +1,5 @@
 """A toy dataset of three 32 x 32 segments with known motion, and tiny checkpoints for it, for the
-evaluation and calibration tests (the segment format of ``ogm_infer.data.segments``)."""
+evaluation and calibration tests (the segment format of ``ogm_datasets.segments``)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 20 degrees per second, past building fronts, parked boxes and a car crossing ahead, on a flat
 road, sampled as lidar points in the sensor frame of each pose (no occlusion: the grid builder's
 own ray casting decides what is visible). Milliseconds per scan, where the full simulator
-(``ogm_infer.data.sim``) takes seconds."""
+(``ogm_datasets.sim``) takes seconds."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ STRAIGHT = 24        # scans before the turn starts
 @dataclass
 class TurningDrive:
     """``poses[i]``, ``timestamps[i]`` and ``scan(i)`` (``(N, 4)`` float32, sensor frame), the
-    reader interface ``ogm_infer.data.streams.build_stream`` takes (``poses()`` like KittiDrive)."""
+    reader interface ``ogm_datasets.streams.build_stream`` takes (``poses()`` like KittiDrive)."""
 
     frames: int
     seed: int = 0

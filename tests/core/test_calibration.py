@@ -14,11 +14,11 @@ from tiny_export import SPEC, write_checkpoint
 
 from ogm_infer.calibration import (Calibration, CalibrationError, CalibrationFit, fit_platt,
                                    logit, sigmoid)
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.export_format import ExportFormatError, ModelMetadata
 from ogm_infer.predictor import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig
-from ogm_infer.data.segments import DriveGrids
+from ogm_datasets.segments import DriveGrids
 
 
 def _bernoulli_cells(rng, a, b, n=400_000):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ogm_infer.geometry import GridSpec
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
 from ogm_infer.warp import NEAREST, warp_to_frame
 

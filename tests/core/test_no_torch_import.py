@@ -1,7 +1,7 @@
 """The runtime core works with torch unimportable and the tooling subpackages blocked.
 
-A subprocess makes torch, the training and export packages, and ``ogm_infer.data`` /
-``ogm_infer.evaluation`` unimportable (``sys.modules[name] = None``), imports every runtime-core
+A subprocess makes torch, the training and export packages, and ``ogm_datasets`` /
+``ogm_evaluation`` unimportable (``sys.modules[name] = None``), imports every runtime-core
 module and runs a predictor on an exported tiny model end to end from raw scans (read from the
 real sample by this process and handed over as arrays, since the KITTI reader is data tooling).
 """
@@ -20,13 +20,12 @@ SCRIPT = textwrap.dedent('''
     import importlib, pkgutil, sys
 
     BLOCKED = ("torch", "ogm_models", "ogm_export", "onnx", "onnxscript",
-               "ogm_infer.data", "ogm_infer.evaluation")
+               "ogm_datasets", "ogm_evaluation")
     for name in BLOCKED:
         sys.modules[name] = None        # `import name` (and its submodules) raises ImportError
     import numpy as np
     import ogm_infer
-    names = [m.name for m in pkgutil.iter_modules(ogm_infer.__path__, "ogm_infer.")
-             if m.name not in BLOCKED]
+    names = [m.name for m in pkgutil.iter_modules(ogm_infer.__path__, "ogm_infer.")]
     for n in names:
         importlib.import_module(n)
     assert "ogm_infer.predictor" in names and "ogm_infer.exported_model" in names, names
@@ -58,7 +57,7 @@ SCRIPT = textwrap.dedent('''
 
 def test_runtime_core_runs_without_torch_and_without_the_tooling(tmp_path_factory, kitti_root,
                                                                  tmp_path):
-    from ogm_infer.data.kitti import KittiDrive
+    from ogm_datasets.kitti import KittiDrive
 
     export_dir = tiny_export(tmp_path_factory, "ed_di", "farneback")
     drive = KittiDrive.open(kitti_root, "2011_09_26", "0013")

@@ -11,13 +11,13 @@ import pytest
 from tiny_export import SPEC, tiny_export
 
 from ogm_infer.geometry import Pose2D
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.errors import ConfigMismatch
 from ogm_infer.predictor import (BatchError, InvalidGrid, InvalidPose, InvalidScan, NonMonotonicTimestamp,
                                  PoseJump, StreamConfig, StreamError, StreamingPredictor,
                                  PushRequest, push_batch, state_spec, warp_state)
 from ogm_infer.scan_to_grid import GridFrame, PreprocessConfig
-from ogm_infer.data.segments import DriveGrids
+from ogm_datasets.segments import DriveGrids
 from ogm_infer.warp import frames_to_common_frame
 from ogm_infer.step_loop import rollout_exact
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ogm_infer.geometry import GridSpec, Pose2D
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.errors import ConfigError
 from ogm_infer.scan_to_grid import (GridBuilder, GridFrame, GridPlacement, InvalidScan,
                                     PreprocessConfig, azimuth_bins, scan_to_grid)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ogm_infer.geometry import GridSpec
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.exported_model import (DEFAULT_MODEL_DIR, SHIPPED_MODELS_DIR, UnknownModelError,
                                      resolve_export_dir, shipped_models)
 from ogm_infer.export_format import ExportFormatError, read_export_manifest

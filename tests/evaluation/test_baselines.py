@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ogm_infer.advection import advect
-from ogm_infer.evaluation.baselines import constant_velocity, persistence
-from ogm_infer.evaluation.metrics import MetricsConfig, evaluate_predictions, summarize
+from ogm_evaluation.baselines import constant_velocity, persistence
+from ogm_evaluation.metrics import MetricsConfig, evaluate_predictions, summarize
 
 T, TAU_I, TAU_P, H, W = 20, 10, 10, 48, 48
 CFG = MetricsConfig(bootstrap_resamples=20)

@@ -16,12 +16,12 @@ from tiny_export import tiny_export, with_metadata
 pytest.importorskip("rosbags")
 mcap_reader = pytest.importorskip("mcap.reader")
 
-from ogm_infer.data import prepare
-from ogm_infer.data.bags import (BagDrive, BagTopics, OCCUPANCY_GRID, open_reader,
+from ogm_datasets import prepare
+from ogm_datasets.bags import (BagDrive, BagTopics, OCCUPANCY_GRID, open_reader,
                                  seconds_to_ns, stamp_ns)
-from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.evaluation.forecast_bag import ForecastBagConfig, read_strip
-from ogm_infer.evaluation.replay import main, replay
+from ogm_datasets.kitti import KittiDrive
+from ogm_evaluation.forecast_bag import ForecastBagConfig, read_strip
+from ogm_evaluation.replay import main, replay
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.geometry import Pose2D
 from ogm_infer.predictor import StreamingPredictor
@@ -261,8 +261,8 @@ def test_a_bag_from_another_sensor_setup_needs_the_setup_and_a_model_that_accept
 
 
 def test_the_top_view_draws_a_forecast_and_what_was_observed_from_the_bag(predicted):
-    from ogm_infer.data.bags import BagError
-    from ogm_infer.evaluation.forecast_bag import CANVAS, top_view
+    from ogm_datasets.bags import BagError
+    from ogm_evaluation.forecast_bag import CANVAS, top_view
 
     img = top_view(predicted / "forecast_bag")
     left, right = img[:, :img.shape[1] // 2 - 3], img[:, img.shape[1] // 2 + 3:]

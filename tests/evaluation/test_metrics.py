@@ -1,4 +1,4 @@
-"""Every measure of ogm_infer.evaluation.metrics against values computed by hand on small arrays."""
+"""Every measure of ogm_evaluation.metrics against values computed by hand on small arrays."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ogm_infer.evaluation.metrics import (FIELDS, REGIONS, MetricsConfig, MetricsInputError, bootstrap,
+from ogm_evaluation.metrics import (FIELDS, REGIONS, MetricsConfig, MetricsInputError, bootstrap,
                                bootstrap_mean, confusion_counts, dynamic_mask, evaluate_predictions,
                                log_loss, measures, reliability_counts, ssim_map, summarize)
 
@@ -286,7 +286,7 @@ def _moving_box_segment(T: int = 12, n: int = 32) -> tuple[np.ndarray, np.ndarra
 
 
 def test_compensation_that_marks_movers_scores_high_and_a_uniform_field_scores_one():
-    from ogm_infer.evaluation.metrics import compensation_counts, compensation_measures
+    from ogm_evaluation.metrics import compensation_counts, compensation_measures
     ogm, visible = _moving_box_segment()
     steps = list(range(1, 10))
     rng = np.random.default_rng(0)
@@ -305,7 +305,7 @@ def test_compensation_that_marks_movers_scores_high_and_a_uniform_field_scores_o
 
 
 def test_compensation_counts_by_hand_only_cells_visible_in_both_frames():
-    from ogm_infer.evaluation.metrics import compensation_counts
+    from ogm_evaluation.metrics import compensation_counts
     ogm = np.zeros((3, 1, 4), bool)
     visible = np.ones((3, 1, 4), bool)
     ogm[1, 0, 0] = True           # step 1: cell 0 changes (0 -> 1)
@@ -319,7 +319,7 @@ def test_compensation_counts_by_hand_only_cells_visible_in_both_frames():
 
 
 def test_compensation_summary_pools_and_bootstraps_over_segments():
-    from ogm_infer.evaluation.metrics import summarize_compensation
+    from ogm_evaluation.metrics import summarize_compensation
     per_segment = [np.array([2.0, 4, 1.0, 10]), np.array([6.0, 4, 1.0, 10])]
     s = summarize_compensation(per_segment)
     assert s["changed_mean"]["value"] == pytest.approx(1.0)

@@ -15,10 +15,10 @@ import pytest
 from conftest import KITTI_DATE, KITTI_DRIVE
 from tiny_export import tiny_export
 
-from ogm_infer.evaluation.replay import main, picture_t0s, replay
-from ogm_infer.data.images import FN_RED, FP_BLUE, TP_GREEN, outcome_image
-from ogm_infer.evaluation.forecast_images import ForecastImageError, ForecastPicture
-from ogm_infer.data.kitti import KittiDrive
+from ogm_evaluation.replay import main, picture_t0s, replay
+from ogm_datasets.images import FN_RED, FP_BLUE, TP_GREEN, outcome_image
+from ogm_evaluation.forecast_images import ForecastImageError, ForecastPicture
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 
 FRAMES = 25  # tau_i + tau_p = 20 scans give one scored forecast; 25 give six
@@ -31,7 +31,7 @@ NO_TORCH = textwrap.dedent("""
             if name == "torch" or name.startswith("torch."):
                 raise ImportError("ogm-predict must not import torch")
     sys.meta_path.insert(0, NoTorch())
-    from ogm_infer.evaluation.replay import main
+    from ogm_evaluation.replay import main
     code = main(sys.argv[1:])
     assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules)
     sys.exit(code)
@@ -117,7 +117,7 @@ def test_without_a_drive_a_seeded_simulated_drive_is_generated_and_reused(export
     synth = next((out / "sim").rglob("synth.json"))
     meta = json.loads(synth.read_text())
     synth.write_text(json.dumps({**meta, "simulator_version": meta["simulator_version"] - 1}))
-    from ogm_infer.evaluation.replay import demo_drive
+    from ogm_evaluation.replay import demo_drive
     demo_drive(out / "sim", seed=3, frames=20, progress=False)
     assert scans[0].stat().st_mtime_ns != stamp
     assert json.loads(synth.read_text())["simulator_version"] == meta["simulator_version"]

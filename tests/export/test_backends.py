@@ -12,8 +12,8 @@ from tiny_export import SPEC, tiny_export
 from ogm_export.parity import TOLERANCE, parity
 from ogm_infer.backends import (BUILTIN, ENTRY_POINT_GROUP, SessionConfig, choose_backend)
 from ogm_infer.cpu_features import CpuFeatures
-from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.data.segments import DriveGrids, build_segment
+from ogm_datasets.kitti import KittiDrive
+from ogm_datasets.segments import DriveGrids, build_segment
 from ogm_infer.errors import BackendUnavailable, ConfigError
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.predictor import StreamingPredictor

@@ -16,12 +16,12 @@ from tiny_export import SPEC, tiny_export, write_checkpoint
 from ogm_export.export import main as export_main
 from ogm_export.metadata import ExportError
 from ogm_export.parity import ATOL, TOLERANCE, parity
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.errors import ConfigMismatch
 from ogm_infer.export_format import MANIFEST, ExportFormatError, ModelMetadata
 from ogm_infer.exported_model import ExportedModel, InvalidModelInput
 from ogm_infer.scan_to_grid import PreprocessConfig
-from ogm_infer.data.segments import DriveGrids, build_segment
+from ogm_datasets.segments import DriveGrids, build_segment
 
 # One configuration of every architecture and every feature kind.
 CONFIGS = [("ed", "none"), ("ed_di", "farneback"), ("diff1", "diff"), ("diff2", "diff")]
@@ -142,7 +142,7 @@ def test_export_refuses_a_checkpoint_without_preprocessing(tmp_path, capsys):
 
 def test_int8_variant_keeps_the_contract_and_stays_close(tmp_path_factory, kitti_root, sample_grids):
     from ogm_export.quantize import quantize_export
-    from ogm_infer.data.segments import build_dataset
+    from ogm_datasets.segments import build_dataset
     from ogm_infer.step_loop import rollout_exact
 
     src = tiny_export(tmp_path_factory, "diff2", "diff")

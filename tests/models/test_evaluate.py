@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ogm_infer.features import FarnebackParams
-from ogm_infer.evaluation.metrics import MetricsConfig
-from ogm_infer.data.images import (FN_RED, FP_BLUE, TN_BLACK, TP_GREEN, UNSEEN_GREY,
+from ogm_evaluation.metrics import MetricsConfig
+from ogm_datasets.images import (FN_RED, FP_BLUE, TN_BLACK, TP_GREEN, UNSEEN_GREY,
                                    UNSEEN_PREDICTED, compensation_image, outcome_image)
 from ogm_models.evaluate import EvalConfig, EvaluationError, main
 from toy_dataset import toy_checkpoint, toy_metadata, write_toy_dataset
@@ -140,7 +140,7 @@ def _coarsened(fine, root):
 
 def test_ogm_eval_scores_a_coarse_model_upsampled_on_the_fine_targets(tmp_path, capsys):
     import torch
-    from ogm_infer.evaluation.metrics import evaluate_predictions, summarize
+    from ogm_evaluation.metrics import evaluate_predictions, summarize
     from ogm_models.checkpoint import load_checkpoint, save_checkpoint
     from ogm_models.config import ModelConfig
     from ogm_models.nets import build_model

@@ -269,7 +269,7 @@ def test_compensated_feedback_feeds_the_learners_own_extrapolation_back():
 
 
 def test_advected_feedback_feeds_constant_velocity_of_the_observed_grids():
-    from ogm_infer.evaluation.baselines import constant_velocity
+    from ogm_evaluation.baselines import constant_velocity
 
     torch.manual_seed(0)
     model = build_model(tiny("diff2", "diff", fed_back_input="advected")).eval()
@@ -286,7 +286,7 @@ def test_advected_feedback_feeds_constant_velocity_of_the_observed_grids():
 
 
 def test_advected_features_hand_a_fed_back_step_constant_velocitys_change():
-    from ogm_infer.evaluation.baselines import constant_velocity
+    from ogm_evaluation.baselines import constant_velocity
     from ogm_infer.features import two_channel_difference
 
     torch.manual_seed(0)

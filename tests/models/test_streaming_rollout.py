@@ -10,8 +10,8 @@ import torch
 from tiny_export import SPEC, TINY_ROLLING, tiny_export
 from turning_drive import TurningDrive
 
-from ogm_infer.data.segments import write_segment
-from ogm_infer.data.streams import build_stream, read_stream
+from ogm_datasets.segments import write_segment
+from ogm_datasets.streams import build_stream, read_stream
 from ogm_infer.export_format import CHECKPOINT
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 from ogm_infer.rolling import shift_cells

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from ogm_infer.data.segments import SegmentRecord
+from ogm_datasets.segments import SegmentRecord
 from ogm_models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ogm_models.config import ModelConfig
 from ogm_models.dataset import SegmentDataset, open_dataset, split_records

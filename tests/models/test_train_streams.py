@@ -14,8 +14,8 @@ import torch
 from tiny_export import SPEC, TINY_ROLLING
 from turning_drive import TurningDrive
 
-from ogm_infer.data.segments import write_segment
-from ogm_infer.data.streams import KIND, StreamRecord, build_stream, stream_file_name
+from ogm_datasets.segments import write_segment
+from ogm_datasets.streams import KIND, StreamRecord, build_stream, stream_file_name
 from ogm_infer.features import FarnebackParams
 from ogm_infer.formulation import Formulation
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig

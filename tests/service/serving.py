@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 
 from conftest import KITTI_DATE, KITTI_DRIVE, REPO
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 
 # Loaded in the server process before anything else: the service must run without torch.
 NO_TORCH = "import sys; sys.modules['torch'] = None; from ogm_service.cli import main; sys.exit(main())"

@@ -17,7 +17,7 @@ import pytest
 
 from conftest import KITTI_DATE, KITTI_DRIVE
 from ogm_infer.geometry import Pose2D, to_ros_occupancy
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
 from serving import NO_TORCH, Server, raw_request

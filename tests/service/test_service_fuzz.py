@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from conftest import KITTI_DATE, KITTI_DRIVE
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamError, StreamingPredictor
 from ogm_service import codec
 from serving import Server

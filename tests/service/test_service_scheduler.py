@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import KITTI_DATE, KITTI_DRIVE
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamingPredictor
 from ogm_service.catalog import ModelCatalog
 from ogm_service.codec import Scan

@@ -8,7 +8,7 @@ import pytest
 from conftest import KITTI_DATE, KITTI_DRIVE
 from test_service import assert_same_forecast
 
-from ogm_infer.data.kitti import KittiDrive
+from ogm_datasets.kitti import KittiDrive
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 from serving import Server
 from tiny_export import tiny_export

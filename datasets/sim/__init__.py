@@ -1,0 +1,9 @@
+"""Synthetic driving scenes seen by a simulated HDL-64E, written as KITTI raw drives.
+
+One drive (:func:`ogm_datasets.sim.drive.simulate_drive`): a road network (:mod:`.roads`) on a
+gently undulating terrain (:mod:`.terrain`), static structure along it (:mod:`.scene`), the ego
+car's speed and 3-D pose (:mod:`.ego`, :mod:`.longitudinal`), traffic (:mod:`.agents`), a
+ray-cast lidar scan per frame (:mod:`.lidar`), and KITTI's files (:mod:`.kitti_writer`) that
+:mod:`ogm_datasets.kitti` reads like a real drive. ``ogm-prepare synth`` (:mod:`.cli`) runs it.
+numpy and OpenCV only.
+"""
