@@ -33,14 +33,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError, InputError
 from ogm_infer.scan_to_grid import PreprocessConfig
 from .bags import (CAMERA_INFO, ODOMETRY, POINTCLOUD2, STORAGES, TF_MESSAGE, BagError, header,
                    pointcloud2, quaternion_from_rotation, rosbags_modules, seconds_to_ns,
                    transform_stamped, typestore)
-from ogm_infer.config_dict import DictConfig
 from .kitti import KittiDrive, SensorGeometry
-from .prepare import select_kitti_drives
+from .prepare_args import select_kitti_drives
 
 # OXTS packet fields: forward, leftward, upward velocity (m/s) and angular rates about them (rad/s).
 OXTS_VELOCITY = slice(8, 11)

@@ -5,111 +5,33 @@
                       [--stride 20] [--workers N] [--rows 256 --cols 256 --resolution 0.2]
                       [--preprocess CONFIG.json] [--sensor-geometry GEOMETRY.json]
 
-Every subcommand lives in its own module with a ``register(subparsers)`` function that adds its
-parser and sets ``func``; :data:`SUBCOMMAND_MODULES` lists them, imported only when the command
-runs.
+``kitti`` is defined here; every further subcommand (the simulator's ``synth``, ``kitti2bag``,
+``streams``) lives in its own module with a ``register(subparsers)`` function that adds its
+parser and sets ``func``. What they share is in :mod:`.prepare_args`.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import json
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
-from ogm_infer.errors import InputError, OGMError
-from ogm_infer.geometry import GridSpec
-from .kitti import SensorGeometry, find_drives
-from ogm_infer.scan_to_grid import PreprocessConfig
+from ogm_infer.errors import OGMError
+from . import kitti2bag, streams
+from .kitti import SensorGeometry
+from .prepare_args import (add_grid_arguments, drives_source, grid_from_args, read_json,
+                           select_kitti_drives)
 from .segments import SEGMENT_LENGTH, build_dataset
-from .sim.record import SOURCE_KEYS, SynthRecordError, read_synth_record, synthetic_source
+from .sim import cli as synth
 
-# Further subcommands (the simulator's ``synth``, ``kitti2bag``, ``streams``): modules with a
-# ``register(subparsers)``.
-SUBCOMMAND_MODULES = ("ogm_datasets.sim.cli", "ogm_datasets.kitti2bag", "ogm_datasets.streams")
-
-
-class CommandLineError(InputError):
-    """Arguments that name nothing to do, or a configuration file that cannot be read."""
-
-
-def _read_json(path: Path, what: str) -> dict[str, Any]:
-    try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise CommandLineError(f"{path}: {what} file missing") from None
-    except json.JSONDecodeError as e:
-        raise CommandLineError(f"{path}: {what} file is not valid JSON ({e})") from None
-
-
-def add_grid_arguments(parser: argparse.ArgumentParser) -> None:
-    """Grid size options shared by the subcommands (defaults: the paper's 256 x 256 x 0.2 m)."""
-    default = GridSpec()
-    g = parser.add_argument_group("grid (sensor at the middle of the bottom edge)")
-    g.add_argument("--rows", type=int, default=default.rows, help="cells ahead of the sensor")
-    g.add_argument("--cols", type=int, default=default.cols, help="cells across")
-    g.add_argument("--resolution", type=float, default=default.resolution, help="cell size in metres")
-    g.add_argument("--preprocess", type=Path, metavar="JSON",
-                   help="PreprocessConfig as JSON (missing keys take KITTI's defaults)")
-
-
-def grid_from_args(args: argparse.Namespace) -> tuple[GridSpec, PreprocessConfig]:
-    spec = GridSpec.centered(args.rows, args.cols, args.resolution)
-    config = (PreprocessConfig.from_dict(_read_json(args.preprocess, "preprocess configuration"))
-              if args.preprocess else PreprocessConfig())
-    return spec, config
-
-
-def drives_source(root: Path, drives: list[Path]) -> dict[str, Any]:
-    """The ``source`` record of a dataset built from ``drives``: recorded KITTI, or, when every
-    drive carries the simulator's ``synth.json``, the simulator version, seed and configuration
-    they share (so the manifest says which simulator made its data). Drives of several
-    versions, seeds or configurations are refused: they would pass for one dataset."""
-    records = []
-    for d in drives:
-        try:
-            records.append(read_synth_record(d))
-        except SynthRecordError as e:
-            raise CommandLineError(str(e)) from None
-    if all(r is None for r in records):
-        return {"kind": "kitti_raw", "root": str(root.resolve())}
-    kinds = {tuple(json.dumps(r.get(k), sort_keys=True) for k in SOURCE_KEYS) if r else None
-             for r in records}
-    if len(kinds) > 1:
-        raise CommandLineError(f"{root}: the drives come from several simulator versions, seeds or "
-                               "configurations (or some are recorded, some simulated); prepare "
-                               "them into separate datasets")
-    return synthetic_source(root.resolve(), records[0])
-
-
-def select_kitti_drives(root: Path, dates: str | None, drives: list[str] | None) -> list[Path]:
-    found = find_drives(root, dates)
-    if not drives:
-        if not found:
-            raise CommandLineError(f"{root}: no <date>/<date>_drive_<nnnn>_sync folders")
-        return found
-    chosen = []
-    for want in drives:
-        number = want.removesuffix("_sync").rsplit("_", 1)[-1]
-        if not number.isdigit():
-            raise CommandLineError(f"--drive {want!r}: give the drive number (0013) or its folder name")
-        hits = [d for d in found if d.name.endswith(f"_drive_{int(number):04d}_sync")
-                and (want.isdigit() or d.name.startswith(want.removesuffix("_sync")))]
-        if not hits:
-            raise CommandLineError(f"drive {want!r} not found under {root}"
-                                   + (f"/{dates}" if dates else ""))
-        if len(hits) > 1:
-            raise CommandLineError(f"drive {want!r} exists on several dates "
-                                   f"({', '.join(h.parent.name for h in hits)}); add --date")
-        chosen += [h for h in hits if h not in chosen]
-    return chosen
+# The subcommands beyond ``kitti``, each adding its parser with ``register(subparsers)``.
+SUBCOMMANDS = (synth, kitti2bag, streams)
 
 
 def _run_kitti(args: argparse.Namespace) -> int:
     spec, config = grid_from_args(args)
-    geometry = (SensorGeometry.from_dict(_read_json(args.sensor_geometry, "sensor geometry"))
+    geometry = (SensorGeometry.from_dict(read_json(args.sensor_geometry, "sensor geometry"))
                 if args.sensor_geometry else None)
     drives = select_kitti_drives(args.root, args.date, args.drive)
     source = drives_source(args.root, drives)
@@ -144,14 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ogm-prepare", description=__doc__.split("\n\n")[0])
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     register_kitti(subparsers)
-    for name in SUBCOMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name != name:      # the module exists but one of its imports is missing
-                raise
-            continue                # that part is not installed in this checkout
-        module.register(subparsers)
+    for command in SUBCOMMANDS:
+        command.register(subparsers)
     return parser
 
 
@@ -159,8 +75,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    # CommandLineError, KittiFormatError, DatasetError, bad configs; RosSupportMissing (an ImportError)
-    except (ValueError, OGMError) as e:
+    # Our typed errors (bad arguments, drives, datasets, configurations; the [ros] extra missing)
+    # are the caller's to fix: one line. Anything else is a bug and keeps its traceback.
+    except OGMError as e:
         print(f"ogm-prepare: error: {e}", file=sys.stderr)
         return 2
 

@@ -39,11 +39,13 @@ from tqdm import tqdm
 
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.features import FarnebackParams
-from ogm_infer.formulation import Formulation
+from ogm_infer.formulation import Formulation, RollingConfig
 from ogm_infer.geometry import GridSpec, Pose2D
 from ogm_infer.rolling import StreamPlan, plan_stream
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from .kitti import KittiDrive
+from .prepare_args import (add_grid_arguments, drives_source, grid_from_args, read_json,
+                           select_kitti_drives)
 from .segments import (MANIFEST_NAME, MANIFEST_VERSION, DatasetError, read_dataset_manifest,
                        write_segment)
 
@@ -189,24 +191,22 @@ def build_streams(drive_dirs: list[Path], out_dir: str | Path, spec: GridSpec,
     return manifest
 
 
+def run(args: Any) -> int:
+    """``ogm-prepare streams`` on its parsed arguments."""
+    spec, config = grid_from_args(args)
+    rolling = (RollingConfig.from_dict(read_json(args.rolling, "rolling configuration"))
+               if args.rolling else RollingConfig())
+    drives = select_kitti_drives(args.root, args.date, args.drive)
+    manifest = build_streams(drives, args.out, spec, config, Formulation(kind="rolling",
+                             rolling=rolling), drives_source(args.root, drives),
+                             args.length, args.stride)
+    print(f"{len(manifest['streams'])} streams of {args.length} scans from {len(drives)} "
+          f"drive(s) in {args.out}")
+    return 0
+
+
 def register(subparsers: Any) -> None:
     """``ogm-prepare streams``."""
-    from .prepare import (_read_json, add_grid_arguments, drives_source, grid_from_args,
-                          select_kitti_drives)
-    from ogm_infer.formulation import RollingConfig
-
-    def run(args: Any) -> int:
-        spec, config = grid_from_args(args)
-        rolling = (RollingConfig.from_dict(_read_json(args.rolling, "rolling configuration"))
-                   if args.rolling else RollingConfig())
-        drives = select_kitti_drives(args.root, args.date, args.drive)
-        manifest = build_streams(drives, args.out, spec, config, Formulation(kind="rolling",
-                                 rolling=rolling), drives_source(args.root, drives),
-                                 args.length, args.stride)
-        print(f"{len(manifest['streams'])} streams of {args.length} scans from {len(drives)} "
-              f"drive(s) in {args.out}")
-        return 0
-
     p = subparsers.add_parser("streams", help="drives -> whole-drive streams (rolling frame)",
                               description=__doc__.split("\n\n")[0])
     p.add_argument("--root", type=Path, required=True, help="folder holding the <date> folders")

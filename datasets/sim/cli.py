@@ -26,7 +26,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ogm_infer.errors import InputError
-from ..prepare import add_grid_arguments, grid_from_args
+from ..prepare_args import add_grid_arguments, grid_from_args
 from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_dataset_manifest
 from .drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 from .record import made_with, read_synth_record, synthetic_source

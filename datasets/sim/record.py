@@ -15,7 +15,9 @@ from typing import Any
 from ogm_infer.errors import InputError
 
 SYNTH_RECORD = "synth.json"
-GENERATOR = "ogm_datasets.sim"
+# The simulator's name in every synth.json and so in every dataset source record: an identifier
+# that drives and datasets already written carry, kept as it is; it is not an import path.
+GENERATOR = "ogm_infer.data.sim"
 # What a dataset's source record copies from its drives' records; drives that differ in any of
 # these are not one dataset.
 SOURCE_KEYS = ("generator", "simulator_version", "seed", "config")

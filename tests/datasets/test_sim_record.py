@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from ogm_datasets.prepare import CommandLineError, drives_source
+from ogm_datasets.prepare_args import CommandLineError, drives_source
 from ogm_datasets.sim.record import (SYNTH_RECORD, SynthRecordError, made_with, read_synth_record,
                                        synthetic_source, write_synth_record)
 
@@ -17,7 +17,7 @@ def test_a_drive_is_current_only_for_its_version_seed_and_config(tmp_path):
     assert not made_with(tmp_path, 3, 7, cfg) and not made_with(tmp_path, 2, 8, cfg)
     assert not made_with(tmp_path, 2, 7, {"frames": 41})
     src = synthetic_source(tmp_path, read_synth_record(tmp_path))
-    assert src == {"kind": "synthetic", "root": str(tmp_path), "generator": "ogm_datasets.sim",
+    assert src == {"kind": "synthetic", "root": str(tmp_path), "generator": "ogm_infer.data.sim",
                    "simulator_version": 2, "seed": 7, "config": cfg}
     (tmp_path / SYNTH_RECORD).write_text("{not json")
     with pytest.raises(SynthRecordError, match="not valid JSON"):

@@ -11,6 +11,7 @@ import pytest
 from conftest import KITTI_DRIVE
 
 from ogm_datasets import prepare
+from ogm_datasets.prepare_args import CommandLineError, drives_source
 from ogm_datasets.segments import DatasetError
 from ogm_datasets.streams import KIND, MIN_LENGTH, read_stream
 from ogm_infer.formulation import Formulation
@@ -53,7 +54,7 @@ def test_dataset_source_records_the_simulator_that_made_the_drives(tmp_path):
     """Segments and streams built from simulated drives record the simulator version, seed and
     configuration in their manifest's source (from each drive's synth.json); recorded drives
     say kitti_raw; a mix of simulator runs is refused rather than passed off as one dataset."""
-    record = {"generator": "ogm_datasets.sim", "simulator_version": 2, "seed": 101,
+    record = {"generator": "ogm_infer.data.sim", "simulator_version": 2, "seed": 101,
               "drive": 1, "config": {"frames": 200}}
     drives = []
     for k, seed in enumerate((101, 101, 7), start=1):
@@ -61,14 +62,14 @@ def test_dataset_source_records_the_simulator_that_made_the_drives(tmp_path):
         d.mkdir()
         (d / "synth.json").write_text(json.dumps(dict(record, drive=k, seed=seed)))
         drives.append(d)
-    src = prepare.drives_source(tmp_path, drives[:2])
+    src = drives_source(tmp_path, drives[:2])
     assert src == {"kind": "synthetic", "root": str(tmp_path.resolve()),
-                   "generator": "ogm_datasets.sim", "simulator_version": 2, "seed": 101,
+                   "generator": "ogm_infer.data.sim", "simulator_version": 2, "seed": 101,
                    "config": {"frames": 200}}
-    with pytest.raises(prepare.CommandLineError, match="several simulator versions, seeds"):
-        prepare.drives_source(tmp_path, drives)
+    with pytest.raises(CommandLineError, match="several simulator versions, seeds"):
+        drives_source(tmp_path, drives)
     real = tmp_path / "real"
     real.mkdir()
-    assert prepare.drives_source(tmp_path, [real])["kind"] == "kitti_raw"
-    with pytest.raises(prepare.CommandLineError, match="several"):
-        prepare.drives_source(tmp_path, [drives[0], real])
+    assert drives_source(tmp_path, [real])["kind"] == "kitti_raw"
+    with pytest.raises(CommandLineError, match="several"):
+        drives_source(tmp_path, [drives[0], real])
