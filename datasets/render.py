@@ -20,9 +20,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from ogm_infer.errors import InputError
-from .images import label
+from ogm_infer.errors import InputError, OGMError
 from ogm_infer.geometry import GridSpec, Pose2D, relative_transform
+from .images import label
 
 UNKNOWN_GREY = (128, 128, 128)
 UNKNOWN_TINT = (40, 40, 110)
@@ -173,7 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         written = render_file(args.segment, args.out, args.gif, args.key, args.scale,
                               args.montage, args.fps)
-    except RenderError as e:
+    except OGMError as e:   # ours to report in one line; anything else is a bug: its traceback
         print(f"ogm-render: error: {e}", file=sys.stderr)
         return 2
     print(f"{len(written)} file(s) in {args.out}")

@@ -38,13 +38,13 @@ import numpy as np
 from tqdm import tqdm
 
 from ogm_infer.config_dict import DictConfig
-from ogm_infer.errors import FormatError
+from ogm_infer.errors import FormatError, InputError
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec, Pose2D
-from .kitti import KittiDrive, SensorGeometry
 from ogm_infer.scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
-from .tracklets import Box, Tracklet, boxes_to_mask
 from ogm_infer.warp import NEAREST, frames_to_common_frame, warp_to_frame
+from .kitti import KittiDrive, SensorGeometry
+from .tracklets import Box, Tracklet, boxes_to_mask
 
 MANIFEST_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -63,7 +63,7 @@ class DatasetError(FormatError):
 def segment_starts(num_frames: int, length: int = SEGMENT_LENGTH, stride: int = SEGMENT_LENGTH) -> list[int]:
     """First frames of every complete segment; ``stride = length`` (the paper) does not overlap."""
     if length < 1 or stride < 1:
-        raise ValueError(f"segment length and stride must be positive, got {length} and {stride}")
+        raise InputError(f"segment length and stride must be positive, got {length} and {stride}")
     return list(range(0, num_frames - length + 1, stride))
 
 

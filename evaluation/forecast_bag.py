@@ -30,14 +30,14 @@ import numpy as np
 
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
-from ogm_datasets.bags import (COMPRESSED_IMAGE, OCCUPANCY_GRID, TF_MESSAGE, BagError, header,
-                         open_reader, ros_time, rosbags_modules, seconds_to_ns, stamp_ns,
-                         transform_stamped, typestore)
-from ogm_datasets.kitti2bag import KittiBagConfig
 from ogm_infer.geometry import GridSpec, Pose2D, to_ros_occupancy
 from ogm_infer.predictor import Forecast
 from ogm_infer.scan_to_grid import GridFrame
+from ogm_datasets.bags import (COMPRESSED_IMAGE, OCCUPANCY_GRID, TF_MESSAGE, BagError, header,
+                               open_reader, ros_time, rosbags_modules, seconds_to_ns, stamp_ns,
+                               transform_stamped, typestore)
 from ogm_datasets.images import label, observed_image, probability_image
+from ogm_datasets.kitti2bag import KittiBagConfig
 from .forecast_images import ForecastPicture, montage_image
 
 

@@ -22,8 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ogm_datasets.images import compensation_image, label, outcome_image, probability_image, scaled
 from ogm_infer.errors import InputError
+from ogm_datasets.images import compensation_image, label, outcome_image, probability_image, scaled
 
 GAP = 4
 

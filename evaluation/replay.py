@@ -60,26 +60,23 @@ import numpy as np
 from tqdm import tqdm
 
 from ogm_infer.allocator import keep_freed_memory
-from ogm_infer.config_dict import DictConfig
 from ogm_infer.backends import PRECISIONS, SessionConfig
+from ogm_infer.config_dict import DictConfig
 from ogm_infer.cpu_features import CpuFeatures
-from ogm_infer.errors import BackendUnavailable, ConfigError, InputError
-from .baselines import persistence
-from .forecast_images import ForecastImageError, ForecastPicture, write_forecast_images
-from ogm_datasets.bags import (BagDrive, BagError, BagTopics, PointCloudError, RosSupportMissing,
-                         SetupTolerance, resolve_setup)
-from ogm_datasets.kitti import KittiDrive, KittiFormatError, find_drives
-from .forecast_bag import ForecastBagConfig, ForecastBagWriter
-from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts,
-                      evaluate_predictions, measures, summarize, summarize_compensation)
-from ogm_infer.errors import ConfigMismatch, StreamError
-from ogm_infer.export_format import ExportFormatError
+from ogm_infer.errors import InputError, OGMError, StreamError
 from ogm_infer.exported_model import DEFAULT_MODEL, shipped_models
 from ogm_infer.predictor import MODES, Forecast, StreamingPredictor
 from ogm_infer.scan_to_grid import GridFrame
+from ogm_datasets.bags import BagDrive, BagTopics, SetupTolerance, resolve_setup
+from ogm_datasets.kitti import KittiDrive, find_drives
 from ogm_datasets.segments import DriveGrids, DriveSource, build_segment
 from ogm_datasets.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 from ogm_datasets.sim.record import made_with
+from .baselines import persistence
+from .forecast_bag import ForecastBagConfig, ForecastBagWriter
+from .forecast_images import ForecastPicture, write_forecast_images
+from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts,
+                      evaluate_predictions, measures, summarize, summarize_compensation)
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
@@ -586,9 +583,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     keep_freed_memory()   # our own process: see ogm_infer.allocator
     try:
         return run(args)
-    except (PredictError, KittiFormatError, ExportFormatError, ConfigMismatch, ConfigError,
-            BackendUnavailable, ForecastImageError, BagError, PointCloudError,
-            RosSupportMissing) as e:
+    except OGMError as e:   # ours to report in one line; anything else is a bug: its traceback
         print(f"ogm-predict: error: {e}", file=sys.stderr)
         return 2
 

@@ -20,9 +20,9 @@ import numpy as np
 
 from ogm_infer.config_dict import DictConfig
 from ..kitti import KittiCalib
+from ..tracklets import Tracklet
 from .agents import Agent, TrafficConfig, plan_traffic, shapes_at
 from .ego import EgoConfig, EgoTrack, max_distance, plan_ego
-from ..tracklets import Tracklet
 from .kitti_writer import DriveWriter, kitti_T_velo_imu, oxts_packets
 from .lidar import Lidar, LidarConfig
 from .primitives import BoxSet, CylinderSet
