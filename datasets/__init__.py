@@ -1,7 +1,24 @@
-"""Data tooling: the KITTI raw reader and tracklets, the dataset builder (20-frame segments), the
-drive simulator, the ROS bag reader (``bags``, ``kitti2bag``), and the ``ogm-prepare`` /
-``ogm-render`` CLIs.
+"""Data tooling: turn recorded or simulated drives into the datasets the training side reads.
 
 Built on the runtime core (``ogm_infer.geometry``, ``scan_to_grid``, ``warp``, ``features``);
-the runtime core never imports this package.
+the runtime core never imports this package. Importing the package loads none of its modules.
+
+What callers use, by module:
+
+* :mod:`.kitti`: ``KittiDrive`` (a KITTI raw drive: scans, poses, timestamps), ``find_drives``,
+  ``SensorGeometry``, ``KittiFormatError``;
+* :mod:`.tracklets`: ``parse_tracklets``, ``boxes_at_frame``, ``boxes_to_mask``;
+* :mod:`.segments`: ``build_dataset``, ``build_segment``, ``read_segment``,
+  ``read_dataset_manifest``, ``DatasetError`` (20-frame segments, ``ogm-prepare kitti``);
+* :mod:`.streams`: ``build_stream``, ``read_stream`` (whole-drive streams in the rolling frame,
+  ``ogm-prepare streams``);
+* :mod:`.bags`: ``BagDrive`` (ROS 1/2 bags as drives; the [ros] extra), ``BagError``;
+* :mod:`.kitti2bag`: ``write_kitti_bag`` (``ogm-prepare kitti2bag``);
+* :mod:`.sim`: the drive simulator (``ogm-prepare synth``);
+* :mod:`.images`: grids and forecasts as pictures;
+* :mod:`.prepare`, :mod:`.render`: the ``ogm-prepare`` and ``ogm-render`` commands (``main``);
+  :mod:`.prepare_args`, what ``ogm-prepare``'s subcommands share.
 """
+
+__all__ = ["bags", "images", "kitti", "kitti2bag", "prepare", "prepare_args", "render",
+           "segments", "sim", "streams", "tracklets"]

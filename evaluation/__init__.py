@@ -1,6 +1,18 @@
-"""Evaluation tooling: the paper's metrics with bootstrap intervals, the non-learned baselines,
-forecast images, forecast bags for ROS 2 / Foxglove, and the ``ogm-predict`` replay of a drive
-through the runtime.
+"""Evaluation tooling: the paper's measures, the non-learned baselines, forecast pictures and
+bags, and the ``ogm-predict`` replay of a drive through the runtime.
 
 Built on the runtime core and the data tooling; the runtime core never imports this package.
+Importing the package loads none of its modules.
+
+What callers use, by module:
+
+* :mod:`.metrics`: ``MetricsConfig``, ``evaluate_predictions``, ``summarize``,
+  ``compensation_counts``, ``bootstrap`` (pooled measures with bootstrap intervals);
+* :mod:`.baselines`: ``persistence``, ``constant_velocity``;
+* :mod:`.forecast_images`: ``ForecastPicture``, ``write_forecast_images``;
+* :mod:`.forecast_bag`: ``ForecastBagWriter`` (forecasts as an MCAP bag for Foxglove),
+  ``top_view``;
+* :mod:`.replay`: ``replay``, ``demo_drive`` and ``main``, the ``ogm-predict`` command.
 """
+
+__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "replay"]

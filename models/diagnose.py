@@ -83,7 +83,8 @@ class _Capture:
         self.pre.clear()
 
 
-def _terms(out: Any, grids: Tensor, visible: Tensor, loss: LossConfig, tau_i: int) -> dict[str, Tensor]:
+def weighted_terms(out: Any, grids: Tensor, visible: Tensor, loss: LossConfig,
+                   tau_i: int) -> dict[str, Tensor]:
     """Each term of the training cost (:func:`ogm_loss`, so every option of ``loss`` applies) as
     it enters the total: weighted, and MS-SSIM as ``1 - MS-SSIM``."""
     t = segment_loss(out, grids, visible, loss, tau_i)
@@ -122,7 +123,7 @@ def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | N
     cap.reset()
     out = rollout(net, grids, tau_i, farneback=farneback_params(ck.metadata))
     comps = list(cap.comps)
-    terms = _terms(out, grids, visible, loss, tau_i)
+    terms = weighted_terms(out, grids, visible, loss, tau_i)
     groups = {"learner": list(net.diff_learner.parameters()),
               "classifier": list(net.classifier.parameters())}
     grad_report: dict[str, Any] = {}
@@ -176,7 +177,7 @@ def diagnose(checkpoint: str, data: str, segments: int = 6, loss: LossConfig | N
             cap.reset()
             cap.edit = fn
             o = rollout(net, grids, tau_i, farneback=farneback_params(ck.metadata))
-            t = _terms(o, grids, visible, loss, tau_i)
+            t = weighted_terms(o, grids, visible, loss, tau_i)
             absorb[name] = {k: float(v) for k, v in t.items()}
             absorb[name]["total"] = float(sum(t.values()))
             absorb[name]["ce_init"] = float(balanced_bce(o.logits[:, :tau_i], grids[:, 1:tau_i + 1],

@@ -202,7 +202,7 @@ def streams_for(base: StreamingPredictor, reanchor: list[int]) -> dict[str, Stre
     return out
 
 
-def _fmt(e: dict) -> str:
+def interval_text(e: dict) -> str:
     if e["value"] is None:
         return "   n/a"
     return f"{e['value']:+6.2f} [{e['low']:+6.2f}, {e['high']:+6.2f}]"
@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                 if n != "reference":
                     print(f"  {n:16s} paired {entry['drives']} drives, mode - "
                           f"{entry['paired_vs_reference']['reference']}, 95% CI: "
-                          + "; ".join(f"{m} {_fmt(p[m])}" for m in MEASURES))
+                          + "; ".join(f"{m} {interval_text(p[m])}" for m in MEASURES))
         if a.long_run is not None:
             report["long_run"] = _long_run(a, metrics)
     (a.out / "compare_modes.json").write_text(json.dumps(report, indent=1) + "\n")
@@ -314,7 +314,7 @@ def _print(entry: dict) -> None:
             if key in e:
                 p = e[key]
                 print(f"  {'':16s} paired {entry['drives']} drives, mode - {other}, 95% CI: "
-                      + "; ".join(f"{m} {_fmt(p[m])}" for m in MEASURES))
+                      + "; ".join(f"{m} {interval_text(p[m])}" for m in MEASURES))
 
 
 def _long_run(a, metrics: MetricsConfig) -> dict:
@@ -370,8 +370,8 @@ def _long_run(a, metrics: MetricsConfig) -> dict:
         plt.close(fig)
         w = windows
         print(f"\nlong run {path.name} ({drive.num_frames} scans), {model_dir}: streaming - exact, "
-              f"first 100: " + "; ".join(f"{m} {_fmt(w['first_100'][m])}" for m in MEASURES)
-              + "\n  last 100: " + "; ".join(f"{m} {_fmt(w['last_100'][m])}" for m in MEASURES)
+              f"first 100: " + "; ".join(f"{m} {interval_text(w['first_100'][m])}" for m in MEASURES)
+              + "\n  last 100: " + "; ".join(f"{m} {interval_text(w['last_100'][m])}" for m in MEASURES)
               + f"\n  state RMS first/last 100 {out['models'][str(model_dir)]['state_rms']}")
     return out
 

@@ -38,7 +38,7 @@ from ogm_datasets.kitti import KittiDrive, find_drives
 from ogm_evaluation.metrics import MetricsConfig
 from ogm_infer.predictor import StreamConfig, StreamingPredictor
 
-from compare_modes import MEASURES, _fmt, paired_with, pooled_row, run_drive  # scripts/ on sys.path
+from compare_modes import MEASURES, interval_text, paired_with, pooled_row, run_drive  # scripts/ on sys.path
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = "fp32"
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         if "paired_vs_fp32" in e:
             p = e["paired_vs_fp32"]
             print(f"{'':10s} paired over {len(sim)} drives, {v.name} - fp32, 95% CI: "
-                  + "; ".join(f"{m} {_fmt(p[m])}" for m in MEASURES))
+                  + "; ".join(f"{m} {interval_text(p[m])}" for m in MEASURES))
     if a.long_run is not None:
         report["long_run"] = _long_run(a, protos, mode, metrics)
     (a.out / "compare_precisions.json").write_text(json.dumps(report, indent=1) + "\n")

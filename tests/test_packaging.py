@@ -1,7 +1,13 @@
-"""The install maps generic folder names to prefixed import names, and lists every package."""
+"""The install maps generic folder names to prefixed import names and lists every package; the
+tooling packages have a public face."""
 
 from __future__ import annotations
 
+import json
+import pkgutil
+import subprocess
+import sys
+import textwrap
 import tomllib
 
 from conftest import REPO
@@ -28,3 +34,32 @@ def test_no_generic_top_level_names():
     setuptools = _pyproject()["tool"]["setuptools"]
     assert all(name.startswith("ogm_") for name in setuptools["package-dir"])
     assert all(pkg.split(".")[0].startswith("ogm_") for pkg in setuptools["packages"])
+
+
+# --- public faces ----------------------------------------------------------------------------
+
+FACES = {"ogm_datasets": "datasets", "ogm_datasets.sim": "datasets/sim",
+         "ogm_evaluation": "evaluation", "ogm_models": "models", "ogm_export": "export"}
+
+
+def test_each_tooling_package_names_its_modules_and_importing_it_loads_none():
+    """``__all__`` lists the package's modules (the docstring says what callers use in each);
+    importing the package loads none of them, so ``import ogm_models`` does not import torch."""
+    script = textwrap.dedent('''
+        import importlib, json, sys
+        before = set(sys.modules)
+        out = {}
+        for name in sys.argv[1:]:
+            out[name] = list(importlib.import_module(name).__all__)
+        loaded = sorted(m for m in set(sys.modules) - before
+                        if m.split(".")[0] in ("torch", "onnx", "onnxruntime", "cv2")
+                        or (m.startswith("ogm_") and m not in out))
+        print(json.dumps({"all": out, "loaded": loaded}))
+    ''')
+    proc = subprocess.run([sys.executable, "-c", script, *FACES], capture_output=True, text=True,
+                          timeout=120, check=True)
+    doc = json.loads(proc.stdout)
+    assert doc["loaded"] == []
+    for name, folder in FACES.items():
+        modules = {m.name for m in pkgutil.iter_modules([str(REPO / folder)])}
+        assert sorted(doc["all"][name]) == sorted(modules), name

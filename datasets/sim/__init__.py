@@ -7,3 +7,6 @@ ray-cast lidar scan per frame (:mod:`.lidar`), and KITTI's files (:mod:`.kitti_w
 :mod:`ogm_datasets.kitti` reads like a real drive. ``ogm-prepare synth`` (:mod:`.cli`) runs it.
 numpy and OpenCV only.
 """
+
+__all__ = ["agents", "cli", "drive", "ego", "kitti_calib", "kitti_writer", "lidar", "longitudinal",
+           "paths", "primitives", "record", "roads", "scene", "surface", "terrain"]

@@ -405,7 +405,7 @@ def test_init_from_carries_weights_into_a_fed_back_input_probe_run(tmp_path, cap
 
 
 def test_diagnose_reports_every_term_of_the_training_cost_the_dynamic_one_included(tmp_path):
-    from ogm_models.diagnose import _terms, load_segments
+    from ogm_models.diagnose import load_segments, weighted_terms
     from ogm_models.losses import LossConfig
     from ogm_models.rollout import rollout
     from ogm_models.train import segment_loss
@@ -417,7 +417,7 @@ def test_diagnose_reports_every_term_of_the_training_cost_the_dynamic_one_includ
     loss = LossConfig(l2_weight=10.0, difference_weight=1.0, dynamic_weight=0.3)
     with torch.no_grad():
         out = rollout(model, grids, tau_i)
-        terms = _terms(out, grids, visible, loss, tau_i)
+        terms = weighted_terms(out, grids, visible, loss, tau_i)
         total = segment_loss(out, grids, visible, loss, tau_i).total
     assert set(terms) == {"ce", "l2", "msssim", "difference", "dynamic"}
     torch.testing.assert_close(sum(terms.values()), total)
