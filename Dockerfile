@@ -15,18 +15,18 @@ ARG BASE=python:3.11-slim
 FROM ${BASE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN python3 -m venv /opt/venv
-COPY pyproject.toml README.md /src/
+# The image's own distribution (deploy/docker/pyproject.toml): the runtime and the service only,
+# so neither the data or evaluation tooling nor the training and export side is in the context.
+COPY deploy/docker/pyproject.toml /src/
 COPY ogm_infer /src/ogm_infer
-COPY models /src/models
-COPY export /src/export
 COPY service /src/service
-# The lean runtime install of the README: numpy, OpenCV, onnxruntime, FastAPI, uvicorn; no torch.
+# numpy, OpenCV, onnxruntime, FastAPI, uvicorn; no torch.
 # onnxruntime alone: it is the fastest backend on the project's CPUs (AVX-512 without VNNI/BF16;
-# README "Runtime performance"). For AMX hosts install "/src[serve,openvino]" and run with
-# OGM_BACKEND=auto, which takes OpenVINO bf16 where the CPU has it.
+# README "Runtime performance"). For AMX hosts add "openvino>=2025.0" to the install and run
+# with OGM_BACKEND=auto, which takes OpenVINO bf16 where the CPU has it.
 RUN --mount=type=secret,id=pipcert \
     if [ -s /run/secrets/pipcert ]; then export PIP_CERT=/run/secrets/pipcert; fi; \
-    /opt/venv/bin/pip install "/src[serve]" \
+    /opt/venv/bin/pip install /src \
     && ! /opt/venv/bin/python -c "import torch" 2>/dev/null \
     && /opt/venv/bin/python -c "import ogm_service.app, ogm_infer"
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Build the ogm-serve image and check it end to end: the container starts as a non-root user
-# without torch, answers its readiness route, Docker's HEALTHCHECK turns healthy, and real KITTI
-# scans pushed over HTTP return the same forecast as the runtime in this checkout.
+# without torch and with no package but the runtime and the service (no data, evaluation,
+# training or export tooling), answers its readiness route, Docker's HEALTHCHECK turns healthy,
+# and real KITTI scans pushed over HTTP return the same forecast as the runtime in this checkout.
 #
 # Self-contained for a fresh machine (run as root): installs docker.io and debootstrap when
 # missing, starts dockerd (--iptables=false --bridge=none) when none answers, and, since base
@@ -148,6 +149,25 @@ say "running $CONTAINER on 127.0.0.1:$PORT"
 if "$DOCKER" exec "$CONTAINER" python -c "import torch" >/dev/null 2>&1; then
     die "torch is importable in the runtime image"
 fi
+# The image holds the runtime and the service only: no data, evaluation, training or export
+# package, importable or lying in the venv.
+"$DOCKER" exec -i "$CONTAINER" python - <<'EOF' || die "the image holds more than the runtime and the service"
+import importlib.util, sys
+from pathlib import Path
+
+tooling = ("ogm_datasets", "ogm_evaluation", "ogm_models", "ogm_export", "torch")
+importable = [n for n in tooling if importlib.util.find_spec(n) is not None]
+assert not importable, f"importable in the image: {importable}"
+site = [Path(p) for p in sys.path if p.endswith("site-packages") and p.startswith(sys.prefix)]
+assert site, sys.path
+folders = sorted(str(d) for s in site for n in tooling for d in s.glob(n))
+assert not folders, f"package folders in the venv: {folders}"
+ours = sorted(d.name for s in site for d in s.glob("ogm_*") if (d / "__init__.py").exists())
+assert ours == ["ogm_infer", "ogm_service"], ours
+assert not [d for s in site for d in (s / "ogm_infer").iterdir() if (d / "__init__.py").exists()], \
+    "ogm_infer has subpackages in the image"
+print("image packages:", ", ".join(ours))
+EOF
 
 timeout 120 python3 - "http://127.0.0.1:$PORT" "$MODEL_NAME" "$MODEL_DIR" "$KITTI_ROOT" <<'EOF' || die "HTTP check failed"
 import sys, time
@@ -205,4 +225,4 @@ for _ in $(seq 60); do
     sleep 1
 done
 [ "$status" = healthy ] || die "HEALTHCHECK not healthy after 60 s ($status)"
-say "OK: image builds without torch, runs as uid 10001, ready, healthy, forecasts match the host runtime"
+say "OK: image builds without torch or tooling packages, runs as uid 10001, ready, healthy, forecasts match the host runtime"

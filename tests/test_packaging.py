@@ -1,5 +1,6 @@
 """The install maps generic folder names to prefixed import names and lists every package; the
-tooling packages have a public face."""
+tooling packages have a public face; the Docker image's own distribution is the root's runtime
+and service and nothing else."""
 
 from __future__ import annotations
 
@@ -63,3 +64,46 @@ def test_each_tooling_package_names_its_modules_and_importing_it_loads_none():
     for name, folder in FACES.items():
         modules = {m.name for m in pkgutil.iter_modules([str(REPO / folder)])}
         assert sorted(doc["all"][name]) == sorted(modules), name
+
+
+# --- the image's distribution ----------------------------------------------------------------
+
+IMAGE_PYPROJECT = REPO / "deploy" / "docker" / "pyproject.toml"
+IMAGE_PACKAGES = {"ogm_infer": "ogm_infer", "ogm_service": "service"}
+
+
+def _in_image(target: str) -> bool:
+    return target.split(":")[0].split(".")[0] in IMAGE_PACKAGES
+
+
+def test_the_image_distribution_is_the_roots_runtime_and_service():
+    root, image = _pyproject(), tomllib.loads(IMAGE_PYPROJECT.read_text())
+    assert image["build-system"] == root["build-system"]
+    rp, ip = root["project"], image["project"]
+    assert ip["version"] == rp["version"] and ip["requires-python"] == rp["requires-python"]
+    assert ip["dependencies"] == rp["dependencies"] + rp["optional-dependencies"]["serve"]
+    assert "optional-dependencies" not in ip
+    # Every entry point of the root whose target the image holds, and no other.
+    assert ip["scripts"] == {k: v for k, v in rp["scripts"].items() if _in_image(v)}
+    assert ip["entry-points"] == {group: {k: v for k, v in eps.items() if _in_image(v)}
+                                  for group, eps in rp["entry-points"].items()
+                                  if any(_in_image(v) for v in eps.values())}
+    st, root_st = image["tool"]["setuptools"], root["tool"]["setuptools"]
+    assert st["package-dir"] == IMAGE_PACKAGES
+    assert all(root_st["package-dir"][name] == folder for name, folder in IMAGE_PACKAGES.items())
+    assert sorted(st["packages"]) == sorted(p for p in root_st["packages"]
+                                            if p.split(".")[0] in IMAGE_PACKAGES)
+    assert st["package-data"] == {k: v for k, v in root_st["package-data"].items()
+                                  if k in IMAGE_PACKAGES}
+
+
+def test_the_image_build_takes_only_the_runtime_the_service_and_their_pyproject():
+    copied = set()
+    for line in (REPO / "Dockerfile").read_text().splitlines():
+        words = line.split()
+        if words[:1] == ["COPY"] and not any(w.startswith("--from") for w in words):
+            copied |= set(words[1:-1])
+    assert copied == {"deploy/docker/pyproject.toml", *IMAGE_PACKAGES.values()}
+    included = {line[1:].rstrip("/") for line in (REPO / ".dockerignore").read_text().splitlines()
+                if line.startswith("!")}
+    assert included == copied
