@@ -1,7 +1,7 @@
 """The models the service offers, and how the service calls the runtime.
 
-Each model is loaded once (one :class:`~ogm_infer.predictor.StreamingPredictor` whose
-onnxruntime sessions every stream of that model shares through ``new_stream``).
+Each model is loaded once (one runtime ``StreamingPredictor`` whose onnxruntime sessions every
+stream of that model shares through ``new_stream``).
 """
 
 from __future__ import annotations
@@ -11,12 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ogm_infer import predictor as rt
-from ogm_infer.backends import SessionConfig
-from ogm_infer.exported_model import SHIPPED_MODELS_DIR, resolve_export_dir, shipped_models
-
+from .runtime import (MODES, SHIPPED_MODELS_DIR, SessionConfig, StreamConfig, StreamError,
+                      StreamingPredictor, resolve_export_dir, shipped_models)
 from .scheduler import Step
+from .schemas import ModelMetadataBody, TensorMeta
 from .settings import ModelSource, ServiceSettings
+
 
 class UnknownModel(KeyError):
     def __init__(self, name: str, known: list[str]) -> None:
@@ -31,7 +31,7 @@ class UnknownModel(KeyError):
 class ModelEntry:
     name: str
     path: Path
-    prototype: rt.StreamingPredictor
+    prototype: StreamingPredictor
 
     @property
     def version(self) -> str:
@@ -40,38 +40,36 @@ class ModelEntry:
         blob = "".join(f"{k}={files[k]};" for k in sorted(files))
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
-    def new_predictor(self, mode: str | None, output_frame: str = "ego") -> rt.StreamingPredictor:
+    def new_predictor(self, mode: str | None, output_frame: str = "ego") -> StreamingPredictor:
         """A stream in ``mode`` (None: the model's own); ConfigMismatch for a mode the model
         was not trained for."""
-        return self.prototype.new_stream(rt.StreamConfig(mode=mode, output_frame=output_frame))
+        return self.prototype.new_stream(StreamConfig(mode=mode, output_frame=output_frame))
 
-    def kserve_metadata(self) -> dict[str, Any]:
+    def kserve_metadata(self) -> ModelMetadataBody:
         m = self.prototype.model.metadata
         backend = self.prototype.model.backend
         H, W = m.grid_spec.shape
-        outputs = [{"name": "probs", "datatype": "FP32", "shape": [m.tau_p, H, W]},
-                   {"name": "no_evidence", "datatype": "BOOL", "shape": [H, W]},
-                   {"name": "timestamps", "datatype": "FP64", "shape": [m.tau_p]}]
+        outputs = [TensorMeta("probs", "FP32", [m.tau_p, H, W]),
+                   TensorMeta("no_evidence", "BOOL", [H, W]),
+                   TensorMeta("timestamps", "FP64", [m.tau_p])]
         if m.is_diff:
-            outputs.append({"name": "compensation", "datatype": "FP32", "shape": [m.tau_p, H, W]})
-        return {
-            "name": self.name, "versions": [self.version], "platform": f"{backend.name}_onnx",
-            "inputs": [{"name": "points", "datatype": "FP32", "shape": [-1, 4]},
-                       {"name": "pose", "datatype": "FP64", "shape": [3]},
-                       {"name": "timestamp", "datatype": "FP64", "shape": [1]}],
-            "outputs": outputs,
-            "parameters": {"model_kind": m.model_kind, "features": m.features,
-                           "feedback": m.feedback, "tau_i": m.tau_i, "tau_p": m.tau_p,
-                           "dt": m.dt, "grid_spec": m.grid_spec.to_dict(),
-                           "preprocess": m.preprocess.to_dict(),
-                           "modes": list(m.formulation.modes),
-                           "formulation": m.formulation.to_dict(),
-                           "calibration": None if m.calibration is None else m.calibration.to_dict(),
-                           "package_version": m.package_version,
-                           # int8 is the export's (precision), bf16 a run-time choice (backend).
-                           "precision": m.precision, "backend": backend.name,
-                           "backend_precision": backend.precision},
-        }
+            outputs.append(TensorMeta("compensation", "FP32", [m.tau_p, H, W]))
+        return ModelMetadataBody(
+            name=self.name, versions=[self.version], platform=f"{backend.name}_onnx",
+            inputs=[TensorMeta("points", "FP32", [-1, 4]), TensorMeta("pose", "FP64", [3]),
+                    TensorMeta("timestamp", "FP64", [1])],
+            outputs=outputs,
+            parameters={"model_kind": m.model_kind, "features": m.features,
+                        "feedback": m.feedback, "tau_i": m.tau_i, "tau_p": m.tau_p,
+                        "dt": m.dt, "grid_spec": m.grid_spec.to_dict(),
+                        "preprocess": m.preprocess.to_dict(),
+                        "modes": [mode for mode in m.formulation.modes if mode in MODES],
+                        "formulation": m.formulation.to_dict(),
+                        "calibration": None if m.calibration is None else m.calibration.to_dict(),
+                        "package_version": m.package_version,
+                        # int8 is the export's (precision), bf16 a run-time choice (backend).
+                        "precision": m.precision, "backend": backend.name,
+                        "backend_precision": backend.precision})
 
 
 class ModelCatalog:
@@ -102,7 +100,7 @@ class ModelCatalog:
         for src in self._sources:
             path = resolve_export_dir(src.path)
             session = SessionConfig(intra_op_threads=self._threads, precision=self._precision)
-            proto = rt.StreamingPredictor.from_export_dir(str(path), backend=self._backend,
+            proto = StreamingPredictor.from_export_dir(str(path), backend=self._backend,
                                                           session=session)
             entries[src.name] = ModelEntry(src.name, path, proto)
         self._entries = entries
@@ -117,7 +115,7 @@ class ModelCatalog:
             raise UnknownModel(name, self.names()) from None
 
     @staticmethod
-    def execute(predictor: rt.StreamingPredictor, steps: list[Step]) -> list[Any]:
+    def execute(predictor: StreamingPredictor, steps: list[Step]) -> list[Any]:
         """Push a stream's batch in order (see :mod:`ogm_service.scheduler`): per scan its
         PushResult, or the StreamError the runtime raised (which left the stream unchanged).
         A restart drops the history first: the scan was admitted as the start of a new clock
@@ -129,7 +127,7 @@ class ModelCatalog:
             try:
                 res = predictor.push(st.scan.points, st.scan.pose, st.scan.timestamp,
                                      forecast=st.forecast)
-            except rt.StreamError as e:
+            except StreamError as e:
                 out.append(e)
                 continue
             if st.restart:
@@ -137,11 +135,3 @@ class ModelCatalog:
             out.append(res)
         return out
 
-
-def classify(exc: Exception) -> tuple[int, str]:
-    """HTTP status and metrics reason of an error the runtime raised for one scan."""
-    if isinstance(exc, (rt.NonMonotonicTimestamp, rt.PoseJump)):
-        return 409, type(exc).__name__
-    if isinstance(exc, (rt.StreamError, ValueError)):
-        return 422, type(exc).__name__
-    return 500, "internal"

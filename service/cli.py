@@ -14,10 +14,8 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from ogm_infer.backends import PRECISIONS
-from ogm_infer.errors import BackendUnavailable
-
-from .settings import MODES, ModelSource, ServiceSettings, SettingsError, read_token_file
+from .runtime import MODES, PRECISIONS, BackendUnavailable, keep_freed_memory
+from .settings import ModelSource, ServiceSettings, SettingsError, read_token_file
 
 log = logging.getLogger("ogm_service")
 # Request line and headers together at most (uvicorn answers 400 past it).
@@ -99,7 +97,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .app import create_app
     from .catalog import ModelCatalog
     from .guard import raise_fd_limit
-    from ogm_infer.allocator import keep_freed_memory
 
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

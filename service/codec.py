@@ -12,13 +12,16 @@ import base64
 import json
 import math
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import msgspec
 import numpy as np
 
-from ogm_infer.geometry import GridSpec, Pose2D, to_ros_occupancy
-from ogm_infer.predictor import MODES, OUTPUT_FRAMES
+from .runtime import GridSpec, Pose2D, to_ros_occupancy
+from .schemas import (BinaryData, BinaryOutput, BinaryScanHeader, CreateStream, ForecastBody,
+                      ForecastHeader, Frame, GridGeometry, InferRequestBody, JsonScan, PackedMask,
+                      Pose, QuantisedProbs, RosForecast, RosHeader, RosMapMetaData,
+                      RosOccupancyGrid, RosTime)
 
 HEADER_LENGTH = "Inference-Header-Content-Length"
 
@@ -29,8 +32,6 @@ RESPONSE_TYPES = (JSON, ROS_JSON, BINARY)
 
 POINT_DTYPE = np.dtype("<f4")
 POINT_BYTES = 4 * POINT_DTYPE.itemsize
-# A push may ask to wait up to this long for inference (max_wait_s).
-MAX_WAIT_LIMIT_S = 60.0
 
 
 class BodyError(ValueError):
@@ -55,72 +56,16 @@ class Scan:
 
 
 # --- requests -----------------------------------------------------------------------------------
-# Request bodies are decoded by msgspec against these types in one pass: types are strict (a
-# string or a bool is no number), unknown fields are refused, and nesting cannot go deeper than
-# the types do, so no body can reach the recursion limit or Python's int-to-str digit limit.
-# Numbers that do not fit a float64 are "out of range". Errors name the field (``$.pose.x``).
-Seconds = Annotated[float, msgspec.Meta(description="Seconds; see the stream rules in the README")]
-
-
-class Pose(msgspec.Struct, forbid_unknown_fields=True):
-    """The sensor's (Velodyne's) pose in a fixed world frame: ``p_world = R(yaw) p_sensor +
-    (x, y)`` (ogm_infer.geometry). Metres and radians."""
-
-    x: float
-    y: float
-    yaw: float
-
-
-class _ScanFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    timestamp: Seconds
-    pose: Pose
-    reset: bool = False
-    max_wait_s: Annotated[float, msgspec.Meta(gt=0, le=MAX_WAIT_LIMIT_S)] | None = None
-
-
-class BinaryScanHeader(_ScanFields, kw_only=True):
-    """JSON header of a binary push (``application/octet-stream``): ``num_points`` x 4
-    little-endian float32 follow it. ``reset``: drop the stream's history first (its clock may
-    start anew); ``max_wait_s``: forecast this scan only if it waited at most that long."""
-
-    num_points: Annotated[int, msgspec.Meta(ge=0)]
-
-
-class JsonScan(_ScanFields, kw_only=True):
-    """All-JSON push, for small clients: the binary header's fields with ``points`` instead of
-    ``num_points``."""
-
-    points: list[tuple[float, float, float, float]]
-
-
-# Choices from the runtime's own constants.
-ModeName = Literal[tuple(MODES)]            # type: ignore[valid-type]
-OutputFrame = Literal[tuple(OUTPUT_FRAMES)]  # type: ignore[valid-type]
-
-
-class CreateStream(msgspec.Struct, forbid_unknown_fields=True):
-    """Body of ``POST /v1/streams`` (all optional)."""
-
-    model: Annotated[str, msgspec.Meta(max_length=128)] | None = None
-    # A mode the model was not trained for: 409; none: the service's --mode, else the model's.
-    mode: ModeName | None = None
-    frame_id: Annotated[str, msgspec.Meta(max_length=128)] | None = None
-    # Streaming: forecasts in the ego frame at t0, or in the stream's rolling frame.
-    output_frame: OutputFrame = "ego"
-
-
-REQUEST_TYPES = (BinaryScanHeader, JsonScan, CreateStream)
+REQUEST_TYPES = (BinaryScanHeader, JsonScan, CreateStream, InferRequestBody)
 _DECODERS = {t: msgspec.json.Decoder(t) for t in REQUEST_TYPES}
 
 
 def decode(kind: type, raw: bytes | memoryview, what: str) -> Any:
     """``raw`` as a ``kind``; malformed JSON is a 400, valid JSON of the wrong shape or with an
-    out-of-range number a 422, each naming the place."""
-    decoder = _DECODERS.get(kind)
-    if decoder is None:
-        decoder = _DECODERS[kind] = msgspec.json.Decoder(kind)
+    out-of-range number a 422, each naming the place. ``kind`` is one of
+    :data:`REQUEST_TYPES`."""
     try:
-        return decoder.decode(raw)
+        return _DECODERS[kind].decode(raw)
     except msgspec.ValidationError as e:
         raise BodyError(f"{what}: {e}", status=422) from None
     except msgspec.DecodeError as e:
@@ -180,7 +125,7 @@ def _check_count(n: int, max_points: int) -> None:
         raise BodyError("scan has no points; a scan must hold at least one", status=422)
 
 
-def _finish(points: np.ndarray, head: _ScanFields, max_abs_ts: float) -> Scan:
+def _finish(points: np.ndarray, head: BinaryScanHeader | JsonScan, max_abs_ts: float) -> Scan:
     return make_scan(points, (head.pose.x, head.pose.y, head.pose.yaw), head.timestamp,
                      max_abs_ts, reset=head.reset, max_wait_s=head.max_wait_s)
 
@@ -255,6 +200,10 @@ def pose_dict(p: Pose2D) -> dict[str, float]:
     return {"x": p.x, "y": p.y, "yaw": p.yaw}
 
 
+def wire_pose(p: Pose2D) -> Pose:
+    return Pose(float(p.x), float(p.y), float(p.yaw))
+
+
 def quantise(probs: np.ndarray) -> np.ndarray:
     """Probabilities to uint8 ``round(p * 255)``; decode with ``q / 255``."""
     return np.rint(np.clip(probs, 0.0, 1.0) * 255.0).astype(np.uint8)
@@ -264,27 +213,31 @@ def _b64(a: np.ndarray) -> str:
     return base64.b64encode(np.ascontiguousarray(a).tobytes()).decode("ascii")
 
 
-def forecast_header(fc: Any, frame_id: str) -> dict[str, Any]:
-    """What every form of a forecast carries besides its grids."""
-    return {"frame": {"frame_id": frame_id, "t0_pose": pose_dict(fc.t0_pose),
-                      "t0_timestamp": float(fc.t0_timestamp), "kind": fc.frame,
-                      "grid_pose": pose_dict(fc.frame_pose)},
-            "grid": fc.spec.to_dict(),
+def _header_fields(fc: Any, frame_id: str) -> dict[str, Any]:
+    return {"frame": Frame(frame_id=frame_id, t0_pose=wire_pose(fc.t0_pose),
+                           t0_timestamp=float(fc.t0_timestamp), kind=fc.frame,
+                           grid_pose=wire_pose(fc.frame_pose)),
+            "grid": GridGeometry(**fc.spec.to_dict()),
             "timestamps": [float(t) for t in fc.timestamps],
             "calibrated": bool(fc.calibrated)}
 
 
-def forecast_json(fc: Any, frame_id: str) -> dict[str, Any]:
+def forecast_header(fc: Any, frame_id: str) -> ForecastHeader:
+    """What every form of a forecast carries besides its grids."""
+    return ForecastHeader(**_header_fields(fc, frame_id))
+
+
+def forecast_json(fc: Any, frame_id: str) -> ForecastBody:
     """Compact JSON: uint8 probabilities and a bit-packed mask, both base64."""
     probs = np.asarray(fc.probs)
     mask = np.asarray(fc.no_evidence, dtype=bool)
-    return {
-        **forecast_header(fc, frame_id),
-        "probs": {"encoding": "uint8", "scale": 1.0 / 255.0, "shape": list(probs.shape),
-                  "order": "C", "data": _b64(quantise(probs))},
-        "no_evidence": {"encoding": "packbits", "bitorder": "big", "shape": list(mask.shape),
-                        "order": "C", "data": _b64(np.packbits(mask, axis=None, bitorder="big"))},
-    }
+    return ForecastBody(
+        **_header_fields(fc, frame_id),
+        probs=QuantisedProbs(encoding="uint8", scale=1.0 / 255.0, shape=list(probs.shape),
+                             order="C", data=_b64(quantise(probs))),
+        no_evidence=PackedMask(encoding="packbits", bitorder="big", shape=list(mask.shape),
+                               order="C",
+                               data=_b64(np.packbits(mask, axis=None, bitorder="big"))))
 
 
 def ros_stamp(t: float) -> dict[str, int]:
@@ -292,7 +245,7 @@ def ros_stamp(t: float) -> dict[str, int]:
     return {"sec": int(sec), "nanosec": int(round((t - sec) * 1e9)) % 1_000_000_000}
 
 
-def forecast_ros(fc: Any, frame_id: str) -> dict[str, Any]:
+def forecast_ros(fc: Any, frame_id: str) -> RosForecast:
     """One ``nav_msgs/OccupancyGrid`` per predicted step, int8 0..100, -1 without evidence.
 
     Every grid is expressed in the sensor frame at t0, so each header carries the t0 stamp (a TF
@@ -300,13 +253,14 @@ def forecast_ros(fc: Any, frame_id: str) -> dict[str, Any]:
     ``timestamps``."""
     spec: GridSpec = fc.spec
     occ = to_ros_occupancy(np.asarray(fc.probs), np.asarray(fc.no_evidence, dtype=bool), spec)
-    stamp = ros_stamp(float(fc.t0_timestamp))
-    info = {"map_load_time": stamp, **spec.ros_map_metadata()}
-    return {
-        **forecast_header(fc, frame_id),
-        "grids": [{"header": {"stamp": stamp, "frame_id": frame_id}, "info": info,
-                   "data": step.reshape(-1).tolist()} for step in occ],
-    }
+    stamp = RosTime(**ros_stamp(float(fc.t0_timestamp)))
+    info = msgspec.convert({"map_load_time": msgspec.to_builtins(stamp),
+                            **spec.ros_map_metadata()}, RosMapMetaData)
+    header = RosHeader(stamp=stamp, frame_id=frame_id)
+    return RosForecast(
+        **_header_fields(fc, frame_id),
+        grids=[RosOccupancyGrid(header=header, info=info, data=step.reshape(-1).tolist())
+               for step in occ])
 
 
 def forecast_tensors(fc: Any) -> list[tuple[str, np.ndarray]]:
@@ -322,16 +276,38 @@ def forecast_tensors(fc: Any) -> list[tuple[str, np.ndarray]]:
 _DATATYPE = {np.dtype("<f4"): "FP32", np.dtype("<f8"): "FP64", np.dtype(bool): "BOOL"}
 
 
-def encode_binary(doc: dict[str, Any], tensors: list[tuple[str, np.ndarray]]) -> tuple[bytes, int]:
-    """``doc`` plus a KServe-style ``outputs`` list as the JSON header, then the raw tensors.
-    Returns the body and the header length (for :data:`HEADER_LENGTH`)."""
+def datatype(a: np.ndarray) -> str:
+    """The KServe datatype of a tensor of the forecast's."""
+    return _DATATYPE[a.dtype]
+
+
+def binary_outputs(tensors: list[tuple[str, np.ndarray]]) -> tuple[list[BinaryOutput], list[bytes]]:
+    """The binary form's ``outputs`` list and the tensors' raw bytes, in body order."""
     blobs = [np.ascontiguousarray(a).tobytes() for _, a in tensors]
-    doc = dict(doc)
-    doc["outputs"] = [{"name": name, "datatype": _DATATYPE[a.dtype], "shape": list(a.shape),
-                       "parameters": {"binary_data_size": len(b)}}
-                      for (name, a), b in zip(tensors, blobs)]
-    header = json.dumps(doc).encode()
-    return header + b"".join(blobs), len(header)
+    return [BinaryOutput(name=name, datatype=datatype(a), shape=list(a.shape),
+                         parameters=BinaryData(len(b)))
+            for (name, a), b in zip(tensors, blobs)], blobs
+
+
+def encode_binary(header: Any, blobs: list[bytes]) -> tuple[bytes, int]:
+    """A JSON header (a wire shape) then the raw tensors. Returns the body and the header length
+    (for :data:`HEADER_LENGTH`)."""
+    head = encode_json(header)
+    return head + b"".join(blobs), len(head)
+
+
+def _numpy_scalar(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_ENCODER = msgspec.json.Encoder(enc_hook=_numpy_scalar)
+
+
+def encode_json(obj: Any) -> bytes:
+    """An answer (a wire shape of :mod:`ogm_service.schemas`) as JSON."""
+    return _ENCODER.encode(obj)
 
 
 def decode_binary(body: bytes, header_length: int) -> tuple[dict[str, Any], dict[str, np.ndarray]]:

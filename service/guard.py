@@ -30,8 +30,11 @@ import resource
 import time
 from typing import Any
 
+import msgspec
+
 from .auth import Authenticator
 from .metrics import ServiceMetrics
+from .schemas import ErrorBody
 from .settings import ServiceSettings
 
 log = logging.getLogger("ogm_service")
@@ -61,10 +64,8 @@ class ApiError(Exception):
             self.headers["Connection"] = "close"
 
     def body(self) -> dict[str, Any]:
-        doc: dict[str, Any] = {"error": self.message}
-        if self.retry_after_s is not None:
-            doc["retry_after_s"] = round(self.retry_after_s, 3)
-        return doc
+        return msgspec.to_builtins(ErrorBody(
+            self.message, None if self.retry_after_s is None else round(self.retry_after_s, 3)))
 
 
 class ClientAborted(Exception):
@@ -150,8 +151,8 @@ class Gate:
         except Exception:
             log.exception("unhandled error in %s %s", scope["method"], scope["path"])
             if not state["started"]:
-                await self._answer(ApiError(500, "internal error; the stream is unchanged "
-                                                 "unless a forecast was answered", "internal",
+                await self._answer(ApiError(500, "internal error: a fault of the service, "
+                                                 "not of the request (logged)", "internal",
                                             close=True), send_wrapper)
         finally:
             route = scope.get("route")
@@ -182,6 +183,15 @@ class Gate:
         self.metrics.rejected.labels(e.reason).inc()
         await JSONResponse(e.body(), status_code=e.status, headers=e.headers)(
             {"type": "http"}, _no_receive, send)
+
+
+async def read_body(request: Any) -> bytes:
+    """The whole body of a ``starlette`` request; :class:`Gate` enforces the limit and the
+    deadline."""
+    buf = bytearray()
+    async for chunk in request.stream():
+        buf += chunk
+    return bytes(buf)
 
 
 async def _no_receive() -> dict:

@@ -24,61 +24,20 @@ pose and frame) is in the answer's ``parameters``. A scan that gives no forecast
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
-from typing import Annotated, Any
 
-import msgspec
 import numpy as np
 
-from .codec import HEADER_LENGTH, BodyError, Scan, decode, make_scan
+from .codec import (HEADER_LENGTH, BodyError, Scan, datatype, decode, encode_binary, encode_json,
+                    make_scan)
 from .registry import CLIENT_ID_RE
+from .schemas import (BinaryData, InferAnswerParameters, InferInput, InferOutput, InferRequestBody,
+                      InferResponseBody, RequestParameters)
 
 INPUTS = {"points": ("FP32", np.dtype("<f4")), "pose": ("FP64", np.dtype("<f8")),
           "timestamp": ("FP64", np.dtype("<f8"))}
-_DTYPES = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8"), "BOOL": np.dtype(bool)}
 MAX_SEQUENCE_ID = 2**64 - 1
-Name = Annotated[str, msgspec.Meta(max_length=128)]
-
-
-class TensorParameters(msgspec.Struct, forbid_unknown_fields=True):
-    binary_data_size: Annotated[int, msgspec.Meta(ge=0)] | None = None
-
-
-class InferInput(msgspec.Struct, forbid_unknown_fields=True):
-    name: Name
-    datatype: Annotated[str, msgspec.Meta(max_length=16)]
-    shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=8)]
-    parameters: TensorParameters | None = None
-    data: list[float | list[float]] | None = None
-
-
-class OutputParameters(msgspec.Struct, forbid_unknown_fields=True):
-    binary_data: bool | None = None
-
-
-class RequestedOutput(msgspec.Struct, forbid_unknown_fields=True):
-    name: Name
-    parameters: OutputParameters | None = None
-
-
-class RequestParameters(msgspec.Struct, forbid_unknown_fields=True):
-    sequence_id: Annotated[int, msgspec.Meta(ge=0)] | Annotated[str, msgspec.Meta(max_length=64)] | None = None
-    sequence_start: bool = False
-    sequence_end: bool = False
-    binary_data_output: bool = False
-    priority: Annotated[int, msgspec.Meta(ge=0)] | None = None
-    timeout: Annotated[int, msgspec.Meta(gt=0)] | None = None
-
-
-class InferRequestBody(msgspec.Struct, forbid_unknown_fields=True):
-    """KServe v2 inference request (``POST /v2/models/{name}/infer``)."""
-
-    inputs: Annotated[list[InferInput], msgspec.Meta(max_length=8)]
-    id: Annotated[str, msgspec.Meta(max_length=256)] | None = None
-    outputs: Annotated[list[RequestedOutput], msgspec.Meta(max_length=8)] | None = None
-    parameters: RequestParameters | None = None
 
 
 @dataclass(frozen=True)
@@ -239,26 +198,26 @@ def check_outputs(req: InferRequest, is_diff: bool) -> None:
         raise BodyError(f"unknown output(s) {bad}; this model answers {known}", status=422)
 
 
-def encode_answer(doc: dict[str, Any], tensors: dict[str, np.ndarray], req: InferRequest
-                  ) -> tuple[bytes, int | None]:
+def encode_answer(model_name: str, model_version: str, params: InferAnswerParameters,
+                  tensors: dict[str, np.ndarray], req: InferRequest) -> tuple[bytes, int | None]:
     """The answer's body and, when it has binary tensors, its JSON header's length."""
     wanted = req.outputs if req.outputs is not None else \
         tuple((name, req.default_binary) for name in tensors)
     outputs, blobs = [], []
-    for name, binary in wanted:
+    for name, as_binary in wanted:
         if name not in tensors:  # no forecast: no outputs
             continue
         a = tensors[name]
-        datatype = {v: k for k, v in _DTYPES.items()}[a.dtype]
-        o: dict[str, Any] = {"name": name, "datatype": datatype, "shape": list(a.shape)}
-        if binary:
+        if as_binary:
             blob = np.ascontiguousarray(a).tobytes()
-            o["parameters"] = {"binary_data_size": len(blob)}
+            outputs.append(InferOutput(name=name, datatype=datatype(a), shape=list(a.shape),
+                                       parameters=BinaryData(len(blob))))
             blobs.append(blob)
         else:
-            o["data"] = a.reshape(-1).tolist()
-        outputs.append(o)
-    header = json.dumps({**doc, "outputs": outputs}, allow_nan=False).encode()
+            outputs.append(InferOutput(name=name, datatype=datatype(a), shape=list(a.shape),
+                                       data=a.reshape(-1).tolist()))
+    answer = InferResponseBody(model_name=model_name, model_version=model_version,
+                               id=req.request_id, parameters=params, outputs=outputs)
     if not blobs:
-        return header, None
-    return header + b"".join(blobs), len(header)
+        return encode_json(answer), None
+    return encode_binary(answer, blobs)

@@ -1,61 +1,164 @@
-"""Pydantic models of the JSON answers, for the OpenAPI schema (``/openapi.json``). Request
-bodies are typed and parsed with limits by :mod:`ogm_service.codec`."""
+"""The service's wire shapes, one definition each: msgspec Structs. Request bodies are decoded
+against them (:mod:`ogm_service.codec`, :mod:`ogm_service.kserve`), answers are built from them,
+and ``/openapi.json`` is generated from them (:mod:`ogm_service.openapi`).
+
+Decoding is strict in one pass: types are strict (a string or a bool is no number), unknown
+fields are refused, and nesting cannot go deeper than the types do, so no body can reach the
+recursion limit or Python's int-to-str digit limit. Numbers that do not fit a float64 are "out
+of range". Errors name the field (``$.pose.x``).
+"""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field
+import msgspec
 
+from .runtime import MODES, OUTPUT_FRAMES
 
-class ErrorBody(BaseModel):
-    error: str = Field(description="What was wrong, in words")
-    retry_after_s: float | None = Field(
-        None, description="429/503: the server's estimate of when to try again (Retry-After is "
-        "the same, rounded up to whole seconds)")
+# A push may ask to wait up to this long for inference (max_wait_s).
+MAX_WAIT_LIMIT_S = 60.0
 
-
-class Pose(BaseModel):
-    """The sensor's (Velodyne's) pose in a fixed world frame: ``p_world = R(yaw) p_sensor + (x, y)``
-    (ogm_infer.geometry)."""
-
-    x: float = Field(description="metres")
-    y: float = Field(description="metres")
-    yaw: float = Field(description="radians, counter-clockwise about +z")
+Seconds = Annotated[float, msgspec.Meta(description="Seconds; see the stream rules in the README")]
+Name = Annotated[str, msgspec.Meta(max_length=128)]
+Datatype = Literal["FP32", "FP64", "BOOL"]
+CALIBRATED = ("true: probs are calibrated on validation drives (the model carries a calibration); "
+              "false: they are the model's class-balanced output, which over-states occupancy")
 
 
-class StreamInfo(BaseModel):
+def described(t: Any, text: str) -> Any:
+    return Annotated[t, msgspec.Meta(description=text)]
+
+
+class Pose(msgspec.Struct, forbid_unknown_fields=True):
+    """The sensor's (Velodyne's) pose in a fixed world frame: ``p_world = R(yaw) p_sensor +
+    (x, y)`` (ogm_infer.geometry)."""
+
+    x: described(float, "metres")
+    y: described(float, "metres")
+    yaw: described(float, "radians, counter-clockwise about +z")
+
+
+# --- requests ----------------------------------------------------------------------------------
+class _ScanFields(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    timestamp: Seconds
+    pose: Pose
+    reset: bool = False
+    max_wait_s: Annotated[float, msgspec.Meta(gt=0, le=MAX_WAIT_LIMIT_S)] | None = None
+
+
+class BinaryScanHeader(_ScanFields, kw_only=True):
+    """JSON header of a binary push (``application/octet-stream``): ``num_points`` x 4
+    little-endian float32 follow it. ``reset``: drop the stream's history first (its clock may
+    start anew); ``max_wait_s``: forecast this scan only if it waited at most that long."""
+
+    num_points: Annotated[int, msgspec.Meta(ge=0)]
+
+
+class JsonScan(_ScanFields, kw_only=True):
+    """All-JSON push, for small clients: the binary header's fields with ``points`` instead of
+    ``num_points``."""
+
+    points: list[tuple[float, float, float, float]]
+
+
+class CreateStream(msgspec.Struct, forbid_unknown_fields=True):
+    """Body of ``POST /v1/streams`` and ``PUT /v1/streams/{id}`` (all optional). ``mode``: one
+    the model was trained for (else 409); none: the service's --mode, else the model's own.
+    ``output_frame`` (streaming): forecasts in the ego frame at t0, or in the stream's rolling
+    frame."""
+
+    model: Annotated[str, msgspec.Meta(max_length=128)] | None = None
+    mode: Annotated[str, msgspec.Meta(max_length=32, extra_json_schema={"enum": list(MODES)})
+                    ] | None = None
+    frame_id: Annotated[str, msgspec.Meta(max_length=128)] | None = None
+    output_frame: Literal[OUTPUT_FRAMES] = "ego"  # type: ignore[valid-type]
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"mode {self.mode[:32]!r} is not one this service offers; the "
+                             f"modes are {', '.join(MODES)}")
+
+
+class TensorParameters(msgspec.Struct, forbid_unknown_fields=True):
+    binary_data_size: Annotated[int, msgspec.Meta(ge=0)] | None = None
+
+
+class InferInput(msgspec.Struct, forbid_unknown_fields=True):
+    name: Name
+    datatype: Annotated[str, msgspec.Meta(max_length=16)]
+    shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=8)]
+    parameters: TensorParameters | None = None
+    data: list[float | list[float]] | None = None
+
+
+class OutputParameters(msgspec.Struct, forbid_unknown_fields=True):
+    binary_data: bool | None = None
+
+
+class RequestedOutput(msgspec.Struct, forbid_unknown_fields=True):
+    name: Name
+    parameters: OutputParameters | None = None
+
+
+class RequestParameters(msgspec.Struct, forbid_unknown_fields=True):
+    sequence_id: Annotated[int, msgspec.Meta(ge=0)] | Annotated[str, msgspec.Meta(max_length=64)] | None = None
+    sequence_start: bool = False
+    sequence_end: bool = False
+    binary_data_output: bool = False
+    priority: Annotated[int, msgspec.Meta(ge=0)] | None = None
+    timeout: Annotated[int, msgspec.Meta(gt=0)] | None = None
+
+
+class InferRequestBody(msgspec.Struct, forbid_unknown_fields=True):
+    """KServe v2 inference request (``POST /v2/models/{name}/infer``)."""
+
+    inputs: Annotated[list[InferInput], msgspec.Meta(max_length=8)]
+    id: Annotated[str, msgspec.Meta(max_length=256)] | None = None
+    outputs: Annotated[list[RequestedOutput], msgspec.Meta(max_length=8)] | None = None
+    parameters: RequestParameters | None = None
+
+
+# --- answers -----------------------------------------------------------------------------------
+class ErrorBody(msgspec.Struct, omit_defaults=True):
+    """Every error answer (4xx and 5xx)."""
+
+    error: described(str, "What was wrong, in words")
+    retry_after_s: described(float | None, "429/503: the server's estimate of when to try "
+                             "again (Retry-After is the same, rounded up to whole seconds)") = None
+
+
+class StreamInfo(msgspec.Struct):
     stream_id: str
     model: str
     mode: str
     frame_id: str
-    frames_seen: int = Field(description="Scans observed so far (superseded ones included)")
-    scans_superseded: int = Field(description="Scans observed without their own forecast "
-                                  "because a newer scan was waiting (latest scan wins)")
-    scans_stale: int = Field(description="Scans observed without a forecast because they waited "
-                             "past their deadline (max_wait_s)")
-    last_timestamp: float | None = Field(description="A push must have a later timestamp (see "
-                                         "the README for the restart rules)")
-    pending: int = Field(description="Scans queued or running")
-    created_at: float = Field(description="Unix time")
+    frames_seen: described(int, "Scans observed so far (superseded ones included)")
+    scans_superseded: described(int, "Scans observed without their own forecast because a "
+                                "newer scan was waiting (latest scan wins)")
+    scans_stale: described(int, "Scans observed without a forecast because they waited past "
+                           "their deadline (max_wait_s)")
+    last_timestamp: described(float | None, "A push must have a later timestamp (see the README "
+                              "for the restart rules)")
+    pending: described(int, "Scans queued or running")
+    created_at: described(float, "Unix time")
     idle_s: float
-    expires_in_s: float = Field(description="Seconds until the idle TTL closes the stream")
+    expires_in_s: described(float, "Seconds until the idle TTL closes the stream")
 
 
-class Frame(BaseModel):
-    frame_id: str = Field(description="The sensor frame at t0: every grid is expressed in it "
-                          "(kind ego)")
-    t0_pose: Pose = Field(description="Pose of that frame in the world frame")
-    t0_timestamp: float = Field(description="Time of the newest observed scan")
-    kind: Literal["ego", "rolling"] = Field(
-        description="ego: grids in the sensor frame at t0; rolling (streaming streams opened "
-        "with output_frame rolling): grids in the stream's rolling frame, fixed axes, whose "
-        "pose is grid_pose")
-    grid_pose: Pose = Field(description="Pose in the world frame of the frame the grids are laid "
-                            "out in (the GridSpec as in a sensor frame); t0_pose for kind ego")
+class Frame(msgspec.Struct):
+    frame_id: described(str, "The sensor frame at t0: every grid is expressed in it (kind ego)")
+    t0_pose: described(Pose, "Pose of that frame in the world frame")
+    t0_timestamp: described(float, "Time of the newest observed scan")
+    kind: described(Literal[OUTPUT_FRAMES],  # type: ignore[valid-type]
+                    "ego: grids in the sensor frame at t0; rolling (streaming streams opened "
+                    "with output_frame rolling): grids in the stream's rolling frame, fixed "
+                    "axes, whose pose is grid_pose")
+    grid_pose: described(Pose, "Pose in the world frame of the frame the grids are laid out in "
+                         "(the GridSpec as in a sensor frame); t0_pose for kind ego")
 
 
-class GridGeometry(BaseModel):
+class GridGeometry(msgspec.Struct):
     """ogm_infer.geometry.GridSpec: row 0 = far edge (x_max), column 0 = left edge (y_max)."""
 
     rows: int
@@ -65,99 +168,74 @@ class GridGeometry(BaseModel):
     y_min: float
 
 
-class QuantisedProbs(BaseModel):
+class QuantisedProbs(msgspec.Struct):
     encoding: Literal["uint8"]
-    scale: float = Field(description="p = value * scale (1/255)")
-    shape: list[int] = Field(description="[tau_p, H, W]")
+    scale: described(float, "p = value * scale (1/255)")
+    shape: described(list[int], "[tau_p, H, W]")
     order: Literal["C"]
-    data: str = Field(description="base64 of tau_p*H*W bytes, row-major")
+    data: described(str, "base64 of tau_p*H*W bytes, row-major")
 
 
-class PackedMask(BaseModel):
+class PackedMask(msgspec.Struct):
     encoding: Literal["packbits"]
     bitorder: Literal["big"]
-    shape: list[int] = Field(description="[H, W]")
+    shape: described(list[int], "[H, W]")
     order: Literal["C"]
-    data: str = Field(description="base64 of numpy.packbits(mask, bitorder='big'), row-major; "
-                      "true = no evidence (never observed by any scan of the history)")
+    data: described(str, "base64 of numpy.packbits(mask, bitorder='big'), row-major; true = no "
+                    "evidence (never observed by any scan of the history)")
 
 
-CALIBRATED = ("true: probs are calibrated on validation drives (the model carries a calibration); "
-              "false: they are the model's class-balanced output, which over-states occupancy")
+class ForecastHeader(msgspec.Struct):
+    """What every form of a forecast carries besides its grids (the binary form: all of it)."""
 
-
-class ForecastBody(BaseModel):
     frame: Frame
     grid: GridGeometry
-    timestamps: list[float] = Field(description="[tau_p] time of each predicted step")
-    calibrated: bool = Field(description=CALIBRATED)
-    probs: QuantisedProbs = Field(description="Occupancy probability per predicted step")
+    timestamps: described(list[float], "[tau_p] time of each predicted step")
+    calibrated: described(bool, CALIBRATED)
+
+
+class ForecastBody(ForecastHeader):
+    probs: described(QuantisedProbs, "Occupancy probability per predicted step")
     no_evidence: PackedMask
 
 
-class Timing(BaseModel):
-    queue_s: float
-    inference_s: float = Field(description="Runtime time of this scan's batch")
-
-
-class PushResponse(BaseModel):
-    """``status``: forecast; warming_up (observed, history too short, forecast null);
-    superseded (observed, a newer scan of this stream was forecast instead, forecast null);
-    stale (observed, not forecast: it waited for inference longer than its max_wait_s; do not
-    resend it)."""
-
-    stream_id: str
-    status: Literal["forecast", "warming_up", "superseded", "stale"]
-    scan_timestamp: float
-    frames_seen: int
-    reset: bool = Field(description="The stream's history was dropped before this scan (a gap "
-                        "over max_gap_s, a clock restart, or the client's reset)")
-    reset_reason: str | None
-    mode: str = Field(description="The stream's mode (exact | incremental | streaming)")
-    steps: int = Field(description="Network steps this scan ran on the inference thread")
-    background_steps: int = Field(description="Steps a re-anchor ran on the worker thread, "
-                                  "reported by the scan that switched to its frame (streaming)")
-    timing: Timing
-    forecast: ForecastBody | None
-
-
-class RosTime(BaseModel):
+class RosTime(msgspec.Struct):
     sec: int
     nanosec: int
 
 
-class RosHeader(BaseModel):
-    stamp: RosTime = Field(description="t0: the grid's frame is the sensor frame at t0")
+class RosHeader(msgspec.Struct):
+    stamp: described(RosTime, "t0: the grid's frame is the sensor frame at t0")
     frame_id: str
 
 
-class RosPoint(BaseModel):
+class RosPoint(msgspec.Struct):
     x: float
     y: float
     z: float
 
 
-class RosQuaternion(BaseModel):
+class RosQuaternion(msgspec.Struct):
     x: float
     y: float
     z: float
     w: float
 
 
-class RosPose(BaseModel):
+class RosPose(msgspec.Struct):
     position: RosPoint
     orientation: RosQuaternion
 
 
-class RosMapMetaData(BaseModel):
+class RosMapMetaData(msgspec.Struct):
     map_load_time: RosTime
     resolution: float
-    width: int = Field(description="Cells along the sensor's +x (= grid rows H)")
-    height: int = Field(description="Cells along the sensor's +y (= grid cols W)")
-    origin: RosPose = Field(description="Corner (x_min, y_min) of the grid in the sensor frame")
+    width: described(int, "Cells along the sensor's +x (= grid rows H)")
+    height: described(int, "Cells along the sensor's +y (= grid cols W)")
+    origin: described(RosPose, "Corner (x_min, y_min) of the grid in the sensor frame")
 
 
-class RosOccupancyGrid(BaseModel):
+class RosOccupancyGrid(msgspec.Struct):
     """nav_msgs/OccupancyGrid: data[r * width + c], int8 0..100, -1 = no evidence."""
 
     header: RosHeader
@@ -165,25 +243,73 @@ class RosOccupancyGrid(BaseModel):
     data: list[int]
 
 
-class RosForecast(BaseModel):
-    frame: Frame
-    grid: GridGeometry
-    timestamps: list[float]
-    calibrated: bool = Field(description=CALIBRATED)
-    grids: list[RosOccupancyGrid] = Field(description="[tau_p] one grid per predicted step")
+class RosForecast(ForecastHeader):
+    grids: described(list[RosOccupancyGrid], "[tau_p] one grid per predicted step")
 
 
-class RosPushResponse(PushResponse):
-    forecast: RosForecast | None  # type: ignore[assignment]
+class Timing(msgspec.Struct):
+    queue_s: float
+    inference_s: described(float, "Runtime time of this scan's batch")
 
 
-class TensorMeta(BaseModel):
+class _PushFields(msgspec.Struct):
+    stream_id: str
+    status: Literal["forecast", "warming_up", "superseded", "stale"]
+    scan_timestamp: float
+    frames_seen: int
+    reset: described(bool, "The stream's history was dropped before this scan (a gap over "
+                     "max_gap_s, a clock restart, or the client's reset)")
+    reset_reason: str | None
+    mode: described(str, f"The stream's mode ({' | '.join(MODES)})")
+    steps: described(int, "Network steps this scan ran on the inference thread")
+    background_steps: described(int, "Steps a re-anchor ran on the worker thread, reported by "
+                                "the scan that switched to its frame (streaming)")
+    timing: Timing
+
+
+class PushResponse(_PushFields):
+    """``status``: forecast; warming_up (observed, history too short, forecast null);
+    superseded (observed, a newer scan of this stream was forecast instead, forecast null);
+    stale (observed, not forecast: it waited for inference longer than its max_wait_s; do not
+    resend it)."""
+
+    forecast: ForecastBody | None
+
+
+class RosPushResponse(_PushFields):
+    """:class:`PushResponse` with the forecast as ROS occupancy grids."""
+
+    forecast: RosForecast | None
+
+
+class BinaryData(msgspec.Struct):
+    binary_data_size: int
+
+
+class BinaryOutput(msgspec.Struct):
     name: str
-    datatype: Literal["FP32", "FP64", "BOOL"]
+    datatype: Datatype
+    shape: list[int]
+    parameters: BinaryData
+
+
+class BinaryPushHeader(_PushFields):
+    """JSON header of a binary answer: :class:`PushResponse` with the forecast's header only, and
+    the tensors that follow it in order (probs FP32 [tau_p,H,W], no_evidence BOOL [H,W],
+    timestamps FP64 [tau_p], compensation FP32 [tau_p,H,W] for Diff models), raw
+    little-endian."""
+
+    forecast: ForecastHeader | None
+    outputs: list[BinaryOutput]
+
+
+class TensorMeta(msgspec.Struct):
+    name: str
+    datatype: Datatype
     shape: list[int]
 
 
-class ModelMetadataBody(BaseModel):
+class ModelMetadataBody(msgspec.Struct):
     """KServe v2 model metadata, plus the model's geometry and timing."""
 
     name: str
@@ -191,4 +317,66 @@ class ModelMetadataBody(BaseModel):
     platform: str
     inputs: list[TensorMeta]
     outputs: list[TensorMeta]
-    parameters: dict
+    parameters: dict[str, Any]
+
+
+class ServerMetadata(msgspec.Struct):
+    """KServe v2 server metadata."""
+
+    name: str
+    version: str
+    extensions: list[str]
+    models: list[str]
+
+
+class Liveness(msgspec.Struct):
+    live: bool
+
+
+class Readiness(msgspec.Struct):
+    ready: bool
+
+
+class ModelReadiness(msgspec.Struct):
+    name: str
+    ready: bool
+
+
+class InferAnswerParameters(msgspec.Struct, omit_defaults=True):
+    """What the forecast means besides its tensors; the t0 fields only with a forecast."""
+
+    sequence_id: str
+    status: Literal["forecast", "warming_up", "superseded", "stale"]
+    frames_seen: int
+    reset: bool
+    scan_timestamp: float
+    queue_s: float
+    inference_s: float
+    frame_id: str
+    reset_reason: str | None = None
+    t0_x: float | None = None
+    t0_y: float | None = None
+    t0_yaw: float | None = None
+    t0_timestamp: float | None = None
+    calibrated: bool | None = None
+
+
+class InferOutput(msgspec.Struct, omit_defaults=True):
+    """An output tensor: ``data`` (flat, row-major) or ``parameters.binary_data_size`` bytes
+    after the JSON answer."""
+
+    name: str
+    datatype: Datatype
+    shape: list[int]
+    parameters: BinaryData | None = None
+    data: list[float | bool] | None = None
+
+
+class InferResponseBody(msgspec.Struct, omit_defaults=True, kw_only=True):
+    """KServe v2 inference answer; no outputs for a scan without a forecast."""
+
+    model_name: str
+    model_version: str
+    id: str | None = None
+    parameters: InferAnswerParameters
+    outputs: list[InferOutput]

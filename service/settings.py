@@ -8,13 +8,10 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from ogm_infer.errors import ConfigError
-from ogm_infer.predictor import MODES as RUNTIME_MODES
-
 from .auth import AuthConfigError, DEFAULT_PRINCIPAL, Principal, check_token, parse_token_file
+from .runtime import MODES, ConfigError
 
 ENV_PREFIX = "OGM_"
-MODES = tuple(RUNTIME_MODES)   # the CLI's choices are the runtime's modes
 
 
 class SettingsError(ConfigError):

@@ -131,12 +131,12 @@ def test_kitti_stream_matches_in_process_runtime(server, export_dir, scans):
         assert c.get(f"/v1/streams/{sid}").status_code == 404
 
 
-def test_json_push_and_incremental_mode(server, export_dir, scans):
+def test_json_push(server, export_dir, scans):
     small = [(pts[::20].copy(), pose, ts) for pts, pose, ts in scans[:11]]
-    expected = in_process(export_dir, small, mode="incremental")
+    expected = in_process(export_dir, small, mode="exact")
     with server.client() as c:
-        sid = create(c, mode="incremental", frame_id="velo_link")
-        assert c.get(f"/v1/streams/{sid}").json()["mode"] == "incremental"
+        sid = create(c, mode="exact", frame_id="velo_link")
+        assert c.get(f"/v1/streams/{sid}").json()["mode"] == "exact"
         for (pts, pose, ts), want in zip(small, expected):
             r = c.post(f"/v1/streams/{sid}/scans", json={
                 "timestamp": ts, "pose": codec.pose_dict(pose), "points": pts.tolist()})

@@ -226,7 +226,7 @@ def test_client_chosen_stream_ids(server, scans):
         assert a.post("/v1/streams/truck-7/scans", content=body, headers=h).status_code == 200
         r = a.put("/v1/streams/truck-7", json={})
         assert r.status_code == 200 and r.json()["frames_seen"] == 1
-        r = a.put("/v1/streams/truck-7", json={"mode": "incremental"})
+        r = a.put("/v1/streams/truck-7", json={"mode": "streaming"})
         assert r.status_code == 409 and "mode is 'exact'" in r.json()["error"]
         # Bob's truck-7 is another stream.
         assert b.put("/v1/streams/truck-7").status_code == 201
