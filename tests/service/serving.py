@@ -1,5 +1,6 @@
 """Helpers for the service tests: ``ogm-serve`` (and its nginx front) as real processes on
-127.0.0.1, and raw HTTP for what httpx would tidy up (a lying Content-Length, a trickle)."""
+127.0.0.1, the app in this process (where a test patches the runtime), and raw HTTP for what
+httpx would tidy up (a lying Content-Length, a trickle)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,17 @@ from ogm_infer.data.kitti import KittiDrive
 
 # Loaded in the server process before anything else: the service must run without torch.
 NO_TORCH = "import sys; sys.modules['torch'] = None; from ogm_service.cli import main; sys.exit(main())"
+
+
+def in_process_client(export_dir: Path, **settings):
+    """A test client of the app in this process serving ``export_dir`` as model ``tiny``; use it
+    as a context manager (the models load on entry)."""
+    from fastapi.testclient import TestClient
+
+    from ogm_service import ModelSource, ServiceSettings, create_app
+
+    app = create_app(ServiceSettings(models=(ModelSource("tiny", str(export_dir)),), **settings))
+    return TestClient(app)
 
 
 def kitti_scans(kitti_root, step: int, count: int | None = None) -> list:
