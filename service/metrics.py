@@ -8,7 +8,7 @@ from prometheus_client import CONTENT_TYPE_LATEST
 
 # Loopback pushes of a KITTI scan take ~10 ms to ~1 s depending on the model, so buckets span both.
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
-# Steps per scan: 1 (observe only), tau_p (streaming, incremental), tau_i + tau_p - 1 (exact).
+# Steps per scan: 1 (observe only), tau_p (streaming), tau_i + tau_p - 1 (exact).
 STEP_BUCKETS = (0, 1, 5, 10, 12, 15, 19, 25, 40)
 
 

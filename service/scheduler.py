@@ -8,9 +8,9 @@
   serialised and never interleave.
 * Latest scan wins: when scans pile up on a stream while its previous batch runs, the next batch
   takes all of them; every scan in it is *observed* (its grid enters the history, and in
-  incremental mode the recurrent state steps through it, ``push(..., forecast=False)``) but only
-  the newest is *forecast*, so the skipped scans cost their grid (and, incrementally, one step),
-  not a prediction phase. The older ones are answered ``superseded`` with no forecast. So a
+  streaming mode the recurrent state steps through it, ``push(..., forecast=False)``) but only
+  the newest is *forecast*, so the skipped scans cost their grid (and, streaming, one step), not
+  a prediction phase. The older ones are answered ``superseded`` with no forecast. So a
   client that outruns the model gets the freshest prediction at the model's pace, and no scan is
   lost from the history. (Should the newest scan of a batch be rejected, the others were still
   only observed: they are answered ``superseded`` too.)
