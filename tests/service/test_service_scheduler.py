@@ -54,26 +54,39 @@ async def _wait(event: threading.Event) -> None:
         await asyncio.sleep(0.005)
 
 
-def test_latest_scan_wins_and_skipped_scans_are_observed(prototype, scans):
+def held_stream(prototype, max_pending_per_stream: int = 4, workers: int = 1):
+    """A scheduler over :class:`Held`, and one stream of car's in a registry."""
     held = Held()
     metrics = ServiceMetrics()
-    sched = InferenceScheduler(workers=1, max_queue=16, max_pending_per_stream=4,
-                               execute=held, metrics=metrics)
+    sched = InferenceScheduler(workers=workers, max_queue=16,
+                               max_pending_per_stream=max_pending_per_stream, execute=held,
+                               metrics=metrics)
     reg = StreamRegistry(max_streams=4, ttl_s=60)
+    reg.reserve("car")
+    return held, metrics, sched, reg, reg.add("car", "tiny", "exact", "velodyne",
+                                             prototype.new_stream())
+
+
+async def warm_then_hold(held: Held, sched: InferenceScheduler, s, scans) -> asyncio.Future:
+    """Ten scans one at a time (the history fills, forecasts start), then the 11th held in its
+    batch: its future."""
+    held.gate.set()
+    for sc in scans[:10]:
+        out = await sched.submit(s, sc, WAIT)
+    assert out.status == "forecast" and out.frames_seen == 10
+    held.gate.clear()
+    held.started.clear()
+    first = sched.submit(s, scans[10], WAIT)
+    await _wait(held.started)
+    return first
+
+
+def test_latest_scan_wins_and_skipped_scans_are_observed(prototype, scans):
+    held, metrics, sched, _, s = held_stream(prototype)
 
     async def run():
-        reg.reserve("car")
-        s = reg.add("car", "tiny", "exact", "velodyne", prototype.new_stream())
-        # Ten scans one at a time: the history fills, forecasts start.
-        held.gate.set()
-        for sc in scans[:10]:
-            out = await sched.submit(s, sc, WAIT)
-        assert out.status == "forecast" and out.frames_seen == 10
-        # Now hold the next batch and pile four scans up behind it.
-        held.gate.clear()
-        held.started.clear()
-        first = sched.submit(s, scans[10], WAIT)
-        await _wait(held.started)
+        first = await warm_then_hold(held, sched, s, scans)
+        # Pile scans up behind the held batch.
         piled = [sched.submit(s, sc, WAIT) for sc in scans[11:13]]
         assert s.last_accepted_timestamp() == scans[12].timestamp
         assert len(s.pending) == 2 and len(s.running) == 1 and sched.queued == 3
@@ -82,9 +95,9 @@ def test_latest_scan_wins_and_skipped_scans_are_observed(prototype, scans):
             sched.submit(s, Scan(scans[12].points, scans[12].pose, scans[12].timestamp + 0.1), WAIT)
         sched.max_queue = 16
         held.gate.set()
-        return s, await first, [await p for p in piled]
+        return await first, [await p for p in piled]
 
-    s, first, piled = asyncio.run(run())
+    first, piled = asyncio.run(run())
     # The held batch had one scan; the two that piled up behind it ran as one batch, of which
     # only the newest was forecast; the older one was observed (it is in the history).
     assert held.calls[-2:] == [1, 2]
@@ -101,14 +114,9 @@ def test_latest_scan_wins_and_skipped_scans_are_observed(prototype, scans):
 
 
 def test_backlog_per_stream_and_delete_while_waiting(prototype, scans):
-    held = Held()
-    sched = InferenceScheduler(workers=1, max_queue=16, max_pending_per_stream=2,
-                               execute=held, metrics=ServiceMetrics())
-    reg = StreamRegistry(max_streams=4, ttl_s=60)
+    held, _, sched, reg, s = held_stream(prototype, max_pending_per_stream=2)
 
     async def run():
-        reg.reserve("car")
-        s = reg.add("car", "tiny", "exact", "velodyne", prototype.new_stream())
         running = sched.submit(s, scans[0], WAIT)
         await _wait(held.started)
         waiting = [sched.submit(s, sc, WAIT) for sc in scans[1:3]]
@@ -134,30 +142,18 @@ def test_backlog_per_stream_and_delete_while_waiting(prototype, scans):
 
 
 def test_a_scan_that_waited_past_its_deadline_is_observed_not_forecast(prototype, scans):
-    held = Held()
-    metrics = ServiceMetrics()
-    sched = InferenceScheduler(workers=1, max_queue=16, max_pending_per_stream=4,
-                               execute=held, metrics=metrics)
-    reg = StreamRegistry(max_streams=4, ttl_s=60)
+    held, metrics, sched, _, s = held_stream(prototype)
 
     async def run():
-        reg.reserve("car")
-        s = reg.add("car", "tiny", "exact", "velodyne", prototype.new_stream())
-        held.gate.set()
-        for sc in scans[:10]:
-            await sched.submit(s, sc, WAIT)
-        held.gate.clear()
-        held.started.clear()
-        first = sched.submit(s, scans[10], WAIT)
-        await _wait(held.started)
+        first = await warm_then_hold(held, sched, s, scans)
         # Waits behind the held batch for longer than its own 50 ms deadline.
         late = sched.submit(s, scans[11], 0.05)
         await asyncio.sleep(0.3)
         assert sched.retry_after_s(True) >= 1.0
         held.gate.set()
-        return s, await first, await late
+        return await first, await late
 
-    s, first, late = asyncio.run(run())
+    first, late = asyncio.run(run())
     assert first.status == "forecast"
     assert late.status == "stale" and late.result.forecast is None and late.queue_s > 0.05
     # Stale is observed: the history holds it, and the next forecast equals a control stream's.
@@ -180,15 +176,10 @@ async def _one(sched, s, sc):
 def test_pushes_in_one_tick_start_one_drain_and_keep_their_order(prototype, scans):
     # Two scans submitted before the first drain task has run: one task must take both, in
     # order, as one batch (two tasks would race two batches for the stream's lock).
-    held = Held()
+    held, _, sched, _, s = held_stream(prototype, workers=2)
     held.gate.set()
-    sched = InferenceScheduler(workers=2, max_queue=16, max_pending_per_stream=4,
-                               execute=held, metrics=ServiceMetrics())
-    reg = StreamRegistry(max_streams=4, ttl_s=60)
 
     async def run():
-        reg.reserve("car")
-        s = reg.add("car", "tiny", "exact", "velodyne", prototype.new_stream())
         futures = [sched.submit(s, sc, WAIT) for sc in scans[:3]]
         assert len(sched._tasks) == 1
         return [await f for f in futures]
