@@ -63,10 +63,6 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
         raise ExportError(f"{source}: the checkpoint records no {missing}; pass --dataset with the "
                           f"manifest of the data it was trained on")
     cfg = ckpt.config
-    if cfg.feedback_probe:
-        raise ExportError(f"{source}: {cfg.feedback_probe} is a training-side probe; the "
-                          f"runtime's step loop feeds back the classifier's probability, so "
-                          f"this model cannot run there")
     try:
         spec = GridSpec.from_dict(meta["grid_spec"])
         preprocess = PreprocessConfig.from_dict(meta["preprocess"])

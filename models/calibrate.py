@@ -25,6 +25,7 @@ from tqdm import tqdm
 from ogm_infer.calibration import CalibrationFit
 
 from .checkpoint import save_checkpoint
+from .cli_errors import report_errors
 from .dataset import open_dataset
 from .evaluate import checked_checkpoint, load_checked_segment, model_predictors
 
@@ -64,14 +65,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if Path(args.out).resolve() == Path(args.checkpoint).resolve():
         print("ogm-calibrate: error: --out must differ from the checkpoint", file=sys.stderr)
         return 2
-    try:
+    def run() -> int:
         report = calibrate(args.checkpoint, args.data, args.out, args.threads, args.limit,
                            progress=not args.no_progress)
-    except ValueError as e:  # CalibrationError, DatasetError, CheckpointError, EvaluationError
-        print(f"ogm-calibrate: error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(report, indent=1))
-    return 0
+        print(json.dumps(report, indent=1))
+        return 0
+
+    return report_errors("ogm-calibrate", run)
 
 
 if __name__ == "__main__":

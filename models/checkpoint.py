@@ -21,6 +21,7 @@ from ogm_infer.errors import ConfigError, FormatError
 
 from .config import ModelConfig
 from .nets import OGMNet, build_model
+from .retired import RetiredOptionError
 
 FORMAT = 1
 
@@ -75,6 +76,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         config = ModelConfig.from_dict(json.loads(payload["config"]))
         metadata = json.loads(payload["metadata"])
+    except RetiredOptionError as e:
+        # A model trained with code that is gone: the configuration's fault, not the file's.
+        raise RetiredOptionError(f"checkpoint {path}: {e}") from e
     except (KeyError, json.JSONDecodeError, ConfigError) as e:
         raise CheckpointError(f"bad config or metadata in checkpoint {path}: {e}") from e
     model = build_model(config)

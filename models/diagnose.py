@@ -43,7 +43,7 @@ from .dataset import open_dataset
 from .losses import LossConfig, balanced_bce
 from .nets import DiffNet
 from .rollout import rollout
-from .train import segment_loss
+from .batch_loss import segment_loss
 
 SATURATED = 2.0  # |z| beyond which tanh'(z) < 0.071
 

@@ -59,6 +59,7 @@ from ogm_infer.evaluation.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, M
 from ogm_infer.data.segments import DatasetError, SegmentRecord, read_segment
 
 from .checkpoint import Checkpoint, load_checkpoint
+from .cli_errors import report_errors
 from .dataset import DatasetInfo, open_dataset, split_records
 from .figures import (PanelSet, last_frame_figure, per_frame_figure, reliability_figure,
                       sequence_figure)
@@ -567,22 +568,22 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    try:
-        cfg = EvalConfig(data=args.data, out=args.out, checkpoints=tuple(args.checkpoint),
-                         coarse=tuple(CoarseModel.parse(c) for c in args.coarse),
-                         baselines=args.baselines, figures=args.figures, threads=args.threads,
-                         device=args.device, limit=args.limit, val_fraction=args.val_fraction,
-                         allow_preprocessing_mismatch=args.allow_preprocessing_mismatch,
-                         metrics=MetricsConfig(bootstrap_resamples=args.bootstrap, seed=args.seed))
-        report = evaluate(cfg, progress=not args.no_progress)
-    except ValueError as e:  # EvaluationError, DatasetError, CheckpointError, MetricsInputError
-        print(f"ogm-eval: error: {e}", file=sys.stderr)
-        return 2
+def _run(args: argparse.Namespace) -> int:
+    cfg = EvalConfig(data=args.data, out=args.out, checkpoints=tuple(args.checkpoint),
+                     coarse=tuple(CoarseModel.parse(c) for c in args.coarse),
+                     baselines=args.baselines, figures=args.figures, threads=args.threads,
+                     device=args.device, limit=args.limit, val_fraction=args.val_fraction,
+                     allow_preprocessing_mismatch=args.allow_preprocessing_mismatch,
+                     metrics=MetricsConfig(bootstrap_resamples=args.bootstrap, seed=args.seed))
+    report = evaluate(cfg, progress=not args.no_progress)
     print((Path(cfg.out) / "table.md").read_text())
     print(f"ogm-eval: wrote {Path(cfg.out) / 'report.json'} and {len(report['figures'])} figures")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    return report_errors("ogm-eval", lambda: _run(args))
 
 
 if __name__ == "__main__":

@@ -43,15 +43,21 @@ contrast-structure terms, whose fractional power is undefined.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ogm_infer.config_dict import DictConfig
+from ogm_infer.config_dict import DictConfig, from_dict
 from ogm_infer.errors import ConfigError
 
+from .options import option
+from .retired import without_retired
+
 MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+# Removed options that recorded configurations may still carry, at their inert value.
+RETIRED = {"msssim_observed_only": False}
 _POW_FLOOR = 1e-6
 
 
@@ -164,19 +170,21 @@ def balanced_bce(logits: Tensor, target: Tensor, visible: Tensor,
 
 @dataclass(frozen=True)
 class LossConfig(DictConfig):
-    """Weights of the Diff models' extra terms; ``msssim_scales=None`` = as many as fit."""
+    """Weights of the cost's terms (the module docstring defines each)."""
 
-    l2_weight: float = 0.1
-    msssim_weight: float = 1.0
-    msssim_scales: int | None = None
-    msssim_window: int = 11
-    difference_weight: float = 0.0
-    # MS-SSIM over the steps with an observed input only: fed-back inputs are the classifier's
-    # class-balanced probabilities, and on those the learner learns to subtract their inflation
-    # instead of carrying motion (docs/TRAINING.md).
-    msssim_observed_only: bool = False
-    dynamic_weight: float = 0.0
-    dynamic_enter_share: float = 0.5
+    l2_weight: float = option(0.1, help="weight of a Diff model's L2 term on its compensation")
+    msssim_weight: float = option(1.0, help="weight of a Diff model's 1 - MS-SSIM term")
+    msssim_scales: int | None = option(None, help="MS-SSIM scales, 1..5 (default: as many as "
+                                                  "the crop allows)")
+    msssim_window: int = option(11, help="MS-SSIM's Gaussian window, cells (odd)")
+    difference_weight: float = option(
+        0.0, help="weight of the compensation's balanced difference target (not in the paper)")
+    dynamic_weight: float = option(
+        0.0, help="weight of the class-balanced cross-entropy over the dynamic cells, those "
+                  "whose occupancy differs from the last observed grid (not in the paper)")
+    dynamic_enter_share: float = option(
+        0.5, help="share of the dynamic-cell term given to the cells a mover enters, the rest "
+                  "to those it leaves")
 
     def __post_init__(self) -> None:
         if min(self.l2_weight, self.msssim_weight, self.difference_weight,
@@ -188,6 +196,10 @@ class LossConfig(DictConfig):
             raise ConfigError(f"msssim_scales must be 1..5 or null, got {self.msssim_scales}")
         if self.msssim_window <= 0 or self.msssim_window % 2 == 0:
             raise ConfigError(f"msssim_window must be a positive odd number, got {self.msssim_window}")
+
+    @classmethod
+    def from_dict(cls, d: Any) -> LossConfig:
+        return from_dict(cls, without_retired(d, RETIRED, cls.__name__))
 
 
 @dataclass
@@ -229,8 +241,7 @@ def dynamic_cells(target: Tensor, visible: Tensor, reference: Tensor,
 
 def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | None = None,
              compensation: Tensor | None = None, config: LossConfig = LossConfig(),
-             input_visible: Tensor | None = None, observed_steps: int | None = None,
-             reference: Tensor | None = None, reference_visible: Tensor | None = None,
+             input_visible: Tensor | None = None, reference: Tensor | None = None, reference_visible: Tensor | None = None,
              prior: Tensor | None = None) -> LossTerms:
     """The paper's cost for one rollout: ``logits``, ``target``, ``visible`` (and for Diff
     models ``inputs``, ``compensation``; with ``difference_weight``, ``input_visible``, the
@@ -258,13 +269,9 @@ def ogm_loss(logits: Tensor, target: Tensor, visible: Tensor, inputs: Tensor | N
         raise ValueError("Diff losses need inputs and compensation shaped like the target")
     # The L2 term keeps the learner's own field small, not a prior it is handed.
     l2 = (compensation if prior is None else compensation - prior).square().mean()
-    shown, wanted = inputs + compensation, target
-    if config.msssim_observed_only:
-        if observed_steps is None:
-            raise ValueError("msssim_observed_only needs observed_steps (the init-phase steps)")
-        shown, wanted = shown[:, :observed_steps], wanted[:, :observed_steps]
-    n, s, h, w = wanted.shape
-    value = ms_ssim(shown.reshape(n * s, 1, h, w), wanted.reshape(n * s, 1, h, w),
+    shown = inputs + compensation
+    n, s, h, w = target.shape
+    value = ms_ssim(shown.reshape(n * s, 1, h, w), target.reshape(n * s, 1, h, w),
                     scales=config.msssim_scales, window=config.msssim_window).mean()
     total = ce + extra + config.l2_weight * l2 + config.msssim_weight * (1.0 - value)
     difference = None

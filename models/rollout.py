@@ -111,9 +111,6 @@ class _ConstantVelocity:
     def _tensor(self, a: np.ndarray) -> Tensor:
         return torch.from_numpy(a).to(self._grids.device, self._grids.dtype)
 
-    def grid(self, n: int) -> Tensor:
-        return self._tensor(np.stack([cv.grid(n) for cv in self._batch()]))
-
     def change(self, n: int) -> Tensor:
         return self._tensor(batch_change(self._batch(), n))
 
@@ -131,28 +128,14 @@ class _ConstantVelocity:
         return self._tensor(batch_delta(cvs, 0))
 
 
-def _fed_back_input(rule: str, logits: list[Tensor], comps: list[Tensor], inputs: list[Tensor],
-                    cv: _ConstantVelocity, n: int) -> Tensor:
-    """The input of the ``n``-th fed-back step under ``ModelConfig.fed_back_input``."""
-    if rule == "probability":
-        return torch.sigmoid(logits[-1][:, 0])
-    if rule == "compensated":
-        return (inputs[-1] + comps[-1]).clamp(0.0, 1.0)
-    return cv.grid(n)
-
-
 def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
             farneback: FarnebackParams = FarnebackParams(),
-            detach_feedback: bool = False, features: Tensor | None = None,
-            teacher_forcing: float = 0.0, generator: torch.Generator | None = None) -> RolloutOutput:
+            detach_feedback: bool = False, features: Tensor | None = None) -> RolloutOutput:
     """Run ``model`` over ``grids`` (``(N, T, H, W)`` float, observed frames 1..T) for ``T - 1``
     steps with ``tau_i`` observed inputs (default: the model config's).
 
     ``features``: the init-phase steps' motion features ``(N, tau_i, 2, H, W)`` computed ahead
-    (:func:`observed_features`); otherwise they are computed here. ``teacher_forcing`` (training
-    only, scheduled sampling): the probability that a fed-back step's input is, for one sequence,
-    the observed grid of that frame instead of the model's own prediction; the features then
-    follow the input the step was given."""
+    (:func:`observed_features`); otherwise they are computed here."""
     cfg = model.config
     tau_i = cfg.tau_i if tau_i is None else int(tau_i)
     if grids.ndim != 4:
@@ -168,8 +151,6 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
     if features is not None and tuple(features.shape) != (n, tau_i, 2, h, w):
         raise RolloutError(f"features must be (N, tau_i, 2, H, W) = {(n, tau_i, 2, h, w)}, got "
                            f"{tuple(features.shape)}")
-    if not 0.0 <= teacher_forcing <= 1.0:
-        raise RolloutError(f"teacher_forcing must be a probability, got {teacher_forcing}")
     state = model.init_state(n, grids.device, grids.dtype, (h, w))
     logits: list[Tensor] = []
     comps: list[Tensor] = []
@@ -182,14 +163,9 @@ def rollout(model: SteppedModel, grids: Tensor, tau_i: int | None = None,
         if source is StepInput.OBSERVED:
             x = grids[:, j]
         elif source is StepInput.FED_BACK:
-            x = _fed_back_input(cfg.fed_back_input, logits, comps, inputs, constant_velocity,
-                                j + 1 - tau_i)
+            x = torch.sigmoid(logits[-1][:, 0])
             if detach_feedback:
                 x = x.detach()
-            if teacher_forcing > 0.0:
-                forced = torch.rand(n, generator=generator) < teacher_forcing
-                if bool(forced.any()):
-                    x = torch.where(forced.to(grids.device)[:, None, None], grids[:, j].to(x.dtype), x)
         else:
             x = torch.zeros_like(grids[:, 0])
         feats = None

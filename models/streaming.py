@@ -310,9 +310,6 @@ def streaming_rollout(model: SteppedModel, samples: list[StreamSample], stride_c
     frame has observed ``tau_i`` scans). Every ``tbptt`` scans (and at the end) the outputs go to
     ``on_chunk`` and the states are detached; without ``on_chunk`` everything produced is
     returned (parity checks, evaluation)."""
-    if model.config.feedback_probe:
-        raise RolloutError(f"{model.config.feedback_probe} is a segment-only probe: the stream "
-                           f"trainer and the runtime feed back the classifier's probability")
     if not samples:
         raise RolloutError("streaming_rollout needs at least one stream")
     length = samples[0].length

@@ -19,7 +19,9 @@ from typing import Any
 
 from .checkpoint import load_checkpoint
 from .config import FEATURE_KINDS, MODEL_KINDS, ModelConfig
-from .train import TrainConfig, train
+from .cli_errors import report_errors
+from .train import train
+from .train_config import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", nargs="*", metavar="KIND_FEATURES",
                    help="restrict to these runs, e.g. diff2_diff ed_none")
     args = p.parse_args(argv)
+    return report_errors("ogm-table", lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
     budget = TableBudget(steps=args.steps, crop=args.crop, tau_i=args.tau_i)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "budget.json").write_text(json.dumps(budget.to_dict(), indent=1) + "\n")

@@ -20,7 +20,7 @@ import re
 import shutil
 from pathlib import Path
 
-from ogm_models.train import read_train_log
+from ogm_models.train_log import read_train_log
 
 SETS = (("test256", "Simulated test drives"), ("kitti256", "Real KITTI sample"))
 OWN_SETS = (("test128", "Simulated test drives"), ("kitti128", "Real KITTI sample"))

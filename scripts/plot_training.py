@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ogm_models.train import read_train_log
+from ogm_models.train_log import read_train_log
 
 import matplotlib
 

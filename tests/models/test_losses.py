@@ -173,22 +173,6 @@ def test_difference_term_balances_changed_and_unchanged_cells():
         ogm_loss(logits, target, both, inputs=inputs, compensation=zero, config=cfg)
 
 
-def test_msssim_observed_only_scores_the_init_phase_steps_alone():
-    torch.manual_seed(0)
-    target = (torch.rand(1, 4, 32, 32) > 0.9).float()
-    visible = torch.ones_like(target)
-    logits = torch.zeros_like(target)
-    inputs = target.clone()
-    inputs[:, 2:] = 0.3                      # fed-back steps far from their targets
-    comp = torch.zeros_like(target)
-    whole = ogm_loss(logits, target, visible, inputs, comp)
-    observed = ogm_loss(logits, target, visible, inputs, comp,
-                        config=LossConfig(msssim_observed_only=True), observed_steps=2)
-    assert float(observed.msssim) == pytest.approx(1.0) and float(whole.msssim) < 0.9
-    with pytest.raises(ValueError, match="observed_steps"):
-        ogm_loss(logits, target, visible, inputs, comp, config=LossConfig(msssim_observed_only=True))
-
-
 def test_dynamic_term_scores_only_cells_that_change_from_the_reference():
     from ogm_models.losses import dynamic_cells
     reference = torch.zeros(1, 2, 16, 16)

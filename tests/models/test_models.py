@@ -248,43 +248,6 @@ def test_a_plain_model_warm_starts_a_skip_learner():
         load_into_skip_learner(build_model(tiny("diff1", "diff", learner_skip=True)), plain)
 
 
-def test_compensated_feedback_feeds_the_learners_own_extrapolation_back():
-    torch.manual_seed(0)
-    model = build_model(tiny("diff2", "diff", fed_back_input="compensated")).eval()
-    grids = moving_box()
-    with torch.no_grad():
-        out = rollout(model, grids)
-    tau_i = model.config.tau_i
-    # Observed steps take the grids; every fed-back step takes the previous input plus its
-    # compensation, clipped, and never the classifier's probability.
-    torch.testing.assert_close(out.inputs[:, :tau_i], grids[:, :tau_i])
-    for j in range(tau_i, grids.shape[1] - 1):
-        expected = (out.inputs[:, j - 1] + out.compensation[:, j - 1]).clamp(0.0, 1.0)
-        torch.testing.assert_close(out.inputs[:, j], expected)
-        assert not torch.allclose(out.inputs[:, j], out.probs[:, j - 1])
-    with pytest.raises(ConfigError, match="fed_back_input"):
-        tiny("ed", "diff", fed_back_input="compensated")
-    with pytest.raises(ConfigError, match="fed_back_input"):
-        tiny("diff2", "diff", fed_back_input="oracle")
-
-
-def test_advected_feedback_feeds_constant_velocity_of_the_observed_grids():
-    from ogm_infer.evaluation.baselines import constant_velocity
-
-    torch.manual_seed(0)
-    model = build_model(tiny("diff2", "diff", fed_back_input="advected")).eval()
-    grids = moving_box(t=8)
-    with torch.no_grad():
-        out = rollout(model, grids)
-    tau_i = model.config.tau_i
-    for i in range(len(grids)):
-        # constant_velocity's index m is frame m + 2; step k's input is frame k, at index k - 1.
-        cv = constant_velocity(grids[i, :tau_i].numpy(), grids.shape[1] - tau_i)
-        for k in range(tau_i + 1, grids.shape[1]):
-            np.testing.assert_allclose(out.inputs[i, k - 1].numpy(), cv[k - 2], atol=1e-6)
-    assert float(out.inputs[:, tau_i:].sum()) > 0
-
-
 def test_advected_features_hand_a_fed_back_step_constant_velocitys_change():
     from ogm_infer.evaluation.baselines import constant_velocity
     from ogm_infer.features import two_channel_difference
@@ -310,26 +273,10 @@ def test_advected_features_hand_a_fed_back_step_constant_velocitys_change():
         tiny("diff2", "none", fed_back_features="advected")
 
 
-def test_a_probe_feedback_model_is_refused_by_the_stream_trainer_and_the_exporter(tmp_path):
-    from tiny_export import write_checkpoint
-
-    from ogm_export.export import export_checkpoint
-    from ogm_export.metadata import ExportError
-    from ogm_models.streaming import streaming_rollout
-
-    ckpt = write_checkpoint(tmp_path / "cf.pt", "diff2", "diff", fed_back_input="compensated")
-    with pytest.raises(ExportError, match="fed_back_input"):
-        export_checkpoint(ckpt, tmp_path / "cf")
-    assert not (tmp_path / "cf").exists()
-    model = build_model(tiny("diff2", "diff", fed_back_input="compensated"))
-    with pytest.raises(RolloutError, match="fed_back_input"):
-        streaming_rollout(model, [object()], 4, lambda j: False)
-
-
 def test_a_constant_velocity_prior_is_added_to_the_learned_field_on_every_step_after_the_first():
     from ogm_infer.advection import ConstantVelocity
     from ogm_models.losses import LossConfig
-    from ogm_models.train import segment_loss
+    from ogm_models.batch_loss import segment_loss
 
     torch.manual_seed(0)
     plain = build_model(tiny("diff2", "diff")).eval()

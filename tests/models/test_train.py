@@ -277,7 +277,7 @@ def test_ogm_table_trains_each_configuration_once_with_one_budget(tmp_path, caps
 
 
 def test_train_log_across_resumed_attempts(tmp_path):
-    from ogm_models.train import LOG_FIELDS, read_train_log
+    from ogm_models.train_log import LOG_FIELDS, read_train_log
     rows = [(10, 5.0), (20, 10.0), (30, 15.0),   # attempt 1 checkpointed at 20, died after 30
             (30, 4.0), (40, 8.0)]                # attempt 2 resumed from 20
     lines = [",".join(LOG_FIELDS)]
@@ -292,24 +292,22 @@ def test_train_log_across_resumed_attempts(tmp_path):
     assert log.wall_s == 15.0 + 8.0 and log.attempts == 2
 
 
-def test_learning_rate_schedule_and_scheduled_sampling_by_hand():
+def test_learning_rate_schedule_by_hand():
     cfg = TrainConfig(data="d", out="o", steps=110, lr=1e-3, lr_schedule="cosine", warmup_steps=10,
-                      min_lr_fraction=0.1, teacher_forcing=0.5, teacher_forcing_steps=40)
+                      min_lr_fraction=0.1)
     assert cfg.learning_rate(0) == pytest.approx(1e-4) and cfg.learning_rate(9) == pytest.approx(1e-3)
     assert cfg.learning_rate(10) == pytest.approx(1e-3)
     assert cfg.learning_rate(60) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))   # half way down
     assert cfg.learning_rate(110) == pytest.approx(1e-4)
     assert TrainConfig(data="d", out="o").learning_rate(500) == TrainConfig(data="d", out="o").lr
-    assert cfg.teacher_forcing_at(0) == 0.5 and cfg.teacher_forcing_at(20) == pytest.approx(0.25)
-    assert cfg.teacher_forcing_at(40) == 0.0
     from ogm_models.config import ConfigError
-    for bad in ({"precision": "fp16"}, {"lr_schedule": "step"}, {"teacher_forcing": 1.5},
-                {"min_lr_fraction": 2.0}):
+    for bad in ({"precision": "fp16"}, {"lr_schedule": "step"}, {"min_lr_fraction": 2.0},
+                {"crop": (30, 32)}, {"val_fraction": 1.0}):
         with pytest.raises(ConfigError):
             TrainConfig(data="d", out="o", **bad)
 
 
-def test_loader_features_and_teacher_forcing_in_the_rollout():
+def test_loader_features_in_the_rollout():
     from ogm_models.rollout import observed_features, rollout
     torch.manual_seed(0)
     seg = box_segment(3)
@@ -319,14 +317,10 @@ def test_loader_features_and_teacher_forcing_in_the_rollout():
     with torch.no_grad():
         inline = model(grids)
         ahead = model(grids, features=feats)
-        forced = model(grids, teacher_forcing=1.0)
-        free = model(grids, teacher_forcing=0.0)
     # Features computed by the loader are exactly those the rollout computes itself.
     assert torch.equal(inline.logits, ahead.logits)
-    # Teacher forcing 1: every fed-back step gets the observed grid of its frame instead.
-    assert torch.equal(forced.inputs, grids[:, :-1])
-    assert torch.equal(free.logits, inline.logits)
-    assert not torch.equal(forced.logits[:, 4:], inline.logits[:, 4:])
+    # Fed-back steps take the previous step's probability (eq. 8).
+    torch.testing.assert_close(inline.inputs[:, 4:], inline.probs[:, 3:-1])
     with pytest.raises(ValueError, match="features"):
         rollout(model, grids, features=feats[:, :2])
 
@@ -338,15 +332,14 @@ def test_ogm_train_throughput_options_bf16_channels_last_loader(tmp_path):
     # now loaded onnxruntime's and OpenVINO's thread pools; forking that process with
     # persistent workers killed the whole pytest run with SIGSEGV (after tests/export).
     cmd = [sys.executable, "-m", "ogm_models.train", *_cli_args(root, out, 2),
-           "--precision", "bf16", "--channels-last", "--workers", "1", "--lr-schedule", "cosine",
-           "--teacher-forcing", "0.5", "--teacher-forcing-steps", "2"]
+           "--precision", "bf16", "--channels-last", "--workers", "1", "--lr-schedule", "cosine"]
     proc = subprocess.run(cmd, env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True,
                           text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["steps"] == 2
     rows = list(csv.DictReader((out / "train_log.csv").open()))
-    assert float(rows[0]["teacher_forcing"]) == 0.5 and float(rows[1]["teacher_forcing"]) == 0.25
+    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-3, 5e-4])   # the cosine, half way
     assert all(math.isfinite(float(r["loss"])) for r in rows)
     cfg = json.loads((out / "train_config.json").read_text())
     assert cfg["precision"] == "bf16" and cfg["channels_last"] is True
@@ -391,15 +384,18 @@ def test_detach_compensation_cuts_only_the_classifier_gradient_into_the_learner(
         TrainConfig(data="d", out="o", model=tiny_model("ed", "none"), detach_compensation=True)
 
 
-def test_init_from_carries_weights_into_a_fed_back_input_probe_run(tmp_path, capsys):
+def test_init_from_carries_weights_into_a_run_with_the_constant_velocity_rules(tmp_path, capsys):
     root = write_box_dataset(tmp_path / "ds", {"a": 3})
-    src, probe = tmp_path / "plain", tmp_path / "probe"
+    src, rules = tmp_path / "plain", tmp_path / "rules"
     assert main(_cli_args(root, src, 1)) == 0
     # One Adam step at lr 1e-12 moves each weight by about 1e-12: it keeps what it started from.
-    assert main(_cli_args(root, probe, 1) + ["--fed-back-input", "compensated", "--lr", "1e-12",
+    assert main(_cli_args(root, rules, 1) + ["--compensation-prior", "constant_velocity",
+                                              "--fed-back-features", "advected", "--lr", "1e-12",
                                               "--init-from", str(src / "latest.pt")]) == 0
-    plain, warm = load_checkpoint(src / "latest.pt"), load_checkpoint(probe / "latest.pt")
-    assert (warm.config.fed_back_input, plain.config.fed_back_input) == ("compensated", "probability")
+    plain, warm = load_checkpoint(src / "latest.pt"), load_checkpoint(rules / "latest.pt")
+    assert (warm.config.compensation_prior, warm.config.fed_back_features) == \
+        ("constant_velocity", "advected")
+    assert (plain.config.compensation_prior, plain.config.fed_back_features) == ("none", "input")
     for name, value in plain.model.state_dict().items():
         torch.testing.assert_close(warm.model.state_dict()[name], value, msg=name)
 
@@ -408,7 +404,7 @@ def test_diagnose_reports_every_term_of_the_training_cost_the_dynamic_one_includ
     from ogm_models.diagnose import _terms, load_segments
     from ogm_models.losses import LossConfig
     from ogm_models.rollout import rollout
-    from ogm_models.train import segment_loss
+    from ogm_models.batch_loss import segment_loss
 
     root = write_box_dataset(tmp_path / "ds", {"a": 2})
     grids, visible, tau_i = load_segments(str(root), 2)

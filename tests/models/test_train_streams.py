@@ -1,7 +1,7 @@
 """ogm-train on a streams dataset (the rolling formulation): the TBPTT streaming rollout trains
 with main's throughput and recipe options where they apply (bf16 autocast, channels-last, the
 cosine schedule, the difference term), records the formulation in its checkpoint, and refuses
-the segment-only options (loader features, teacher forcing) with a ConfigError."""
+the segment-only options (loader features) with a ConfigError."""
 
 from __future__ import annotations
 
@@ -114,7 +114,6 @@ def test_ogm_train_on_streams_with_bf16_channels_last_cosine_and_the_extra_terms
 
 @pytest.mark.parametrize("extra, what", [
     (["--loader-features"], "loader_features"),
-    (["--teacher-forcing", "0.5", "--teacher-forcing-steps", "4"], "teacher_forcing"),
     (["--tau-i", "6"], "tau_i"),
 ])
 def test_ogm_train_refuses_segment_only_options_on_streams(streams_root, tmp_path, capsys, extra,

@@ -1,0 +1,118 @@
+"""The training loop: optimizer steps from where a run starts to ``cfg.steps``, validation and
+checkpoints every ``val_every`` steps and at the end, a log row every ``log_every``.
+
+``<out>/latest.pt`` is written at every validation, ``<out>/best.pt`` whenever the validation
+loss improves; only the main process writes. Throughput counts training only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from .batch_loss import rollout_loss, stream_loss, validate, validate_streams
+from .checkpoint import save_checkpoint
+from .distributed import DistInfo
+from .train_data import TrainData
+from .train_log import LogWriter
+from .train_restore import Start
+
+
+def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: dict[str, Any],
+             dist_info: DistInfo = DistInfo(), resume: bool = False,
+             progress: bool = False) -> dict[str, Any]:
+    """Train ``start.net`` (``model`` is it, or its DDP wrapper) on ``data`` under ``data.cfg``;
+    every checkpoint records ``metadata`` with the best and the latest validation loss.
+    Returns the summary: steps, best validation loss, training samples per second, the run
+    folder."""
+    cfg, net, optimizer = data.cfg, start.net, start.optimizer
+    out = Path(cfg.out)
+    step, best = start.step, start.best
+    log = LogWriter(out / "train_log.csv", append=resume) if dist_info.is_main else None
+
+    def checkpoint(val_loss: float) -> None:
+        nonlocal best
+        if not dist_info.is_main:
+            return
+        improved = val_loss < best
+        if improved:
+            best = val_loss
+        meta = dict(metadata, best_val_loss=None if math.isinf(best) else best,
+                    val_loss=None if math.isnan(val_loss) else val_loss)
+        save_checkpoint(out / "latest.pt", net, optimizer, step, meta)
+        if improved:
+            save_checkpoint(out / "best.pt", net, None, step, meta)
+
+    def validation_loss() -> float:
+        if not data.val_count:
+            return math.nan
+        if data.streams:
+            return validate_streams(net, data.val_loader, cfg, data.info, dist_info.device)
+        return validate(net, data.val_loader, cfg, data.info, dist_info)
+
+    bar = tqdm(total=cfg.steps, initial=step, disable=not (progress and dist_info.is_main),
+               desc=cfg.model.name, unit="step", dynamic_ncols=True)
+    begin = time.perf_counter()
+    window_t, window_n = time.perf_counter(), 0
+    total_samples, val_time = 0, 0.0
+    epoch = step // max(1, len(data.train_loader))
+    model.train()
+    try:
+        while step < cfg.steps:
+            if data.train_sampler is not None:
+                data.train_sampler.set_epoch(epoch)
+            for batch in data.train_loader:
+                lr = cfg.learning_rate(step)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                optimizer.zero_grad(set_to_none=True)
+                if data.streams:   # the rollout accumulates each truncated chunk's gradient
+                    terms = stream_loss(net, batch, cfg, data.info, dist_info.device, True,
+                                        cfg.precision)
+                    n = len(batch)
+                else:
+                    terms = rollout_loss(model, batch, cfg, data.info, dist_info.device,
+                                         cfg.precision)
+                    terms.total.backward()
+                    n = batch["grids"].shape[0]
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                optimizer.step()
+                step += 1
+                window_n += n * dist_info.world
+                total_samples += n * dist_info.world
+                val_loss = math.nan
+                done = step >= cfg.steps
+                if step % cfg.val_every == 0 or done:
+                    val_start = time.perf_counter()
+                    val_loss = validation_loss()
+                    checkpoint(val_loss)
+                    window_t += time.perf_counter() - val_start
+                    val_time += time.perf_counter() - val_start
+                if step % cfg.log_every == 0 or done or not math.isnan(val_loss):
+                    now = time.perf_counter()
+                    samples_per_s = window_n / max(now - window_t, 1e-9)
+                    window_t, window_n = now, 0
+                    row = {"step": step, "epoch": epoch, "lr": lr,
+                           "samples_per_s": round(samples_per_s, 3),
+                           "val_loss": "" if math.isnan(val_loss) else val_loss,
+                           "elapsed_s": round(now - begin, 2), **terms.as_floats()}
+                    if log is not None:
+                        log.write(row)
+                    bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{samples_per_s:.2f}")
+                bar.update(1)
+                if done:
+                    break
+            epoch += 1
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    train_time = time.perf_counter() - begin - val_time
+    return {"steps": step, "best_val_loss": None if math.isinf(best) else best,
+            "samples_per_s": total_samples / max(train_time, 1e-9), "out": str(out)}

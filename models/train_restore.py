@@ -1,0 +1,72 @@
+"""Where a run starts: fresh weights, its own ``latest.pt`` (``--resume``: weights, optimizer,
+step, best validation loss), or another run's weights (``init_from``: the weights only)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ogm_infer.errors import ConfigError
+
+from .checkpoint import load_checkpoint
+from .config import ModelConfig
+from .nets import OGMNet, build_model, grows_skip, load_into_skip_learner
+from .train_config import TrainConfig
+
+
+@dataclass
+class Start:
+    """The network and optimizer a run's loop begins with, at ``step`` with the best validation
+    loss so far; ``init_from`` is what the checkpoint records of a warm start (checkpoint, step,
+    the layers left fresh), None otherwise."""
+
+    net: OGMNet
+    optimizer: torch.optim.Optimizer
+    step: int = 0
+    best: float = math.inf
+    init_from: dict[str, Any] | None = None
+
+
+def _same_weights(a: ModelConfig, b: ModelConfig) -> bool:
+    """Whether the two configurations have the same weights: the constant-velocity rules change
+    what a step is fed, not the network."""
+    return replace(a, fed_back_features=b.fed_back_features,
+                   compensation_prior=b.compensation_prior) == b
+
+
+def restore(cfg: TrainConfig, resume: bool, device: torch.device | str = "cpu") -> Start:
+    """The start of the run ``cfg`` (its model's grid already set from the dataset). With
+    ``resume`` and a ``<out>/latest.pt`` that run goes on; otherwise ``init_from``, when set,
+    gives the weights; the optimizer is always Adam over the network's parameters."""
+    net = build_model(cfg.model).to(device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    latest = Path(cfg.out) / "latest.pt"
+    if resume and latest.is_file():
+        ck = load_checkpoint(latest, map_location=device)
+        if ck.config != cfg.model:
+            raise ConfigError(f"{latest} holds {ck.config}, this run is {cfg.model}")
+        net.load_state_dict(ck.model.state_dict())
+        if ck.optimizer_state is not None:
+            optimizer.load_state_dict(ck.optimizer_state)
+        stored_best = ck.metadata.get("best_val_loss")
+        # A resumed warm start still records where its weights came from.
+        return Start(net, optimizer, ck.step, math.inf if stored_best is None else float(stored_best),
+                     ck.metadata.get("init_from"))
+    if cfg.init_from is None:
+        return Start(net, optimizer)
+    ck = load_checkpoint(cfg.init_from, map_location=device)
+    fresh: list[str] = []
+    if grows_skip(ck.config, cfg.model):
+        # A paper-learner model grows the skip: all it has is kept, the decoder's new layers
+        # start fresh (docs/TRAINING.md, "A skip connection in the learner").
+        fresh = load_into_skip_learner(net, ck.model)
+    elif _same_weights(ck.config, cfg.model):
+        net.load_state_dict(ck.model.state_dict())
+    else:
+        raise ConfigError(f"--init-from {cfg.init_from} holds {ck.config}, this run is {cfg.model}")
+    return Start(net, optimizer, init_from={"checkpoint": str(cfg.init_from), "step": ck.step,
+                                            "fresh": fresh})
