@@ -66,7 +66,8 @@ class ModelConfig(DictConfig):
         "none", choices=COMPENSATION_PRIORS,
         help="constant_velocity adds constant velocity's signed change from each step's input "
              "frame to its target frame to a Diff model's learned compensation (clipped to "
-             "[-1, 1]) before the classifier, on every step after the first; none is the paper")
+             "[-1, 1]) before the classifier, on every step after the first (a dropped scan's "
+             "fill step gets none); none is the paper")
 
     def __post_init__(self) -> None:
         # Accept lists (from JSON) for the tuple field while staying frozen.
