@@ -6,7 +6,8 @@ is all a module needs is a ``Protocol``, not an import). So does every module lo
 ``importlib.import_module("...")`` and ``__import__("...")`` with a constant name (relative
 names against the ``package`` they are given, or the module's own package when that is not a
 constant), and any string constant that names a module of the repository, alone or as an entry
-string ``"module:attribute"`` (a table of modules to load later is an import all the same).
+string ``"module:attribute"`` (a table of modules to load later is an import all the same),
+except a logger's name (``logging.getLogger("ogm_service")``), which loads nothing.
 Entry points declared in pyproject.toml are not modules and are not read."""
 
 from __future__ import annotations
@@ -58,11 +59,15 @@ def _resolve(name: str, package: str) -> str:
     return ".".join(base + ([name[level:]] if name[level:] else []))
 
 
+def _called_name(call: ast.Call) -> str | None:
+    f = call.func
+    return f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
+
+
 def _loaded_by_name(call: ast.Call, module: str, package: str) -> str | None:
     """The module an ``importlib.import_module`` or ``__import__`` call loads, when its name
     is a constant."""
-    f = call.func
-    fname = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
+    fname = _called_name(call)
     if fname not in ("import_module", "__import__") or not call.args:
         return None
     first = call.args[0]
@@ -82,8 +87,11 @@ def _loaded_by_name(call: ast.Call, module: str, package: str) -> str | None:
 def imports_of(module: str, source: str, known: set[str], is_package: bool = False) -> set[str]:
     """The known modules that ``module`` (whose text is ``source``) imports or loads by name."""
     package = module if is_package else module.rpartition(".")[0]
+    tree = ast.parse(source)
+    logger_names = {id(arg) for node in ast.walk(tree) if isinstance(node, ast.Call)
+                    and _called_name(node) == "getLogger" for arg in node.args}
     out = set()
-    for node in ast.walk(ast.parse(source)):
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -94,7 +102,8 @@ def imports_of(module: str, source: str, known: set[str], is_package: bool = Fal
         elif isinstance(node, ast.Call):
             loaded = _loaded_by_name(node, module, package)
             names = [loaded] if loaded else []
-        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+        elif (isinstance(node, ast.Constant) and isinstance(node.value, str)
+              and id(node) not in logger_names):
             held = node.value.partition(":")[0]
             names = [held] if held in known else []
         else:
@@ -177,6 +186,9 @@ def load(name):
     assert imports_of("pkg.sub.c", source, KNOWN) == {"pkg.b", "other", "pkg.sub.d", "pkg.a", "pkg.sub"}
     entry = 'PLUGINS = {"b": "pkg.b:make", "d": "pkg.sub.d"}\nNOTE = "pkg.bee is not a module"\n'
     assert imports_of("pkg.a", entry, KNOWN) == {"pkg.b", "pkg.sub.d"}
+    # A logger named after its package loads nothing; the same string elsewhere still counts.
+    logger = 'import logging\nlog = logging.getLogger("pkg")\nTABLE = ("pkg.b",)\n'
+    assert imports_of("pkg.a", logger, KNOWN) == {"pkg.b"}
     # `from . import x` in a package's __init__ climbs from the package itself.
     assert imports_of("pkg.sub", "from . import c\nfrom .. import a\n", KNOWN, is_package=True) \
         == {"pkg.sub.c", "pkg.a"}
