@@ -13,10 +13,16 @@ What callers use, by module:
   segment, or over a stream as the runtime's streaming mode runs it);
 * :mod:`.losses`: ``LossConfig``, ``ogm_loss``;
 * :mod:`.train`, :mod:`.table`, :mod:`.evaluate`, :mod:`.calibrate`: the ``ogm-train``,
-  ``ogm-table``, ``ogm-eval`` and ``ogm-calibrate`` commands (``main``), with ``TrainConfig``,
-  ``EvalConfig``;
+  ``ogm-table``, ``ogm-eval`` and ``ogm-calibrate`` commands (``main``), with ``EvalConfig``;
+* :mod:`.train_config`, :mod:`.options`: ``TrainConfig`` and its options, each declared once;
+  :mod:`.run_file`, :mod:`.recipe`: run files (TOML / JSON) and the recipes under ``recipes/``;
+  :mod:`.train_data`, :mod:`.train_restore`, :mod:`.train_loop`: a run's data, its restore and
+  its loop; :mod:`.train_log`, :mod:`.batch_loss`, :mod:`.distributed`, :mod:`.retired`,
+  :mod:`.cli_errors`: what they share;
 * :mod:`.figures`, :mod:`.diagnose`: evaluation figures and the compensation diagnosis.
 """
 
-__all__ = ["calibrate", "checkpoint", "config", "dataset", "diagnose", "evaluate", "figures",
-           "layers", "losses", "nets", "rollout", "streaming", "table", "train"]
+__all__ = ["batch_loss", "calibrate", "checkpoint", "cli_errors", "config", "dataset", "diagnose",
+           "distributed", "evaluate", "figures", "layers", "losses", "nets", "options", "recipe",
+           "retired", "rollout", "run_file", "streaming", "table", "train", "train_config",
+           "train_data", "train_log", "train_loop", "train_restore"]
