@@ -334,7 +334,7 @@ class GridPlacement:
 
 
 @dataclass(frozen=True)
-class _Layout:
+class PlacementGeometry:
     """The per-placement geometry of one grid: per-cell range, azimuth bin and observability
     from the sensor, and the ground blocks tiling the raster."""
 
@@ -357,7 +357,10 @@ class GridBuilder:
     here; ``builder.build(points, placement)`` builds it in another frame (a
     :class:`GridPlacement`), computing that placement's geometry for the scan."""
 
-    def __init__(self, spec: GridSpec, config: PreprocessConfig | None = None) -> None:
+    def __init__(self, spec: GridSpec, config: PreprocessConfig | None = None,
+                 rays_in_view_only: bool = True) -> None:
+        """``rays_in_view_only=False`` casts the rays of every return, not only of those in the
+        camera's wedge: the same grids, slower (the reference the speed-up is tested against)."""
         self.spec = spec
         self.config = config = config if config is not None else PreprocessConfig()
         r = spec.resolution
@@ -372,11 +375,13 @@ class GridBuilder:
                         self._pad_left + spec.cols + pad_right)
         self._hi_x = spec.x_max + self._pad_top * r
         self._hi_y = spec.y_max + self._pad_left * r
-        self._identity = self._layout(GridPlacement())
-        self._wedge = _RayWedge.of(config)
+        self._identity = self.geometry(GridPlacement())
+        self._wedge = _RayWedge.of(config) if rays_in_view_only else None
 
     # --- per-placement geometry -----------------------------------------------------------------
-    def _layout(self, placement: GridPlacement) -> _Layout:
+    def geometry(self, placement: GridPlacement) -> PlacementGeometry:
+        """The geometry of the grid laid out as ``placement`` says (:meth:`build` computes it
+        for every scan placed away from the sensor frame)."""
         spec, config = self.spec, self.config
         r = spec.resolution
         # Cell centres from the lattice frame's integer cell indices, so that one lattice cell
@@ -412,7 +417,7 @@ class GridBuilder:
         (nb0, bu, mu), (nb1, bv, mv) = axes
         block_of_cell = (bu[:, None] * nb1 + bv[None, :]).astype(np.intp).ravel()
         map_v, map_u = np.meshgrid(mv, mu)
-        return _Layout(cell_range.astype(np.float32).ravel(), cell_bin.ravel(),
+        return PlacementGeometry(cell_range.astype(np.float32).ravel(), cell_bin.ravel(),
                        observable, (nb0, nb1), block_of_cell, (map_v, map_u))
 
     # --- building -------------------------------------------------------------------------------
@@ -438,11 +443,11 @@ class GridBuilder:
         ro = placement.raster_offsets
         return self._rasterise(x, y, z, gx, gy, ro,
                                (placement.row_offset - ro[0], placement.col_offset - ro[1]),
-                               self._layout(placement))
+                               self.geometry(placement))
 
     def _rasterise(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, gx: np.ndarray,
                    gy: np.ndarray, raster_offset: tuple[int, int], window: tuple[int, int],
-                   layout: _Layout) -> GridFrame:
+                   layout: PlacementGeometry) -> GridFrame:
         """The pipeline of the module docstring. ``x, y``: the points in the sensor frame (range
         and azimuth); ``gx, gy``: in the lattice frame, whose raster cell ``(i, j)`` is the
         classification raster's cell ``(i, j) + raster_offset``; the grid is that raster's
@@ -492,7 +497,8 @@ class GridBuilder:
         return GridFrame(occupied, visible)
 
     # --- ground -------------------------------------------------------------------------------
-    def _ground_height(self, cell: np.ndarray, z: np.ndarray, layout: _Layout) -> np.ndarray | float:
+    def _ground_height(self, cell: np.ndarray, z: np.ndarray,
+                       layout: PlacementGeometry) -> np.ndarray | float:
         """Local ground height under each point (``cell``: raster indices)."""
         cfg = self.config
         if cfg.ground_method == "flat":
@@ -524,7 +530,7 @@ class GridBuilder:
         return g
 
     # --- occupancy and rays -------------------------------------------------------------------
-    def _occupied_cells(self, cell: np.ndarray, layout: _Layout,
+    def _occupied_cells(self, cell: np.ndarray, layout: PlacementGeometry,
                         window: tuple[int, int] = (0, 0)) -> np.ndarray:
         spec = self.spec
         counts = np.bincount(cell, minlength=self._raster[0] * self._raster[1])

@@ -289,8 +289,7 @@ def test_casting_rays_only_in_the_cameras_wedge_changes_no_cell(drive, center, w
     must be those of casting every return, own frame and placed."""
     config = PreprocessConfig(fov_center_deg=center, fov_width_deg=width)
     fast = GridBuilder(GridSpec.centered(128, 128, 0.4), config)
-    every = GridBuilder(GridSpec.centered(128, 128, 0.4), config)
-    every._wedge = None
+    every = GridBuilder(GridSpec.centered(128, 128, 0.4), config, rays_in_view_only=False)
     placement = GridPlacement(Pose2D(0.7, -0.3, 0.2), 2, -1, 3, 0)
     for j in (0, 31, 63):
         points = drive.scan(j)
