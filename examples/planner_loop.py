@@ -2,7 +2,7 @@
 handful of candidate ego trajectories against the predicted grids at the matching future times.
 
     python examples/planner_loop.py [--model-dir DIR] [--kitti-root ROOT --drive 0013]
-                                    [--mode exact|incremental] [--scans 30] [--threshold 0.5]
+                                    [--mode exact|streaming] [--scans 30] [--threshold 0.5]
 
 Each candidate is a constant speed and yaw rate (a unicycle) starting at the car's pose at
 ``t0``; at forecast time ``timestamps[k]`` the car's footprint is placed on the trajectory in the
@@ -25,7 +25,7 @@ import numpy as np
 
 from ogm_infer.geometry import GridSpec
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor
+from ogm_infer import MODES, Forecast, StreamConfig, StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]
 # Footprint in the sensor frame: the Velodyne sits about 1.2 m behind the front of the car's
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
     ap.add_argument("--date", default="2011_09_26")
     ap.add_argument("--drive", default="0013")
-    ap.add_argument("--mode", default="exact", choices=("exact", "incremental"))
+    ap.add_argument("--mode", default="exact", choices=MODES)
     ap.add_argument("--scans", type=int, default=30)
     ap.add_argument("--threshold", type=float, default=0.5)
     a = ap.parse_args(argv)

@@ -2,7 +2,7 @@
 
 A stream (``ogm_infer.data.streams``: whole-drive grids rasterised in the rolling frame, and the
 :class:`~ogm_infer.rolling.StreamPlan` recomputed from its poses) runs exactly as the runtime's
-:class:`~ogm_infer.predictor.StreamingMode` runs it, step for step:
+:class:`~ogm_infer.stream.streaming_mode.StreamingMode` runs it, step for step:
 
 * the answering frame observes every scan: its state, previous input and visibility shift by
   whole cells to the scan's lattice cell (:func:`shift`, zero fill: the same copy as

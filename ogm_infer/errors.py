@@ -41,3 +41,23 @@ class StreamError(OGMError):
 
 class InvalidScan(StreamError, InputError):
     """Points that are not a finite, non-empty ``(N, 4)`` float32 array."""
+
+
+class InvalidGrid(StreamError, InputError):
+    """A ready-made grid whose type or shape does not fit the model's grid spec."""
+
+
+class InvalidPose(StreamError, InputError):
+    """A pose that is not a finite ``Pose2D`` (or ``(x, y, yaw)``)."""
+
+
+class InvalidTimestamp(StreamError, InputError):
+    """A timestamp that is not a finite number of seconds."""
+
+
+class NonMonotonicTimestamp(StreamError, InputError):
+    """A timestamp not after the stream's last one."""
+
+
+class PoseJump(StreamError, InputError):
+    """A pose too far from the last one for the time between them."""

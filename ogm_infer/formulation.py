@@ -3,10 +3,9 @@
 Written once for training, export and the runtime (the export format's ``ogm.formulation`` key):
 
 * ``segment`` (the paper's protocol): trained from zero state on ``tau_i + tau_p`` frame windows
-  warped into the ego frame of their ``tau_i``-th scan. Its native mode is ``exact``; the
-  ``incremental`` mode carries such a model's state bilinearly warped between scans, an
-  approximation of ``exact`` that the model never saw in training (kept as the opt-in it was).
-* ``rolling`` (issue 14): trained over whole drives with the state carried, in a frame with
+  warped into the ego frame of their ``tau_i``-th scan. It runs ``exact`` only: its state was
+  never carried from one scan to the next in training.
+* ``rolling``: trained over whole drives with the state carried, in a frame with
   fixed axes (the heading at the last anchor) whose origin moves only in whole lattice steps of
   ``stride_cells`` cells; the state shifts by whole cells with zero fill, and the frame is
   re-anchored when the heading has drifted past ``reanchor_deg`` (the new frame's init-phase
@@ -30,8 +29,11 @@ from .errors import ConfigError, ConfigMismatch
 SEGMENT = "segment"
 ROLLING = "rolling"
 FORMULATIONS = (SEGMENT, ROLLING)
-# Modes each formulation may run, its native (default) mode first.
-MODES_OF = {SEGMENT: ("exact", "incremental"), ROLLING: ("streaming", "exact")}
+EXACT = "exact"
+STREAMING = "streaming"
+# The runtime's modes (ogm_infer.stream), and those each formulation may run, native mode first.
+MODES = (EXACT, STREAMING)
+MODES_OF = {SEGMENT: (EXACT,), ROLLING: (STREAMING, EXACT)}
 
 
 @dataclass(frozen=True)

@@ -27,8 +27,7 @@ training-side streaming rollout (the ``rolling`` formulation, :mod:`ogm_infer.fo
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -126,7 +125,7 @@ def shift_state(state: dict[str, np.ndarray], grid_shape: tuple[int, int], rows:
 class ScanFrames:
     """What :class:`FrameSchedule` says about one received scan.
 
-    ``answer`` is the anchor (index into the schedule's anchors) that observes the scan and
+    ``answer`` is the anchor (its :attr:`ScheduledAnchor.index`) that observes the scan and
     forecasts from it. ``trigger``: this scan starts a re-anchor; ``pending`` is the new anchor's
     index while one runs (it observes this scan too, after its init-phase when ``trigger``);
     ``switch``: the pending anchor takes over with this scan (then ``answer`` is it)."""
@@ -137,55 +136,57 @@ class ScanFrames:
     switch: bool = False
 
 
+@dataclass(frozen=True)
+class ScheduledAnchor:
+    """An anchor of a stream: the ``index``-th it made (from 0), started at received scan
+    ``started``."""
+
+    index: int
+    anchor: Anchor
+    started: int
+
+
+@dataclass(frozen=True)
 class FrameSchedule:
     """The rolling frame's re-anchor rule as a state machine over received scans; the runtime
     and the dataset builder step the same one, so they agree on every frame.
 
-    ``schedule.push(pose)`` returns the scan's :class:`ScanFrames`; ``schedule.anchors`` lists
-    every anchor so far (``anchors[k]`` started at received scan ``started[k]``)."""
+    A value: ``schedule.push(pose)`` returns the next schedule and the scan's
+    :class:`ScanFrames`. It holds only what a later scan can use, the answering anchor and the
+    pending re-anchor's (:attr:`anchors`, at most two), so a stream that runs for days holds no
+    more than one that has just started; :func:`plan_stream` collects the whole history."""
 
-    def __init__(self, spec: GridSpec, config: RollingConfig) -> None:
-        self.spec = spec
-        self.config = config
-        self.anchors: list[Anchor] = []
-        self.started: list[int] = []
-        self.count = 0                  # scans received
-        self.active: int | None = None
-        self.pending: int | None = None
+    spec: GridSpec
+    config: RollingConfig
+    count: int = 0                          # scans received
+    active: ScheduledAnchor | None = None
+    pending: ScheduledAnchor | None = None
 
-    def copy(self) -> "FrameSchedule":
-        other = FrameSchedule(self.spec, self.config)
-        other.anchors, other.started = list(self.anchors), list(self.started)
-        other.count, other.active, other.pending = self.count, self.active, self.pending
-        return other
+    @property
+    def anchors(self) -> tuple[ScheduledAnchor, ...]:
+        """The anchors a later scan can use: the answering one, then the pending one."""
+        return tuple(a for a in (self.active, self.pending) if a is not None)
 
-    def _new(self, pose: Pose2D) -> int:
-        self.anchors.append(make_anchor(pose, self.spec, self.config))
-        self.started.append(self.count)
-        return len(self.anchors) - 1
+    def _new(self, index: int, pose: Pose2D) -> ScheduledAnchor:
+        return ScheduledAnchor(index, make_anchor(pose, self.spec, self.config), self.count)
 
-    def push(self, pose: Pose2D) -> ScanFrames:
-        if self.active is None:
-            self.active = self._new(pose)
-            out = ScanFrames(self.active)
-        elif self.pending is not None and self.count - self.started[self.pending] >= \
-                self.config.reanchor_lag:
-            self.active, self.pending = self.pending, None
-            out = ScanFrames(self.active, switch=True)
+    def push(self, pose: Pose2D) -> tuple["FrameSchedule", ScanFrames]:
+        active, pending = self.active, self.pending
+        if active is None:
+            active = self._new(0, pose)
+            out = ScanFrames(active.index)
+        elif pending is not None and self.count - pending.started >= self.config.reanchor_lag:
+            active, pending = pending, None
+            out = ScanFrames(active.index, switch=True)
         else:
-            out = ScanFrames(self.active, self.pending)
-        age = self.count - self.started[self.active]   # scans the answering anchor has seen
-        if self.pending is None and (
-                self.anchors[self.active].drift(pose) > self.config.reanchor_deg
+            out = ScanFrames(active.index, None if pending is None else pending.index)
+        age = self.count - active.started   # scans the answering anchor has seen
+        if pending is None and (
+                active.anchor.drift(pose) > self.config.reanchor_deg
                 or (self.config.max_age is not None and age >= self.config.max_age)):
-            self.pending = self._new(pose)
-            out = ScanFrames(out.answer, self.pending, trigger=True, switch=out.switch)
-        self.count += 1
-        return out
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"anchors": [a.pose.as_array().tolist() for a in self.anchors],
-                "started": list(self.started)}
+            pending = self._new(active.index + 1, pose)
+            out = ScanFrames(out.answer, pending.index, trigger=True, switch=out.switch)
+        return replace(self, count=self.count + 1, active=active, pending=pending), out
 
 
 @dataclass(frozen=True)
@@ -222,20 +223,27 @@ def plan_stream(poses: list[Pose2D], spec: GridSpec, config: RollingConfig, tau_
                 tau_p: int) -> StreamPlan:
     """The :class:`StreamPlan` of a stream of consecutive scans at ``poses``, from its start."""
     schedule = FrameSchedule(spec, config)
-    frames = tuple(schedule.push(p) for p in poses)
-    n, count = len(poses), len(schedule.anchors)
+    made: list[ScheduledAnchor] = []
+    frames = []
+    for p in poses:
+        schedule, f = schedule.push(p)
+        frames.append(f)
+        for a in schedule.anchors:
+            if a.index == len(made):
+                made.append(a)
+    anchors, started = tuple(a.anchor for a in made), tuple(a.started for a in made)
+    n, count = len(poses), len(made)
     switch: list[int | None] = [0] + [None] * (count - 1)
     for j, f in enumerate(frames):
         if f.switch:
             switch[f.answer] = j
     cells: list[dict[int, Cell]] = []
-    for m, anchor in enumerate(schedule.anchors):
+    for m, anchor in enumerate(anchors):
         if switch[m] is None:
             cells.append({})
             continue
-        first = 0 if m == 0 else max(0, schedule.started[m] - tau_i + 1)
+        first = 0 if m == 0 else max(0, started[m] - tau_i + 1)
         nxt = next((switch[k] for k in range(m + 1, count) if switch[k] is not None), None)
         last = n - 1 if nxt is None else min(n - 1, nxt - 1 + tau_p)
         cells.append({j: anchor.cell_of(poses[j]) for j in range(first, last + 1)})
-    return StreamPlan(frames, tuple(schedule.anchors), tuple(schedule.started), tuple(switch),
-                      tuple(cells), tau_i)
+    return StreamPlan(tuple(frames), anchors, started, tuple(switch), tuple(cells), tau_i)

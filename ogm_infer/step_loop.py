@@ -106,8 +106,8 @@ def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
 def rollout_exact(model: ExportedModel, grids: np.ndarray, trace: list[StepOutput] | None = None
                   ) -> tuple[PredictionPhase, StepOutput, np.ndarray]:
     """The paper's semantics: init-phase over ``grids`` ``(N, tau_i, H, W)`` from zero state, then
-    the prediction phase. Also returns the last observed step and input (the incremental mode's
-    anchor); ``trace`` as :func:`observe`'s."""
+    the prediction phase. Also returns the last observed step and its input; ``trace`` as
+    :func:`observe`'s."""
     last, last_input = observe(model, grids, model.zero_state(grids.shape[0]), None, trace)
     before = grids[:, -2] if grids.shape[1] >= 2 else None
     return predict(model, last, last_input, before), last, last_input

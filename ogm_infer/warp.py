@@ -32,8 +32,7 @@ def warp_to_frame(grid: np.ndarray, spec: GridSpec, src_pose: Pose2D, dst_pose: 
                   interpolation: int = NEAREST, border_value: float = 0.0) -> np.ndarray:
     """Resample ``grid`` (``(H, W)`` or ``(C, H, W)``) built at ``src_pose`` into ``dst_pose``'s frame.
 
-    Use ``NEAREST`` for occupancy and visibility masks and ``BILINEAR`` for probabilities and
-    recurrent state. Cells that map outside the source grid get ``border_value`` (0: for
+    Use ``NEAREST`` for occupancy and visibility masks and ``BILINEAR`` for probabilities. Cells that map outside the source grid get ``border_value`` (0: for
     visibility that means unknown).
     """
     if grid.shape[-2:] != spec.shape or grid.ndim not in (2, 3):

@@ -1,6 +1,6 @@
 """Runtime benchmark: one table from one run. Per size x backend/precision: per-step latency
 (p50/p95 wall, CPU), achieved GFLOP/s (FLOPs counted from the graphs), the ratio to PyTorch
-eager at the same thread count, per-scan latency of the stream modes (exact, incremental,
+eager at the same thread count, per-scan latency of the stream modes (exact,
 streaming) on real KITTI scans (grid building, warps, features and every step counted), peak RSS;
 the roofline of the same backend and precision beside it. Prints figures; not a test.
 
@@ -52,8 +52,7 @@ from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.errors import BackendUnavailable  # noqa: E402
 from ogm_infer.export_format import ModelMetadata, read_export_manifest  # noqa: E402
 from ogm_infer.exported_model import ExportedModel, resolve_export_dir  # noqa: E402
-from ogm_infer.predictor import (PushRequest, StreamConfig, StreamingPredictor,  # noqa: E402
-                                 push_batch)
+from ogm_infer import StreamConfig, StreamingPredictor  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SIZES = {"paper": (256, "256x256 @ 0.2 m"), "reduced": (128, "128x128 @ 0.4 m")}
@@ -188,26 +187,11 @@ def turned(poses: list, deg_per_scan: float) -> list:
     return [Pose2D(p.x, p.y, p.yaw + np.radians(deg_per_scan) * i) for i, p in enumerate(poses)]
 
 
-def batch_timing(model: ExportedModel, scans: list, poses, ts, mode: str, streams: int) -> Timing:
-    """ms per scan and stream when ``streams`` streams of one model push together
-    (``push_batch``: one batched call per step)."""
-    group = [StreamingPredictor(model, StreamConfig(mode=mode)) for _ in range(streams)]
-    tau_i = model.metadata.tau_i
-    wall, cpu = [], []
-    for i in range(len(scans)):
-        t, c = time.perf_counter(), time.process_time()
-        push_batch([PushRequest(s, scans[i], poses[i], ts[i]) for s in group])
-        if i >= tau_i - 1:
-            wall.append((time.perf_counter() - t) * 1e3 / streams)
-            cpu.append((time.process_time() - c) * 1e3 / streams)
-    return Timing(wall, cpu)
-
-
 RSS_SCRIPT = """
 import sys
 from ogm_infer.backends import SessionConfig
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer import StreamConfig, StreamingPredictor
 
 export_dir, root, backend, precision, threads = sys.argv[1:6]
 drive = KittiDrive.open(root, "2011_09_26", "0013")
@@ -298,8 +282,6 @@ def main(argv: list[str] | None = None) -> int:
                     "bound in scans (default: none)")
     ap.add_argument("--turn", type=float, default=2.0,
                     help="degrees per scan added to the headings in streaming mode")
-    ap.add_argument("--streams", type=int, default=0, help="also time N streams in one push_batch "
-                    "(the first configuration), per scan and stream")
     a = ap.parse_args(argv)
     keep_freed_memory()   # as ogm-predict and ogm-serve run (ogm_infer.allocator)
 
@@ -349,51 +331,37 @@ def main(argv: list[str] | None = None) -> int:
             ts_ = steps.pop("torch")
             rows.append(f"| {label} | PyTorch eager fp32 | {ts_.p(50):.1f} / {ts_.p(95):.1f} "
                         f"| {ts_.cpu50:.0f} | {step_flops / ts_.p(50) / 1e6:.0f} | 1.00 "
-                        f"| - | - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
+                        f"| - | - | - | {feat} | {os.getloadavg()[0]:.1f} |")
             exact = scan_timings(models, scans, poses, ts, "exact")
-            # A model trained rolling does not run incremental (Formulation.check_mode).
-            segment_models = {k: m for k, m in models.items()
-                              if "incremental" in m.metadata.formulation.modes}
-            incr = (scan_timings(segment_models, scans, poses, ts, "incremental")
-                    if segment_models else {})
             rolling = {k: as_rolling(m, a.max_age) for k, m in models.items()}
             strm = scan_timings(rolling, scans, turned(poses, a.turn), ts, "streaming")
             for cfg, m in models.items():
                 backend, precision = cfg.split(":")
                 d, run_precision = dirs[cfg]
-                st, ex, inc, sm = steps[cfg], exact[cfg], incr.get(cfg), strm[cfg]
+                st, ex, sm = steps[cfg], exact[cfg], strm[cfg]
                 max_age = rolling[cfg].metadata.formulation.rolling.max_age
                 notes.append(f"{label}, {cfg}, streaming (max_age {max_age}) along a {a.turn} "
                              f"deg/scan turn: steps per "
                              f"scan mean {np.mean(sm.steps):.1f}, max {max(sm.steps)} (exact "
-                             f"{max(ex.steps)}, incremental {max(inc.steps) if inc else '-'}); "
+                             f"{max(ex.steps)}); "
                              f"{sum(b > 0 for b in sm.background)} re-anchors of up to "
                              f"{max(sm.background)} steps on the worker")
                 rss = peak_rss_mb(d, a.kitti_root, backend, run_precision, a.threads)
-                inc_cell = (f"{inc.p(50):.0f} / {inc.p(95):.0f} (CPU {inc.cpu50:.0f})" if inc
-                            else "- (a rolling model)")
                 rows.append(
                     f"| {label} | {backend} {precision} | {st.p(50):.1f} / {st.p(95):.1f} | {st.cpu50:.0f} "
                     f"| {step_flops / st.p(50) / 1e6:.0f} | {st.p(50) / ts_.p(50):.2f} "
-                    f"| {ex.p(50):.0f} / {ex.p(95):.0f} (CPU {ex.cpu50:.0f}) | {inc_cell} "
+                    f"| {ex.p(50):.0f} / {ex.p(95):.0f} (CPU {ex.cpu50:.0f}) "
                     f"| {sm.p(50):.0f} / {sm.p(95):.0f} (CPU {sm.cpu50:.0f}) | {rss:.0f} "
                     f"| {feat} | {os.getloadavg()[0]:.1f} |")
                 if not a.no_roofline and not precision.startswith("int8"):
                     roof.append(f"{label}, {backend} {precision} (load average "
                                 f"{os.getloadavg()[0]:.1f}):")
                     roof += roofline_lines(d, backend, run_precision, a.threads, graph_ms(m, a.steps))
-            if a.streams > 1 and models:
-                cfg, m = next(iter(models.items()))
-                for mode in ("exact", "incremental"):
-                    bt = batch_timing(m, scans, poses, ts, mode, a.streams)
-                    notes.append(f"{label}, {cfg}, {a.streams} streams in push_batch, {mode}: per "
-                                 f"scan and stream p50 {bt.p(50):.0f} ms, CPU {bt.cpu50:.0f} ms "
-                                 f"(load {os.getloadavg()[0]:.1f})")
             models.clear()
     print("\n| grid | backend, precision | per step p50 / p95 ms | step CPU ms | GFLOP/s "
-          "| / PyTorch | per scan exact p50 / p95 ms | per scan incremental p50 / p95 ms "
+          "| / PyTorch | per scan exact p50 / p95 ms "
           "| per scan streaming p50 / p95 ms | peak RSS MB | CPU features | load |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))
     print("int8 rows compare with PyTorch fp32; GFLOP/s = FLOPs counted from the graphs / p50 "
           "wall.")

@@ -6,9 +6,7 @@ calibration and no-evidence mask, and the JSON answer's encoding. Prints figures
 
 Per grid spec (256 x 256 @ 0.2 m, the paper's; 128 x 128 @ 0.4 m, the real-time profile) and
 mode: ``exact`` warps the last tau_i = 10 grids (occupancy and visibility, nearest) and computes
-two-channel difference features for the 19 steps; ``incremental`` warps one grid pair and the
-recurrent state of a paper-width Diff.2 (bilinear, each tensor at its own resolution) and computes
-features for 10 steps. Both shipped models also add constant velocity's change to their
+two-channel difference features for the 19 steps. Both shipped models also add constant velocity's change to their
 compensation and show it to their learner on fed-back steps (``ogm_infer.advection``): a
 Farneback flow per observed step and an advection per prediction step; the ``prior`` rows time
 that on the same grids, and the totals are given without and with it. ``streaming`` runs the
@@ -47,7 +45,7 @@ from ogm_infer.data.kitti import KittiDrive  # noqa: E402
 from ogm_infer.exported_model import resolve_export_dir  # noqa: E402
 from ogm_infer.features import motion_features  # noqa: E402
 from ogm_infer.geometry import GridSpec  # noqa: E402
-from ogm_infer.predictor import Forecast, StreamConfig, StreamingPredictor, warp_state  # noqa: E402
+from ogm_infer import Forecast, StreamConfig, StreamingPredictor  # noqa: E402
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig  # noqa: E402
 from ogm_infer.warp import frames_to_common_frame  # noqa: E402
 
@@ -163,18 +161,6 @@ def main() -> None:
                      [(t,) for t in idx])
         print(f"  warp {TAU} grids (exact)               {_fmt(w, c)}")
         parts["warp_exact"] = (w, c)
-        w, c = _time(lambda t: frames_to_common_frame(frames[t - 1:t + 1], poses[t - 1:t + 1],
-                                                      poses[t], spec), [(t,) for t in idx])
-        print(f"  warp 2 grids (incremental)          {_fmt(w, c)}")
-        parts["warp_incremental"] = (w, c)
-
-        state = {f"diff_learner/{k}_{i}": rng.standard_normal((1, 32, rows // 4, rows // 4)).astype(np.float32)
-                 for i in range(4) for k in ("h", "c")}
-        state.update({f"classifier/{k}_0": rng.standard_normal((1, 16, rows, rows)).astype(np.float32)
-                      for k in ("h", "c")})
-        w, c = _time(lambda t: warp_state(state, spec, poses[t - 1], poses[t]), [(t,) for t in idx])
-        print(f"  warp Diff.2 state (incremental)     {_fmt(w, c)}")
-        parts["state_incremental"] = (w, c)
 
         occ, vis = frames_to_common_frame(frames[:TAU], poses[:TAU], poses[TAU - 1], spec)
         x = (occ & vis).astype(np.float32)
@@ -184,10 +170,6 @@ def main() -> None:
                      [()] * (10 * args.repeats))
         print(f"  diff features, 18 steps (exact)     {_fmt(w, c)}")
         parts["features_exact"] = (w, c)
-        w, c = _time(lambda: [motion_features("diff", a, b) for a, b in pairs[-TAU:]],
-                     [()] * (10 * args.repeats))
-        print(f"  diff features, 10 steps (incr.)     {_fmt(w, c)}")
-        parts["features_incremental"] = (w, c)
 
         def prior(observed_pairs: int) -> None:
             """The prior's flows for the last ``observed_pairs`` observed steps, then the last
@@ -200,15 +182,12 @@ def main() -> None:
         w, c = _time(prior, [(TAU - 1,)] * (2 * args.repeats))
         print(f"  prior, 9 flows + 9 advections (exact) {_fmt(w, c)}")
         parts["prior_exact"] = (w, c)
-        w, c = _time(prior, [(1,)] * (10 * args.repeats))
-        print(f"  prior, 1 flow + 9 advections (incr.) {_fmt(w, c)}")
-        parts["prior_incremental"] = (w, c)
 
         def forecast() -> Forecast:
             return Forecast(probs=calib.apply(probs), raw_probs=probs, calibrated=True,
                             no_evidence=~vis.any(axis=0), t0_pose=poses[TAU - 1], t0_timestamp=0.0,
                             timestamps=0.1 * np.arange(1, TAU + 1), spec=spec,
-                            compensation=probs)
+                            compensation_source=probs)
         w, c = _time(forecast, [()] * (10 * args.repeats))
         print(f"  forecast: calibration + mask        {_fmt(w, c)}")
         parts["forecast"] = (w, c)
@@ -217,16 +196,14 @@ def main() -> None:
         print(f"  JSON answer encoding                {_fmt(w, c)}")
         parts["encode"] = (w, c)
 
-        for mode, names in (("exact", ("scan_to_grid", "warp_exact", "features_exact", "forecast", "encode")),
-                            ("incremental", ("scan_to_grid", "warp_incremental", "state_incremental",
-                                             "features_incremental", "forecast", "encode"))):
-            wall = sum(float(np.median(parts[n][0])) for n in names)
-            cpu = sum(float(np.median(parts[n][1])) for n in names)
-            print(f"  total per scan, {mode:11s}         {wall:6.2f} ms wall (sum of medians), "
-                  f"{cpu:6.2f} ms CPU")
-            p_wall, p_cpu = (float(np.median(a)) for a in parts[f"prior_{mode}"])
-            print(f"  total per scan, {mode:11s}, prior {wall + p_wall:6.2f} ms wall (sum of medians), "
-                  f"{cpu + p_cpu:6.2f} ms CPU")
+        names = ("scan_to_grid", "warp_exact", "features_exact", "forecast", "encode")
+        wall = sum(float(np.median(parts[n][0])) for n in names)
+        cpu = sum(float(np.median(parts[n][1])) for n in names)
+        print(f"  total per scan, exact               {wall:6.2f} ms wall (sum of medians), "
+              f"{cpu:6.2f} ms CPU")
+        p_wall, p_cpu = (float(np.median(a)) for a in parts["prior_exact"])
+        print(f"  total per scan, exact, prior        {wall + p_wall:6.2f} ms wall (sum of medians), "
+              f"{cpu + p_cpu:6.2f} ms CPU")
         for worker, where in ((False, "re-anchors in slices here"),
                               (True, "re-anchors on the worker, not counted")):
             w, c, comp, model_spec = _streaming_outside(shipped, scans, poses, timestamps,

@@ -30,7 +30,7 @@ import numpy as np
 from ogm_infer.backends import SessionConfig
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 
 KITTI = Path(__file__).resolve().parents[2] / "shared/data/kitti_raw/2011_09_26/2011_09_26_drive_0013_sync"
 

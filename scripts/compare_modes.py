@@ -1,13 +1,12 @@
-"""Accuracy of the carried-state modes (streaming, incremental) against the same model's exact
+"""Accuracy of the carried-state mode (streaming) against the same model's exact
 mode, paired on the same scans, on simulated drives and the real sample.
 
     python scripts/compare_modes.py --model-dir ROLLING_EXPORT [--model-dir SEGMENT_EXPORT ...]
         [--sim-root ROOT | --sim-seeds 1 2 ...] [--frames 64] [--kitti-root ROOT]
-        [--reanchor 0 5] [--long-run ROOT_OF_ONE_LONG_DRIVE] [--out DIR]
+        [--long-run ROOT_OF_ONE_LONG_DRIVE] [--out DIR]
 
 Each model runs every mode its formulation allows (``ogm_infer.formulation``): a rolling model
-``streaming`` and ``exact``, a segment model ``exact`` and ``incremental`` (with each
-``--reanchor`` period). Every scan of a drive is pushed into all of a model's streams, so the
+``streaming`` and ``exact``, a segment model ``exact``. Every scan of a drive is pushed into all of a model's streams, so the
 modes see the same scans; each forecast whose future lies in the drive is scored like
 ``ogm-predict`` (prediction frames 11..20 against the later observed grids, model input encoding,
 raw output at 0.5). Per mode, pooled over forecasts: %TP, %TN, S100 over the whole grid, the
@@ -55,7 +54,7 @@ from ogm_infer.evaluation.metrics import (
 )
 from ogm_infer.evaluation.baselines import constant_velocity
 from ogm_infer.evaluation.replay import demo_drive
-from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer import StreamConfig, StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]
 MEASURES = ("tp", "tn", "s100", "dyn_bal", "nll")
@@ -190,15 +189,10 @@ def paired_with(runs: list[ModeRun], reference: list[ModeRun], metrics: MetricsC
                                      ref.counts[0].shape, ref.reliability[0].shape, metrics)))
 
 
-def streams_for(base: StreamingPredictor, reanchor: list[int]) -> dict[str, StreamingPredictor]:
-    modes = base.model.metadata.formulation.modes
+def streams_for(base: StreamingPredictor) -> dict[str, StreamingPredictor]:
     out = {"exact": base.new_stream(StreamConfig(mode="exact"))}
-    if "streaming" in modes:
+    if "streaming" in base.model.metadata.formulation.modes:
         out["streaming"] = base.new_stream(StreamConfig(mode="streaming"))
-    if "incremental" in modes:
-        for r in reanchor:
-            out["incremental" + (f"/re{r}" if r else "")] = base.new_stream(
-                StreamConfig(mode="incremental", reanchor_every=r))
     return out
 
 
@@ -217,7 +211,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sim-seeds", type=int, nargs="*", default=[],
                     help="or: demo drives of these seeds (simulated here)")
     ap.add_argument("--frames", type=int, default=64, help="scans per drive")
-    ap.add_argument("--reanchor", type=int, nargs="+", default=[0, 5])
     ap.add_argument("--baseline", action="store_true",
                     help="also score constant velocity on the same forecasts, paired with each mode")
     ap.add_argument("--long-run", type=Path, help="root holding one long simulated drive")
@@ -238,19 +231,19 @@ def main(argv: list[str] | None = None) -> int:
         for model_dir in a.model_dir if drives or real is not None else []:
             base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
             md = base.model.metadata
-            names = list(streams_for(base, a.reanchor)) + ([CV] if a.baseline else [])
+            names = list(streams_for(base)) + ([CV] if a.baseline else [])
             print(f"\nmodel {model_dir}: {md.model_kind}/{md.features} {md.grid_spec.rows}x"
                   f"{md.grid_spec.cols}, formulation {md.formulation.kind}; modes {names}")
             per_drive: dict[str, list[ModeRun]] = {n: [] for n in names}
             real_runs = None
             for label, drive in drives:
-                runs = run_drive(drive, streams_for(base, a.reanchor), a.frames, metrics,
+                runs = run_drive(drive, streams_for(base), a.frames, metrics,
                                  baseline=a.baseline)
                 for n in names:
                     per_drive[n].append(runs[n])
                 print(f"  {label}: {len(runs['exact'].t0s)} forecasts scored")
             if real is not None:
-                real_runs = run_drive(real, streams_for(base, a.reanchor), real.num_frames, metrics,
+                real_runs = run_drive(real, streams_for(base), real.num_frames, metrics,
                                       baseline=a.baseline)
             entry = _summarise(names, per_drive, real_runs, metrics)
             if reference is None:

@@ -36,7 +36,7 @@ from ogm_infer.backends import SessionConfig
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.data.kitti import KittiDrive, find_drives
 from ogm_infer.evaluation.metrics import MetricsConfig
-from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer import StreamConfig, StreamingPredictor
 
 from compare_modes import MEASURES, _fmt, paired_with, pooled_row, run_drive  # scripts/ on sys.path
 

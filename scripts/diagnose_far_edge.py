@@ -37,14 +37,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ogm_infer import predictor as predictor_module
+from ogm_infer.stream import track as track_module
 from ogm_infer.allocator import keep_freed_memory
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.data.segments import DriveGrids, build_segment
 from ogm_infer.evaluation.metrics import bootstrap
 from ogm_infer.evaluation.replay import demo_drive
 from ogm_infer.exported_model import resolve_export_dir
-from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer import StreamConfig, StreamingPredictor
 from ogm_infer.rolling import shift_state
 
 BAND = 16
@@ -115,16 +115,16 @@ def run(drive: KittiDrive, streams: dict[str, StreamingPredictor], fills: dict, 
     md = any_stream.model.metadata
     grids = DriveGrids(drive, any_stream.spec, any_stream.model.preprocess)
     pending: dict[int, dict[str, np.ndarray]] = {}
-    original = predictor_module.shift_state
+    original = track_module.shift_state
     for j in range(min(frames, drive.num_frames)):
         points, pose, t = drive.scan(j), grids.poses[j], float(drive.timestamps[j])
         out = {}
         for name, s in streams.items():
-            predictor_module.shift_state = fills.get(name, original)
+            track_module.shift_state = fills.get(name, original)
             try:
                 r = s.push(points, pose, t)
             finally:
-                predictor_module.shift_state = original
+                track_module.shift_state = original
             if r.forecast is not None:
                 out[name] = r.forecast.raw_probs
         if out:

@@ -51,7 +51,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import MODES, StreamingPredictor
 from ogm_service import codec
 
 REPO = Path(__file__).resolve().parents[1]
@@ -106,7 +106,7 @@ def main() -> int:
         "OGM_KITTI_ROOT", str(REPO.parent / "shared" / "data" / "kitti_raw")))
     ap.add_argument("--streams", type=int, default=8)
     ap.add_argument("--scans", type=int, default=50)
-    ap.add_argument("--mode", choices=("exact", "incremental"), default="exact")
+    ap.add_argument("--mode", choices=MODES, default="exact")
     ap.add_argument("--accept", choices=codec.RESPONSE_TYPES, default=codec.JSON)
     ap.add_argument("--workers", type=int, default=2, help="server inference threads")
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads per stream")

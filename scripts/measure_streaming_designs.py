@@ -1,4 +1,4 @@
-"""Cheap proxies for choosing the streaming design (issue 14): rolling heading-anchored frame
+"""Cheap proxies for choosing the streaming design: rolling heading-anchored frame
 (whole-cell state shifts) against a trained-in state warp (bilinear resampling of the state).
 
     python scripts/measure_streaming_designs.py [--kitti-root ROOT] [--repeats 5] [--carry 20]
@@ -11,7 +11,7 @@ median repeat:
    geometry recomputed for each scan's sensor pose), and that per-scan geometry alone, at
    256 x 0.2 m and 128 x 0.4 m.
 2. **Carrying the state** from one scan to the next: the bilinear warp of every state tensor
-   (``predictor.warp_state``, OpenCV, what incremental mode does) against the whole-cell shift
+   (:func:`warp_state` below, OpenCV, what the removed incremental mode did) against the whole-cell shift
    (``rolling.shift_state``), for the paper-size Diff.2 and the reduced one.
 3. **What the carry does to the state.** The shipped model's real state after an init-phase
    over frames 0..9 is carried along the drive's true egomotion for up to ``--carry`` scans:
@@ -33,6 +33,7 @@ import math
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -42,13 +43,29 @@ from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.formulation import RollingConfig
 from ogm_infer.geometry import GridSpec, Pose2D
-from ogm_infer.predictor import state_spec, warp_state
 from ogm_infer.rolling import cell_shift, make_anchor, shift_state
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_infer.step_loop import observe
-from ogm_infer.warp import frames_to_common_frame, pixel_map
+from ogm_infer.warp import BILINEAR, frames_to_common_frame, pixel_map, warp_to_frame
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+# The alternative measured here, the state warp the runtime no longer has (incremental mode).
+def state_spec(spec: GridSpec, shape: tuple[int, int]) -> GridSpec:
+    """The grid spec of a state tensor of ``shape``: the same area, coarser cells."""
+    h, w = shape
+    if spec.rows * w != spec.cols * h:
+        raise ValueError(f"state {h}x{w} is not a uniform scaling of the {spec.rows}x{spec.cols} grid")
+    return replace(spec, rows=h, cols=w, resolution=spec.resolution * spec.rows / h)
+
+
+def warp_state(state: dict[str, np.ndarray], spec: GridSpec, src: Pose2D,
+               dst: Pose2D) -> dict[str, np.ndarray]:
+    """Bilinear warp of every ``(1, C, h, w)`` state tensor from ``src``'s frame into ``dst``'s,
+    each at its own resolution; cells from outside the old grid get 0 (the zero state)."""
+    return {k: warp_to_frame(a[0], state_spec(spec, a.shape[-2:]), src, dst, BILINEAR, 0.0)[None]
+            for k, a in state.items()}
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:
@@ -76,7 +93,7 @@ def grid_building(drive: KittiDrive, repeats: int) -> None:
                                    math.radians(8)), spec, rolling)
             pl = a.placement(sensor, a.cell_of(sensor), rolling.stride_cells)
             rows.append((timed(lambda: b(points), repeats), timed(lambda: b.build(points, pl), repeats),
-                         timed(lambda: b._layout(pl), repeats)))
+                         timed(lambda: b.geometry(pl), repeats)))
         med = [tuple(statistics.median(r[k][i] for r in rows) for i in (0, 1)) for k in range(3)]
         print(f"   {spec.rows}x{spec.cols} @ {spec.resolution} m: cached geometry "
               f"{med[0][0]:.1f} / {med[0][1]:.1f}; rolling frame {med[1][0]:.1f} / {med[1][1]:.1f}; "

@@ -26,7 +26,7 @@ from pathlib import Path
 import ogm_infer.backends as backends
 from ogm_infer.allocator import keep_freed_memory
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]
 MODES = ("base", "keep", "trim", "noarena", "trace")

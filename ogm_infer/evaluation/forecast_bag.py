@@ -35,7 +35,7 @@ from ..data.bags import (COMPRESSED_IMAGE, OCCUPANCY_GRID, TF_MESSAGE, BagError,
                          transform_stamped, typestore)
 from ..data.kitti2bag import KittiBagConfig
 from ..geometry import GridSpec, Pose2D, to_ros_occupancy
-from ..predictor import Forecast
+from ..stream import Forecast
 from ..scan_to_grid import GridFrame
 from ..data.images import label, observed_image, probability_image
 from .forecast_images import ForecastPicture, montage_image

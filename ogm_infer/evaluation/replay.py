@@ -2,7 +2,7 @@
 
     ogm-predict [--drive PATH/<date>_drive_<nnnn>_sync | --kitti-root ROOT --drive 0013 [--date D]
                  | --bag BAG [--cloud-topic T --odom-topic T --odom-frame F --sensor-frame F ...]]
-                [--model NAME|DIR] [--mode exact|incremental|streaming] [--out DIR] [--frames N] [--seed S]
+                [--model NAME|DIR] [--mode exact|streaming] [--out DIR] [--frames N] [--seed S]
                 [--images K] [--gif] [--bag-out BAG_OUT]
                 [--sensor-height M --fov-center-deg D --fov-width-deg D]
 
@@ -11,7 +11,7 @@ Without a drive a short simulated drive is generated first (seeded, into
 without data still gets real predictions. ``--model`` takes an export directory or
 the name of a shipped model (``default``, ``realtime``); without it ``default`` runs.
 
-The drive is replayed scan by scan through :class:`~ogm_infer.predictor.StreamingPredictor`, as a
+The drive is replayed scan by scan through :class:`~ogm_infer.StreamingPredictor`, as a
 car would feed it. Each forecast made at ``t0`` whose ``tau_P`` future scans exist in the drive is
 scored against the grids observed later: the ``tau_I + tau_P`` frames around ``t0`` are turned
 into exactly the segment ``ogm-prepare`` would build (:func:`ogm_infer.data.segments.build_segment`:
@@ -75,7 +75,7 @@ from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts
 from ..errors import ConfigMismatch, StreamError
 from ..export_format import ExportFormatError
 from ..exported_model import DEFAULT_MODEL, shipped_models
-from ..predictor import MODES, Forecast, StreamingPredictor
+from ..stream import MODES, Forecast, StreamingPredictor
 from ..scan_to_grid import GridFrame
 from ..data.segments import DriveGrids, DriveSource, build_segment
 from ..data.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive

@@ -16,7 +16,7 @@ from ogm_infer.calibration import (Calibration, CalibrationError, CalibrationFit
                                    logit, sigmoid)
 from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.export_format import ExportFormatError, ModelMetadata
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig
 from ogm_infer.data.segments import DriveGrids
 

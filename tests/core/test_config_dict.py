@@ -12,7 +12,7 @@ from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError, InputError, OGMError
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec
-from ogm_infer.predictor import StreamConfig
+from ogm_infer import StreamConfig
 
 
 @dataclass(frozen=True)

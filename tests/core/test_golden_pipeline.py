@@ -15,7 +15,7 @@ from tiny_export import SPEC, tiny_export
 
 from ogm_infer.export_format import CHECKPOINT
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig
 from ogm_infer.data.segments import build_drive_segments, read_segment
 from ogm_models.checkpoint import load_checkpoint

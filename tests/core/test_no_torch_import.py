@@ -29,12 +29,12 @@ SCRIPT = textwrap.dedent('''
              if m.name not in BLOCKED]
     for n in names:
         importlib.import_module(n)
-    assert "ogm_infer.predictor" in names and "ogm_infer.exported_model" in names, names
+    assert "ogm_infer.stream" in names and "ogm_infer.exported_model" in names, names
 
     from ogm_infer.errors import BackendUnavailable
     from ogm_infer.exported_model import ExportedModel
     from ogm_infer.geometry import Pose2D
-    from ogm_infer.predictor import StreamingPredictor
+    from ogm_infer import StreamingPredictor
 
     export_dir, scans_file = sys.argv[1], sys.argv[2]
     data = np.load(scans_file)

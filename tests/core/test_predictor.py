@@ -1,5 +1,5 @@
-"""StreamingPredictor: warm-up, forecasts, typed errors that leave the stream unchanged, resets,
-both state modes, batching across streams and per-stream thread safety."""
+"""StreamingPredictor in exact mode: warm-up, forecasts, typed errors and failures that leave the
+stream unchanged, resets, the removed incremental mode, and per-stream thread safety."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from tiny_export import SPEC, tiny_export
 
-from ogm_infer.geometry import Pose2D
+from failing_backend import failing_model
+
+from ogm_infer import (MODES, ConfigError, ConfigMismatch, ExportedModel, InvalidGrid, InvalidPose,
+                       InvalidScan, NonMonotonicTimestamp, Pose2D, PoseJump, StreamConfig,
+                       StreamError, StreamingPredictor)
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.errors import ConfigMismatch
-from ogm_infer.predictor import (BatchError, InvalidGrid, InvalidPose, InvalidScan, NonMonotonicTimestamp,
-                                 PoseJump, StreamConfig, StreamError, StreamingPredictor,
-                                 PushRequest, push_batch, state_spec, warp_state)
 from ogm_infer.scan_to_grid import GridFrame, PreprocessConfig
 from ogm_infer.data.segments import DriveGrids
 from ogm_infer.warp import frames_to_common_frame
@@ -41,7 +41,12 @@ def sample(drive):
 
 
 def _snapshot(p: StreamingPredictor):
-    return (p.frames_seen, p.last_timestamp, len(p._frames), p._carry is None)
+    return p.stream_state, p.frames_seen, p.last_timestamp, len(p.stream_state.history)
+
+
+def _assert_unchanged(p: StreamingPredictor, before) -> None:
+    """The stream holds the very state value it held (and so the same history and counts)."""
+    assert p.stream_state is before[0] and _snapshot(p)[1:] == before[1:]
 
 
 def test_warm_up_then_forecast_in_the_current_frame(export_dir, sample):
@@ -77,12 +82,11 @@ def test_exact_mode_is_the_init_phase_rerun_over_the_last_frames(export_dir, sam
     np.testing.assert_array_equal(r.forecast.probs, pred.probs[0])
 
 
-@pytest.mark.parametrize("mode", ["exact", "incremental"])
-def test_observe_only_pushes_keep_the_history_and_skip_the_forecast(export_dir, sample, mode):
-    """A scan pushed with forecast=False enters the history (and, incrementally, the state)
-    exactly as a full push does: the next forecast is the same either way."""
+def test_observe_only_pushes_keep_the_history_and_skip_the_forecast(export_dir, sample):
+    """A scan pushed with forecast=False enters the history exactly as a full push does: the
+    next forecast is the same either way."""
     frames, poses, ts, _ = sample
-    full = StreamingPredictor.from_export_dir(export_dir, mode=mode)
+    full = StreamingPredictor.from_export_dir(export_dir)
     lean = full.new_stream()
     for i in range(14):
         want = i in (9, 13)
@@ -118,7 +122,7 @@ def test_bad_input_raises_typed_errors_and_leaves_the_stream_unchanged(export_di
     for err, msg, call in bad:
         with pytest.raises(err, match=msg):
             call()
-        assert _snapshot(p) == before
+        _assert_unchanged(p, before)
     assert issubclass(InvalidScan, ValueError) and issubclass(PoseJump, StreamError)
     assert p.push(scans[2], poses[2], ts[2]).frames_seen == 3
 
@@ -135,60 +139,43 @@ def test_a_time_gap_restarts_the_stream_and_says_so(export_dir, sample):
     assert not r.reset and r.frames_seen == 2
 
 
-@pytest.mark.parametrize("options", [{}, {"fed_back_features": "advected"},
-                                     {"compensation_prior": "constant_velocity"}])
-def test_incremental_matches_exact_without_motion_and_reanchors(tmp_path_factory, sample, options):
-    export_dir = tiny_export(tmp_path_factory, "diff2", "diff", **options)
-    frames, _, ts, _ = sample
-    still = Pose2D(3.0, -2.0, 0.4)
-    ex = StreamingPredictor.from_export_dir(export_dir)
-    inc = ex.new_stream(StreamConfig(mode="incremental"))
-    for i in range(10):
-        re, ri = ex.push_grid(frames[i], still, ts[i]), inc.push_grid(frames[i], still, ts[i])
-    # Same frames, no egomotion to warp the state with: the carried state is the exact one.
-    np.testing.assert_allclose(ri.forecast.probs, re.forecast.probs, atol=1e-5)
-    anchored = ex.new_stream(StreamConfig(mode="incremental", reanchor_every=1))
-    for i in range(12):
-        ra = anchored.push_grid(frames[i], still, ts[i])
-    re = ex.push_grid(frames[10], still, ts[10])
-    re = ex.push_grid(frames[11], still, ts[11])
-    np.testing.assert_allclose(ra.forecast.probs, re.forecast.probs, atol=1e-6)
-
-
-def test_state_warp_moves_state_with_the_egomotion():
-    spec = SPEC
-    s = state_spec(spec, (16, 16))
-    assert s.resolution == pytest.approx(3.2) and s.x_max == pytest.approx(spec.x_max)
-    a = np.zeros((1, 2, 16, 16), np.float32)
-    a[0, :, 8, 8] = 1.0
-    # The car drives 3.2 m (one state cell) forward: things ahead come one cell nearer.
-    out = warp_state({"k": a}, spec, Pose2D(0, 0, 0), Pose2D(3.2, 0, 0))["k"]
-    assert out[0, 0, 9, 8] == pytest.approx(1.0) and out[0, 0, 8, 8] == pytest.approx(0.0)
-
-
-def test_push_batch_equals_separate_pushes_and_isolates_bad_requests(export_dir, sample):
+def test_a_push_that_fails_while_it_runs_leaves_the_stream_as_it_was(export_dir, sample):
+    """A backend failure at any network call of a push (after validation) raises that failure,
+    not a StreamError, and leaves the stream's state the very value it was: the next push
+    forecasts bit for bit what a stream that never failed forecasts."""
     frames, poses, ts, _ = sample
-    base = StreamingPredictor.from_export_dir(export_dir)
-    a, b, c = base, base.new_stream(), base.new_stream(StreamConfig(mode="incremental"))
-    solo_a, solo_c = base.new_stream(), base.new_stream(StreamConfig(mode="incremental"))
-    for i in range(11):
-        j = i + 3
-        res = push_batch([PushRequest(a, frames[i], poses[i], ts[i]),
-                          PushRequest(b, frames[j], poses[j], ts[j]),
-                          PushRequest(c, frames[i], poses[i], ts[i])])
-        ra, rc = solo_a.push_grid(frames[i], poses[i], ts[i]), solo_c.push_grid(frames[i], poses[i], ts[i])
-    assert res[0].forecast is not None and res[1].forecast is not None
-    np.testing.assert_allclose(res[0].forecast.probs, ra.forecast.probs, atol=1e-5)
-    np.testing.assert_allclose(res[2].forecast.probs, rc.forecast.probs, atol=1e-5)
-    assert not np.allclose(res[0].forecast.probs, res[1].forecast.probs)
-    before = _snapshot(b)
-    res = push_batch([PushRequest(a, frames[11], poses[11], ts[11]),
-                      PushRequest(b, frames[12], poses[12], ts[0])])
-    assert isinstance(res[1], NonMonotonicTimestamp) and res[0].forecast is not None
-    assert _snapshot(b) == before
-    with pytest.raises(BatchError, match="PushRequest"):
-        push_batch([(a, frames[12], poses[12], ts[12])])
-    assert _snapshot(b) == before
+    model, backend = failing_model(export_dir)
+    p, control = StreamingPredictor(model), StreamingPredictor(ExportedModel.load(export_dir))
+    for i in range(9):
+        p.push_grid(frames[i], poses[i], ts[i])
+        control.push_grid(frames[i], poses[i], ts[i])
+    for i in range(9, 13):
+        before = _snapshot(p)
+        failures, r = backend.fail_each_call(lambda: p.push_grid(frames[i], poses[i], ts[i]),
+                                             lambda: _assert_unchanged(p, before))
+        assert failures == 2 * (10 + 10 - 1)   # every call of a push's 19 steps of two graphs
+        c = control.push_grid(frames[i], poses[i], ts[i])
+        np.testing.assert_array_equal(r.forecast.raw_probs, c.forecast.raw_probs)
+        np.testing.assert_array_equal(r.forecast.compensation, c.forecast.compensation)
+        assert r.frames_seen == c.frames_seen == i + 1
+
+
+def test_incremental_mode_was_removed_and_configs_naming_it_say_so(export_dir):
+    removed = r"incremental mode was removed; the modes are exact, streaming"
+    assert MODES == ("exact", "streaming")
+    with pytest.raises(ConfigError, match=removed):
+        StreamConfig(mode="incremental")
+    with pytest.raises(ConfigError, match=removed):
+        StreamConfig.from_dict({"mode": "incremental"})
+    with pytest.raises(ConfigError, match=r"\['reanchor_every'\] served incremental mode only: "
+                                          + removed):
+        StreamConfig.from_dict({"mode": "exact", "reanchor_every": 5})
+    with pytest.raises(ConfigError, match=removed):
+        StreamingPredictor.from_export_dir(export_dir, mode="incremental")
+    # A segment-trained model runs exact only; the options the old config kept still read.
+    segment = StreamingPredictor.from_export_dir(export_dir)
+    assert segment.model.metadata.formulation.modes == ("exact",)
+    assert StreamConfig.from_dict({"mode": "exact", "max_gap_s": 0.3}).max_gap_s == 0.3
 
 
 def test_streams_are_thread_safe(export_dir, sample):

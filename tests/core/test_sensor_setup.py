@@ -14,7 +14,7 @@ from ogm_infer.errors import ConfigError, ConfigMismatch
 from ogm_infer.export_format import MUST_UNDERSTAND, PREFIX, ModelMetadata
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.geometry import Pose2D
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig, SensorLimits, SensorSetup
 
 LIMITS = SensorLimits(sensor_height=(1.5, 2.2), fov_center_deg=(-5.0, 5.0),

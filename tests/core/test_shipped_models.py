@@ -15,7 +15,7 @@ from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.exported_model import (DEFAULT_MODEL_DIR, SHIPPED_MODELS_DIR, UnknownModelError,
                                      resolve_export_dir, shipped_models)
 from ogm_infer.export_format import ExportFormatError, read_export_manifest
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig
 
 

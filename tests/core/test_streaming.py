@@ -1,6 +1,7 @@
 """Streaming mode and the rolling frame: rasterising into a shifted frame is shifting the grid,
 a step on shifted input and state is the shifted step away from a declared border strip, the
-formulation picks the mode, and the re-anchor, dropped-scan, gap, pose-jump and reset paths."""
+formulation picks the mode, and the re-anchor, dropped-scan, gap, pose-jump, failure and reset
+paths."""
 
 from __future__ import annotations
 
@@ -8,15 +9,13 @@ import math
 
 import numpy as np
 import pytest
+from failing_backend import failing_model
 from tiny_export import SPEC, TINY_ROLLING, tiny_export
 from turning_drive import TurningDrive
 
-from ogm_infer.errors import ConfigMismatch
-from ogm_infer.exported_model import ExportedModel
-from ogm_infer.geometry import Pose2D
-from ogm_infer.predictor import (PoseJump, PushRequest, StreamConfig, StreamingPredictor,
-                                 push_batch)
-from ogm_infer.rolling import cell_shift, make_anchor, shift_cells, shift_state
+from ogm_infer import (ConfigError, ConfigMismatch, ExportedModel, Pose2D, PoseJump, StreamConfig,
+                       StreamingPredictor)
+from ogm_infer.rolling import cell_shift, make_anchor, plan_stream, shift_cells, shift_state
 from ogm_infer.scan_to_grid import GridBuilder, GridPlacement, PreprocessConfig
 from ogm_infer.step_loop import step
 from ogm_infer.warp import BILINEAR, warp_to_frame
@@ -130,9 +129,7 @@ def test_the_formulation_picks_the_mode_and_refuses_others(segment_dir, rolling_
     with pytest.raises(ConfigMismatch, match=r"'streaming' needs a model trained in the 'rolling'"
                                              r".*'segment' formulation"):
         StreamingPredictor.from_export_dir(segment_dir, mode="streaming")
-    with pytest.raises(ConfigMismatch, match=r"'incremental'.*this model was trained in the "
-                                             r"'rolling' formulation, which runs modes "
-                                             r"\['streaming', 'exact'\]"):
+    with pytest.raises(ConfigError, match="incremental mode was removed"):
         StreamingPredictor.from_export_dir(rolling_dir, mode="incremental")
 
 
@@ -142,7 +139,8 @@ def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase
     a = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"))
     b = a.new_stream(StreamConfig(output_frame="rolling", reanchor_async=False))
     ra, rb = _push_all(a, drive, range(44)), _push_all(b, drive, range(44))
-    schedule = a._carry.schedule
+    # The runtime steps the schedule plan_stream steps; the plan keeps its whole history.
+    schedule = plan_stream(drive.poses(), SPEC, ROLLING, TAU_I, TAU_P)
     assert len(schedule.anchors) >= 4
     for m in range(1, len(schedule.anchors)):   # each re-anchor started past the threshold ...
         trigger = schedule.started[m]
@@ -242,18 +240,47 @@ def test_the_ego_frame_forecast_is_the_rolling_one_warped_once(rolling_dir, driv
     assert np.abs(comp).max() > 0
 
 
-def test_push_batch_of_streaming_streams_equals_separate_pushes(rolling_dir, drive):
-    base = StreamingPredictor.from_export_dir(rolling_dir)
-    a, b = base.new_stream(), base.new_stream()
-    solo_a, solo_b = base.new_stream(), base.new_stream()
-    for j in range(26, 36):
-        k = j - 20
-        res = push_batch([PushRequest(a, drive.scan(j), drive.poses()[j], drive.timestamps[j]),
-                          PushRequest(b, drive.scan(k), drive.poses()[k], drive.timestamps[k])])
-        ra = solo_a.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])
-        rb = solo_b.push(drive.scan(k), drive.poses()[k], drive.timestamps[k])
-    np.testing.assert_array_equal(res[0].forecast.raw_probs, ra.forecast.raw_probs)
-    np.testing.assert_array_equal(res[1].forecast.raw_probs, rb.forecast.raw_probs)
+@pytest.mark.parametrize("reanchor_async", [False, True])
+def test_a_push_that_fails_while_it_runs_leaves_the_rolling_carry_as_it_was(rolling_dir, drive,
+                                                                           reanchor_async):
+    """A backend failure at any network call of the caller's thread, on scans that trigger,
+    run (in slices) and switch to re-anchors and on a late scan after a dropped one, leaves the
+    stream's whole state (schedule, track, re-anchor) the very value it was; the stream then
+    forecasts bit for bit what one that never failed forecasts."""
+    config = StreamConfig(output_frame="rolling", reanchor_async=reanchor_async)
+    model, backend = failing_model(rolling_dir)
+    p = StreamingPredictor(model, config)
+    control = StreamingPredictor(ExportedModel.load(rolling_dir), config)
+    _push_all(p, drive, range(20))
+    _push_all(control, drive, range(20))
+    steps, switched = {}, []
+    for j in range(20, 44):
+        if j == 33:   # a dropped scan: the next push runs a fill step first
+            continue
+        scan, pose, t = drive.scan(j), drive.poses()[j], drive.timestamps[j]
+        before = p.stream_state
+
+        def unchanged() -> None:
+            assert p.stream_state is before
+
+        failed, r = backend.fail_each_call(lambda: p.push(scan, pose, t), unchanged)
+        c = control.push(scan, pose, t)
+        # Every network call on the caller's thread failed once (two graphs per step).
+        assert failed == 2 * c.steps
+        steps[j] = c.steps
+        switched += [j] if c.background_steps else []
+        assert (r.steps, r.background_steps, r.frames_seen) == \
+            (c.steps, c.background_steps, c.frames_seen)
+        np.testing.assert_array_equal(r.forecast.raw_probs, c.forecast.raw_probs)
+        np.testing.assert_array_equal(r.forecast.compensation, c.forecast.compensation)
+        assert r.forecast.frame_pose == c.forecast.frame_pose
+    # The failures fell in observed steps and prediction phases, in the fill step of the late
+    # scan, and, without a worker, in the re-anchors' slices; with one, its re-anchors switched.
+    assert min(steps.values()) == TAU_P and steps[34] >= TAU_P + 1
+    if reanchor_async:
+        assert len(switched) >= 3 and max(steps.values()) == TAU_P + 1
+    else:
+        assert not switched and max(steps.values()) > TAU_P + 1
 
 
 def test_the_age_bound_is_optional_and_checked():

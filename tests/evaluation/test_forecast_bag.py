@@ -24,7 +24,7 @@ from ogm_infer.evaluation.forecast_bag import ForecastBagConfig, read_strip
 from ogm_infer.evaluation.replay import main, replay
 from ogm_infer.exported_model import ExportedModel
 from ogm_infer.geometry import Pose2D
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_infer.scan_to_grid import SensorLimits
 
 FRAMES = 21        # 12 forecasts (t0 = 9..20), the first 2 of them scored

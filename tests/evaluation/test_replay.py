@@ -19,7 +19,7 @@ from ogm_infer.evaluation.replay import main, picture_t0s, replay
 from ogm_infer.data.images import FN_RED, FP_BLUE, TP_GREEN, outcome_image
 from ogm_infer.evaluation.forecast_images import ForecastImageError, ForecastPicture
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 
 FRAMES = 25  # tau_i + tau_p = 20 scans give one scored forecast; 25 give six
 
@@ -127,7 +127,7 @@ def test_forecasts_are_scored_against_the_frames_they_predict(export_dir, kitti_
     """The scored segment is the stream's own view: its first tau_i grids are the forecast's
     evidence, its t0 the forecast's frame and its last tau_p timestamps the forecast's."""
     drive = KittiDrive(_drive_dir(kitti_root))
-    for mode in ("exact", "incremental"):
+    for mode in ("exact",):   # the one mode a segment-trained model runs
         predictor = StreamingPredictor.from_export_dir(export_dir, mode=mode)
         run = replay(drive, predictor, 22, picture_at={9, 11}, progress=False)
         assert run.forecasts == 13 and len(run.scored) == 3 == len(run.baseline_scored)

@@ -16,7 +16,7 @@ from ogm_infer.data.kitti import KittiDrive
 from ogm_infer.data.segments import DriveGrids, build_segment
 from ogm_infer.errors import BackendUnavailable, ConfigError
 from ogm_infer.exported_model import ExportedModel
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig
 
 

@@ -13,7 +13,7 @@ from turning_drive import TurningDrive
 from ogm_infer.data.segments import write_segment
 from ogm_infer.data.streams import build_stream, read_stream
 from ogm_infer.export_format import CHECKPOINT
-from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer import StreamConfig, StreamingPredictor
 from ogm_infer.rolling import shift_cells
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_models.checkpoint import load_checkpoint
@@ -141,12 +141,14 @@ def test_an_age_bound_reanchors_on_both_sides_alike(export_dir, drive, tmp_path,
     assert started[1] == 8 and drive.poses()[8].yaw == drive.poses()[0].yaw
     assert all(b - a <= 8 for a, b in zip(started, started[1:]))
     runtime = StreamingPredictor.from_export_dir(src, config=StreamConfig(output_frame="rolling"))
-    got = {}
+    got, runtime_started = {}, {}
     for j in range(FRAMES):
         r = runtime.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])
         if r.forecast is not None:
             got[j] = r.forecast.raw_probs
-    assert list(runtime._carry.schedule.started) == list(started)
+        schedule = runtime.stream_state.carry.schedule
+        runtime_started.update({a.index: a.started for a in schedule.anchors})
+    assert [runtime_started[k] for k in sorted(runtime_started)] == list(started)
     model = load_checkpoint(export_dir / CHECKPOINT).model.eval()
     sample = StreamSample(stream.plan, stream.index, torch.from_numpy(stream.ogm.astype(np.float32)),
                           torch.from_numpy(stream.visible.astype(np.float32)))
