@@ -54,29 +54,31 @@ def write_checkpoint(path: Path, kind: str, features: str, spec: GridSpec = SPEC
 
 @functools.lru_cache(maxsize=None)
 def _export(base: str, kind: str, features: str, formulation: str,
-            options: tuple[tuple[str, str], ...]) -> Path:
+            options: tuple[tuple[str, str], ...], spec: GridSpec = SPEC) -> Path:
     from ogm_export.export import export_checkpoint
 
     root = Path(base) / "tiny_exports"
     root.mkdir(parents=True, exist_ok=True)
-    name = "_".join([kind, features, *(v for _, v in options)])
+    name = "_".join([kind, features, *(v for _, v in options)] +
+                    ([] if spec == SPEC else [f"{spec.rows}x{spec.cols}"]))
     if formulation != "segment":
         # The graphs of a step do not depend on how the state was carried in training: one ONNX
         # export (the slow part) serves both formulations' tests.
         from ogm_export.export import relabel_formulation
-        return relabel_formulation(_export(base, kind, features, "segment", options),
+        return relabel_formulation(_export(base, kind, features, "segment", options, spec),
                                    root / f"{name}_{formulation}", TINY_ROLLING)
-    ckpt = write_checkpoint(root / f"{name}.pt", kind, features, **dict(options))
+    ckpt = write_checkpoint(root / f"{name}.pt", kind, features, spec, **dict(options))
     return export_checkpoint(ckpt, root / name)
 
 
 def tiny_export(tmp_path_factory, kind: str = "diff2", features: str = "diff",
-                formulation: str = "segment", **options: str) -> Path:
-    """The export directory of a tiny ``kind``/``features`` model on :data:`SPEC`, trained (so
-    its metadata says) in ``formulation`` (rolling: :data:`TINY_ROLLING`), with the string
-    ``ModelConfig`` options ``options`` (e.g. ``fed_back_features="advected"``)."""
+                formulation: str = "segment", spec: GridSpec = SPEC, **options: str) -> Path:
+    """The export directory of a tiny ``kind``/``features`` model on ``spec`` (default
+    :data:`SPEC`), trained (so its metadata says) in ``formulation`` (rolling:
+    :data:`TINY_ROLLING`), with the string ``ModelConfig`` options ``options`` (e.g.
+    ``fed_back_features="advected"``)."""
     return _export(str(tmp_path_factory.getbasetemp()), kind, features, formulation,
-                   tuple(sorted(options.items())))
+                   tuple(sorted(options.items())), spec)
 
 
 def with_metadata(src: Path, dst: Path, md) -> Path:
