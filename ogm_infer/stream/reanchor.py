@@ -5,17 +5,16 @@ by the pushes up to its switch.
 A :class:`Reanchor` is a value like the rest of a stream's carry: :meth:`Reanchor.add` and
 :meth:`Reanchor.run_some` return a new one and leave the old as it was. On the worker each added
 scan is a future that steps the track its predecessor's future returns (one thread runs them in
-order); without a worker the scans wait in :attr:`Reanchor.queue` and :attr:`Reanchor.track` is
-the track after those already run. A push that fails after it added scans cancels the futures it
-made (:meth:`Reanchor.cancel`, keeping the committed ones), so the stream's re-anchor is the one
-it had before the push.
+order); without a worker the scans wait in :attr:`Reanchor.queue` and :attr:`Reanchor.done`
+holds the track after those already run. A push that fails after it gave the worker scans
+cancels the futures it made: the stream's re-anchor is the one it had before the push.
 """
 
 from __future__ import annotations
 
 import threading
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from concurrent.futures import CancelledError, Future, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 
 from .track import RollingStepper, Track
 from .validation import AcceptedScan
@@ -44,8 +43,10 @@ class Progress:
     steps: int = 0
 
 
-def _advance(before: Future | Progress, stepper: RollingStepper, scan: AcceptedScan,
-             fill: int) -> Progress:
+def _advance(before: Future | Progress, stepper: RollingStepper, scan: AcceptedScan, fill: int,
+             dropped: threading.Event | None = None) -> Progress:
+    if dropped is not None and dropped.is_set():
+        raise CancelledError("the stream dropped this re-anchor")
     done = before.result() if isinstance(before, Future) else before
     track, steps = stepper.advance(done.track, scan, fill)
     return Progress(track, done.steps + steps)
@@ -54,12 +55,15 @@ def _advance(before: Future | Progress, stepper: RollingStepper, scan: AcceptedS
 @dataclass(frozen=True)
 class Reanchor:
     """A new frame's init-phase and catch-up (see the module docstring). ``done``: what has run on
-    this thread; ``queue``: the scans (and their fill steps) still to run here; ``futures``: the
-    scans given to the worker, in order (at most ``tau_i + reanchor_lag``)."""
+    this thread; ``queue``: the scans (and their fill steps) still to run here; ``head``: the
+    last scan given to the worker, whose future returns the track after it (only the head is
+    held, so a running re-anchor keeps one track, not one per scan); ``dropped``: set when the
+    stream drops the re-anchor, so that the worker skips its scans still queued."""
 
     done: Progress
     queue: tuple[tuple[AcceptedScan, int], ...] = ()
-    futures: tuple[Future, ...] = ()
+    head: Future | None = None
+    dropped: threading.Event = field(default_factory=threading.Event, compare=False)
 
     @classmethod
     def start(cls, track: Track) -> "Reanchor":
@@ -68,12 +72,12 @@ class Reanchor:
     def add(self, stepper: RollingStepper, scan: AcceptedScan, fill: int,
             worker: ThreadPoolExecutor | None) -> "Reanchor":
         """This re-anchor with ``scan`` (after ``fill`` fed-back steps) to run next: on the
-        worker when there is one, else queued for :meth:`run_some`."""
+        worker when there is one (the new :attr:`head`), else queued for :meth:`run_some`."""
         if worker is None:
             return replace(self, queue=self.queue + ((scan, fill),))
-        before = self.futures[-1] if self.futures else self.done
-        return replace(self, futures=self.futures + (worker.submit(_advance, before, stepper,
-                                                                   scan, fill),))
+        before = self.done if self.head is None else self.head
+        return replace(self, head=worker.submit(_advance, before, stepper, scan, fill,
+                                                self.dropped))
 
     @property
     def queued(self) -> int:
@@ -90,15 +94,14 @@ class Reanchor:
     def finish(self, stepper: RollingStepper) -> tuple[Track, int, int]:
         """The new frame's track once every scan has run (waiting for the worker, running what is
         queued here), the steps run here and those the worker ran."""
-        if self.futures:
-            return self.futures[-1].result().track, 0, self.futures[-1].result().steps
-        done, ran = self.run_some(stepper, self.queued)
-        return done.done.track, ran, 0
+        if self.head is not None:
+            done = self.head.result()
+            return done.track, 0, done.steps
+        finished, ran = self.run_some(stepper, self.queued)
+        return finished.done.track, ran, 0
 
-    def cancel(self, keep: "Reanchor | None" = None) -> None:
-        """Cancel the worker's scans not yet started, but those of ``keep`` (the committed
-        re-anchor this one was made from)."""
-        kept = () if keep is None else keep.futures
-        for f in self.futures:
-            if not any(f is k for k in kept):
-                f.cancel()
+    def drop(self) -> None:
+        """The stream no longer needs this re-anchor: the worker skips what it has not begun."""
+        self.dropped.set()
+        if self.head is not None:
+            self.head.cancel()

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import math
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -52,7 +53,7 @@ class RollingCarry:
 
     def cancel(self) -> None:
         if self.reanchor is not None:
-            self.reanchor.cancel()
+            self.reanchor.drop()
 
 
 class StreamingMode:
@@ -80,17 +81,17 @@ class StreamingMode:
 
     def push(self, history: tuple[AcceptedScan, ...], carry: RollingCarry | None,
              want_forecast: bool) -> ModeOutcome:
-        made: list[Reanchor] = []   # the re-anchors this push made, the latest last
+        submitted: list[Future] = []   # the scans this push gave the worker
         try:
-            return self._push(history, carry, want_forecast, made)
+            return self._push(history, carry, want_forecast, submitted)
         except BaseException:
-            # What this push gave the worker belongs to a carry that is never committed.
-            if made:
-                made[-1].cancel(keep=None if carry is None else carry.reanchor)
+            # They belong to a carry that is never committed.
+            for f in submitted:
+                f.cancel()
             raise
 
     def _push(self, history: tuple[AcceptedScan, ...], carry: RollingCarry | None,
-              want_forecast: bool, made: list[Reanchor]) -> ModeOutcome:
+              want_forecast: bool, submitted: list[Future]) -> ModeOutcome:
         m, stepper, rolling = self.model.metadata, self.stepper, self.stepper.rolling
         scan = history[-1]
         gap = None if carry is None else scan.timestamp - history[-2].timestamp
@@ -118,10 +119,10 @@ class StreamingMode:
             for k, s in enumerate(recent):
                 fill_k = 0 if k == 0 else self.periods(s.timestamp - recent[k - 1].timestamp) - 1
                 reanchor = reanchor.add(stepper, s, fill_k, worker)
-                made.append(reanchor)
+                submitted += [] if worker is None else [reanchor.head]
         elif sf.pending is not None:
             reanchor = reanchor.add(stepper, scan, fill, worker)
-            made.append(reanchor)
+            submitted += [] if worker is None else [reanchor.head]
         if reanchor is not None and reanchor.queued:
             # No worker: the re-anchor runs in slices over the scans up to its switch (included).
             left = rolling.reanchor_lag + 1 - (schedule.count - 1 - schedule.pending.started)
