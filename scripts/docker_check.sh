@@ -154,7 +154,7 @@ import sys, time
 import httpx
 import numpy as np
 from ogm_infer.data.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_service import codec
 
 url, name, model_dir, kitti = sys.argv[1:5]
