@@ -2,7 +2,7 @@
 
     ogm-predict [--drive PATH/<date>_drive_<nnnn>_sync | --kitti-root ROOT --drive 0013 [--date D]
                  | --bag BAG [--cloud-topic T --odom-topic T --odom-frame F --sensor-frame F ...]]
-                [--model NAME|DIR] [--mode exact|incremental|streaming] [--out DIR] [--frames N] [--seed S]
+                [--model NAME|DIR] [--mode exact|streaming] [--out DIR] [--frames N] [--seed S]
                 [--images K] [--gif] [--bag-out BAG_OUT]
                 [--sensor-height M --fov-center-deg D --fov-width-deg D]
 
@@ -11,7 +11,7 @@ Without a drive a short simulated drive is generated first (seeded, into
 without data still gets real predictions. ``--model`` takes an export directory or
 the name of a shipped model (``default``, ``realtime``); without it ``default`` runs.
 
-The drive is replayed scan by scan through :class:`~ogm_infer.predictor.StreamingPredictor`, as a
+The drive is replayed scan by scan through :class:`~ogm_infer.StreamingPredictor`, as a
 car would feed it. Each forecast made at ``t0`` whose ``tau_P`` future scans exist in the drive is
 scored against the grids observed later: the ``tau_I + tau_P`` frames around ``t0`` are turned
 into exactly the segment ``ogm-prepare`` would build (:func:`ogm_datasets.segments.build_segment`:
@@ -65,7 +65,7 @@ from ogm_infer.config_dict import DictConfig
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.errors import InputError, OGMError, StreamError
 from ogm_infer.exported_model import DEFAULT_MODEL, shipped_models
-from ogm_infer.predictor import MODES, Forecast, StreamingPredictor
+from ogm_infer.stream import MODES, Forecast, StreamingPredictor
 from ogm_infer.scan_to_grid import GridFrame
 from ogm_datasets.bags import BagDrive, BagTopics, SetupTolerance, resolve_setup
 from ogm_datasets.kitti import KittiDrive, find_drives

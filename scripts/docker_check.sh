@@ -164,8 +164,8 @@ folders = sorted(str(d) for s in site for n in tooling for d in s.glob(n))
 assert not folders, f"package folders in the venv: {folders}"
 ours = sorted(d.name for s in site for d in s.glob("ogm_*") if (d / "__init__.py").exists())
 assert ours == ["ogm_infer", "ogm_service"], ours
-assert not [d for s in site for d in (s / "ogm_infer").iterdir() if (d / "__init__.py").exists()], \
-    "ogm_infer has subpackages in the image"
+inner = sorted(d.name for s in site for d in (s / "ogm_infer").iterdir() if (d / "__init__.py").exists())
+assert inner == ["stream"], f"ogm_infer's subpackages in the image: {inner}"
 print("image packages:", ", ".join(ours))
 EOF
 
@@ -174,7 +174,7 @@ import sys, time
 import httpx
 import numpy as np
 from ogm_datasets.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_service import codec
 
 url, name, model_dir, kitti = sys.argv[1:5]

@@ -10,7 +10,7 @@ import pytest
 
 from ogm_infer.errors import ConfigMismatch, InvalidScan
 from ogm_infer.geometry import Pose2D
-from ogm_infer.predictor import NonMonotonicTimestamp, PoseJump, StreamingPredictor
+from ogm_infer import NonMonotonicTimestamp, PoseJump, StreamingPredictor
 from ogm_service import codec
 from serving import in_process_client
 from tiny_export import tiny_export

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import tritonclient.http as httpclient
 
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_service import codec
 from serving import NO_TORCH, Server, free_ports, kitti_scans
 from tiny_export import tiny_export

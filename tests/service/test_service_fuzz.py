@@ -18,7 +18,7 @@ import pytest
 
 from conftest import KITTI_DATE, KITTI_DRIVE
 from ogm_datasets.kitti import KittiDrive
-from ogm_infer.predictor import StreamError, StreamingPredictor
+from ogm_infer import StreamError, StreamingPredictor
 from ogm_service import codec
 from serving import Server
 from tiny_export import tiny_export

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from ogm_infer.geometry import Pose2D
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_service import codec
 from serving import Server, closed_by_peer, kitti_scans, raw_request, read_reply, rss_mb, status_of
 from tiny_export import tiny_export

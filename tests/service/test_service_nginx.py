@@ -14,7 +14,7 @@ import pytest
 
 from conftest import KITTI_DATE, KITTI_DRIVE
 from ogm_datasets.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_service import codec
 from serving import Server, closed_by_peer, raw_request
 from tiny_export import tiny_export

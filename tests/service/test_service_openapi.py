@@ -1,7 +1,7 @@
 """The served ``/openapi.json`` describes every body route's request, and what it describes is
 what the route's decoder accepts: each required field is refused when missing, unknown fields
 are refused where the schema closes the object, every enum value passes the decoder and others
-do not. Also: the modes a stream may ask for are the runtime's without ``incremental``."""
+do not. Also: a stream asking for the removed ``incremental`` mode is told the modes there are."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from ogm_infer.geometry import Pose2D
-from ogm_infer.predictor import MODES as RUNTIME_MODES
 from ogm_service import MODES, codec
 from ogm_service.cli import settings_from
 from ogm_service.settings import SettingsError
@@ -148,11 +147,6 @@ def test_the_infer_schema_is_what_the_decoder_accepts(client, doc):
     check_decoder_matches(parameters, request({})["parameters"],
                           lambda p: client.post("/v2/models/tiny/infer",
                                                 json={**request({}), "parameters": p}))
-
-
-def test_the_modes_are_the_runtimes_without_incremental():
-    assert MODES == tuple(m for m in RUNTIME_MODES if m != "incremental")
-    assert set(MODES) == {"exact", "streaming"}
 
 
 def test_incremental_streams_are_refused_with_the_modes_there_are(client):

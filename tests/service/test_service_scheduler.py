@@ -11,7 +11,7 @@ import pytest
 
 from conftest import KITTI_DATE, KITTI_DRIVE
 from ogm_datasets.kitti import KittiDrive
-from ogm_infer.predictor import StreamingPredictor
+from ogm_infer import StreamingPredictor
 from ogm_service.catalog import ModelCatalog
 from ogm_service.codec import Scan
 from ogm_service.metrics import ServiceMetrics

@@ -9,7 +9,7 @@ from conftest import KITTI_DATE, KITTI_DRIVE
 from test_service import assert_same_forecast
 
 from ogm_datasets.kitti import KittiDrive
-from ogm_infer.predictor import StreamConfig, StreamingPredictor
+from ogm_infer import StreamConfig, StreamingPredictor
 from serving import Server
 from tiny_export import tiny_export
 
