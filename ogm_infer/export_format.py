@@ -17,7 +17,10 @@ ogm.feedback           prediction-phase input: ``prediction`` (eq. 8) or ``blank
 ogm.tau_i, ogm.tau_p   init-phase and prediction lengths (steps)
 ogm.dt                 scan period of the training data (s)
 ogm.grid_spec          ``GridSpec.to_dict()`` (JSON)
-ogm.preprocess         ``PreprocessConfig.to_dict()`` (JSON), the scan-to-grid of training
+ogm.preprocess         ``PreprocessConfig.to_dict()`` (JSON), the scan-to-grid of training,
+                       whose sensor fields are the model's own sensor setup; from format 1.5
+                       they may hold ``camera_crop``, ``lidar`` and ``extrinsic``
+                       (:mod:`ogm_infer.sensor`), written only where they differ from KITTI's
 ogm.farneback          ``FarnebackParams.to_dict()`` (JSON)
 ogm.model_config       the training-side ``ModelConfig.to_dict()`` (JSON), for provenance
 ogm.unknown_encoding   how unknown cells are fed to the model (:data:`UNKNOWN_ENCODING`)
@@ -27,7 +30,9 @@ ogm.calibration        ``Calibration.to_dict()`` (JSON) mapping ``prob`` to cali
                        probabilities per forecast step, or empty: none
 ogm.sensor_limits      ``SensorLimits.to_dict()`` (JSON): the sensor setups (mounting height,
                        field of view) the model accepts besides its own ``preprocess`` one, or
-                       empty: only its own (format 1.2)
+                       empty: only its own (format 1.2); from format 1.5 also ranges of beams,
+                       vertical and horizontal field of view, tilt and the camera crops accepted
+                       (each written only where stated)
 ogm.formulation        ``Formulation.to_dict()`` (JSON, :mod:`ogm_infer.formulation`): how the
                        state was carried in training (``segment`` | ``rolling`` + its lattice
                        and re-anchor rule), so which modes may run the model; empty:
@@ -60,11 +65,16 @@ Versions and keys a runtime does not know (the compatibility rule):
   in :attr:`ModelMetadata.ignored_keys` for the caller who wants to know).
 * Exports written before a key existed read its default (format 1.0: fp32, no calibration;
   before 1.2: no sensor limits; before 1.3: the segment formulation; before 1.4: the paper's
-  fed-back features and no compensation prior).
+  fed-back features and no compensation prior; before 1.5: KITTI's HDL-64E with the camera crop
+  and the identity extrinsic, and sensor limits that leave the lidar at the model's own).
 
 ``sensor_limits`` (1.2) is informational, not listed in ``ogm.requires``: it only widens what a
 runtime that knows it may accept (a caller's own sensor setup), and a runtime that ignores it
-refuses any setup but the model's own, which is the safe reading. ``formulation`` (1.3) is
+refuses any setup but the model's own, which is the safe reading. The sensor fields and limits
+of 1.5 extend the values of existing keys rather than adding keys; both are written only where
+they say more than 1.4 could, so a model of KITTI's setup loads on a 1.4 runtime, and any other
+fails there to load with an error naming the unknown field (``lidar``, ``beams``), never runs
+with KITTI's preprocessing. ``formulation`` (1.3) is
 listed: a runtime that cannot run the rolling formulation must not run such a model as a
 segment one.
 
@@ -89,11 +99,12 @@ from .features import KINDS as FEATURE_KINDS
 from .features import FarnebackParams
 from .formulation import Formulation
 from .geometry import GridSpec
-from .scan_to_grid import PreprocessConfig, SensorLimits
+from .scan_to_grid import PreprocessConfig
+from .sensor import SensorLimits
 from .timing import FEEDBACKS
 
 FORMAT_MAJOR = 1
-FORMAT_MINOR = 4
+FORMAT_MINOR = 5
 FORMAT_VERSION = f"{FORMAT_MAJOR}.{FORMAT_MINOR}"
 MANIFEST = "manifest.json"
 # The training checkpoint, copied into an export for provenance and the torch backend (optional).

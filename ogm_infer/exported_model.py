@@ -18,7 +18,9 @@ from .errors import ConfigMismatch, InputError
 from .export_format import MANIFEST, ExportFormatError, ModelMetadata, read_export_manifest
 from .features import FarnebackParams
 from .geometry import GridSpec
-from .scan_to_grid import PreprocessConfig, SensorSetup
+from .scan_to_grid import PreprocessConfig
+from .sensor import EvaluationOverride, SensorSetup
+from .sensor_preprocess import accept_setup
 
 # Exports that ship inside the package, one directory per name (``default``, ``realtime``).
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent / "shipped_models"
@@ -137,26 +139,16 @@ class ExportedModel:
             raise ConfigMismatch(f"Farneback parameters {farneback} differ from the model's "
                                  f"{self.metadata.farneback}")
 
-    def preprocess_for(self, sensor: SensorSetup | None) -> PreprocessConfig:
-        """The model's preprocessing for another sensor setup: the model's own when ``sensor`` is
-        None or its own setup; another setup only when the model's ``sensor_limits`` contain it,
-        else :class:`~ogm_infer.errors.ConfigMismatch` naming each field, the setup's value and
-        what the model accepts."""
-        own = self.preprocess.sensor_setup()
-        if sensor is None or sensor == own:
-            return self.preprocess
-        limits = self.metadata.sensor_limits
-        if limits is None:
-            diff = {k: (v, getattr(own, k)) for k, v in sensor.to_dict().items()
-                    if getattr(own, k) != v}
-            raise ConfigMismatch(f"sensor setup differs from the model's (yours, model's): {diff}; "
-                                 f"this model accepts only its own setup (its metadata has no "
-                                 f"sensor limits)")
-        outside = limits.outside(sensor)
-        if outside:
-            parts = [f"{k} {v} outside the model's [{lo}, {hi}]" for k, (v, (lo, hi)) in outside.items()]
-            raise ConfigMismatch("sensor setup not accepted by the model: " + "; ".join(parts))
-        return self.preprocess.with_sensor(sensor)
+    def preprocess_for(self, sensor: SensorSetup | None,
+                       override: EvaluationOverride | None = None) -> PreprocessConfig:
+        """The model's preprocessing for a sensor setup: its own when ``sensor`` is None or its
+        own setup; another setup's (:func:`ogm_infer.sensor_preprocess.preprocess_for_setup`)
+        only when the model's ``sensor_limits`` accept it, else
+        :class:`~ogm_infer.sensor.SetupOutsideLimits` naming each limit, the setup's value and
+        what the model accepts. ``override`` (evaluation only) builds a refused setup anyway;
+        :func:`~ogm_infer.sensor_preprocess.accept_setup` also returns what was outside."""
+        return accept_setup(self.preprocess, self.metadata.sensor_limits, sensor,
+                            override).preprocess
 
     def state_shapes(self) -> dict[str, tuple[int, int, int]]:
         return {f"{g.name}/{n}": s for g in self.metadata.graphs

@@ -1,8 +1,12 @@
-"""One lidar scan to an occupancy grid and its visibility mask, in that scan's sensor frame.
+"""One lidar scan to an occupancy grid and its visibility mask, in that scan's sensor frame
+(the vehicle frame, for a sensor with an extrinsic: :mod:`ogm_infer.sensor`).
 
 Steps (every knob is a field of :class:`PreprocessConfig`; grid layout from
 :mod:`ogm_infer.geometry`):
 
+0. **Mount.** A sensor with an extrinsic other than the identity has its points rotated into
+   the vehicle's axes and raised by the extrinsic's z; the grid is laid out in the vehicle
+   frame and every range, azimuth and ray below is taken from the sensor's own position.
 1. **Crop.** Points inside the rectangle spanned by the grid and the sensor, widened by
    ``ground_margin`` so that ground blocks at the grid's edges have neighbours and obstacles a
    little beyond the far edge still end rays; points nearer than ``blind_radius`` (the car's own
@@ -31,7 +35,8 @@ Steps (every knob is a field of :class:`PreprocessConfig`; grid layout from
 5. **Camera field of view.** As in the paper, a constant occlusion pattern: cells whose centre
    lies outside the front camera's horizontal field of view (``fov_center_deg`` +-
    ``fov_width_deg / 2``, azimuth counter-clockwise from the sensor's +x) are unknown and their
-   occupancy is removed.
+   occupancy is removed. Without ``camera_crop`` the wedge is the lidar's own horizontal field
+   of view (all around for a spinning sensor); with both, their overlap.
 
 The per-cell polar coordinates and masks depend only on the ``GridSpec`` and the configuration,
 so :class:`GridBuilder` computes them once; :func:`scan_to_grid` is a convenience wrapper for a
@@ -50,6 +55,10 @@ import numpy as np
 from .config_dict import DictConfig
 from .errors import ConfigError, InvalidScan
 from .geometry import GridSpec, Pose2D
+from .lidar_presets import HDL_64E
+from .lidar_spec import LidarSpec
+# SensorLimits is imported from here by callers that read a model's setup with its limits.
+from .sensor import Extrinsic, SensorLimits, SensorSetup  # noqa: F401
 
 GROUND_METHODS = ("blocks", "flat")
 
@@ -97,7 +106,8 @@ def _cell_directions(xc: np.ndarray, yc: np.ndarray, config: "PreprocessConfig"
     edge (the approximate phase decides the rest; in streaming mode this runs for every scan)."""
     bins = config.azimuth_bins
     scale = bins / (2.0 * math.pi)
-    centre, half = math.radians(config.fov_center_deg), math.radians(config.fov_width_deg) / 2.0
+    centre_deg, width_deg = config.observed_wedge()
+    centre, half = math.radians(centre_deg), math.radians(width_deg) / 2.0
     approx = cv2.phase(xc, yc)                                     # [0, 2 pi), approximate
     approx[approx > math.pi] -= 2.0 * math.pi                      # (-pi, pi]
     u = (approx + math.pi) * scale
@@ -148,6 +158,11 @@ class PreprocessConfig(DictConfig):
     fov_width_deg: float = 81.43
     azimuth_bins: int = 1440            # 0.25 deg: about one cell wide at 45 m
     ray_dilation_bins: int = 1
+    # The rest of the sensor setup (export format 1.5, ogm_infer.sensor): whether the camera's
+    # field of view bounds the grids, the lidar, and the sensor's pose in the vehicle frame.
+    camera_crop: bool = True
+    lidar: LidarSpec = HDL_64E
+    extrinsic: Extrinsic = Extrinsic()
 
     def __post_init__(self) -> None:
         problems = []
@@ -178,69 +193,66 @@ class PreprocessConfig(DictConfig):
         if self.azimuth_bins < 8:
             problems.append(f"azimuth_bins must be at least 8, got {self.azimuth_bins}")
         if not all(math.isfinite(float(getattr(self, f.name))) for f in fields(self)
-                   if f.type != "str"):
+                   if f.type in ("float", "int")):
             problems.append("every numeric field must be finite")
+        if not isinstance(self.lidar, LidarSpec) or not isinstance(self.extrinsic, Extrinsic):
+            problems.append("lidar must be a LidarSpec and extrinsic an Extrinsic")
         if problems:
             raise ConfigError("invalid PreprocessConfig: " + "; ".join(problems))
+        self.observed_wedge()
 
-    def sensor_setup(self) -> "SensorSetup":
+    def to_dict(self) -> dict[str, Any]:
+        # The sensor fields of format 1.5 are written only where they differ from KITTI's: the
+        # records of KITTI setups (dataset manifests, export metadata) stay as they were, and
+        # older readers still read them.
+        d = super().to_dict()
+        for name in ("camera_crop", "lidar", "extrinsic"):
+            if getattr(self, name) == _KITTI_SENSOR[name]:
+                del d[name]
+        return d
+
+    @property
+    def road_z(self) -> float:
+        """The flat road's height in the grid's frame (``ground_method="flat"``)."""
+        return self.extrinsic.z - self.sensor_height
+
+    def observed_wedge(self) -> tuple[float, float]:
+        """``(centre_deg, width_deg)``: the azimuths the grids observe, in the vehicle frame:
+        the camera's field of view (when ``camera_crop``) within the lidar's own horizontal
+        field of view, which is centred on the sensor's +x axis."""
+        lidar_width = self.lidar.horizontal_fov_deg
+        if lidar_width >= 360.0:
+            return (self.fov_center_deg, self.fov_width_deg) if self.camera_crop else (0.0, 360.0)
+        lidar_centre = self.extrinsic.yaw_deg
+        if not self.camera_crop:
+            return (lidar_centre, lidar_width)
+        return _arc_overlap(self.fov_center_deg, self.fov_width_deg, lidar_centre, lidar_width)
+
+    def sensor_setup(self) -> SensorSetup:
         """The part of this configuration that describes the sensor rather than the method."""
-        return SensorSetup(sensor_height=self.sensor_height, fov_center_deg=self.fov_center_deg,
-                           fov_width_deg=self.fov_width_deg)
+        return SensorSetup(**{name: getattr(self, name) for name in SENSOR_FIELDS})
 
-    def with_sensor(self, setup: "SensorSetup") -> "PreprocessConfig":
-        """This configuration for another sensor setup (every other knob unchanged)."""
-        return replace(self, sensor_height=setup.sensor_height,
-                       fov_center_deg=setup.fov_center_deg, fov_width_deg=setup.fov_width_deg)
-
-
-@dataclass(frozen=True)
-class SensorSetup(DictConfig):
-    """Where the lidar sits and which wedge of the grid its setup observes: the mounting height
-    above the road (m) and the camera field of view that bounds the grids (degrees, azimuth
-    counter-clockwise from the sensor's +x). These are :class:`PreprocessConfig`'s sensor fields;
-    a model is trained for one setup (its metadata's ``preprocess``)."""
-
-    sensor_height: float
-    fov_center_deg: float
-    fov_width_deg: float
-
-    def __post_init__(self) -> None:
-        if not all(math.isfinite(v) for v in (self.sensor_height, self.fov_center_deg,
-                                               self.fov_width_deg)):
-            raise ConfigError(f"SensorSetup must be finite, got {self}")
-        if not self.sensor_height > 0 or not 0 < self.fov_width_deg <= 360:
-            raise ConfigError(f"SensorSetup needs a positive height and a field of view in "
-                              f"(0, 360] degrees, got {self}")
+    def with_sensor(self, setup: SensorSetup) -> "PreprocessConfig":
+        """This configuration for another sensor setup, every other knob unchanged (the knobs
+        the setup decides are :func:`ogm_infer.sensor_preprocess.preprocess_for_setup`'s)."""
+        return replace(self, **{name: getattr(setup, name) for name in SENSOR_FIELDS})
 
 
-@dataclass(frozen=True)
-class SensorLimits(DictConfig):
-    """The sensor setups a model accepts besides its own, each field a closed ``(low, high)``
-    range of the :class:`SensorSetup` field of the same name. Whoever exports a model states them
-    (``ogm-export --sensor-limits``), having checked the model on such setups; a model without
-    limits runs only with the setup it was trained for."""
+# PreprocessConfig's fields that are the sensor setup's (SensorSetup's fields, in its order).
+SENSOR_FIELDS = tuple(f.name for f in fields(SensorSetup))
+_KITTI_SENSOR = {f.name: f.default for f in fields(PreprocessConfig)}
 
-    sensor_height: tuple[float, float]
-    fov_center_deg: tuple[float, float]
-    fov_width_deg: tuple[float, float]
 
-    def __post_init__(self) -> None:
-        for name in ("sensor_height", "fov_center_deg", "fov_width_deg"):
-            low, high = getattr(self, name)
-            if not (math.isfinite(low) and math.isfinite(high) and low <= high):
-                raise ConfigError(f"SensorLimits.{name} must be a finite (low, high) range, "
-                                  f"got {(low, high)}")
-
-    def outside(self, setup: SensorSetup) -> dict[str, tuple[float, tuple[float, float]]]:
-        """The fields of ``setup`` outside these limits: ``{name: (value, (low, high))}``."""
-        out = {}
-        for name in ("sensor_height", "fov_center_deg", "fov_width_deg"):
-            low, high = getattr(self, name)
-            value = getattr(setup, name)
-            if not low <= value <= high:
-                out[name] = (value, (low, high))
-        return out
+def _arc_overlap(c1: float, w1: float, c2: float, w2: float) -> tuple[float, float]:
+    """The one arc two azimuth arcs ``(centre, width)`` (degrees, widths under 360) share."""
+    d = (c1 - c2 + 180.0) % 360.0 - 180.0          # arc 1's centre from arc 2's
+    lo, hi = max(d - w1 / 2, -w2 / 2), min(d + w1 / 2, w2 / 2)
+    # Arc 1 may also reach round the back into arc 2 from the other side.
+    other = [max(d + s - w1 / 2, -w2 / 2) < min(d + s + w1 / 2, w2 / 2) for s in (-360.0, 360.0)]
+    if hi <= lo or any(other):
+        raise ConfigError(f"the camera's field of view ({c1:g} +- {w1 / 2:g} deg) and the "
+                          f"lidar's ({c2:g} +- {w2 / 2:g} deg) do not overlap in one arc")
+    return (c2 + (lo + hi) / 2, hi - lo)
 
 
 @dataclass(frozen=True)
@@ -256,11 +268,12 @@ class _RayWedge:
 
     @classmethod
     def of(cls, config: "PreprocessConfig") -> "_RayWedge | None":
+        centre_deg, width_deg = config.observed_wedge()
         bin_width = 2.0 * math.pi / config.azimuth_bins
-        half = math.radians(config.fov_width_deg) / 2.0 + (config.ray_dilation_bins + 2) * bin_width
+        half = math.radians(width_deg) / 2.0 + (config.ray_dilation_bins + 2) * bin_width
         if half >= math.pi / 2:     # a wedge of half a turn or more: every return may count
             return None
-        c = math.radians(config.fov_center_deg)
+        c = math.radians(centre_deg)
         return cls(np.float32(math.cos(c)), np.float32(math.sin(c)), np.float32(math.cos(half) ** 2))
 
     def contains(self, x: np.ndarray, y: np.ndarray, r2: np.ndarray) -> np.ndarray:
@@ -346,6 +359,37 @@ class _Layout:
     block_map: tuple[np.ndarray, np.ndarray]
 
 
+@dataclass(frozen=True)
+class _Mount:
+    """A sensor that is not the grid's frame (an extrinsic other than the identity). Points are
+    rotated into the vehicle's axes about the sensor and raised by the extrinsic's z, so the
+    sensor stays at their origin for ranges and azimuths; the grid is the vehicle frame, whose
+    pose seen from there is ``-(x, y)``."""
+
+    rotation: np.ndarray            # (3, 3) float32 R_vehicle_sensor
+    z: np.float32
+    vehicle_in_sensor: Pose2D
+
+    @classmethod
+    def of(cls, extrinsic: Extrinsic) -> "_Mount | None":
+        if extrinsic.is_identity:
+            return None
+        return cls(extrinsic.rotation().astype(np.float32), np.float32(extrinsic.z),
+                   Pose2D(-extrinsic.x, -extrinsic.y, 0.0))
+
+    def level(self, points: np.ndarray) -> np.ndarray:
+        out = np.empty_like(points)
+        out[:, :3] = points[:, :3] @ self.rotation.T
+        out[:, 2] += self.z
+        out[:, 3] = points[:, 3]
+        return out
+
+    def placement(self, placement: GridPlacement) -> GridPlacement:
+        """``placement`` (relative to the vehicle frame) as seen from the levelled sensor."""
+        return replace(placement,
+                       lattice_in_sensor=self.vehicle_in_sensor.compose(placement.lattice_in_sensor))
+
+
 class GridBuilder:
     """Scan -> :class:`GridFrame` for one ``GridSpec`` and configuration; reuse it across scans.
 
@@ -372,7 +416,11 @@ class GridBuilder:
                         self._pad_left + spec.cols + pad_right)
         self._hi_x = spec.x_max + self._pad_top * r
         self._hi_y = spec.y_max + self._pad_left * r
-        self._identity = self._layout(GridPlacement())
+        self._mount = _Mount.of(config.extrinsic)
+        # The grid's own placement seen from the sensor: the identity, or the vehicle frame.
+        self._own_placement = GridPlacement() if self._mount is None else \
+            self._mount.placement(GridPlacement())
+        self._identity = self._layout(self._own_placement)
         self._wedge = _RayWedge.of(config)
 
     # --- per-placement geometry -----------------------------------------------------------------
@@ -417,6 +465,8 @@ class GridBuilder:
 
     # --- building -------------------------------------------------------------------------------
     def __call__(self, points: np.ndarray) -> GridFrame:
+        if self._mount is not None:
+            return self.build(points, GridPlacement())
         validate_scan(points)
         # Contiguous coordinate rows: numpy runs several times faster on them than on columns.
         x, y, z = np.ascontiguousarray(points[:, :3].T)
@@ -427,7 +477,9 @@ class GridBuilder:
         per-cell polar geometry is computed for this scan (the sensor is no longer at the grid's
         bottom middle, nor aligned with it)."""
         validate_scan(points)
-        if placement == GridPlacement():
+        if self._mount is not None:
+            points, placement = self._mount.level(points), self._mount.placement(placement)
+        elif placement == GridPlacement():
             return self(points)
         x, y, z = np.ascontiguousarray(points[:, :3].T)
         # Points in the lattice frame: p_lattice = T_lattice_sensor p_sensor (float32, as above).
@@ -438,7 +490,8 @@ class GridBuilder:
         ro = placement.raster_offsets
         return self._rasterise(x, y, z, gx, gy, ro,
                                (placement.row_offset - ro[0], placement.col_offset - ro[1]),
-                               self._layout(placement))
+                               self._identity if placement == self._own_placement
+                               else self._layout(placement))
 
     def _rasterise(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, gx: np.ndarray,
                    gy: np.ndarray, raster_offset: tuple[int, int], window: tuple[int, int],
@@ -496,7 +549,7 @@ class GridBuilder:
         """Local ground height under each point (``cell``: raster indices)."""
         cfg = self.config
         if cfg.ground_method == "flat":
-            return -cfg.sensor_height
+            return cfg.road_z
         lowest = np.full(layout.blocks[0] * layout.blocks[1], np.inf, dtype=np.float32)
         np.minimum.at(lowest, layout.block_of_cell[cell], z)
         blocks = self._smooth_ground(lowest.reshape(layout.blocks))
@@ -508,7 +561,7 @@ class GridBuilder:
         cfg = self.config
         measured = np.isfinite(lowest)
         if not measured.any():
-            return np.full(lowest.shape, -cfg.sensor_height, dtype=np.float32)
+            return np.full(lowest.shape, cfg.road_z, dtype=np.float32)
         # Each empty block takes the value of its nearest measured block.
         _, labels = cv2.distanceTransformWithLabels((~measured).view(np.uint8), cv2.DIST_L2, 3,
                                                     labelType=cv2.DIST_LABEL_PIXEL)
