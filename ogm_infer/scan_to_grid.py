@@ -14,8 +14,10 @@ Steps (every knob is a field of :class:`PreprocessConfig`; grid layout from
 2. **Local ground.** A flat height threshold fails on real streets: on the KITTI sample the road
    climbs to the left and a flat plane at ``-sensor_height`` turns the far ground into rings of
    "obstacles". Instead the ground height is estimated per square block of ``ground_block_size``
-   metres as the lowest return in it, then made robust: blocks without returns take their nearest
-   measured neighbour's value, a median filter over blocks removes single-block outliers (a stray
+   metres as the lowest return in it, then made robust: blocks without returns take the lowest
+   measured block within ``ground_fill_radius`` blocks (a sparse sensor's rings lie far apart on
+   the road, and a block between them seen only on a car's flank must not lend the car's height
+   to its empty neighbours), or else their nearest measured neighbour's value, a median filter over blocks removes single-block outliers (a stray
    return below the road, a block seen only on a car's flank), and no block may rise more than
    ``ground_max_step`` above its lowest neighbour, repeated ``ground_step_passes`` times (blocks
    covered by a vehicle or a hedge that hides the road under it). Each point's ground is the
@@ -64,6 +66,8 @@ GROUND_METHODS = ("blocks", "flat")
 
 
 # Cell coordinates beyond this are clipped before the integer cast (any grid is far smaller).
+# A block without returns, for the minimum filter of the ground fill (finite: OpenCV's erode).
+_NO_GROUND = np.float32(1e6)
 _FAR_CELLS = float(2 ** 30)
 
 # cv2.phase is some 35x faster than numpy's arctan2 on float32 (numpy has no SIMD atan2 without
@@ -149,6 +153,7 @@ class PreprocessConfig(DictConfig):
     ground_median_size: int = 3         # median filter over blocks, 1 = off (OpenCV allows 3, 5)
     ground_max_step: float = 0.3        # most a block's ground may rise above its lowest neighbour
     ground_step_passes: int = 4         # how many blocks into a region seen only from above
+    ground_fill_radius: int = 0         # empty blocks: lowest measured within; 0 = nearest
     height_min: float = 0.25            # obstacle band above local ground: kerbs stay ground ...
     height_max: float = 2.5             # ... tree canopies and overhangs above a car are ignored
     min_points_per_cell: int = 1
@@ -174,7 +179,7 @@ class PreprocessConfig(DictConfig):
             if not getattr(self, name) > 0:
                 problems.append(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("ground_margin", "blind_radius", "height_min", "ground_step_passes",
-                     "ray_dilation_bins"):
+                     "ray_dilation_bins", "ground_fill_radius"):
             if not getattr(self, name) >= 0:
                 problems.append(f"{name} must be non-negative, got {getattr(self, name)}")
         if self.ground_median_size not in (1, 3, 5):
@@ -202,12 +207,12 @@ class PreprocessConfig(DictConfig):
         self.observed_wedge()
 
     def to_dict(self) -> dict[str, Any]:
-        # The sensor fields of format 1.5 are written only where they differ from KITTI's: the
-        # records of KITTI setups (dataset manifests, export metadata) stay as they were, and
-        # older readers still read them.
+        # The fields of format 1.5 are written only where they differ from KITTI's: the records
+        # of KITTI setups (dataset manifests, export metadata) stay as they were, and older
+        # readers still read them.
         d = super().to_dict()
-        for name in ("camera_crop", "lidar", "extrinsic"):
-            if getattr(self, name) == _KITTI_SENSOR[name]:
+        for name in _LATER_FIELDS:
+            if getattr(self, name) == _KITTI_DEFAULTS[name]:
                 del d[name]
         return d
 
@@ -240,7 +245,9 @@ class PreprocessConfig(DictConfig):
 
 # PreprocessConfig's fields that are the sensor setup's (SensorSetup's fields, in its order).
 SENSOR_FIELDS = tuple(f.name for f in fields(SensorSetup))
-_KITTI_SENSOR = {f.name: f.default for f in fields(PreprocessConfig)}
+# Fields added in export format 1.5, and the values every earlier record meant.
+_LATER_FIELDS = ("ground_fill_radius", "camera_crop", "lidar", "extrinsic")
+_KITTI_DEFAULTS = {f.name: f.default for f in fields(PreprocessConfig)}
 
 
 def _arc_overlap(c1: float, w1: float, c2: float, w2: float) -> tuple[float, float]:
@@ -562,6 +569,12 @@ class GridBuilder:
         measured = np.isfinite(lowest)
         if not measured.any():
             return np.full(lowest.shape, cfg.road_z, dtype=np.float32)
+        if cfg.ground_fill_radius > 0:
+            r = cfg.ground_fill_radius
+            low = cv2.erode(np.where(measured, lowest, _NO_GROUND), np.ones((2 * r + 1,) * 2, np.uint8))
+            near = ~measured & (low < _NO_GROUND)
+            lowest = np.where(near, low, lowest)
+            measured = measured | near
         # Each empty block takes the value of its nearest measured block.
         _, labels = cv2.distanceTransformWithLabels((~measured).view(np.uint8), cv2.DIST_L2, 3,
                                                     labelType=cv2.DIST_LABEL_PIXEL)

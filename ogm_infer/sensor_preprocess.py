@@ -18,10 +18,16 @@ setup bit-identical; other setups scale from it by the geometry that makes the k
 * ``min_points_per_cell``: the reference's 1, times how many times denser the sensor samples
   (beams per degree of vertical view times firings per degree), rounded down: a sensor far
   denser than the HDL-64E needs two returns before a cell counts, a sparser one never more.
-* ``ground_step_passes``: how many blocks the ground's step limit reaches into a region without
-  ground returns. Between the rings of a sparse sensor such regions widen with the rings' gap on
-  the road, which at any range scales with ``beam spacing / height``; the passes scale with that
-  gap against the reference's, and are never fewer than its 4 (the blocks under a car).
+* ``ground_fill_radius``: how the ground estimate fills between sparse rings. The rings' gap on
+  the road scales at any range with ``beam spacing / height`` (the median spacing of the beams
+  below the horizon); where it is wider than the reference's, a block between rings that holds
+  only an obstacle's returns would pass its height on to its empty neighbours, and the
+  obstacle turns into ground. Empty blocks then take the lowest measured block within
+  ``min(4, ceil(2 (gap ratio - 1)))`` blocks: 0 (today's nearest-block fill) for the
+  reference and anything as dense, 3 for an HDL-32E, 4 for a VLP-16 at 1.9 m. On simulated
+  scenes seen by the HDL-64E and by each sparse preset, this raised the occupied IoU over
+  commonly visible cells by 0.01 to 0.07 at radii 2 to 4 and lowered it again from 8 (the road's
+  slope is lost); the step limit's passes, scaled with the gap instead, changed nothing.
 * ``max_range``: no farther than the sensor reaches.
 """
 
@@ -39,6 +45,7 @@ from .sensor import (EvaluationOverride, LimitViolation, SensorLimits, SensorSet
 REFERENCE = PreprocessConfig()
 REFERENCE_SETUP = REFERENCE.sensor_setup()
 _BLIND_STEP_M = 0.5
+_FILL_MAX_BLOCKS = 4
 
 
 @dataclass(frozen=True)
@@ -49,7 +56,7 @@ class DerivedPreprocessing(DictConfig):
     azimuth_bins: int
     ray_dilation_bins: int
     min_points_per_cell: int
-    ground_step_passes: int
+    ground_fill_radius: int
     max_range: float
 
 
@@ -85,15 +92,15 @@ def derive(setup: SensorSetup, reference: PreprocessConfig = REFERENCE) -> Deriv
     denser = _density(setup) / _density(ref_setup)
     min_points = max(reference.min_points_per_cell,
                      math.floor(reference.min_points_per_cell * denser + 1e-9))
-    passes = max(reference.ground_step_passes,
-                 math.ceil(reference.ground_step_passes * _ring_gap(setup) / _ring_gap(ref_setup)
-                           - 1e-9))
+    gap = _ring_gap(setup) / _ring_gap(ref_setup)
+    fill = reference.ground_fill_radius if gap <= 1.0 else \
+        max(reference.ground_fill_radius, min(_FILL_MAX_BLOCKS, math.ceil(2.0 * (gap - 1.0) - 1e-9)))
     max_range = min(reference.max_range, lidar.max_range)
     if not max_range > blind:
         raise ConfigError(f"the setup's blind radius ({blind:g} m) reaches past its range "
                           f"({max_range:g} m)")
     return DerivedPreprocessing(blind_radius=blind, azimuth_bins=bins, ray_dilation_bins=dilation,
-                                min_points_per_cell=min_points, ground_step_passes=passes,
+                                min_points_per_cell=min_points, ground_fill_radius=fill,
                                 max_range=max_range)
 
 

@@ -39,6 +39,7 @@ def test_kittis_setup_is_the_default_and_its_records_keep_their_old_keys():
         "ground_margin", "ground_max_step", "ground_median_size", "ground_method",
         "ground_step_passes", "height_max", "height_min", "max_range", "min_points_per_cell",
         "ray_dilation_bins", "sensor_height"}
+    assert PreprocessConfig(ground_fill_radius=2).to_dict()["ground_fill_radius"] == 2
     other = PreprocessConfig().with_sensor(_setup(VLP_16, 1.9, extrinsic=Extrinsic(pitch_deg=2.0)))
     d = json.loads(json.dumps(other.to_dict()))
     assert d["lidar"]["name"] == "vlp16" and d["extrinsic"]["pitch_deg"] == 2.0
@@ -127,15 +128,18 @@ def test_kittis_setup_derives_exactly_todays_constants():
 
 @pytest.mark.parametrize("name,height,expected", [
     # blind radius: height / tan(lowest beam), down to half a metre
-    ("vlp16", 1.9, dict(blind_radius=7.0, azimuth_bins=1440, ground_step_passes=15)),
-    ("vlp16", 1.0, dict(blind_radius=3.5, azimuth_bins=1440, ground_step_passes=28)),
-    ("hdl64e", 1.9, dict(blind_radius=4.0, azimuth_bins=1440, ground_step_passes=4)),
-    ("hdl32e", 1.9, dict(blind_radius=3.0, azimuth_bins=1440, ground_step_passes=10)),
-    ("vlp32c", 2.2, dict(blind_radius=4.5, azimuth_bins=1440, ground_step_passes=4)),
-    ("os1-64", 1.9, dict(blind_radius=4.5, azimuth_bins=1024, ground_step_passes=6)),
-    ("os1-128", 1.9, dict(blind_radius=4.5, azimuth_bins=1024, ground_step_passes=4)),
+    ("vlp16", 1.9, dict(blind_radius=7.0, azimuth_bins=1440, ground_fill_radius=4)),
+    ("vlp16", 1.0, dict(blind_radius=3.5, azimuth_bins=1440, ground_fill_radius=4)),
+    ("hdl64e", 1.9, dict(blind_radius=4.0, azimuth_bins=1440, ground_fill_radius=0)),
+    ("hdl32e", 1.9, dict(blind_radius=3.0, azimuth_bins=1440, ground_fill_radius=3)),
+    ("vlp32c", 2.2, dict(blind_radius=4.5, azimuth_bins=1440, ground_fill_radius=0)),
+    ("os1-64", 1.9, dict(blind_radius=4.5, azimuth_bins=1024, ground_fill_radius=1)),
+    ("os1-64", 1.2, dict(blind_radius=2.5, azimuth_bins=1024, ground_fill_radius=3)),
+    ("os1-128", 1.9, dict(blind_radius=4.5, azimuth_bins=1024, ground_fill_radius=0)),
 ])
 def test_each_setup_derives_its_blind_ring_bins_and_ground_fill(name, height, expected):
+    # the ground fill: min(4, ceil(2 (ring gap ratio - 1))), the ratio of (median spacing of
+    # the beams below the horizon / height) to the HDL-64E's at 1.73 m
     d = derive(_setup(PRESETS[name], height))
     assert {k: getattr(d, k) for k in expected} == expected
     lowest = -PRESETS[name].beams.lowest_deg
@@ -160,11 +164,11 @@ def test_a_denser_sensor_needs_more_returns_per_cell():
 def test_a_knob_the_trainer_set_by_hand_stays_for_another_setup():
     vlp = _setup(VLP_16, 1.9)
     derived = preprocess_for_setup(REFERENCE, vlp)
-    assert (derived.blind_radius, derived.ground_step_passes) == (7.0, 15)
+    assert (derived.blind_radius, derived.ground_fill_radius) == (7.0, 4)
     assert derived.sensor_setup() == vlp and derived.height_min == REFERENCE.height_min
     tuned = dataclasses.replace(REFERENCE, blind_radius=3.0)
     assert preprocess_for_setup(tuned, vlp).blind_radius == 3.0
-    assert preprocess_for_setup(tuned, vlp).ground_step_passes == 15
+    assert preprocess_for_setup(tuned, vlp).ground_fill_radius == 4
 
 
 # --- the extrinsic and the field of view in the grid builder ---------------------------------------
@@ -259,3 +263,18 @@ def test_the_observed_wedge_is_the_camera_within_the_lidars_own_field_of_view():
         _points(_in_sensor_frame(_world_scan(np.random.default_rng(3)), Extrinsic(yaw_deg=30.0))))
     r, c = SPEC.metric_to_cell(np.array([10.0, 10.0]), np.array([-7.0, 7.0]))   # -35 and +35 deg
     assert not frame.visible[r[0], c[0]] and frame.visible[r[1], c[1]]
+
+
+def test_the_ground_fill_keeps_an_obstacle_between_sparse_rings_an_obstacle():
+    # Two rings of road 8 m apart, and between them a car's flank hit by one ring only, 0.75 m
+    # above the road: its block holds no road return.
+    az = np.radians(np.arange(-30, 30, 0.2))
+    rings = [np.stack([r * np.cos(az), r * np.sin(az), np.full(az.size, -1.73)], 1) for r in (8.0, 16.0)]
+    y = np.arange(-1.0, 1.0, 0.05)
+    flank = np.stack([np.full(y.size, 12.1), y, np.full(y.size, -0.98)], 1)
+    scan = _points(np.concatenate(rings + [flank]))
+    r, c = SPEC.metric_to_cell(np.array([12.1]), np.array([0.0]))
+    nearest = GridBuilder(SPEC, ALL)(scan)
+    lowest = GridBuilder(SPEC, dataclasses.replace(ALL, ground_fill_radius=4))(scan)
+    assert not nearest.occupied[r[0], c[0]]         # the flank lent its height: ground
+    assert lowest.occupied[r[0], c[0]]
