@@ -14,6 +14,8 @@ What callers use, by module:
   ``ogm-prepare streams``);
 * :mod:`.bags`: ``BagDrive`` (ROS 1/2 bags as drives; the [ros] extra), ``BagError``;
 * :mod:`.kitti2bag`: ``write_kitti_bag`` (``ogm-prepare kitti2bag``);
+* :mod:`.thin`: ``thin_drive``, ``laser_rings`` (KITTI drives thinned by laser ring,
+  ``ogm-prepare thin``);
 * :mod:`.sim`: the drive simulator (``ogm-prepare synth``);
 * :mod:`.images`: grids and forecasts as pictures;
 * :mod:`.prepare`, :mod:`.render`: the ``ogm-prepare`` and ``ogm-render`` commands (``main``);
@@ -21,4 +23,4 @@ What callers use, by module:
 """
 
 __all__ = ["bags", "images", "kitti", "kitti2bag", "prepare", "prepare_args", "render",
-           "segments", "sim", "streams", "tracklets"]
+           "segments", "sim", "streams", "thin", "tracklets"]

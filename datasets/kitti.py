@@ -7,6 +7,8 @@ A drive is read as KITTI ships it::
     <root>/<date>/<date>_drive_<nnnn>_sync/velodyne_points/timestamps.txt
     <root>/<date>/<date>_drive_<nnnn>_sync/oxts/data/<10 digits>.txt
     <root>/<date>/<date>_drive_<nnnn>_sync/tracklet_labels.xml        (optional)
+    <root>/<date>/<date>_drive_<nnnn>_sync/calib_imu_to_velo.txt      (optional: the drive's
+        own lidar mount, replacing the date's; simulated sensor mixes write it)
 
 Poses follow :mod:`ogm_infer.geometry`: the world frame is the devkit's Mercator frame (x east,
 y north, z up) shifted so that the first frame's IMU is at the origin, not rotated; the poses
@@ -16,9 +18,10 @@ inv(T_velo_imu)``. Every malformed input raises :class:`KittiFormatError` naming
 
 from __future__ import annotations
 
+import json
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -264,6 +267,28 @@ def read_velodyne_bin(path: Path) -> np.ndarray:
     return points.astype(np.float32, copy=False)
 
 
+# --- thinned drives ----------------------------------------------------------------------------
+
+# The record ``ogm-prepare thin`` leaves in a drive it thinned (``ogm_datasets.thin``).
+THIN_RECORD = "thin.json"
+THIN_KEYS = ("rings", "every", "lasers")
+
+
+def read_thin_record(drive_dir: Path) -> dict | None:
+    """What of its scans a thinned drive kept (``rings``, ``every``, ``lasers``); None for a
+    drive as recorded."""
+    path = Path(drive_dir) / THIN_RECORD
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise KittiFormatError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(record, dict) or any(k not in record for k in THIN_KEYS):
+        raise KittiFormatError(f"{path}: a thin record holds {list(THIN_KEYS)}")
+    return record
+
+
 # --- drives -------------------------------------------------------------------------------------
 
 def _numbered_files(folder: Path, suffix: str) -> list[Path]:
@@ -288,6 +313,11 @@ class KittiDrive:
         if not self.path.is_dir():
             raise KittiFormatError(f"{self.path}: drive folder missing")
         self.calib = KittiCalib.from_date_dir(self.path.parent)
+        own = self.path / "calib_imu_to_velo.txt"
+        if own.is_file():   # a drive of its own mount (the simulator's sensor mixes)
+            entries = read_calib_file(own)
+            self.calib = replace(self.calib, T_velo_imu=_rigid(
+                _calib_values(entries, "R", 9, own).reshape(3, 3), _calib_values(entries, "T", 3, own)))
         self.geometry = geometry if geometry is not None else SensorGeometry.from_calib(self.calib)
         self._scans = _numbered_files(self.path / "velodyne_points" / "data", ".bin")
         ts_path = self.path / "velodyne_points" / "timestamps.txt"

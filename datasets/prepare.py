@@ -6,7 +6,7 @@
                       [--preprocess CONFIG.json] [--sensor-geometry GEOMETRY.json]
 
 ``kitti`` is defined here; every further subcommand (the simulator's ``synth``, ``kitti2bag``,
-``streams``) lives in its own module with a ``register(subparsers)`` function that adds its
+``streams``, ``thin``) lives in its own module with a ``register(subparsers)`` function that adds its
 parser and sets ``func``. What they share is in :mod:`.prepare_args`.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ogm_infer.errors import OGMError
-from . import kitti2bag, streams
+from . import kitti2bag, streams, thin
 from .kitti import SensorGeometry
 from .prepare_args import (add_grid_arguments, drives_source, grid_from_args, read_json,
                            select_kitti_drives)
@@ -26,7 +26,7 @@ from .segments import SEGMENT_LENGTH, build_dataset
 from .sim import cli as synth
 
 # The subcommands beyond ``kitti``, each adding its parser with ``register(subparsers)``.
-SUBCOMMANDS = (synth, kitti2bag, streams)
+SUBCOMMANDS = (synth, kitti2bag, streams, thin)
 
 
 def _run_kitti(args: argparse.Namespace) -> int:

@@ -15,7 +15,7 @@ from typing import Any
 from ogm_infer.errors import InputError
 from ogm_infer.geometry import GridSpec
 from ogm_infer.scan_to_grid import PreprocessConfig
-from .kitti import find_drives
+from .kitti import THIN_KEYS, find_drives, read_thin_record
 from .sim.record import SOURCE_KEYS, SynthRecordError, read_synth_record, synthetic_source
 
 
@@ -62,7 +62,15 @@ def drives_source(root: Path, drives: list[Path]) -> dict[str, Any]:
         except SynthRecordError as e:
             raise CommandLineError(str(e)) from None
     if all(r is None for r in records):
-        return {"kind": "kitti_raw", "root": str(root.resolve())}
+        source = {"kind": "kitti_raw", "root": str(root.resolve())}
+        thinned = {json.dumps({k: r[k] for k in THIN_KEYS}) if r else None
+                   for r in map(read_thin_record, drives)}
+        if len(thinned) > 1:
+            raise CommandLineError(f"{root}: some drives are thinned otherwise than others "
+                                   "(ogm-prepare thin); prepare them into separate datasets")
+        if thinned != {None}:
+            source["thinned"] = json.loads(thinned.pop())
+        return source
     kinds = {tuple(json.dumps(r.get(k), sort_keys=True) for k in SOURCE_KEYS) if r else None
              for r in records}
     if len(kinds) > 1:

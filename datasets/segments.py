@@ -16,7 +16,10 @@ Segment file (``<drive>_<start:06d>.npz``, compressed, byte-for-byte reproducibl
 
 The dataset folder holds the segments and ``manifest.json`` (:data:`MANIFEST_VERSION`, source,
 grid spec, preprocessing and Farneback configuration, segment length, t0 index and the sorted
-segment list). A re-run into the same folder skips segments whose file exists (files are written
+segment list). Each drive's grids are built for its own sensor setup
+(:mod:`.drive_setup`: a simulated mount, a thinned drive); where any drive's setup is not the
+preprocessing's own, ``sensor_setups`` maps every drive to its setup. With an extrinsic, grids,
+poses and object boxes are the vehicle frame's (:mod:`ogm_infer.sensor`). A re-run into the same folder skips segments whose file exists (files are written
 atomically) and refuses a folder built with another configuration.
 """
 
@@ -26,10 +29,11 @@ import io
 import json
 import multiprocessing
 import os
+import math
 import warnings
 import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterable, Protocol
 
@@ -42,7 +46,10 @@ from ogm_infer.errors import FormatError, InputError
 from ogm_infer.features import FarnebackParams
 from ogm_infer.geometry import GridSpec, Pose2D
 from ogm_infer.scan_to_grid import GridBuilder, GridFrame, PreprocessConfig
+from ogm_infer.sensor import Extrinsic
+from ogm_infer.sensor_preprocess import preprocess_for_setup
 from ogm_infer.warp import NEAREST, frames_to_common_frame, warp_to_frame
+from .drive_setup import drive_sensor_setup
 from .kitti import KittiDrive, SensorGeometry
 from .tracklets import Box, Tracklet, boxes_to_mask
 
@@ -161,8 +168,15 @@ class DriveGrids:
     def __init__(self, drive: DriveSource, spec: GridSpec, config: PreprocessConfig) -> None:
         self.drive, self.spec = drive, spec
         self.builder = GridBuilder(spec, config)
-        self.poses = drive.poses()
+        self.extrinsic = config.extrinsic
+        self.poses = drive.poses() if self.extrinsic.is_identity else \
+            vehicle_poses(drive.poses_matrix(), self.extrinsic)
         self._grids: dict[int, GridFrame] = {}
+
+    def object_boxes(self, k: int) -> list[Box]:
+        boxes = self.drive.object_boxes(k)
+        return boxes if self.extrinsic.is_identity else \
+            [box_in_vehicle(b, self.extrinsic) for b in boxes]
 
     def grids(self, frames: range) -> list[GridFrame]:
         for k in [k for k in self._grids if k < frames.start]:
@@ -191,9 +205,24 @@ def build_segment(grids: DriveGrids, start: int, length: int = SEGMENT_LENGTH,
     }
     if drive.tracklets is not None:
         arrays["objects"] = np.stack([
-            warp_to_frame(boxes_to_mask(drive.object_boxes(k), spec), spec, p, t0_pose, NEAREST)
+            warp_to_frame(boxes_to_mask(grids.object_boxes(k), spec), spec, p, t0_pose, NEAREST)
             for k, p in zip(frames, poses)])
     return arrays
+
+
+def vehicle_poses(sensor_poses: np.ndarray, extrinsic: Extrinsic) -> list[Pose2D]:
+    """SE(2) poses of the vehicle frame from ``(T, 4, 4)`` ``T_world_sensor``."""
+    T_sensor_vehicle = np.linalg.inv(extrinsic.matrix())
+    return [Pose2D.from_matrix4(T @ T_sensor_vehicle) for T in sensor_poses]
+
+
+def box_in_vehicle(box: Box, extrinsic: Extrinsic) -> Box:
+    """A box labelled in the sensor frame, in the vehicle frame."""
+    R = extrinsic.rotation()
+    x, y, z = R @ np.array([box.x, box.y, box.z]) + (extrinsic.x, extrinsic.y, extrinsic.z)
+    heading = R @ np.array([math.cos(box.yaw), math.sin(box.yaw), 0.0])
+    return replace(box, x=float(x), y=float(y), z=float(z),
+                   yaw=math.atan2(heading[1], heading[0]))
 
 
 def build_drive_segments(drive: KittiDrive, spec: GridSpec, config: PreprocessConfig,
@@ -256,6 +285,13 @@ def _existing_records(out_dir: Path, header: dict[str, Any]) -> list[SegmentReco
     return [SegmentRecord.from_dict(d) for d in old.get("segments", [])]
 
 
+def _existing_setups(out_dir: Path) -> dict[str, Any]:
+    """The sensor setup of each drive an earlier run into ``out_dir`` recorded."""
+    if not (out_dir / MANIFEST_NAME).exists():
+        return {}
+    return read_dataset_manifest(out_dir).get("sensor_setups", {})
+
+
 def write_manifest(out_dir: Path, header: dict[str, Any], records: Iterable[SegmentRecord]) -> dict[str, Any]:
     """Write ``manifest.json`` (segments sorted by file, one entry per file) atomically."""
     unique = {r.file: r for r in records}
@@ -271,6 +307,7 @@ class _Chunk:
     drive_dir: Path
     geometry: SensorGeometry | None
     starts: tuple[int, ...]
+    config: PreprocessConfig        # the preprocessing of this drive's sensor setup
 
 
 def _init_worker() -> None:
@@ -278,10 +315,10 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)
 
 
-def _run_chunk(chunk: _Chunk, spec: GridSpec, config: PreprocessConfig, out_dir: Path,
-               length: int, t0_index: int) -> list[SegmentRecord]:
+def _run_chunk(chunk: _Chunk, spec: GridSpec, out_dir: Path, length: int,
+               t0_index: int) -> list[SegmentRecord]:
     drive = KittiDrive(chunk.drive_dir, chunk.geometry)
-    return build_drive_segments(drive, spec, config, out_dir, length, t0_index,
+    return build_drive_segments(drive, spec, chunk.config, out_dir, length, t0_index,
                                 starts=chunk.starts, progress=False)
 
 
@@ -296,29 +333,40 @@ def build_dataset(drive_dirs: list[Path], out_dir: str | Path, spec: GridSpec,
     out_dir.mkdir(parents=True, exist_ok=True)
     header = manifest_header(source, spec, config, farneback, length, t0_index)
     records = _existing_records(out_dir, header)
+    own = config.sensor_setup()
+    setups = dict(_existing_setups(out_dir))
     chunks = []
     for d in drive_dirs:
         drive = KittiDrive(d, geometry)   # opened here too: format errors stop the run early
+        setup = drive_sensor_setup(drive.path, own)
+        if setups.get(drive.name, setup.to_dict()) != setup.to_dict():
+            raise DatasetError(f"{out_dir / MANIFEST_NAME}: drive {drive.name} was built with "
+                               "another sensor setup; write into a new folder")
+        setups[drive.name] = setup.to_dict()
+        drive_config = preprocess_for_setup(config, setup)
         center, width = drive.camera_fov()
-        if abs(center - config.fov_center_deg) > 1.0 or abs(width - config.fov_width_deg) > 1.0:
+        if config.camera_crop and (abs(center - config.fov_center_deg) > 1.0
+                                   or abs(width - config.fov_width_deg) > 1.0):
             warnings.warn(f"{drive.path}: camera field of view from the calibration "
                           f"({center:.2f} +- {width / 2:.2f} deg) differs from the preprocessing "
                           f"configuration's ({config.fov_center_deg:.2f} +- {config.fov_width_deg / 2:.2f} "
                           "deg); the configuration is used", stacklevel=2)
         starts = segment_starts(drive.num_frames, length, stride)
-        chunks += [_Chunk(drive.path, geometry, tuple(starts[i:i + _CHUNK]))
+        chunks += [_Chunk(drive.path, geometry, tuple(starts[i:i + _CHUNK]), drive_config)
                    for i in range(0, len(starts), _CHUNK)]
+    if any(s != own.to_dict() for s in setups.values()):
+        header["sensor_setups"] = dict(sorted(setups.items()))
     total = sum(len(c.starts) for c in chunks)
     with tqdm(total=total, desc="segments", unit="segment", disable=not progress) as bar:
         if workers <= 1:
             for c in chunks:
-                records += _run_chunk(c, spec, config, out_dir, length, t0_index)
+                records += _run_chunk(c, spec, out_dir, length, t0_index)
                 bar.update(len(c.starts))
         else:
             # spawn, not fork: a forked child inherits OpenCV's thread pool in an undefined state
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool:
-                futures = {pool.submit(_run_chunk, c, spec, config, out_dir, length, t0_index): c
+                futures = {pool.submit(_run_chunk, c, spec, out_dir, length, t0_index): c
                            for c in chunks}
                 try:
                     for f in as_completed(futures):
