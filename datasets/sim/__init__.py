@@ -1,4 +1,5 @@
-"""Synthetic driving scenes seen by a simulated HDL-64E, written as KITTI raw drives.
+"""Synthetic driving scenes seen by a simulated lidar (KITTI's HDL-64E, or a preset of any mount:
+:mod:`.mount`), written as KITTI raw drives.
 
 One drive (:func:`ogm_datasets.sim.drive.simulate_drive`): a road network (:mod:`.roads`) on a
 gently undulating terrain (:mod:`.terrain`), static structure along it (:mod:`.scene`), the ego
@@ -9,4 +10,4 @@ numpy and OpenCV only.
 """
 
 __all__ = ["agents", "cli", "drive", "ego", "kitti_calib", "kitti_writer", "lidar", "longitudinal",
-           "paths", "primitives", "record", "roads", "scene", "surface", "terrain"]
+           "mount", "paths", "primitives", "record", "roads", "scene", "surface", "terrain"]

@@ -3,6 +3,14 @@
     ogm-prepare synth --drives N --frames F --seed S --out ROOT [--workers W] [--config SIM.json]
     ogm-prepare synth --demo --out ROOT              # 2 drives x 60 frames, about a minute
     ogm-prepare synth --preset train --out ROOT --segments DATASET   # 2400 segments
+    ogm-prepare synth --drives N --frames F --sensors vlp16,os1-64 --heights 1.4:2.2 \
+                      [--tilt-deg 2] --out ROOT       # a mix of lidars and mounts, one per drive
+
+With ``--sensors`` each drive draws one of the presets (:mod:`ogm_infer.lidar_presets`), a
+mounting height in ``--heights`` and a roll and pitch within ``--tilt-deg`` from its own random
+stream (:mod:`.mount`): the same seed and drive is the same scene whatever it is seen with.
+Each drive's ``synth.json`` records its mount; ``ogm-prepare kitti`` builds each drive with its
+own setup's preprocessing and lists the setups in the dataset's manifest.
 
 Drive ``d`` of seed ``S`` is the same whatever else is generated beside it, so a run can be
 split or resumed: drives whose ``synth.json`` already records the same seed and configuration
@@ -20,7 +28,7 @@ import json
 import multiprocessing
 import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tqdm import tqdm
@@ -29,6 +37,7 @@ from ogm_infer.errors import InputError
 from ..prepare_args import add_grid_arguments, grid_from_args
 from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_dataset_manifest
 from .drive import SIMULATOR_VERSION, SimConfig, simulate_drive
+from .mount import SensorMix, parse_heights
 from .record import made_with, read_synth_record, synthetic_source
 
 
@@ -66,6 +75,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="processes, one drive each")
     p.add_argument("--config", type=Path, metavar="JSON",
                    help="SimConfig as JSON (as recorded in a drive's synth.json 'config')")
+    mix = p.add_argument_group("lidars and mounts (default: KITTI's HDL-64E at 1.73 m)")
+    mix.add_argument("--sensors", metavar="P1,P2,...",
+                     help="lidar presets to draw from per drive (hdl64e, hdl32e, vlp16, vlp32c, "
+                          "os1-64, os1-128)")
+    mix.add_argument("--heights", default="1.73", metavar="LOW:HIGH",
+                     help="mounting heights to draw from, m (default %(default)s; 1.0 to 2.2)")
+    mix.add_argument("--tilt-deg", type=float, default=0.0,
+                     help="largest roll and pitch drawn, degrees (default %(default)s; up to 5)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--demo", action="store_true", help="shorthand for --preset demo")
     group.add_argument("--preset", choices=sorted(PRESETS), help="drive and frame counts")
@@ -108,6 +125,16 @@ def resolve(args: argparse.Namespace) -> tuple[SimConfig, list[int]]:
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise SynthArgumentError(f"{args.config}: not a SimConfig ({e!r})") from None
     cfg = SimConfig.from_dict({**base.to_dict(), "frames": frames})
+    if args.sensors:
+        try:
+            low, high = parse_heights(args.heights)
+            mix = SensorMix(sensors=tuple(s.strip() for s in args.sensors.split(",") if s.strip()),
+                            height_min=low, height_max=high, tilt_max_deg=args.tilt_deg)
+        except (ValueError, InputError) as e:
+            raise SynthArgumentError(f"--sensors/--heights/--tilt-deg: {e}") from None
+        cfg = replace(cfg, sensors=mix)
+    elif args.heights != "1.73" or args.tilt_deg:
+        raise SynthArgumentError("--heights and --tilt-deg draw mounts for --sensors: give it too")
     return cfg, list(range(args.first_drive, args.first_drive + drives))
 
 

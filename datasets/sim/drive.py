@@ -3,8 +3,10 @@
 Everything random in a drive comes from ``numpy.random.default_rng([seed, drive, stream])``, so
 a drive is the same whichever process builds it and however many others are built beside it.
 The scene is stream 0; the scans' noise, the ground's small-scale surface, the lidar's
-calibration and the OXTS unit's errors have streams of their own, so that the scene does not
-depend on the sensor's settings nor the sensor on the surface's.
+calibration, the OXTS unit's errors and the drawn sensor mount (:mod:`.mount`) have streams of
+their own, so that the scene does not depend on the sensor's settings nor the sensor on the
+surface's: the same seed and drive seen by another lidar or from another mount is the same
+scene.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from .agents import Agent, TrafficConfig, plan_traffic, shapes_at
 from .ego import EgoConfig, EgoTrack, max_distance, plan_ego
 from .kitti_writer import DriveWriter, kitti_T_velo_imu, oxts_packets
 from .lidar import Lidar, LidarConfig
+from .mount import SensorMix, draw_mount
 from .primitives import BoxSet, CylinderSet
 from .record import write_synth_record
 from .roads import RoadConfig, RoadNetwork, build_network
@@ -57,6 +60,7 @@ class SimConfig(DictConfig):
     ego: EgoConfig = field(default_factory=EgoConfig)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
+    sensors: SensorMix = field(default_factory=SensorMix)
 
     def __post_init__(self) -> None:
         if not isinstance(self.frames, int) or self.frames < 1:
@@ -117,14 +121,15 @@ def _simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path 
         raise ValueError(f"drive must be an integer in 1..9999 (KITTI numbers drives with 4 digits), "
                          f"got {drive!r}")
     rng = drive_rng(seed, drive)
-    lidar_cfg = cfg.lidar
+    mount = draw_mount(cfg.sensors, drive_rng(seed, drive, 6))
+    lidar_cfg = cfg.lidar if mount is None else mount.lidar_config(cfg.lidar)
     period = 1.0 / lidar_cfg.rate_hz
     # The first turn starts at time 0; each frame's timestamp is when the sensor faces forward.
     frame_times = 0.5 * period + period * np.arange(cfg.frames)
     duration = float(frame_times[-1] + period)
     net = build_network(rng, cfg.road, cfg.ego.start_s + max_distance(duration, cfg.ego) + 60.0)
     terrain = Terrain.random(rng, cfg.terrain)
-    T_velo_imu = kitti_T_velo_imu()
+    T_velo_imu = kitti_T_velo_imu() if mount is None else mount.T_velo_imu(kitti_T_velo_imu())
     ego = plan_ego(rng, net, terrain, T_velo_imu, duration, cfg.ego)
     track = ego.imu_poses(np.linspace(0.0, duration, max(2, int(duration * 4))))[:, :2, 3]
     static = build_static(rng, net, terrain, track, cfg.scene)
@@ -199,7 +204,10 @@ def _simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path 
         records = [_tracklet(a, np.array(boxes_per_agent[k]), np.array(occlusion[k]), fov)
                    for k, a in enumerate(agents) if boxes_per_agent[k]]
         writer.finish(start + frame_times, 0.5 * period, packets, records)
-        write_synth_record(writer.path, SIMULATOR_VERSION, seed, drive, cfg.to_dict())
+        if mount is not None:
+            writer.own_calibration(T_velo_imu)
+        write_synth_record(writer.path, SIMULATOR_VERSION, seed, drive, cfg.to_dict(),
+                           sensor=None if mount is None else mount.record())
     return DriveTruth(writer.path if writer else None, start + frame_times, velo_k, imu_k, origin,
                       oxts_velo, net, terrain, surface, static, ego, agents, npts)
 

@@ -148,6 +148,15 @@ class DriveWriter:
             d.mkdir(parents=True, exist_ok=True)
         write_calib(self.date_dir)
 
+    def own_calibration(self, T_velo_imu: np.ndarray) -> None:
+        """This drive's own IMU-to-lidar calibration (another mount than KITTI's), in the drive
+        folder, where :class:`ogm_datasets.kitti.KittiDrive` reads it before the date's."""
+        R, t = T_velo_imu[:3, :3], T_velo_imu[:3, 3]
+        (self.path / "calib_imu_to_velo.txt").write_text(
+            "calib_time: simulated\n"
+            f"R: {' '.join(f'{v:.12e}' for v in R.reshape(-1))}\n"
+            f"T: {' '.join(f'{v:.12e}' for v in t)}\n")
+
     def scan(self, frame: int, points: np.ndarray) -> None:
         np.ascontiguousarray(points, dtype="<f4").tofile(self.velo / "data" / f"{frame:010d}.bin")
 

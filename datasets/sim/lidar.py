@@ -1,8 +1,9 @@
-"""A Velodyne HDL-64E model and a vectorised ray caster for 2.5-D scenes.
+"""A spinning lidar model and a vectorised ray caster for 2.5-D scenes.
 
-The sensor: 64 lasers in two blocks like KITTI's HDL-64E (the S2 datasheet's: 32 from +2.0
-to -8.33 degrees in 1/3-degree steps, 32 from -8.83 to -24.33 degrees in 1/2-degree steps),
-spinning clockwise seen from above at 10 Hz and firing ``columns`` times per turn. The turn starts facing backwards
+The sensor, by default: 64 lasers in two blocks like KITTI's HDL-64E (the S2 datasheet's: 32
+from +2.0 to -8.33 degrees in 1/3-degree steps, 32 from -8.83 to -24.33 degrees in 1/2-degree
+steps); ``elevations_deg`` gives any other layout, one elevation per laser (a preset of
+:mod:`ogm_infer.lidar_presets`, drawn per drive by :mod:`.mount`). It spins clockwise seen from above at 10 Hz and firing ``columns`` times per turn. The turn starts facing backwards
 and faces forward at the frame's timestamp, as in KITTI, whose scans are not de-skewed: each
 column is cast from the sensor pose at its own firing time (``rolling_shutter``), and its points
 are written in that column's sensor frame.
@@ -56,6 +57,8 @@ class LidarConfig(DictConfig):
     lower_beams: int = 32
     lower_top_deg: float = -8.83
     lower_bottom_deg: float = -24.33
+    # One elevation per laser, top first, replacing the two blocks above when given.
+    elevations_deg: tuple[float, ...] = ()
     columns: int = 2048                 # firings per turn: 0.176 degree azimuth steps
     rate_hz: float = 10.0
     max_range: float = 120.0
@@ -101,6 +104,9 @@ class LidarConfig(DictConfig):
             raise ValueError("LidarConfig albedos must be in (0, 1]")
         if self.ground_samples < 8:
             raise ValueError(f"LidarConfig.ground_samples must be at least 8, got {self.ground_samples}")
+        e = self.elevations_deg
+        if e and (any(a < b for a, b in zip(e, e[1:])) or not -90.0 < e[-1] <= e[0] < 90.0):
+            raise ValueError("LidarConfig.elevations_deg must run top first within (-90, 90)")
         for sector in self.self_occlusion:
             if len(sector) != 3 or not sector[0] < sector[1] <= sector[0] + 360.0:
                 raise ValueError("LidarConfig.self_occlusion holds (azimuth from, azimuth to, "
@@ -108,10 +114,12 @@ class LidarConfig(DictConfig):
 
     @property
     def beams(self) -> int:
-        return self.upper_beams + self.lower_beams
+        return len(self.elevations_deg) or self.upper_beams + self.lower_beams
 
     def elevations(self) -> np.ndarray:
         """``(beams,)`` radians, top beam first."""
+        if self.elevations_deg:
+            return np.radians(np.asarray(self.elevations_deg, dtype=np.float64))
         up = np.linspace(self.upper_top_deg, self.upper_bottom_deg, self.upper_beams)
         low = np.linspace(self.lower_top_deg, self.lower_bottom_deg, self.lower_beams)
         return np.radians(np.concatenate([up, low]))

@@ -28,10 +28,13 @@ class SynthRecordError(InputError):
 
 
 def write_synth_record(drive_dir: Path, version: int, seed: int, drive: int,
-                       config: dict[str, Any]) -> None:
-    (Path(drive_dir) / SYNTH_RECORD).write_text(json.dumps(
-        {"generator": GENERATOR, "simulator_version": version, "seed": int(seed),
-         "drive": int(drive), "config": config}, indent=1))
+                       config: dict[str, Any], sensor: dict[str, Any] | None = None) -> None:
+    """``sensor``: the mount the drive drew (:mod:`.mount`), for a drive of a sensor mix."""
+    record = {"generator": GENERATOR, "simulator_version": version, "seed": int(seed),
+              "drive": int(drive), "config": config}
+    if sensor is not None:
+        record["sensor"] = sensor
+    (Path(drive_dir) / SYNTH_RECORD).write_text(json.dumps(record, indent=1))
 
 
 def read_synth_record(drive_dir: Path) -> dict[str, Any] | None:
