@@ -4,6 +4,7 @@
     ogm-prepare kitti --root ROOT [--drive 0013 ...] [--date 2011_09_26] --out DIR
                       [--stride 20] [--workers N] [--rows 256 --cols 256 --resolution 0.2]
                       [--preprocess CONFIG.json] [--sensor-geometry GEOMETRY.json]
+                      [--sensor vlp16 --sensor-height 1.9 --extrinsic X,Y,Z,R,P,Y]
 
 ``kitti`` is defined here; every further subcommand (the simulator's ``synth``, ``kitti2bag``,
 ``streams``, ``thin``) lives in its own module with a ``register(subparsers)`` function that adds its
@@ -20,8 +21,9 @@ from typing import Sequence
 from ogm_infer.errors import OGMError
 from . import kitti2bag, streams, thin
 from .kitti import SensorGeometry
-from .prepare_args import (add_grid_arguments, drives_source, grid_from_args, read_json,
-                           select_kitti_drives)
+from ogm_infer.sensor_preprocess import preprocess_for_setup
+from .prepare_args import (add_grid_arguments, add_sensor_arguments, drives_source,
+                           grid_from_args, read_json, select_kitti_drives, sensor_from_args)
 from .segments import SEGMENT_LENGTH, build_dataset
 from .sim import cli as synth
 
@@ -31,6 +33,7 @@ SUBCOMMANDS = (synth, kitti2bag, streams, thin)
 
 def _run_kitti(args: argparse.Namespace) -> int:
     spec, config = grid_from_args(args)
+    config = preprocess_for_setup(config, sensor_from_args(args, config.sensor_setup()))
     geometry = (SensorGeometry.from_dict(read_json(args.sensor_geometry, "sensor geometry"))
                 if args.sensor_geometry else None)
     drives = select_kitti_drives(args.root, args.date, args.drive)
@@ -59,6 +62,7 @@ def register_kitti(subparsers: argparse._SubParsersAction) -> None:
                    help="SensorGeometry JSON replacing the drives' IMU-to-lidar calibration and "
                         "camera field of view (other cars)")
     add_grid_arguments(p)
+    add_sensor_arguments(p)
     p.set_defaults(func=_run_kitti)
 
 

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from ogm_infer.errors import InputError
 from ogm_infer.geometry import GridSpec
+from ogm_infer.lidar_presets import PRESETS, lidar_preset, ouster_lidar_spec
 from ogm_infer.scan_to_grid import PreprocessConfig
+from ogm_infer.sensor import Extrinsic, SensorSetup
 from .kitti import THIN_KEYS, find_drives, read_thin_record
 from .sim.record import SOURCE_KEYS, SynthRecordError, read_synth_record, synthetic_source
 
@@ -48,6 +51,46 @@ def grid_from_args(args: argparse.Namespace) -> tuple[GridSpec, PreprocessConfig
     config = (PreprocessConfig.from_dict(read_json(args.preprocess, "preprocess configuration"))
               if args.preprocess else PreprocessConfig())
     return spec, config
+
+
+def add_sensor_arguments(parser: argparse.ArgumentParser, height: bool = True) -> None:
+    """The sensor setup options (``ogm-prepare kitti``, ``ogm-predict``): a lidar preset or an
+    Ouster unit's metadata, the extrinsic, the camera crop, and with ``height`` the mounting
+    height."""
+    g = parser.add_argument_group("sensor setup (default: KITTI's HDL-64E at 1.73 m with the "
+                                  "camera crop, or what a drive records)")
+    g.add_argument("--sensor", metavar="PRESET", help=f"lidar preset: {', '.join(PRESETS)}")
+    g.add_argument("--sensor-metadata", type=Path, metavar="JSON",
+                   help="an Ouster unit's metadata JSON (its own beam angles and lidar mode)")
+    g.add_argument("--extrinsic", metavar="X,Y,Z,ROLL,PITCH,YAW",
+                   help="the sensor's pose in the vehicle frame (m, degrees; Rz Ry Rx): the "
+                        "grids are the vehicle's, level and along its heading")
+    g.add_argument("--no-camera-crop", action="store_true",
+                   help="bound the grids by the lidar's own field of view, not the camera's")
+    if height:
+        g.add_argument("--sensor-height", type=float, help="lidar above the road, m")
+
+
+def sensor_from_args(args: argparse.Namespace, base: SensorSetup) -> SensorSetup:
+    """``base`` with what :func:`add_sensor_arguments`' options give replaced."""
+    if args.sensor and args.sensor_metadata:
+        raise CommandLineError("--sensor and --sensor-metadata both name the lidar: give one")
+    lidar = (lidar_preset(args.sensor) if args.sensor else
+             ouster_lidar_spec(args.sensor_metadata) if args.sensor_metadata else base.lidar)
+    extrinsic = base.extrinsic
+    if args.extrinsic:
+        try:
+            values = [float(v) for v in args.extrinsic.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != 6:
+            raise CommandLineError(f"--extrinsic {args.extrinsic!r}: give six numbers, "
+                                   "X,Y,Z,ROLL,PITCH,YAW")
+        extrinsic = Extrinsic(*values)
+    height = getattr(args, "sensor_height", None)
+    return replace(base, lidar=lidar, extrinsic=extrinsic,
+                   camera_crop=base.camera_crop and not args.no_camera_crop,
+                   sensor_height=base.sensor_height if height is None else height)
 
 
 def drives_source(root: Path, drives: list[Path]) -> dict[str, Any]:

@@ -5,6 +5,8 @@
                 [--model NAME|DIR] [--mode exact|incremental|streaming] [--out DIR] [--frames N] [--seed S]
                 [--images K] [--gif] [--bag-out BAG_OUT]
                 [--sensor-height M --fov-center-deg D --fov-width-deg D]
+                [--sensor PRESET | --sensor-metadata OUSTER.json] [--extrinsic X,Y,Z,R,P,Y]
+                [--no-camera-crop]
 
 Without a drive a short simulated drive is generated first (seeded, into
 ``OUT/sim/seed<S>_<F>frames``, reused by a later run with the same seed and length), so a machine
@@ -33,7 +35,11 @@ A ROS bag (``--bag``: a ROS 2 folder, ``.mcap``, ``.db3`` or ROS 1 ``.bag``) is 
 :class:`ogm_datasets.bags.BagDrive`: ``sensor_msgs/PointCloud2`` scans, the sensor's pose in
 the odometry frame from ``tf`` or ``--odom-topic``. Its recorded sensor setup (mounting height,
 camera field of view) must match the model's, or be given with ``--sensor-height`` /
-``--fov-*-deg`` and accepted by the model's sensor limits. With ``--bag`` (or ``--bag-out``
+``--fov-*-deg`` and accepted by the model's sensor limits. The lidar (``--sensor vlp16``, an
+Ouster's ``--sensor-metadata``), its ``--extrinsic`` and ``--no-camera-crop`` complete the setup
+(:mod:`ogm_infer.sensor`); a simulated or thinned drive says its own lidar and mount
+(:mod:`ogm_datasets.drive_setup`). A setup outside the model's limits is refused, naming the
+limit and the value. With ``--bag`` (or ``--bag-out``
 for any drive) the forecasts are also written as an MCAP bag for Foxglove
 (:mod:`ogm_evaluation.forecast_bag`), by default ``OUT/forecast_bag``.
 
@@ -68,7 +74,9 @@ from ogm_infer.exported_model import DEFAULT_MODEL, shipped_models
 from ogm_infer.predictor import MODES, Forecast, StreamingPredictor
 from ogm_infer.scan_to_grid import GridFrame
 from ogm_datasets.bags import BagDrive, BagTopics, SetupTolerance, resolve_setup
+from ogm_datasets.drive_setup import drive_sensor_setup
 from ogm_datasets.kitti import KittiDrive, find_drives
+from ogm_datasets.prepare_args import add_sensor_arguments, sensor_from_args
 from ogm_datasets.segments import DriveGrids, DriveSource, build_segment
 from ogm_datasets.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 from ogm_datasets.sim.record import made_with
@@ -478,6 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="centre of the camera field of view bounding the grids, degrees "
                             "counter-clockwise from the lidar's +x")
     setup.add_argument("--fov-width-deg", type=float, help="width of that field of view, degrees")
+    add_sensor_arguments(p, height=False)
     return p
 
 
@@ -527,8 +536,15 @@ def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
     given = {"sensor_height": args.sensor_height, "fov_center_deg": args.fov_center_deg,
              "fov_width_deg": args.fov_width_deg}
     recorded = drive.recorded_setup() if isinstance(drive, BagDrive) else None
-    sensor, setup_report = resolve_setup(md.preprocess.sensor_setup(), recorded, given,
-                                         SetupTolerance())
+    own = md.preprocess.sensor_setup()
+    sensor, setup_report = resolve_setup(own, recorded, given, SetupTolerance())
+    # The lidar, extrinsic and crop: the command line's, else what a simulated or thinned drive
+    # records, else the model's.
+    recorded_by_drive = sensor if sensor is not None else own
+    if isinstance(drive, KittiDrive):
+        recorded_by_drive = drive_sensor_setup(drive.path, recorded_by_drive)
+    setup = sensor_from_args(args, recorded_by_drive)
+    sensor = None if setup == own else setup
     # The stream builds its grids for that setup; the runtime refuses one the model does not accept.
     predictor = StreamingPredictor(loaded.model, loaded.config, sensor=sensor)
     num_frames = min(drive.num_frames, config.frames or drive.num_frames)
