@@ -25,6 +25,13 @@ it runs on ``DATA``'s segments of the same names (the same scans gridded at its 
 of its cells' probabilities is given to the fine cells it covers. Its compensation is not
 scored here, being on another grid; score it with ``--data DATA --checkpoint CKPT``.
 
+A dataset whose drives were built for other sensor setups than a checkpoint's own (its manifest's
+``sensor_setups``: simulated lidars and mounts, thinned drives) is scored only where the
+checkpoint's sensor limits accept every setup (:func:`ogm_infer.sensor.check_setup`); otherwise
+it is refused, naming each limit and value, unless ``--outside-limits REASON`` says why it is
+scored anyway. That override is for evaluation only: ``report.json`` (``outside_limits``, per
+checkpoint and drive) and ``table.md`` say what lay outside and why it was scored.
+
 ``t/f`` is the wall-clock time of a rollout divided by its output frames (``T - 1 = 19``; motion
 features included, as in the paper), in milliseconds, after one untimed warm-up run, averaged
 over segments with a bootstrap interval; it depends on ``--threads`` and ``--device``.
@@ -53,6 +60,9 @@ from ogm_infer.errors import InputError
 from ogm_evaluation.baselines import constant_velocity, persistence
 from ogm_infer.calibration import Calibration
 from ogm_infer.features import FarnebackParams
+from ogm_infer.scan_to_grid import PreprocessConfig
+from ogm_infer.sensor import (EvaluationOverride, SensorLimits, SensorSetup, SetupOutsideLimits,
+                              check_setup)
 from ogm_evaluation.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
                                bootstrap_mean, compensation_counts, evaluate_predictions, summarize,
                                summarize_compensation)
@@ -107,6 +117,8 @@ class EvalConfig(DictConfig):
     limit: int | None = None
     val_fraction: float | None = None
     allow_preprocessing_mismatch: bool = False
+    # Why checkpoints are scored on sensor setups outside their limits (evaluation only).
+    outside_limits: str | None = None
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
 
     def __post_init__(self) -> None:
@@ -166,6 +178,30 @@ def checked_checkpoint(path: str, info: DatasetInfo, device: torch.device,
                 f"checkpoint {path} was trained with {key} {trained}, the dataset {info.root} has "
                 f"{scored}; pass --allow-preprocessing-mismatch to score it anyway")
     return ck
+
+
+def setups_outside_limits(ck: Checkpoint, path: str, info: DatasetInfo,
+                          override: EvaluationOverride | None) -> dict[str, list[str]]:
+    """Per drive of the dataset built for a sensor setup the checkpoint does not accept, what
+    lies outside its limits; without ``override`` such a dataset is refused."""
+    setups = info.manifest.get("sensor_setups") or {}
+    if not setups:          # every drive has the dataset's own preprocessing, checked above
+        return {}
+    preprocess = ck.metadata.get("preprocess")
+    own = (PreprocessConfig.from_dict(preprocess) if preprocess else PreprocessConfig()).sensor_setup()
+    limits = ck.metadata.get("sensor_limits")
+    limits = SensorLimits.from_dict(limits) if limits else None
+    outside = {}
+    for drive, setup in sorted(setups.items()):
+        try:
+            violations = check_setup(SensorSetup.from_dict(setup), own, limits, override)
+        except SetupOutsideLimits as e:
+            raise EvaluationError(f"checkpoint {path} on drive {drive} of {info.root}: {e}; pass "
+                                  "--outside-limits REASON to score it anyway (evaluation only, "
+                                  "the report says so)") from None
+        if violations:
+            outside[drive] = [str(v) for v in violations]
+    return outside
 
 
 def model_predictors(ck: Checkpoint, path: str, info: DatasetInfo,
@@ -359,6 +395,13 @@ def markdown_report(report: dict[str, Any]) -> str:
              f"{mc['bootstrap_resamples']} resamples, seed {mc['seed']}. "
              f"t/f: ms per output frame, {report['timing']['device']}, "
              f"{report['timing']['threads']} threads.", ""]
+    if report.get("outside_limits"):
+        o = report["outside_limits"]
+        lines += [f"**Scored outside the models' sensor limits** (evaluation override: "
+                  f"{o['reason']}):", ""]
+        lines += [f"* {ckpt}, {drive}: {'; '.join(v)}" for ckpt, drives in o["checkpoints"].items()
+                  for drive, v in drives.items()]
+        lines.append("")
 
     def header(extra: list[str]) -> list[str]:
         groups = []
@@ -469,8 +512,13 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         records = records[:cfg.limit]
     if not records:
         raise EvaluationError(f"no segments to evaluate in {info.root}")
-    predictors = [p for c in cfg.checkpoints for p in model_predictors(
-        checked_checkpoint(c, info, device, cfg.allow_preprocessing_mismatch), c, info, device)]
+    override = EvaluationOverride(cfg.outside_limits) if cfg.outside_limits else None
+    predictors, outside = [], {}
+    for c in cfg.checkpoints:
+        ck = checked_checkpoint(c, info, device, cfg.allow_preprocessing_mismatch)
+        if (lying_outside := setups_outside_limits(ck, c, info, override)):
+            outside[c] = lying_outside
+        predictors += model_predictors(ck, c, info, device)
     for c in cfg.coarse:
         predictors += coarse_predictors(c, info, device, cfg.allow_preprocessing_mismatch)
     if cfg.baselines:
@@ -533,6 +581,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
                    "threads": torch.get_num_threads(),
                    "unit": "ms per output frame of a batch-1 rollout, after one warm-up run"},
         "predictors": rows,
+        "sensor_setups": info.manifest.get("sensor_setups"),
+        "outside_limits": ({"reason": cfg.outside_limits, "checkpoints": outside}
+                           if outside else None),
         "figures": [],
     }
     report["figures"] = _figures(cfg, info, records, predictors, picks, rows, out)
@@ -564,6 +615,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=MetricsConfig.seed, help="bootstrap seed")
     p.add_argument("--allow-preprocessing-mismatch", action="store_true",
                    help="score checkpoints trained with another grid spec / preprocessing")
+    p.add_argument("--outside-limits", metavar="REASON",
+                   help="score checkpoints on sensor setups outside their limits (evaluation "
+                        "only; REASON goes into the report beside what lay outside)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -574,6 +628,7 @@ def _run(args: argparse.Namespace) -> int:
                      baselines=args.baselines, figures=args.figures, threads=args.threads,
                      device=args.device, limit=args.limit, val_fraction=args.val_fraction,
                      allow_preprocessing_mismatch=args.allow_preprocessing_mismatch,
+                     outside_limits=args.outside_limits,
                      metrics=MetricsConfig(bootstrap_resamples=args.bootstrap, seed=args.seed))
     report = evaluate(cfg, progress=not args.no_progress)
     print((Path(cfg.out) / "table.md").read_text())

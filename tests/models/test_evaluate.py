@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -11,7 +12,7 @@ from ogm_infer.features import FarnebackParams
 from ogm_evaluation.metrics import MetricsConfig
 from ogm_datasets.images import (FN_RED, FP_BLUE, TN_BLACK, TP_GREEN, UNSEEN_GREY,
                                    UNSEEN_PREDICTED, compensation_image, outcome_image)
-from ogm_models.evaluate import EvalConfig, EvaluationError, main
+from ogm_models.evaluate import EvalConfig, EvaluationError, evaluate, main
 from toy_dataset import toy_checkpoint, toy_metadata, write_toy_dataset
 
 
@@ -202,3 +203,31 @@ def test_ogm_eval_reports_the_learners_share_of_a_prior_models_compensation(tmp_
     # The toy boxes move: constant velocity's change lands on the changed cells.
     assert whole["changed_mean"]["value"] > learned["changed_mean"]["value"]
     assert "learned share (without the prior)" in (out / "table.md").read_text()
+
+
+def test_ogm_eval_scores_a_setup_outside_the_limits_only_under_the_evaluation_override(tmp_path):
+    from ogm_infer.lidar_presets import VLP_16
+    from ogm_infer.scan_to_grid import PreprocessConfig
+
+    data = write_toy_dataset(tmp_path / "data", with_objects=False)
+    kitti = PreprocessConfig()
+    manifest = json.loads((data / "manifest.json").read_text())
+    vlp16 = kitti.with_sensor(dataclasses.replace(kitti.sensor_setup(), lidar=VLP_16,
+                                                  sensor_height=1.9)).sensor_setup()
+    manifest.update(preprocess=kitti.to_dict(), sensor_setups={"toy": vlp16.to_dict()})
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    ck = toy_checkpoint(tmp_path / "ed" / "best.pt", "ed", "none",
+                        {**toy_metadata(), "preprocess": kitti.to_dict()})
+    args = ["--data", str(data), "--checkpoint", str(ck), "--out", str(tmp_path / "eval"),
+            "--bootstrap", "20", "--threads", "1", "--no-progress"]
+    with pytest.raises(EvaluationError, match=r"drive toy .*'lidar': \('vlp16', 'hdl64e'\).*"
+                                              r"--outside-limits REASON"):
+        evaluate(EvalConfig(data=str(data), out=str(tmp_path / "x"), checkpoints=(str(ck),)),
+                 progress=False)
+    assert main(args + ["--outside-limits", "per-setup baseline of the KITTI model"]) == 0
+    report = json.loads((tmp_path / "eval" / "report.json").read_text())
+    outside = report["outside_limits"]
+    assert outside["reason"] == "per-setup baseline of the KITTI model"
+    assert outside["checkpoints"][str(ck)]["toy"][0].startswith("sensor_height 1.9")
+    table = (tmp_path / "eval" / "table.md").read_text()
+    assert "Scored outside the models' sensor limits" in table and "per-setup baseline" in table
