@@ -25,7 +25,7 @@ the sensor into the camera's optical frame. :func:`resolve_setup` compares it wi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -731,5 +731,5 @@ def resolve_setup(model: SensorSetup, recorded: RecordedSetup | None,
                             "trained for: " + "; ".join(mismatches) + f". To run it anyway, pass "
                             f"the setup ({hint}): the model's own values if the bag is wrong, or "
                             "the bag's if the model's sensor limits accept them")
-    setup = SensorSetup(**chosen)
+    setup = replace(model, **chosen)     # the lidar, extrinsic and crop stay the model's
     return (None if setup == model else setup), report

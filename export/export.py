@@ -183,8 +183,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="do not copy the checkpoint (the torch backend then cannot run)")
     ap.add_argument("--sensor-limits", type=Path, metavar="JSON",
                     help="SensorLimits as JSON ({\"sensor_height\": [lo, hi], \"fov_center_deg\": "
-                         "[lo, hi], \"fov_width_deg\": [lo, hi]}): other sensor setups this model "
-                         "may run with (default: only the one it was trained for)")
+                         "[lo, hi], \"fov_width_deg\": [lo, hi]}, optionally \"beams\", "
+                         "\"vertical_fov_deg\", \"horizontal_fov_deg\", \"tilt_deg\" ranges and "
+                         "\"camera_crop\": [true]): other sensor setups this model may run with "
+                         "(default: only the one it was trained for)")
     a = ap.parse_args(argv)
     try:
         limits = None
