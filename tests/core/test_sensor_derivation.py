@@ -278,3 +278,23 @@ def test_the_ground_fill_keeps_an_obstacle_between_sparse_rings_an_obstacle():
     lowest = GridBuilder(SPEC, dataclasses.replace(ALL, ground_fill_radius=4))(scan)
     assert not nearest.occupied[r[0], c[0]]         # the flank lent its height: ground
     assert lowest.occupied[r[0], c[0]]
+
+
+def test_a_model_of_another_setup_and_its_limits_travel_in_export_format_1_5(tmp_path_factory):
+    from tiny_export import tiny_export
+
+    from ogm_infer.export_format import FORMAT_VERSION, ModelMetadata
+    from ogm_infer.exported_model import ExportedModel
+
+    assert FORMAT_VERSION == "1.5"
+    md = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff")).metadata
+    vlp = preprocess_for_setup(md.preprocess, _setup(VLP_16, 1.9, extrinsic=Extrinsic(pitch_deg=1.0)))
+    md = dataclasses.replace(md, preprocess=vlp, sensor_limits=LIMITS)
+    props = {g.name: md.to_props(g.name) for g in md.graphs}
+    back = ModelMetadata.from_props(props, "x")
+    assert back == md and back.preprocess.lidar == VLP_16 and back.sensor_limits.tilt_deg == (0.0, 3.0)
+    assert ModelMetadata.from_dict(json.loads(json.dumps(md.to_dict()))) == md
+    # A KITTI model's records hold no key a format 1.4 reader does not know.
+    kitti_props = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff")).metadata \
+        .to_props("diff_learner")
+    assert set(json.loads(kitti_props["ogm.preprocess"])) == set(PreprocessConfig().to_dict())
