@@ -14,6 +14,8 @@ What callers use, by module:
   ``ogm-prepare streams``);
 * :mod:`.bags`: ``BagDrive`` (ROS 1/2 bags as drives; the [ros] extra), ``BagError``;
 * :mod:`.kitti2bag`: ``write_kitti_bag`` (``ogm-prepare kitti2bag``);
+* :mod:`.drive_setup`: ``drive_sensor_setup`` (the sensor setup a drive records: a simulated
+  mount, a thinned drive), ``thinned_lidar``;
 * :mod:`.thin`: ``thin_drive``, ``laser_rings`` (KITTI drives thinned by laser ring,
   ``ogm-prepare thin``);
 * :mod:`.sim`: the drive simulator (``ogm-prepare synth``);
@@ -22,5 +24,5 @@ What callers use, by module:
   :mod:`.prepare_args`, what ``ogm-prepare``'s subcommands share.
 """
 
-__all__ = ["bags", "images", "kitti", "kitti2bag", "prepare", "prepare_args", "render",
-           "segments", "sim", "streams", "thin", "tracklets"]
+__all__ = ["bags", "drive_setup", "images", "kitti", "kitti2bag", "prepare", "prepare_args",
+           "render", "segments", "sim", "streams", "thin", "tracklets"]

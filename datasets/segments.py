@@ -212,8 +212,7 @@ def build_segment(grids: DriveGrids, start: int, length: int = SEGMENT_LENGTH,
 
 def vehicle_poses(sensor_poses: np.ndarray, extrinsic: Extrinsic) -> list[Pose2D]:
     """SE(2) poses of the vehicle frame from ``(T, 4, 4)`` ``T_world_sensor``."""
-    T_sensor_vehicle = np.linalg.inv(extrinsic.matrix())
-    return [Pose2D.from_matrix4(T @ T_sensor_vehicle) for T in sensor_poses]
+    return [extrinsic.vehicle_pose(T) for T in sensor_poses]
 
 
 def box_in_vehicle(box: Box, extrinsic: Extrinsic) -> Box:

@@ -30,7 +30,8 @@ import numpy as np
 
 from .config_dict import DictConfig
 from .errors import ConfigError, ConfigMismatch
-from .lidar_presets import HDL_64E
+from .geometry import Pose2D
+from .lidar_presets import HDL_64E, lidar_preset, ouster_lidar_spec
 from .lidar_spec import LidarSpec
 
 
@@ -90,6 +91,12 @@ class Extrinsic(DictConfig):
         """The angle between the sensor's z axis and the vertical (from roll and pitch)."""
         return math.degrees(math.acos(max(-1.0, min(1.0, float(self.rotation()[2, 2])))))
 
+    def vehicle_pose(self, T_world_sensor: np.ndarray) -> Pose2D:
+        """The vehicle frame's SE(2) pose (what a stream of this setup is pushed) from the
+        sensor's 4x4 pose in the world."""
+        return Pose2D.from_matrix4(np.asarray(T_world_sensor, dtype=np.float64)
+                                   @ np.linalg.inv(self.matrix()))
+
 
 @dataclass(frozen=True)
 class SensorSetup(DictConfig):
@@ -119,6 +126,32 @@ class SensorSetup(DictConfig):
     @property
     def tilt_deg(self) -> float:
         return self.extrinsic.tilt_deg
+
+    @classmethod
+    def from_request(cls, own: "SensorSetup", request: dict[str, Any]) -> "SensorSetup":
+        """A caller's setup as an API gives it: ``own`` (a model's) with the fields named in
+        ``request`` replaced. The lidar is ``"preset"`` (a name of
+        :data:`~ogm_infer.lidar_presets.PRESETS`), ``"ouster_metadata"`` (an Ouster unit's
+        metadata JSON object) or ``"lidar"`` (a :class:`LidarSpec` record), at most one; the
+        other keys are this class's fields (``extrinsic`` as a record). Unknown keys are a
+        :class:`~ogm_infer.errors.ConfigError` naming them."""
+        request = dict(request)
+        sources = [k for k in ("preset", "ouster_metadata", "lidar") if k in request]
+        if len(sources) > 1:
+            raise ConfigError(f"sensor: {' and '.join(sources)} both name the lidar: give one")
+        d = own.to_dict()
+        if "preset" in request:
+            d["lidar"] = lidar_preset(str(request.pop("preset"))).to_dict()
+        elif "ouster_metadata" in request:
+            metadata = request.pop("ouster_metadata")
+            if not isinstance(metadata, dict):
+                raise ConfigError("sensor.ouster_metadata: expected the metadata JSON object")
+            d["lidar"] = ouster_lidar_spec(metadata).to_dict()
+        unknown = sorted(set(request) - set(d))
+        if unknown:
+            raise ConfigError(f"sensor: unknown keys {unknown} (known: preset, ouster_metadata, "
+                              f"{', '.join(sorted(d))})")
+        return cls.from_dict({**d, **request})
 
     def quantities(self) -> dict[str, Any]:
         """The values :class:`SensorLimits` bounds, by limit name."""

@@ -298,3 +298,28 @@ def test_a_model_of_another_setup_and_its_limits_travel_in_export_format_1_5(tmp
     kitti_props = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff")).metadata \
         .to_props("diff_learner")
     assert set(json.loads(kitti_props["ogm.preprocess"])) == set(PreprocessConfig().to_dict())
+
+
+def test_an_api_request_names_a_preset_or_an_ousters_metadata_and_the_mount():
+    vlp = SensorSetup.from_request(KITTI, {"preset": "vlp16", "sensor_height": 1.9,
+                                           "extrinsic": {"pitch_deg": 2.0}})
+    assert vlp == _setup(VLP_16, 1.9, extrinsic=Extrinsic(pitch_deg=2.0))
+    meta = {"lidar_mode": "1024x10", "beam_altitude_angles": [10.0, 0.0, -10.0]}
+    assert SensorSetup.from_request(KITTI, {"ouster_metadata": meta}).lidar.beams.count == 3
+    assert SensorSetup.from_request(KITTI, {}) == KITTI
+    with pytest.raises(ConfigError, match=r"unknown keys \['height'\]"):
+        SensorSetup.from_request(KITTI, {"height": 1.9})
+    with pytest.raises(ConfigError, match="both name the lidar"):
+        SensorSetup.from_request(KITTI, {"preset": "vlp16", "lidar": HDL_64E.to_dict()})
+    with pytest.raises(ConfigError, match="no lidar preset 'vlp64'"):
+        SensorSetup.from_request(KITTI, {"preset": "vlp64"})
+
+
+def test_a_vehicle_pose_from_a_sensor_pose():
+    e = Extrinsic(x=1.5, yaw_deg=90.0)
+    T_world_vehicle = Pose2D(10.0, 5.0, 0.3)
+    T = np.eye(4)
+    T[:3, :3] = [[math.cos(0.3), -math.sin(0.3), 0], [math.sin(0.3), math.cos(0.3), 0], [0, 0, 1]]
+    T[:3, 3] = (10.0, 5.0, 0.0)
+    got = e.vehicle_pose(T @ e.matrix())
+    assert np.allclose(got.as_array(), T_world_vehicle.as_array())
