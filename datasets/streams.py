@@ -22,7 +22,9 @@ reproducible):
 
 The dataset's ``manifest.json`` has the segments' header keys (version, source, grid spec,
 preprocessing, Farneback parameters), ``kind: "streams"``, the ``formulation``, ``tau_i``,
-``tau_p``, ``stream_length`` and the sorted ``streams`` list ``[{file, drive, start_frame}]``.
+``tau_p``, ``stream_length``, the sorted ``streams`` list ``[{file, drive, start_frame}]`` and,
+as for segments, ``sensor_setups`` where a drive's setup is not the preprocessing's own (each
+drive is rasterised for its own setup, in the vehicle frame under an extrinsic).
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ from ogm_infer.formulation import Formulation, RollingConfig
 from ogm_infer.geometry import GridSpec, Pose2D
 from ogm_infer.rolling import StreamPlan, plan_stream
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
+from ogm_infer.sensor_preprocess import preprocess_for_setup
+from .drive_setup import drive_sensor_setup
 from .kitti import KittiDrive
 from .prepare_args import (add_grid_arguments, drives_source, grid_from_args, read_json,
                            select_kitti_drives)
@@ -82,7 +86,10 @@ def build_stream(drive: KittiDrive, builder: GridBuilder, formulation: Formulati
     rolling = formulation.rolling
     if rolling is None:
         raise DatasetError("streams are the rolling formulation's data; got a segment formulation")
-    poses = drive.poses()[start:start + length]
+    extrinsic = builder.config.extrinsic
+    poses = drive.poses() if extrinsic.is_identity else \
+        [extrinsic.vehicle_pose(T) for T in drive.poses_matrix()]
+    poses = poses[start:start + length]
     plan = plan_stream(poses, builder.spec, rolling, tau_i, tau_p)
     rasters = plan.rasters()
     by_scan: dict[int, list[int]] = {}
@@ -174,9 +181,22 @@ def build_streams(drive_dirs: list[Path], out_dir: str | Path, spec: GridSpec,
                 raise DatasetError(f"{out_dir / MANIFEST_NAME}: built with another {key}; write "
                                    f"into a new folder")
         records = [StreamRecord.from_dict(d) for d in old.get("streams", [])]
-    builder = GridBuilder(spec, config)
+    own = config.sensor_setup()
+    setups = dict(read_dataset_manifest(out_dir).get("sensor_setups", {})
+                  if (out_dir / MANIFEST_NAME).exists() else {})
+    builders: dict[str, GridBuilder] = {}
     for d in tqdm(drive_dirs, desc="streams", unit="drive", disable=not progress):
         drive = KittiDrive(d)
+        # Each drive's grids for its own sensor setup (a simulated mount, a thinned drive).
+        setup = drive_sensor_setup(drive.path, own)
+        if setups.get(drive.name, setup.to_dict()) != setup.to_dict():
+            raise DatasetError(f"{out_dir / MANIFEST_NAME}: drive {drive.name} was built with "
+                               "another sensor setup; write into a new folder")
+        setups[drive.name] = setup.to_dict()
+        key = json.dumps(setup.to_dict(), sort_keys=True)
+        if key not in builders:
+            builders[key] = GridBuilder(spec, preprocess_for_setup(config, setup))
+        builder = builders[key]
         for s in stream_starts(drive.num_frames, length, stride):
             rec = StreamRecord(stream_file_name(drive.name, s), drive.name, s)
             if not (out_dir / rec.file).exists():
@@ -184,6 +204,8 @@ def build_streams(drive_dirs: list[Path], out_dir: str | Path, spec: GridSpec,
                               build_stream(drive, builder, formulation, s, length, tau_i, tau_p))
             records.append(rec)
     unique = {r.file: r for r in records}
+    if any(s != own.to_dict() for s in setups.values()):
+        header["sensor_setups"] = dict(sorted(setups.items()))
     manifest = dict(header, streams=[unique[f].to_dict() for f in sorted(unique)])
     tmp = out_dir / f".{MANIFEST_NAME}.{os.getpid()}.tmp"
     tmp.write_text(json.dumps(manifest, indent=1) + "\n")

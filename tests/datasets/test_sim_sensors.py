@@ -164,3 +164,15 @@ def test_a_short_drive_of_each_preset_forecasts_through_the_runtime(limited_expo
         assert setup.lidar == HDL_64E and predictor.preprocess == predictor.model.preprocess
     else:
         assert predictor.preprocess.lidar == PRESETS[name] and setup.tilt_deg > 0
+
+
+def test_streams_build_each_drive_for_its_own_setup(tmp_path):
+    from ogm_datasets.streams import MIN_LENGTH, build_streams
+    from ogm_infer.formulation import Formulation, RollingConfig
+
+    _, drive, setup = _drive(tmp_path, _mix("vlp16", 1.9, tilt=2.0), MIN_LENGTH)
+    manifest = build_streams([drive.path], tmp_path / "streams", GridSpec.centered(64, 64, 0.8),
+                             BASE, Formulation(kind="rolling", rolling=RollingConfig()),
+                             {"kind": "test"}, MIN_LENGTH, MIN_LENGTH, progress=False)
+    assert manifest["sensor_setups"] == {drive.name: setup.to_dict()}
+    assert manifest["preprocess"] == BASE.to_dict() and len(manifest["streams"]) == 1
