@@ -5,7 +5,7 @@
 #
 # pip reads an extra CA bundle from the optional build secret "pipcert" (BuildKit:
 # --secret id=pipcert,src=/path/ca.crt); it is mounted for the install step only and stays out
-# of the image. scripts/docker_check.sh builds and checks the image end to end.
+# of the image. deploy/docker_check.sh builds and checks the image end to end.
 #
 # Models: the exports shipped inside the package (ogm_infer/shipped_models/: default, realtime),
 # all served unless OGM_MODEL_DIR names others; or mount an export directory and point OGM_MODEL_DIR at it:

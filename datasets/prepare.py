@@ -5,9 +5,9 @@
                       [--stride 20] [--workers N] [--rows 256 --cols 256 --resolution 0.2]
                       [--preprocess CONFIG.json] [--sensor-geometry GEOMETRY.json]
 
-``kitti`` is defined here; every further subcommand (the simulator's ``synth``, ``kitti2bag``,
-``streams``) lives in its own module with a ``register(subparsers)`` function that adds its
-parser and sets ``func``. What they share is in :mod:`.prepare_args`.
+``kitti`` is defined here; every further subcommand (the simulator's ``synth`` and ``realism``,
+``kitti2bag``, ``streams``) lives in its own module with a ``register(subparsers)`` function
+that adds its parser and sets ``func``. What they share is in :mod:`.prepare_args`.
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ from .kitti import SensorGeometry
 from .prepare_args import (add_grid_arguments, drives_source, grid_from_args, read_json,
                            select_kitti_drives)
 from .segments import SEGMENT_LENGTH, build_dataset
-from .sim import cli as synth
+from .sim import cli as synth, realism
 
 # The subcommands beyond ``kitti``, each adding its parser with ``register(subparsers)``.
-SUBCOMMANDS = (synth, kitti2bag, streams)
+SUBCOMMANDS = (synth, realism, kitti2bag, streams)
 
 
 def _run_kitti(args: argparse.Namespace) -> int:

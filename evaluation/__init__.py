@@ -12,7 +12,11 @@ What callers use, by module:
 * :mod:`.forecast_images`: ``ForecastPicture``, ``write_forecast_images``;
 * :mod:`.forecast_bag`: ``ForecastBagWriter`` (forecasts as an MCAP bag for Foxglove),
   ``top_view``;
-* :mod:`.replay`: ``replay``, ``demo_drive`` and ``main``, the ``ogm-predict`` command.
+* :mod:`.replay`: ``replay``, ``demo_drive`` and ``main``, the ``ogm-predict`` command;
+* :mod:`.modes`: ``main``, ``ogm-eval modes`` (an export's stream modes paired on the same
+  scans), and the paired scoring ``ogm-bench precision`` shares (``run_drive``, ``pooled_row``);
+* :mod:`.render_bag`: ``main``, ``python -m ogm_evaluation.render_bag`` (a forecast bag's top
+  view as a PNG).
 """
 
-__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "replay"]
+__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "modes", "render_bag", "replay"]

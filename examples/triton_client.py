@@ -1,7 +1,7 @@
 """A KITTI drive through ogm-serve with Triton's stock HTTP client (KServe v2 inference), one
 sequence per vehicle:
 
-    ogm-serve &                                   # or: OGM_REPLICAS=2 scripts/serve_behind_nginx.sh
+    ogm-serve &                                   # or: OGM_REPLICAS=2 deploy/serve_behind_nginx.sh
     python examples/triton_client.py [--url 127.0.0.1:8000] [--vehicle truck-7] [--scans 15]
 
 The sequence id is the vehicle's name (the stream id in the caller's namespace), and it is sent

@@ -10,9 +10,7 @@ What callers use, by module:
 * :mod:`.parity`: ``parity`` (PyTorch eager against a runtime backend);
 * :mod:`.quantize`: ``quantize_export`` (an int8 variant);
 * :mod:`.torch_backend`: ``TorchBackend``, the runtime's ``torch`` backend (entry point
-  ``ogm_infer.backends``);
-* :mod:`.graph_cost`, :mod:`.roofline`: what a graph costs and what this CPU can do.
+  ``ogm_infer.backends``).
 """
 
-__all__ = ["export", "graph_cost", "metadata", "parity", "quantize", "roofline",
-           "torch_backend", "wrappers"]
+__all__ = ["export", "metadata", "parity", "quantize", "torch_backend", "wrappers"]

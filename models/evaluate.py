@@ -30,6 +30,9 @@ features included, as in the paper), in milliseconds, after one untimed warm-up 
 over segments with a bootstrap interval; it depends on ``--threads`` and ``--device``.
 ``Ord.`` ranks the rows by the sum of the table's twelve TP, TN and S100 values (1 = best),
 the paper's criterion for its shaded rows.
+
+``ogm-eval modes --model-dir EXPORT ...`` scores an export's stream modes against each other
+instead, paired on the same scans (:mod:`ogm_evaluation.modes`; ``ogm-eval modes --help``).
 """
 
 from __future__ import annotations
@@ -543,7 +546,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ogm-eval", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="ogm-eval modes --help: the stream modes of an export, "
+                                       "paired on the same scans")
     p.add_argument("--data", required=True, help="dataset folder written by ogm-prepare")
     p.add_argument("--checkpoint", nargs="*", default=[], metavar="CKPT",
                    help="checkpoints written by ogm-train")
@@ -582,6 +587,10 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["modes"]:
+        from ogm_evaluation import modes
+        return modes.main(argv[1:])
     args = _parser().parse_args(argv)
     return report_errors("ogm-eval", lambda: _run(args))
 

@@ -15,8 +15,9 @@
   both the step's input and its target, the mean over cells that change (``|target - grid| >
   0.5``) and the mean over cells that do not, averaged. MS-SSIM asks the same of
   ``grid + compensation`` in principle, but its gradient on the 1 % of cells that change is
-  small beside what the classifier can absorb (``ogm_models.diagnose``); balancing gives the
-  changed cells half of the term whatever their share.
+  small beside what the classifier can absorb (docs/EXPERIMENTS.md, "Why is the paper's
+  compensation matrix uniform?"); balancing gives the changed cells half of the term whatever
+  their share.
 * Not in the paper, off by default (``dynamic_weight``): ``dynamic_weight *`` the class-balanced
   cross-entropy over the **dynamic cells** alone, the cells visible in both the target and the
   step's reference grid whose occupancy differs between them. The reference is the last

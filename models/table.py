@@ -6,11 +6,18 @@ Every configuration of Table 1 gets the same :class:`TableBudget` (widths, steps
 learning rate, seed), so that their comparison is fair at a scale these CPUs can afford. Runs are
 resumable: a configuration whose ``latest.pt`` has reached the budget is skipped, one that stopped
 part-way continues from its checkpoint. ``ogm-eval`` then scores the ``best.pt`` of each run.
+
+The tables and figures made from runs and reports are subcommands of their own:
+
+    ogm-table results [--runs RUNS --out docs/results.md]   # the results page (ogm_models.results_page)
+    ogm-table head-to-head EVAL/report.json                  # seeds side by side (ogm_models.head_to_head)
+    ogm-table curves RUN [RUN ...] --out PNG                 # training curves (ogm_models.training_curves)
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from dataclasses import asdict, dataclass
@@ -65,8 +72,16 @@ def finished(run: Path, steps: int) -> bool:
     return latest.is_file() and load_checkpoint(latest).step >= steps
 
 
+# subcommand -> module of this package, loaded only when it runs
+TABLES = {"results": "results_page", "head-to-head": "head_to_head", "curves": "training_curves"}
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="ogm-table", description=__doc__.split("\n\n")[0])
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] and argv[0] in TABLES:
+        return importlib.import_module(f".{TABLES[argv[0]]}", __package__).main(argv[1:])
+    p = argparse.ArgumentParser(prog="ogm-table", description=__doc__.split("\n\n")[0],
+                                epilog="also: ogm-table {results,head-to-head,curves} --help")
     p.add_argument("--data", required=True, help="training dataset (ogm-prepare)")
     p.add_argument("--val-data", help="validation dataset (other drives)")
     p.add_argument("--out", required=True, type=Path, help="folder of the twelve runs")

@@ -3,7 +3,7 @@
 Each scan allocates and frees the same large arrays (points, masks, grids, forecasts, a backend's
 outputs). glibc's malloc serves blocks from a few hundred kB up with fresh ``mmap`` pages and
 returns them on free, so every scan pays the page faults (and the kernel's zeroing) again; on the
-development VM that is half of scan -> grid (``scripts/bench_scan_to_grid.py``). Raising the mmap
+development VM that is half of scan -> grid (``ogm-bench preprocess``). Raising the mmap
 threshold and the trim threshold keeps those pages in the heap for the next scan, at the cost of
 holding the process's peak heap.
 

@@ -103,7 +103,7 @@ def choose_backend(precision: str | None, cpu: CpuFeatures,
     28.9 ms for onnxruntime fp32, 2 threads, AMX). Everywhere else, and whenever fp32 is asked
     for, onnxruntime fp32: on AMX it beat OpenVINO f32 (35.3 ms), and it beat it too on this
     project's AVX-512 machines without VNNI or BF16 and on an AVX2-only AMD EPYC (88 against
-    125 ms of CPU per paper-size step, ``scripts/bench_runtime.py``).
+    125 ms of CPU per paper-size step, ``ogm-bench runtime``).
     """
     precision = AUTO if precision is None else precision
     if precision in ("bf16", AUTO) and cpu.native_bf16 and "openvino" in installed:

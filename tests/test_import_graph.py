@@ -18,9 +18,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = {"ogm_infer": REPO / "ogm_infer", "ogm_datasets": REPO / "datasets",
          "ogm_evaluation": REPO / "evaluation", "ogm_models": REPO / "models",
-         "ogm_export": REPO / "export", "ogm_service": REPO / "service"}
+         "ogm_export": REPO / "export", "ogm_service": REPO / "service",
+         "ogm_bench": REPO / "bench"}
 LAYERS = {"ogm_infer": "core", "ogm_datasets": "datasets", "ogm_evaluation": "evaluation",
-          "ogm_models": "models", "ogm_export": "export", "ogm_service": "service"}
+          "ogm_models": "models", "ogm_export": "export", "ogm_service": "service",
+          "ogm_bench": "bench"}
 
 # The layers each layer may import (besides itself).
 ALLOWED = {
@@ -30,6 +32,7 @@ ALLOWED = {
     "models": {"evaluation", "datasets", "core"},
     "export": {"models", "core"},
     "service": {"core"},
+    "bench": {"service", "export", "models", "evaluation", "datasets", "core"},
 }
 
 

@@ -14,7 +14,8 @@ import tomllib
 from conftest import REPO
 
 PREFIX = {"ogm_infer": "ogm_infer", "datasets": "ogm_datasets", "evaluation": "ogm_evaluation",
-          "models": "ogm_models", "export": "ogm_export", "service": "ogm_service"}
+          "models": "ogm_models", "export": "ogm_export", "service": "ogm_service",
+          "bench": "ogm_bench"}
 
 
 def _pyproject() -> dict:
@@ -40,7 +41,8 @@ def test_no_generic_top_level_names():
 # --- public faces ----------------------------------------------------------------------------
 
 FACES = {"ogm_datasets": "datasets", "ogm_datasets.sim": "datasets/sim",
-         "ogm_evaluation": "evaluation", "ogm_models": "models", "ogm_export": "export"}
+         "ogm_evaluation": "evaluation", "ogm_models": "models", "ogm_export": "export",
+         "ogm_bench": "bench"}
 
 
 def test_each_tooling_package_names_its_modules_and_importing_it_loads_none():

@@ -4,9 +4,10 @@ One drive (:func:`ogm_datasets.sim.drive.simulate_drive`): a road network (:mod:
 gently undulating terrain (:mod:`.terrain`), static structure along it (:mod:`.scene`), the ego
 car's speed and 3-D pose (:mod:`.ego`, :mod:`.longitudinal`), traffic (:mod:`.agents`), a
 ray-cast lidar scan per frame (:mod:`.lidar`), and KITTI's files (:mod:`.kitti_writer`) that
-:mod:`ogm_datasets.kitti` reads like a real drive. ``ogm-prepare synth`` (:mod:`.cli`) runs it.
+:mod:`ogm_datasets.kitti` reads like a real drive. ``ogm-prepare synth`` (:mod:`.cli`) runs it;
+``ogm-prepare realism`` (:mod:`.realism`) measures it beside the real sample.
 numpy and OpenCV only.
 """
 
 __all__ = ["agents", "cli", "drive", "ego", "kitti_calib", "kitti_writer", "lidar", "longitudinal",
-           "paths", "primitives", "record", "roads", "scene", "surface", "terrain"]
+           "paths", "primitives", "realism", "record", "roads", "scene", "surface", "terrain"]

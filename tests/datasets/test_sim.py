@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import cv2
@@ -402,14 +400,10 @@ def test_config_round_trips_through_dict():
     assert SimConfig.from_dict(cfg.to_dict()) == cfg
 
 
-def test_realism_figures_on_small_numbers(tmp_path, kitti_root, monkeypatch):
-    """scripts/realism_check.py on a few frames: simulated scans and grids in the real sample's
+def test_realism_figures_on_small_numbers(tmp_path, kitti_root):
+    """ogm-prepare realism on a few frames: simulated scans and grids in the real sample's
     range (the cut of the real sample applied to the simulated scans)."""
-    spec_ = importlib.util.spec_from_file_location(
-        "realism_check", Path(__file__).resolve().parents[2] / "scripts" / "realism_check.py")
-    rc = importlib.util.module_from_spec(spec_)
-    monkeypatch.setitem(sys.modules, "realism_check", rc)    # dataclasses look their module up
-    spec_.loader.exec_module(rc)
+    from ogm_datasets.sim import realism as rc
     for d in (1, 2):
         simulate_drive(SimConfig(frames=4), seed=11, drive=d, out_root=tmp_path)
     spec, config = GridSpec(), PreprocessConfig()

@@ -159,7 +159,7 @@ def test_int8_variant_keeps_the_contract_and_stays_close(tmp_path_factory, kitti
     pq, pf = rollout_exact(q, x)[0].probs, rollout_exact(f, x)[0].probs
     err = np.abs(pq - pf)
     # Random weights of a tiny model: "close" means the same function, not a quality claim
-    # (scripts/compare_precisions.py measures that on the shipped models). onnxruntime 1.32's
+    # (ogm-bench precision measures that on the shipped models). onnxruntime 1.32's
     # calibration gives a max of 0.13 over the 10 fed-back steps here.
     assert err.max() < 0.2 and err.mean() < 0.02, (err.max(), err.mean())
     assert err.max() > 0   # it really is another graph

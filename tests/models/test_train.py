@@ -398,22 +398,3 @@ def test_init_from_carries_weights_into_a_run_with_the_constant_velocity_rules(t
     assert (plain.config.compensation_prior, plain.config.fed_back_features) == ("none", "input")
     for name, value in plain.model.state_dict().items():
         torch.testing.assert_close(warm.model.state_dict()[name], value, msg=name)
-
-
-def test_diagnose_reports_every_term_of_the_training_cost_the_dynamic_one_included(tmp_path):
-    from ogm_models.diagnose import load_segments, weighted_terms
-    from ogm_models.losses import LossConfig
-    from ogm_models.rollout import rollout
-    from ogm_models.batch_loss import segment_loss
-
-    root = write_box_dataset(tmp_path / "ds", {"a": 2})
-    grids, visible, tau_i = load_segments(str(root), 2)
-    torch.manual_seed(0)
-    model = build_model(tiny_model("diff2", "diff"))
-    loss = LossConfig(l2_weight=10.0, difference_weight=1.0, dynamic_weight=0.3)
-    with torch.no_grad():
-        out = rollout(model, grids, tau_i)
-        terms = weighted_terms(out, grids, visible, loss, tau_i)
-        total = segment_loss(out, grids, visible, loss, tau_i).total
-    assert set(terms) == {"ce", "l2", "msssim", "difference", "dynamic"}
-    torch.testing.assert_close(sum(terms.values()), total)

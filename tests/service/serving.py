@@ -77,7 +77,7 @@ def rss_mb(pid: int) -> float:
 class Server:
     """``ogm-serve`` in a subprocess with torch made unimportable. ``nofile``: a descriptor
     limit (soft and hard) for the server process. ``front``: run it behind nginx through
-    ``scripts/serve_behind_nginx.sh`` (``url`` is then nginx's), with ``front_env`` for it, and
+    ``deploy/serve_behind_nginx.sh`` (``url`` is then nginx's), with ``front_env`` for it, and
     ``replicas`` ogm-serve processes behind it on ``upstream_port`` + i."""
 
     def __init__(self, log: Path, args: list[str], env: dict[str, str] | None = None,
@@ -103,7 +103,7 @@ class Server:
             wrapper.write_text(f"#!/bin/sh\nexec {sys.executable} -c \"{NO_TORCH}\" \"$@\"\n")
             wrapper.chmod(0o755)
             full_env["OGM_SERVE"] = str(wrapper)
-            cmd = ["bash", str(REPO / "scripts" / "serve_behind_nginx.sh"), "--log-level",
+            cmd = ["bash", str(REPO / "deploy" / "serve_behind_nginx.sh"), "--log-level",
                    "warning", *args]
         else:
             cmd = [*serve, "--port", str(self.port), "--log-level", "warning", *args]

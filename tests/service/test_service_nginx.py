@@ -1,4 +1,4 @@
-"""The production front (deploy/nginx/ogm.conf via scripts/serve_behind_nginx.sh): nginx on
+"""The production front (deploy/nginx/ogm.conf via deploy/serve_behind_nginx.sh): nginx on
 127.0.0.1 in front of a real uvicorn process. Each timeout and limit that only the front can
 enforce is shown here, with the front's timeouts shortened for the test."""
 

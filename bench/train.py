@@ -1,16 +1,14 @@
 """Training throughput of ogm-train settings, side by side, each from its own train_log.csv.
 
-    python scripts/bench_train.py --data TRAIN --val-data VAL --out /tmp/bench --steps 12 --rounds 2 \\
-        --setting today="--threads 1 --workers 0 --precision fp32 --no-channels-last --no-loader-features" \\
-        --setting new=""
+    ogm-bench train --data TRAIN --val-data VAL --out /tmp/bench --steps 12 --rounds 2 \\
+        --setting one="--threads 2 --workers 1" \\
+        --setting ddp2="torchrun:2 --batch-size 2 --threads 1 --workers 1"
 
 Every setting trains the same model (default: the paper-size Diff.2 Ext2, batch 4, 64-cell crops)
 for the same number of steps with ``ogm-train``; settings are run in turns, round after round
 (A B A B ...), so that a change in the machine's load hits all of them alike. A setting whose
 extra arguments start with ``torchrun:N`` runs under ``torch.distributed.run`` with N processes
-(the batch is per process: give ``--batch-size`` so that N x it is the batch compared); one whose
-arguments start with ``python=PATH`` runs another checkout's ogm-train (that venv's python), so
-that today's code can be measured against the new one in the same run.
+(the batch is per process: give ``--batch-size`` so that N x it is the batch compared).
 
 Throughput is read from each run's log: samples over the logged windows after the first one (the
 first holds start-up, the first batches and torch.compile's compilation), over the time of those
@@ -71,8 +69,8 @@ def one_segment_dataset(src: Path, dst: Path) -> Path:
     return dst
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ogm-bench train", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--val-data", type=Path, required=True)
@@ -84,7 +82,7 @@ def main() -> int:
                     help="ogm-train model/crop arguments shared by every setting")
     ap.add_argument("--setting", action="append", required=True, metavar="NAME=ARGS",
                     help="a named setting: extra ogm-train arguments (first = the reference)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     settings = []
     for s in args.setting:
         name, _, extra = s.partition("=")
@@ -94,13 +92,10 @@ def main() -> int:
     for r in range(args.rounds):
         for name, extra in settings:
             words = shlex.split(extra)
-            world, python = 1, sys.executable
-            if words and words[0].startswith("python="):
-                python = words.pop(0).split("=", 1)[1]
-            launcher = [python, "-m", "ogm_models.train"]
+            world, launcher = 1, [sys.executable, "-m", "ogm_models.train"]
             if words and words[0].startswith("torchrun:"):
                 world = int(words.pop(0).split(":")[1])
-                launcher = [python, "-m", "torch.distributed.run", "--standalone",
+                launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone",
                             "--nproc_per_node", str(world), "-m", "ogm_models.train"]
             run_dir = args.out / f"{name}_r{r}"
             cmd = [*launcher, "--data", str(args.data), "--val-data", str(val), "--out", str(run_dir),
@@ -152,6 +147,3 @@ def main() -> int:
                                                      indent=1) + "\n")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

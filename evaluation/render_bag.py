@@ -1,10 +1,9 @@
-#!/usr/bin/env python
 """Draw an ``ogm-predict`` forecast bag from above, from its messages alone: one forecast placed
 by its OccupancyGrid origin in the odometry frame beside the grid observed at the time it
 predicts, with the car's path from /tf (``ogm_evaluation.forecast_bag.top_view``).
 
-    python scripts/render_forecast_bag.py OUT/forecast_bag --out docs/img/bag_forecast.png
-                                          [--forecast I] [--step K] [--scale PX_PER_CELL]
+    python -m ogm_evaluation.render_bag OUT/forecast_bag --out docs/img/bag_forecast.png
+                                        [--forecast I] [--step K] [--scale PX_PER_CELL]
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ from ogm_evaluation.forecast_images import write_png
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m ogm_evaluation.render_bag", description=__doc__.split("\n\n")[0])
     ap.add_argument("bag", type=Path, help="the forecast bag (folder or .mcap)")
     ap.add_argument("--out", type=Path, required=True, help="PNG to write")
     ap.add_argument("--forecast", type=int, help="which forecast (index; default the middle one)")
@@ -29,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         img = top_view(a.bag, forecast=a.forecast, step=a.step, scale=a.scale)
     except BagError as e:
-        print(f"render_forecast_bag: error: {e}", file=sys.stderr)
+        print(f"render_bag: error: {e}", file=sys.stderr)
         return 2
     a.out.parent.mkdir(parents=True, exist_ok=True)
     write_png(a.out, img)

@@ -1,7 +1,7 @@
-"""Several seeds of two (or more) configurations, side by side, from one ``ogm-eval`` report.
+"""``ogm-table head-to-head``: several seeds of two (or more) configurations, side by side, from one ``ogm-eval`` report.
 
     ogm-eval --data TEST --checkpoint RUNS/*/best.pt --baselines --out EVAL
-    python scripts/head_to_head.py EVAL/report.json [--out EVAL/head_to_head.md]
+    ogm-table head-to-head EVAL/report.json [--out EVAL/head_to_head.md]
 
 Rows of the report are grouped by the model's paper name (``Diff.2 Ext2``, ``ED Base``, ...) and,
 where the runs differ in their loss, by that too, so that each group is one configuration trained
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -54,7 +53,7 @@ def _seed(row: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="ogm-table head-to-head", description=__doc__.split("\n\n")[0])
     ap.add_argument("report", type=Path)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
@@ -98,7 +97,3 @@ def main(argv: list[str] | None = None) -> int:
         args.out.write_text(text)
     print(text)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

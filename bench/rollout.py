@@ -1,6 +1,6 @@
 """Milliseconds per predicted frame through onnxruntime, for export directories (Table 2's t/f).
 
-    python scripts/time_onnx.py --data /work/data/test128 EXPORT_DIR [EXPORT_DIR ...] --threads 1
+    ogm-bench rollout --data /work/data/test128 EXPORT_DIR [EXPORT_DIR ...] --threads 1
 
 Per export: the runtime's exact rollout (``ogm_infer.step_loop.rollout_exact``: tau_i observed
 steps and tau_p - 1 fed-back steps, motion features included, as ``ogm-eval``'s t/f) on the first
@@ -25,13 +25,13 @@ from ogm_datasets.segments import read_dataset_manifest, read_segment
 from ogm_infer.step_loop import rollout_exact
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="ogm-bench rollout", description=__doc__.split("\n\n")[0])
     ap.add_argument("exports", nargs="+", type=Path)
     ap.add_argument("--data", type=Path, required=True, help="prepared dataset (ogm-prepare)")
     ap.add_argument("--segments", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     cv2.setNumThreads(args.threads)
     manifest = read_dataset_manifest(args.data)
     files = [args.data / s["file"] for s in manifest["segments"][: args.segments]]
@@ -53,6 +53,3 @@ def main() -> None:
                           "ms_per_frame_p95": float(np.percentile(times, 95)),
                           "segments": len(times)}))
 
-
-if __name__ == "__main__":
-    main()

@@ -1,7 +1,7 @@
 """Per-operator time of each step graph, from the backend's own profiler, beside the FLOPs and
 bytes counted from the graph. Prints figures; not a test.
 
-    python scripts/profile_graphs.py [EXPORT_DIR] [--backends onnxruntime,openvino] [--threads 2]
+    ogm-bench profile [EXPORT_DIR] [--backends onnxruntime,openvino] [--threads 2]
 
 onnxruntime: ``enable_profiling`` (kernel time per node, after its graph fusions); OpenVINO:
 ``PERF_COUNT`` (real time per executed node; fused nodes show under the node that absorbed them,
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ogm_export.graph_cost import graph_cost
+from .graph_cost import graph_cost
 from ogm_infer.backends import SessionConfig, make_backend
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.exported_model import ExportedModel
@@ -99,7 +99,7 @@ def ov_profile(model_dir: Path, graph: str, f: dict, threads: int, reps: int) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="ogm-bench profile", description=__doc__.splitlines()[0])
     ap.add_argument("export_dir", nargs="?", type=Path)
     ap.add_argument("--backends", default="onnxruntime,openvino")
     ap.add_argument("--graphs", default=None, help="comma-separated (default: all)")
@@ -129,6 +129,3 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"     {op:40s} {ms:7.2f} ms  {100 * ms / kernels:5.1f} %")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """What this CPU can do, measured in the same backend and precision as the model: the
 convolutions of the model's own shapes (each alone), a dense matrix product, and memory
-bandwidth. ``scripts/bench_runtime.py`` prints each graph's achieved GFLOP/s against these.
+bandwidth. ``ogm-bench runtime`` prints each graph's achieved GFLOP/s against these.
 
 Every kernel is a one-node ONNX graph written to a temporary directory and run through the
 runtime's own backend (:func:`ogm_infer.backends.make_backend`), so the roofline and the model

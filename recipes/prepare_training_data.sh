@@ -5,8 +5,8 @@
 # 0.4 m) first, then at the deployment scale (256 x 256 of 0.2 m, the same 51.2 m x 51.2 m). The
 # real KITTI sample is prepared for evaluation only.
 #
-#   scripts/prepare_training_data.sh [DATA_ROOT]     # default /work/ogm_data; resumable
-#   SCALES="128 0.4" scripts/prepare_training_data.sh   # the reduced scale only
+#   recipes/prepare_training_data.sh [DATA_ROOT]     # default /work/ogm_data; resumable
+#   SCALES="128 0.4" recipes/prepare_training_data.sh   # the reduced scale only
 #   TRAIN_DRIVES=8 ...                                   # the first 8 training drives only
 #
 # Each split's drives are simulated once, into DATA_ROOT/sim_raw/<split>, and segmented drive

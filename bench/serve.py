@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """Bounded loopback load test of ogm-serve: STREAMS streams x SCANS real KITTI scans each.
 
 Starts ``ogm-serve`` on 127.0.0.1 (a free port), then
@@ -14,22 +13,22 @@ stream), a stream deleted and opened anew at the end of each lap (the drive's po
 The server's RSS is sampled every 10 s (``--rss-csv`` keeps the samples). It prints requests,
 errors, latency p50/p95/p99 and RSS at start, after warm-up, at the middle and at the end.
 
-``--via nginx`` runs step 2 through the production front instead (scripts/serve_behind_nginx.sh),
+``--via nginx`` runs step 2 through the production front instead (deploy/serve_behind_nginx.sh),
 twice in one run, after the same without the front as the baseline: behind it one replica, then
 two, each stream opened with ``PUT
 /v1/streams/{id}`` and routed by its id; it prints req/s, p50/p95, errors and how the streams
 fell on the replicas. On a 2-core machine two replicas share the same two cores: this checks the
 routing under load and measures what the front costs, not scaling.
 
-``--model tiny`` or ``--model realtime`` builds a random-weight export first (needs torch): the
-tests' tiny Diff.2 (64 x 64 cells of 0.8 m) or the real-time profile (the paper's Diff.2 Ext2
+``--model tiny`` or ``--model realtime`` builds a random-weight export first (needs torch): a
+tiny Diff.2 Ext2 (64 x 64 cells of 0.8 m, the tests' widths) or the real-time profile (the paper's Diff.2 Ext2
 widths on 128 x 128 cells of 0.4 m).
 
 Prints its figures; it is a benchmark, not a test. Loopback only.
 
-    python scripts/load_test.py --model-dir DIR [--streams 8 --scans 50 --mode exact]
-    python scripts/load_test.py --via nginx --model tiny --streams 8 --scans 30
-    python scripts/load_test.py --soak-minutes 30 --streams 2 --rate 0.4 --rss-csv rss.csv
+    ogm-bench serve --model-dir DIR [--streams 8 --scans 50 --mode exact]
+    ogm-bench serve --via nginx --model tiny --streams 8 --scans 30
+    ogm-bench serve --soak-minutes 30 --streams 2 --rate 0.4 --rss-csv rss.csv
 """
 
 from __future__ import annotations
@@ -52,12 +51,17 @@ from tqdm import tqdm
 
 from ogm_datasets.kitti import KittiDrive
 from ogm_infer import MODES, StreamingPredictor
+from ogm_infer.cpu_features import CpuFeatures
 from ogm_service import codec
+
+from .runtime import SIZES, random_export
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_STREAMS, MAX_SCANS = 32, 200
 MAX_SOAK_MINUTES = 180
 RSS_PERIOD_S = 10.0
+# The tests' tiny widths (tests/tiny_export.py): a model whose steps cost next to nothing.
+TINY = {"encoder_channels": (4, 8), "core_channels": 8, "classifier_channels": 4}
 
 
 def free_port() -> int:
@@ -95,8 +99,8 @@ def start_server(args, port: int, log: Path, new_session: bool = False) -> subpr
     sys.exit(f"ogm-serve not ready after 120 s:\n{log.read_text()}")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ogm-bench serve", description=__doc__.splitlines()[0])
     ap.add_argument("--model-dir", help="export directory (default: the shipped model)")
     ap.add_argument("--model", choices=("tiny", "realtime"),
                     help="build a random-weight export of this size instead (needs torch)")
@@ -117,13 +121,15 @@ def main() -> int:
     ap.add_argument("--rss-csv", type=Path, help="soak: write the RSS samples here, as taken")
     ap.add_argument("--warmup-minutes", type=float, default=5.0,
                     help="soak: growth is measured from the first sample after this")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if not (1 <= args.streams <= MAX_STREAMS and 1 <= args.scans <= MAX_SCANS):
         sys.exit(f"bounded: at most {MAX_STREAMS} streams x {MAX_SCANS} scans")
     if args.soak_minutes is not None and not (0 < args.soak_minutes <= MAX_SOAK_MINUTES
                                               and 0 < args.rate <= 10):
         sys.exit(f"bounded: a soak of at most {MAX_SOAK_MINUTES} minutes, 0 < rate <= 10 Hz")
 
+    print(f"{CpuFeatures.detect().describe()}; {os.cpu_count()} CPUs, load average "
+          f"{os.getloadavg()[0]:.2f}")
     drive = KittiDrive.open(args.kitti_root, "2011_09_26", "0013")
     with tempfile.TemporaryDirectory() as models:
         if args.model:
@@ -133,14 +139,7 @@ def main() -> int:
 
 def build_model(kind: str, where: Path) -> Path:
     if kind == "tiny":
-        sys.path.insert(0, str(REPO / "tests"))
-        from tiny_export import write_checkpoint
-
-        from ogm_export.export import export_checkpoint
-        return export_checkpoint(write_checkpoint(where / "tiny.pt", "diff2", "diff"),
-                                 where / "tiny")
-    sys.path.insert(0, str(REPO / "scripts"))
-    from bench_runtime import SIZES, random_export
+        return random_export(where, "tiny", 64, TINY)
     return random_export(where, "realtime", SIZES["reduced"][0])
 
 
@@ -202,7 +201,7 @@ def start_front(args, replicas: int, tmp: Path) -> tuple[subprocess.Popen, str, 
     env.update({"NGINX_LISTEN": f"127.0.0.1:{port}", "OGM_PORT": str(first),
                 "OGM_REPLICAS": str(replicas), "RUN_DIR": str(tmp / "nginx"),
                 "OGM_SERVE": f"{sys.executable} -m ogm_service.cli"})
-    cmd = ["bash", str(REPO / "scripts" / "serve_behind_nginx.sh"), "--mode", args.mode,
+    cmd = ["bash", str(REPO / "deploy" / "serve_behind_nginx.sh"), "--mode", args.mode,
            "--workers", str(args.workers), "--threads", str(args.threads), "--log-level",
            "warning", "--max-streams", str(2 * args.streams + 1), "--max-streams-per-principal",
            str(2 * args.streams + 1), "--max-pending-per-stream", "4", *args.server_arg]
@@ -220,7 +219,7 @@ def start_front(args, replicas: int, tmp: Path) -> tuple[subprocess.Popen, str, 
 def via_nginx(args, bodies) -> int:
     n = args.scans
     jobs = [bodies[k:k + n] for k in range(args.streams)]
-    print(f"through nginx (scripts/serve_behind_nginx.sh): {args.streams} streams x {n} scans, "
+    print(f"through nginx (deploy/serve_behind_nginx.sh): {args.streams} streams x {n} scans, "
           f"mode {args.mode}; each replica: workers={args.workers}, ORT threads/stream="
           f"{args.threads}; {os.cpu_count()} CPUs shared by all replicas and nginx")
     rc = 0
@@ -465,6 +464,3 @@ def soak(args, url: str, pid: int, bodies) -> int:
           f"({100 * (peak - rw) / rw:+.1f} %), {len(samples)} samples every {RSS_PERIOD_S:g} s")
     return 0 if errors == 0 else 1
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,8 +1,7 @@
-#!/usr/bin/env python3
 """Where a stream's memory goes: RSS of an in-process stream of the shipped model over N pushes
 of the real KITTI scans (a new stream per lap of the drive), under one allocator setting.
 
-    python scripts/memory_probe.py MODE N      # MODE: base | keep | trim | noarena | trace
+    ogm-bench memory MODE N      # MODE: base | keep | trim | noarena | trace
 
 * ``base``: the runtime with glibc's malloc as it is (a process that embeds it);
 * ``keep``: with ``ogm_infer.allocator.keep_freed_memory()``, as ogm-predict and ogm-serve run;
@@ -16,6 +15,7 @@ Prints RSS (and the traced total) every 10 pushes. A measurement script, not a t
 
 from __future__ import annotations
 
+import argparse
 import ctypes
 import gc
 import os
@@ -25,6 +25,7 @@ from pathlib import Path
 
 import ogm_infer.backends as backends
 from ogm_infer.allocator import keep_freed_memory
+from ogm_infer.cpu_features import CpuFeatures
 from ogm_datasets.kitti import KittiDrive
 from ogm_infer import StreamingPredictor
 
@@ -41,10 +42,15 @@ def rss_mb() -> float:
     raise RuntimeError("no VmRSS")
 
 
-def main() -> int:
-    if len(sys.argv) != 3 or sys.argv[1] not in MODES or not 0 < int(sys.argv[2]) <= MAX_PUSHES:
-        sys.exit(f"usage: memory_probe.py {{{'|'.join(MODES)}}} N (N <= {MAX_PUSHES})")
-    mode, n = sys.argv[1], int(sys.argv[2])
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ogm-bench memory", description=__doc__.splitlines()[0])
+    ap.add_argument("mode", choices=MODES, help="the allocator setting")
+    ap.add_argument("pushes", type=int, help=f"pushes (at most {MAX_PUSHES})")
+    args = ap.parse_args(argv)
+    if not 0 < args.pushes <= MAX_PUSHES:
+        ap.error(f"pushes: 1 to {MAX_PUSHES}")
+    mode, n = args.mode, args.pushes
+    print(f"{CpuFeatures.detect().describe()}; load average {os.getloadavg()[0]:.2f}")
     if mode == "noarena":
         plain = backends.session_options
 
@@ -87,6 +93,3 @@ def main() -> int:
             print(stat)
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,7 +1,7 @@
 """Accuracy of the carried-state mode (streaming) against the same model's exact
 mode, paired on the same scans, on simulated drives and the real sample.
 
-    python scripts/compare_modes.py --model-dir ROLLING_EXPORT [--model-dir SEGMENT_EXPORT ...]
+    ogm-eval modes --model-dir ROLLING_EXPORT [--model-dir SEGMENT_EXPORT ...]
         [--sim-root ROOT | --sim-seeds 1 2 ...] [--frames 64] [--kitti-root ROOT]
         [--long-run ROOT_OF_ONE_LONG_DRIVE] [--out DIR]
 
@@ -12,7 +12,7 @@ modes see the same scans; each forecast whose future lies in the drive is scored
 raw output at 0.5). Per mode, pooled over forecasts: %TP, %TN, S100 over the whole grid, the
 dynamic-cell balanced accuracy (TP + TN) / 2, NLL, and the mean and max |p - p_exact| of the
 raw output; and the paired difference to exact with a paired percentile bootstrap over drives
-(1000 resamples of whole drives, both modes' counts pooled per resample). The issue's target:
+(1000 resamples of whole drives, both modes' counts pooled per resample). The target:
 every simulated-drive interval within +-1 point. Every later ``--model-dir``'s modes are also
 paired with the first model's exact mode (e.g. a streaming-trained model against the
 segment-trained one it was fine-tuned from), on the same scans.
@@ -203,7 +203,7 @@ def interval_text(e: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="ogm-eval modes", description=__doc__.splitlines()[0])
     ap.add_argument("--model-dir", action="append", required=True,
                     help="an export directory; repeat for several models")
     ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
@@ -368,6 +368,3 @@ def _long_run(a, metrics: MetricsConfig) -> dict:
               + f"\n  state RMS first/last 100 {out['models'][str(model_dir)]['state_rms']}")
     return out
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -2,8 +2,8 @@
 # ogm-serve behind its production front: nginx on NGINX_LISTEN, uvicorn on loopback only; one
 # replica, or OGM_REPLICAS of them with each stream routed to one (hash on the stream id).
 #
-#   scripts/serve_behind_nginx.sh [ogm-serve arguments...]
-#   OGM_REPLICAS=2 scripts/serve_behind_nginx.sh [ogm-serve arguments...]
+#   deploy/serve_behind_nginx.sh [ogm-serve arguments...]
+#   OGM_REPLICAS=2 deploy/serve_behind_nginx.sh [ogm-serve arguments...]
 #
 # Environment (defaults in brackets): NGINX_LISTEN [127.0.0.1:8080], OGM_PORT [8000] (uvicorn,
 # always bound to 127.0.0.1; replica i listens on OGM_PORT + i), OGM_REPLICAS [1],

@@ -1,8 +1,8 @@
-"""Training curve of an ogm-train run, or of runs that continue one another (a segment stage,
+"""``ogm-table curves``: the training curve of an ogm-train run, or of runs that continue one another (a segment stage,
 then a stream fine-tune started with ``--init-from``), as one PNG.
 
-    python scripts/plot_training.py RUN_DIR --out docs/img/default_training_curve.png
-    python scripts/plot_training.py SEGMENT_RUN STREAM_RUN --out docs/img/models/realtime_curve.png
+    ogm-table curves RUN_DIR --out docs/img/default_training_curve.png
+    ogm-table curves SEGMENT_RUN STREAM_RUN --out docs/img/models/realtime_curve.png
 
 Each later run's steps continue after the one before it. Every stage's validation loss is drawn
 on its own: a segment stage is validated on segments, a stream stage on streams, so the two
@@ -29,12 +29,12 @@ def _kind(run: Path) -> str:
     return "streams" if "stream" in data else "segments"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ogm-table curves", description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", type=Path, nargs="+", help="run folders, in training order")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--title", help="default: the runs' names")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     fig, ax = plt.subplots(figsize=(7.5, 3.8), dpi=110)
     offset, wall_s, colours = 0, 0.0, ("black", "tab:red", "tab:green")
     for i, run in enumerate(args.runs):
@@ -61,7 +61,4 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out)
     print(f"wrote {args.out}")
-
-
-if __name__ == "__main__":
-    main()
+    return 0

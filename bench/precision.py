@@ -2,17 +2,17 @@
 precision) against the fp32 model on onnxruntime, in the same mode on the same scans.
 
     python -m ogm_export.quantize MODEL --out INT8 --segments VAL --graphs diff_learner classifier
-    python scripts/compare_precisions.py --model-dir MODEL --variant int8=INT8 \\
+    ogm-bench precision --model-dir MODEL --variant int8=INT8 \\
         [--variant ov_fp32=MODEL@openvino/fp32 ...] [--mode streaming] \\
         [--sim-root ROOT --frames 70] [--kitti-root ROOT] [--long-run ROOT] [--out DIR]
 
 A variant is ``NAME=DIR[@BACKEND[/PRECISION]]``. Every scan of every drive is pushed into the
 reference stream and one stream per variant (full fed-back rollouts in the model's own mode
 unless ``--mode``); each forecast whose future lies in the drive is scored as
-``scripts/compare_modes.py`` scores it (prediction frames 11..20, raw output at 0.5). Per
+``ogm-eval modes`` scores it (prediction frames 11..20, raw output at 0.5). Per
 variant: %TP, %TN, S100 over the whole grid, dynamic-cell balanced accuracy, NLL, the paired
 difference to the reference with a percentile bootstrap over drives, the mean and max
-|p - p_fp32| and the share of cells on the other side of 0.5. The issue's rule: a precision
+|p - p_fp32| and the share of cells on the other side of 0.5. The rule: a precision
 becomes a default only if it costs at most 0.5 points on every measure.
 
 ``--long-run`` pushes one long simulated drive (600+ scans) through the reference and every
@@ -38,7 +38,7 @@ from ogm_datasets.kitti import KittiDrive, find_drives
 from ogm_evaluation.metrics import MetricsConfig
 from ogm_infer import StreamConfig, StreamingPredictor
 
-from compare_modes import MEASURES, interval_text, paired_with, pooled_row, run_drive  # scripts/ on sys.path
+from ogm_evaluation.modes import MEASURES, interval_text, paired_with, pooled_row, run_drive
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = "fp32"
@@ -72,7 +72,7 @@ def _streams(protos: dict[str, StreamingPredictor], mode: str) -> dict[str, Stre
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="ogm-bench precision", description=__doc__.splitlines()[0])
     ap.add_argument("--model-dir", required=True, help="the fp32 export (directory or shipped name)")
     ap.add_argument("--variant", action="append", required=True, metavar="NAME=DIR[@BACKEND[/P]]")
     ap.add_argument("--mode", help="stream mode (default: the model's own)")
@@ -178,6 +178,3 @@ def _long_run(a, protos: dict[str, StreamingPredictor], mode: str, metrics: Metr
     plt.close(fig)
     return out
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,3 @@
-#!/usr/bin/env python
 """Compare simulated drives with the real KITTI sample, scans and grids side by side.
 
 Both go through the same path: :class:`ogm_datasets.kitti.KittiDrive` reads the files,
@@ -9,14 +8,13 @@ the simulated value (mean ± standard deviation over frames where there is one),
 with a 95 % interval from resampling the simulated drives, and whether the ratio lies within
 ``--tolerance`` of 1 (the goal applies to measures whose real value exceeds 1, in their units).
 
-    python scripts/realism_check.py                      # simulates 3 drives x 60 frames first
-    python scripts/realism_check.py --sim-root /work/data/synth   # or reads existing drives
+    ogm-prepare realism --kitti-root ROOT                 # simulates 3 drives x 60 frames first
+    ogm-prepare realism --kitti-root ROOT --sim-root /work/data/synth   # or reads existing drives
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +29,6 @@ from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_datasets.sim.drive import SIMULATOR_VERSION, SimConfig, simulate_drive
 from ogm_infer.warp import NEAREST, warp_to_frame
 
-REPO = Path(__file__).resolve().parents[1]
 REAL_CUT_X = -5.0
 RANGE_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, np.inf)
 BOOTSTRAP = 2000
@@ -197,9 +194,11 @@ def write_png(out: Path, real_drive: Path, sim_drives: list[Path], spec: GridSpe
     cv2.imwrite(str(out), row, [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
+def register(subparsers: argparse._SubParsersAction) -> None:
+    ap = subparsers.add_parser("realism", help="simulated drives beside the real KITTI sample",
+                               description=__doc__.split("\n\n")[0])
+    ap.add_argument("--kitti-root", type=Path, required=True,
+                    help="the real sample: folder holding the <date> folders")
     ap.add_argument("--sim-root", type=Path, default=None,
                     help="existing simulated drives (default: simulate --drives x --frames first)")
     ap.add_argument("--drives", type=int, default=3)
@@ -209,7 +208,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tolerance", type=float, default=0.2, help="relative (default %(default)s)")
     ap.add_argument("--png", type=Path, default=None,
                     help="also write the real sample's frame 20 beside three simulated drives'")
-    args = ap.parse_args(argv)
+    ap.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
 
     spec, config = GridSpec(), PreprocessConfig()
     real = collect(find_drives(args.kitti_root), False, spec, config, args.max_frames)
@@ -232,7 +234,3 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Simulated: {source}.\n")
     print(table(real, sim, args.tolerance))
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -5,8 +5,8 @@
 # baselines; and the real-time profile on its own grid (test128, kitti128). The two shipped
 # models are calibrated on their validation segments first; ED Base is scored raw.
 #
-#   scripts/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/ogm_data /work/ogm_runs
-#   DEFAULT_RUN=X1_adv ED_RUN=p256_edbase2400_rl REALTIME_RUN=Wa_rt_advected scripts/evaluate_results.sh
+#   recipes/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/ogm_data /work/ogm_runs
+#   DEFAULT_RUN=X1_adv ED_RUN=p256_edbase2400_rl REALTIME_RUN=Wa_rt_advected recipes/evaluate_results.sh
 set -euo pipefail
 DATA=${1:-/work/ogm_data}
 RUNS=${2:-/work/ogm_runs}

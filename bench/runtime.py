@@ -10,9 +10,9 @@ degrees per scan added to its headings, so that it re-anchors as on a turning dr
 sample hardly turns); its note gives the steps per scan (mean, max on the caller's thread, and
 the re-anchors' steps on the worker). Its CPU time includes the worker's.
 
-    python scripts/bench_runtime.py [--sizes paper,reduced] [--threads 2] [--scans 10]
+    ogm-bench runtime [--sizes paper,reduced] [--threads 2] [--scans 10]
         [--configs onnxruntime:fp32,openvino:fp32,openvino:bf16,onnxruntime:int8,openvino:int8]
-    python scripts/bench_runtime.py --models default,realtime ...    # the shipped exports
+    ogm-bench runtime --models default,realtime ...    # the shipped exports
 
 ``paper`` is a Diff.2 Ext2 network at the paper's sizes (256 x 256 grid of 0.2 m,
 ``ModelConfig()`` widths), ``reduced`` the same widths on a 128 x 128 grid of 0.4 m (the
@@ -60,9 +60,9 @@ DEFAULT_CONFIGS = ("onnxruntime:fp32,openvino:fp32,openvino:bf16,onnxruntime:int
                    "openvino:int8,onnxruntime:int8all,openvino:int8all")
 
 
-def random_export(tmp: Path, name: str, rows: int) -> Path:
-    """A Diff.2 Ext2 export with the paper's widths on a ``rows x rows`` grid over the paper's
-    51.2 m x 51.2 m area, random weights."""
+def random_export(tmp: Path, name: str, rows: int, widths: dict | None = None) -> Path:
+    """A Diff.2 Ext2 export with the paper's widths (or ``widths``, ``ModelConfig`` fields) on a
+    ``rows x rows`` grid over the paper's 51.2 m x 51.2 m area, random weights."""
     import torch
 
     from ogm_export.export import export_checkpoint
@@ -74,7 +74,7 @@ def random_export(tmp: Path, name: str, rows: int) -> Path:
     from ogm_models.nets import build_model
 
     torch.manual_seed(0)
-    cfg = ModelConfig(grid_rows=rows, grid_cols=rows)
+    cfg = ModelConfig(grid_rows=rows, grid_cols=rows, **(widths or {}))
     ckpt = save_checkpoint(tmp / f"{name}.pt", build_model(cfg), metadata={
         "grid_spec": GridSpec.centered(rows, rows, 51.2 / rows).to_dict(),
         "preprocess": PreprocessConfig().to_dict(), "farneback": FarnebackParams().to_dict(),
@@ -217,8 +217,8 @@ def peak_rss_mb(export_dir: Path, root: Path, backend: str, precision: str, thre
 def roofline_lines(export_dir: Path, backend: str, precision: str, threads: int,
                    step_ms: dict[str, float]) -> list[str]:
     """The roofline of one backend/precision on one export, and each graph against it."""
-    from ogm_export.graph_cost import conv_shapes, graph_cost
-    from ogm_export.roofline import add_bandwidth, conv_rate, copy_bandwidth, matmul_rate
+    from .graph_cost import conv_shapes, graph_cost
+    from .roofline import add_bandwidth, conv_rate, copy_bandwidth, matmul_rate
 
     s = SessionConfig(intra_op_threads=threads, precision=precision, warmup=False)
     mm = matmul_rate(1024, backend, s)
@@ -265,7 +265,7 @@ def graph_ms(model: ExportedModel, reps: int) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="ogm-bench runtime", description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="paper,reduced",
                     help="random-weight Diff.2 Ext2 exports at the paper's widths")
     ap.add_argument("--models", help="instead of --sizes: export directories or shipped model "
@@ -290,12 +290,12 @@ def main(argv: list[str] | None = None) -> int:
     drive = KittiDrive.open(a.kitti_root, "2011_09_26", "0013")
     poses, ts = drive.poses(), drive.timestamps
     scans = [drive.scan(i) for i in range(min(drive.num_frames, 10 + a.scans - 1))]
-    command = "python scripts/bench_runtime.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
+    command = "ogm-bench runtime " + " ".join(shlex.quote(x) for x in (argv or sys.argv[2:]))
     print(f"{command}\n{cpu.describe()}, {a.threads} threads, batch 1, load average at start "
           f"{os.getloadavg()[0]:.2f}")
     rows, notes, roof = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
-        from ogm_export.graph_cost import graph_cost
+        from .graph_cost import graph_cost
 
         if a.models:
             targets = [export_target(name) for name in a.models.split(",")]
@@ -373,6 +373,3 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -2,7 +2,7 @@
 scan -> grid, the warps into the current frame, the motion features of every step, the forecast's
 calibration and no-evidence mask, and the JSON answer's encoding. Prints figures; not a test.
 
-    python scripts/bench_scan_to_grid.py [--root ../shared/data/kitti_raw] [--repeats 3] [--sizes 128 256]
+    ogm-bench preprocess [--root ../shared/data/kitti_raw] [--repeats 3] [--sizes 128 256]
 
 Per grid spec (256 x 256 @ 0.2 m, the paper's; 128 x 128 @ 0.4 m, the real-time profile) and
 mode: ``exact`` warps the last tau_i = 10 grids (occupancy and visibility, nearest) and computes
@@ -113,8 +113,8 @@ def _streaming_outside(model_name: str, scans, poses, timestamps, repeats: int, 
     return 1e3 * np.asarray(wall), 1e3 * np.asarray(cpu), 1e3 * np.asarray(comp_cpu), stream.model.spec
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="ogm-bench preprocess", description=__doc__.splitlines()[0])
     ap.add_argument("--root", default=str(REPO.parent / "shared" / "data" / "kitti_raw"))
     ap.add_argument("--date", default="2011_09_26")
     ap.add_argument("--drive", default="0013")
@@ -123,7 +123,7 @@ def main() -> None:
                     help="grid sizes to run (128: the real-time profile, 256: the paper's)")
     ap.add_argument("--malloc-default", action="store_true",
                     help="leave glibc's malloc as it is (ogm_infer.allocator not applied)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     allocator = "glibc default" if args.malloc_default else (
         "keep_freed_memory" if keep_freed_memory() else "keep_freed_memory unavailable")
@@ -214,6 +214,3 @@ def main() -> None:
                   f"+ {np.median(comp):.2f} ms CPU to read the compensation")
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
-
-if __name__ == "__main__":
-    main()

@@ -1,8 +1,8 @@
 """Per-push latency of one stream fed at a sensor's rate, as a planner process would see it.
 
-    python scripts/bench_stream_latency.py --model realtime --hz 20 --passes 4
-    python scripts/bench_stream_latency.py --model realtime --hz 0       # back to back
-    python scripts/bench_stream_latency.py --model realtime --hz 20 --forecast-every 2
+    ogm-bench stream --model realtime --hz 20 --passes 4
+    ogm-bench stream --model realtime --hz 0       # back to back
+    ogm-bench stream --model realtime --hz 20 --forecast-every 2
 
 Scans of the real KITTI sample (64 scans; the drive is replayed ``--passes`` times, each pass a
 reset stream) are pushed at ``--hz``: each push starts at its scan's slot, so whatever the
@@ -35,8 +35,8 @@ from ogm_infer import StreamingPredictor
 KITTI = Path(__file__).resolve().parents[2] / "shared/data/kitti_raw/2011_09_26/2011_09_26_drive_0013_sync"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="ogm-bench stream", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="realtime", help="shipped model name or export directory")
     ap.add_argument("--drive", type=Path, default=KITTI)
     ap.add_argument("--hz", type=float, default=20.0, help="sensor rate; 0 = back to back")
@@ -47,7 +47,7 @@ def main() -> None:
                     help="let idle intra-op threads spin (SessionConfig.allow_spinning)")
     ap.add_argument("--forecast-every", type=int, default=1, metavar="N",
                     help="a forecast on every N-th scan, the others only observed")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.forecast_every < 1:
         ap.error("--forecast-every must be >= 1")
 
@@ -97,6 +97,3 @@ def main() -> None:
               f"{np.percentile(o, 95):.1f} / {o.max():.1f} ms; mean push over all scans "
               f"{np.mean(warm):.1f} ms" + (f" against a {1e3 * period:.0f} ms period" if period else ""))
 
-
-if __name__ == "__main__":
-    main()

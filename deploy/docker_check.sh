@@ -11,7 +11,7 @@
 # python:3.11-slim). Idempotent, bounded in time, and it removes its container, image and temporary
 # files (and stops the dockerd it started) on exit.
 #
-#   scripts/docker_check.sh            # from the repository root or anywhere
+#   deploy/docker_check.sh            # from the repository root or anywhere
 #
 # Model: the ones shipped in ogm_infer/shipped_models (baked into the image; default checked,
 # realtime's presence too) when present, else a
