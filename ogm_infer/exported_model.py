@@ -198,7 +198,7 @@ class ExportedModel:
         feeds = {"grid": g4}
         if features is not None:
             feeds["features"] = features
-        out, new_state = self.run_graph(0, feeds, state)
+        out, new_state = self._run_graph(0, feeds, state)
         if not m.is_diff:
             if prior is not None:
                 raise InvalidModelInput("an ED model has no compensation to add a prior to")
@@ -207,10 +207,10 @@ class ExportedModel:
         if prior is not None:
             self._check("prior", prior, (n, H, W))
             comp = with_prior(comp, prior)
-        out2, classifier_state = self.run_graph(1, {"grid": g4, "compensation": comp}, state)
+        out2, classifier_state = self._run_graph(1, {"grid": g4, "compensation": comp}, state)
         return StepOutput(out2["prob"][:, 0], comp[:, 0], {**new_state, **classifier_state})
 
-    def run_graph(self, index: int, feeds: dict[str, np.ndarray], state: dict[str, np.ndarray]
+    def _run_graph(self, index: int, feeds: dict[str, np.ndarray], state: dict[str, np.ndarray]
                   ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """Step graph ``index`` on ``feeds`` and its part of ``state``, unchecked (:meth:`step`
         checks them): its outputs, and its new state keyed as ``state`` is."""

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Score the shipped models for docs/results.md (scripts/make_results.py assembles it):
+# Score the shipped models for docs/results.md (ogm-table results assembles it):
 # on the paper's grid (test256, kitti256) the default, ED Base trained with the same recipe and
 # budget, the real-time profile upsampled from its own grid (ogm-eval --coarse) and the
 # baselines; and the real-time profile on its own grid (test128, kitti128). The two shipped

@@ -46,7 +46,8 @@ class Preset:
 PRESETS = {
     "demo": Preset(2, 60, "a quick look: a minute or two on one core"),
     # 400 frames = 20 non-overlapping 20-frame segments per drive; about 0.6 s of CPU per
-    # frame (scripts/bench_sim.py, simulator version 2), so roughly 8 core-hours.
+    # frame (simulator version 2; docs/EXPERIMENTS.md, "How fast is the simulator?"), so
+    # roughly 8 core-hours.
     "train": Preset(120, 400, "2400 segments at the default stride"),
 }
 
