@@ -16,7 +16,7 @@ rolling frame, the whole-cell shifts, features, the re-anchors' re-rasterised hi
 of the answer into the ego frame, calibration; not the compensation's warp, which runs when the
 compensation is first read and is printed beside), once with re-anchors in slices on the pushing
 thread (all of it on one core) and once on their worker thread (the default: what the pushing
-thread pays). The goal (issue 16): at most 10 ms per scan at 128 x 128 and 20 ms at 256 x 256.
+thread pays). The goal: at most 10 ms per scan at 128 x 128 and 20 ms at 256 x 256.
 ``--malloc-default`` leaves glibc's malloc as it is (``ogm_infer.allocator``). Threads are
 pinned to one before numpy and OpenCV load, so every figure is a single
 core's; CPU time is the thread's (other processes on a shared machine do not inflate it).

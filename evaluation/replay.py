@@ -278,7 +278,8 @@ def _stats(values: Sequence[float]) -> dict[str, float | None]:
 
 def compare(model: dict[str, Any], baseline: dict[str, Any]) -> dict[str, Any]:
     """Per region: every measure of the model and of persistence, pooled over the predicted
-    steps (with interval) and per step, plus ``score = %TP + %TN + S100`` (issue 7's criterion)."""
+    steps (with interval) and per step, plus ``score = %TP + %TN + S100`` (the criterion the
+    replay is judged by)."""
     out: dict[str, Any] = {}
     for region in REGIONS:
         m = model["regions"][region]["prediction"]

@@ -99,8 +99,8 @@ def choose_backend(precision: str | None, cpu: CpuFeatures,
     """``(backend, precision)`` for ``backend="auto"``.
 
     bf16 only where the CPU has it in hardware (``amx_bf16`` / ``avx512_bf16``) and OpenVINO is
-    installed: there OpenVINO bf16 is the fastest (issue 16: 19.2 ms per paper-size step against
-    28.9 ms for onnxruntime fp32, 2 threads, AMX). Everywhere else, and whenever fp32 is asked
+    installed: there OpenVINO bf16 is the fastest (19.2 ms per paper-size step against 28.9 ms
+    for onnxruntime fp32, 2 threads, AMX, 2026-12-15; docs/PERFORMANCE.md). Everywhere else, and whenever fp32 is asked
     for, onnxruntime fp32: on AMX it beat OpenVINO f32 (35.3 ms), and it beat it too on this
     project's AVX-512 machines without VNNI or BF16 and on an AVX2-only AMD EPYC (88 against
     125 ms of CPU per paper-size step, ``ogm-bench runtime``).

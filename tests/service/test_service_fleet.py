@@ -1,4 +1,4 @@
-"""Several ogm-serve replicas behind the nginx front (issue 17): deploy/serve_behind_nginx.sh
+"""Several ogm-serve replicas behind the nginx front: deploy/serve_behind_nginx.sh
 with OGM_REPLICAS=2, each stream routed by its id (``hash ... consistent``).
 
 Eight vehicles drive; one replica is killed mid-drive. Its vehicles get 404 for their streams

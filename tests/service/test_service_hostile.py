@@ -1,6 +1,6 @@
-"""ogm-serve under hostile clients (issue 12), against a real uvicorn process on 127.0.0.1.
+"""ogm-serve under hostile clients, against a real uvicorn process on 127.0.0.1.
 
-Every failure the issue lists has a case here asserting the status, a JSON body naming the
+Every hostile input has a case here asserting the status, a JSON body naming the
 problem, and that the attacked stream's next forecast equals a control stream's: the same scans
 pushed into an in-process runtime. The front proxy's limits are in test_service_nginx.py, the
 fuzz test in test_service_fuzz.py.

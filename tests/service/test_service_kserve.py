@@ -1,4 +1,4 @@
-"""The KServe v2 inference protocol (issue 17) as Triton's stock ``tritonclient.http`` client
+"""The KServe v2 inference protocol as Triton's stock ``tritonclient.http`` client
 speaks it, against a real uvicorn process: sequences map to streams, forecasts equal the
 in-process runtime's, errors are ``{"error": ...}`` with 4xx codes and leave a stream as it was.
 Client-chosen stream ids (``PUT /v1/streams/{id}``) share the sequences' namespace."""
