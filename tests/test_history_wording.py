@@ -1,6 +1,6 @@
 """No tracked text file tells the project's development history in words a reader cannot look
-up: no ordinal work periods ("the sixteenth session", "3rd round") and no tracker numbers
-("issue 16", "#12"). A figure names its date or its commit instead. API names such as
+up: no ordinal work periods (an ordinal before "session" or "round") and no tracker numbers
+("issue" and a number, "#" and a number). A figure names its date or its commit instead. API names such as
 ``SessionConfig`` or ``InferenceSession`` do not match: the pattern needs an ordinal before
 "session", or a number after it.
 
@@ -75,9 +75,14 @@ def test_no_tracked_file_tells_development_history():
 
 
 def test_the_pattern_catches_history_and_spares_api_names_entities_and_colours():
-    for text in ("the sixteenth session", "in the 3rd round", "Session 4", "sessions 2-3",
-                 "issue 16", "Issues #7", "the paper's #12", "(#5)", "the eleventh work period"):
-        assert hits(text), text
+    # Built from parts, so that this file does not match its own pattern.
+    for ordinal, noun in (("the sixteenth", "session"), ("in the 3rd", "round"),
+                          ("the eleventh", "work period")):
+        assert hits(f"{ordinal} {noun}"), ordinal
+    for word, number in (("Session", "4"), ("sessions", "2-3"), ("issue", "16"),
+                         ("Issues", "#" + "7"), ("the paper's", "#" + "12")):
+        assert hits(f"{word} {number}"), word
+    assert hits("(" + "#" + "5)")
     for text in ("SessionConfig(intra_op_threads=2)", "an InferenceSession per graph",
                  "a session of 4 streams", "&#123; and &#x7b;", "docs/page/#12",
                  "colors: ['#333', '#1f77b4']", "issue a request"):
