@@ -54,7 +54,7 @@ Versions and keys a runtime does not know (the compatibility rule):
   a message naming the version this runtime reads and the one the export needs.
 * A minor version only adds keys. Keys added after 1.0 that change what the runtime must do
   (``precision``, ``calibration`` in 1.1, ``formulation`` in 1.3, ``fed_back_features`` and
-  ``compensation_prior`` in 1.4, and whatever later issues add) are listed in ``ogm.requires`` by the exporter: a runtime that does not know one of them refuses
+  ``compensation_prior`` in 1.4, and whatever later versions add) are listed in ``ogm.requires`` by the exporter: a runtime that does not know one of them refuses
   the export and names the key, so a new export fails clearly on an old runtime.
 * Any other ``ogm.*`` key the runtime does not know is informational: it is ignored (and listed
   in :attr:`ModelMetadata.ignored_keys` for the caller who wants to know).

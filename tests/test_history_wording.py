@@ -1,8 +1,9 @@
 """No tracked text file tells the project's development history in words a reader cannot look
 up: no ordinal work periods (an ordinal before "session" or "round") and no tracker numbers
-("issue" and a number, "#" and a number). A figure names its date or its commit instead. API names such as
-``SessionConfig`` or ``InferenceSession`` do not match: the pattern needs an ordinal before
-"session", or a number after it.
+("issue" and a number, "#" and a number). A figure names its date or its commit instead. API
+names such as ``SessionConfig`` or ``InferenceSession`` do not match: the pattern needs an
+ordinal before "session", or a number after it. Each file is searched whole, so wording that a
+line break splits ("the ninth" at a line's end, "session" on the next) is found too.
 
 The pattern, case-insensitive:
 
@@ -51,13 +52,14 @@ def tracked_text_files() -> list[str]:
     return out
 
 
-def hits(line: str) -> list[str]:
+def hits(text: str) -> list[tuple[int, str]]:
+    """``(offset, wording)`` of every match in ``text``."""
     found = []
-    for m in HISTORY.finditer(line):
-        text = m.group(0)
-        if text.startswith("#") and COLOUR_CONTEXT.search(line) and COLOUR.match(line, m.start()):
+    for m in HISTORY.finditer(text):
+        line = text[text.rfind("\n", 0, m.start()) + 1:text.find("\n", m.end()) % (len(text) + 1)]
+        if m.group(0).startswith("#") and COLOUR_CONTEXT.search(line) and COLOUR.match(text, m.start()):
             continue
-        found.append(text)
+        found.append((m.start(), " ".join(m.group(0).split())))
     return found
 
 
@@ -68,9 +70,9 @@ def test_no_tracked_file_tells_development_history():
             text = (REPO / name).read_text(encoding="utf-8")
         except UnicodeDecodeError:
             continue
-        for n, line in enumerate(text.splitlines(), 1):
-            for h in hits(line):
-                bad.append(f"{name}:{n}: {h!r}: {line.strip()[:120]}")
+        for offset, wording in hits(text):
+            n = text.count("\n", 0, offset) + 1
+            bad.append(f"{name}:{n}: {wording!r}: {text.splitlines()[n - 1].strip()[:120]}")
     assert not bad, "development-history wording:\n" + "\n".join(bad)
 
 
@@ -78,7 +80,7 @@ def test_the_pattern_catches_history_and_spares_api_names_entities_and_colours()
     # Built from parts, so that this file does not match its own pattern.
     for ordinal, noun in (("the sixteenth", "session"), ("in the 3rd", "round"),
                           ("the eleventh", "work period")):
-        assert hits(f"{ordinal} {noun}"), ordinal
+        assert hits(f"{ordinal} {noun}") and hits(f"{ordinal}\n{noun}"), ordinal
     for word, number in (("Session", "4"), ("sessions", "2-3"), ("issue", "16"),
                          ("Issues", "#" + "7"), ("the paper's", "#" + "12")):
         assert hits(f"{word} {number}"), word
