@@ -6,9 +6,9 @@
                       [--preprocess CONFIG.json] [--sensor-geometry GEOMETRY.json]
                       [--sensor vlp16 --sensor-height 1.9 --extrinsic X,Y,Z,R,P,Y]
 
-``kitti`` is defined here; every further subcommand (the simulator's ``synth``, ``kitti2bag``,
-``streams``, ``thin``) lives in its own module with a ``register(subparsers)`` function that adds its
-parser and sets ``func``. What they share is in :mod:`.prepare_args`.
+``kitti`` is defined here; every further subcommand (the simulator's ``synth`` and ``realism``,
+``kitti2bag``, ``streams``, ``thin``) lives in its own module with a ``register(subparsers)``
+function that adds its parser and sets ``func``. What they share is in :mod:`.prepare_args`.
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ from ogm_infer.sensor_preprocess import preprocess_for_setup
 from .prepare_args import (add_grid_arguments, add_sensor_arguments, drives_source,
                            grid_from_args, read_json, select_kitti_drives, sensor_from_args)
 from .segments import SEGMENT_LENGTH, build_dataset
-from .sim import cli as synth
+from .sim import cli as synth, realism
 
 # The subcommands beyond ``kitti``, each adding its parser with ``register(subparsers)``.
-SUBCOMMANDS = (synth, kitti2bag, streams, thin)
+SUBCOMMANDS = (synth, realism, kitti2bag, streams, thin)
 
 
 def _run_kitti(args: argparse.Namespace) -> int:

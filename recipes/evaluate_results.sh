@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# Score the shipped models for docs/results.md (scripts/make_results.py assembles it):
+# Score the shipped models for docs/results.md (ogm-table results assembles it):
 # on the paper's grid (test256, kitti256) the default, ED Base trained with the same recipe and
 # budget, the real-time profile upsampled from its own grid (ogm-eval --coarse) and the
 # baselines; and the real-time profile on its own grid (test128, kitti128). The two shipped
 # models are calibrated on their validation segments first; ED Base is scored raw.
 #
-#   scripts/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/ogm_data /work/ogm_runs
-#   DEFAULT_RUN=X1_adv ED_RUN=p256_edbase2400_rl REALTIME_RUN=Wa_rt_advected scripts/evaluate_results.sh
+#   recipes/evaluate_results.sh [DATA_ROOT] [RUNS_ROOT]     # defaults /work/ogm_data /work/ogm_runs
+#   DEFAULT_RUN=X1_adv ED_RUN=p256_edbase2400_rl REALTIME_RUN=Wa_rt_advected recipes/evaluate_results.sh
 set -euo pipefail
 DATA=${1:-/work/ogm_data}
 RUNS=${2:-/work/ogm_runs}
