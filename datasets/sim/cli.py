@@ -1,6 +1,7 @@
 """``ogm-prepare synth``: simulated drives in KITTI raw's layout.
 
     ogm-prepare synth --drives N --frames F --seed S --out ROOT [--workers W] [--config SIM.json]
+        [--motion real-like]
     ogm-prepare synth --demo --out ROOT              # 2 drives x 60 frames, about a minute
     ogm-prepare synth --preset train --out ROOT --segments DATASET   # 2400 segments
 
@@ -28,7 +29,7 @@ from tqdm import tqdm
 from ogm_infer.errors import InputError
 from ..prepare_args import add_grid_arguments, grid_from_args
 from ..segments import MANIFEST_NAME, SEGMENT_LENGTH, build_dataset, read_dataset_manifest
-from .drive import SIMULATOR_VERSION, SimConfig, simulate_drive
+from .drive import MOTION_PROFILES, SIMULATOR_VERSION, SimConfig, simulate_drive
 from .record import made_with, read_synth_record, synthetic_source
 
 
@@ -66,6 +67,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="processes, one drive each")
     p.add_argument("--config", type=Path, metavar="JSON",
                    help="SimConfig as JSON (as recorded in a drive's synth.json 'config')")
+    p.add_argument("--motion", choices=sorted(MOTION_PROFILES), default="default",
+                   help="ego-motion profile applied to the configuration: real-like drives "
+                        "10-15 m/s with gentle curves and stops (default %(default)s)")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--demo", action="store_true", help="shorthand for --preset demo")
     group.add_argument("--preset", choices=sorted(PRESETS), help="drive and frame counts")
@@ -107,7 +111,7 @@ def resolve(args: argparse.Namespace) -> tuple[SimConfig, list[int]]:
             raise SynthArgumentError(f"{args.config}: configuration file missing") from None
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise SynthArgumentError(f"{args.config}: not a SimConfig ({e!r})") from None
-    cfg = SimConfig.from_dict({**base.to_dict(), "frames": frames})
+    cfg = MOTION_PROFILES[args.motion](SimConfig.from_dict({**base.to_dict(), "frames": frames}))
     return cfg, list(range(args.first_drive, args.first_drive + drives))
 
 

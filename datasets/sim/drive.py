@@ -10,7 +10,7 @@ depend on the sensor's settings nor the sensor on the surface's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
@@ -64,6 +64,29 @@ class SimConfig(DictConfig):
         parts = self.date.split("_")
         if len(parts) != 3 or not all(p.isdigit() for p in parts) or [len(p) for p in parts] != [4, 2, 2]:
             raise ValueError(f"SimConfig.date must look like YYYY_MM_DD, got {self.date!r}")
+
+
+def real_like_motion(cfg: SimConfig) -> SimConfig:
+    """``cfg`` with the ego motion of real street drives (KITTI's residential and city runs):
+    10-15 m/s, gentle curves that turn a few degrees a second (radius 120-400 m), no right-angle
+    turns at crossings, and stops in traffic and at crossings of one to three seconds. The
+    default configuration drives 15-60 km/h and turns 90 degrees at most intersections; its
+    re-anchors are then set by the sharp turns, where a real drive's are set by slow drift."""
+    road = replace(cfg.road, curve_radius_min=120.0, curve_radius_max=400.0, curve_angle_min=8.0,
+                   curve_angle_max=30.0, p_curve=0.5, p_intersection=0.3,
+                   p_turn_at_intersection=0.0)
+    ego = replace(cfg.ego, speed_min_kmh=36.0, speed_max_kmh=54.0, p_traffic_stop=0.3,
+                  p_stop_at_intersection=0.5, p_start_standing=0.2, dwell_min=1.0, dwell_max=3.0)
+    return replace(cfg, road=road, ego=ego)
+
+
+# ``ogm-prepare synth --motion``: each profile rewrites a configuration's road layout and ego
+# motion; a drive's synth.json records the configuration it produced, so a drive of a profile
+# is the same as one made from that configuration with --config.
+MOTION_PROFILES: dict[str, Callable[[SimConfig], SimConfig]] = {
+    "default": lambda cfg: cfg,
+    "real-like": real_like_motion,
+}
 
 
 @dataclass(frozen=True, eq=False)
