@@ -68,15 +68,16 @@ class SimConfig(DictConfig):
 
 def real_like_motion(cfg: SimConfig) -> SimConfig:
     """``cfg`` with the ego motion of real street drives (KITTI's residential and city runs):
-    10-15 m/s, gentle curves that turn a few degrees a second (radius 120-400 m), no right-angle
-    turns at crossings, and stops in traffic and at crossings of one to three seconds. The
+    10-15 m/s, gentle curves that turn a few degrees a second (radius 120-400 m) between short
+    straights (20-60 m, so that a drive of a few hundred scans meets its first curve), no
+    right-angle turns at crossings, standing starts and stops of one to three seconds. The
     default configuration drives 15-60 km/h and turns 90 degrees at most intersections; its
     re-anchors are then set by the sharp turns, where a real drive's are set by slow drift."""
-    road = replace(cfg.road, curve_radius_min=120.0, curve_radius_max=400.0, curve_angle_min=8.0,
-                   curve_angle_max=30.0, p_curve=0.5, p_intersection=0.3,
-                   p_turn_at_intersection=0.0)
+    road = replace(cfg.road, straight_min=20.0, straight_max=60.0, curve_radius_min=120.0,
+                   curve_radius_max=400.0, curve_angle_min=8.0, curve_angle_max=30.0, p_curve=0.6,
+                   p_intersection=0.25, p_turn_at_intersection=0.0)
     ego = replace(cfg.ego, speed_min_kmh=36.0, speed_max_kmh=54.0, p_traffic_stop=0.3,
-                  p_stop_at_intersection=0.5, p_start_standing=0.2, dwell_min=1.0, dwell_max=3.0)
+                  p_stop_at_intersection=0.5, p_start_standing=0.3, dwell_min=1.0, dwell_max=3.0)
     return replace(cfg, road=road, ego=ego)
 
 
