@@ -39,8 +39,9 @@ for any drive) the forecasts are also written as an MCAP bag for Foxglove
 
 Writes ``OUT/metrics.json`` (:func:`ogm_evaluation.metrics.summarize` of the model and of persistence:
 pooled measures over the ``tau_P`` steps with bootstrap intervals over forecasts, per-step values;
-latency per scan), ``OUT/forecast_<frame>.png`` for ``--images`` evenly spaced ``t0`` and prints one
-summary line. Forecasts of neighbouring ``t0`` share most of their frames, so the bootstrap
+latency per scan; in streaming mode ``rolling_frame``, %TP by the rolling frame's heading offset
+from the sensor, :mod:`ogm_evaluation.rolling_frame`), ``OUT/forecast_<frame>.png`` for
+``--images`` evenly spaced ``t0`` and prints one summary line. Forecasts of neighbouring ``t0`` share most of their frames, so the bootstrap
 intervals (which treat forecasts as independent) are narrower than the truth.
 
 No torch: only the exported graphs run (onnxruntime).
@@ -77,6 +78,7 @@ from .forecast_bag import ForecastBagConfig, ForecastBagWriter
 from .forecast_images import ForecastPicture, write_forecast_images
 from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts,
                       evaluate_predictions, measures, summarize, summarize_compensation)
+from .rolling_frame import FrameOffset, frame_offset, summarize_rolling_frame
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
@@ -165,6 +167,7 @@ class Replay:
     baseline_scored: list[SegmentCounts] = field(default_factory=list)
     calibrated_scored: list[SegmentCounts] = field(default_factory=list)
     compensation: list[np.ndarray] = field(default_factory=list)
+    frame_offsets: list[FrameOffset] = field(default_factory=list)   # streaming: per scored
     unscored: dict[str, int] = field(default_factory=dict)
     rejected: list[dict[str, Any]] = field(default_factory=list)
     resets: list[dict[str, Any]] = field(default_factory=list)
@@ -199,6 +202,7 @@ def replay(drive: DriveSource, predictor: StreamingPredictor, num_frames: int,
     poses, stamps = grids.poses, drive.timestamps
     out = Replay(frames=num_frames)
     pending: dict[int, Forecast] = {}
+    offsets: dict[int, FrameOffset | None] = {}
     broken: set[int] = set()     # frames rejected, or where the stream restarted
 
     def skip(reason: str) -> None:
@@ -231,11 +235,13 @@ def replay(drive: DriveSource, predictor: StreamingPredictor, num_frames: int,
                 out.grid_ms.append(grid_ms)
                 out.predict_ms.append(predict_ms)
                 pending[j] = result.forecast
+                offsets[j] = frame_offset(predictor, poses[j])
             if on_push is not None:
                 on_push(j, frame, result.forecast)
 
         i = j - tau_p  # the forecast whose last target frame just arrived
         fc = pending.pop(i, None)
+        offset = offsets.pop(i, None)
         if fc is None:
             continue
         start = i - tau_i + 1
@@ -251,6 +257,8 @@ def replay(drive: DriveSource, predictor: StreamingPredictor, num_frames: int,
         model_counts = evaluate_predictions(fc.raw_probs, segment, metrics)
         baseline_counts = evaluate_predictions(baseline, segment, metrics)
         out.scored.append(model_counts)
+        if offset is not None:
+            out.frame_offsets.append(offset)
         out.baseline_scored.append(baseline_counts)
         if fc.calibrated:
             out.calibrated_scored.append(evaluate_predictions(fc.probs, segment, metrics))
@@ -340,6 +348,8 @@ def report(run: Replay, drive: DriveSource, source: str, predictor: StreamingPre
         doc["comparison"] = compare(model, baseline)
         doc["model_metrics"] = model
         doc["persistence_metrics"] = baseline
+    if run.frame_offsets:
+        doc["rolling_frame"] = summarize_rolling_frame(run.scored, run.frame_offsets)
     if run.compensation:
         doc["compensation"] = {
             "what": "mean |compensation| on cells whose occupancy changes from t0 to t0 + 1 (both "
@@ -385,6 +395,15 @@ def summary_line(doc: dict[str, Any], out_dir: Path) -> str:
         c = doc["compensation"]
         parts.append(f"compensation changed/unchanged {fmt(c['ratio']['value'])} (mean on changed "
                      f"cells {fmt3(c['changed_mean']['value'])})")
+    if "rolling_frame" in doc:
+        first, *rest = doc["rolling_frame"]["tp_by_heading_offset"]
+        turned = [b for b in rest if b["tp"] is not None]
+        if first["tp"] is not None and turned:
+            n = sum(b["forecasts"] for b in turned)
+            parts.append(f"rolling frame %TP {first['tp']:.1f} under 1 deg off the heading "
+                         f"({first['forecasts']} forecasts), " + ", ".join(
+                             f"{b['tp']:.1f} at {b['heading_deg_min']:g}+" for b in turned)
+                         + f" ({n})")
     if "calibration" in doc:
         ece = doc["calibration"]["all"]["ece"]
         parts.append(f"ECE raw {ece['raw']['value']:.3f} -> calibrated {ece['calibrated']['value']:.3f}")
