@@ -39,9 +39,9 @@ for any drive) the forecasts are also written as an MCAP bag for Foxglove
 
 Writes ``OUT/metrics.json`` (:func:`ogm_evaluation.metrics.summarize` of the model and of persistence:
 pooled measures over the ``tau_P`` steps with bootstrap intervals over forecasts, per-step values;
-latency per scan; in streaming mode ``rolling_frame``, %TP by the rolling frame's heading offset
-from the sensor, :mod:`ogm_evaluation.rolling_frame`), ``OUT/forecast_<frame>.png`` for
-``--images`` evenly spaced ``t0`` and prints one summary line. Forecasts of neighbouring ``t0`` share most of their frames, so the bootstrap
+latency per scan; for a model of the rolling formulation ``rolling_frame``, %TP by streaming
+mode's rolling-frame heading offset from the sensor, :mod:`ogm_evaluation.rolling_frame`),
+``OUT/forecast_<frame>.png`` for ``--images`` evenly spaced ``t0`` and prints one summary line. Forecasts of neighbouring ``t0`` share most of their frames, so the bootstrap
 intervals (which treat forecasts as independent) are narrower than the truth.
 
 No torch: only the exported graphs run (onnxruntime).
@@ -78,7 +78,7 @@ from .forecast_bag import ForecastBagConfig, ForecastBagWriter
 from .forecast_images import ForecastPicture, write_forecast_images
 from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts,
                       evaluate_predictions, measures, summarize, summarize_compensation)
-from .rolling_frame import FrameOffset, frame_offset, summarize_rolling_frame
+from .rolling_frame import FrameOffset, FrameOffsets, summarize_rolling_frame
 
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
@@ -167,7 +167,7 @@ class Replay:
     baseline_scored: list[SegmentCounts] = field(default_factory=list)
     calibrated_scored: list[SegmentCounts] = field(default_factory=list)
     compensation: list[np.ndarray] = field(default_factory=list)
-    frame_offsets: list[FrameOffset] = field(default_factory=list)   # streaming: per scored
+    frame_offsets: list[FrameOffset] = field(default_factory=list)   # rolling: per scored
     unscored: dict[str, int] = field(default_factory=dict)
     rejected: list[dict[str, Any]] = field(default_factory=list)
     resets: list[dict[str, Any]] = field(default_factory=list)
@@ -202,7 +202,9 @@ def replay(drive: DriveSource, predictor: StreamingPredictor, num_frames: int,
     poses, stamps = grids.poses, drive.timestamps
     out = Replay(frames=num_frames)
     pending: dict[int, Forecast] = {}
-    offsets: dict[int, FrameOffset | None] = {}
+    rolling = md.formulation.rolling
+    frames = None if rolling is None else FrameOffsets(predictor.spec, rolling)
+    offsets: dict[int, FrameOffset] = {}
     broken: set[int] = set()     # frames rejected, or where the stream restarted
 
     def skip(reason: str) -> None:
@@ -230,12 +232,17 @@ def replay(drive: DriveSource, predictor: StreamingPredictor, num_frames: int,
             if result.reset:
                 out.resets.append({"frame": j, "reason": result.reason})
                 broken.add(j)
+            if frames is not None:
+                if result.reset:
+                    frames.restart()
+                scan_offset = frames.push(poses[j])
+                if result.forecast is not None:
+                    offsets[j] = scan_offset
             if result.forecast is not None:
                 out.forecasts += 1
                 out.grid_ms.append(grid_ms)
                 out.predict_ms.append(predict_ms)
                 pending[j] = result.forecast
-                offsets[j] = frame_offset(predictor, poses[j])
             if on_push is not None:
                 on_push(j, frame, result.forecast)
 

@@ -2,13 +2,14 @@
 
 Streaming mode runs its recurrence in a rolling frame (:mod:`ogm_infer.rolling`) whose axes are
 the anchor's, re-anchored when the heading has drifted past ``reanchor_deg`` or the anchor has
-seen ``max_age`` scans. Per forecast this records the answering frame's heading offset from the
-sensor (degrees) and the scans since its anchor's pose, and pools the forecasts' prediction-frame
-counts into %TP per band of heading offset (``ogm-predict``'s ``rolling_frame`` report). On
-drives that turn slowly a band of 1 degree and more holds forecasts that lose points of %TP
-against exact mode, where the same model in the same frame at under 1 degree does not
-(docs/EXPERIMENTS.md, "Streaming on real roads"): the band's %TP falling below the first one's
-is the sign to watch.
+seen ``max_age`` scans. :class:`FrameOffsets` steps the same re-anchor schedule over the scans'
+poses (a pure function of them), so for a model of the rolling formulation every forecast, in
+either mode, gets the heading offset streaming mode's answering frame has at its t0 and the scans
+since that frame's anchor; the forecasts' prediction-frame counts are pooled into %TP per band of
+heading offset (``ogm-predict``'s ``rolling_frame`` report). On slowly turning drives the bands of
+1 degree and more hold forecasts that lose points of %TP against exact mode (docs/EXPERIMENTS.md,
+"Streaming on real roads"): streaming's band %TP minus exact's on the same drive is the figure
+to watch.
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ogm_infer.geometry import Pose2D
-from ogm_infer.stream import StreamingPredictor
-from ogm_infer.stream.streaming_mode import RollingCarry
+from ogm_infer.formulation import RollingConfig
+from ogm_infer.geometry import GridSpec, Pose2D
+from ogm_infer.rolling import FrameSchedule
 from .metrics import REGIONS, FIELDS, SegmentCounts
 
 # Bands of heading offset (degrees); the last is open above. A rolling frame re-anchors past
@@ -31,20 +32,28 @@ _TP, _FN = FIELDS.index("tp"), FIELDS.index("fn")
 
 @dataclass(frozen=True)
 class FrameOffset:
-    """The answering rolling frame against the sensor at one scan."""
+    """Streaming mode's answering rolling frame against the sensor at one scan."""
 
     heading_deg: float        # |sensor yaw - frame yaw|
     anchor_age: int           # scans received since the scan whose pose is the anchor
 
 
-def frame_offset(predictor: StreamingPredictor, pose: Pose2D) -> FrameOffset | None:
-    """The offset after the stream's last push (``pose`` the pushed scan's), or None when the
-    stream carries no rolling frame (exact mode, or before its first scan)."""
-    carry = predictor.stream_state.carry
-    if not isinstance(carry, RollingCarry):
-        return None
-    schedule = carry.schedule
-    return FrameOffset(carry.track.anchor.drift(pose), schedule.count - 1 - schedule.active.started)
+class FrameOffsets:
+    """The rolling frame of a stream of a model's formulation, scan by scan, from poses alone."""
+
+    def __init__(self, spec: GridSpec, rolling: RollingConfig) -> None:
+        self.spec, self.rolling = spec, rolling
+        self.restart()
+
+    def restart(self) -> None:
+        """The stream restarted (a gap past ``max_gap_s``): a new anchor at the next scan."""
+        self.schedule = FrameSchedule(self.spec, self.rolling)
+
+    def push(self, pose: Pose2D) -> FrameOffset:
+        """The answering frame against the sensor once the scan at ``pose`` is received."""
+        self.schedule, _ = self.schedule.push(pose)
+        active = self.schedule.active
+        return FrameOffset(active.anchor.drift(pose), self.schedule.count - 1 - active.started)
 
 
 def band_of(heading_deg: float) -> int:
@@ -83,9 +92,10 @@ def summarize_rolling_frame(scored: Sequence[SegmentCounts],
         return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
                 "max": float(v.max())}
 
-    return {"what": "the answering rolling frame's heading offset from the sensor at each scored "
-                    "forecast's t0, the scans since its anchor's pose, and %TP of the prediction "
-                    "frames pooled per band of heading offset",
+    return {"what": "streaming mode's answering rolling frame at each scored forecast's t0 (in "
+                    "either mode: the re-anchor schedule stepped over the poses): its heading "
+                    "offset from the sensor, the scans since its anchor's pose, and %TP of the "
+                    "prediction frames pooled per band of heading offset",
             "forecasts": len(offsets), "heading_offset_deg": stats(heading),
             "anchor_age_scans": stats(age),
             "share_at_1_deg_or_more": float(np.mean(heading >= 1.0)) if heading.size else None,

@@ -1,5 +1,6 @@
-"""ogm-predict's rolling-frame report: each streaming forecast's heading offset from its rolling
-frame and the scans since the frame's anchor, and %TP pooled per band of heading offset."""
+"""ogm-predict's rolling-frame report: each forecast's heading offset from streaming mode's
+rolling frame and the scans since the frame's anchor, and %TP pooled per band of heading offset;
+the same offsets in either mode, so the two modes' bands pair."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from turning_drive import TurningDrive
 
 from ogm_evaluation.metrics import MetricsConfig, summarize
 from ogm_evaluation.replay import main, replay
-from ogm_evaluation.rolling_frame import (OFFSET_BANDS_DEG, FrameOffset, band_of, frame_offset,
+from ogm_evaluation.rolling_frame import (OFFSET_BANDS_DEG, FrameOffset, FrameOffsets, band_of,
                                           summarize_rolling_frame)
 from ogm_datasets.kitti import KittiDrive
 from ogm_infer import StreamingPredictor
@@ -25,19 +26,21 @@ def rolling_export(tmp_path_factory):
     return tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
 
 
-def test_offset_is_the_heading_turned_since_the_anchor_pose(rolling_export):
-    """On a drive that turns 20 degrees a second the offset is the yaw turned since the scan whose
-    pose anchors the answering frame, and it falls back when a re-anchor takes over."""
+def test_offsets_are_the_streams_own_frame_and_the_heading_turned_since_its_anchor(rolling_export):
+    """On a drive that turns 20 degrees a second the offsets stepped from the poses alone are the
+    streaming stream's own answering frame, the offset is the yaw turned since the scan whose pose
+    anchors it, and it falls back when a re-anchor takes over."""
     drive = TurningDrive(44)
     poses = drive.poses()
     stream = StreamingPredictor.from_export_dir(rolling_export, mode="streaming")
-    exact = StreamingPredictor.from_export_dir(rolling_export, mode="exact")
+    frames = FrameOffsets(stream.spec, stream.model.metadata.formulation.rolling)
     offsets = []
     for j in range(drive.num_frames):
         stream.push(drive.scan(j), poses[j], float(drive.timestamps[j]))
-        exact.push(drive.scan(j), poses[j], float(drive.timestamps[j]))
-        assert frame_offset(exact, poses[j]) is None
-        o = frame_offset(stream, poses[j])
+        o = frames.push(poses[j])
+        carry = stream.stream_state.carry
+        assert o.heading_deg == carry.track.anchor.drift(poses[j])
+        assert carry.track.anchor == carry.schedule.active.anchor
         anchor = poses[j - o.anchor_age]
         turned = math.degrees(abs(math.remainder(poses[j].yaw - anchor.yaw, 2 * math.pi)))
         assert o.heading_deg == pytest.approx(turned, abs=1e-9)
@@ -49,6 +52,8 @@ def test_offset_is_the_heading_turned_since_the_anchor_pose(rolling_export):
     assert heading.max() <= TINY_ROLLING.rolling.reanchor_deg + lag_deg
     assert (np.diff(heading[24:]) < -1.0).any()
     assert max(o.anchor_age for o in offsets) >= 20   # one anchor through the straight
+    frames.restart()
+    assert frames.push(poses[30]) == FrameOffset(0.0, 0)
 
 
 def test_bands_partition_the_forecasts_and_their_pooled_tp(rolling_export, kitti_root):
@@ -69,9 +74,10 @@ def test_bands_partition_the_forecasts_and_their_pooled_tp(rolling_export, kitti
     whole = summarize(run.scored, metrics)["regions"]["all"]["prediction"]["tp"]["value"]
     assert pooled == pytest.approx(whole, rel=1e-9)
     assert doc["anchor_age_scans"]["max"] <= drive.num_frames
-    exact = replay(drive, StreamingPredictor.from_export_dir(rolling_export, mode="exact"), 22,
+    # Exact mode's forecasts get the offsets streaming mode's frame has at the same t0s.
+    exact = replay(drive, StreamingPredictor.from_export_dir(rolling_export, mode="exact"), 30,
                    metrics=metrics, progress=False)
-    assert exact.scored and not exact.frame_offsets
+    assert exact.frame_offsets == run.frame_offsets
 
 
 def test_bands_of_heading_offsets():
@@ -80,15 +86,22 @@ def test_bands_of_heading_offsets():
         summarize_rolling_frame([], [FrameOffset(0.0, 0)])
 
 
-def test_ogm_predict_reports_the_rolling_frame_in_streaming_mode_only(rolling_export, kitti_root,
-                                                                       tmp_path):
-    for mode in ("streaming", "exact"):
-        out = tmp_path / mode
+def test_ogm_predict_reports_the_rolling_frame_in_both_modes_for_rolling_models_only(
+        rolling_export, tmp_path_factory, kitti_root, tmp_path):
+    segment_export = tiny_export(tmp_path_factory, "diff2", "diff")
+    reports = {}
+    for name, model, mode in (("streaming", rolling_export, "streaming"),
+                              ("exact", rolling_export, "exact"),
+                              ("segment", segment_export, "exact")):
+        out = tmp_path / name
         assert main(["--kitti-root", str(kitti_root), "--drive", KITTI_DRIVE, "--model-dir",
-                     str(rolling_export), "--mode", mode, "--out", str(out), "--frames", "22",
+                     str(model), "--mode", mode, "--out", str(out), "--frames", "22",
                      "--images", "0", "--no-progress"]) == 0
-        doc = json.loads((out / "metrics.json").read_text())
-        assert ("rolling_frame" in doc) == (mode == "streaming")
-    doc = json.loads((tmp_path / "streaming" / "metrics.json").read_text())["rolling_frame"]
-    assert doc["forecasts"] == 3
-    assert 0.0 <= doc["heading_offset_deg"]["median"] <= doc["heading_offset_deg"]["max"]
+        reports[name] = json.loads((out / "metrics.json").read_text()).get("rolling_frame")
+    assert reports["segment"] is None
+    streaming, exact = reports["streaming"], reports["exact"]
+    assert streaming["forecasts"] == exact["forecasts"] == 3
+    assert streaming["heading_offset_deg"] == exact["heading_offset_deg"]
+    assert [b["forecasts"] for b in streaming["tp_by_heading_offset"]] == \
+        [b["forecasts"] for b in exact["tp_by_heading_offset"]]
+    assert 0.0 <= streaming["heading_offset_deg"]["median"] <= streaming["heading_offset_deg"]["max"]
