@@ -12,7 +12,9 @@ What callers use, by module:
 * :mod:`.forecast_images`: ``ForecastPicture``, ``write_forecast_images``;
 * :mod:`.forecast_bag`: ``ForecastBagWriter`` (forecasts as an MCAP bag for Foxglove),
   ``top_view``;
-* :mod:`.replay`: ``replay``, ``demo_drive`` and ``main``, the ``ogm-predict`` command.
+* :mod:`.replay`: ``replay``, ``demo_drive`` and ``main``, the ``ogm-predict`` command;
+* :mod:`.rolling_frame`: ``FrameOffsets``, ``summarize_rolling_frame`` (``ogm-predict``'s %TP by
+  streaming mode's rolling-frame heading offset).
 """
 
-__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "replay"]
+__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "replay", "rolling_frame"]
