@@ -17,6 +17,9 @@ What callers use, by module:
   scans), and the paired scoring ``ogm-bench precision`` shares (``run_drive``, ``pooled_row``);
 * :mod:`.render_bag`: ``main``, ``python -m ogm_evaluation.render_bag`` (a forecast bag's top
   view as a PNG).
+* :mod:`.rolling_frame`: ``FrameOffsets``, ``summarize_rolling_frame`` (``ogm-predict``'s %TP by
+  streaming mode's rolling-frame heading offset).
 """
 
-__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "modes", "render_bag", "replay"]
+__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "modes", "render_bag", "replay",
+           "rolling_frame"]
