@@ -8,6 +8,7 @@ lines), never from a flag, so that they do not show in the process list.
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import os
 import sys
@@ -18,8 +19,6 @@ from .runtime import MODES, PRECISIONS, BackendUnavailable, keep_freed_memory
 from .settings import ModelSource, ServiceSettings, SettingsError, read_token_file
 
 log = logging.getLogger("ogm_service")
-# Request line and headers together at most (uvicorn answers 400 past it).
-MAX_HEADER_BYTES = 16 * 1024
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,9 +62,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rewind-after", type=int,
                    help="scans in a row far behind the stream's clock that restart it (default 3)")
     p.add_argument("--max-connections", type=int,
-                   help="connections served at once; past it uvicorn answers 503 (default 256)")
+                   help="open connections at most; past it the one waiting longest for a "
+                        "request head is closed, else only health is answered (default 256)")
+    p.add_argument("--header-timeout-s", type=float,
+                   help="seconds for a whole request head to arrive (408; default 10)")
     p.add_argument("--keep-alive-timeout-s", type=int,
                    help="idle seconds before a keep-alive connection is closed (default 5)")
+    p.add_argument("--allowed-origin", dest="allowed_origins", action="append",
+                   metavar="SCHEME://HOST[:PORT]",
+                   help="a web origin whose pages may call the API (CORS); repeat for several "
+                        "(OGM_ALLOWED_ORIGINS, comma-separated); default none: requests with "
+                        "any Origin are refused")
     p.add_argument("--frame-id", help="default sensor frame name in ROS headers")
     p.add_argument("--token-file", type=Path,
                    help="file of name:token lines (one principal each; a single line without a "
@@ -96,6 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .app import create_app
     from .catalog import ModelCatalog
+    from .connections import HEALTH_RESERVE, ConnectionLimits, GuardedH11Protocol
     from .guard import raise_fd_limit
 
     logging.basicConfig(level=settings.log_level.upper(),
@@ -103,7 +111,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     log.info("settings %s", settings.redacted())
     if not settings.principals:
         log.warning("no token: every route is open, and all clients share one principal")
-    connections = raise_fd_limit(settings.max_connections)
+    connections = raise_fd_limit(settings.max_connections, HEALTH_RESERVE)
     # This process is ours: keep each request's large temporaries in the heap (ogm_infer.allocator).
     keep_freed_memory()
     # Load the models before binding, so that a bad model directory is a clear message and exit
@@ -116,11 +124,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     # One process: streams and their recurrent state live in memory, so uvicorn workers > 1
     # would split streams across processes.
+    # Our h11 protocol (ogm_service.connections) keeps the header deadline and the connection
+    # cap; uvicorn's limit_concurrency stays off, since it counts idle connections and answers in
+    # plain text.
+    limits = ConnectionLimits(max_connections=connections,
+                              header_timeout_s=settings.header_timeout_s)
     uvicorn.run(create_app(settings, catalog), host=settings.host, port=settings.port,
+                http=functools.partial(GuardedH11Protocol, limits=limits),
                 log_level=settings.log_level, access_log=False, timeout_graceful_shutdown=5,
-                limit_concurrency=connections, timeout_keep_alive=settings.keep_alive_timeout_s,
-                # h11's default cap on a request head; said here because it is a limit we rely on.
-                h11_max_incomplete_event_size=MAX_HEADER_BYTES)
+                timeout_keep_alive=settings.keep_alive_timeout_s)
     return 0
 
 

@@ -17,7 +17,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from .runtime import GridSpec, Pose2D, to_ros_occupancy
+from .runtime import GridSpec, Pose2D, PoseOutOfBounds, check_pose_bounds, to_ros_occupancy
 from .schemas import (BinaryData, BinaryOutput, BinaryScanHeader, CreateStream, ForecastBody,
                       ForecastHeader, Frame, GridGeometry, InferRequestBody, JsonScan, PackedMask,
                       Pose, QuantisedProbs, RosForecast, RosHeader, RosMapMetaData,
@@ -135,9 +135,12 @@ def make_scan(points: np.ndarray, pose: tuple[float, float, float], timestamp: f
               names: tuple[str, ...] = ("pose.x", "pose.y", "pose.yaw", "timestamp")) -> Scan:
     """A :class:`Scan` from decoded values, with the checks every wire form shares; ``names``
     are the fields' names in the caller's wire form, for the messages."""
-    for name, v in zip(names, (*pose, timestamp)):
-        if not math.isfinite(v):  # msgspec parses 1e999 as inf
-            raise BodyError(f"field '{name}' must be finite, got {v}", status=422)
+    try:
+        check_pose_bounds(*pose, names=names[:3])  # type: ignore[arg-type]
+    except PoseOutOfBounds as e:
+        raise BodyError(str(e), status=422) from None
+    if not math.isfinite(timestamp):  # msgspec parses 1e999 as inf
+        raise BodyError(f"field '{names[3]}' must be finite, got {timestamp}", status=422)
     if abs(timestamp) > max_abs_ts:
         raise BodyError(f"field '{names[3]}' is {timestamp!r}, outside +-{max_abs_ts:g} s",
                         status=422)

@@ -1,8 +1,17 @@
-"""What stands between a hostile client and the routes: authentication, body limits and the body
-deadline, a JSON answer for anything unexpected, and quiet logs when descriptors run out.
+"""What stands between a hostile client and the routes: authentication, the request head's own
+checks, the cross-site policy, body limits and the body deadline, a JSON answer for anything
+unexpected, and quiet logs when descriptors run out.
 
 :class:`Gate` is pure ASGI middleware (no buffering of the body). Per request it
 
+* refuses, from the head alone and each with a JSON :class:`ApiError`: a request on a connection
+  admitted over the connection cap that is not for ``/v2/health/*`` (503, see
+  :mod:`ogm_service.connections`); an HTTP version other than 1.0 and 1.1 (400: an HTTP/2
+  preface on this plain port); a request line over :data:`MAX_REQUEST_LINE_BYTES` (414) or a
+  head over :data:`MAX_HEAD_BYTES` (431); a path holding a control character (``%00``: 400) or
+  an encoded slash (``%2F``: 404, it names no route); a header that may appear once sent twice
+  (400: which ``Authorization`` would count?); a cross-site request (403/415,
+  :mod:`ogm_service.crosssite`);
 * authenticates the bearer token (every route but ``/v2/health/*``) and puts the principal's
   name in ``scope["ogm.principal"]``;
 * refuses a body over the route's limit from ``Content-Length`` before reading any of it, and
@@ -15,9 +24,9 @@ deadline, a JSON answer for anything unexpected, and quiet logs when descriptors
   ``Connection: close``, so the client learns the connection is gone instead of meeting
   ECONNRESET on its next request.
 
-The header-read timeout, idle connections and the connection cap cannot be handled here: an ASGI
-app only runs after the headers are parsed. nginx does that in front (``deploy/nginx``); uvicorn
-has the keep-alive timeout and ``limit_concurrency``.
+The header-read deadline, idle connections and the connection cap cannot be handled here: an
+ASGI app only runs after the headers are parsed. :mod:`ogm_service.connections` does that in the
+server, and nginx in front (``deploy/nginx``).
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ from typing import Any
 import msgspec
 
 from .auth import Authenticator
+from .crosssite import CrossSitePolicy
 from .metrics import ServiceMetrics
 from .schemas import ErrorBody
 from .settings import ServiceSettings
@@ -42,7 +52,17 @@ log = logging.getLogger("ogm_service")
 HEALTH_PREFIX = "/v2/health/"
 PUSH_ROUTE = re.compile(r"/v1/streams/[^/]+/scans|/v2/models/[^/]+(/versions/[^/]+)?/infer")
 PRINCIPAL_KEY = "ogm.principal"
+# Set by ogm_service.connections on a request of a connection admitted past the cap.
+OVER_CAPACITY_KEY = "ogm.over_capacity"
 CLOSE = (b"connection", b"close")
+# A request's line (path and query) and its whole head at most, as the nginx front's buffers
+# (8 KiB per line; 16 KiB in all here, the incomplete-head limit the server gives h11).
+MAX_REQUEST_LINE_BYTES = 8 * 1024
+MAX_HEAD_BYTES = 16 * 1024
+# Headers a request may carry once: two would leave which one counts to each reader.
+SINGLE_HEADERS = (b"authorization", b"content-type", b"content-length", b"origin",
+                  b"sec-fetch-site", b"ogm-stream", b"inference-header-content-length")
+HTTP_VERSIONS = ("1.0", "1.1")
 
 
 class ApiError(Exception):
@@ -110,6 +130,7 @@ class Gate:
         self.settings = settings
         self.metrics = metrics
         self.auth = auth
+        self.cross_site = CrossSitePolicy(settings.allowed_origins)
 
     def body_limit(self, scope: dict) -> int:
         if scope["method"] == "POST" and PUSH_ROUTE.fullmatch(scope["path"]):
@@ -123,21 +144,32 @@ class Gate:
         start = time.perf_counter()
         loop = asyncio.get_running_loop()
         state = {"code": "500", "started": False}
-        headers = dict(scope.get("headers", ()))
+        raw_headers = scope.get("headers", ())
+        headers = dict(raw_headers)
         has_body = b"transfer-encoding" in headers or headers.get(b"content-length", b"0") != b"0"
         body = _Body(receive, self.body_limit(scope), loop.time() + self.settings.body_timeout_s)
+        cors = self.cross_site.answer_headers(headers.get(b"origin"))
 
         async def send_wrapper(message: dict) -> None:
             if message["type"] == "http.response.start":
                 state["code"], state["started"] = str(message["status"]), True
+                extra = list(cors)
                 if has_body and not body.complete and CLOSE not in message.get("headers", []):
                     # The route answered without reading the whole body: close rather than
                     # drain what may be a slow or endless upload.
-                    message = {**message, "headers": [*message.get("headers", []), CLOSE]}
+                    extra.append(CLOSE)
+                if extra:
+                    message = {**message, "headers": [*message.get("headers", []), *extra]}
             await send(message)
 
         try:
-            early = self._refuse_early(scope, headers, body.limit)
+            early = self._refuse_early(scope, raw_headers, headers, body.limit)
+            if early is None and self.cross_site.is_preflight(scope["method"], headers):
+                state["code"] = "204"
+                await send({"type": "http.response.start", "status": 204,
+                            "headers": self.cross_site.preflight_headers(headers[b"origin"])})
+                await send({"type": "http.response.body", "body": b""})
+                return
             if early is not None:
                 await self._answer(early, send_wrapper)
                 return
@@ -160,9 +192,45 @@ class Gate:
             self.metrics.request_latency.labels(scope["method"], template, state["code"]) \
                 .observe(time.perf_counter() - start)
 
-    def _refuse_early(self, scope: dict, headers: dict, limit: int) -> ApiError | None:
-        """Refusals decided on the headers alone: authentication and a declared body size."""
-        if not scope["path"].startswith(HEALTH_PREFIX):
+    def _refuse_early(self, scope: dict, raw_headers: Any, headers: dict,
+                      limit: int) -> ApiError | None:
+        """Refusals decided on the request head alone (see the module docstring)."""
+        path = scope["path"]
+        health = path.startswith(HEALTH_PREFIX)
+        if scope.get(OVER_CAPACITY_KEY) and not health:
+            return ApiError(503, "too many connections: the server holds its connection limit "
+                                 "(--max-connections) with requests in progress, and this "
+                                 "connection is answered for /v2/health/* only; retry",
+                            "over_capacity", 1, close=True)
+        if scope.get("http_version") not in HTTP_VERSIONS:
+            return ApiError(400, f"HTTP/{scope.get('http_version')} is not spoken on this port: "
+                                 "plain HTTP/1.1 only", "bad_request", close=True)
+        raw_path = scope.get("raw_path") or path.encode()
+        line = len(raw_path) + len(scope.get("query_string", b""))
+        if line > MAX_REQUEST_LINE_BYTES:
+            return ApiError(414, f"request line of {line} bytes is over the limit of "
+                                 f"{MAX_REQUEST_LINE_BYTES}", "uri_too_long", close=True)
+        head = line + sum(len(k) + len(v) + 4 for k, v in raw_headers)
+        if head > MAX_HEAD_BYTES:
+            return ApiError(431, f"request head of {head} bytes is over the limit of "
+                                 f"{MAX_HEAD_BYTES}", "head_too_large", close=True)
+        if any(ord(c) < 0x20 or 0x7f <= ord(c) <= 0x9f for c in path):
+            return ApiError(400, "the path holds a control character (%00 or another)",
+                            "bad_request")
+        if b"%2f" in raw_path.lower():
+            return ApiError(404, "no route: an encoded slash (%2F) in a path names none",
+                            "http_404")
+        seen: set[bytes] = set()
+        for name, _ in raw_headers:
+            if name in SINGLE_HEADERS:
+                if name in seen:
+                    return ApiError(400, f"header {name.decode()!r} sent more than once",
+                                    "duplicate_header")
+                seen.add(name)
+        refused = self.cross_site.refusal(scope["method"], headers)
+        if refused is not None:
+            return ApiError(*refused)
+        if not health and not self.cross_site.is_preflight(scope["method"], headers):
             principal = self.auth.principal(headers.get(b"authorization"))
             if principal is None:
                 return ApiError(401, "missing or wrong bearer token", "unauthorized",
@@ -226,9 +294,9 @@ class QuietLoopErrors:
 FD_RESERVE = 64
 
 
-def raise_fd_limit(max_connections: int) -> int:
+def raise_fd_limit(max_connections: int, reserve: int = 0) -> int:
     """Raise the soft descriptor limit to the hard one and return how many connections fit in
-    it (``max_connections`` or fewer, with a warning)."""
+    it besides ``reserve`` more (``max_connections`` or fewer, with a warning)."""
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if hard == resource.RLIM_INFINITY or hard > soft:
         target = hard if hard != resource.RLIM_INFINITY else max(soft, 65536)
@@ -237,7 +305,7 @@ def raise_fd_limit(max_connections: int) -> int:
             soft = target
         except (ValueError, OSError):
             pass
-    fit = max(1, soft - FD_RESERVE)
+    fit = max(1, soft - FD_RESERVE - reserve)
     if fit < max_connections:
         log.warning("the descriptor limit is %d: max_connections lowered from %d to %d",
                     soft, max_connections, fit)

@@ -31,7 +31,7 @@ import numpy as np
 
 from .codec import (HEADER_LENGTH, BodyError, Scan, datatype, decode, encode_binary, encode_json,
                     make_scan)
-from .registry import CLIENT_ID_RE
+from .registry import CLIENT_ID_RE, CLIENT_ID_RULE
 from .schemas import (BinaryData, InferAnswerParameters, InferInput, InferOutput, InferRequestBody,
                       InferResponseBody, RequestParameters)
 
@@ -107,7 +107,7 @@ def _sequence_id(v: int | str | None) -> str | None:
             raise BodyError(f"parameter 'sequence_id' {v} does not fit a uint64", status=422)
         return str(v)
     if not CLIENT_ID_RE.fullmatch(v):
-        raise BodyError(f"parameter 'sequence_id' {v[:64]!r} must be 1-64 of A-Z a-z 0-9 _ . : -",
+        raise BodyError(f"parameter 'sequence_id' {v[:64]!r} must be {CLIENT_ID_RULE}",
                         status=422)
     return v
 

@@ -22,8 +22,10 @@ from typing import Any, Callable
 
 
 # Client-chosen ids: what a path segment, an HTTP header value (the front's routing key) and a
-# log line carry without escaping.
-CLIENT_ID_RE = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
+# log line carry without escaping; not "." or "..", which a path segment cannot carry as an id
+# (clients and proxies resolve them as dot segments).
+CLIENT_ID_RE = re.compile(r"(?!\.\.?$)[A-Za-z0-9_.:-]{1,64}")
+CLIENT_ID_RULE = "1-64 of A-Z a-z 0-9 _ . : -, not '.' or '..'"
 
 
 class StreamNotFound(KeyError):

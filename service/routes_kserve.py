@@ -17,7 +17,7 @@ from .guard import ApiError, read_body
 from .openapi import HEADER_LENGTH_PARAMETER, answer, binary_content, json_content
 from .schemas import MAX_WAIT_LIMIT_S, InferRequestBody, InferResponseBody
 from .state import Owner, ServiceState, State
-from .streams import check_route_key, close_stream, open_stream, run_scan
+from .streams import check_route_key, close_stream, keep_if_client_waits, open_stream, run_scan
 
 router = APIRouter(prefix="/v2/models/{name}", tags=["models"])
 
@@ -63,6 +63,7 @@ async def _infer(state: ServiceState, owner: str, name: str, version: str | None
         raise ApiError(409, f"sequence {sid!r} is a stream of model {s.model!r}, not "
                             f"{entry.name!r}; end it first", "stream_exists")
     scan = req.scan
+    opened = s is None
     if s is None:
         if not req.sequence_start:
             raise ApiError(404, f"no sequence {sid!r} (never started, ended, expired after "
@@ -73,7 +74,16 @@ async def _infer(state: ServiceState, owner: str, name: str, version: str | None
     elif req.sequence_start:
         state.registry.touch(s)
         scan = dataclasses.replace(scan, reset=True)
-    outcome = await run_scan(state, s, scan)
+    try:
+        outcome = await run_scan(state, s, scan)
+        if opened:
+            await keep_if_client_waits(state, request, s)
+    except BaseException:
+        # A refused first scan (a full queue: 503) or a client gone: the stream this request
+        # opened is closed before the answer, so that a refusal opens nothing.
+        if opened:
+            close_stream(state, s)
+        raise
     if req.sequence_end:
         close_stream(state, s)
     return await state.off_loop(infer_answer, s, entry, req, outcome)

@@ -11,12 +11,12 @@ from . import codec
 from .answers import StructResponse, push_answer
 from .guard import ApiError, read_body
 from .openapi import HEADER_LENGTH_PARAMETER, answer, binary_content, errors, json_content
-from .registry import CLIENT_ID_RE, Stream
+from .registry import CLIENT_ID_RE, CLIENT_ID_RULE, Stream
 from .schemas import (BinaryPushHeader, BinaryScanHeader, CreateStream, JsonScan, PushResponse,
                       RosPushResponse, StreamInfo)
 from .state import Owner, ServiceState, State
-from .streams import (check_route_key, close_stream, open_stream, owned_stream, run_scan,
-                      stream_info)
+from .streams import (check_route_key, close_stream, keep_if_client_waits, open_stream,
+                      owned_stream, run_scan, stream_info)
 
 router = APIRouter(prefix="/v1/streams", tags=["streams"])
 
@@ -58,6 +58,7 @@ async def create_stream(request: Request, state: State, owner: Owner) -> StructR
     s = await open_stream(state, owner, body.model or state.catalog.default_name,
                           body.mode or settings.default_mode, body.frame_id or settings.frame_id,
                           body.output_frame)
+    await keep_if_client_waits(state, request, s)
     return _created(state, s)
 
 
@@ -71,8 +72,8 @@ async def put_stream(stream_id: str, request: Request, state: State,
     201 when opened, 200 when it is open already with these settings (a repeated PUT is
     harmless), 409 when open with others. A front with several replicas routes by this id."""
     if not CLIENT_ID_RE.fullmatch(stream_id):
-        raise ApiError(422, f"stream id {stream_id[:64]!r} must be 1-64 of A-Z a-z 0-9 "
-                            "_ . : -", "validation")
+        raise ApiError(422, f"stream id {stream_id[:64]!r} must be {CLIENT_ID_RULE}",
+                       "validation")
     check_route_key(request, stream_id, "the path")
     body = await _create_body(request)
     s = state.registry.find(stream_id, owner)
@@ -91,6 +92,7 @@ async def put_stream(stream_id: str, request: Request, state: State,
     s = await open_stream(state, owner, body.model or state.catalog.default_name,
                           body.mode or settings.default_mode, body.frame_id or settings.frame_id,
                           body.output_frame, stream_id=stream_id)
+    await keep_if_client_waits(state, request, s)
     return _created(state, s)
 
 

@@ -10,6 +10,7 @@ from ogm_infer.errors import (BackendUnavailable, ConfigError, ConfigMismatch, I
                               OGMError)
 from ogm_infer.exported_model import SHIPPED_MODELS_DIR, resolve_export_dir, shipped_models
 from ogm_infer.geometry import GridSpec, Pose2D, to_ros_occupancy
+from ogm_infer.pose_bounds import PoseOutOfBounds, check_pose_bounds
 from ogm_infer.predictor import MODES as RUNTIME_MODES
 from ogm_infer.predictor import (OUTPUT_FRAMES, NonMonotonicTimestamp, PoseJump, StreamConfig,
                                  StreamError, StreamingPredictor)
@@ -18,6 +19,6 @@ MODES = tuple(mode for mode in RUNTIME_MODES if mode != "incremental")
 
 __all__ = ["MODES", "OUTPUT_FRAMES", "PRECISIONS", "SHIPPED_MODELS_DIR", "BackendUnavailable",
            "ConfigError", "ConfigMismatch", "GridSpec", "InputError", "NonMonotonicTimestamp",
-           "OGMError", "Pose2D", "PoseJump", "SessionConfig", "StreamConfig", "StreamError",
-           "StreamingPredictor", "__version__", "keep_freed_memory", "resolve_export_dir",
-           "shipped_models", "to_ros_occupancy"]
+           "OGMError", "Pose2D", "PoseJump", "PoseOutOfBounds", "SessionConfig", "StreamConfig",
+           "StreamError", "StreamingPredictor", "__version__", "check_pose_bounds",
+           "keep_freed_memory", "resolve_export_dir", "shipped_models", "to_ros_occupancy"]

@@ -20,7 +20,17 @@ from .runtime import MODES, OUTPUT_FRAMES
 MAX_WAIT_LIMIT_S = 60.0
 
 Seconds = Annotated[float, msgspec.Meta(description="Seconds; see the stream rules in the README")]
-Name = Annotated[str, msgspec.Meta(max_length=128)]
+# No control character (C0, DEL, C1) in any string a client sends: such strings end up in logs,
+# ROS headers and answers.
+NO_CONTROL = r"^[^\x00-\x1f\x7f-\x9f]*$"
+
+
+def text(max_length: int, **meta: Any) -> Any:
+    """A client's string: at most ``max_length`` characters, none of them a control one."""
+    return Annotated[str, msgspec.Meta(max_length=max_length, pattern=NO_CONTROL, **meta)]
+
+
+Name = text(128)
 Datatype = Literal["FP32", "FP64", "BOOL"]
 CALIBRATED = ("true: probs are calibrated on validation drives (the model carries a calibration); "
               "false: they are the model's class-balanced output, which over-states occupancy")
@@ -68,10 +78,9 @@ class CreateStream(msgspec.Struct, forbid_unknown_fields=True):
     ``output_frame`` (streaming): forecasts in the ego frame at t0, or in the stream's rolling
     frame."""
 
-    model: Annotated[str, msgspec.Meta(max_length=128)] | None = None
-    mode: Annotated[str, msgspec.Meta(max_length=32, extra_json_schema={"enum": list(MODES)})
-                    ] | None = None
-    frame_id: Annotated[str, msgspec.Meta(max_length=128)] | None = None
+    model: text(128) | None = None
+    mode: text(32, extra_json_schema={"enum": list(MODES)}) | None = None
+    frame_id: text(128) | None = None
     output_frame: Literal[OUTPUT_FRAMES] = "ego"  # type: ignore[valid-type]
 
     def __post_init__(self) -> None:
@@ -86,7 +95,7 @@ class TensorParameters(msgspec.Struct, forbid_unknown_fields=True):
 
 class InferInput(msgspec.Struct, forbid_unknown_fields=True):
     name: Name
-    datatype: Annotated[str, msgspec.Meta(max_length=16)]
+    datatype: text(16)
     shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=8)]
     parameters: TensorParameters | None = None
     data: list[float | list[float]] | None = None
@@ -102,7 +111,7 @@ class RequestedOutput(msgspec.Struct, forbid_unknown_fields=True):
 
 
 class RequestParameters(msgspec.Struct, forbid_unknown_fields=True):
-    sequence_id: Annotated[int, msgspec.Meta(ge=0)] | Annotated[str, msgspec.Meta(max_length=64)] | None = None
+    sequence_id: Annotated[int, msgspec.Meta(ge=0)] | text(64) | None = None
     sequence_start: bool = False
     sequence_end: bool = False
     binary_data_output: bool = False
@@ -114,7 +123,7 @@ class InferRequestBody(msgspec.Struct, forbid_unknown_fields=True):
     """KServe v2 inference request (``POST /v2/models/{name}/infer``)."""
 
     inputs: Annotated[list[InferInput], msgspec.Meta(max_length=8)]
-    id: Annotated[str, msgspec.Meta(max_length=256)] | None = None
+    id: text(256) | None = None
     outputs: Annotated[list[RequestedOutput], msgspec.Meta(max_length=8)] | None = None
     parameters: RequestParameters | None = None
 

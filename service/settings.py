@@ -4,6 +4,7 @@ variables, then command-line flags (later wins)."""
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
@@ -12,6 +13,7 @@ from .auth import AuthConfigError, DEFAULT_PRINCIPAL, Principal, check_token, pa
 from .runtime import MODES, ConfigError
 
 ENV_PREFIX = "OGM_"
+ORIGIN_RE = re.compile(r"https?://[A-Za-z0-9.-]+(:[0-9]{1,5})?")
 
 
 class SettingsError(ConfigError):
@@ -75,10 +77,18 @@ class ServiceSettings:
     # timestamp and each after the one before, restart the stream on the new clock (a single
     # late scan stays a 409).
     rewind_after: int = 3
-    # Connections uvicorn serves at once; requests past it are answered 503 by uvicorn.
+    # Open connections at most (ogm_service.connections): past it a new connection closes the
+    # one that has waited longest for a request head; when none waits, it is admitted into a
+    # small reserve that answers health only (anything else: 503 + Retry-After).
     max_connections: int = 256
-    # Idle seconds before uvicorn closes a keep-alive connection.
+    # A new connection's whole first request head, and each later head from its first byte,
+    # within this many seconds (408 and closed; closed when nothing came).
+    header_timeout_s: float = 10.0
+    # Idle seconds before a keep-alive connection is closed.
     keep_alive_timeout_s: int = 5
+    # Web origins ("https://dash.example") whose pages may call this API (CORS); none by
+    # default: any request with another Origin, or Sec-Fetch-Site: cross-site, is refused.
+    allowed_origins: tuple[str, ...] = ()
     # Authentication: empty means none (every request acts as "anonymous").
     principals: tuple[Principal, ...] = ()
     frame_id: str = "velodyne"
@@ -92,7 +102,8 @@ class ServiceSettings:
         for name in positive:
             if int(getattr(self, name)) < (0 if name == "port" else 1):
                 raise SettingsError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("stream_ttl_s", "body_timeout_s", "max_wait_s", "max_abs_timestamp_s"):
+        for name in ("stream_ttl_s", "body_timeout_s", "header_timeout_s", "max_wait_s",
+                     "max_abs_timestamp_s"):
             if not getattr(self, name) > 0:
                 raise SettingsError(f"{name} must be positive, got {getattr(self, name)}")
         if self.default_mode is not None and self.default_mode not in MODES:
@@ -102,6 +113,10 @@ class ServiceSettings:
             raise SettingsError(f"model names must be unique, got {names}")
         if len({p.name for p in self.principals}) != len(self.principals):
             raise SettingsError("principal names must be unique")
+        for origin in self.allowed_origins:
+            if not ORIGIN_RE.fullmatch(origin):
+                raise SettingsError(f"allowed origin {origin!r} must be scheme://host[:port], "
+                                    "as a browser sends it in Origin (no path)")
 
     # --- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -183,6 +198,9 @@ def _coerce(kw: dict[str, Any]) -> dict[str, Any]:
                 out[name] = float(value)
             elif name in ("models", "principals"):
                 out[name] = tuple(value)
+            elif t == "tuple[str, ...]":   # from the environment: comma-separated
+                items = value.split(",") if isinstance(value, str) else value
+                out[name] = tuple(str(v).strip() for v in items if str(v).strip())
             else:
                 out[name] = None if value is None else str(value)
         except (TypeError, ValueError) as exc:

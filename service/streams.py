@@ -15,9 +15,10 @@ from fastapi import Request
 
 from .codec import Scan
 from .errors import classify
-from .guard import ApiError
+from .guard import ApiError, ClientAborted
 from .registry import (Stream, StreamLimitReached, StreamNotFound, TimestampRefused,
                        admit_timestamp)
+from .runtime import PoseJump
 from .scheduler import Outcome, QueueFull, StreamBacklog, StreamClosed
 from .schemas import StreamInfo
 from .state import ServiceState
@@ -124,6 +125,19 @@ async def run_scan(state: ServiceState, s: Stream, scan: Scan) -> Outcome:
         answer = classify(e)
         if answer is None:
             raise
-        raise ApiError(answer[0], f"{type(e).__name__}: {e}", answer[1]) from None
+        message = f"{type(e).__name__}: {e}"
+        if isinstance(e, PoseJump):
+            message += (f"; the stream restarts by itself on its first scan more than "
+                        f"{s.predictor.config.max_gap_s:g} s (max_gap_s) after its last accepted "
+                        f"one ({s.last_accepted_timestamp()!r}), or at once with reset: true")
+        raise ApiError(answer[0], message, answer[1]) from None
     finally:
         state.registry.touch(s)
+
+
+async def keep_if_client_waits(state: ServiceState, request: Request, s: Stream) -> None:
+    """Close ``s``, which this request opened, if its client has gone away meanwhile: it never
+    learns of the stream, which would otherwise hold a slot of its quota until the idle TTL."""
+    if await request.is_disconnected():
+        close_stream(state, s)
+        raise ClientAborted()

@@ -83,7 +83,8 @@ def test_the_runtimes_client_errors_stay_4xx(client, monkeypatch, caplog, error,
     with caplog.at_level(logging.ERROR, logger="ogm_service"):
         r = client.post(f"/v1/streams/{sid}/scans", content=scan(0)[0], headers=scan(0)[1])
     assert r.status_code == status, r.text
-    assert r.json() == {"error": f"{type(error).__name__}: {error}"}
+    assert set(r.json()) == {"error"}
+    assert r.json()["error"].startswith(f"{type(error).__name__}: {error}")
     assert "Traceback" not in caplog.text
 
 

@@ -1,0 +1,177 @@
+"""The bare server's connection layer: uvicorn's h11 protocol with what uvicorn lacks, so that
+``ogm-serve`` without a front survives idle and slow clients.
+
+uvicorn has no header-read deadline (its idle timer starts only after a response, and any byte
+cancels it), and its ``limit_concurrency`` counts idle connections and answers in plain text. An
+ASGI app cannot help: it only runs once a request head is parsed. So :class:`GuardedH11Protocol`
+(given to uvicorn as ``http=``) adds, per connection:
+
+* **a header deadline**: a new connection must deliver its whole first request head within
+  ``header_timeout_s``; after an answer, uvicorn's keep-alive timeout closes a connection that
+  sends nothing, and once the next head's first byte arrives the whole head must follow within
+  ``header_timeout_s``. A connection that sent part of a head is answered 408 and closed; one that
+  sent nothing is closed. The body has its own whole-body deadline in
+  :class:`~ogm_service.guard.Gate`.
+* **a connection cap**: at most ``max_connections`` connections. A new connection past it
+  closes the connection that has waited longest for a request head (an idle or slow client
+  loses the least: it has no request in progress). When none waits, the new connection is
+  admitted into a reserve of :data:`HEALTH_RESERVE` connections that answer only
+  ``/v2/health/*`` (the Gate answers anything else 503 ``too many connections`` with
+  ``Retry-After``). So health and readiness are answered whatever the clients hold, and the
+  process never holds more than ``max_connections + HEALTH_RESERVE`` client connections.
+* **JSON refusals**: the answers this layer writes itself (a malformed request, an incomplete
+  head over the size limit, the 408) are :class:`~ogm_service.schemas.ErrorBody` JSON, as the
+  app's are.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import h11
+import msgspec
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+from .guard import MAX_HEAD_BYTES, OVER_CAPACITY_KEY
+from .schemas import ErrorBody
+
+log = logging.getLogger("ogm_service")
+
+# Connections past max_connections that serve health and readiness only.
+HEALTH_RESERVE = 8
+
+
+@dataclass(frozen=True)
+class ConnectionLimits:
+    max_connections: int
+    header_timeout_s: float
+
+
+def error_answer(status: int, message: str, headers: tuple[tuple[str, str], ...] = ()) -> bytes:
+    """A whole HTTP/1.1 answer with an :class:`ErrorBody`, closing the connection; written to the
+    transport directly, since no request (or no valid one) is there for h11 to answer."""
+    body = msgspec.json.encode(ErrorBody(message))
+    lines = [f"HTTP/1.1 {status} {http.HTTPStatus(status).phrase}",
+             "content-type: application/json", f"content-length: {len(body)}",
+             "connection: close", *(f"{k}: {v}" for k, v in headers)]
+    return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + body
+
+
+class _HintedConnection(h11.Connection):
+    """An h11 connection that keeps the status h11 suggests for the peer's last protocol error
+    (431 for an incomplete head over the size limit, else 400)."""
+
+    error_status = 400
+
+    def next_event(self) -> Any:
+        try:
+            return super().next_event()
+        except h11.RemoteProtocolError as e:
+            self.error_status = e.error_status_hint
+            raise
+
+
+def _flag_over_capacity(app: Any) -> Any:
+    async def over_capacity(scope: dict, receive: Any, send: Any) -> None:
+        scope[OVER_CAPACITY_KEY] = True
+        await app(scope, receive, send)
+    return over_capacity
+
+
+class GuardedH11Protocol(H11Protocol):
+    """See the module docstring; ``limits`` is bound with :func:`functools.partial`."""
+
+    def __init__(self, config: Any, server_state: Any, app_state: dict[str, Any],
+                 _loop: asyncio.AbstractEventLoop | None = None, *,
+                 limits: ConnectionLimits) -> None:
+        super().__init__(config, server_state, app_state, _loop)
+        self.limits = limits
+        self.conn = _HintedConnection(h11.SERVER, MAX_HEAD_BYTES)
+        # Loop time since which this connection waits for a request head (None: a request is in
+        # progress), bytes of that head so far, and the head's deadline.
+        self.waiting_since: float | None = None
+        self._head_bytes = 0
+        self._head_timer: asyncio.TimerHandle | None = None
+
+    # --- admission ---------------------------------------------------------------------------
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._await_head(arm=True)
+        if len(self.connections) <= self.limits.max_connections:
+            return
+        waiting = [c for c in self.connections if c is not self
+                   and isinstance(c, GuardedH11Protocol) and c.waiting_since is not None]
+        if waiting:
+            oldest = min(waiting, key=lambda c: c.waiting_since)  # type: ignore[arg-type, return-value]
+            oldest.transport.close()
+        elif len(self.connections) > self.limits.max_connections + HEALTH_RESERVE:
+            # Every connection has a request in progress, the health reserve too: there is no
+            # request here yet to answer.
+            self.transport.close()
+        else:
+            self.app = _flag_over_capacity(self.app)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._cancel_head_timer()
+        self.waiting_since = None
+        super().connection_lost(exc)
+
+    # --- the header deadline -------------------------------------------------------------------
+    def _await_head(self, arm: bool) -> None:
+        self.waiting_since = self.loop.time()
+        self._head_bytes = 0
+        if arm:
+            self._arm_head_timer()
+
+    def _arm_head_timer(self) -> None:
+        self._cancel_head_timer()
+        self._head_timer = self.loop.call_later(self.limits.header_timeout_s, self._head_late)
+
+    def _cancel_head_timer(self) -> None:
+        if self._head_timer is not None:
+            self._head_timer.cancel()
+            self._head_timer = None
+
+    def _head_late(self) -> None:
+        self._head_timer = None
+        if self.transport.is_closing():
+            return
+        if self._head_bytes:
+            self.transport.write(error_answer(
+                408, f"request head not complete within the header deadline "
+                     f"({self.limits.header_timeout_s:g} s); send the whole head at once"))
+        self.transport.close()
+
+    def data_received(self, data: bytes) -> None:
+        if self.waiting_since is not None:
+            if not self._head_bytes and self._head_timer is None:
+                # The first byte after a keep-alive wait: the head's own deadline starts now.
+                self._arm_head_timer()
+            self._head_bytes += len(data)
+        super().data_received(data)
+
+    def handle_events(self) -> None:
+        super().handle_events()
+        if self.waiting_since is not None and self.conn.their_state is not h11.IDLE:
+            self.waiting_since = None       # a head arrived: its request is in progress
+            self._cancel_head_timer()
+
+    def on_response_complete(self) -> None:
+        if not self.transport.is_closing():
+            # uvicorn's keep-alive timer covers the wait for the next head's first byte.
+            self._await_head(arm=False)
+        super().on_response_complete()
+
+    # --- refusals in JSON ----------------------------------------------------------------------
+    def send_400_response(self, msg: str) -> None:
+        status = self.conn.error_status
+        message = (f"request head over {MAX_HEAD_BYTES} bytes" if status == 431 else
+                   "malformed HTTP/1.1 request (this port speaks plain HTTP/1.1: no TLS, no "
+                   "HTTP/2)")
+        self._cancel_head_timer()
+        self.transport.write(error_answer(status, message))
+        self.transport.close()
