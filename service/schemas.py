@@ -21,8 +21,9 @@ MAX_WAIT_LIMIT_S = 60.0
 
 Seconds = Annotated[float, msgspec.Meta(description="Seconds; see the stream rules in the README")]
 # No control character (C0, DEL, C1) in any string a client sends: such strings end up in logs,
-# ROS headers and answers.
-NO_CONTROL = r"^[^\x00-\x1f\x7f-\x9f]*$"
+# ROS headers and answers. (msgspec searches with Python's re, whose "$" also matches before a
+# final newline: the lookahead refuses that newline, and is a no-op for JSON Schema readers.)
+NO_CONTROL = r"^[^\x00-\x1f\x7f-\x9f]*$(?!\n)"
 
 
 def text(max_length: int, **meta: Any) -> Any:

@@ -13,9 +13,12 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 
 from conftest import KITTI_DATE, KITTI_DRIVE, REPO
 from ogm_datasets.kitti import KittiDrive
+from ogm_infer.predictor import StreamingPredictor
+from ogm_service import codec
 
 # Loaded in the server process before anything else: the service must run without torch.
 NO_TORCH = "import sys; sys.modules['torch'] = None; from ogm_service.cli import main; sys.exit(main())"
@@ -209,3 +212,49 @@ def closed_by_peer(s: socket.socket, within_s: float) -> tuple[bool, bytes]:
             return True, got
         got += chunk
     return False, got
+
+
+class Victim:
+    """A stream under attack, opened by ``c``, and its control: the same accepted scans pushed
+    into an in-process runtime over the same export."""
+
+    def __init__(self, c: httpx.Client, export_dir, scans, warm: int = 10) -> None:
+        self.c = c
+        self.scans = scans
+        r = c.post("/v1/streams", json={})
+        assert r.status_code == 201, r.text
+        self.sid = r.json()["stream_id"]
+        self.url = f"/v1/streams/{self.sid}/scans"
+        self.control = StreamingPredictor.from_export_dir(str(export_dir))
+        self.i = 0
+        for _ in range(warm):
+            self.step()
+
+    def next_scan(self):
+        return self.scans[self.i]
+
+    def step(self) -> dict:
+        """Push the next scan into both; the forecasts must be identical."""
+        scan = self.scans[self.i]
+        self.i += 1
+        body, headers = codec.encode_binary_scan(*scan)
+        r = self.c.post(self.url, content=body, headers={**headers, "accept": codec.BINARY})
+        assert r.status_code == 200, r.text
+        doc, tensors = codec.decode_binary(r.content, int(r.headers[codec.HEADER_LENGTH]))
+        want = self.control.push(*scan)
+        assert doc["frames_seen"] == want.frames_seen
+        if want.forecast is not None:
+            assert doc["status"] == "forecast"
+            assert np.array_equal(tensors["probs"], want.forecast.probs)
+            assert np.array_equal(tensors["no_evidence"], want.forecast.no_evidence)
+        return doc
+
+
+def refused(r: httpx.Response, status: int, *names: str) -> dict:
+    """``r`` is ``status`` with a JSON ``error`` that mentions each of ``names``."""
+    assert r.status_code == status, (r.status_code, r.text)
+    doc = r.json()
+    assert isinstance(doc.get("error"), str), doc
+    for n in names:
+        assert n in doc["error"], (n, doc["error"])
+    return doc
