@@ -9,9 +9,10 @@
 # always bound to 127.0.0.1; replica i listens on OGM_PORT + i), OGM_REPLICAS [1],
 # RUN_DIR [a new temporary directory: config, logs, pid], NGINX_HEADER_TIMEOUT [10s],
 # NGINX_BODY_TIMEOUT [10s], NGINX_KEEPALIVE_TIMEOUT [15s], NGINX_LIMIT_CONN [64] (requests in
-# progress per client address), NGINX_FAIL_TIMEOUT [10s] (a replica that refused a connection is
-# skipped this long before it is tried again). The timeouts are nginx durations ("500ms",
-# "10s"). Needs Debian's nginx (apt-get install nginx).
+# progress per principal: its bearer token, or its address without one), NGINX_LIMIT_CONN_ADDR
+# [128] (requests in progress per address in all), NGINX_FAIL_TIMEOUT [10s] (a replica that
+# refused a connection is skipped this long before it is tried again). The timeouts are nginx
+# durations ("500ms", "10s"). Needs Debian's nginx (apt-get install nginx).
 #
 # Stops everything on SIGTERM/SIGINT, or when nginx exits, or when every replica has exited. A
 # replica that exits while others run is left down (its streams go to the next replica in the
@@ -39,6 +40,7 @@ sed -e "s|@LISTEN@|$listen|" -e "s|@SERVERS@|$servers|" -e "s|@FLEET@|$fleet|" \
     -e "s|@BODY_TIMEOUT@|${NGINX_BODY_TIMEOUT:-10s}|" \
     -e "s|@KEEPALIVE_TIMEOUT@|${NGINX_KEEPALIVE_TIMEOUT:-15s}|" \
     -e "s|@LIMIT_CONN@|${NGINX_LIMIT_CONN:-64}|" \
+    -e "s|@LIMIT_CONN_ADDR@|${NGINX_LIMIT_CONN_ADDR:-128}|" \
     "$here/deploy/nginx/ogm.conf" > "$run/nginx.conf"
 if grep -q "@[A-Z_]*@" "$run/nginx.conf"; then
     echo "serve_behind_nginx: unfilled placeholder in $run/nginx.conf" >&2; exit 2
