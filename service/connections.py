@@ -13,8 +13,9 @@ ASGI app cannot help: it only runs once a request head is parsed. So :class:`Gua
   sent nothing is closed. The body has its own whole-body deadline in
   :class:`~ogm_service.guard.Gate`.
 * **a connection cap**: at most ``max_connections`` connections. A new connection past it
-  closes the connection that has waited longest for a request head (an idle or slow client
-  loses the least: it has no request in progress). When none waits, the new connection is
+  closes one that waits for a request head (an idle or slow client loses the least: it has no
+  request in progress): the longest-waiting of those that never sent a whole request, else the
+  longest-waiting keep-alive connection. When none waits, the new connection is
   admitted into a reserve of :data:`HEALTH_RESERVE` connections that answer only
   ``/v2/health/*`` (the Gate answers anything else 503 ``too many connections`` with
   ``Retry-After``). So health and readiness are answered whatever the clients hold, and the
@@ -94,6 +95,7 @@ class GuardedH11Protocol(H11Protocol):
         # Loop time since which this connection waits for a request head (None: a request is in
         # progress), bytes of that head so far, and the head's deadline.
         self.waiting_since: float | None = None
+        self.requests = 0           # request heads received on this connection
         self._head_bytes = 0
         self._head_timer: asyncio.TimerHandle | None = None
 
@@ -103,17 +105,29 @@ class GuardedH11Protocol(H11Protocol):
         self._await_head(arm=True)
         if len(self.connections) <= self.limits.max_connections:
             return
-        waiting = [c for c in self.connections if c is not self
-                   and isinstance(c, GuardedH11Protocol) and c.waiting_since is not None]
+        # Connections closed in this burst of accepts stay in the set until asyncio reports them
+        # lost: count and choose among the live ones only.
+        live = [c for c in self.connections
+                if isinstance(c, GuardedH11Protocol) and not c.transport.is_closing()]
+        if len(live) <= self.limits.max_connections:
+            return
+        waiting = [c for c in live if c is not self and c.waiting_since is not None]
         if waiting:
-            oldest = min(waiting, key=lambda c: c.waiting_since)  # type: ignore[arg-type, return-value]
-            oldest.transport.close()
-        elif len(self.connections) > self.limits.max_connections + HEALTH_RESERVE:
+            # Those that never sent a whole request first (an idle or slowloris flood), then the
+            # longest-waiting: a keep-alive client between two of its requests goes last.
+            min(waiting, key=lambda c: (c.requests > 0, c.waiting_since)).evict()
+        elif len(live) > self.limits.max_connections + HEALTH_RESERVE:
             # Every connection has a request in progress, the health reserve too: there is no
             # request here yet to answer.
             self.transport.close()
         else:
             self.app = _flag_over_capacity(self.app)
+
+    def evict(self) -> None:
+        """Close this connection, which waits for a request head, to make room for a new one."""
+        self._cancel_head_timer()
+        self.waiting_since = None
+        self.transport.close()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_head_timer()
@@ -158,6 +172,7 @@ class GuardedH11Protocol(H11Protocol):
         super().handle_events()
         if self.waiting_since is not None and self.conn.their_state is not h11.IDLE:
             self.waiting_since = None       # a head arrived: its request is in progress
+            self.requests += 1
             self._cancel_head_timer()
 
     def on_response_complete(self) -> None:

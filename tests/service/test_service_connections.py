@@ -5,6 +5,7 @@ for the refusals the server writes itself (ogm_service.connections). Deadlines a
 from __future__ import annotations
 
 import json
+import selectors
 import socket
 import time
 
@@ -38,6 +39,14 @@ def json_error(reply: bytes) -> str:
     head, _, body = reply.partition(b"\r\n\r\n")
     assert b"content-type: application/json" in head.lower(), reply[:300]
     return json.loads(body)["error"]
+
+
+def closed(socks: list[socket.socket]) -> list[socket.socket]:
+    """The sockets the server has closed by now (readable: nothing else is coming on them)."""
+    with selectors.DefaultSelector() as sel:
+        for s in socks:
+            sel.register(s, selectors.EVENT_READ)
+        return [key.fileobj for key, _ in sel.select(0)]
 
 
 def wait_for(check, within_s: float) -> None:
@@ -90,6 +99,7 @@ def test_the_head_deadline_after_a_keep_alive_answer_starts_at_its_first_byte(se
 def test_an_idle_flood_past_the_cap_leaves_health_and_requests_answered(server):
     idle: list[socket.socket] = []
     worst = 0.0
+    start = time.monotonic()
     try:
         with server.client(timeout=5) as c:
             for _ in range(10):               # 200 idle connections, 20 at a time
@@ -99,10 +109,11 @@ def test_an_idle_flood_past_the_cap_leaves_health_and_requests_answered(server):
                 worst = max(worst, time.monotonic() - t)
             # A request that is not health is served too: it closed a connection that waited.
             assert c.get("/v1/streams").status_code == 200
-        # The server holds at most the cap plus the health reserve of them: it closed the rest.
-        time.sleep(0.3)
-        still_open = sum(not closed_by_peer(s, 0.01)[0] for s in idle)
-        assert still_open <= CAP + HEALTH_RESERVE, still_open
+        # The server holds at most the cap of them (the client's own is one): it closed the
+        # rest as the flood came, not only at their header deadline.
+        time.sleep(0.2)
+        assert time.monotonic() - start < DEADLINE_S, "too slow a flood to tell"
+        assert len(idle) - len(closed(idle)) <= CAP
         assert worst < 0.5, f"health took {worst:.3f} s under the flood"
     finally:
         for s in idle:

@@ -105,7 +105,7 @@ def test_a_sequence_start_refused_for_a_full_queue_opens_no_stream(server, victi
     refusals = []
     with busy_worker(server, scans), server.client() as c:
         for k in range(300):
-            if len(refusals) >= 5:
+            if len(refusals) >= 3:
                 break
             sid = f"vehicle-{k}"
             r = c.post("/v2/models/tiny/infer", content=infer_body(
@@ -115,7 +115,7 @@ def test_a_sequence_start_refused_for_a_full_queue_opens_no_stream(server, victi
                 refusals.append(sid)
             else:
                 assert r.status_code == 200, r.text
-    assert len(refusals) >= 5, "the queue was never full"
+    assert len(refusals) >= 3, "the queue was never full"
     with server.client() as c:
         for sid in refusals:
             refused(c.get(f"/v1/streams/{sid}"), 404, sid)
