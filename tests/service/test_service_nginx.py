@@ -167,8 +167,10 @@ def test_a_trickler_holds_its_principals_share_and_no_other_clients(front, expor
     (b"GET /v2/health/live?" + b"q=1&" * 10_000 + b" HTTP/1.1\r\nHost: x\r\n\r\n", 414),
     (b"POST /v1/streams/a%2Fb/scans HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n\r\n",
      404),
-], ids=["nul", "pct00", "tls", "h2-preface", "long-path", "long-query", "encoded-slash"])
-def test_request_line_errors_are_json_from_the_front(front, sent, status):
+    (b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\nX-Big: " + b"b" * 9000 + b"\r\n\r\n", 431),
+], ids=["nul", "pct00", "tls", "h2-preface", "long-path", "long-query", "encoded-slash",
+        "big-header"])
+def test_request_line_and_head_errors_are_json_from_the_front(front, sent, status):
     with connect(front) as s:
         s.sendall(sent)
         reply = read_reply(s)
