@@ -63,6 +63,7 @@ MAX_HEAD_BYTES = 16 * 1024
 SINGLE_HEADERS = (b"authorization", b"content-type", b"content-length", b"origin",
                   b"sec-fetch-site", b"ogm-stream", b"inference-header-content-length")
 HTTP_VERSIONS = ("1.0", "1.1")
+KNOWN_METHODS = frozenset(("GET", "HEAD", "POST", "PUT", "DELETE", "OPTIONS", "PATCH"))
 
 
 class ApiError(Exception):
@@ -189,7 +190,10 @@ class Gate:
         finally:
             route = scope.get("route")
             template = getattr(route, "path", None) or "unmatched"
-            self.metrics.request_latency.labels(scope["method"], template, state["code"]) \
+            # A client may send any token as its method: label unknown ones as one, or each
+            # would add a histogram to the service's metrics for good.
+            method = scope["method"] if scope["method"] in KNOWN_METHODS else "other"
+            self.metrics.request_latency.labels(method, template, state["code"]) \
                 .observe(time.perf_counter() - start)
 
     def _refuse_early(self, scope: dict, raw_headers: Any, headers: dict,

@@ -255,3 +255,17 @@ def test_dot_ids_control_characters_repeated_auth_and_encoded_slashes(server, vi
     refused(r, 404, "%2F")
     assert open_ids(c) == {victim.sid}
     victim.step()
+
+
+def test_made_up_methods_do_not_grow_the_metrics(server):
+    with server.client() as c:
+        def series() -> int:
+            return sum(line.startswith("ogm_http_request_duration_seconds_count")
+                       for line in c.get("/metrics").text.splitlines())
+
+        c.request("BREW", "/v2/health/live")
+        series()                           # the GET /metrics itself is one series
+        before = series()
+        for k in range(50):
+            assert c.request(f"BREW{k}", "/v2/health/live").status_code == 405
+        assert series() == before

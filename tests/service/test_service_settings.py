@@ -39,6 +39,18 @@ def test_environment_then_flags(tmp_path):
     assert settings_from([], {"OGM_BACKEND": "auto", "OGM_PRECISION": "auto"}).precision == "auto"
 
 
+def test_connection_and_origin_settings():
+    s = settings_from([], {"OGM_HEADER_TIMEOUT_S": "2.5",
+                           "OGM_ALLOWED_ORIGINS": "https://a.example, http://b.example:8080"})
+    assert s.header_timeout_s == 2.5
+    assert s.allowed_origins == ("https://a.example", "http://b.example:8080")
+    assert ServiceSettings.from_dict(s.to_dict()) == s
+    s = settings_from(["--allowed-origin", "https://c.example", "--max-connections", "64"],
+                      {"OGM_ALLOWED_ORIGINS": "https://a.example"})
+    assert s.allowed_origins == ("https://c.example",) and s.max_connections == 64
+    assert settings_from([], {}).allowed_origins == ()
+
+
 def test_token_file_of_named_principals(tmp_path):
     f = tmp_path / "tokens"
     f.write_text("# fleet\ncar-a:tok-a-123\r\n\ncar-b:tok:b:456\n")
@@ -65,6 +77,9 @@ def test_token_file_of_named_principals(tmp_path):
     ({}, ["--model-dir", "a="], "NAME=DIR or DIR"),
     ({}, ["--token-file", "/nonexistent/token"], "token file /nonexistent/token"),
     ({}, ["--max-wait-s", "0"], "max_wait_s must be positive"),
+    ({}, ["--header-timeout-s", "0"], "header_timeout_s must be positive"),
+    ({}, ["--allowed-origin", "https://dash.example/app"], "must be scheme://host"),
+    ({"OGM_ALLOWED_ORIGINS": "*"}, [], "allowed origin '\\*'"),
 ])
 def test_bad_settings_name_the_setting(env, flags, message):
     with pytest.raises(SettingsError, match=message):
