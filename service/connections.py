@@ -18,8 +18,9 @@ ASGI app cannot help: it only runs once a request head is parsed. So :class:`Gua
   longest-waiting keep-alive connection. When none waits, the new connection is
   admitted into a reserve of :data:`HEALTH_RESERVE` connections that answer only
   ``/v2/health/*`` (the Gate answers anything else 503 ``too many connections`` with
-  ``Retry-After``). So health and readiness are answered whatever the clients hold, and the
-  process never holds more than ``max_connections + HEALTH_RESERVE`` client connections.
+  ``Retry-After``). So health and readiness are answered whatever the clients hold, and no
+  more than ``max_connections + HEALTH_RESERVE`` client connections stay open (a burst of
+  accepts holds more descriptors for a moment, until asyncio has closed the ones evicted).
 * **JSON refusals**: the answers this layer writes itself (a malformed request, an incomplete
   head over the size limit, the 408) are :class:`~ogm_service.schemas.ErrorBody` JSON, as the
   app's are.
@@ -29,7 +30,6 @@ from __future__ import annotations
 
 import asyncio
 import http
-import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,8 +39,6 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from .guard import MAX_HEAD_BYTES, OVER_CAPACITY_KEY
 from .schemas import ErrorBody
-
-log = logging.getLogger("ogm_service")
 
 # Connections past max_connections that serve health and readiness only.
 HEALTH_RESERVE = 8

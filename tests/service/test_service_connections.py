@@ -12,7 +12,6 @@ import time
 import httpx
 import pytest
 
-from ogm_service.connections import HEALTH_RESERVE
 from serving import Server, closed_by_peer, raw_request, read_reply, status_of
 from tiny_export import tiny_export
 

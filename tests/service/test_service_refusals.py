@@ -13,10 +13,8 @@ import socket
 import threading
 import time
 
-import numpy as np
 import pytest
 
-from ogm_infer.predictor import StreamingPredictor
 from ogm_service import codec
 from serving import Server, Victim, kitti_scans, raw_request, refused
 from tiny_export import tiny_export
