@@ -17,7 +17,9 @@ unexpected, and quiet logs when descriptors run out.
 * refuses a body over the route's limit from ``Content-Length`` before reading any of it, and
   while reading a chunked one (413), and a body that has not fully arrived within
   ``body_timeout_s`` of the headers (408); both close the connection, since the rest of such a
-  body would otherwise keep it busy;
+  body would otherwise keep it busy. A route that answers before reading its body (a 404, a
+  401) has the rest read and dropped within the same limit and deadline before the answer goes
+  out, so that no unread data resets the connection under the answer;
 * counts a client that went away mid-body as an abort (status label 499, nginx's name for it),
   not as a server error;
 * answers any exception the routes did not turn into an answer with a JSON 500 and
@@ -123,6 +125,16 @@ class _Body:
             self.complete = True
         return message
 
+    async def drain(self) -> bool:
+        """Read and drop the rest of the body, within the limit and the deadline; whether all
+        of it came (else the connection must close)."""
+        try:
+            while not self.complete:
+                await self.receive()
+        except (ApiError, ClientAborted):
+            return False
+        return True
+
 
 class Gate:
     def __init__(self, app: Any, settings: ServiceSettings, metrics: ServiceMetrics,
@@ -155,9 +167,13 @@ class Gate:
             if message["type"] == "http.response.start":
                 state["code"], state["started"] = str(message["status"]), True
                 extra = list(cors)
-                if has_body and not body.complete and CLOSE not in message.get("headers", []):
-                    # The route answered without reading the whole body: close rather than
-                    # drain what may be a slow or endless upload.
+                if has_body and not body.complete and CLOSE not in message.get("headers", []) \
+                        and not await body.drain():
+                    # The route answered without reading the whole body (a refusal). The rest
+                    # is read and dropped first, within the route's limit and the body
+                    # deadline: closing with unread data would reset the connection and could
+                    # destroy the answer (through nginx, which passes bodies on as they come, a
+                    # 404 or 401 would become a 502). A body past either is not waited for.
                     extra.append(CLOSE)
                 if extra:
                     message = {**message, "headers": [*message.get("headers", []), *extra]}

@@ -168,7 +168,8 @@ def test_every_route_has_a_body_limit(server, victim):
         reply = read_reply(s)
     assert status_of(reply) == 413 and b"over this route's limit" in reply
     assert sent < (8 << 20), sent
-    # A route that takes no body answers, and closes rather than drain an endless upload.
+    # A route that takes no body answers once the body deadline has passed, and closes rather
+    # than wait longer for an endless upload.
     with socket.create_connection(("127.0.0.1", server.port), timeout=10) as s:
         s.sendall(f"GET /v1/streams HTTP/1.1\r\nHost: x\r\n{auth}Transfer-Encoding: chunked\r\n"
                   f"\r\n10\r\n{'x' * 16}\r\n".encode())

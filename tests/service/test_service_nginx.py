@@ -7,6 +7,7 @@ from __future__ import annotations
 import shutil
 import socket
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import numpy as np
@@ -156,6 +157,24 @@ def test_a_trickler_holds_its_principals_share_and_no_other_clients(front, expor
         finally:
             for s in held:
                 s.close()
+
+
+def test_a_refusal_before_the_body_is_read_reaches_the_client_through_the_front(front,
+                                                                               kitti_root):
+    """The app answers a push to an unknown stream before reading its body; it reads and drops
+    the rest before answering, so the close does not reset the connection under the answer
+    (nginx, passing the body on as it comes, would then answer 502)."""
+    d = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
+    body, h = codec.encode_binary_scan(d.scan(0), d.poses()[0], float(d.timestamps[0]))
+
+    def pushes(_) -> list[int]:
+        with front.client() as c:
+            return [c.post("/v1/streams/not-open/scans", content=body, headers=h).status_code
+                    for _ in range(10)]
+
+    with ThreadPoolExecutor(LIMIT_CONN) as pool:
+        statuses = [s for batch in pool.map(pushes, range(LIMIT_CONN)) for s in batch]
+    assert statuses == [404] * len(statuses), statuses
 
 
 @pytest.mark.parametrize("sent,status", [
