@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InvalidGrid, InvalidPose, InvalidScan, InvalidTimestamp, PoseJump
+from ..pose_bounds import check_pose_bounds
 from ..geometry import GridSpec, Pose2D, wrap_angle
 from ..scan_to_grid import GridBuilder, GridFrame, validate_scan
 from .config import StreamConfig
@@ -30,12 +31,15 @@ class AcceptedScan:
 
 
 def check_pose(pose: Any) -> Pose2D:
-    if isinstance(pose, Pose2D):
-        return pose
-    try:
-        return Pose2D.from_array(np.asarray(pose, dtype=np.float64))
-    except (ValueError, TypeError) as e:
-        raise InvalidPose(f"pose must be a finite Pose2D or (x, y, yaw): {e}") from None
+    """The pose as a ``Pose2D`` inside the bound every pose keeps, a stream's first included
+    (:mod:`ogm_infer.pose_bounds`: the jump rule alone cannot catch a wild first pose)."""
+    if not isinstance(pose, Pose2D):
+        try:
+            pose = Pose2D.from_array(np.asarray(pose, dtype=np.float64))
+        except (ValueError, TypeError) as e:
+            raise InvalidPose(f"pose must be a finite Pose2D or (x, y, yaw): {e}") from None
+    check_pose_bounds(pose.x, pose.y, pose.yaw)
+    return pose
 
 
 def check_timestamp(ts: Any) -> float:
