@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .runtime import (MODES, SHIPPED_MODELS_DIR, SessionConfig, StreamConfig, StreamError,
-                      StreamingPredictor, resolve_export_dir, shipped_models)
+from .runtime import (MODES, SHIPPED_MODELS_DIR, SensorSetup, SessionConfig, StreamConfig,
+                      StreamError, StreamingPredictor, resolve_export_dir, shipped_models)
 from .scheduler import Step
 from .schemas import ModelMetadataBody, TensorMeta
 from .settings import ModelSource, ServiceSettings
@@ -40,10 +40,18 @@ class ModelEntry:
         blob = "".join(f"{k}={files[k]};" for k in sorted(files))
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
-    def new_predictor(self, mode: str | None, output_frame: str = "ego") -> StreamingPredictor:
-        """A stream in ``mode`` (None: the model's own); ConfigMismatch for a mode the model
-        was not trained for."""
-        return self.prototype.new_stream(StreamConfig(mode=mode, output_frame=output_frame))
+    def new_predictor(self, mode: str | None, output_frame: str = "ego",
+                      sensor: dict[str, Any] | None = None) -> StreamingPredictor:
+        """A stream in ``mode`` (None: the model's own) for the sensor fields ``sensor`` gives
+        (None: the model's own setup); ConfigMismatch for a mode the model was not trained for
+        or a setup outside its sensor limits, ConfigError for a malformed setup."""
+        return self.prototype.new_stream(StreamConfig(mode=mode, output_frame=output_frame),
+                                         sensor=self.sensor_setup(sensor))
+
+    def sensor_setup(self, sensor: dict[str, Any] | None) -> SensorSetup | None:
+        """The model's own setup with the fields ``sensor`` gives replaced (None: its own)."""
+        return (None if not sensor else
+                SensorSetup.from_request(self.prototype.preprocess.sensor_setup(), sensor))
 
     def kserve_metadata(self) -> ModelMetadataBody:
         m = self.prototype.model.metadata

@@ -17,7 +17,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from .codec import BodyError
 from .guard import ApiError
 from .metrics import ServiceMetrics
-from .runtime import ConfigMismatch, InputError, NonMonotonicTimestamp, PoseJump, StreamError
+from .runtime import (ConfigMismatch, InputError, NonMonotonicTimestamp, PoseJump,
+                      SetupOutsideLimits, StreamError)
 
 
 def classify(exc: BaseException) -> tuple[int, str] | None:
@@ -25,6 +26,8 @@ def classify(exc: BaseException) -> tuple[int, str] | None:
     is unchanged); None for any other exception, which is a bug."""
     if isinstance(exc, (NonMonotonicTimestamp, PoseJump)):
         return 409, type(exc).__name__
+    if isinstance(exc, SetupOutsideLimits):
+        return 409, "sensor_outside_limits"
     if isinstance(exc, ConfigMismatch):
         return 409, "mode_mismatch"
     if isinstance(exc, (StreamError, InputError)):

@@ -16,7 +16,7 @@ from .schemas import (BinaryPushHeader, BinaryScanHeader, CreateStream, JsonScan
                       RosPushResponse, StreamInfo)
 from .state import Owner, ServiceState, State
 from .streams import (check_route_key, close_stream, keep_if_client_waits, open_stream,
-                      owned_stream, run_scan, stream_info)
+                      owned_stream, requested_setup, run_scan, stream_info)
 
 router = APIRouter(prefix="/v1/streams", tags=["streams"])
 
@@ -57,7 +57,8 @@ async def create_stream(request: Request, state: State, owner: Owner) -> StructR
     settings = state.settings
     s = await open_stream(state, owner, body.model or state.catalog.default_name,
                           body.mode or settings.default_mode, body.frame_id or settings.frame_id,
-                          body.output_frame)
+                          body.output_frame,
+                          sensor=body.sensor.fields() if body.sensor else None)
     await keep_if_client_waits(state, request, s)
     return _created(state, s)
 
@@ -83,6 +84,10 @@ async def put_stream(stream_id: str, request: Request, state: State,
                    ("frame_id", s.frame_id, body.frame_id),
                    ("output_frame", s.predictor.config.output_frame, body.output_frame))
                   if want is not None and want != have]
+        have = s.predictor.preprocess.sensor_setup()
+        if body.sensor is not None and \
+                (requested_setup(state, s.model, body.sensor.fields()) or have) != have:
+            differ.append("sensor differs from the stream's (a stream keeps its setup)")
         if differ:
             raise ApiError(409, f"stream {stream_id!r} is open with other settings: "
                                 + "; ".join(differ) + " (DELETE it first)", "stream_exists")
@@ -91,7 +96,8 @@ async def put_stream(stream_id: str, request: Request, state: State,
     settings = state.settings
     s = await open_stream(state, owner, body.model or state.catalog.default_name,
                           body.mode or settings.default_mode, body.frame_id or settings.frame_id,
-                          body.output_frame, stream_id=stream_id)
+                          body.output_frame, stream_id=stream_id,
+                          sensor=body.sensor.fields() if body.sensor else None)
     await keep_if_client_waits(state, request, s)
     return _created(state, s)
 

@@ -73,6 +73,38 @@ class JsonScan(_ScanFields, kw_only=True):
     points: list[tuple[float, float, float, float]]
 
 
+class Extrinsic(msgspec.Struct, forbid_unknown_fields=True):
+    """The lidar's pose in the vehicle frame (m, degrees; ``Rz(yaw) Ry(pitch) Rx(roll)``)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    yaw_deg: float = 0.0
+
+
+class SensorRequest(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
+    """The stream's lidar and mount, where they differ from the model's own: a ``preset``
+    (hdl64e, hdl32e, vlp16, vlp32c, os1-64, os1-128) or an Ouster unit's ``ouster_metadata``,
+    the mounting height above the road, the camera's field of view (or ``camera_crop: false``
+    for none) and the extrinsic. A setup outside the model's sensor limits is refused (409),
+    naming the limit and the value."""
+
+    preset: text(32) | None = None
+    ouster_metadata: dict[str, Any] | None = None
+    sensor_height: float | None = None
+    fov_center_deg: float | None = None
+    fov_width_deg: float | None = None
+    camera_crop: bool | None = None
+    extrinsic: Extrinsic | None = None
+
+    def fields(self) -> dict[str, Any]:
+        """The fields given, as :meth:`ogm_infer.SensorSetup.from_request` takes them."""
+        return {k: msgspec.to_builtins(v) for k, v in msgspec.structs.asdict(self).items()
+                if v is not None}
+
+
 class CreateStream(msgspec.Struct, forbid_unknown_fields=True):
     """Body of ``POST /v1/streams`` and ``PUT /v1/streams/{id}`` (all optional). ``mode``: one
     the model was trained for (else 409); none: the service's --mode, else the model's own.
@@ -83,6 +115,7 @@ class CreateStream(msgspec.Struct, forbid_unknown_fields=True):
     mode: text(32, extra_json_schema={"enum": list(MODES)}) | None = None
     frame_id: text(128) | None = None
     output_frame: Literal[OUTPUT_FRAMES] = "ego"  # type: ignore[valid-type]
+    sensor: SensorRequest | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:

@@ -10,6 +10,7 @@ and may have reached a replica that does not hold the stream it addresses.
 from __future__ import annotations
 
 import asyncio
+from typing import Any
 
 from fastapi import Request
 
@@ -18,7 +19,7 @@ from .errors import classify
 from .guard import ApiError, ClientAborted
 from .registry import (Stream, StreamLimitReached, StreamNotFound, TimestampRefused,
                        admit_timestamp)
-from .runtime import PoseJump
+from .runtime import OGMError, PoseJump, SensorSetup
 from .scheduler import Outcome, QueueFull, StreamBacklog, StreamClosed
 from .schemas import StreamInfo
 from .state import ServiceState
@@ -54,8 +55,10 @@ def owned_stream(state: ServiceState, request: Request, owner: str, stream_id: s
 
 async def open_stream(state: ServiceState, owner: str, model: str, mode: str | None,
                       frame_id: str, output_frame: str = "ego",
-                      stream_id: str | None = None) -> Stream:
-    """``mode`` None: the model's native mode (its formulation's)."""
+                      stream_id: str | None = None,
+                      sensor: dict[str, Any] | None = None) -> Stream:
+    """``mode`` None: the model's native mode (its formulation's); ``sensor`` None: the
+    model's own sensor setup."""
     state.require_ready()
     entry = state.model(model)
     registry = state.registry
@@ -64,7 +67,8 @@ async def open_stream(state: ServiceState, owner: str, model: str, mode: str | N
     except StreamLimitReached as e:
         raise ApiError(429, str(e), "stream_limit", e.retry_after_s) from None
     try:
-        predictor = await state.scheduler.run_blocking(entry.new_predictor, mode, output_frame)
+        predictor = await state.scheduler.run_blocking(entry.new_predictor, mode, output_frame,
+                                                       sensor)
     except Exception as e:
         registry.release(owner)
         answer = classify(e)   # a mode this model was not trained for: 409
@@ -82,6 +86,18 @@ async def open_stream(state: ServiceState, owner: str, model: str, mode: str | N
     s = registry.add(owner, entry.name, predictor.mode_name, frame_id, predictor, stream_id)
     state.metrics.active_streams.set(len(registry))
     return s
+
+
+def requested_setup(state: ServiceState, model: str, sensor: dict[str, Any]) -> SensorSetup | None:
+    """The setup a request's sensor fields give for ``model``; a malformed or refused one is the
+    caller's error (422 / 409), as when a stream is opened with it."""
+    try:
+        return state.model(model).sensor_setup(sensor)
+    except OGMError as e:
+        answer = classify(e)
+        if answer is None:
+            raise
+        raise ApiError(answer[0], str(e), answer[1]) from None
 
 
 def close_stream(state: ServiceState, s: Stream) -> None:

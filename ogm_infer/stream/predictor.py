@@ -94,10 +94,13 @@ class StreamingPredictor:
         config = config or StreamConfig(mode=mode)
         return cls(ExportedModel.load(path, backend=backend, session=session), config, **checks)
 
-    def new_stream(self, config: StreamConfig | None = None) -> "StreamingPredictor":
+    def new_stream(self, config: StreamConfig | None = None,
+                   sensor: SensorSetup | None = None) -> "StreamingPredictor":
         """Another stream over the same loaded model (its inference sessions and re-anchor
-        worker)."""
-        return StreamingPredictor(self.model, config or self.config, sensor=self.sensor,
+        worker), with this one's sensor setup unless ``sensor`` names another (checked against
+        the model's sensor limits)."""
+        return StreamingPredictor(self.model, config or self.config,
+                                  sensor=sensor if sensor is not None else self.sensor,
                                   worker=self.worker)
 
     # --- what the stream holds ----------------------------------------------------------------
