@@ -1,4 +1,4 @@
-# ogm-serve runtime image: onnxruntime, no torch. Build from the repository root:
+# ogm-serve runtime image: onnxruntime and OpenVINO, no torch. Build from the repository root:
 #
 #   docker build -t ogm-serve .                                  # python:3.11-slim base
 #   docker build --build-arg BASE=ogm-base:bookworm -t ogm-serve .   # any Debian-like base with python3 + venv
@@ -20,10 +20,11 @@ RUN python3 -m venv /opt/venv
 COPY deploy/docker/pyproject.toml /src/
 COPY ogm_infer /src/ogm_infer
 COPY service /src/service
-# numpy, OpenCV, onnxruntime, FastAPI, uvicorn; no torch.
-# onnxruntime alone: it is the fastest backend on the project's CPUs (AVX-512 without VNNI/BF16;
-# README "Runtime performance"). For AMX hosts add "openvino>=2025.0" to the install and run
-# with OGM_BACKEND=auto, which takes OpenVINO bf16 where the CPU has it.
+# numpy, OpenCV, onnxruntime, OpenVINO, FastAPI, uvicorn; no torch.
+# Both backends ship: the default backend "auto" takes OpenVINO bf16 where the CPU has bf16 in
+# hardware (AMX, AVX-512 BF16: 42 % less per scan than onnxruntime fp32 on a Zen 5) and
+# onnxruntime fp32 everywhere else, where it is the faster one (docs/PERFORMANCE.md).
+# OGM_BACKEND=onnxruntime pins today's fp32 path on any CPU.
 RUN --mount=type=secret,id=pipcert \
     if [ -s /run/secrets/pipcert ]; then export PIP_CERT=/run/secrets/pipcert; fi; \
     /opt/venv/bin/pip install /src \

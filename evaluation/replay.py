@@ -60,7 +60,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ogm_infer.allocator import keep_freed_memory
-from ogm_infer.backends import PRECISIONS, SessionConfig
+from ogm_infer.backends import AUTO, PRECISIONS, SessionConfig
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.errors import InputError, OGMError, StreamError
@@ -98,8 +98,9 @@ class PredictConfig(DictConfig):
     images: int = 3                  # forecast pictures, evenly spaced over the scored t0s
     gif: bool = False
     threads: int = 1
-    backend: str = "onnxruntime"
-    precision: str | None = None     # None: fp32 (auto with backend "auto")
+    # "auto": OpenVINO bf16 where the CPU has bf16 in hardware, onnxruntime fp32 elsewhere.
+    backend: str = AUTO
+    precision: str | None = None     # None: fp32 on a named backend, auto with "auto"
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -310,9 +311,11 @@ def report(run: Replay, drive: DriveSource, source: str, predictor: StreamingPre
                   "features": md.features, "feedback": md.feedback, "tau_i": md.tau_i,
                   "tau_p": md.tau_p, "dt": md.dt, "grid_spec": md.grid_spec.to_dict(),
                   "precision": md.precision},
+        # What ran, and what the request resolved to and why (the CPU features it read).
         "backend": {"name": predictor.model.backend.name,
                     "precision": predictor.model.backend.precision,
-                    "cpu": CpuFeatures.detect().to_dict()},
+                    "cpu": CpuFeatures.detect().to_dict(),
+                    "choice": predictor.model.backend_choice.to_dict()},
         "config": config.to_dict(),
         "mode": predictor.mode_name,
         "formulation": md.formulation.to_dict(),
@@ -443,9 +446,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=defaults.threads,
                    help="inference intra-op threads (default %(default)s)")
     p.add_argument("--backend", default=defaults.backend,
-                   help="onnxruntime (default), openvino, or auto (chosen from the CPU's features)")
+                   help="auto (default: OpenVINO bf16 where the CPU has bf16 in hardware, "
+                        "onnxruntime fp32 elsewhere), onnxruntime or openvino")
     p.add_argument("--precision", choices=PRECISIONS,
-                   help="run-time precision (default fp32; auto with --backend auto)")
+                   help="run-time precision (default: auto with --backend auto, fp32 with a "
+                        "named backend)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     bag = p.add_argument_group("ROS bag input (a ROS 2 folder, .mcap, .db3 or ROS 1 .bag)")
@@ -513,6 +518,7 @@ def run(args: argparse.Namespace) -> int:
     loaded = StreamingPredictor.from_export_dir(
         args.model, mode=config.mode, backend=config.backend,
         session=SessionConfig(intra_op_threads=config.threads, precision=config.precision))
+    print(f"ogm-predict: {loaded.model.backend_choice.summary()}", file=sys.stderr)
     drive, source = _open_drive(args, config, out_dir)
     try:
         return _run(args, config, out_dir, loaded, drive, source)

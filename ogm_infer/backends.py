@@ -115,6 +115,42 @@ def choose_backend(precision: str | None, cpu: CpuFeatures,
     return BUILTIN, "fp32"
 
 
+@dataclass(frozen=True)
+class BackendChoice(DictConfig):
+    """What a backend request resolved to and why: for metrics, metadata and the start log."""
+
+    requested: str          # the name asked for ("auto" or a backend's)
+    backend: str
+    precision: str
+    cpu: CpuFeatures        # the features the choice read
+    reason: str
+
+    def summary(self) -> str:
+        """One log line."""
+        return (f"backend {self.requested} -> {self.backend} {self.precision}: {self.reason} "
+                f"(CPU {self.cpu.describe()})")
+
+
+def resolve_backend(name: str, precision: str | None, cpu: CpuFeatures,
+                    installed: set[str]) -> BackendChoice:
+    """The backend and precision a request for ``name`` runs, and why (see
+    :func:`choose_backend`). A named backend is taken as named; its precision is what the
+    backend runs, so it is left to it (None) here."""
+    if name != AUTO:
+        return BackendChoice(name, name, precision or "fp32", cpu, "named explicitly")
+    backend, chosen = choose_backend(precision, cpu, installed)
+    bf16 = [f for f in ("amx_bf16", "avx512_bf16") if cpu.has(f)]
+    if chosen == "bf16":
+        why = f"bf16 in hardware ({', '.join(bf16)}) and openvino installed"
+    elif precision == "fp32":
+        why = "fp32 asked for"
+    elif bf16:
+        why = f"bf16 in hardware ({', '.join(bf16)}) but openvino not installed"
+    else:
+        why = "no bf16 in hardware (neither amx_bf16 nor avx512_bf16)"
+    return BackendChoice(AUTO, backend, chosen, cpu, why)
+
+
 def session_options(cfg: SessionConfig) -> ort.SessionOptions:
     so = ort.SessionOptions()
     so.intra_op_num_threads = cfg.intra_op_threads
@@ -186,14 +222,30 @@ def _openvino_installed() -> bool:
     return registered and importlib.util.find_spec("openvino") is not None
 
 
+def installed_backends() -> set[str]:
+    """The backends ``auto`` may choose from on this installation."""
+    return {BUILTIN} | ({"openvino"} if _openvino_installed() else set())
+
+
 def make_backend(name: str, export_dir: Path, graphs: list[str], cfg: SessionConfig,
                  cpu: CpuFeatures | None = None) -> Backend:
     """The backend ``name`` (or ``"auto"``, chosen from ``cpu``, default this machine's) over
     ``graphs`` of ``export_dir``."""
+    return open_backend(name, export_dir, graphs, cfg, cpu)[0]
+
+
+def open_backend(name: str, export_dir: Path, graphs: list[str], cfg: SessionConfig,
+                 cpu: CpuFeatures | None = None) -> tuple[Backend, BackendChoice]:
+    """:func:`make_backend`, with the choice it made and why (the precision the backend runs)."""
+    cpu = cpu or CpuFeatures.detect()
+    choice = resolve_backend(name, cfg.precision, cpu, installed_backends())
     if name == AUTO:
-        installed = {BUILTIN} | ({"openvino"} if _openvino_installed() else set())
-        name, precision = choose_backend(cfg.precision, cpu or CpuFeatures.detect(), installed)
-        cfg = replace(cfg, precision=precision)
+        cfg = replace(cfg, precision=choice.precision)
+    backend = _load_backend(choice.backend, export_dir, graphs, cfg)
+    return backend, replace(choice, precision=backend.precision)
+
+
+def _load_backend(name: str, export_dir: Path, graphs: list[str], cfg: SessionConfig) -> Backend:
     if name == BUILTIN:
         return OnnxRuntimeBackend(export_dir, graphs, cfg)
     eps = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}

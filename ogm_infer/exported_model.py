@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from .backends import Backend, SessionConfig, make_backend
+from .backends import AUTO, Backend, BackendChoice, SessionConfig, open_backend
+from .cpu_features import CpuFeatures
 from .errors import ConfigMismatch, InputError
 from .export_format import MANIFEST, ExportFormatError, ModelMetadata, read_export_manifest
 from .features import FarnebackParams
@@ -89,19 +90,27 @@ class ExportedModel:
     """
 
     def __init__(self, export_dir: Path, metadata: ModelMetadata, manifest: dict[str, Any],
-                 backend: Backend) -> None:
+                 backend: Backend, backend_choice: BackendChoice | None = None) -> None:
         self.export_dir = export_dir
         self.metadata = metadata
         self.manifest = manifest
         self.backend = backend
+        # What the backend request resolved to and why (metrics, metadata, the start log); a
+        # backend handed over as an object was chosen by its caller.
+        self.backend_choice = backend_choice or BackendChoice(
+            backend.name, backend.name, backend.precision, CpuFeatures.detect(),
+            "passed in by the caller")
 
     @classmethod
-    def load(cls, export_dir: str | Path | None = None, backend: str = "onnxruntime",
+    def load(cls, export_dir: str | Path | None = None, backend: str = AUTO,
              session: SessionConfig = SessionConfig()) -> "ExportedModel":
+        """``backend``: a registered name, or ``"auto"`` (the default): OpenVINO bf16 where the
+        CPU has bf16 in hardware and OpenVINO is installed, onnxruntime fp32 elsewhere
+        (:func:`ogm_infer.backends.choose_backend`)."""
         d = resolve_export_dir(export_dir)
         manifest = read_export_manifest(d)
         listed = ModelMetadata.from_dict(manifest.get("metadata"), str(d / MANIFEST))
-        be = make_backend(backend, d, [g.name for g in listed.graphs], session)
+        be, choice = open_backend(backend, d, [g.name for g in listed.graphs], session)
         metadata = ModelMetadata.from_props(be.props, str(d))
         if listed != metadata:
             raise ExportFormatError(f"{d / MANIFEST}: metadata differs from the graphs' metadata_props")
@@ -110,7 +119,7 @@ class ExportedModel:
             if tuple(ins) != g.inputs or tuple(outs) != g.outputs:
                 raise ExportFormatError(f"{d / g.file}: tensors {ins} -> {outs} differ from its "
                                         f"metadata {list(g.inputs)} -> {list(g.outputs)}")
-        model = cls(d, metadata, manifest, be)
+        model = cls(d, metadata, manifest, be, choice)
         if session.warmup:
             model.warmup()
         return model

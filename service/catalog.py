@@ -69,7 +69,9 @@ class ModelEntry:
                         "package_version": m.package_version,
                         # int8 is the export's (precision), bf16 a run-time choice (backend).
                         "precision": m.precision, "backend": backend.name,
-                        "backend_precision": backend.precision})
+                        "backend_precision": backend.precision,
+                        # What the backend request resolved to and why (the CPU features read).
+                        "backend_choice": self.prototype.model.backend_choice.to_dict()})
 
 
 class ModelCatalog:
@@ -104,6 +106,15 @@ class ModelCatalog:
                                                           session=session)
             entries[src.name] = ModelEntry(src.name, path, proto)
         self._entries = entries
+
+    def backend_choices(self) -> dict[str, dict[str, Any]]:
+        """Per loaded model, what its backend request resolved to and why."""
+        return {n: e.prototype.model.backend_choice.to_dict() for n, e in self._entries.items()}
+
+    def backend_summary(self) -> str:
+        """The start log's line: the choice, once per distinct one."""
+        lines = {e.prototype.model.backend_choice.summary() for e in self._entries.values()}
+        return "; ".join(sorted(lines))
 
     def names(self) -> list[str]:
         return [s.name for s in self._sources]

@@ -37,10 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "'default' first)")
     p.add_argument("--mode", dest="default_mode", choices=MODES,
                    help="default stream mode (default: each model's own, from its formulation)")
-    p.add_argument("--backend", help="runtime backend: onnxruntime (default), openvino, or auto "
-                                     "(chosen from the CPU's features)")
+    p.add_argument("--backend", help="runtime backend: auto (default: OpenVINO bf16 where the "
+                                     "CPU has bf16 in hardware, onnxruntime fp32 elsewhere), "
+                                     "onnxruntime or openvino")
     p.add_argument("--precision", choices=PRECISIONS,
-                   help="run-time precision (default fp32; auto with --backend auto)")
+                   help="run-time precision (default: auto with --backend auto, fp32 with a "
+                        "named backend)")
     p.add_argument("--threads", type=int, help="onnxruntime threads per stream (default 1)")
     p.add_argument("--workers", type=int, help="inference threads (default 2)")
     p.add_argument("--max-queue", type=int, help="scans waiting over all streams before 503")
@@ -114,6 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (OSError, ValueError, BackendUnavailable) as e:
         print(f"ogm-serve: cannot load the model: {e}", file=sys.stderr)
         return 2
+    log.info("%s", catalog.backend_summary())
     # One process: streams and their recurrent state live in memory, so uvicorn workers > 1
     # would split streams across processes.
     uvicorn.run(create_app(settings, catalog), host=settings.host, port=settings.port,

@@ -34,7 +34,9 @@ async def live() -> StructResponse:
 @router.head("/v2/health/ready", tags=["health"], responses=_answers(Readiness, when_loading=True))
 async def health_ready(state: State) -> StructResponse:
     ready = state.ready.is_set()
-    return StructResponse(Readiness(ready=ready), status_code=200 if ready else 503)
+    backends = state.catalog.backend_choices() if ready else None
+    return StructResponse(Readiness(ready=ready, backends=backends),
+                          status_code=200 if ready else 503)
 
 
 @router.get("/v2", tags=["models"], responses=_answers(ServerMetadata))
@@ -57,9 +59,10 @@ async def model_version_metadata(name: str, version: str, state: State) -> Struc
 
 # 200 means ready and anything else not (tritonclient's is_model_ready reads the status).
 def _model_ready(state: ServiceState, name: str, version: str | None) -> StructResponse:
-    state.model(name, version)
+    entry = state.model(name, version)
     ready = state.ready.is_set()
-    return StructResponse(ModelReadiness(name=name, ready=ready),
+    choice = entry.prototype.model.backend_choice.to_dict() if ready else None
+    return StructResponse(ModelReadiness(name=name, ready=ready, backend_choice=choice),
                           status_code=200 if ready else 503)
 
 

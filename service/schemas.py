@@ -333,13 +333,17 @@ class Liveness(msgspec.Struct):
     live: bool
 
 
-class Readiness(msgspec.Struct):
+class Readiness(msgspec.Struct, omit_defaults=True):
     ready: bool
+    # Once loaded, per model: what its backend request resolved to and why
+    # (ogm_infer.backends.BackendChoice: backend, precision, the CPU features read, the reason).
+    backends: dict[str, dict[str, Any]] | None = None
 
 
-class ModelReadiness(msgspec.Struct):
+class ModelReadiness(msgspec.Struct, omit_defaults=True):
     name: str
     ready: bool
+    backend_choice: dict[str, Any] | None = None
 
 
 class InferAnswerParameters(msgspec.Struct, omit_defaults=True):

@@ -45,8 +45,9 @@ class ServiceSettings:
     # The first entry is the default model of POST /v1/streams.
     models: tuple[ModelSource, ...] = ()
     default_mode: str | None = None   # None: each model's native mode (its formulation's)
-    backend: str = "onnxruntime"
-    # Run-time precision: None = fp32 (auto with backend "auto"); "fp32" | "bf16" | "auto".
+    # "auto": OpenVINO bf16 where the CPU has bf16 in hardware, onnxruntime fp32 elsewhere.
+    backend: str = "auto"
+    # Run-time precision: None = auto with backend "auto", fp32 with a named backend.
     precision: str | None = None
     # onnxruntime intra-op threads of each stream's predictor.
     threads: int = 1

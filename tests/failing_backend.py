@@ -58,6 +58,6 @@ class FailingBackend:
 
 def failing_model(export_dir) -> tuple[ExportedModel, FailingBackend]:
     """The export loaded behind a :class:`FailingBackend` (not armed)."""
-    model = ExportedModel.load(export_dir)
+    model = ExportedModel.load(export_dir, backend="onnxruntime")
     backend = FailingBackend(model.backend)
     return ExportedModel(model.export_dir, model.metadata, model.manifest, backend), backend

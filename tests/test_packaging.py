@@ -81,7 +81,10 @@ def test_the_image_distribution_is_the_roots_runtime_and_service():
     assert image["build-system"] == root["build-system"]
     rp, ip = root["project"], image["project"]
     assert ip["version"] == rp["version"] and ip["requires-python"] == rp["requires-python"]
-    assert ip["dependencies"] == rp["dependencies"] + rp["optional-dependencies"]["serve"]
+    # OpenVINO ships beside onnxruntime: the default backend "auto" takes its bf16 where the
+    # CPU has it.
+    extras = rp["optional-dependencies"]
+    assert ip["dependencies"] == rp["dependencies"] + extras["serve"] + extras["openvino"]
     assert "optional-dependencies" not in ip
     # Every entry point of the root whose target the image holds, and no other.
     assert ip["scripts"] == {k: v for k, v in rp["scripts"].items() if _in_image(v)}

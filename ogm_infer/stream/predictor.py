@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ..backends import SessionConfig
+from ..backends import AUTO, SessionConfig
 from ..errors import InvalidGrid, NonMonotonicTimestamp
 from ..exported_model import ExportedModel
 from ..features import FarnebackParams
@@ -81,7 +81,7 @@ class StreamingPredictor:
 
     @classmethod
     def from_export_dir(cls, path: str | None = None, mode: str | None = None, threads: int = 1,
-                        backend: str = "onnxruntime", config: StreamConfig | None = None,
+                        backend: str = AUTO, config: StreamConfig | None = None,
                         session: SessionConfig | None = None, **checks: Any) -> "StreamingPredictor":
         """Load an export directory (None: the shipped default model) and open one stream.
 

@@ -48,39 +48,39 @@ def _rewrite(src, dst, md: ModelMetadata, extra_props: dict[str, str] | None = N
 
 
 def test_a_new_export_says_its_version_and_what_it_requires(export_dir):
-    md = ExportedModel.load(export_dir).metadata
+    md = ExportedModel.load(export_dir, backend="onnxruntime").metadata
     assert md.format_version == FORMAT_VERSION and md.requires == MUST_UNDERSTAND
     assert ModelMetadata.from_props(_props(md), "x") == md
     assert ModelMetadata.from_dict(json.loads(json.dumps(md.to_dict()))) == md
 
 
 def test_a_newer_major_version_is_refused_naming_both_versions(export_dir, tmp_path):
-    md = dataclasses.replace(ExportedModel.load(export_dir).metadata, format_version="2.0")
+    md = dataclasses.replace(ExportedModel.load(export_dir, backend="onnxruntime").metadata, format_version="2.0")
     d = _rewrite(export_dir, tmp_path / "v2", md)
     with pytest.raises(ExportFormatError, match=r"export format 2\.0 needs a newer ogm-infer; "
                                                 r"this runtime reads format 1\.x"):
-        ExportedModel.load(d)
+        ExportedModel.load(d, backend="onnxruntime")
 
 
 def test_a_required_key_this_runtime_does_not_know_is_refused_by_name(export_dir, tmp_path):
-    md = ExportedModel.load(export_dir).metadata
+    md = ExportedModel.load(export_dir, backend="onnxruntime").metadata
     md = dataclasses.replace(md, format_version="1.7", requires=md.requires + ("state_codec",))
     d = _rewrite(export_dir, tmp_path / "req", md, {PREFIX + "state_codec": "fp16"},
                  {"state_codec": "fp16"})
     with pytest.raises(ExportFormatError, match=r"requires \['ogm.state_codec'\].*upgrade"):
-        ExportedModel.load(d)
+        ExportedModel.load(d, backend="onnxruntime")
 
 
 def test_an_informational_key_of_a_newer_minor_version_is_ignored_and_reported(export_dir, tmp_path):
-    md = dataclasses.replace(ExportedModel.load(export_dir).metadata, format_version="1.9")
+    md = dataclasses.replace(ExportedModel.load(export_dir, backend="onnxruntime").metadata, format_version="1.9")
     d = _rewrite(export_dir, tmp_path / "info", md, {PREFIX + "trained_on": "sim v3"},
                  {"trained_on": "sim v3"})
-    loaded = ExportedModel.load(d).metadata
+    loaded = ExportedModel.load(d, backend="onnxruntime").metadata
     assert loaded.ignored_keys == ("trained_on",) and loaded == md
 
 
 def test_a_version_1_0_export_reads_with_the_defaults_of_later_keys(export_dir):
-    md = ExportedModel.load(export_dir).metadata
+    md = ExportedModel.load(export_dir, backend="onnxruntime").metadata
     props = {g: {k: v for k, v in p.items()
                  if k not in (PREFIX + "requires", PREFIX + "precision", PREFIX + "calibration",
                               PREFIX + "formulation")}

@@ -48,7 +48,7 @@ def test_raw_scans_through_the_runtime_match_the_prepared_segment_through_pytorc
     t0 = int(seg["t0_index"])
     expected = ref.probs[0, t0:].numpy()          # predictions of frames t0+1 .. T
 
-    p = StreamingPredictor.from_export_dir(export_dir)
+    p = StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime")
     poses = drive.poses()
     for k in range(START, START + t0 + 1):        # the raw scans of the segment's observed frames
         r = p.push(drive.scan(k), poses[k], drive.timestamps[k])

@@ -29,7 +29,7 @@ SMALL = GridSpec.centered(32, 32, 0.8)
 @pytest.fixture(scope="module")
 def stream(tmp_path_factory):
     return StreamingPredictor.from_export_dir(
-        tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling", spec=SMALL))
+        tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling", spec=SMALL), backend="onnxruntime")
 
 
 def _pose(j: int) -> Pose2D:

@@ -37,7 +37,7 @@ SCRIPT = textwrap.dedent('''
 
     export_dir, scans_file = sys.argv[1], sys.argv[2]
     data = np.load(scans_file)
-    p = StreamingPredictor.from_export_dir(export_dir)
+    p = StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime")
     for i in range(10):
         r = p.push(data[f"scan{i}"], Pose2D.from_array(data["poses"][i]), data["timestamps"][i])
     assert r.forecast is not None and r.forecast.probs.shape == (10, 64, 64)

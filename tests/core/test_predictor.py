@@ -51,7 +51,7 @@ def _assert_unchanged(p: StreamingPredictor, before) -> None:
 
 def test_warm_up_then_forecast_in_the_current_frame(export_dir, sample):
     frames, poses, ts, _ = sample
-    p = StreamingPredictor.from_export_dir(export_dir)
+    p = StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime")
     for i in range(9):
         r = p.push_grid(frames[i], poses[i], ts[i])
         assert r.warming_up and r.forecast is None and r.frames_seen == i + 1
@@ -74,7 +74,7 @@ def test_warm_up_then_forecast_in_the_current_frame(export_dir, sample):
 
 def test_exact_mode_is_the_init_phase_rerun_over_the_last_frames(export_dir, sample):
     frames, poses, ts, _ = sample
-    p = StreamingPredictor.from_export_dir(export_dir)
+    p = StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime")
     for i in range(13):
         r = p.push_grid(frames[i], poses[i], ts[i])
     occ, vis = frames_to_common_frame(frames[3:13], poses[3:13], poses[12], SPEC)
@@ -86,7 +86,7 @@ def test_observe_only_pushes_keep_the_history_and_skip_the_forecast(export_dir, 
     """A scan pushed with forecast=False enters the history exactly as a full push does: the
     next forecast is the same either way."""
     frames, poses, ts, _ = sample
-    full = StreamingPredictor.from_export_dir(export_dir)
+    full = StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime")
     lean = full.new_stream()
     for i in range(14):
         want = i in (9, 13)
@@ -101,7 +101,7 @@ def test_observe_only_pushes_keep_the_history_and_skip_the_forecast(export_dir, 
 
 def test_bad_input_raises_typed_errors_and_leaves_the_stream_unchanged(export_dir, sample):
     frames, poses, ts, scans = sample
-    p = StreamingPredictor.from_export_dir(export_dir)
+    p = StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime")
     p.push(scans[0], poses[0], ts[0])
     p.push(scans[1], poses[1], ts[1])
     before = _snapshot(p)
@@ -129,7 +129,7 @@ def test_bad_input_raises_typed_errors_and_leaves_the_stream_unchanged(export_di
 
 def test_a_time_gap_restarts_the_stream_and_says_so(export_dir, sample):
     frames, poses, ts, _ = sample
-    p = StreamingPredictor.from_export_dir(export_dir, config=StreamConfig(max_gap_s=0.3))
+    p = StreamingPredictor.from_export_dir(export_dir, config=StreamConfig(max_gap_s=0.3), backend="onnxruntime")
     for i in range(10):
         assert p.push_grid(frames[i], poses[i], ts[i]).reset is False
     # After a gap the pose may be anywhere: no jump check against the stale pose.
@@ -145,7 +145,7 @@ def test_a_push_that_fails_while_it_runs_leaves_the_stream_as_it_was(export_dir,
     forecasts bit for bit what a stream that never failed forecasts."""
     frames, poses, ts, _ = sample
     model, backend = failing_model(export_dir)
-    p, control = StreamingPredictor(model), StreamingPredictor(ExportedModel.load(export_dir))
+    p, control = StreamingPredictor(model), StreamingPredictor(ExportedModel.load(export_dir, backend="onnxruntime"))
     for i in range(9):
         p.push_grid(frames[i], poses[i], ts[i])
         control.push_grid(frames[i], poses[i], ts[i])
@@ -171,16 +171,16 @@ def test_incremental_mode_was_removed_and_configs_naming_it_say_so(export_dir):
                                           + removed):
         StreamConfig.from_dict({"mode": "exact", "reanchor_every": 5})
     with pytest.raises(ConfigError, match=removed):
-        StreamingPredictor.from_export_dir(export_dir, mode="incremental")
+        StreamingPredictor.from_export_dir(export_dir, mode="incremental", backend="onnxruntime")
     # A segment-trained model runs exact only; the options the old config kept still read.
-    segment = StreamingPredictor.from_export_dir(export_dir)
+    segment = StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime")
     assert segment.model.metadata.formulation.modes == ("exact",)
     assert StreamConfig.from_dict({"mode": "exact", "max_gap_s": 0.3}).max_gap_s == 0.3
 
 
 def test_streams_are_thread_safe(export_dir, sample):
     frames, poses, ts, _ = sample
-    base = StreamingPredictor.from_export_dir(export_dir)
+    base = StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime")
     streams = [base.new_stream() for _ in range(3)]
     errors: list[BaseException] = []
 
@@ -208,4 +208,4 @@ def test_streams_are_thread_safe(export_dir, sample):
 
 def test_a_contradicting_preprocessing_is_refused(export_dir):
     with pytest.raises(ConfigMismatch, match="blind_radius"):
-        StreamingPredictor.from_export_dir(export_dir, preprocess=PreprocessConfig(blind_radius=2.0))
+        StreamingPredictor.from_export_dir(export_dir, preprocess=PreprocessConfig(blind_radius=2.0), backend="onnxruntime")

@@ -28,12 +28,12 @@ def export_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def limited_dir(export_dir, tmp_path_factory):
-    md = dataclasses.replace(ExportedModel.load(export_dir).metadata, sensor_limits=LIMITS)
+    md = dataclasses.replace(ExportedModel.load(export_dir, backend="onnxruntime").metadata, sensor_limits=LIMITS)
     return with_metadata(export_dir, tmp_path_factory.mktemp("limits") / "export", md)
 
 
 def test_sensor_limits_travel_in_the_metadata_and_older_exports_have_none(limited_dir, export_dir):
-    md = ExportedModel.load(limited_dir).metadata
+    md = ExportedModel.load(limited_dir, backend="onnxruntime").metadata
     assert md.sensor_limits == LIMITS
     props = {g.name: md.to_props(g.name) for g in md.graphs}
     assert ModelMetadata.from_props(props, "x") == md
@@ -41,7 +41,7 @@ def test_sensor_limits_travel_in_the_metadata_and_older_exports_have_none(limite
     for p in props.values():
         del p[PREFIX + "sensor_limits"]
     assert ModelMetadata.from_props(props, "x").sensor_limits is None
-    assert ExportedModel.load(export_dir).metadata.sensor_limits is None
+    assert ExportedModel.load(export_dir, backend="onnxruntime").metadata.sensor_limits is None
     # It only widens what a runtime accepts, so an old runtime may ignore it: not required.
     assert "sensor_limits" not in MUST_UNDERSTAND
 
@@ -75,8 +75,8 @@ def _forecast(p: StreamingPredictor):
 
 
 def test_another_setup_inside_the_limits_builds_its_grids(limited_dir):
-    own = StreamingPredictor.from_export_dir(limited_dir)
-    narrow = StreamingPredictor.from_export_dir(limited_dir, sensor=SensorSetup(1.9, -0.49, 60.0))
+    own = StreamingPredictor.from_export_dir(limited_dir, backend="onnxruntime")
+    narrow = StreamingPredictor.from_export_dir(limited_dir, sensor=SensorSetup(1.9, -0.49, 60.0), backend="onnxruntime")
     assert narrow.preprocess.fov_width_deg == 60.0 and own.preprocess == own.model.preprocess
     assert narrow.new_stream().preprocess == narrow.preprocess
     # A narrower camera view leaves more of the grid without evidence.
@@ -85,9 +85,9 @@ def test_another_setup_inside_the_limits_builds_its_grids(limited_dir):
 
 def test_a_setup_the_model_does_not_accept_is_refused_by_field(limited_dir, export_dir):
     with pytest.raises(ConfigMismatch, match=r"sensor_height 2\.5 outside the model's \[1\.5, 2\.2\]"):
-        StreamingPredictor.from_export_dir(limited_dir, sensor=SensorSetup(2.5, 0.0, 81.43))
+        StreamingPredictor.from_export_dir(limited_dir, sensor=SensorSetup(2.5, 0.0, 81.43), backend="onnxruntime")
     with pytest.raises(ConfigMismatch, match=r"\{'sensor_height': \(1\.9, 1\.73\)\}; this model "
                                              r"accepts only its own setup"):
-        StreamingPredictor.from_export_dir(export_dir, sensor=SensorSetup(1.9, -0.49, 81.43))
-    own = ExportedModel.load(export_dir).preprocess.sensor_setup()
-    assert StreamingPredictor.from_export_dir(export_dir, sensor=own).sensor == own
+        StreamingPredictor.from_export_dir(export_dir, sensor=SensorSetup(1.9, -0.49, 81.43), backend="onnxruntime")
+    own = ExportedModel.load(export_dir, backend="onnxruntime").preprocess.sensor_setup()
+    assert StreamingPredictor.from_export_dir(export_dir, sensor=own, backend="onnxruntime").sensor == own

@@ -93,7 +93,7 @@ def test_rasterising_into_a_shifted_frame_equals_shifting_the_grid(drive):
 @pytest.mark.parametrize("rows,cols", [(4, 0), (0, -4)])
 def test_a_step_on_shifted_input_and_state_is_the_shifted_step_away_from_the_border(
         segment_dir, drive, rows, cols):
-    model = ExportedModel.load(segment_dir)
+    model = ExportedModel.load(segment_dir, backend="onnxruntime")
     builder = GridBuilder(SPEC, PreprocessConfig())
     state, prev = model.zero_state(1), None
     for j in range(4):
@@ -123,20 +123,20 @@ def test_a_step_on_shifted_input_and_state_is_the_shifted_step_away_from_the_bor
 
 
 def test_the_formulation_picks_the_mode_and_refuses_others(segment_dir, rolling_dir):
-    assert StreamingPredictor.from_export_dir(segment_dir).mode_name == "exact"
-    assert StreamingPredictor.from_export_dir(rolling_dir).mode_name == "streaming"
-    assert StreamingPredictor.from_export_dir(rolling_dir, mode="exact").mode_name == "exact"
+    assert StreamingPredictor.from_export_dir(segment_dir, backend="onnxruntime").mode_name == "exact"
+    assert StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime").mode_name == "streaming"
+    assert StreamingPredictor.from_export_dir(rolling_dir, mode="exact", backend="onnxruntime").mode_name == "exact"
     with pytest.raises(ConfigMismatch, match=r"'streaming' needs a model trained in the 'rolling'"
                                              r".*'segment' formulation"):
-        StreamingPredictor.from_export_dir(segment_dir, mode="streaming")
+        StreamingPredictor.from_export_dir(segment_dir, mode="streaming", backend="onnxruntime")
     with pytest.raises(ConfigError, match="incremental mode was removed"):
-        StreamingPredictor.from_export_dir(rolling_dir, mode="incremental")
+        StreamingPredictor.from_export_dir(rolling_dir, mode="incremental", backend="onnxruntime")
 
 
 def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase(rolling_dir, drive):
     """Async and in slices give the same forecasts; re-anchors start when the drift passes the
     threshold and answer ``reanchor_lag`` scans later."""
-    a = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"))
+    a = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"), backend="onnxruntime")
     b = a.new_stream(StreamConfig(output_frame="rolling", reanchor_async=False))
     ra, rb = _push_all(a, drive, range(44)), _push_all(b, drive, range(44))
     # The runtime steps the schedule plan_stream steps; the plan keeps its whole history.
@@ -163,7 +163,7 @@ def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase
 
 @pytest.mark.parametrize("periods", [2, 3, 4])
 def test_a_dropped_scan_is_predicted_then_the_late_one_observed(rolling_dir, drive, periods):
-    p = StreamingPredictor.from_export_dir(rolling_dir)
+    p = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
     on_time = p.new_stream()
     _push_all(p, drive, range(12))
     _push_all(on_time, drive, range(12))
@@ -177,7 +177,7 @@ def test_a_dropped_scan_is_predicted_then_the_late_one_observed(rolling_dir, dri
 
 
 def test_a_gap_past_max_gap_s_restarts_the_stream_in_a_new_frame(rolling_dir, drive):
-    p = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(max_gap_s=0.45))
+    p = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(max_gap_s=0.45), backend="onnxruntime")
     _push_all(p, drive, range(12))
     fresh = p.new_stream()
     j = 12 + 5   # 0.5 s after the last scan
@@ -189,7 +189,7 @@ def test_a_gap_past_max_gap_s_restarts_the_stream_in_a_new_frame(rolling_dir, dr
 
 
 def test_a_pose_jump_is_refused_and_the_stream_goes_on_unchanged(rolling_dir, drive):
-    p = StreamingPredictor.from_export_dir(rolling_dir)
+    p = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
     ref = p.new_stream()
     _push_all(p, drive, range(12))
     _push_all(ref, drive, range(12))
@@ -204,7 +204,7 @@ def test_a_pose_jump_is_refused_and_the_stream_goes_on_unchanged(rolling_dir, dr
 
 
 def test_reset_starts_over_and_observe_only_pushes_skip_the_prediction(rolling_dir, drive):
-    p = StreamingPredictor.from_export_dir(rolling_dir)
+    p = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
     _push_all(p, drive, range(28))    # into the turn: a re-anchor is running
     p.reset()
     fresh = p.new_stream()
@@ -218,7 +218,7 @@ def test_reset_starts_over_and_observe_only_pushes_skip_the_prediction(rolling_d
 
 
 def test_the_ego_frame_forecast_is_the_rolling_one_warped_once(rolling_dir, drive):
-    ego = StreamingPredictor.from_export_dir(rolling_dir)
+    ego = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
     rolling = ego.new_stream(StreamConfig(output_frame="rolling"))
     [*_, (_, e)] = _push_all(ego, drive, range(14))
     [*_, (_, r)] = _push_all(rolling, drive, range(14))
@@ -250,7 +250,7 @@ def test_a_push_that_fails_while_it_runs_leaves_the_rolling_carry_as_it_was(roll
     config = StreamConfig(output_frame="rolling", reanchor_async=reanchor_async)
     model, backend = failing_model(rolling_dir)
     p = StreamingPredictor(model, config)
-    control = StreamingPredictor(ExportedModel.load(rolling_dir), config)
+    control = StreamingPredictor(ExportedModel.load(rolling_dir, backend="onnxruntime"), config)
     _push_all(p, drive, range(20))
     _push_all(control, drive, range(20))
     steps, switched = {}, []

@@ -54,7 +54,7 @@ def bag(kitti_root, tmp_path_factory):
 
 def _forecasts(drive, export_dir):
     seen = []
-    run = replay(drive, StreamingPredictor.from_export_dir(export_dir), FRAMES, progress=False,
+    run = replay(drive, StreamingPredictor.from_export_dir(export_dir, backend="onnxruntime"), FRAMES, progress=False,
                  on_push=lambda j, frame, fc: seen.append((j, frame, fc)))
     return run, seen
 
@@ -108,7 +108,7 @@ def predicted(bag, export_dir, tmp_path_factory):
     """``ogm-predict --bag``'s output folder."""
     out = tmp_path_factory.mktemp("predict") / "out"
     assert main(["--bag", str(bag), "--model-dir", str(export_dir), "--out", str(out),
-                 "--images", "0", "--no-progress"]) == 0
+                 "--images", "0", "--no-progress", "--backend", "onnxruntime"]) == 0
     return out
 
 
@@ -250,7 +250,7 @@ def test_a_bag_from_another_sensor_setup_needs_the_setup_and_a_model_that_accept
             and "--sensor-height VALUE" in err), err
     assert main([*base, "--model-dir", str(export_dir), "--sensor-height", "2.3"]) == 2
     assert "this model accepts only its own setup" in capsys.readouterr().err
-    md = ExportedModel.load(export_dir).metadata
+    md = ExportedModel.load(export_dir, backend="onnxruntime").metadata
     limited = with_metadata(export_dir, tmp_path / "limited", dataclasses.replace(
         md, sensor_limits=SensorLimits(sensor_height=(1.5, 2.4), fov_center_deg=(-1.0, 1.0),
                                        fov_width_deg=(80.0, 83.0))))

@@ -20,6 +20,8 @@ from ogm_datasets.images import FN_RED, FP_BLUE, TP_GREEN, outcome_image
 from ogm_evaluation.forecast_images import ForecastImageError, ForecastPicture
 from ogm_datasets.kitti import KittiDrive
 from ogm_infer import StreamingPredictor
+from ogm_infer.backends import choose_backend, installed_backends
+from ogm_infer.cpu_features import CpuFeatures
 
 FRAMES = 25  # tau_i + tau_p = 20 scans give one scored forecast; 25 give six
 
@@ -77,8 +79,14 @@ def test_real_drive_without_torch_writes_metrics_and_pictures(export_dir, kitti_
     # Over all visible cells persistence is good one step ahead and worse ten steps ahead.
     per_step = cmp["all"]["tp"]["persistence_per_step"]
     assert per_step[0] > 60.0 and per_step[0] > per_step[-1]
-    assert (doc["backend"]["name"], doc["backend"]["precision"]) == ("onnxruntime", "fp32")
+    # The default backend is "auto": what it chose for this CPU, and why, is in the metrics.
+    cpu = CpuFeatures.detect()
+    choice = doc["backend"]["choice"]
+    assert choice["requested"] == "auto" and choice["cpu"] == cpu.to_dict() and choice["reason"]
+    assert (doc["backend"]["name"], doc["backend"]["precision"]) == (
+        choice["backend"], choice["precision"]) == choose_backend(None, cpu, installed_backends())
     assert doc["model"]["precision"] == "fp32" and doc["backend"]["cpu"]["model"]
+    assert f"backend auto -> {choice['backend']} {choice['precision']}" in proc.stderr
     lat = doc["latency_ms"]
     assert lat["total"]["n"] == doc["forecasts"] and 0 < lat["total"]["median"] <= lat["total"]["p95"]
 
@@ -95,11 +103,14 @@ def test_real_drive_without_torch_writes_metrics_and_pictures(export_dir, kitti_
 def test_without_a_drive_a_seeded_simulated_drive_is_generated_and_reused(export_dir, tmp_path):
     out = tmp_path / "out"
     args = [sys.executable, "-c", NO_TORCH, "--model-dir", str(export_dir), "--out", str(out),
-            "--frames", "20", "--seed", "3", "--images", "1", "--no-progress"]
+            "--frames", "20", "--seed", "3", "--images", "1", "--no-progress",
+            "--backend", "onnxruntime"]
     first = subprocess.run(args, capture_output=True, text=True, timeout=120)
     assert first.returncode == 0, first.stderr
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["drive"]["source"] == "simulated"
+    assert doc["backend"]["choice"]["requested"] == "onnxruntime"
+    assert "backend onnxruntime -> onnxruntime fp32: named explicitly" in first.stderr
     assert doc["drive"]["path"].startswith(str(out / "sim" / "seed3_20frames"))
     assert doc["forecasts"] == 11 and doc["scored_forecasts"] == 1
     # Simulated drives carry tracklets, so object cells are scored too.
@@ -128,7 +139,7 @@ def test_forecasts_are_scored_against_the_frames_they_predict(export_dir, kitti_
     evidence, its t0 the forecast's frame and its last tau_p timestamps the forecast's."""
     drive = KittiDrive(_drive_dir(kitti_root))
     for mode in ("exact",):   # the one mode a segment-trained model runs
-        predictor = StreamingPredictor.from_export_dir(export_dir, mode=mode)
+        predictor = StreamingPredictor.from_export_dir(export_dir, mode=mode, backend="onnxruntime")
         run = replay(drive, predictor, 22, picture_at={9, 11}, progress=False)
         assert run.forecasts == 13 and len(run.scored) == 3 == len(run.baseline_scored)
         assert [p.t0 for p in run.pictures] == [9, 11]
@@ -162,7 +173,8 @@ def test_bad_arguments_are_refused_with_a_clear_message(export_dir, kitti_root, 
     assert "manifest.json" in capsys.readouterr().err
     assert main(["--drive", str(_drive_dir(kitti_root)), "--backend", "tensorrt", *base]) == 2
     assert "unknown backend 'tensorrt'" in capsys.readouterr().err
-    assert main(["--drive", str(_drive_dir(kitti_root)), "--precision", "bf16", *base]) == 2
+    assert main(["--drive", str(_drive_dir(kitti_root)), "--backend", "onnxruntime",
+                 "--precision", "bf16", *base]) == 2
     assert "runs fp32 only" in capsys.readouterr().err
 
 

@@ -4,13 +4,15 @@ the refusal of a precision it cannot run; the ``auto`` choice from CPU features.
 from __future__ import annotations
 
 from importlib.metadata import entry_points
+from pathlib import Path
 
 import numpy as np
 import pytest
 from tiny_export import SPEC, tiny_export
 
 from ogm_export.parity import TOLERANCE, parity
-from ogm_infer.backends import (BUILTIN, ENTRY_POINT_GROUP, SessionConfig, choose_backend)
+from ogm_infer.backends import (BUILTIN, ENTRY_POINT_GROUP, SessionConfig, choose_backend,
+                                resolve_backend)
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_datasets.kitti import KittiDrive
 from ogm_datasets.segments import DriveGrids, build_segment
@@ -105,6 +107,44 @@ def test_auto_picks_bf16_openvino_only_where_the_cpu_has_bf16():
             choose_backend("bf16", cpu, both)
     with pytest.raises(BackendUnavailable, match="not installed"):
         choose_backend("bf16", AMX, {BUILTIN})
+
+
+# /proc/cpuinfo of a 2-core AMD EPYC (Zen 5) virtual machine, as read there.
+ZEN5 = CpuFeatures.detect(Path(__file__).parents[1] / "fixtures" / "cpuinfo" / "amd_epyc_zen5.txt")
+
+
+def test_a_zen5_epyc_runs_openvino_bf16_when_openvino_is_installed():
+    assert ZEN5.model == "AMD EPYC"
+    assert ZEN5.flags == ("avx512_bf16", "avx512_vnni", "avx_vnni", "avx512f", "avx2")
+    assert ZEN5.native_bf16
+    assert choose_backend(None, ZEN5, {BUILTIN, "openvino"}) == ("openvino", "bf16")
+    assert choose_backend(None, ZEN5, {BUILTIN}) == (BUILTIN, "fp32")
+    choice = resolve_backend("auto", None, ZEN5, {BUILTIN, "openvino"})
+    assert (choice.backend, choice.precision, choice.cpu) == ("openvino", "bf16", ZEN5)
+    assert "avx512_bf16" in choice.reason and "openvino installed" in choice.reason
+    assert "not installed" in resolve_backend("auto", None, ZEN5, {BUILTIN}).reason
+
+
+def test_the_choice_says_why_and_a_named_backend_is_taken_as_named():
+    both = {BUILTIN, "openvino"}
+    assert "no bf16 in hardware" in resolve_backend("auto", None, AVX2, both).reason
+    assert resolve_backend("auto", "fp32", AMX, both).reason == "fp32 asked for"
+    named = resolve_backend(BUILTIN, None, ZEN5, both)
+    assert (named.requested, named.backend, named.precision) == (BUILTIN, BUILTIN, "fp32")
+    assert named.reason == "named explicitly"
+    assert "openvino bf16" in resolve_backend("auto", None, AMX, both).summary()
+
+
+def test_auto_is_the_default_and_onnxruntime_by_name_is_fp32(tmp_path_factory):
+    d = tiny_export(tmp_path_factory, "ed", "none")
+    m = ExportedModel.load(d, session=SessionConfig(warmup=False))
+    assert m.backend_choice.requested == "auto"
+    assert (m.backend.name, m.backend.precision) == choose_backend(None, CPU, set(BACKENDS))
+    assert m.backend_choice.cpu == CPU
+    assert StreamingPredictor.from_export_dir(str(d)).model.backend_choice.requested == "auto"
+    ort_m = ExportedModel.load(d, backend=BUILTIN, session=SessionConfig(warmup=False))
+    assert (ort_m.backend.name, ort_m.backend.precision) == (BUILTIN, "fp32")
+    assert ort_m.backend_choice.reason == "named explicitly"
 
 
 def test_auto_loads_what_it_chose_for_this_cpu(tmp_path_factory):

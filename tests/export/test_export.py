@@ -90,7 +90,7 @@ def test_skip_learner_exports_with_the_same_contract_and_parity(tmp_path, sample
 
 
 def test_any_batch_size_runs_and_rows_are_independent(tmp_path_factory):
-    model = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"))
+    model = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"), backend="onnxruntime")
     rng = np.random.default_rng(0)
     x = (rng.random((3, 64, 64)) > 0.8).astype(np.float32)
     f = rng.random((3, 2, 64, 64)).astype(np.float32)
@@ -111,18 +111,18 @@ def test_runtime_refuses_tampered_or_inconsistent_exports(tmp_path_factory, tmp_
     manifest["metadata"]["tau_p"] = 5   # manifest now contradicts the graphs
     (d / MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(ExportFormatError, match="differs from the graphs"):
-        ExportedModel.load(d)
+        ExportedModel.load(d, backend="onnxruntime")
     with open(d / "net.onnx", "ab") as f:
         f.write(b"\0")
     with pytest.raises(ExportFormatError, match="sha256"):
-        ExportedModel.load(d)
+        ExportedModel.load(d, backend="onnxruntime")
     (d / MANIFEST).unlink()
     with pytest.raises(ExportFormatError, match="manifest"):
-        ExportedModel.load(d)
+        ExportedModel.load(d, backend="onnxruntime")
 
 
 def test_runtime_refuses_a_contradicting_configuration(tmp_path_factory):
-    model = ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"))
+    model = ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"), backend="onnxruntime")
     model.check_config(SPEC, PreprocessConfig())
     with pytest.raises(ConfigMismatch, match="height_min"):
         model.check_config(preprocess=PreprocessConfig(height_min=0.4))
@@ -150,7 +150,7 @@ def test_int8_variant_keeps_the_contract_and_stays_close(tmp_path_factory, kitti
     build_dataset([kitti_root / "2011_09_26" / "2011_09_26_drive_0013_sync"], data, SPEC,
                   PreprocessConfig(), source={"kind": "kitti_raw"}, progress=False)
     out = quantize_export(src, tmp_path_factory.mktemp("q") / "int8", data)
-    q, f = ExportedModel.load(out), ExportedModel.load(src)
+    q, f = ExportedModel.load(out, backend="onnxruntime"), ExportedModel.load(src, backend="onnxruntime")
     assert q.metadata.precision == "int8" and f.metadata.precision == "fp32"
     assert dataclasses.replace(q.metadata, precision="fp32") == f.metadata
     ops = {n.op_type for n in onnx.load(str(out / "diff_learner.onnx")).graph.node}
@@ -167,7 +167,7 @@ def test_int8_variant_keeps_the_contract_and_stays_close(tmp_path_factory, kitti
 
 def test_torch_backend_runs_the_same_step_behind_the_same_interface(tmp_path_factory, sample_grids):
     d = tiny_export(tmp_path_factory, "diff1", "diff")
-    ort_m, torch_m = ExportedModel.load(d), ExportedModel.load(d, backend="torch")
+    ort_m, torch_m = ExportedModel.load(d, backend="onnxruntime"), ExportedModel.load(d, backend="torch")
     x = sample_grids[:, 3]
     f = np.random.default_rng(1).random((2, 2, 64, 64)).astype(np.float32)
     a, b = ort_m.step(x, f, ort_m.zero_state(2)), torch_m.step(x, f, torch_m.zero_state(2))
@@ -181,7 +181,7 @@ def test_sessions_are_configured_for_embedding(tmp_path_factory):
     from ogm_infer.backends import SessionConfig
 
     m = ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"),
-                           session=SessionConfig(intra_op_threads=2, inter_op_threads=1))
+                           session=SessionConfig(intra_op_threads=2, inter_op_threads=1), backend="onnxruntime")
     so = m.backend.sessions["net"].get_session_options()
     assert so.intra_op_num_threads == 2 and so.inter_op_num_threads == 1
     assert so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
@@ -207,14 +207,14 @@ def test_advected_fed_back_features_export_and_match_the_torch_rollout(tmp_path,
     assert report.steps == 19 and report.ok(ATOL), report.scaled()
     paper = with_metadata(d, tmp_path / "paper", dataclasses.replace(md, fed_back_features="input"))
     x = sample_grids[:, :md.tau_i]
-    moved = rollout_exact(ExportedModel.load(d), x)[0].probs
-    plain = rollout_exact(ExportedModel.load(paper), x)[0].probs
+    moved = rollout_exact(ExportedModel.load(d, backend="onnxruntime"), x)[0].probs
+    plain = rollout_exact(ExportedModel.load(paper, backend="onnxruntime"), x)[0].probs
     np.testing.assert_array_equal(moved[:, 0], plain[:, 0])   # the last observed step's output
     assert float(np.abs(moved[:, 1:] - plain[:, 1:]).max()) > 1e-3
 
 
 def test_an_export_before_format_1_4_reads_the_papers_fed_back_features(tmp_path_factory):
-    md = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff")).metadata
+    md = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"), backend="onnxruntime").metadata
     props = {k: v for k, v in md.to_props("classifier").items() if k != "ogm.fed_back_features"}
     props["ogm.format_version"] = "1.3"
     props["ogm.requires"] = "precision,calibration,formulation"
@@ -244,10 +244,10 @@ def test_a_compensation_prior_exports_and_matches_the_torch_rollout(tmp_path, tm
     assert report.steps == 19 and report.ok(ATOL), report.scaled()
     paper = with_metadata(d, tmp_path / "paper", dataclasses.replace(md, compensation_prior="none"))
     x = sample_grids[:, :md.tau_i]
-    with_prior = rollout_exact(ExportedModel.load(d), x)[0]
-    plain = rollout_exact(ExportedModel.load(paper), x)[0]
+    with_prior = rollout_exact(ExportedModel.load(d, backend="onnxruntime"), x)[0]
+    plain = rollout_exact(ExportedModel.load(paper, backend="onnxruntime"), x)[0]
     assert float(np.abs(with_prior.probs - plain.probs).max()) > 1e-3
     assert float(np.abs(with_prior.compensation - plain.compensation).max()) > 0.1
     with pytest.raises(ExportFormatError, match="Diff"):
-        dataclasses.replace(ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none")).metadata,
+        dataclasses.replace(ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"), backend="onnxruntime").metadata,
                             compensation_prior="constant_velocity")

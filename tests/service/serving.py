@@ -28,6 +28,8 @@ def in_process_client(export_dir: Path, **settings):
 
     from ogm_service import ModelSource, ServiceSettings, create_app
 
+    # onnxruntime fp32 like the tests' controls, unless a test names another backend.
+    settings = {"backend": "onnxruntime", **settings}
     app = create_app(ServiceSettings(models=(ModelSource("tiny", str(export_dir)),), **settings))
     return TestClient(app)
 
@@ -90,6 +92,9 @@ class Server:
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = log
         full_env = {k: v for k, v in os.environ.items() if not k.startswith("OGM_")}
+        # The tests compare the server's forecasts with an onnxruntime fp32 control; "auto"
+        # would pick OpenVINO bf16 on a CPU with bf16.
+        full_env["OGM_BACKEND"] = "onnxruntime"
         full_env.update(env or {})
         serve = [sys.executable, "-c", NO_TORCH]
         if front:

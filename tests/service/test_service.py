@@ -66,7 +66,7 @@ def push(c: httpx.Client, sid: str, scan, accept: str = codec.JSON) -> httpx.Res
 
 
 def in_process(export_dir: Path, scans, mode: str = "exact"):
-    p = StreamingPredictor.from_export_dir(str(export_dir), mode=mode)
+    p = StreamingPredictor.from_export_dir(str(export_dir), mode=mode, backend="onnxruntime")
     return [p.push(*s) for s in scans]
 
 
@@ -277,9 +277,17 @@ def test_concurrent_pushes_to_one_stream_never_interleave(server, export_dir, sc
 def test_health_metadata_openapi_and_metrics(server):
     with server.client() as c:
         assert c.get("/v2/health/live").json() == {"live": True}
-        assert c.get("/v2/health/ready").json() == {"ready": True}
+        ready = c.get("/v2/health/ready").json()
+        assert ready["ready"] is True
+        # What the backend request resolved to, and why (the test pins onnxruntime).
+        choice = ready["backends"]["tiny"]
+        assert (choice["requested"], choice["backend"], choice["precision"]) == (
+            "onnxruntime", "onnxruntime", "fp32")
+        assert choice["reason"] == "named explicitly" and "flags" in choice["cpu"]
+        assert c.get("/v2/models/tiny/ready").json()["backend_choice"] == choice
         assert c.get("/v2").json()["models"] == ["tiny"]
         md = c.get("/v2/models/tiny").json()
+        assert md["parameters"]["backend_choice"] == choice
         assert md["name"] == "tiny" and md["platform"] == "onnxruntime_onnx"
         assert {o["name"]: o["shape"] for o in md["outputs"]}["probs"] == [10, 64, 64]
         assert md["parameters"]["tau_i"] == 10 and md["parameters"]["grid_spec"]["rows"] == 64

@@ -82,7 +82,7 @@ class Vehicle:
         self.open_control()
 
     def open_control(self) -> None:
-        self.control = StreamingPredictor.from_export_dir(str(self.export_dir))
+        self.control = StreamingPredictor.from_export_dir(str(self.export_dir), backend="onnxruntime")
 
     def push(self, c: httpx.Client, scan) -> str:
         body, h = codec.encode_binary_scan(*scan)
@@ -145,7 +145,7 @@ def test_the_front_refuses_what_it_cannot_route(fleet):
 
 def test_triton_sequences_route_by_the_header(fleet, export_dir, scans):
     client = httpclient.InferenceServerClient(fleet.url.removeprefix("http://"))
-    control = StreamingPredictor.from_export_dir(str(export_dir))
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
     try:
         for i, (points, pose, t) in enumerate(scans[:11]):
             ins = [httpclient.InferInput("points", list(points.shape), "FP32"),

@@ -117,7 +117,7 @@ def test_fuzzed_pushes_never_5xx_never_hang_and_never_corrupt_the_stream(server,
         pts = d.scan(i)
         scans.append((pts[rng.choice(len(pts), POINTS_PER_SCAN, replace=False)], poses[i],
                       float(d.timestamps[i])))
-    control = StreamingPredictor.from_export_dir(str(export_dir))
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
     counts: dict[str, int] = {}
     start = time.monotonic()
     with server.client(timeout=httpx.Timeout(10.0)) as c:

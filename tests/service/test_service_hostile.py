@@ -68,7 +68,7 @@ class Victim:
         assert r.status_code == 201, r.text
         self.sid = r.json()["stream_id"]
         self.url = f"/v1/streams/{self.sid}/scans"
-        self.control = StreamingPredictor.from_export_dir(str(export_dir))
+        self.control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
         self.i = 0
         for _ in range(warm):
             self.step()

@@ -95,7 +95,7 @@ def test_health_readiness_and_metadata_through_the_stock_client(triton):
 
 
 def test_binary_sequence_forecasts_equal_the_runtimes_and_end_closes_it(triton, export_dir, scans):
-    control = StreamingPredictor.from_export_dir(str(export_dir))
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
     n = 12
     for i, scan in enumerate(scans[:n]):
         r = triton.infer(MODEL, inputs(scan), sequence_id=7, sequence_start=i == 0,
@@ -111,7 +111,7 @@ def test_binary_sequence_forecasts_equal_the_runtimes_and_end_closes_it(triton, 
 
 def test_json_tensors_and_requested_outputs(triton, server, export_dir, scans):
     """Inputs as JSON data, outputs chosen one by one, some binary and some JSON."""
-    control = StreamingPredictor.from_export_dir(str(export_dir))
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
     outputs = [httpclient.InferRequestedOutput("probs", binary_data=True),
                httpclient.InferRequestedOutput("no_evidence", binary_data=False)]
     for i, scan in enumerate(scans[:11]):
@@ -135,7 +135,7 @@ def test_sequence_start_on_an_open_sequence_restarts_it(triton, export_dir, scan
     for i, scan in enumerate(scans[:3]):
         triton.infer(MODEL, inputs(scan), sequence_id="again", sequence_start=i == 0,
                      headers=auth())
-    control = StreamingPredictor.from_export_dir(str(export_dir))
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
     # A new start with an earlier clock: the history is dropped, not refused as a rewind.
     for i, scan in enumerate(scans[:11]):
         r = triton.infer(MODEL, inputs(scan), sequence_id="again", sequence_start=i == 0,
@@ -157,7 +157,7 @@ def expect_error(fn, status: str, *words: str) -> str:
 
 
 def test_bad_requests_get_4xx_and_leave_the_sequence_unchanged(triton, server, export_dir, scans):
-    control = StreamingPredictor.from_export_dir(str(export_dir))
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
     for i, scan in enumerate(scans[:10]):
         triton.infer(MODEL, inputs(scan), sequence_id="victim", sequence_start=i == 0,
                      headers=auth())

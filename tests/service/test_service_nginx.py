@@ -49,7 +49,7 @@ def test_forecasts_pass_through_the_front(front, export_dir, kitti_root):
     d = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
     poses = d.poses()
     scans = [(d.scan(i)[::4].copy(), poses[i], float(d.timestamps[i])) for i in range(11)]
-    control = StreamingPredictor.from_export_dir(str(export_dir))
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
     with front.client() as c:
         assert c.head("/v2/health/ready").status_code == 200
         sid = c.post("/v1/streams", json={}).json()["stream_id"]

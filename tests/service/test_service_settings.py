@@ -37,6 +37,9 @@ def test_environment_then_flags(tmp_path):
     s = settings_from(["--backend", "openvino", "--precision", "bf16"], {"OGM_PRECISION": "fp32"})
     assert (s.backend, s.precision) == ("openvino", "bf16")
     assert settings_from([], {"OGM_BACKEND": "auto", "OGM_PRECISION": "auto"}).precision == "auto"
+    # "auto" unless named: OpenVINO bf16 where the CPU has bf16, onnxruntime fp32 elsewhere.
+    assert (settings_from([], {}).backend, settings_from([], {}).precision) == ("auto", None)
+    assert settings_from([], {"OGM_BACKEND": "onnxruntime"}).backend == "onnxruntime"
 
 
 def test_token_file_of_named_principals(tmp_path):

@@ -40,7 +40,7 @@ def server(exports, tmp_path_factory):
 
 def test_streaming_mode_over_http_is_the_runtimes(server, exports, scans):
     _, roll = exports
-    want = StreamingPredictor.from_export_dir(str(roll), config=StreamConfig(output_frame="rolling"))
+    want = StreamingPredictor.from_export_dir(str(roll), config=StreamConfig(output_frame="rolling"), backend="onnxruntime")
     expected = [want.push(*s) for s in scans]
     assert want.mode_name == "streaming"
     with server.client() as c:
