@@ -33,6 +33,11 @@ class StreamConfig(DictConfig):
     jump_slack_rad: float = 0.1
     output_frame: str = "ego"         # streaming: "ego" (frame t0) or "rolling" (the rolling frame)
     reanchor_async: bool = True       # streaming: re-anchors on a worker thread, else in slices
+    # Streaming: a re-anchor's scans wait for StreamingPredictor.run_idle, which the caller runs
+    # between scans (after a forecast, until the next scan is due), instead of taking the
+    # worker or slices of the pushes; what is left at the switch runs then. Takes precedence
+    # over reanchor_async: no worker shares the cores with the next forecast.
+    reanchor_idle: bool = False
 
     def __post_init__(self) -> None:
         if self.mode == "incremental":

@@ -32,6 +32,9 @@ that switched to its frame).
 from __future__ import annotations
 
 import threading
+import time
+from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -168,6 +171,35 @@ class StreamingPredictor:
                 before.carry.cancel()
         return PushResult(outcome.forecast, seen, reset, reason, want, outcome.steps,
                           outcome.background_steps)
+
+    @property
+    def reanchoring(self) -> bool:
+        """Whether a re-anchor is under way (started and not yet switched to)."""
+        return getattr(self._state.carry, "reanchor", None) is not None
+
+    @property
+    def idle_work(self) -> int:
+        """Re-anchor scans waiting for :meth:`run_idle` (``StreamConfig(reanchor_idle=True)``)."""
+        work = getattr(self.mode, "idle_work", None)
+        return 0 if work is None else work(self._state.carry)
+
+    def run_idle(self, until: float | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> int:
+        """Run waiting re-anchor scans now, between scans: one at a time while the last one's
+        duration still fits before ``until`` (a ``clock()`` time; None: all of them). Returns
+        the network steps run. Call it after a push, when the next scan is not yet due: the
+        re-anchor then never shares the cores with a forecast."""
+        run = getattr(self.mode, "run_idle", None)
+        if run is None:
+            return 0
+        steps, cost = 0, 0.0
+        with self._lock:
+            while self.idle_work and (until is None or clock() + cost < until):
+                began = clock()
+                carry, ran = run(self._state.carry, 1)
+                self._state = replace(self._state, carry=carry)
+                steps, cost = steps + ran, clock() - began
+        return steps
 
     def push_grid(self, frame: GridFrame, pose: Pose2D, timestamp: float,
                   forecast: bool = True) -> PushResult:

@@ -71,7 +71,9 @@ class StreamingMode:
         self.model = model
         self.output_frame = context.config.output_frame
         self.stepper = RollingStepper(model, context.builder, rolling)
-        self.worker = context.worker if context.config.reanchor_async else None
+        self.idle = context.config.reanchor_idle
+        self.worker = (context.worker if context.config.reanchor_async and not self.idle
+                       else None)
 
     def periods(self, gap: float | None) -> int:
         """Scan periods since the last scan (1 when on time); the stream resets past max_gap_s."""
@@ -123,7 +125,7 @@ class StreamingMode:
         elif sf.pending is not None:
             reanchor = reanchor.add(stepper, scan, fill, worker)
             submitted += [] if worker is None else [reanchor.head]
-        if reanchor is not None and reanchor.queued:
+        if reanchor is not None and reanchor.queued and not self.idle:
             # No worker: the re-anchor runs in slices over the scans up to its switch (included).
             left = rolling.reanchor_lag + 1 - (schedule.count - 1 - schedule.pending.started)
             reanchor, ran = reanchor.run_some(stepper, -(-reanchor.queued // max(1, left)))
@@ -134,6 +136,20 @@ class StreamingMode:
         pred = predict(self.model, track.out, track.prev, track.before)
         steps += m.tau_p - 1
         return ModeOutcome(self._forecast(history, track, pred), next_carry, steps, background)
+
+    def run_idle(self, carry: RollingCarry | None, scans: int) -> tuple[RollingCarry | None, int]:
+        """``carry`` after running up to ``scans`` of its re-anchor's queued scans here (between
+        pushes), and the steps they took; the same steps, in the same order, that the switch or
+        the slices would have run."""
+        if carry is None or carry.reanchor is None or not carry.reanchor.queued:
+            return carry, 0
+        reanchor, ran = carry.reanchor.run_some(self.stepper, scans)
+        return RollingCarry(carry.schedule, carry.track, reanchor), ran
+
+    @staticmethod
+    def idle_work(carry: RollingCarry | None) -> int:
+        """The re-anchor scans waiting for :meth:`run_idle`."""
+        return 0 if carry is None or carry.reanchor is None else carry.reanchor.queued
 
     def _forecast(self, history: tuple[AcceptedScan, ...], track: Track,
                   pred: PredictionPhase) -> Forecast:

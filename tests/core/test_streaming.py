@@ -161,6 +161,38 @@ def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase
             assert x.forecast.frame_pose == y.forecast.frame_pose
 
 
+def test_a_reanchor_run_in_the_idle_time_between_scans_forecasts_what_the_worker_does(rolling_dir,
+                                                                                     drive):
+    """With ``reanchor_idle`` the re-anchor's steps wait for ``run_idle`` between scans: no push
+    runs more than its own ``tau_p`` steps, and the forecasts are bit for bit the worker's. A
+    caller that never idles pays the re-anchor at the switch, and forecasts the same."""
+    worker = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime",
+                                                config=StreamConfig(output_frame="rolling"))
+    idle_config = StreamConfig(output_frame="rolling", reanchor_idle=True)
+    idle, never = worker.new_stream(idle_config), worker.new_stream(idle_config)
+    ra, ri, rn, idled, reanchoring = _push_all(worker, drive, range(44)), [], [], [], []
+    for j in range(44):
+        scan = (drive.scan(j), drive.poses()[j], drive.timestamps[j])
+        ri.append(idle.push(*scan))
+        reanchoring.append(idle.reanchoring)
+        waiting = idle.idle_work
+        idled.append((waiting, idle.run_idle()))
+        assert idle.idle_work == 0
+        rn.append(never.push(*scan))
+    assert never.run_idle(until=0.0) == 0          # a deadline already past runs nothing
+    # Each re-anchor's tau_i scans waited after its trigger, then one per scan up to its switch.
+    assert sum(w for w, _ in idled) >= 3 * TAU_I and sum(reanchoring) >= 3 * ROLLING.reanchor_lag
+    assert all(steps >= waiting for waiting, steps in idled)
+    assert max(r.steps for r in ri) == TAU_P and all(r.background_steps == 0 for r in ri)
+    assert max(r.steps for r in rn) == TAU_P + TAU_I + ROLLING.reanchor_lag - 1
+    for (_, x), y, z in zip(ra, ri, rn):
+        assert (x.forecast is None) == (y.forecast is None) == (z.forecast is None)
+        if x.forecast is not None:
+            np.testing.assert_array_equal(x.forecast.raw_probs, y.forecast.raw_probs)
+            np.testing.assert_array_equal(x.forecast.raw_probs, z.forecast.raw_probs)
+            assert x.forecast.frame_pose == y.forecast.frame_pose == z.forecast.frame_pose
+
+
 @pytest.mark.parametrize("periods", [2, 3, 4])
 def test_a_dropped_scan_is_predicted_then_the_late_one_observed(rolling_dir, drive, periods):
     p = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
