@@ -12,7 +12,10 @@ What callers use, by module:
 * :mod:`.forecast_images`: ``ForecastPicture``, ``write_forecast_images``;
 * :mod:`.forecast_bag`: ``ForecastBagWriter`` (forecasts as an MCAP bag for Foxglove),
   ``top_view``;
-* :mod:`.replay`: ``replay``, ``demo_drive`` and ``main``, the ``ogm-predict`` command.
+* :mod:`.replay`: ``replay``, ``demo_drive`` and ``main``, the ``ogm-predict`` command;
+* :mod:`.sensor_replay`: ``replay_stream`` (a drive pushed at its recorded times, latest wins:
+  per-scan latency and deadline misses), ``replay_at_sensor_rate`` over any ``Pusher`` and
+  ``Clock``.
 """
 
-__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "replay"]
+__all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "replay", "sensor_replay"]

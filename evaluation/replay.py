@@ -65,7 +65,7 @@ from ogm_infer.config_dict import DictConfig
 from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.errors import InputError, OGMError, StreamError
 from ogm_infer.exported_model import DEFAULT_MODEL, shipped_models
-from ogm_infer.stream import MODES, Forecast, StreamingPredictor
+from ogm_infer.stream import MODES, Forecast, StreamConfig, StreamingPredictor
 from ogm_infer.scan_to_grid import GridFrame
 from ogm_datasets.bags import BagDrive, BagTopics, SetupTolerance, resolve_setup
 from ogm_datasets.kitti import KittiDrive, find_drives
@@ -75,9 +75,12 @@ from ogm_datasets.sim.record import made_with
 from .baselines import persistence
 from .forecast_bag import ForecastBagConfig, ForecastBagWriter
 from .forecast_images import ForecastPicture, write_forecast_images
+from .sensor_replay import replay_stream
 from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts,
                       evaluate_predictions, measures, summarize, summarize_compensation)
 
+# --reanchor: StreamConfig's (reanchor_async, reanchor_idle).
+REANCHOR = {"idle": (False, True), "worker": (True, False), "slices": (False, False)}
 SUMMARY_MEASURES = ("tp", "tn", "s100", "nll", "brier", "ece")
 # Timestamps of a forecast's future scans may differ from t0 + k dt by sensor jitter only.
 TIMESTAMP_TOLERANCE = 0.5
@@ -102,12 +105,24 @@ class PredictConfig(DictConfig):
     backend: str = AUTO
     precision: str | None = None     # None: fp32 on a named backend, auto with "auto"
     progress: bool = True
+    # Push each scan at its recorded time, latest wins (ogm_evaluation.sensor_replay): latency
+    # and deadline misses instead of scores.
+    realtime: bool = False
+    # Where a streaming re-anchor runs: "idle" (between scans), "worker" (a second thread
+    # beside the forecasts), "slices" (a share of each push up to the switch).
+    reanchor: str = "idle"
 
     def __post_init__(self) -> None:
         if self.frames is not None and self.frames < 1:
             raise PredictError(f"--frames must be at least 1, got {self.frames}")
         if self.sim_frames < 1 or self.images < 0 or self.threads < 1:
             raise PredictError("sim_frames and threads must be positive, images non-negative")
+        if self.reanchor not in REANCHOR:
+            raise PredictError(f"--reanchor must be one of {sorted(REANCHOR)}, got {self.reanchor!r}")
+
+    def stream_config(self) -> StreamConfig:
+        async_, idle = REANCHOR[self.reanchor]
+        return StreamConfig(mode=self.mode, reanchor_async=async_, reanchor_idle=idle)
 
 # --- the drive ------------------------------------------------------------------------------------
 
@@ -452,6 +467,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run-time precision (default: auto with --backend auto, fp32 with a "
                         "named backend)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--realtime", action="store_true",
+                   help="push each scan at its recorded time, as a sensor or ros2 bag play "
+                        "would; latest wins while the runtime is busy: reports per-scan latency "
+                        "and deadline misses (re-anchor scans apart) instead of scores")
+    p.add_argument("--reanchor", choices=sorted(REANCHOR), default=defaults.reanchor,
+                   help="streaming mode: where a re-anchor runs: idle (between scans, default), "
+                        "worker (a second thread), slices (a share of each push)")
 
     bag = p.add_argument_group("ROS bag input (a ROS 2 folder, .mcap, .db3 or ROS 1 .bag)")
     topics = BagTopics()
@@ -509,14 +531,15 @@ def _open_drive(args: argparse.Namespace, config: PredictConfig,
 def run(args: argparse.Namespace) -> int:
     config = PredictConfig(mode=args.mode, frames=args.frames, seed=args.seed, images=args.images,
                            gif=args.gif, threads=args.threads, backend=args.backend,
-                           precision=args.precision, progress=not args.no_progress)
+                           precision=args.precision, progress=not args.no_progress,
+                           realtime=args.realtime, reanchor=args.reanchor)
     out_dir: Path = args.out
     if out_dir.exists() and not out_dir.is_dir():
         raise PredictError(f"{out_dir}: --out exists and is not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     # Load the model first: a missing model must fail before minutes of simulation.
     loaded = StreamingPredictor.from_export_dir(
-        args.model, mode=config.mode, backend=config.backend,
+        args.model, backend=config.backend, config=config.stream_config(),
         session=SessionConfig(intra_op_threads=config.threads, precision=config.precision))
     print(f"ogm-predict: {loaded.model.backend_choice.summary()}", file=sys.stderr)
     drive, source = _open_drive(args, config, out_dir)
@@ -541,6 +564,8 @@ def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
     if num_frames < md.tau_i + md.tau_p:
         raise PredictError(f"{drive.path}: {num_frames} scans; scoring a forecast needs at least "
                            f"tau_i + tau_p = {md.tau_i + md.tau_p}")
+    if config.realtime:
+        return _run_realtime(config, out_dir, predictor, drive, source, num_frames)
     bag_out = args.bag_out if args.bag_out is not None else (
         out_dir / "forecast_bag" if source == "bag" else None)
     writer = None
@@ -581,6 +606,39 @@ def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
     doc["images"] = [str(p) for p in draw(result, out_dir, config.gif)]
     (out_dir / "metrics.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
     print(summary_line(doc, out_dir))
+    return 0
+
+
+def _run_realtime(config: PredictConfig, out_dir: Path, predictor: StreamingPredictor,
+                  drive: KittiDrive | BagDrive, source: str, num_frames: int) -> int:
+    """The drive at its recorded rate (:func:`ogm_evaluation.sensor_replay.replay_stream`), its
+    latency report in ``metrics.json``."""
+    poses, stamps = drive.poses(), drive.timestamps
+    # In memory first: a sensor delivers scans so, and reading files is no part of a latency.
+    scans = [(drive.scan(j), poses[j], float(stamps[j])) for j in
+             tqdm(range(num_frames), desc="reading scans", disable=not config.progress)]
+    rep = replay_stream(predictor, scans).report()
+    model = predictor.model
+    doc = {"drive": {"path": str(drive.path), "name": drive.name, "source": source,
+                     "frames_replayed": num_frames},
+           "model": {"export_dir": str(model.export_dir), "kind": model.metadata.model_kind,
+                     "grid_spec": model.spec.to_dict()},
+           "backend": {"name": model.backend.name, "precision": model.backend.precision,
+                       "cpu": CpuFeatures.detect().to_dict(),
+                       "choice": model.backend_choice.to_dict()},
+           "config": config.to_dict(), "mode": predictor.mode_name, "realtime": rep}
+    (out_dir / "metrics.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    lat = rep["latency_ms"]
+
+    def ms(v: float | None) -> str:
+        return "-" if v is None else f"{v:.1f}"
+
+    print(f"{drive.name}: {rep['scans']} scans at the recorded rate, {rep['forecasts']} forecasts, "
+          f"{rep['superseded']} superseded, {rep['deadline_misses']} deadline misses; latency "
+          f"p50/p95/max {ms(lat['other']['p50'])}/{ms(lat['other']['p95'])}/"
+          f"{ms(lat['other']['max'])} ms, re-anchor scans {ms(lat['reanchor']['p50'])}/"
+          f"{ms(lat['reanchor']['p95'])}/{ms(lat['reanchor']['max'])} ms "
+          f"({model.backend.name} {model.backend.precision}) -> {out_dir / 'metrics.json'}")
     return 0
 
 

@@ -81,6 +81,8 @@ class StreamingPredictor:
         self.mode: Mode = MODE_CLASSES[mode](ModeContext(model, self._builder, config, self.worker))
         self._lock = threading.Lock()
         self._state = StreamState()
+        # How long the last re-anchor scan took in run_idle: whether the next one fits.
+        self._idle_cost = 0.0
 
     @classmethod
     def from_export_dir(cls, path: str | None = None, mode: str | None = None, threads: int = 1,
@@ -192,13 +194,14 @@ class StreamingPredictor:
         run = getattr(self.mode, "run_idle", None)
         if run is None:
             return 0
-        steps, cost = 0, 0.0
+        steps = 0
         with self._lock:
-            while self.idle_work and (until is None or clock() + cost < until):
+            while self.idle_work and (until is None or clock() + self._idle_cost < until):
                 began = clock()
                 carry, ran = run(self._state.carry, 1)
                 self._state = replace(self._state, carry=carry)
-                steps, cost = steps + ran, clock() - began
+                steps += ran
+                self._idle_cost = clock() - began
         return steps
 
     def push_grid(self, frame: GridFrame, pose: Pose2D, timestamp: float,

@@ -1,0 +1,180 @@
+"""Replay at the sensor's rate: each scan arrives at its recorded time, as a lidar driver or
+``ros2 bag play`` delivers it, whether or not the runtime is still busy with the last one.
+
+One consumer, a subscription of depth 1 (latest wins): when the runtime becomes free it takes
+the newest scan that has arrived; the scans that arrived before it while the runtime was busy
+are still observed, in order, without a forecast (``push(..., forecast=False)``, what the
+service does with scans a client sent faster than the model runs), then the newest is pushed
+with a forecast. After a forecast, while the next scan is not yet due, the runtime gets the idle
+time (:meth:`StreamingPredictor.run_idle`: a re-anchor waiting there runs then).
+
+Per forecast scan the report has its latency (arrival to forecast: the wait for the runtime,
+the observe-only pushes before it and its own push) and whether it missed its deadline, that is
+finished after the next scan arrived. A scan that never got a forecast (superseded) counts as
+missed too. Scans during a re-anchor (from its trigger to its switch) are reported apart.
+
+The loop is written against a :class:`Clock` and a :class:`Pusher`, so that a benchmark runs it
+on any drive and model (:func:`replay_stream`) and a test runs it on a fake clock with
+deterministic push durations.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from ogm_infer.errors import ConfigError
+from ogm_infer.geometry import Pose2D
+from ogm_infer.stream import StreamingPredictor
+
+
+class Clock(Protocol):
+    def now(self) -> float: ...
+
+    def sleep_until(self, t: float) -> None: ...
+
+
+class WallClock:
+    """The process's monotonic clock."""
+
+    def now(self) -> float:
+        return time.perf_counter()
+
+    def sleep_until(self, t: float) -> None:
+        left = t - time.perf_counter()
+        if left > 0:
+            time.sleep(left)
+
+
+@dataclass(frozen=True)
+class Pushed:
+    """What one push told the replay: whether the scan fell in a re-anchor (its trigger, the
+    scans up to its switch, the switch)."""
+
+    reanchor: bool = False
+
+
+class Pusher(Protocol):
+    def push(self, index: int, forecast: bool) -> Pushed:
+        """Push scan ``index``, with or without the prediction phase."""
+        ...
+
+    def idle(self, until: float) -> None:
+        """Background work until clock time ``until`` at most (the next scan's arrival)."""
+        ...
+
+
+@dataclass(frozen=True)
+class ScanOutcome:
+    index: int
+    arrival: float               # recorded time, on the replay's clock
+    forecast: bool               # False: superseded, observed without a forecast
+    reanchor: bool
+    end: float | None = None     # when its forecast was ready (forecast scans)
+    deadline: float | None = None  # the next scan's arrival (None for the last scan)
+
+    @property
+    def latency(self) -> float | None:
+        return None if self.end is None else self.end - self.arrival
+
+    @property
+    def missed(self) -> bool:
+        """No forecast, or one finished after the next scan arrived."""
+        return (not self.forecast
+                or (self.deadline is not None and self.end is not None and self.end > self.deadline))
+
+
+@dataclass
+class SensorReplay:
+    outcomes: list[ScanOutcome] = field(default_factory=list)
+
+    def report(self) -> dict[str, Any]:
+        """Latency p50 / p95 / max in ms of forecast scans, re-anchor scans apart; deadline
+        misses (forecasts after the next scan's arrival, and superseded scans)."""
+        forecast = [o for o in self.outcomes if o.forecast]
+        offered = [o for o in self.outcomes if o.deadline is not None]  # the last has no deadline
+
+        def stats(group: Sequence[ScanOutcome]) -> dict[str, float | int | None]:
+            ms = np.array([1e3 * o.latency for o in group], dtype=np.float64)
+            if not len(ms):
+                return {"n": 0, "p50": None, "p95": None, "max": None}
+            return {"n": int(len(ms)), "p50": float(np.percentile(ms, 50)),
+                    "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
+
+        other = stats([o for o in forecast if not o.reanchor])
+        reanchor = stats([o for o in forecast if o.reanchor])
+        missed = sum(o.missed for o in offered)
+        ratio = (None if reanchor["p95"] is None or not other["p50"]
+                 else reanchor["p95"] / other["p50"])
+        return {
+            "scans": len(self.outcomes), "forecasts": len(forecast),
+            "superseded": sum(not o.forecast for o in self.outcomes),
+            "deadline_misses": missed,
+            "deadline_miss_rate": missed / len(offered) if offered else None,
+            "latency_ms": {"other": other, "reanchor": reanchor},
+            "reanchor_p95_over_other_p50": ratio,
+        }
+
+
+def replay_at_sensor_rate(arrivals: Sequence[float], pusher: Pusher,
+                          clock: Clock | None = None) -> SensorReplay:
+    """Push scan ``i`` no earlier than ``arrivals[i]`` seconds after the start (recorded times
+    from the first scan's), latest wins (see the module docstring)."""
+    clock = clock or WallClock()
+    start = clock.now()
+    due = [start + a - arrivals[0] for a in arrivals]
+    out = SensorReplay()
+    n, i = len(due), 0
+    while i < n:
+        clock.sleep_until(due[i])
+        now = clock.now()
+        newest = i
+        while newest + 1 < n and due[newest + 1] <= now:
+            newest += 1
+        for k in range(i, newest):   # arrived while the runtime was busy: observed only
+            pushed = pusher.push(k, False)
+            out.outcomes.append(ScanOutcome(k, due[k], False, pushed.reanchor,
+                                            deadline=due[k + 1]))
+        pushed = pusher.push(newest, True)
+        end = clock.now()
+        deadline = due[newest + 1] if newest + 1 < n else None
+        out.outcomes.append(ScanOutcome(newest, due[newest], True, pushed.reanchor, end, deadline))
+        if deadline is not None and clock.now() < deadline:
+            pusher.idle(deadline)
+        i = newest + 1
+    return out
+
+
+class PredictorPusher:
+    """A :class:`Pusher` over a :class:`StreamingPredictor` and scans held in memory (a sensor
+    delivers them so: reading files is no part of a scan's latency)."""
+
+    def __init__(self, predictor: StreamingPredictor,
+                 scans: Sequence[tuple[np.ndarray, Pose2D, float]],
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.predictor = predictor
+        self.scans = scans
+        self.clock = clock
+
+    def push(self, index: int, forecast: bool) -> Pushed:
+        before = self.predictor.reanchoring
+        self.predictor.push(*self.scans[index], forecast=forecast)
+        return Pushed(before or self.predictor.reanchoring)
+
+    def idle(self, until: float) -> None:
+        self.predictor.run_idle(until, self.clock)
+
+
+def replay_stream(predictor: StreamingPredictor, scans: Sequence[tuple[np.ndarray, Pose2D, float]],
+                  rate: float = 1.0) -> SensorReplay:
+    """``scans`` (points, pose, timestamp) pushed into ``predictor`` at their recorded times
+    (``rate`` > 1 plays faster), on the wall clock."""
+    if not rate > 0:
+        raise ConfigError(f"rate must be positive, got {rate}")
+    arrivals = [(s[2] - scans[0][2]) / rate for s in scans]
+    clock = WallClock()
+    return replay_at_sensor_rate(arrivals, PredictorPusher(predictor, scans, clock.now), clock)

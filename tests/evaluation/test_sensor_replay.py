@@ -1,0 +1,112 @@
+"""Replay at the sensor's rate on a fake clock: pushes take the durations a script gives them,
+so which scans win, which are only observed and which miss their deadline is exact."""
+
+from __future__ import annotations
+
+import pytest
+from tiny_export import tiny_export
+from turning_drive import TurningDrive
+
+from ogm_evaluation.sensor_replay import (Pushed, SensorReplay, replay_at_sensor_rate,
+                                          replay_stream)
+from ogm_infer import StreamingPredictor
+from ogm_infer.errors import ConfigError
+from ogm_infer.stream import StreamConfig
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+
+class ScriptedPusher:
+    """Each forecast push of scan i takes ``forecast_s[i]``, an observe-only push ``observe_s``;
+    idle time is recorded. Scans in ``reanchor`` say they fell in a re-anchor."""
+
+    def __init__(self, clock: FakeClock, forecast_s: dict[int, float], observe_s: float = 0.01,
+                 reanchor: frozenset[int] = frozenset()) -> None:
+        self.clock, self.forecast_s, self.observe_s = clock, forecast_s, observe_s
+        self.reanchor = reanchor
+        self.pushes: list[tuple[int, bool]] = []
+        self.idles: list[tuple[float, float]] = []
+
+    def push(self, index: int, forecast: bool) -> Pushed:
+        self.pushes.append((index, forecast))
+        self.clock.t += self.forecast_s.get(index, 0.03) if forecast else self.observe_s
+        return Pushed(index in self.reanchor)
+
+    def idle(self, until: float) -> None:
+        self.idles.append((self.clock.t, until))
+
+
+def test_a_slow_forecast_lets_the_newest_scan_win_and_the_skipped_one_is_observed():
+    clock = FakeClock()
+    arrivals = [0.1 * i for i in range(6)]
+    # Scan 1 takes 0.25 s: scans 2 and 3 arrive meanwhile; 3 wins, 2 is observed first.
+    pusher = ScriptedPusher(clock, {1: 0.25}, reanchor=frozenset({3}))
+    run = replay_at_sensor_rate(arrivals, pusher, clock)
+    assert pusher.pushes == [(0, True), (1, True), (2, False), (3, True), (4, True), (5, True)]
+    by = {o.index: o for o in run.outcomes}
+    assert by[1].latency == pytest.approx(0.25) and by[1].missed        # after scan 2 arrived
+    assert not by[2].forecast and by[2].missed                          # never forecast
+    # Scan 3 arrived at 0.3, waited until 0.35, was preceded by scan 2's observation (0.01).
+    assert by[3].latency == pytest.approx(0.05 + 0.01 + 0.03) and not by[3].missed
+    assert by[0].latency == pytest.approx(0.03) and not by[0].missed
+    rep = run.report()
+    assert (rep["scans"], rep["forecasts"], rep["superseded"], rep["deadline_misses"]) == (6, 5, 1, 2)
+    assert rep["deadline_miss_rate"] == pytest.approx(2 / 5)    # the last scan has no deadline
+    assert rep["latency_ms"]["reanchor"]["n"] == 1
+    assert rep["latency_ms"]["reanchor"]["max"] == pytest.approx(90.0)
+    assert rep["latency_ms"]["other"]["p50"] == pytest.approx(30.0)
+    assert rep["reanchor_p95_over_other_p50"] == pytest.approx(3.0)
+    # Idle time goes to the runtime after each forecast that ended before the next arrival,
+    # up to that arrival; none after scan 1 (late) or after the last scan.
+    assert [round(u - 100.0, 6) for _, u in pusher.idles] == [0.1, 0.4, 0.5]
+    assert all(t < u for t, u in pusher.idles)
+
+
+def test_a_runtime_that_keeps_up_misses_nothing_and_is_pushed_at_the_recorded_times():
+    clock = FakeClock()
+    arrivals = [0.0, 0.1, 0.21, 0.3]        # jitter: recorded times, not a nominal period
+    pusher = ScriptedPusher(clock, {i: 0.09 for i in range(4)})
+    run = replay_at_sensor_rate(arrivals, pusher, clock)
+    assert [o.end - 100.0 for o in run.outcomes] == pytest.approx([0.09, 0.19, 0.30, 0.39])
+    rep = run.report()
+    assert rep["deadline_misses"] == 0 and rep["superseded"] == 0
+    assert rep["latency_ms"]["reanchor"] == {"n": 0, "p50": None, "p95": None, "max": None}
+    assert rep["reanchor_p95_over_other_p50"] is None
+
+
+def test_a_finish_exactly_at_the_next_arrival_is_on_time():
+    clock = FakeClock()
+    run = replay_at_sensor_rate([0.0, 0.125], ScriptedPusher(clock, {0: 0.125}), clock)
+    assert not run.outcomes[0].missed and SensorReplay(run.outcomes).report()["superseded"] == 0
+
+
+def test_a_stream_at_sensor_rate_reports_reanchor_scans_apart(tmp_path_factory):
+    """A tiny rolling model on a turning drive at 4x its recorded rate, re-anchors in the idle
+    time: every scan is observed, each once, and the scans of its re-anchors are flagged."""
+    d = tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
+    p = StreamingPredictor.from_export_dir(str(d), backend="onnxruntime",
+                                           config=StreamConfig(reanchor_idle=True))
+    drive = TurningDrive(44)
+    poses = drive.poses()
+    scans = [(drive.scan(i), poses[i], float(drive.timestamps[i])) for i in range(44)]
+    run = replay_stream(p, scans, rate=4.0)
+    assert [o.index for o in run.outcomes] == list(range(44)) and p.frames_seen == 44
+    rep = run.report()
+    assert rep["forecasts"] + rep["superseded"] == 44
+    # Its heading drift starts several re-anchors in 44 scans.
+    assert sum(o.reanchor for o in run.outcomes) >= 6
+    assert rep["latency_ms"]["other"]["n"] > 0 and rep["latency_ms"]["reanchor"]["n"] > 0
+
+
+def test_a_rate_that_is_not_positive_is_a_config_error():
+    with pytest.raises(ConfigError, match="rate"):
+        replay_stream(None, [], rate=0.0)
