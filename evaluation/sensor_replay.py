@@ -11,7 +11,8 @@ time (:meth:`StreamingPredictor.run_idle`: a re-anchor waiting there runs then).
 Per forecast scan the report has its latency (arrival to forecast: the wait for the runtime,
 the observe-only pushes before it and its own push) and whether it missed its deadline, that is
 finished after the next scan arrived. A scan that never got a forecast (superseded) counts as
-missed too. Scans during a re-anchor (from its trigger to its switch) are reported apart.
+missed too. The scans before the stream has seen ``tau_i`` (warming up: no forecast is due)
+are pushed like the others but neither timed nor counted. Scans during a re-anchor (from its trigger to its switch) are reported apart.
 
 The loop is written against a :class:`Clock` and a :class:`Pusher`, so that a benchmark runs it
 on any drive and model (:func:`replay_stream`) and a test runs it on a fake clock with
@@ -53,9 +54,11 @@ class WallClock:
 @dataclass(frozen=True)
 class Pushed:
     """What one push told the replay: whether the scan fell in a re-anchor (its trigger, the
-    scans up to its switch, the switch)."""
+    scans up to its switch, the switch), and whether the stream was still warming up (fewer
+    than tau_i scans: no forecast was due)."""
 
     reanchor: bool = False
+    warming_up: bool = False
 
 
 class Pusher(Protocol):
@@ -76,6 +79,7 @@ class ScanOutcome:
     reanchor: bool
     end: float | None = None     # when its forecast was ready (forecast scans)
     deadline: float | None = None  # the next scan's arrival (None for the last scan)
+    warming_up: bool = False     # no forecast was due yet: neither timed nor counted
 
     @property
     def latency(self) -> float | None:
@@ -95,8 +99,9 @@ class SensorReplay:
     def report(self) -> dict[str, Any]:
         """Latency p50 / p95 / max in ms of forecast scans, re-anchor scans apart; deadline
         misses (forecasts after the next scan's arrival, and superseded scans)."""
-        forecast = [o for o in self.outcomes if o.forecast]
-        offered = [o for o in self.outcomes if o.deadline is not None]  # the last has no deadline
+        timed = [o for o in self.outcomes if not o.warming_up]
+        forecast = [o for o in timed if o.forecast]
+        offered = [o for o in timed if o.deadline is not None]  # the last has no deadline
 
         def stats(group: Sequence[ScanOutcome]) -> dict[str, float | int | None]:
             ms = np.array([1e3 * o.latency for o in group], dtype=np.float64)
@@ -111,8 +116,9 @@ class SensorReplay:
         ratio = (None if reanchor["p95"] is None or not other["p50"]
                  else reanchor["p95"] / other["p50"])
         return {
-            "scans": len(self.outcomes), "forecasts": len(forecast),
-            "superseded": sum(not o.forecast for o in self.outcomes),
+            "scans": len(self.outcomes), "warming_up": len(self.outcomes) - len(timed),
+            "forecasts": len(forecast),
+            "superseded": sum(not o.forecast for o in timed),
             "deadline_misses": missed,
             "deadline_miss_rate": missed / len(offered) if offered else None,
             "latency_ms": {"other": other, "reanchor": reanchor},
@@ -138,11 +144,12 @@ def replay_at_sensor_rate(arrivals: Sequence[float], pusher: Pusher,
         for k in range(i, newest):   # arrived while the runtime was busy: observed only
             pushed = pusher.push(k, False)
             out.outcomes.append(ScanOutcome(k, due[k], False, pushed.reanchor,
-                                            deadline=due[k + 1]))
+                                            deadline=due[k + 1], warming_up=pushed.warming_up))
         pushed = pusher.push(newest, True)
         end = clock.now()
         deadline = due[newest + 1] if newest + 1 < n else None
-        out.outcomes.append(ScanOutcome(newest, due[newest], True, pushed.reanchor, end, deadline))
+        out.outcomes.append(ScanOutcome(newest, due[newest], True, pushed.reanchor, end, deadline,
+                                        pushed.warming_up))
         if deadline is not None and clock.now() < deadline:
             pusher.idle(deadline)
         i = newest + 1
@@ -162,8 +169,9 @@ class PredictorPusher:
 
     def push(self, index: int, forecast: bool) -> Pushed:
         before = self.predictor.reanchoring
-        self.predictor.push(*self.scans[index], forecast=forecast)
-        return Pushed(before or self.predictor.reanchoring)
+        res = self.predictor.push(*self.scans[index], forecast=forecast)
+        return Pushed(before or self.predictor.reanchoring,
+                      res.frames_seen < self.predictor.model.metadata.tau_i)
 
     def idle(self, until: float) -> None:
         self.predictor.run_idle(until, self.clock)

@@ -30,16 +30,16 @@ class ScriptedPusher:
     idle time is recorded. Scans in ``reanchor`` say they fell in a re-anchor."""
 
     def __init__(self, clock: FakeClock, forecast_s: dict[int, float], observe_s: float = 0.01,
-                 reanchor: frozenset[int] = frozenset()) -> None:
+                 reanchor: frozenset[int] = frozenset(), warm_up: int = 0) -> None:
         self.clock, self.forecast_s, self.observe_s = clock, forecast_s, observe_s
-        self.reanchor = reanchor
+        self.reanchor, self.warm_up = reanchor, warm_up
         self.pushes: list[tuple[int, bool]] = []
         self.idles: list[tuple[float, float]] = []
 
     def push(self, index: int, forecast: bool) -> Pushed:
         self.pushes.append((index, forecast))
         self.clock.t += self.forecast_s.get(index, 0.03) if forecast else self.observe_s
-        return Pushed(index in self.reanchor)
+        return Pushed(index in self.reanchor, index < self.warm_up)
 
     def idle(self, until: float) -> None:
         self.idles.append((self.clock.t, until))
@@ -83,6 +83,16 @@ def test_a_runtime_that_keeps_up_misses_nothing_and_is_pushed_at_the_recorded_ti
     assert rep["reanchor_p95_over_other_p50"] is None
 
 
+def test_scans_of_the_warm_up_are_pushed_but_neither_timed_nor_counted():
+    clock = FakeClock()
+    # Scan 0 (warming up) overruns: scan 1 waits, yet only scan 1's own lateness counts.
+    pusher = ScriptedPusher(clock, {0: 0.15, 1: 0.03}, warm_up=1)
+    rep = replay_at_sensor_rate([0.0, 0.1, 0.2, 0.3], pusher, clock).report()
+    assert [i for i, _ in pusher.pushes] == [0, 1, 2, 3]
+    assert (rep["warming_up"], rep["forecasts"], rep["deadline_misses"]) == (1, 3, 0)
+    assert rep["latency_ms"]["other"]["max"] == pytest.approx(80.0)   # 1: from 0.1 to 0.18
+
+
 def test_a_finish_exactly_at_the_next_arrival_is_on_time():
     clock = FakeClock()
     run = replay_at_sensor_rate([0.0, 0.125], ScriptedPusher(clock, {0: 0.125}), clock)
@@ -101,7 +111,8 @@ def test_a_stream_at_sensor_rate_reports_reanchor_scans_apart(tmp_path_factory):
     run = replay_stream(p, scans, rate=4.0)
     assert [o.index for o in run.outcomes] == list(range(44)) and p.frames_seen == 44
     rep = run.report()
-    assert rep["forecasts"] + rep["superseded"] == 44
+    assert rep["warming_up"] == 9     # tau_i = 10: the tenth scan forecasts
+    assert rep["warming_up"] + rep["forecasts"] + rep["superseded"] == 44
     # Its heading drift starts several re-anchors in 44 scans.
     assert sum(o.reanchor for o in run.outcomes) >= 6
     assert rep["latency_ms"]["other"]["n"] > 0 and rep["latency_ms"]["reanchor"]["n"] > 0
