@@ -45,8 +45,9 @@ def fleet(export_dir, tmp_path_factory):
     if shutil.which("nginx") is None and not shutil.which("/usr/sbin/nginx"):
         pytest.fail("nginx is not installed (apt-get install nginx; .ci/run does)")
     s = Server(tmp_path_factory.mktemp("fleet") / "server.log",
+               # onnxruntime like the controls, also for the replicas started by hand below.
                ["--model-dir", f"tiny={export_dir}", "--max-wait-s", "60",
-                "--max-streams-per-principal", "32"], front=True,
+                "--max-streams-per-principal", "32", "--backend", "onnxruntime"], front=True,
                replicas=2, front_env={"NGINX_FAIL_TIMEOUT": f"{FAIL_TIMEOUT_S}s"})
     for i in range(2):
         wait_ready(s.replica_url(i))
