@@ -5,6 +5,7 @@
                 [--model NAME|DIR] [--mode exact|streaming] [--out DIR] [--frames N] [--seed S]
                 [--images K] [--gif] [--bag-out BAG_OUT]
                 [--sensor-height M --fov-center-deg D --fov-width-deg D]
+                [--backend auto|onnxruntime|openvino] [--realtime [--reanchor idle|worker|slices]]
 
 Without a drive a short simulated drive is generated first (seeded, into
 ``OUT/sim/seed<S>_<F>frames``, reused by a later run with the same seed and length), so a machine
@@ -43,7 +44,12 @@ latency per scan), ``OUT/forecast_<frame>.png`` for ``--images`` evenly spaced `
 summary line. Forecasts of neighbouring ``t0`` share most of their frames, so the bootstrap
 intervals (which treat forecasts as independent) are narrower than the truth.
 
-No torch: only the exported graphs run (onnxruntime).
+``--realtime`` replays the drive at its recorded rate instead, latest wins, as a sensor would
+feed a busy runtime (:mod:`ogm_evaluation.sensor_replay`): ``metrics.json`` then holds per-scan
+latency and deadline misses, re-anchor scans apart, and nothing is scored or drawn.
+
+No torch: only the exported graphs run (``--backend auto``, the default: OpenVINO bf16 where
+the CPU has bf16 in hardware, onnxruntime fp32 elsewhere).
 """
 
 from __future__ import annotations
@@ -118,7 +124,8 @@ class PredictConfig(DictConfig):
         if self.sim_frames < 1 or self.images < 0 or self.threads < 1:
             raise PredictError("sim_frames and threads must be positive, images non-negative")
         if self.reanchor not in REANCHOR:
-            raise PredictError(f"--reanchor must be one of {sorted(REANCHOR)}, got {self.reanchor!r}")
+            raise PredictError(f"--reanchor must be one of {sorted(REANCHOR)}, "
+                               f"got {self.reanchor!r}")
 
     def stream_config(self) -> StreamConfig:
         async_, idle = REANCHOR[self.reanchor]

@@ -12,7 +12,8 @@ Per forecast scan the report has its latency (arrival to forecast: the wait for 
 the observe-only pushes before it and its own push) and whether it missed its deadline, that is
 finished after the next scan arrived. A scan that never got a forecast (superseded) counts as
 missed too. The scans before the stream has seen ``tau_i`` (warming up: no forecast is due)
-are pushed like the others but neither timed nor counted. Scans during a re-anchor (from its trigger to its switch) are reported apart.
+are pushed like the others but neither timed nor counted. Scans during a re-anchor (from its
+trigger to its switch) are reported apart.
 
 The loop is written against a :class:`Clock` and a :class:`Pusher`, so that a benchmark runs it
 on any drive and model (:func:`replay_stream`) and a test runs it on a fake clock with
@@ -88,8 +89,8 @@ class ScanOutcome:
     @property
     def missed(self) -> bool:
         """No forecast, or one finished after the next scan arrived."""
-        return (not self.forecast
-                or (self.deadline is not None and self.end is not None and self.end > self.deadline))
+        late = self.deadline is not None and self.end is not None and self.end > self.deadline
+        return not self.forecast or late
 
 
 @dataclass

@@ -113,7 +113,8 @@ def _metadata_of(md: ModelMetadata) -> ModelMetadata:
 def test_calibration_rides_in_the_graph_metadata(tmp_path):
     from ogm_export.export import export_checkpoint
     ck = write_checkpoint(tmp_path / "m.pt", "ed", "none")
-    md = StreamingPredictor.from_export_dir(str(export_checkpoint(ck, tmp_path / "plain")), backend="onnxruntime").model.metadata
+    md = StreamingPredictor.from_export_dir(str(export_checkpoint(ck, tmp_path / "plain")),
+                                            backend="onnxruntime").model.metadata
     assert md.calibration is None and _metadata_of(md).calibration is None
     cal = Calibration(slope=(1.2,) * md.tau_p, intercept=(-0.4,) * md.tau_p)
     calibrated = replace(md, calibration=cal)
@@ -145,7 +146,8 @@ def test_runtime_calibrates_what_it_returns_and_feeds_back_the_raw_output(tmp_pa
                                   metadata={**ck.metadata, "calibration": cal.to_dict()})
     forecasts = []
     for path, name in ((plain, "plain"), (calibrated, "cal")):
-        p = StreamingPredictor.from_export_dir(str(export_checkpoint(path, tmp_path / name)), backend="onnxruntime")
+        p = StreamingPredictor.from_export_dir(str(export_checkpoint(path, tmp_path / name)),
+                                               backend="onnxruntime")
         frames, poses, ts = sample
         for i in range(10):
             r = p.push_grid(frames[i], poses[i], ts[i])

@@ -129,7 +129,8 @@ def test_bad_input_raises_typed_errors_and_leaves_the_stream_unchanged(export_di
 
 def test_a_time_gap_restarts_the_stream_and_says_so(export_dir, sample):
     frames, poses, ts, _ = sample
-    p = StreamingPredictor.from_export_dir(export_dir, config=StreamConfig(max_gap_s=0.3), backend="onnxruntime")
+    p = StreamingPredictor.from_export_dir(export_dir, config=StreamConfig(max_gap_s=0.3),
+                                           backend="onnxruntime")
     for i in range(10):
         assert p.push_grid(frames[i], poses[i], ts[i]).reset is False
     # After a gap the pose may be anywhere: no jump check against the stale pose.

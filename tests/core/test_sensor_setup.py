@@ -76,7 +76,8 @@ def _forecast(p: StreamingPredictor):
 
 def test_another_setup_inside_the_limits_builds_its_grids(limited_dir):
     own = StreamingPredictor.from_export_dir(limited_dir, backend="onnxruntime")
-    narrow = StreamingPredictor.from_export_dir(limited_dir, sensor=SensorSetup(1.9, -0.49, 60.0), backend="onnxruntime")
+    narrow = StreamingPredictor.from_export_dir(limited_dir, sensor=SensorSetup(1.9, -0.49, 60.0),
+                                                backend="onnxruntime")
     assert narrow.preprocess.fov_width_deg == 60.0 and own.preprocess == own.model.preprocess
     assert narrow.new_stream().preprocess == narrow.preprocess
     # A narrower camera view leaves more of the grid without evidence.
@@ -85,9 +86,12 @@ def test_another_setup_inside_the_limits_builds_its_grids(limited_dir):
 
 def test_a_setup_the_model_does_not_accept_is_refused_by_field(limited_dir, export_dir):
     with pytest.raises(ConfigMismatch, match=r"sensor_height 2\.5 outside the model's \[1\.5, 2\.2\]"):
-        StreamingPredictor.from_export_dir(limited_dir, sensor=SensorSetup(2.5, 0.0, 81.43), backend="onnxruntime")
+        StreamingPredictor.from_export_dir(limited_dir, sensor=SensorSetup(2.5, 0.0, 81.43),
+                                           backend="onnxruntime")
     with pytest.raises(ConfigMismatch, match=r"\{'sensor_height': \(1\.9, 1\.73\)\}; this model "
                                              r"accepts only its own setup"):
-        StreamingPredictor.from_export_dir(export_dir, sensor=SensorSetup(1.9, -0.49, 81.43), backend="onnxruntime")
+        StreamingPredictor.from_export_dir(export_dir, sensor=SensorSetup(1.9, -0.49, 81.43),
+                                           backend="onnxruntime")
     own = ExportedModel.load(export_dir, backend="onnxruntime").preprocess.sensor_setup()
-    assert StreamingPredictor.from_export_dir(export_dir, sensor=own, backend="onnxruntime").sensor == own
+    assert StreamingPredictor.from_export_dir(export_dir, sensor=own,
+                                              backend="onnxruntime").sensor == own

@@ -23,7 +23,8 @@ def test_shipped_model_is_the_calibrated_paper_size_diff2_ext2(kitti_root):
     read_export_manifest(DEFAULT_MODEL_DIR)  # every file's sha256 verified
     # Passing the library defaults must not raise ConfigMismatch: a model trained with other
     # preprocessing than the runtime's defaults would be served wrongly by every plain caller.
-    p = StreamingPredictor.from_export_dir(None, spec=GridSpec(), preprocess=PreprocessConfig(), backend="onnxruntime")
+    p = StreamingPredictor.from_export_dir(None, spec=GridSpec(), preprocess=PreprocessConfig(),
+                                           backend="onnxruntime")
     md = p.model.metadata
     assert (md.model_kind, md.features, md.tau_i, md.tau_p) == ("diff2", "diff", 10, 10)
     assert md.calibration is not None and md.calibration.steps == md.tau_p
@@ -62,7 +63,8 @@ def test_models_are_found_by_name_and_a_path_wins_over_a_name(tmp_path, monkeypa
 
 def test_realtime_profile_streams_real_scans_at_128(kitti_root):
     read_export_manifest(SHIPPED_MODELS_DIR / "realtime")
-    p = StreamingPredictor.from_export_dir("realtime", preprocess=PreprocessConfig(), backend="onnxruntime")
+    p = StreamingPredictor.from_export_dir("realtime", preprocess=PreprocessConfig(),
+                                           backend="onnxruntime")
     md = p.model.metadata
     assert (md.model_kind, md.features) == ("diff2", "diff")
     assert md.grid_spec.shape == (128, 128) and md.grid_spec.resolution == 0.4

@@ -123,9 +123,12 @@ def test_a_step_on_shifted_input_and_state_is_the_shifted_step_away_from_the_bor
 
 
 def test_the_formulation_picks_the_mode_and_refuses_others(segment_dir, rolling_dir):
-    assert StreamingPredictor.from_export_dir(segment_dir, backend="onnxruntime").mode_name == "exact"
-    assert StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime").mode_name == "streaming"
-    assert StreamingPredictor.from_export_dir(rolling_dir, mode="exact", backend="onnxruntime").mode_name == "exact"
+    assert StreamingPredictor.from_export_dir(segment_dir,
+                                              backend="onnxruntime").mode_name == "exact"
+    assert StreamingPredictor.from_export_dir(rolling_dir,
+                                              backend="onnxruntime").mode_name == "streaming"
+    assert StreamingPredictor.from_export_dir(rolling_dir, mode="exact",
+                                              backend="onnxruntime").mode_name == "exact"
     with pytest.raises(ConfigMismatch, match=r"'streaming' needs a model trained in the 'rolling'"
                                              r".*'segment' formulation"):
         StreamingPredictor.from_export_dir(segment_dir, mode="streaming", backend="onnxruntime")
@@ -136,7 +139,8 @@ def test_the_formulation_picks_the_mode_and_refuses_others(segment_dir, rolling_
 def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase(rolling_dir, drive):
     """Async and in slices give the same forecasts; re-anchors start when the drift passes the
     threshold and answer ``reanchor_lag`` scans later."""
-    a = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"), backend="onnxruntime")
+    a = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"),
+                                           backend="onnxruntime")
     b = a.new_stream(StreamConfig(output_frame="rolling", reanchor_async=False))
     ra, rb = _push_all(a, drive, range(44)), _push_all(b, drive, range(44))
     # The runtime steps the schedule plan_stream steps; the plan keeps its whole history.
@@ -209,7 +213,8 @@ def test_a_dropped_scan_is_predicted_then_the_late_one_observed(rolling_dir, dri
 
 
 def test_a_gap_past_max_gap_s_restarts_the_stream_in_a_new_frame(rolling_dir, drive):
-    p = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(max_gap_s=0.45), backend="onnxruntime")
+    p = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(max_gap_s=0.45),
+                                           backend="onnxruntime")
     _push_all(p, drive, range(12))
     fresh = p.new_stream()
     j = 12 + 5   # 0.5 s after the last scan

@@ -3,10 +3,14 @@ so which scans win, which are only observed and which miss their deadline is exa
 
 from __future__ import annotations
 
+import json
+
 import pytest
+from conftest import KITTI_DRIVE
 from tiny_export import tiny_export
 from turning_drive import TurningDrive
 
+from ogm_evaluation.replay import main
 from ogm_evaluation.sensor_replay import (Pushed, SensorReplay, replay_at_sensor_rate,
                                           replay_stream)
 from ogm_infer import StreamingPredictor
@@ -121,3 +125,22 @@ def test_a_stream_at_sensor_rate_reports_reanchor_scans_apart(tmp_path_factory):
 def test_a_rate_that_is_not_positive_is_a_config_error():
     with pytest.raises(ConfigError, match="rate"):
         replay_stream(None, [], rate=0.0)
+
+
+def test_ogm_predict_realtime_writes_the_latency_report(tmp_path_factory, kitti_root, tmp_path,
+                                                        capsys):
+    d = tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
+    out = tmp_path / "rt"
+    assert main(["--kitti-root", str(kitti_root), "--drive", KITTI_DRIVE, "--model-dir", str(d),
+                 "--frames", "20", "--realtime", "--backend", "onnxruntime", "--out", str(out),
+                 "--no-progress"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    rep = doc["realtime"]
+    assert rep["scans"] == 20 and rep["warming_up"] == 9
+    assert rep["forecasts"] + rep["superseded"] == 11
+    assert doc["config"]["realtime"] and doc["config"]["reanchor"] == "idle"
+    assert doc["backend"]["choice"]["backend"] == "onnxruntime"
+    assert "20 scans at the recorded rate" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["--model-dir", str(d), "--realtime", "--reanchor", "sometimes", "--out", str(out)])
+    assert e.value.code == 2

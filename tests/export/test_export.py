@@ -90,7 +90,8 @@ def test_skip_learner_exports_with_the_same_contract_and_parity(tmp_path, sample
 
 
 def test_any_batch_size_runs_and_rows_are_independent(tmp_path_factory):
-    model = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"), backend="onnxruntime")
+    model = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"),
+                               backend="onnxruntime")
     rng = np.random.default_rng(0)
     x = (rng.random((3, 64, 64)) > 0.8).astype(np.float32)
     f = rng.random((3, 2, 64, 64)).astype(np.float32)
@@ -150,7 +151,8 @@ def test_int8_variant_keeps_the_contract_and_stays_close(tmp_path_factory, kitti
     build_dataset([kitti_root / "2011_09_26" / "2011_09_26_drive_0013_sync"], data, SPEC,
                   PreprocessConfig(), source={"kind": "kitti_raw"}, progress=False)
     out = quantize_export(src, tmp_path_factory.mktemp("q") / "int8", data)
-    q, f = ExportedModel.load(out, backend="onnxruntime"), ExportedModel.load(src, backend="onnxruntime")
+    q, f = ExportedModel.load(out, backend="onnxruntime"), ExportedModel.load(src,
+                                                                              backend="onnxruntime")
     assert q.metadata.precision == "int8" and f.metadata.precision == "fp32"
     assert dataclasses.replace(q.metadata, precision="fp32") == f.metadata
     ops = {n.op_type for n in onnx.load(str(out / "diff_learner.onnx")).graph.node}
@@ -214,7 +216,8 @@ def test_advected_fed_back_features_export_and_match_the_torch_rollout(tmp_path,
 
 
 def test_an_export_before_format_1_4_reads_the_papers_fed_back_features(tmp_path_factory):
-    md = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"), backend="onnxruntime").metadata
+    md = ExportedModel.load(tiny_export(tmp_path_factory, "diff2", "diff"),
+                            backend="onnxruntime").metadata
     props = {k: v for k, v in md.to_props("classifier").items() if k != "ogm.fed_back_features"}
     props["ogm.format_version"] = "1.3"
     props["ogm.requires"] = "precision,calibration,formulation"
@@ -249,5 +252,6 @@ def test_a_compensation_prior_exports_and_matches_the_torch_rollout(tmp_path, tm
     assert float(np.abs(with_prior.probs - plain.probs).max()) > 1e-3
     assert float(np.abs(with_prior.compensation - plain.compensation).max()) > 0.1
     with pytest.raises(ExportFormatError, match="Diff"):
-        dataclasses.replace(ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"), backend="onnxruntime").metadata,
+        dataclasses.replace(ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"),
+                                               backend="onnxruntime").metadata,
                             compensation_prior="constant_velocity")

@@ -140,7 +140,8 @@ def test_an_age_bound_reanchors_on_both_sides_alike(export_dir, drive, tmp_path,
     # The straight stretch (heading fixed until the turn) re-anchors by age alone.
     assert started[1] == 8 and drive.poses()[8].yaw == drive.poses()[0].yaw
     assert all(b - a <= 8 for a, b in zip(started, started[1:]))
-    runtime = StreamingPredictor.from_export_dir(src, config=StreamConfig(output_frame="rolling"), backend="onnxruntime")
+    runtime = StreamingPredictor.from_export_dir(src, config=StreamConfig(output_frame="rolling"),
+                                                 backend="onnxruntime")
     got, runtime_started = {}, {}
     for j in range(FRAMES):
         r = runtime.push(drive.scan(j), drive.poses()[j], drive.timestamps[j])

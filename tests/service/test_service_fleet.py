@@ -83,7 +83,8 @@ class Vehicle:
         self.open_control()
 
     def open_control(self) -> None:
-        self.control = StreamingPredictor.from_export_dir(str(self.export_dir), backend="onnxruntime")
+        self.control = StreamingPredictor.from_export_dir(str(self.export_dir),
+                                                          backend="onnxruntime")
 
     def push(self, c: httpx.Client, scan) -> str:
         body, h = codec.encode_binary_scan(*scan)

@@ -31,7 +31,8 @@ def scans(kitti_root) -> list[Scan]:
 
 @pytest.fixture(scope="module")
 def prototype(tmp_path_factory) -> StreamingPredictor:
-    return StreamingPredictor.from_export_dir(str(tiny_export(tmp_path_factory)), backend="onnxruntime")
+    return StreamingPredictor.from_export_dir(str(tiny_export(tmp_path_factory)),
+                                              backend="onnxruntime")
 
 
 class Held:
