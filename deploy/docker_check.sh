@@ -142,10 +142,12 @@ fi
 # --- run and check -----------------------------------------------------------------------------
 PORT=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 say "running $CONTAINER on 127.0.0.1:$PORT"
-"$DOCKER" run -d --name "$CONTAINER" --network host -e OGM_HOST=127.0.0.1 -e "OGM_PORT=$PORT" \
+"$DOCKER" run -d --name "$CONTAINER" --network host -e OGM_HOST=127.0.0.1 -e OGM_BACKEND=onnxruntime -e "OGM_PORT=$PORT" \
     "${RUN_MODEL[@]}" "$IMAGE" >/dev/null
 
 [ "$("$DOCKER" exec "$CONTAINER" id -u)" = 10001 ] || die "the container does not run as uid 10001"
+"$DOCKER" exec "$CONTAINER" python -c "import openvino" >/dev/null 2>&1 \
+    || die "openvino, which the default backend auto takes on bf16 CPUs, is missing from the image"
 if "$DOCKER" exec "$CONTAINER" python -c "import torch" >/dev/null 2>&1; then
     die "torch is importable in the runtime image"
 fi
@@ -197,7 +199,7 @@ tau_i, tau_p = md["parameters"]["tau_i"], md["parameters"]["tau_p"]
 drive = KittiDrive.open(kitti, "2011_09_26", "0013")
 poses = drive.poses()
 sid = c.post("/v1/streams", json={"model": name}).json()["stream_id"]
-local = StreamingPredictor.from_export_dir(model_dir)
+local = StreamingPredictor.from_export_dir(model_dir, backend="onnxruntime")
 for i in range(tau_i):
     scan = (drive.scan(i), poses[i], float(drive.timestamps[i]))
     body, headers = codec.encode_binary_scan(*scan)

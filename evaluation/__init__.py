@@ -19,7 +19,10 @@ What callers use, by module:
   view as a PNG).
 * :mod:`.rolling_frame`: ``FrameOffsets``, ``summarize_rolling_frame`` (``ogm-predict``'s %TP by
   streaming mode's rolling-frame heading offset).
+* :mod:`.sensor_replay`: ``replay_stream`` (a drive pushed at its recorded times, latest wins:
+  per-scan latency and deadline misses), ``replay_at_sensor_rate`` over any ``Pusher`` and
+  ``Clock``.
 """
 
 __all__ = ["baselines", "forecast_bag", "forecast_images", "metrics", "modes", "render_bag", "replay",
-           "rolling_frame"]
+           "rolling_frame", "sensor_replay"]

@@ -93,7 +93,7 @@ def test_rasterising_into_a_shifted_frame_equals_shifting_the_grid(drive):
 @pytest.mark.parametrize("rows,cols", [(4, 0), (0, -4)])
 def test_a_step_on_shifted_input_and_state_is_the_shifted_step_away_from_the_border(
         segment_dir, drive, rows, cols):
-    model = ExportedModel.load(segment_dir)
+    model = ExportedModel.load(segment_dir, backend="onnxruntime")
     builder = GridBuilder(SPEC, PreprocessConfig())
     state, prev = model.zero_state(1), None
     for j in range(4):
@@ -123,20 +123,24 @@ def test_a_step_on_shifted_input_and_state_is_the_shifted_step_away_from_the_bor
 
 
 def test_the_formulation_picks_the_mode_and_refuses_others(segment_dir, rolling_dir):
-    assert StreamingPredictor.from_export_dir(segment_dir).mode_name == "exact"
-    assert StreamingPredictor.from_export_dir(rolling_dir).mode_name == "streaming"
-    assert StreamingPredictor.from_export_dir(rolling_dir, mode="exact").mode_name == "exact"
+    assert StreamingPredictor.from_export_dir(segment_dir,
+                                              backend="onnxruntime").mode_name == "exact"
+    assert StreamingPredictor.from_export_dir(rolling_dir,
+                                              backend="onnxruntime").mode_name == "streaming"
+    assert StreamingPredictor.from_export_dir(rolling_dir, mode="exact",
+                                              backend="onnxruntime").mode_name == "exact"
     with pytest.raises(ConfigMismatch, match=r"'streaming' needs a model trained in the 'rolling'"
                                              r".*'segment' formulation"):
-        StreamingPredictor.from_export_dir(segment_dir, mode="streaming")
+        StreamingPredictor.from_export_dir(segment_dir, mode="streaming", backend="onnxruntime")
     with pytest.raises(ConfigError, match="incremental mode was removed"):
-        StreamingPredictor.from_export_dir(rolling_dir, mode="incremental")
+        StreamingPredictor.from_export_dir(rolling_dir, mode="incremental", backend="onnxruntime")
 
 
 def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase(rolling_dir, drive):
     """Async and in slices give the same forecasts; re-anchors start when the drift passes the
     threshold and answer ``reanchor_lag`` scans later."""
-    a = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"))
+    a = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(output_frame="rolling"),
+                                           backend="onnxruntime")
     b = a.new_stream(StreamConfig(output_frame="rolling", reanchor_async=False))
     ra, rb = _push_all(a, drive, range(44)), _push_all(b, drive, range(44))
     # The runtime steps the schedule plan_stream steps; the plan keeps its whole history.
@@ -161,9 +165,41 @@ def test_a_heading_drift_reanchors_on_the_worker_and_no_scan_pays_the_init_phase
             assert x.forecast.frame_pose == y.forecast.frame_pose
 
 
+def test_a_reanchor_run_in_the_idle_time_between_scans_forecasts_what_the_worker_does(rolling_dir,
+                                                                                     drive):
+    """With ``reanchor_idle`` the re-anchor's steps wait for ``run_idle`` between scans: no push
+    runs more than its own ``tau_p`` steps, and the forecasts are bit for bit the worker's. A
+    caller that never idles pays the re-anchor at the switch, and forecasts the same."""
+    worker = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime",
+                                                config=StreamConfig(output_frame="rolling"))
+    idle_config = StreamConfig(output_frame="rolling", reanchor_idle=True)
+    idle, never = worker.new_stream(idle_config), worker.new_stream(idle_config)
+    ra, ri, rn, idled, reanchoring = _push_all(worker, drive, range(44)), [], [], [], []
+    for j in range(44):
+        scan = (drive.scan(j), drive.poses()[j], drive.timestamps[j])
+        ri.append(idle.push(*scan))
+        reanchoring.append(idle.reanchoring)
+        waiting = idle.idle_work
+        idled.append((waiting, idle.run_idle()))
+        assert idle.idle_work == 0
+        rn.append(never.push(*scan))
+    assert never.run_idle(until=0.0) == 0          # a deadline already past runs nothing
+    # Each re-anchor's tau_i scans waited after its trigger, then one per scan up to its switch.
+    assert sum(w for w, _ in idled) >= 3 * TAU_I and sum(reanchoring) >= 3 * ROLLING.reanchor_lag
+    assert all(steps >= waiting for waiting, steps in idled)
+    assert max(r.steps for r in ri) == TAU_P and all(r.background_steps == 0 for r in ri)
+    assert max(r.steps for r in rn) == TAU_P + TAU_I + ROLLING.reanchor_lag - 1
+    for (_, x), y, z in zip(ra, ri, rn):
+        assert (x.forecast is None) == (y.forecast is None) == (z.forecast is None)
+        if x.forecast is not None:
+            np.testing.assert_array_equal(x.forecast.raw_probs, y.forecast.raw_probs)
+            np.testing.assert_array_equal(x.forecast.raw_probs, z.forecast.raw_probs)
+            assert x.forecast.frame_pose == y.forecast.frame_pose == z.forecast.frame_pose
+
+
 @pytest.mark.parametrize("periods", [2, 3, 4])
 def test_a_dropped_scan_is_predicted_then_the_late_one_observed(rolling_dir, drive, periods):
-    p = StreamingPredictor.from_export_dir(rolling_dir)
+    p = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
     on_time = p.new_stream()
     _push_all(p, drive, range(12))
     _push_all(on_time, drive, range(12))
@@ -177,7 +213,8 @@ def test_a_dropped_scan_is_predicted_then_the_late_one_observed(rolling_dir, dri
 
 
 def test_a_gap_past_max_gap_s_restarts_the_stream_in_a_new_frame(rolling_dir, drive):
-    p = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(max_gap_s=0.45))
+    p = StreamingPredictor.from_export_dir(rolling_dir, config=StreamConfig(max_gap_s=0.45),
+                                           backend="onnxruntime")
     _push_all(p, drive, range(12))
     fresh = p.new_stream()
     j = 12 + 5   # 0.5 s after the last scan
@@ -189,7 +226,7 @@ def test_a_gap_past_max_gap_s_restarts_the_stream_in_a_new_frame(rolling_dir, dr
 
 
 def test_a_pose_jump_is_refused_and_the_stream_goes_on_unchanged(rolling_dir, drive):
-    p = StreamingPredictor.from_export_dir(rolling_dir)
+    p = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
     ref = p.new_stream()
     _push_all(p, drive, range(12))
     _push_all(ref, drive, range(12))
@@ -204,7 +241,7 @@ def test_a_pose_jump_is_refused_and_the_stream_goes_on_unchanged(rolling_dir, dr
 
 
 def test_reset_starts_over_and_observe_only_pushes_skip_the_prediction(rolling_dir, drive):
-    p = StreamingPredictor.from_export_dir(rolling_dir)
+    p = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
     _push_all(p, drive, range(28))    # into the turn: a re-anchor is running
     p.reset()
     fresh = p.new_stream()
@@ -218,7 +255,7 @@ def test_reset_starts_over_and_observe_only_pushes_skip_the_prediction(rolling_d
 
 
 def test_the_ego_frame_forecast_is_the_rolling_one_warped_once(rolling_dir, drive):
-    ego = StreamingPredictor.from_export_dir(rolling_dir)
+    ego = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime")
     rolling = ego.new_stream(StreamConfig(output_frame="rolling"))
     [*_, (_, e)] = _push_all(ego, drive, range(14))
     [*_, (_, r)] = _push_all(rolling, drive, range(14))
@@ -250,7 +287,7 @@ def test_a_push_that_fails_while_it_runs_leaves_the_rolling_carry_as_it_was(roll
     config = StreamConfig(output_frame="rolling", reanchor_async=reanchor_async)
     model, backend = failing_model(rolling_dir)
     p = StreamingPredictor(model, config)
-    control = StreamingPredictor(ExportedModel.load(rolling_dir), config)
+    control = StreamingPredictor(ExportedModel.load(rolling_dir, backend="onnxruntime"), config)
     _push_all(p, drive, range(20))
     _push_all(control, drive, range(20))
     steps, switched = {}, []

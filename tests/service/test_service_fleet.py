@@ -45,8 +45,9 @@ def fleet(export_dir, tmp_path_factory):
     if shutil.which("nginx") is None and not shutil.which("/usr/sbin/nginx"):
         pytest.fail("nginx is not installed (apt-get install nginx; .ci/run does)")
     s = Server(tmp_path_factory.mktemp("fleet") / "server.log",
+               # onnxruntime like the controls, also for the replicas started by hand below.
                ["--model-dir", f"tiny={export_dir}", "--max-wait-s", "60",
-                "--max-streams-per-principal", "32"], front=True,
+                "--max-streams-per-principal", "32", "--backend", "onnxruntime"], front=True,
                replicas=2, front_env={"NGINX_FAIL_TIMEOUT": f"{FAIL_TIMEOUT_S}s"})
     for i in range(2):
         wait_ready(s.replica_url(i))
@@ -82,7 +83,8 @@ class Vehicle:
         self.open_control()
 
     def open_control(self) -> None:
-        self.control = StreamingPredictor.from_export_dir(str(self.export_dir))
+        self.control = StreamingPredictor.from_export_dir(str(self.export_dir),
+                                                          backend="onnxruntime")
 
     def push(self, c: httpx.Client, scan) -> str:
         body, h = codec.encode_binary_scan(*scan)
@@ -145,7 +147,7 @@ def test_the_front_refuses_what_it_cannot_route(fleet):
 
 def test_triton_sequences_route_by_the_header(fleet, export_dir, scans):
     client = httpclient.InferenceServerClient(fleet.url.removeprefix("http://"))
-    control = StreamingPredictor.from_export_dir(str(export_dir))
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
     try:
         for i, (points, pose, t) in enumerate(scans[:11]):
             ins = [httpclient.InferInput("points", list(points.shape), "FP32"),
