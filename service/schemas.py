@@ -73,17 +73,6 @@ class JsonScan(_ScanFields, kw_only=True):
     points: list[tuple[float, float, float, float]]
 
 
-class Extrinsic(msgspec.Struct, forbid_unknown_fields=True):
-    """The lidar's pose in the vehicle frame (m, degrees; ``Rz(yaw) Ry(pitch) Rx(roll)``)."""
-
-    x: float = 0.0
-    y: float = 0.0
-    z: float = 0.0
-    roll_deg: float = 0.0
-    pitch_deg: float = 0.0
-    yaw_deg: float = 0.0
-
-
 class SensorRequest(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
     """The stream's lidar and mount, where they differ from the model's own: a ``preset``
     (hdl64e, hdl32e, vlp16, vlp32c, os1-64, os1-128) or an Ouster unit's ``ouster_metadata``,
@@ -97,7 +86,10 @@ class SensorRequest(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=Tr
     fov_center_deg: float | None = None
     fov_width_deg: float | None = None
     camera_crop: bool | None = None
-    extrinsic: Extrinsic | None = None
+    # The runtime's Extrinsic is the one definition of these keys; it refuses unknown ones.
+    extrinsic: Annotated[dict[str, float], msgspec.Meta(max_length=6, description=(
+        "The lidar's pose in the vehicle frame: x, y, z (m), roll_deg, pitch_deg, yaw_deg "
+        "(Rz(yaw) Ry(pitch) Rx(roll)); unknown keys are refused"))] | None = None
 
     def fields(self) -> dict[str, Any]:
         """The fields given, as :meth:`ogm_infer.SensorSetup.from_request` takes them."""
