@@ -125,14 +125,19 @@ class PredictConfig(DictConfig):
     # and deadline misses instead of scores.
     realtime: bool = False
     # Where a streaming re-anchor runs: "idle" (between scans), "worker" (a second thread
-    # beside the forecasts), "slices" (a share of each push up to the switch).
-    reanchor: str = "idle"
+    # beside the forecasts), "slices" (a share of each push up to the switch). None: idle when
+    # scans arrive at their recorded times, the worker when they are pushed back to back (no
+    # time passes between them, so a re-anchor left for the idle time would all land on its
+    # switch scan).
+    reanchor: str | None = None
 
     def __post_init__(self) -> None:
         if self.frames is not None and self.frames < 1:
             raise PredictError(f"--frames must be at least 1, got {self.frames}")
         if self.sim_frames < 1 or self.images < 0 or self.threads < 1:
             raise PredictError("sim_frames and threads must be positive, images non-negative")
+        if self.reanchor is None:   # recorded resolved, so that metrics.json says where it ran
+            object.__setattr__(self, "reanchor", "idle" if self.realtime else "worker")
         if self.reanchor not in REANCHOR:
             raise PredictError(f"--reanchor must be one of {sorted(REANCHOR)}, "
                                f"got {self.reanchor!r}")
@@ -513,9 +518,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="push each scan at its recorded time, as a sensor or ros2 bag play "
                         "would; latest wins while the runtime is busy: reports per-scan latency "
                         "and deadline misses (re-anchor scans apart) instead of scores")
-    p.add_argument("--reanchor", choices=sorted(REANCHOR), default=defaults.reanchor,
-                   help="streaming mode: where a re-anchor runs: idle (between scans, default), "
-                        "worker (a second thread), slices (a share of each push)")
+    p.add_argument("--reanchor", choices=sorted(REANCHOR), default=None,
+                   help="streaming mode: where a re-anchor runs: idle (between scans; the "
+                        "default with --realtime), worker (a second thread; the default "
+                        "otherwise), slices (a share of each push)")
 
     bag = p.add_argument_group("ROS bag input (a ROS 2 folder, .mcap, .db3 or ROS 1 .bag)")
     topics = BagTopics()
