@@ -35,13 +35,9 @@ FROM ${BASE}
 COPY --from=build /opt/venv /opt/venv
 RUN useradd --uid 10001 --no-log-init --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin ogm
 USER 10001:10001
-# MALLOC_ARENA_MAX=2: glibc gives each thread that allocates an arena of its own, and the
-# server's threads (event loop, codec pool, inference workers, backends') kept RSS rising in a
-# 30-minute soak; with two arenas it stayed flat (docs/SERVICE.md, "Soak and memory").
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    MALLOC_ARENA_MAX=2 \
     OGM_HOST=0.0.0.0 \
     OGM_PORT=8000
 EXPOSE 8000

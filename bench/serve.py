@@ -99,7 +99,7 @@ def start_server(args, port: int, log: Path, new_session: bool = False) -> subpr
     sys.exit(f"ogm-serve not ready after 120 s:\n{log.read_text()}")
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="ogm-bench serve", description=__doc__.splitlines()[0])
     ap.add_argument("--model-dir", help="export directory (default: the shipped model)")
     ap.add_argument("--model", choices=("tiny", "realtime"),
@@ -115,13 +115,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="server inference threads")
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads per stream")
     ap.add_argument("--server-arg", action="append", default=[],
-                    help="extra ogm-serve argument (repeat; e.g. --server-arg=--max-wait-s=2)")
+                    help="extra ogm-serve argument (repeat; e.g. --server-arg=--max-wait-s=2, "
+                         "--server-arg=--malloc-arenas=0, --server-arg=--no-keep-freed-memory)")
     ap.add_argument("--soak-minutes", type=float, help="run a soak of this many minutes instead")
     ap.add_argument("--rate", type=float, default=0.5, help="soak: scans per second per stream")
     ap.add_argument("--rss-csv", type=Path, help="soak: write the RSS samples here, as taken")
     ap.add_argument("--warmup-minutes", type=float, default=5.0,
                     help="soak: growth is measured from the first sample after this")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if not (1 <= args.streams <= MAX_STREAMS and 1 <= args.scans <= MAX_SCANS):
         sys.exit(f"bounded: at most {MAX_STREAMS} streams x {MAX_SCANS} scans")
     if args.soak_minutes is not None and not (0 < args.soak_minutes <= MAX_SOAK_MINUTES

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from .runtime import MODES, PRECISIONS, BackendUnavailable, keep_freed_memory
+from .runtime import MODES, PRECISIONS, BackendUnavailable, cap_malloc_arenas, keep_freed_memory
 from .settings import ModelSource, ServiceSettings, SettingsError, read_token_file
 
 log = logging.getLogger("ogm_service")
@@ -80,6 +80,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="file of name:token lines (one principal each; a single line without a "
                         "colon is one token) guarding every non-health route; or OGM_TOKEN")
     p.add_argument("--log-level", choices=("critical", "error", "warning", "info", "debug"))
+    p.add_argument("--keep-freed-memory", action=argparse.BooleanOptionalAction,
+                   help="keep each request's large temporaries in the heap (malloc's mmap and "
+                        "trim thresholds raised; default on)")
+    p.add_argument("--malloc-arenas", type=int, metavar="N",
+                   help="glibc malloc arenas at most (default 2; 0: glibc's default, or "
+                        "MALLOC_ARENA_MAX from the environment)")
     return p
 
 
@@ -95,12 +101,35 @@ def settings_from(argv: Sequence[str] | None, environ: dict[str, str]) -> Servic
     return ServiceSettings.from_dict({**settings.to_dict(), **flags})
 
 
+def apply_allocator_settings(settings: ServiceSettings) -> str:
+    """Make this process's malloc settings (ogm_infer.allocator) the ones ``settings`` asks for;
+    what was applied, in words."""
+    if not settings.keep_freed_memory:
+        kept = "freed memory: glibc's thresholds"
+    elif keep_freed_memory():
+        kept = "freed memory kept (mmap and trim thresholds raised)"
+    else:
+        kept = "freed memory: not applied (no glibc mallopt)"
+    if not settings.malloc_arenas:
+        arenas = "malloc arenas: glibc's default"
+        if os.environ.get("MALLOC_ARENA_MAX"):
+            arenas += f" (MALLOC_ARENA_MAX={os.environ['MALLOC_ARENA_MAX']})"
+    elif cap_malloc_arenas(settings.malloc_arenas):
+        arenas = f"malloc arenas capped at {settings.malloc_arenas}"
+    else:
+        arenas = "malloc arenas: not capped (no glibc mallopt)"
+    return f"{kept}; {arenas}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         settings = settings_from(argv, dict(os.environ))
     except SettingsError as e:
         print(f"ogm-serve: {e}", file=sys.stderr)
         return 2
+    # Before the server's threads exist (uvicorn's loop, the pools, the backends'), since an arena
+    # cap holds for arenas created after it.
+    allocator = apply_allocator_settings(settings)
     import uvicorn
 
     from .app import create_app
@@ -111,11 +140,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log.info("settings %s", settings.redacted())
+    log.info("allocator: %s", allocator)
     if not settings.principals:
         log.warning("no token: every route is open, and all clients share one principal")
     connections = raise_fd_limit(settings.max_connections, HEALTH_RESERVE)
-    # This process is ours: keep each request's large temporaries in the heap (ogm_infer.allocator).
-    keep_freed_memory()
     # Load the models before binding, so that a bad model directory is a clear message and exit
     # status 2 rather than a failed ASGI startup.
     catalog = ModelCatalog(settings)

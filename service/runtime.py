@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from ogm_infer import (MODES, OUTPUT_FRAMES, NonMonotonicTimestamp, PoseJump, StreamConfig,
                        StreamError, StreamingPredictor, __version__)
-from ogm_infer.allocator import keep_freed_memory
+from ogm_infer.allocator import cap_malloc_arenas, keep_freed_memory
 from ogm_infer.backends import PRECISIONS, SessionConfig
 from ogm_infer.errors import (BackendUnavailable, ConfigError, ConfigMismatch, InputError,
                               OGMError)
@@ -17,5 +17,5 @@ from ogm_infer.sensor import SensorSetup, SetupOutsideLimits
 __all__ = ["MODES", "OUTPUT_FRAMES", "PRECISIONS", "SHIPPED_MODELS_DIR", "BackendUnavailable",
            "ConfigError", "ConfigMismatch", "GridSpec", "InputError", "NonMonotonicTimestamp",
            "OGMError", "Pose2D", "PoseJump", "PoseOutOfBounds", "SensorSetup", "SessionConfig", "SetupOutsideLimits", "StreamConfig",
-           "StreamError", "StreamingPredictor", "__version__", "check_pose_bounds",
-           "keep_freed_memory", "resolve_export_dir", "shipped_models", "to_ros_occupancy"]
+           "StreamError", "StreamingPredictor", "__version__", "cap_malloc_arenas",
+           "check_pose_bounds", "keep_freed_memory", "resolve_export_dir", "shipped_models", "to_ros_occupancy"]

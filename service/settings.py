@@ -94,6 +94,12 @@ class ServiceSettings:
     principals: tuple[Principal, ...] = ()
     frame_id: str = "velodyne"
     log_level: str = "info"
+    # Process-wide malloc settings applied at start (ogm_infer.allocator): keep each request's
+    # large temporaries in the heap, and cap glibc's malloc arenas (0: glibc's default, or
+    # MALLOC_ARENA_MAX from the environment). With the default arenas RSS kept rising in a
+    # 30-minute soak; with two it stayed flat (docs/SERVICE.md, "Soak and memory").
+    keep_freed_memory: bool = True
+    malloc_arenas: int = 2
 
     def __post_init__(self) -> None:
         positive = ("port", "threads", "workers", "max_queue", "max_pending_per_stream",
@@ -107,6 +113,9 @@ class ServiceSettings:
                      "max_abs_timestamp_s"):
             if not getattr(self, name) > 0:
                 raise SettingsError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.malloc_arenas < 0:
+            raise SettingsError(f"malloc_arenas must be 0 (glibc's default) or more, got "
+                                f"{self.malloc_arenas}")
         if self.default_mode is not None and self.default_mode not in MODES:
             raise SettingsError(f"default_mode must be one of {MODES}, got {self.default_mode!r}")
         names = [m.name for m in self.models]
@@ -193,7 +202,9 @@ def _coerce(kw: dict[str, Any]) -> dict[str, Any]:
     for name, value in kw.items():
         t = str(types[name])
         try:
-            if t == "int":
+            if t == "bool":
+                out[name] = _bool(value)
+            elif t == "int":
                 out[name] = int(value)
             elif t == "float":
                 out[name] = float(value)
@@ -207,3 +218,15 @@ def _coerce(kw: dict[str, Any]) -> dict[str, Any]:
         except (TypeError, ValueError) as exc:
             raise SettingsError(f"setting {name}: cannot read {value!r} as {t}") from exc
     return out
+
+
+_BOOLS = {"1": True, "true": True, "yes": True, "on": True,
+          "0": False, "false": False, "no": False, "off": False}
+
+
+def _bool(value: Any) -> bool:
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, str) and value.strip().lower() in _BOOLS:
+        return _BOOLS[value.strip().lower()]
+    raise ValueError(f"not a boolean: {value!r}")

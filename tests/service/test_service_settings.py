@@ -54,6 +54,19 @@ def test_connection_and_origin_settings():
     assert settings_from([], {}).allowed_origins == ()
 
 
+def test_allocator_settings_from_flags_and_environment():
+    s = settings_from([], {})
+    assert (s.keep_freed_memory, s.malloc_arenas) == (True, 2)
+    s = settings_from([], {"OGM_KEEP_FREED_MEMORY": "false", "OGM_MALLOC_ARENAS": "0"})
+    assert (s.keep_freed_memory, s.malloc_arenas) == (False, 0)
+    assert ServiceSettings.from_dict(s.to_dict()) == s
+    s = settings_from(["--keep-freed-memory", "--malloc-arenas", "4"],
+                      {"OGM_KEEP_FREED_MEMORY": "0", "OGM_MALLOC_ARENAS": "1"})
+    assert (s.keep_freed_memory, s.malloc_arenas) == (True, 4)
+    assert settings_from(["--no-keep-freed-memory"], {}).keep_freed_memory is False
+    assert settings_from([], {"OGM_KEEP_FREED_MEMORY": "yes"}).keep_freed_memory is True
+
+
 def test_token_file_of_named_principals(tmp_path):
     f = tmp_path / "tokens"
     f.write_text("# fleet\ncar-a:tok-a-123\r\n\ncar-b:tok:b:456\n")
@@ -83,6 +96,9 @@ def test_token_file_of_named_principals(tmp_path):
     ({}, ["--header-timeout-s", "0"], "header_timeout_s must be positive"),
     ({}, ["--allowed-origin", "https://dash.example/app"], "must be scheme://host"),
     ({"OGM_ALLOWED_ORIGINS": "*"}, [], "allowed origin '\\*'"),
+    ({}, ["--malloc-arenas", "-1"], "malloc_arenas must be 0 \\(glibc's default\\) or more"),
+    ({"OGM_MALLOC_ARENAS": "two"}, [], "setting malloc_arenas"),
+    ({"OGM_KEEP_FREED_MEMORY": "maybe"}, [], "setting keep_freed_memory"),
 ])
 def test_bad_settings_name_the_setting(env, flags, message):
     with pytest.raises(SettingsError, match=message):
