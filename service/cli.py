@@ -8,7 +8,6 @@ lines), never from a flag, so that they do not show in the process list.
 from __future__ import annotations
 
 import argparse
-import functools
 import logging
 import os
 import sys
@@ -134,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .app import create_app
     from .catalog import ModelCatalog
-    from .connections import HEALTH_RESERVE, ConnectionLimits, GuardedH11Protocol
+    from .connections import HEALTH_RESERVE, ConnectionLimits, guarded_h11
     from .guard import raise_fd_limit
 
     logging.basicConfig(level=settings.log_level.upper(),
@@ -156,12 +155,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     # One process: streams and their recurrent state live in memory, so uvicorn workers > 1
     # would split streams across processes.
     # Our h11 protocol (ogm_service.connections) keeps the header deadline and the connection
-    # cap; uvicorn's limit_concurrency stays off, since it counts idle connections and answers in
+    # cap, and logs malformed requests once a minute at most; uvicorn's limit_concurrency stays off, since it counts idle connections and answers in
     # plain text.
     limits = ConnectionLimits(max_connections=connections,
                               header_timeout_s=settings.header_timeout_s)
     uvicorn.run(create_app(settings, catalog), host=settings.host, port=settings.port,
-                http=functools.partial(GuardedH11Protocol, limits=limits),
+                http=guarded_h11(limits),
                 log_level=settings.log_level, access_log=False, timeout_graceful_shutdown=5,
                 timeout_keep_alive=settings.keep_alive_timeout_s)
     return 0

@@ -24,14 +24,23 @@ ASGI app cannot help: it only runs once a request head is parsed. So :class:`Gua
 * **JSON refusals**: the answers this layer writes itself (a malformed request, an incomplete
   head over the size limit, the 408) are :class:`~ogm_service.schemas.ErrorBody` JSON, as the
   app's are.
+* **a quiet log under garbage**: uvicorn logs a warning for every malformed request; here at most
+  one such line per :data:`INVALID_REQUEST_LOG_INTERVAL_S` goes to the log, server-wide (a
+  :class:`LogThrottle` shared by the connections), and the next one says how many were left out.
+
+uvicorn gets the protocol from :func:`guarded_h11`, which binds the limits and the throttle that
+every connection of the server shares.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import http
+import logging
+import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import h11
 import msgspec
@@ -42,12 +51,66 @@ from .schemas import ErrorBody
 
 # Connections past max_connections that serve health and readiness only.
 HEALTH_RESERVE = 8
+# uvicorn's warning for each malformed request (h11_impl.H11Protocol.handle_events).
+INVALID_REQUEST = "Invalid HTTP request received."
+# A client sending garbage in a loop would otherwise write a log line per request, as fast as
+# it can send them; one line a minute still shows that it goes on, and the count says how much.
+INVALID_REQUEST_LOG_INTERVAL_S = 60.0
 
 
 @dataclass(frozen=True)
 class ConnectionLimits:
     max_connections: int
     header_timeout_s: float
+
+
+class LogThrottle:
+    """At most one warning per ``interval_s``; the next one logged after some were left out says
+    how many. One per server, shared by its connections (they all run on the event loop's
+    thread, so it needs no lock)."""
+
+    def __init__(self, interval_s: float = INVALID_REQUEST_LOG_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.interval_s = interval_s
+        self.clock = clock
+        self._logged_at: float | None = None
+        self._left_out = 0
+
+    def warning(self, logger: logging.Logger, message: str) -> None:
+        now = self.clock()
+        if self._logged_at is not None and now - self._logged_at < self.interval_s:
+            self._left_out += 1
+            return
+        if self._left_out:
+            logger.warning("%s (%d more in the %.0f s since the last one logged, not logged)",
+                           message, self._left_out, now - self._logged_at)
+        else:
+            logger.warning("%s", message)
+        self._logged_at, self._left_out = now, 0
+
+
+class _ThrottledLogger:
+    """uvicorn's logger for one connection, whose warning for a malformed request goes through
+    the server's :class:`LogThrottle`; everything else goes to the logger as it is."""
+
+    def __init__(self, logger: logging.Logger, throttle: LogThrottle) -> None:
+        self._logger = logger
+        self._throttle = throttle
+
+    def warning(self, msg: str, *args: Any, **kwargs: Any) -> None:
+        if msg == INVALID_REQUEST and not args and not kwargs:
+            self._throttle.warning(self._logger, msg)
+        else:
+            self._logger.warning(msg, *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._logger, name)
+
+
+def guarded_h11(limits: ConnectionLimits) -> Callable[..., "GuardedH11Protocol"]:
+    """The protocol factory to give uvicorn as ``http=``: every connection gets ``limits`` and
+    one :class:`LogThrottle` for the whole server."""
+    return functools.partial(GuardedH11Protocol, limits=limits, invalid_requests=LogThrottle())
 
 
 def error_answer(status: int, message: str, headers: tuple[tuple[str, str], ...] = ()) -> bytes:
@@ -82,13 +145,15 @@ def _flag_over_capacity(app: Any) -> Any:
 
 
 class GuardedH11Protocol(H11Protocol):
-    """See the module docstring; ``limits`` is bound with :func:`functools.partial`."""
+    """See the module docstring; ``limits`` and ``invalid_requests`` are bound by
+    :func:`guarded_h11`."""
 
     def __init__(self, config: Any, server_state: Any, app_state: dict[str, Any],
                  _loop: asyncio.AbstractEventLoop | None = None, *,
-                 limits: ConnectionLimits) -> None:
+                 limits: ConnectionLimits, invalid_requests: LogThrottle) -> None:
         super().__init__(config, server_state, app_state, _loop)
         self.limits = limits
+        self.logger = _ThrottledLogger(self.logger, invalid_requests)
         self.conn = _HintedConnection(h11.SERVER, MAX_HEAD_BYTES)
         # Loop time since which this connection waits for a request head (None: a request is in
         # progress), bytes of that head so far, and the head's deadline.

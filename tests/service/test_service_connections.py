@@ -1,10 +1,12 @@
 """The bare server (``ogm-serve`` without a front, as the Docker image runs it) against idle and
 slow connections: the header deadline, the connection cap with health answered past it, and JSON
-for the refusals the server writes itself (ogm_service.connections). Deadlines are 1 s here."""
+for the refusals the server writes itself, logged once a minute at most
+(ogm_service.connections). Deadlines are 1 s here."""
 
 from __future__ import annotations
 
 import json
+import logging
 import selectors
 import socket
 import time
@@ -12,6 +14,7 @@ import time
 import httpx
 import pytest
 
+from ogm_service.connections import INVALID_REQUEST, LogThrottle
 from serving import Server, closed_by_peer, raw_request, read_reply, status_of
 from tiny_export import tiny_export
 
@@ -166,3 +169,39 @@ def test_an_incomplete_head_over_the_size_limit_is_a_json_431(server):
         s.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\nX-Big: " + b"b" * 20_000)
         reply = read_reply(s)
     assert status_of(reply) == 431 and "request head" in json_error(reply), reply[:300]
+
+
+def test_malformed_requests_are_logged_once_a_minute_and_each_answered_json(tmp_path_factory):
+    export = tiny_export(tmp_path_factory)
+    log = tmp_path_factory.mktemp("garbage") / "server.log"
+    s = Server(log, ["--model-dir", f"tiny={export}"])
+    try:
+        for _ in range(50):
+            with connect(s) as sock:
+                sock.sendall(b"GET /v2/hea\x00lth/live HTTP/1.1\r\nHost: x\r\n\r\n")
+                reply = read_reply(sock)
+            assert status_of(reply) == 400 and "malformed" in json_error(reply), reply[:300]
+        # Still serving, and nothing of this in the log but the one line (and, on a machine slow
+        # enough that a minute passed, one line with the count of those left out).
+        assert httpx.get(s.url + "/v2/health/ready", timeout=5).status_code == 200
+    finally:
+        s.stop()
+    lines = [line for line in log.read_text().splitlines() if INVALID_REQUEST in line]
+    assert 1 <= len(lines) <= 2, lines
+    assert "not logged" not in lines[0]
+    assert all("not logged" in line for line in lines[1:]), lines
+
+
+def test_the_log_throttle_keeps_one_line_a_minute_and_counts_the_rest(caplog):
+    now = [0.0]
+    throttle = LogThrottle(60.0, clock=lambda: now[0])
+    logger = logging.getLogger("test.throttle")
+    with caplog.at_level(logging.WARNING, logger="test.throttle"):
+        for t in (0.0, 1.0, 30.0, 59.9, 61.0, 62.0, 200.0):
+            now[0] = t
+            throttle.warning(logger, INVALID_REQUEST)
+    assert [r.getMessage() for r in caplog.records] == [
+        INVALID_REQUEST,
+        f"{INVALID_REQUEST} (3 more in the 61 s since the last one logged, not logged)",
+        f"{INVALID_REQUEST} (1 more in the 139 s since the last one logged, not logged)",
+    ]
