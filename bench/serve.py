@@ -11,7 +11,16 @@ Starts ``ogm-serve`` on 127.0.0.1 (a free port), then
 over at ``--rate`` scans per second (paced, and never more than one request in flight per
 stream), a stream deleted and opened anew at the end of each lap (the drive's poses jump back).
 The server's RSS is sampled every 10 s (``--rss-csv`` keeps the samples). It prints requests,
-errors, latency p50/p95/p99 and RSS at start, after warm-up, at the middle and at the end.
+errors, latency p50/p95/p99, RSS at start, after warm-up, at the middle and at the end, and the
+RSS slope after the warm-up (least squares over those samples) in MB per minute and % per 10
+minutes.
+
+``--find-rate`` finds the highest rate the server sustains: against one server, started once,
+STREAMS streams load it as the soak does, at each per-stream rate of ``--rates`` in turn, for
+``--step-minutes`` each. Per step it prints the target and the achieved total req/s (requests
+sent within the step over its length), errors, latency p50/p95, and whether the step was
+sustained: achieved at least 98 % of the target, no error, and p95 below the period (a stream's
+answer back before its next scan is due). At the end, the highest sustained total rate.
 
 ``--via nginx`` runs step 2 through the production front instead (deploy/serve_behind_nginx.sh),
 twice in one run, after the same without the front as the baseline: behind it one replica, then
@@ -29,6 +38,7 @@ Prints its figures; it is a benchmark, not a test. Loopback only.
     ogm-bench serve --model-dir DIR [--streams 8 --scans 50 --mode exact]
     ogm-bench serve --via nginx --model tiny --streams 8 --scans 30
     ogm-bench serve --soak-minutes 30 --streams 2 --rate 0.4 --rss-csv rss.csv
+    ogm-bench serve --find-rate --streams 2 --rates 3,4,5,6 [--step-minutes 1.5]
 """
 
 from __future__ import annotations
@@ -40,9 +50,11 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -59,7 +71,10 @@ from .runtime import SIZES, random_export
 REPO = Path(__file__).resolve().parents[1]
 MAX_STREAMS, MAX_SCANS = 32, 200
 MAX_SOAK_MINUTES = 180
+MAX_RATE = 10.0
 RSS_PERIOD_S = 10.0
+# --find-rate: a step is sustained when at least this share of its target rate was sent.
+SUSTAINED_SHARE = 0.98
 # The tests' tiny widths (tests/tiny_export.py): a model whose steps cost next to nothing.
 TINY = {"encoder_channels": (4, 8), "core_channels": 8, "classifier_channels": 4}
 
@@ -122,16 +137,40 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rss-csv", type=Path, help="soak: write the RSS samples here, as taken")
     ap.add_argument("--warmup-minutes", type=float, default=5.0,
                     help="soak: growth is measured from the first sample after this")
+    ap.add_argument("--find-rate", action="store_true",
+                    help="step the per-stream rate up over --rates against one server; print "
+                         "the highest total rate sustained")
+    ap.add_argument("--rates", type=rate_list, default=(1.0, 2.0, 3.0, 4.0, 5.0, 6.0),
+                    help="--find-rate: per-stream rates in scans/s, comma-separated "
+                         "(default 1,2,3,4,5,6)")
+    ap.add_argument("--step-minutes", type=float, default=1.5,
+                    help="--find-rate: minutes at each rate (default 1.5)")
     return ap
+
+
+def rate_list(text: str) -> tuple[float, ...]:
+    try:
+        rates = tuple(float(r) for r in text.split(",") if r.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"rates must be numbers separated by commas, got "
+                                         f"{text!r}") from None
+    if not rates or not all(0 < r <= MAX_RATE for r in rates):
+        raise argparse.ArgumentTypeError(f"each rate must be in (0, {MAX_RATE:g}] scans/s")
+    return rates
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not (1 <= args.streams <= MAX_STREAMS and 1 <= args.scans <= MAX_SCANS):
         sys.exit(f"bounded: at most {MAX_STREAMS} streams x {MAX_SCANS} scans")
+    if args.soak_minutes is not None and args.find_rate:
+        sys.exit("--soak-minutes or --find-rate, not both")
     if args.soak_minutes is not None and not (0 < args.soak_minutes <= MAX_SOAK_MINUTES
-                                              and 0 < args.rate <= 10):
-        sys.exit(f"bounded: a soak of at most {MAX_SOAK_MINUTES} minutes, 0 < rate <= 10 Hz")
+                                              and 0 < args.rate <= MAX_RATE):
+        sys.exit(f"bounded: a soak of at most {MAX_SOAK_MINUTES} minutes, "
+                 f"0 < rate <= {MAX_RATE:g} Hz")
+    if args.find_rate and not 0 < args.step_minutes * len(args.rates) <= MAX_SOAK_MINUTES:
+        sys.exit(f"bounded: --find-rate steps of at most {MAX_SOAK_MINUTES} minutes in all")
 
     print(f"{CpuFeatures.detect().describe()}; {os.cpu_count()} CPUs, load average "
           f"{os.getloadavg()[0]:.2f}")
@@ -149,8 +188,8 @@ def build_model(kind: str, where: Path) -> Path:
 
 
 def run_all(args, drive: KittiDrive) -> int:
-    if args.soak_minutes is not None:
-        return soak_main(args, drive)
+    if args.soak_minutes is not None or args.find_rate:
+        return paced_main(args, drive)
     if args.scans + args.streams > drive.num_frames:
         sys.exit(f"the drive has {drive.num_frames} scans")
     poses = drive.poses()
@@ -358,7 +397,7 @@ def run(args, url: str, frames, bodies) -> int:
     return 0 if len(ok) == len(flat) else 1
 
 
-# --- soak ---------------------------------------------------------------------------------------
+# --- paced load: the soak and --find-rate ------------------------------------------------------
 def rss_mb(pid: int) -> float:
     with open(f"/proc/{pid}/status") as f:
         for line in f:
@@ -367,7 +406,70 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError(f"no VmRSS for pid {pid}")
 
 
-def soak_main(args, drive: KittiDrive) -> int:
+class PacedLoad:
+    """``streams`` streams, each sending the drive's scans over and over at ``rate`` scans per
+    second (paced, and never more than one request in flight per stream), a stream deleted and
+    opened anew at the end of each lap (the drive's poses jump back). The counts grow as it
+    runs (the soak's sampler reads them)."""
+
+    def __init__(self, url: str, bodies, streams: int, rate: float, mode: str,
+                 accept: str) -> None:
+        self.url, self.bodies, self.streams, self.rate = url, bodies, streams, rate
+        self.mode, self.accept = mode, accept
+        self.lock = threading.Lock()
+        self.codes: Counter = Counter()
+        self.outcomes: Counter = Counter()
+        self.latencies: list[float] = []
+
+    @property
+    def requests(self) -> int:
+        """Requests sent so far (each before the end of the run)."""
+        return sum(self.codes.values())
+
+    @property
+    def errors(self) -> int:
+        return self.requests - self.codes.get(200, 0)
+
+    def run(self, seconds: float) -> None:
+        """Send for ``seconds``, and wait for the answers to the last requests."""
+        start = time.monotonic()
+        with ThreadPoolExecutor(self.streams) as pool:
+            list(pool.map(lambda k: self._client(k, start, start + seconds), range(self.streams)))
+
+    def _client(self, k: int, start: float, end: float) -> None:
+        period = 1.0 / self.rate
+        with httpx.Client(base_url=self.url, timeout=120) as c:
+            # Spread the streams out over one period, on the run's clock: the time a thread takes
+            # to start and open its stream is caught up, not lost from the run.
+            nxt = start + k * period / self.streams
+            while time.monotonic() < end:
+                sid = c.post("/v1/streams", json={"mode": self.mode}).json()["stream_id"]
+                for body, headers in self.bodies:
+                    time.sleep(max(0.0, nxt - time.monotonic()))
+                    if time.monotonic() >= end:
+                        break
+                    nxt += period
+                    self._push(c, sid, body, headers)
+                c.delete(f"/v1/streams/{sid}")
+
+    def _push(self, c: httpx.Client, sid: str, body: bytes, headers: dict) -> None:
+        t = time.perf_counter()
+        try:
+            r = c.post(f"/v1/streams/{sid}/scans", content=body,
+                       headers={**headers, "accept": self.accept})
+            code, status = r.status_code, (r.json().get("status")
+                                           if self.accept != codec.BINARY else None)
+        except httpx.TransportError as e:
+            code, status = type(e).__name__, None
+        dt = time.perf_counter() - t
+        with self.lock:
+            self.codes[code] += 1
+            if code == 200:
+                self.latencies.append(dt)
+                self.outcomes[status] += 1
+
+
+def paced_main(args, drive: KittiDrive) -> int:
     poses = drive.poses()
     bodies = [codec.encode_binary_scan(drive.scan(i), poses[i], float(drive.timestamps[i]))
               for i in tqdm(range(drive.num_frames), desc="reading KITTI scans")]
@@ -377,6 +479,8 @@ def soak_main(args, drive: KittiDrive) -> int:
         log = Path(tmp) / "server.log"
         proc = start_server(args, port, log)
         try:
+            if args.find_rate:
+                return find_rate(args, url, bodies)
             return soak(args, url, proc.pid, bodies)
         finally:
             proc.terminate()
@@ -386,16 +490,81 @@ def soak_main(args, drive: KittiDrive) -> int:
                 print("server log, last lines:\n  " + "\n  ".join(tail))
 
 
-def soak(args, url: str, pid: int, bodies) -> int:
-    import threading
+@dataclass(frozen=True)
+class RateStep:
+    """One step of --find-rate: what was asked, what was sent and how fast it was answered."""
 
-    end = time.monotonic() + args.soak_minutes * 60
+    streams: int
+    rate: float           # per stream, scans/s
+    seconds: float
+    requests: int         # sent within the step
+    errors: int
+    p50_ms: float
+    p95_ms: float
+
+    @property
+    def target(self) -> float:
+        return self.streams * self.rate
+
+    @property
+    def achieved(self) -> float:
+        return self.requests / self.seconds
+
+    @property
+    def period_ms(self) -> float:
+        return 1e3 / self.rate
+
+    @property
+    def sustained(self) -> bool:
+        """Nearly all the target sent, no error, and a stream's answer (p95) back before its
+        next scan is due."""
+        return (self.achieved >= SUSTAINED_SHARE * self.target and self.errors == 0
+                and self.p95_ms < self.period_ms)
+
+    def line(self) -> str:
+        return (f"  {self.rate:g}/s per stream: target {self.target:6.2f} req/s, achieved "
+                f"{self.achieved:6.2f} req/s, errors {self.errors}, p50 {self.p50_ms:7.1f} ms, "
+                f"p95 {self.p95_ms:7.1f} ms (period {self.period_ms:.0f} ms): "
+                f"{'sustained' if self.sustained else 'NOT sustained'}")
+
+
+def find_rate(args, url: str, bodies) -> int:
+    print(f"find-rate: {args.streams} streams, per-stream rates {list(args.rates)} scans/s, "
+          f"{args.step_minutes:g} min each, mode {args.mode}, {os.cpu_count()} CPUs")
+    steps = []
+    for rate in args.rates:
+        load = PacedLoad(url, bodies, args.streams, rate, args.mode, args.accept)
+        load.run(args.step_minutes * 60)
+        lat = load.latencies or [float("nan")]
+        steps.append(RateStep(args.streams, rate, args.step_minutes * 60, load.requests,
+                              load.errors, pct(lat, 50), pct(lat, 95)))
+        print(steps[-1].line(), flush=True)
+    sustained = [st for st in steps if st.sustained]
+    if not sustained:
+        print("highest sustained total rate: none of the rates tried")
+        return 1
+    best = max(sustained, key=lambda st: st.target)
+    print(f"highest sustained total rate: {best.target:g} req/s ({best.rate:g} per stream x "
+          f"{best.streams} streams)")
+    return 0
+
+
+def rss_slope(samples: list[tuple[float, float]], after_s: float) -> float | None:
+    """Least-squares slope of RSS (MB per minute) over the samples taken at ``after_s`` or later;
+    None with fewer than two."""
+    later = [(t, r) for t, r in samples if t >= after_s]
+    if len(later) < 2:
+        return None
+    t, r = np.asarray(later).T
+    return float(np.polyfit(t / 60.0, r, 1)[0])
+
+
+def soak(args, url: str, pid: int, bodies) -> int:
+    load = PacedLoad(url, bodies, args.streams, args.rate, args.mode, args.accept)
+    seconds = args.soak_minutes * 60
     samples: list[tuple[float, float]] = []   # (seconds since start, RSS MB)
-    lock = threading.Lock()
-    latencies: list[float] = []
-    codes: Counter = Counter()
-    outcomes: Counter = Counter()
     t_start = time.monotonic()
+    end = t_start + seconds
 
     csv = args.rss_csv.open("w") if args.rss_csv else None
     if csv:
@@ -405,47 +574,18 @@ def soak(args, url: str, pid: int, bodies) -> int:
         while True:
             samples.append((time.monotonic() - t_start, rss_mb(pid)))
             if csv:
-                csv.write(f"{samples[-1][0]:.1f},{samples[-1][1]:.1f},{sum(codes.values())}\n")
+                csv.write(f"{samples[-1][0]:.1f},{samples[-1][1]:.1f},{load.requests}\n")
                 csv.flush()
             if time.monotonic() >= end:
                 return
             time.sleep(min(RSS_PERIOD_S, max(0.0, end - time.monotonic())))
 
-    def client(k: int) -> None:
-        period = 1.0 / args.rate
-        with httpx.Client(base_url=url, timeout=120) as c:
-            nxt = time.monotonic() + k * period / args.streams  # spread the streams out
-            while time.monotonic() < end:
-                sid = c.post("/v1/streams", json={"mode": args.mode}).json()["stream_id"]
-                for body, headers in bodies:
-                    time.sleep(max(0.0, nxt - time.monotonic()))
-                    if time.monotonic() >= end:
-                        break
-                    nxt += period
-                    t = time.perf_counter()
-                    try:
-                        r = c.post(f"/v1/streams/{sid}/scans", content=body,
-                                   headers={**headers, "accept": args.accept})
-                        code, status = r.status_code, (r.json().get("status")
-                                                       if args.accept != codec.BINARY else None)
-                    except httpx.TransportError as e:
-                        code, status = type(e).__name__, None
-                    dt = time.perf_counter() - t
-                    with lock:
-                        codes[code] += 1
-                        if code == 200:
-                            latencies.append(dt)
-                            outcomes[status] += 1
-                c.delete(f"/v1/streams/{sid}")
-
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
-    with ThreadPoolExecutor(args.streams) as pool:
-        list(pool.map(client, range(args.streams)))
+    load.run(seconds)
     sampler.join(RSS_PERIOD_S + 5)
     wall = time.monotonic() - t_start
-    n = sum(codes.values())
-    errors = n - codes.get(200, 0)
+    n, errors = load.requests, load.errors
     if csv:
         csv.close()
 
@@ -455,11 +595,11 @@ def soak(args, url: str, pid: int, bodies) -> int:
     print(f"\nsoak: {args.streams} streams at {args.rate} scans/s each, {wall / 60:.1f} min, "
           f"mode {args.mode}, {os.cpu_count()} CPUs")
     print(f"  requests          {n} ({n / wall:.2f} req/s), errors {errors}, "
-          f"status codes {dict(sorted(codes.items(), key=str))}")
-    print(f"  outcomes (200)    {dict(sorted(outcomes.items(), key=str))}")
-    if latencies:
-        print(f"  latency           p50 {pct(latencies, 50):7.1f} ms  p95 {pct(latencies, 95):7.1f} ms"
-              f"  p99 {pct(latencies, 99):7.1f} ms")
+          f"status codes {dict(sorted(load.codes.items(), key=str))}")
+    print(f"  outcomes (200)    {dict(sorted(load.outcomes.items(), key=str))}")
+    if load.latencies:
+        print(f"  latency           p50 {pct(load.latencies, 50):7.1f} ms  p95 "
+              f"{pct(load.latencies, 95):7.1f} ms  p99 {pct(load.latencies, 99):7.1f} ms")
     warm = min(args.warmup_minutes * 60, wall / 2)
     (t0, r0), (tw, rw), (tm, rm), (te, re) = at(0), at(warm), at(wall / 2), at(wall)
     peak = max(r for t, r in samples if t >= tw)
@@ -467,5 +607,11 @@ def soak(args, url: str, pid: int, bodies) -> int:
           f"(t={tw:.0f} s), middle {rm:.1f} MB (t={tm:.0f} s), end {re:.1f} MB (t={te:.0f} s)")
     print(f"  RSS after warm-up: end {100 * (re - rw) / rw:+.1f} %, peak {peak:.1f} MB "
           f"({100 * (peak - rw) / rw:+.1f} %), {len(samples)} samples every {RSS_PERIOD_S:g} s")
+    slope = rss_slope(samples, tw)
+    if slope is None:
+        print("  RSS slope after warm-up: fewer than two samples")
+    else:
+        print(f"  RSS slope after warm-up: {slope:+.3f} MB/min ({100 * 10 * slope / rw:+.2f} % "
+              f"per 10 min of the RSS after warm-up; least squares over "
+              f"{sum(t >= tw for t, _ in samples)} samples)")
     return 0 if errors == 0 else 1
-
