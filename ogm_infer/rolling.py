@@ -36,6 +36,15 @@ from .geometry import GridSpec, Pose2D, wrap_angle
 from .scan_to_grid import GridPlacement
 
 Cell = tuple[int, int]
+# Lattice coordinates are rounded to this many parts of a step before the nearest cell is taken.
+# A pose exactly on a tie between two cells (a synthetic drive moving exactly half a step) must
+# fall in the same cell wherever the world origin is, and a UTM-sized origin (5e5, 5.7e6 m)
+# moves a position difference by about 1e-10 m of float rounding, enough to flip a tie. 1e-6 of a
+# step (a few micrometres) absorbs that and is far below any real pose's precision: the only
+# cells that change are those of positions less than half a millionth of a step short of a tie,
+# which now round up with it (none on the real sample: its golden and parity tests are as
+# before).
+TIE_PARTS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -46,11 +55,15 @@ class Anchor:
     step: float
 
     def cell_of(self, pose: Pose2D) -> Cell:
-        """The lattice cell nearest ``pose``'s position (ties round up)."""
+        """The lattice cell nearest ``pose``'s position (ties round up), its lattice coordinates
+        rounded to :data:`TIE_PARTS` parts of a step first."""
         c, s = math.cos(self.pose.yaw), math.sin(self.pose.yaw)
         dx, dy = pose.x - self.pose.x, pose.y - self.pose.y
         u, v = (c * dx + s * dy) / self.step, (-s * dx + c * dy) / self.step
-        return math.floor(u + 0.5), math.floor(v + 0.5)
+        # In integers once quantised: floor((n + parts / 2) / parts) has no rounding of its own.
+        half = TIE_PARTS // 2
+        return ((round(u * TIE_PARTS) + half) // TIE_PARTS,
+                (round(v * TIE_PARTS) + half) // TIE_PARTS)
 
     def frame_pose(self, cell: Cell) -> Pose2D:
         """The world pose of lattice cell ``cell``'s frame."""

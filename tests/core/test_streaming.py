@@ -332,3 +332,37 @@ def test_the_age_bound_is_optional_and_checked():
     assert Formulation.from_dict(aged.to_dict()) == aged and aged.rolling.max_age == 30
     with pytest.raises(ConfigError, match="max_age must exceed reanchor_lag"):
         RollingConfig(reanchor_lag=2, max_age=2)
+
+
+def test_lattice_ties_fall_in_the_same_cells_and_forecasts_whatever_the_world_offset(rolling_dir,
+                                                                                     drive):
+    """A drive moving exactly half a lattice step per scan (a synthetic one) puts every other
+    pose on a tie between two cells. Moving every pose by a UTM-sized offset changes the
+    positions' rounding by about 1e-10 m; it must change neither the cells (ties round up) nor
+    the streaming forecasts."""
+    half = ROLLING.stride_cells * SPEC.resolution / 2
+    n = 16
+    poses = [Pose2D(j * half, j * half, 0.0) for j in range(n)]
+    far = [Pose2D(p.x + 5e5, p.y + 5.7e6, p.yaw) for p in poses]
+    near_anchor, far_anchor = make_anchor(poses[0], SPEC, ROLLING), make_anchor(far[0], SPEC, ROLLING)
+    cells = [near_anchor.cell_of(p) for p in poses]
+    assert cells == [((j + 1) // 2, (j + 1) // 2) for j in range(n)]
+    assert [far_anchor.cell_of(p) for p in far] == cells
+
+    config = StreamConfig(output_frame="rolling")
+    streams = {name: StreamingPredictor.from_export_dir(rolling_dir, config=config,
+                                                        backend="onnxruntime")
+               for name in ("near", "far")}
+    forecasts = 0
+    for j in range(n):
+        scan, t = drive.scan(j), drive.timestamps[j]
+        near = streams["near"].push(scan, poses[j], t).forecast
+        far_one = streams["far"].push(scan, far[j], t).forecast
+        assert (near is None) == (far_one is None), j
+        if near is None:
+            continue
+        forecasts += 1
+        np.testing.assert_array_equal(near.raw_probs, far_one.raw_probs, err_msg=f"scan {j}")
+        assert far_one.frame_pose.x - near.frame_pose.x == pytest.approx(5e5, abs=1e-6)
+        assert far_one.frame_pose.y - near.frame_pose.y == pytest.approx(5.7e6, abs=1e-6)
+    assert forecasts == n - TAU_I + 1
