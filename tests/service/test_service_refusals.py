@@ -138,6 +138,11 @@ def test_a_stream_whose_client_left_before_the_answer_is_not_left_open(server, v
                 s.sendall(head.encode())
         time.sleep(0.5)
     with server.client() as c:
+        # The server may still be answering the last of them (and closing what they opened)
+        # when the worker frees: wait for that, not for a stream's expiry (minutes).
+        deadline = time.monotonic() + 10.0
+        while open_ids(c) != {victim.sid} and time.monotonic() < deadline:
+            time.sleep(0.1)
         assert open_ids(c) == {victim.sid}
         aborts = [line for line in c.get("/metrics").text.splitlines()
                   if line.startswith("ogm_client_aborts_total")]
