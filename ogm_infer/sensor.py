@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from .config_dict import DictConfig
-from .errors import ConfigError, ConfigMismatch
+from .errors import ConfigError, ConfigMismatch, FormatError
 from .geometry import Pose2D
 from .lidar_presets import HDL_64E, lidar_preset, ouster_lidar_spec
 from .lidar_spec import LidarSpec
@@ -146,7 +146,10 @@ class SensorSetup(DictConfig):
             metadata = request.pop("ouster_metadata")
             if not isinstance(metadata, dict):
                 raise ConfigError("sensor.ouster_metadata: expected the metadata JSON object")
-            d["lidar"] = ouster_lidar_spec(metadata).to_dict()
+            try:
+                d["lidar"] = ouster_lidar_spec(metadata).to_dict()
+            except FormatError as e:   # a file's fault elsewhere, the caller's here
+                raise ConfigError(f"sensor.ouster_metadata: {e}") from None
         unknown = sorted(set(request) - set(d))
         if unknown:
             raise ConfigError(f"sensor: unknown keys {unknown} (known: preset, ouster_metadata, "

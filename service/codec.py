@@ -21,7 +21,7 @@ from .runtime import GridSpec, Pose2D, PoseOutOfBounds, check_pose_bounds, to_ro
 from .schemas import (BinaryData, BinaryOutput, BinaryScanHeader, CreateStream, ForecastBody,
                       ForecastHeader, Frame, GridGeometry, InferRequestBody, JsonScan, PackedMask,
                       Pose, QuantisedProbs, RosForecast, RosHeader, RosMapMetaData,
-                      RosOccupancyGrid, RosTime)
+                      RosOccupancyGrid, RosTime, SensorRequest)
 
 HEADER_LENGTH = "Inference-Header-Content-Length"
 
@@ -56,7 +56,7 @@ class Scan:
 
 
 # --- requests -----------------------------------------------------------------------------------
-REQUEST_TYPES = (BinaryScanHeader, JsonScan, CreateStream, InferRequestBody)
+REQUEST_TYPES = (BinaryScanHeader, JsonScan, CreateStream, InferRequestBody, SensorRequest)
 _DECODERS = {t: msgspec.json.Decoder(t) for t in REQUEST_TYPES}
 
 

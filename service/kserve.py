@@ -12,7 +12,10 @@ The model keeps state per vehicle, so a request must carry Triton's sequence par
 namespace as ``PUT /v1/streams/{id}``: sequence 7 is stream ``"7"``), ``sequence_start`` opens it
 (or restarts one that exists), ``sequence_end`` closes it after this request. ``timeout`` (Triton's,
 microseconds) is the scan's freshness deadline (``max_wait_s``); ``priority`` is accepted and
-ignored (one stream's scans run in order anyway).
+ignored (one stream's scans run in order anyway). ``sensor``, with ``sequence_start``, is the new
+stream's sensor setup: KServe parameters are scalars, so it is a JSON string of the record
+``POST /v1/streams`` takes as ``sensor`` (:class:`~ogm_service.schemas.SensorRequest`, decoded by
+that one definition).
 
 The answer lists ``probs`` FP32 [tau_p, H, W], ``no_evidence`` BOOL [H, W], ``timestamps`` FP64
 [tau_p] (and ``compensation`` FP32 [tau_p, H, W] for Diff models), or the outputs the request
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +37,7 @@ from .codec import (HEADER_LENGTH, BodyError, Scan, datatype, decode, encode_bin
                     make_scan)
 from .registry import CLIENT_ID_RE, CLIENT_ID_RULE
 from .schemas import (BinaryData, InferAnswerParameters, InferInput, InferOutput, InferRequestBody,
-                      InferResponseBody, RequestParameters)
+                      InferResponseBody, RequestParameters, SensorRequest)
 
 INPUTS = {"points": ("FP32", np.dtype("<f4")), "pose": ("FP64", np.dtype("<f8")),
           "timestamp": ("FP64", np.dtype("<f8"))}
@@ -50,6 +54,8 @@ class InferRequest:
     # (name, binary) per output to answer with; None: every output, binary by default_binary
     outputs: tuple[tuple[str, bool], ...] | None
     default_binary: bool
+    # The sensor parameter's fields (SensorRequest.fields()); None: the request has none
+    sensor: dict[str, Any] | None = None
 
 
 def parse_infer(body: bytes, header_length: str | None, max_points: int,
@@ -95,7 +101,19 @@ def parse_infer(body: bytes, header_length: str | None, max_points: int,
     return InferRequest(scan=scan, sequence_id=_sequence_id(params.sequence_id),
                         sequence_start=params.sequence_start, sequence_end=params.sequence_end,
                         request_id=req.id, outputs=outputs,
-                        default_binary=params.binary_data_output)
+                        default_binary=params.binary_data_output, sensor=_sensor(params.sensor))
+
+
+def _sensor(raw: str | None) -> dict[str, Any] | None:
+    """The fields of the ``sensor`` parameter's JSON text. Text that is no JSON is a 422 here,
+    not decode's 400: the request itself was read, one parameter's value is wrong."""
+    if raw is None:
+        return None
+    try:
+        return decode(SensorRequest, raw.encode(), "parameter 'sensor' (a JSON string of the "
+                      "sensor record POST /v1/streams takes)").fields()
+    except BodyError as e:
+        raise BodyError(str(e), status=422) from None
 
 
 def _sequence_id(v: int | str | None) -> str | None:

@@ -17,7 +17,8 @@ from .guard import ApiError, read_body
 from .openapi import HEADER_LENGTH_PARAMETER, answer, binary_content, json_content
 from .schemas import MAX_WAIT_LIMIT_S, InferRequestBody, InferResponseBody
 from .state import Owner, ServiceState, State
-from .streams import check_route_key, close_stream, keep_if_client_waits, open_stream, run_scan
+from .streams import (check_route_key, close_stream, keep_if_client_waits, open_stream,
+                      requested_setup, run_scan)
 
 router = APIRouter(prefix="/v2/models/{name}", tags=["models"])
 
@@ -58,6 +59,9 @@ async def _infer(state: ServiceState, owner: str, name: str, version: str | None
                             "sequence_id (and sequence_start=true on a sequence's first "
                             "request)", "no_sequence")
     check_route_key(request, sid, "sequence_id")
+    if req.sensor is not None and not req.sequence_start:
+        raise ApiError(422, "parameter 'sensor' is read only with sequence_start=true: a "
+                            "stream keeps the sensor setup it was opened with", "validation")
     s = state.registry.find(sid, owner)
     if s is not None and s.model != entry.name:
         raise ApiError(409, f"sequence {sid!r} is a stream of model {s.model!r}, not "
@@ -69,9 +73,19 @@ async def _infer(state: ServiceState, owner: str, name: str, version: str | None
             raise ApiError(404, f"no sequence {sid!r} (never started, ended, expired after "
                                 "its idle TTL, or its replica restarted): send this request "
                                 "again with sequence_start=true", "unknown_stream")
+        # A setup outside the model's limits (409) or malformed (422) is refused here, before
+        # the stream exists.
         s = await open_stream(state, owner, entry.name, settings.default_mode,
-                              settings.frame_id, stream_id=sid)
+                              settings.frame_id, stream_id=sid, sensor=req.sensor)
     elif req.sequence_start:
+        if req.sensor is not None:
+            have = s.predictor.preprocess.sensor_setup()
+            want = requested_setup(state, s.model, req.sensor) or \
+                entry.prototype.preprocess.sensor_setup()
+            if want != have:
+                raise ApiError(409, f"sequence {sid!r} is open with another sensor setup (a "
+                                    "stream keeps its setup): end it (sequence_end) before "
+                                    "starting it with this one", "stream_exists")
         state.registry.touch(s)
         scan = dataclasses.replace(scan, reset=True)
     try:

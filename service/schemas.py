@@ -136,6 +136,11 @@ class RequestedOutput(msgspec.Struct, forbid_unknown_fields=True):
     parameters: OutputParameters | None = None
 
 
+# The longest sensor parameter: the stream-creation body's own limit (64 KiB), which bounds
+# the same record on /v1.
+MAX_SENSOR_JSON = 64 * 1024
+
+
 class RequestParameters(msgspec.Struct, forbid_unknown_fields=True):
     sequence_id: Annotated[int, msgspec.Meta(ge=0)] | text(64) | None = None
     sequence_start: bool = False
@@ -143,6 +148,15 @@ class RequestParameters(msgspec.Struct, forbid_unknown_fields=True):
     binary_data_output: bool = False
     priority: Annotated[int, msgspec.Meta(ge=0)] | None = None
     timeout: Annotated[int, msgspec.Meta(gt=0)] | None = None
+    # KServe parameters are scalars, so the setup travels as JSON text and is decoded as a
+    # SensorRequest (kserve.parse_infer). No control-character pattern here: JSON's whitespace
+    # may hold newlines, its strings cannot hold raw control characters, and SensorRequest's own
+    # string fields refuse escaped ones.
+    sensor: Annotated[str, msgspec.Meta(max_length=MAX_SENSOR_JSON, description=(
+        "With sequence_start=true on a new sequence: the stream's lidar and mount as a JSON "
+        "string of the SensorRequest record (the sensor field of POST /v1/streams), e.g. "
+        "'{\"preset\": \"vlp16\", \"sensor_height\": 1.9}'; 409 outside the model's sensor "
+        "limits, 422 malformed or without sequence_start"))] | None = None
 
 
 class InferRequestBody(msgspec.Struct, forbid_unknown_fields=True):

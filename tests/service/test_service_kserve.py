@@ -146,6 +146,23 @@ def test_sequence_start_on_an_open_sequence_restarts_it(triton, export_dir, scan
         assert_same(r, control.push(*scan))
 
 
+def test_the_stock_client_sends_the_sensor_setup_as_a_string_parameter(triton, server, export_dir,
+                                                                      scans):
+    """tritonclient's custom parameters carry the setup; the tiny model accepts only its own."""
+    control = StreamingPredictor.from_export_dir(str(export_dir), backend="onnxruntime")
+    for i, scan in enumerate(scans[:10]):
+        r = triton.infer(MODEL, inputs(scan), sequence_id="own-lidar", sequence_start=i == 0,
+                         parameters={"sensor": json.dumps({"preset": "hdl64e"})} if i == 0
+                         else None, headers=auth())
+        assert_same(r, control.push(*scan))
+    expect_error(lambda: triton.infer(MODEL, inputs(scans[0]), sequence_id="vlp-lidar",
+                                      sequence_start=True, headers=auth(),
+                                      parameters={"sensor": json.dumps({"preset": "vlp16"})}),
+                 "409", "lidar")
+    with server.client(headers=auth()) as c:
+        assert c.get("/v1/streams/vlp-lidar").status_code == 404
+
+
 def expect_error(fn, status: str, *words: str) -> str:
     with pytest.raises(InferenceServerException) as e:
         fn()
