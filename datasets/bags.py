@@ -20,10 +20,15 @@ The sensor setup a bag records (:func:`recorded_setup`): the mounting height as 
 height above a ground frame (REP 120's ``base_footprint``) in ``tf``, and the camera field of
 view that bounds the grids from a ``sensor_msgs/CameraInfo`` topic and the ``tf`` rotation from
 the sensor into the camera's optical frame. :func:`resolve_setup` compares it with the model's.
+The lidar itself where the driver records it (:meth:`BagDrive.recorded_lidar`): Ouster's ROS
+driver (ouster-ros) publishes the unit's metadata JSON as a ``std_msgs/String`` on
+``/ouster/metadata``, read with :func:`ogm_infer.lidar_presets.ouster_lidar_spec` (its own beam
+angles and lidar mode). Velodyne drivers record no such metadata.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -34,6 +39,8 @@ import numpy as np
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError, ConfigMismatch, FormatError, InputError, OGMError
 from ogm_infer.geometry import Pose2D
+from ogm_infer.lidar_presets import ouster_lidar_spec
+from ogm_infer.lidar_spec import LidarSpec
 from ogm_infer.scan_to_grid import SensorSetup
 from .kitti import horizontal_fov
 
@@ -43,6 +50,9 @@ TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 OCCUPANCY_GRID = "nav_msgs/msg/OccupancyGrid"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+STRING = "std_msgs/msg/String"
+# Where ouster-ros publishes the unit's metadata JSON (ROS 1 and ROS 2 drivers alike).
+OUSTER_METADATA_TOPIC = "/ouster/metadata"
 # sensor_msgs/PointField datatypes -> numpy type codes.
 POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 INTENSITY_FIELDS = ("intensity", "reflectance", "i")
@@ -398,6 +408,8 @@ class BagTopics(DictConfig):
     ground_frame: str = "base_footprint"    # under the vehicle on the road (REP 120), for the height
     camera_info_topic: str | None = None    # the camera whose view bounds the grids; None: the only one
     max_pose_gap_s: float = 0.5             # longest gap between transforms that is interpolated
+    # std_msgs/String with an Ouster unit's metadata JSON; a bag without the topic has none
+    lidar_metadata_topic: str = OUSTER_METADATA_TOPIC
 
     def __post_init__(self) -> None:
         if not self.max_pose_gap_s > 0:
@@ -478,6 +490,14 @@ class RecordedSetup:
                 "fov_center_deg": None if self.fov is None else self.fov[0],
                 "fov_width_deg": None if self.fov is None else self.fov[1],
                 "fov_source": self.fov_source}
+
+
+@dataclass(frozen=True)
+class RecordedLidar:
+    """The lidar a bag's driver recorded, and where it was read."""
+
+    lidar: LidarSpec
+    source: str
 
 
 class BagDrive:
@@ -662,6 +682,38 @@ class BagDrive:
                 except BagError as e:
                     f_src = f"{topic}: {e}"
         return RecordedSetup(height, h_src, fov, f_src)
+
+    def recorded_lidar(self) -> RecordedLidar | None:
+        """The lidar the bag's Ouster metadata describes (the first message on
+        ``topics.lidar_metadata_topic``, a ``std_msgs/String`` of the unit's metadata JSON), or
+        None for a bag without that topic (a Velodyne driver's). A topic of another type, no
+        message, or metadata that is no JSON or lacks the beam angles or lidar mode is a
+        :class:`BagError` naming the topic."""
+        topic = self.topics.lidar_metadata_topic
+        conns = [c for c in self._reader.connections if c.topic == topic]
+        if not conns:
+            return None
+        where = f"{self.path} {topic}"
+        if any(c.msgtype != STRING for c in conns):
+            raise BagError(f"{where} carries {conns[0].msgtype}, not the {STRING} of an "
+                           "Ouster unit's metadata (--lidar-metadata-topic)")
+        for conn, _log, raw in _messages(self._reader, conns):
+            text = self._reader.deserialize(raw, conn.msgtype).data
+            break
+        else:
+            raise BagError(f"{where} holds no message")
+        fix = "; or name the lidar with --sensor / --sensor-metadata"
+        try:
+            metadata = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise BagError(f"{where}: not an Ouster metadata JSON ({e}){fix}") from None
+        if not isinstance(metadata, dict):
+            raise BagError(f"{where}: not an Ouster metadata JSON object{fix}")
+        try:
+            lidar = ouster_lidar_spec(metadata)
+        except FormatError as e:
+            raise BagError(f"{where}: {e}{fix}") from None
+        return RecordedLidar(lidar, f"the bag's Ouster metadata ({topic})")
 
     def close(self) -> None:
         reader, self._reader = getattr(self, "_reader", None), None

@@ -39,8 +39,11 @@ camera field of view) must match the model's, or be given with ``--sensor-height
 ``--fov-*-deg`` and accepted by the model's sensor limits. The lidar (``--sensor vlp16``, an
 Ouster's ``--sensor-metadata``), its ``--extrinsic`` and ``--no-camera-crop`` complete the setup
 (:mod:`ogm_infer.sensor`); a simulated or thinned drive says its own lidar and mount
-(:mod:`ogm_datasets.drive_setup`). A setup outside the model's limits is refused, naming the
-limit and the value. With ``--bag`` (or ``--bag-out``
+(:mod:`ogm_datasets.drive_setup`), and so does a bag from Ouster's ROS driver, whose metadata
+topic (``--lidar-metadata-topic``, ``/ouster/metadata``) gives the unit's own beam angles; a
+lidar named on the command line wins, and ``metrics.json`` (``sensor_setup.lidar``) and the log
+say which was used and where it came from. A setup outside the model's limits is refused, naming
+the limit and the value. With ``--bag`` (or ``--bag-out``
 for any drive) the forecasts are also written as an MCAP bag for Foxglove
 (:mod:`ogm_evaluation.forecast_bag`), by default ``OUT/forecast_bag``.
 
@@ -65,7 +68,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Collection, Sequence
 
@@ -79,7 +82,7 @@ from ogm_infer.cpu_features import CpuFeatures
 from ogm_infer.errors import InputError, OGMError, StreamError
 from ogm_infer.exported_model import DEFAULT_MODEL, shipped_models
 from ogm_infer.stream import MODES, Forecast, StreamConfig, StreamingPredictor
-from ogm_infer.scan_to_grid import GridFrame
+from ogm_infer.scan_to_grid import GridFrame, SensorSetup
 from ogm_datasets.bags import BagDrive, BagTopics, SetupTolerance, resolve_setup
 from ogm_datasets.drive_setup import drive_sensor_setup
 from ogm_datasets.kitti import KittiDrive, find_drives
@@ -542,6 +545,10 @@ def build_parser() -> argparse.ArgumentParser:
     bag.add_argument("--camera-info-topic", default=topics.camera_info_topic,
                      help="sensor_msgs/CameraInfo of the camera bounding the grids, for the "
                           "field of view (default: the bag's only one)")
+    bag.add_argument("--lidar-metadata-topic", default=topics.lidar_metadata_topic,
+                     help="std_msgs/String topic with an Ouster unit's metadata JSON (ouster-ros), "
+                          "the lidar used unless --sensor or --sensor-metadata names one "
+                          "(default %(default)s; a bag without it records no lidar)")
     bag.add_argument("--bag-out", type=Path,
                      help="write the forecasts as an MCAP bag here (default with --bag: "
                           "OUT/forecast_bag)")
@@ -565,7 +572,8 @@ def _open_drive(args: argparse.Namespace, config: PredictConfig,
         topics = BagTopics(cloud_topic=args.cloud_topic, odom_topic=args.odom_topic,
                            tf_topic=args.tf_topic, tf_static_topic=args.tf_static_topic,
                            odom_frame=args.odom_frame, sensor_frame=args.sensor_frame,
-                           ground_frame=args.ground_frame, camera_info_topic=args.camera_info_topic)
+                           ground_frame=args.ground_frame, camera_info_topic=args.camera_info_topic,
+                           lidar_metadata_topic=args.lidar_metadata_topic)
         return BagDrive(args.bag, topics, max_frames=config.frames), "bag"
     if args.kitti_root is not None:
         if args.drive is None:
@@ -599,6 +607,27 @@ def run(args: argparse.Namespace) -> int:
             drive.close()
 
 
+def _drive_setup(args: argparse.Namespace, drive: KittiDrive | BagDrive,
+                 base: SensorSetup) -> tuple[SensorSetup, str]:
+    """``base`` (the model's setup with the bag's or the command line's height and field of
+    view) with the lidar, extrinsic and crop: the command line's, else what a simulated or
+    thinned drive or a bag's Ouster metadata records, else the model's; and where the lidar
+    came from."""
+    named = bool(args.sensor or args.sensor_metadata)
+    source = "the model's own"
+    if isinstance(drive, KittiDrive):
+        recorded = drive_sensor_setup(drive.path, base)
+        if recorded.lidar != base.lidar:
+            source = "the drive's own record (synth.json or thin.json)"
+        base = recorded
+    elif not named and (recorded_lidar := drive.recorded_lidar()) is not None:
+        base, source = replace(base, lidar=recorded_lidar.lidar), recorded_lidar.source
+    if named:
+        source = (f"command line --sensor {args.sensor}" if args.sensor
+                  else f"command line --sensor-metadata {args.sensor_metadata}")
+    return sensor_from_args(args, base), source
+
+
 def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
          loaded: StreamingPredictor, drive: KittiDrive | BagDrive, source: str) -> int:
     md = loaded.model.metadata
@@ -607,21 +636,25 @@ def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
     recorded = drive.recorded_setup() if isinstance(drive, BagDrive) else None
     own = md.preprocess.sensor_setup()
     sensor, setup_report = resolve_setup(own, recorded, given, SetupTolerance())
-    # The lidar, extrinsic and crop: the command line's, else what a simulated or thinned drive
-    # records, else the model's.
-    recorded_by_drive = sensor if sensor is not None else own
-    if isinstance(drive, KittiDrive):
-        recorded_by_drive = drive_sensor_setup(drive.path, recorded_by_drive)
-    setup = sensor_from_args(args, recorded_by_drive)
+    setup, lidar_source = _drive_setup(args, drive, sensor if sensor is not None else own)
+    print(f"ogm-predict: lidar {setup.lidar.name} ({setup.lidar.beams.count} beams) from "
+          f"{lidar_source}", file=sys.stderr)
     sensor = None if setup == own else setup
     # The stream builds its grids for that setup; the runtime refuses one the model does not accept.
     predictor = StreamingPredictor(loaded.model, loaded.config, sensor=sensor)
+    sensor_doc = {"fields": setup_report, "lidar": {"name": setup.lidar.name,
+                                                    "beams": setup.lidar.beams.count,
+                                                    "source": lidar_source},
+                  "used": predictor.preprocess.sensor_setup().to_dict(),
+                  "model": md.preprocess.sensor_setup().to_dict(),
+                  "model_limits": None if md.sensor_limits is None
+                  else md.sensor_limits.to_dict()}
     num_frames = min(drive.num_frames, config.frames or drive.num_frames)
     if num_frames < md.tau_i + md.tau_p:
         raise PredictError(f"{drive.path}: {num_frames} scans; scoring a forecast needs at least "
                            f"tau_i + tau_p = {md.tau_i + md.tau_p}")
     if config.realtime:
-        return _run_realtime(config, out_dir, predictor, drive, source, num_frames)
+        return _run_realtime(config, out_dir, predictor, drive, source, num_frames, sensor_doc)
     bag_out = args.bag_out if args.bag_out is not None else (
         out_dir / "forecast_bag" if source == "bag" else None)
     writer = None
@@ -648,11 +681,7 @@ def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
         if writer is not None:
             writer.close()
     doc = report(result, drive, source, predictor, config, metrics)
-    doc["sensor_setup"] = {"fields": setup_report,
-                           "used": predictor.preprocess.sensor_setup().to_dict(),
-                           "model": md.preprocess.sensor_setup().to_dict(),
-                           "model_limits": None if md.sensor_limits is None
-                           else md.sensor_limits.to_dict()}
+    doc["sensor_setup"] = sensor_doc
     if isinstance(drive, BagDrive):
         doc["bag"] = {"path": str(drive.path), "cloud_topic": drive.cloud_topic,
                       "pose_source": drive.pose_source, "odom_frame": drive.odom_frame,
@@ -666,7 +695,8 @@ def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
 
 
 def _run_realtime(config: PredictConfig, out_dir: Path, predictor: StreamingPredictor,
-                  drive: KittiDrive | BagDrive, source: str, num_frames: int) -> int:
+                  drive: KittiDrive | BagDrive, source: str, num_frames: int,
+                  sensor_doc: dict[str, Any]) -> int:
     """The drive at its recorded rate (:func:`ogm_evaluation.sensor_replay.replay_stream`), its
     latency report in ``metrics.json``."""
     poses, stamps = drive.poses(), drive.timestamps
@@ -682,7 +712,8 @@ def _run_realtime(config: PredictConfig, out_dir: Path, predictor: StreamingPred
            "backend": {"name": model.backend.name, "precision": model.backend.precision,
                        "cpu": CpuFeatures.detect().to_dict(),
                        "choice": model.backend_choice.to_dict()},
-           "config": config.to_dict(), "mode": predictor.mode_name, "realtime": rep}
+           "config": config.to_dict(), "mode": predictor.mode_name, "sensor_setup": sensor_doc,
+           "realtime": rep}
     (out_dir / "metrics.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
     lat = rep["latency_ms"]
 

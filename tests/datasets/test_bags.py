@@ -4,10 +4,13 @@ odometry), clear errors listing what a bag holds, and the sensor-setup rule."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import numpy as np
 import pytest
+from tiny_export import tiny_export, with_metadata
 
 pytest.importorskip("rosbags")
 
@@ -16,7 +19,10 @@ from ogm_datasets.bags import (BagDrive, BagError, BagTopics, PointCloudError, R
                                  quaternion_from_rotation, rotation_from_quaternion, seconds_to_ns,
                                  ns_to_seconds, resolve_setup, transform_stamped, typestore)
 from ogm_infer.errors import ConfigMismatch, InputError
-from ogm_infer.scan_to_grid import SensorSetup
+from ogm_infer.exported_model import ExportedModel
+from ogm_infer.lidar_presets import ouster_lidar_spec
+from ogm_infer.lidar_spec import LidarSpec
+from ogm_infer.scan_to_grid import SensorLimits, SensorSetup
 
 TS = typestore()
 PF = TS.types["sensor_msgs/msg/PointField"]
@@ -165,11 +171,13 @@ def test_transform_chains_interpolate_and_refuse_what_they_do_not_cover():
 
 # --- a synthetic bag ------------------------------------------------------------------------------
 
-def _write_bag(path, storage="sqlite3", frames=6, odom=True, extra_cloud=False):
+def _write_bag(path, storage="sqlite3", frames=6, odom=True, extra_cloud=False,
+               metadata: str | None = None):
     """A drive of ``frames`` scans at 10 Hz: the car drives along x at 5 m/s turning slowly;
     tf odom -> base_link and a static base_link -> lidar; an Odometry topic; scans of random
     points; the tf starts one scan late so the first scan has no pose. ``storage``: sqlite3 or
-    mcap (ROS 2), or ros1."""
+    mcap (ROS 2), or ros1. ``metadata``: a std_msgs/String on /ouster/metadata, as ouster-ros
+    publishes the unit's metadata JSON (once, latched, before the first scan)."""
     from rosbags import rosbag1, rosbag2
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -193,6 +201,10 @@ def _write_bag(path, storage="sqlite3", frames=6, odom=True, extra_cloud=False):
         if extra_cloud:
             w.add_connection("/other_points", "sensor_msgs/msg/PointCloud2", typestore=ts)
         TF = ts.types["tf2_msgs/msg/TFMessage"]
+        if metadata is not None:
+            c_md = w.add_connection("/ouster/metadata", "std_msgs/msg/String", typestore=ts)
+            String = ts.types["std_msgs/msg/String"]
+            w.write(c_md, 0, serialize(String(data=metadata), String.__msgtype__))
         w.write(c_st, 0, serialize(TF(transforms=[
             transform_stamped(ts, T_bl, "base_link", "lidar", 0)]), TF.__msgtype__))
         for k in range(frames):
@@ -295,3 +307,102 @@ def test_a_bag_from_another_sensor_setup_is_refused_naming_the_mismatch():
     unknown = RecordedSetup(None, "no frame 'base_footprint'", None, "no CameraInfo topic")
     setup, report = resolve_setup(MODEL, unknown, {})
     assert setup is None and report["sensor_height"]["matches_model"] is None
+
+
+# --- the lidar an Ouster driver records ---------------------------------------------------------
+# An OS1-64 of early hardware (beams over +-16.6 degrees, not the preset's +-22.5) in the layout
+# of current firmware's metadata, as ouster-ros publishes it: the fields ouster_lidar_spec reads.
+OUSTER_ANGLES = [16.6 - 33.2 * i / 63 for i in range(64)]
+OUSTER_METADATA = {"sensor_info": {"prod_line": "OS-1-64", "prod_sn": "992109000123"},
+                   "beam_intrinsics": {"beam_altitude_angles": OUSTER_ANGLES,
+                                       "beam_azimuth_angles": [3.1, 0.9, -1.1, -3.1] * 16},
+                   "config_params": {"lidar_mode": "2048x10", "udp_port_lidar": 7502}}
+
+
+@pytest.mark.parametrize("storage", ["mcap", "ros1"])
+def test_an_ouster_drivers_metadata_topic_gives_the_lidar(tmp_path, storage):
+    bag = tmp_path / ("drive.bag" if storage == "ros1" else "bag")
+    _write_bag(bag, storage, frames=3, metadata=json.dumps(OUSTER_METADATA))
+    with BagDrive(bag) as d:
+        recorded = d.recorded_lidar()
+    assert recorded.lidar == ouster_lidar_spec(OUSTER_METADATA)
+    assert recorded.lidar.beams.count == 64 and recorded.lidar.name == "os-1-64"
+    assert recorded.lidar.beams.vertical_fov_deg == pytest.approx(33.2)
+    assert recorded.lidar.azimuth_resolution_deg == pytest.approx(360 / 2048)
+    assert "/ouster/metadata" in recorded.source
+    # A Velodyne driver records none; another topic name is a flag.
+    _write_bag(tmp_path / "velodyne", frames=3)
+    with BagDrive(tmp_path / "velodyne") as d:
+        assert d.recorded_lidar() is None
+    with BagDrive(bag, BagTopics(lidar_metadata_topic="/os_node/metadata")) as d:
+        assert d.recorded_lidar() is None
+
+
+@pytest.mark.parametrize("text,words", [
+    ("{not json", ["/ouster/metadata", "not an Ouster metadata JSON", "--sensor"]),
+    (json.dumps([1, 2]), ["/ouster/metadata", "JSON object"]),
+    (json.dumps({"config_params": {"lidar_mode": "1024x10"}}),
+     ["/ouster/metadata", "beam_altitude_angles", "--sensor-metadata"]),
+])
+def test_unreadable_ouster_metadata_is_an_error_naming_the_topic(tmp_path, text, words):
+    _write_bag(tmp_path / "bag", frames=3, metadata=text)
+    with BagDrive(tmp_path / "bag") as d, pytest.raises(BagError) as e:
+        d.recorded_lidar()
+    assert all(w in str(e.value) for w in words), e.value
+
+
+@pytest.fixture(scope="module")
+def ouster_bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ouster_bags")
+    _write_bag(root / "ouster", "mcap", frames=22, metadata=json.dumps(OUSTER_METADATA))
+    _write_bag(root / "velodyne", "mcap", frames=22)
+    return root
+
+
+@pytest.fixture(scope="module")
+def ouster_model(tmp_path_factory):
+    """The tiny model, with sensor limits spanning its own lidar and the bag's Ouster."""
+    src = tiny_export(tmp_path_factory)
+    md = ExportedModel.load(src, backend="onnxruntime").metadata
+    own = md.preprocess.sensor_setup()
+    limits = SensorLimits.spanning([own, dataclasses.replace(
+        own, lidar=ouster_lidar_spec(OUSTER_METADATA))])
+    return with_metadata(src, tmp_path_factory.mktemp("ouster_model") / "export",
+                         dataclasses.replace(md, sensor_limits=limits))
+
+
+def _predict(bag, model, out, *extra) -> int:
+    from ogm_evaluation.replay import main
+    return main(["--bag", str(bag), "--model", str(model), "--out", str(out), "--images", "0",
+                 "--no-progress", "--backend", "onnxruntime", *extra])
+
+
+def test_ogm_predict_takes_the_lidar_from_the_bags_metadata_unless_a_flag_names_one(
+        ouster_bags, ouster_model, tmp_path, capsys):
+    assert _predict(ouster_bags / "ouster", ouster_model, tmp_path / "meta") == 0
+    doc = json.loads((tmp_path / "meta" / "metrics.json").read_text())
+    lidar = doc["sensor_setup"]["lidar"]
+    assert lidar == {"name": "os-1-64", "beams": 64,
+                     "source": "the bag's Ouster metadata (/ouster/metadata)"}
+    used = LidarSpec.from_dict(doc["sensor_setup"]["used"]["lidar"])
+    assert used == ouster_lidar_spec(OUSTER_METADATA)
+    assert "lidar os-1-64 (64 beams) from the bag's Ouster metadata" in capsys.readouterr().err
+    # A flag wins over the metadata.
+    assert _predict(ouster_bags / "ouster", ouster_model, tmp_path / "flag", "--sensor",
+                    "hdl64e") == 0
+    doc = json.loads((tmp_path / "flag" / "metrics.json").read_text())
+    assert doc["sensor_setup"]["lidar"] == {"name": "hdl64e", "beams": 64,
+                                            "source": "command line --sensor hdl64e"}
+    # A bag without metadata (a Velodyne driver's): the model's own lidar, unless a flag says.
+    assert _predict(ouster_bags / "velodyne", ouster_model, tmp_path / "velo") == 0
+    doc = json.loads((tmp_path / "velo" / "metrics.json").read_text())
+    assert doc["sensor_setup"]["lidar"]["source"] == "the model's own"
+    assert doc["sensor_setup"]["used"]["lidar"]["name"] == "hdl64e"
+
+
+def test_a_bags_ouster_lidar_outside_the_models_limits_is_refused_naming_it(
+        ouster_bags, tmp_path_factory, tmp_path, capsys):
+    plain = tiny_export(tmp_path_factory)   # no sensor limits: only its own HDL-64E
+    assert _predict(ouster_bags / "ouster", plain, tmp_path / "o") == 2
+    err = capsys.readouterr().err
+    assert "lidar" in err and "os-1-64" in err, err
