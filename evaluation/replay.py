@@ -6,7 +6,7 @@
                 [--images K] [--gif] [--bag-out BAG_OUT]
                 [--sensor-height M --fov-center-deg D --fov-width-deg D]
                 [--sensor PRESET | --sensor-metadata OUSTER.json] [--extrinsic X,Y,Z,R,P,Y]
-                [--no-camera-crop]
+                [--no-camera-crop] [--outside-limits REASON]
                 [--backend auto|onnxruntime|openvino] [--realtime [--reanchor idle|worker|slices]]
 
 Without a drive a short simulated drive is generated first (seeded, into
@@ -43,7 +43,9 @@ Ouster's ``--sensor-metadata``), its ``--extrinsic`` and ``--no-camera-crop`` co
 topic (``--lidar-metadata-topic``, ``/ouster/metadata``) gives the unit's own beam angles; a
 lidar named on the command line wins, and ``metrics.json`` (``sensor_setup.lidar``) and the log
 say which was used and where it came from. A setup outside the model's limits is refused, naming
-the limit and the value. With ``--bag`` (or ``--bag-out``
+the limit and the value, unless ``--outside-limits REASON`` scores it anyway (an
+:class:`~ogm_infer.sensor.EvaluationOverride`: ``metrics.json`` ``sensor_setup`` then records
+``outside_limits`` and the ``override`` reason). With ``--bag`` (or ``--bag-out``
 for any drive) the forecasts are also written as an MCAP bag for Foxglove
 (:mod:`ogm_evaluation.forecast_bag`), by default ``OUT/forecast_bag``.
 
@@ -83,6 +85,7 @@ from ogm_infer.errors import InputError, OGMError, StreamError
 from ogm_infer.exported_model import DEFAULT_MODEL, shipped_models
 from ogm_infer.stream import MODES, Forecast, StreamConfig, StreamingPredictor
 from ogm_infer.scan_to_grid import GridFrame, SensorSetup
+from ogm_infer.sensor import EvaluationOverride
 from ogm_datasets.bags import BagDrive, BagTopics, SetupTolerance, resolve_setup
 from ogm_datasets.drive_setup import drive_sensor_setup
 from ogm_datasets.kitti import KittiDrive, find_drives
@@ -560,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="centre of the camera field of view bounding the grids, degrees "
                             "counter-clockwise from the lidar's +x")
     setup.add_argument("--fov-width-deg", type=float, help="width of that field of view, degrees")
+    setup.add_argument("--outside-limits", metavar="REASON",
+                       help="score a setup outside the model's sensor limits anyway, saying why "
+                            "(evaluation only: metrics.json records what lay outside and REASON)")
     add_sensor_arguments(p, height=False)
     return p
 
@@ -640,12 +646,19 @@ def _run(args: argparse.Namespace, config: PredictConfig, out_dir: Path,
     print(f"ogm-predict: lidar {setup.lidar.name} ({setup.lidar.beams.count} beams) from "
           f"{lidar_source}", file=sys.stderr)
     sensor = None if setup == own else setup
-    # The stream builds its grids for that setup; the runtime refuses one the model does not accept.
-    predictor = StreamingPredictor(loaded.model, loaded.config, sensor=sensor)
+    # The stream builds its grids for that setup; the runtime refuses one the model does not
+    # accept, unless an evaluation override says why it is scored anyway.
+    override = EvaluationOverride(args.outside_limits) if args.outside_limits is not None else None
+    predictor = StreamingPredictor(loaded.model, loaded.config, sensor=sensor, override=override)
+    accepted = predictor.setup_report()
+    if accepted["override"] is not None:
+        print(f"ogm-predict: scored outside the model's sensor limits (evaluation override: "
+              f"{accepted['override']}): {'; '.join(accepted['outside_limits'])}", file=sys.stderr)
     sensor_doc = {"fields": setup_report, "lidar": {"name": setup.lidar.name,
                                                     "beams": setup.lidar.beams.count,
                                                     "source": lidar_source},
-                  "used": predictor.preprocess.sensor_setup().to_dict(),
+                  "used": accepted["setup"], "outside_limits": accepted["outside_limits"],
+                  "override": accepted["override"],
                   "model": md.preprocess.sensor_setup().to_dict(),
                   "model_limits": None if md.sensor_limits is None
                   else md.sensor_limits.to_dict()}

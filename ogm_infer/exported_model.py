@@ -21,7 +21,7 @@ from .features import FarnebackParams
 from .geometry import GridSpec
 from .scan_to_grid import PreprocessConfig
 from .sensor import EvaluationOverride, SensorSetup
-from .sensor_preprocess import accept_setup
+from .sensor_preprocess import AcceptedSetup, accept_setup
 
 # Exports that ship inside the package, one directory per name (``default``, ``realtime``).
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent / "shipped_models"
@@ -155,9 +155,14 @@ class ExportedModel:
         only when the model's ``sensor_limits`` accept it, else
         :class:`~ogm_infer.sensor.SetupOutsideLimits` naming each limit, the setup's value and
         what the model accepts. ``override`` (evaluation only) builds a refused setup anyway;
-        :func:`~ogm_infer.sensor_preprocess.accept_setup` also returns what was outside."""
-        return accept_setup(self.preprocess, self.metadata.sensor_limits, sensor,
-                            override).preprocess
+        :meth:`accept_setup` also returns what was outside."""
+        return self.accept_setup(sensor, override).preprocess
+
+    def accept_setup(self, sensor: SensorSetup | None,
+                     override: EvaluationOverride | None = None) -> AcceptedSetup:
+        """:meth:`preprocess_for` with what of ``sensor`` lay outside the model's limits and the
+        override it was built under (:func:`~ogm_infer.sensor_preprocess.accept_setup`)."""
+        return accept_setup(self.preprocess, self.metadata.sensor_limits, sensor, override)
 
     def state_shapes(self) -> dict[str, tuple[int, int, int]]:
         return {f"{g.name}/{n}": s for g in self.metadata.graphs

@@ -45,6 +45,8 @@ from ..exported_model import ExportedModel
 from ..features import FarnebackParams
 from ..geometry import GridSpec, Pose2D
 from ..scan_to_grid import GridBuilder, GridFrame, PreprocessConfig, SensorSetup
+from ..sensor import EvaluationOverride
+from ..sensor_preprocess import AcceptedSetup
 from .config import StreamConfig
 from .exact_mode import ExactMode
 from .mode import Mode, ModeContext
@@ -65,9 +67,13 @@ class StreamingPredictor:
     def __init__(self, model: ExportedModel, config: StreamConfig = StreamConfig(),
                  preprocess: PreprocessConfig | None = None, spec: GridSpec | None = None,
                  farneback: FarnebackParams | None = None, sensor: SensorSetup | None = None,
+                 override: EvaluationOverride | None = None,
                  worker: ReanchorWorker | None = None) -> None:
-        """``worker``: the re-anchor worker to share (:meth:`new_stream` passes its own); None
-        makes one for this stream and those made from it."""
+        """``sensor``: another setup than the model's, accepted only inside its sensor limits
+        unless ``override`` (evaluation only) says why it runs anyway; :attr:`accepted_setup`
+        and :meth:`setup_report` then record what lay outside. ``worker``: the re-anchor worker
+        to share (:meth:`new_stream` passes its own); None makes one for this stream and those
+        made from it."""
         model.check_config(spec, preprocess, farneback)
         formulation = model.metadata.formulation
         mode = config.mode or formulation.default_mode
@@ -75,7 +81,9 @@ class StreamingPredictor:
         self.model = model
         self.config = config
         self.sensor = sensor
-        self.preprocess = model.preprocess_for(sensor)
+        self.override = override
+        self.accepted_setup: AcceptedSetup = model.accept_setup(sensor, override)
+        self.preprocess = self.accepted_setup.preprocess
         self.worker = worker if worker is not None else ReanchorWorker()
         self._builder = GridBuilder(model.spec, self.preprocess)
         self.mode: Mode = MODE_CLASSES[mode](ModeContext(model, self._builder, config, self.worker))
@@ -94,24 +102,37 @@ class StreamingPredictor:
         it must match the model's metadata or :class:`~ogm_infer.errors.ConfigMismatch` is
         raised. ``sensor`` (a :class:`SensorSetup`: mounting height, field of view) builds the
         grids for another sensor setup, if the model's sensor limits accept it
-        (:meth:`ExportedModel.preprocess_for`)."""
+        (:meth:`ExportedModel.preprocess_for`) or ``override`` (an
+        :class:`~ogm_infer.sensor.EvaluationOverride`, evaluation only) says why it runs
+        anyway."""
         session = session or SessionConfig(intra_op_threads=threads)
         config = config or StreamConfig(mode=mode)
         return cls(ExportedModel.load(path, backend=backend, session=session), config, **checks)
 
     def new_stream(self, config: StreamConfig | None = None,
-                   sensor: SensorSetup | None = None) -> "StreamingPredictor":
+                   sensor: SensorSetup | None = None,
+                   override: EvaluationOverride | None = None) -> "StreamingPredictor":
         """Another stream over the same loaded model (its inference sessions and re-anchor
-        worker), with this one's sensor setup unless ``sensor`` names another (checked against
-        the model's sensor limits)."""
-        return StreamingPredictor(self.model, config or self.config,
-                                  sensor=sensor if sensor is not None else self.sensor,
-                                  worker=self.worker)
+        worker), with this one's sensor setup and override unless ``sensor`` names another
+        (checked against the model's sensor limits, under ``override`` only)."""
+        if sensor is None:
+            sensor, override = self.sensor, self.override
+        return StreamingPredictor(self.model, config or self.config, sensor=sensor,
+                                  override=override, worker=self.worker)
 
     # --- what the stream holds ----------------------------------------------------------------
     @property
     def spec(self) -> GridSpec:
         return self.model.spec
+
+    def setup_report(self) -> dict[str, Any]:
+        """The sensor setup the stream builds its grids for, what of it lies outside the
+        model's sensor limits and the evaluation override it runs under (None: inside them),
+        as an evaluation report records it."""
+        accepted = self.accepted_setup
+        return {"setup": self.preprocess.sensor_setup().to_dict(),
+                "outside_limits": [str(v) for v in accepted.outside_limits],
+                "override": None if accepted.override is None else accepted.override.reason}
 
     @property
     def mode_name(self) -> str:

@@ -16,6 +16,8 @@ from ogm_infer.exported_model import ExportedModel
 from ogm_infer.geometry import Pose2D
 from ogm_infer import StreamingPredictor
 from ogm_infer.scan_to_grid import PreprocessConfig, SensorLimits, SensorSetup
+from ogm_infer.sensor import EvaluationOverride, SetupOutsideLimits
+from ogm_infer.sensor_preprocess import preprocess_for_setup
 
 LIMITS = SensorLimits(sensor_height=(1.5, 2.2), fov_center_deg=(-5.0, 5.0),
                       fov_width_deg=(60.0, 90.0))
@@ -95,3 +97,28 @@ def test_a_setup_the_model_does_not_accept_is_refused_by_field(limited_dir, expo
     own = ExportedModel.load(export_dir, backend="onnxruntime").preprocess.sensor_setup()
     assert StreamingPredictor.from_export_dir(export_dir, sensor=own,
                                               backend="onnxruntime").sensor == own
+
+
+def test_an_evaluation_override_runs_a_refused_setup_and_the_stream_reports_it(limited_dir):
+    outside = SensorSetup(2.5, -0.49, 60.0)
+    model = ExportedModel.load(limited_dir, backend="onnxruntime")
+    with pytest.raises(SetupOutsideLimits):
+        StreamingPredictor(model, sensor=outside)
+    override = EvaluationOverride("a 2.5 m mount scored for the per-setup table")
+    stream = StreamingPredictor(model, sensor=outside, override=override)
+    assert stream.preprocess == preprocess_for_setup(model.preprocess, outside)
+    assert stream.setup_report() == {
+        "setup": outside.to_dict(), "override": override.reason,
+        "outside_limits": ["sensor_height 2.5 outside the model's [1.5, 2.2]"]}
+    # It scores: the grids are that setup's (its narrow camera view leaves more cells unseen).
+    own = StreamingPredictor(model)
+    assert _forecast(stream).no_evidence.sum() > _forecast(own).no_evidence.sum()
+    # Streams made from it keep setup and override; another setup is judged on its own.
+    assert stream.new_stream().setup_report() == stream.setup_report()
+    with pytest.raises(SetupOutsideLimits):
+        stream.new_stream(sensor=SensorSetup(2.6, -0.49, 60.0))
+    # Inside the limits (or without a setup) the override changes nothing and is not reported.
+    inside = StreamingPredictor(model, sensor=SensorSetup(1.9, -0.49, 60.0), override=override)
+    assert inside.setup_report()["override"] is None and inside.setup_report()["outside_limits"] == []
+    assert StreamingPredictor.from_export_dir(limited_dir, backend="onnxruntime",
+                                              override=override).setup_report()["override"] is None

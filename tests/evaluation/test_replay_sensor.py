@@ -73,3 +73,27 @@ def test_a_thinned_drive_says_its_own_lidar(kitti_root, tmp_path, capsys):
     assert main(["--drive", str(thinned), "--out", str(tmp_path / "out"), "--frames", "20",
                  "--images", "0", "--no-progress"]) == 2
     assert "hdl64e-rings32" in capsys.readouterr().err
+
+
+def test_outside_limits_scores_a_refused_setup_and_metrics_json_says_so(limited_export,
+                                                                       vlp16_drive, tmp_path,
+                                                                       capsys):
+    base = ["--drive", str(vlp16_drive), "--model-dir", str(limited_export), "--images", "0",
+            "--no-progress"]
+    args = [*base, "--sensor-height", "2.5"]
+    assert main([*args, "--out", str(tmp_path / "refused")]) == 2
+    assert "sensor_height 2.5 outside the model's [1.4, 2.2]" in capsys.readouterr().err
+    reason = "the VLP-16 drive at 2.5 m, for the per-setup table"
+    assert main([*args, "--out", str(tmp_path / "out"), "--outside-limits", reason]) == 0
+    assert f"evaluation override: {reason}" in capsys.readouterr().err
+    doc = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    setup = doc["sensor_setup"]
+    assert setup["override"] == reason
+    assert setup["outside_limits"] == ["sensor_height 2.5 outside the model's [1.4, 2.2]"]
+    assert setup["used"]["sensor_height"] == 2.5 and setup["used"]["lidar"]["name"] == "vlp16"
+    assert "model_metrics" in doc       # scored, not merely run
+    # Inside the limits nothing is outside and no override is recorded, even when one is given.
+    assert main([*base, "--sensor-height", "1.9", "--out", str(tmp_path / "inside"),
+                 "--outside-limits", reason]) == 0
+    setup = json.loads((tmp_path / "inside" / "metrics.json").read_text())["sensor_setup"]
+    assert setup["override"] is None and setup["outside_limits"] == []
