@@ -18,6 +18,7 @@ import shutil
 import sys
 import tempfile
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import onnx
@@ -151,11 +152,13 @@ def relabel_formulation(src: str | Path, out: str | Path, formulation: Formulati
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | None = None,
                       dt: float | None = None, copy_checkpoint: bool = True,
-                      sensor_limits: SensorLimits | None = None) -> Path:
-    """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export)."""
+                      sensor_limits: SensorLimits | None = None,
+                      limits_from: Sequence[Path] = ()) -> Path:
+    """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export);
+    ``limits_from``: datasets whose sensor setups the limits span (instead of ``sensor_limits``)."""
     checkpoint, out = Path(checkpoint), Path(out)
     ckpt = load_checkpoint(checkpoint)
-    md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt, sensor_limits)
+    md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt, sensor_limits, limits_from)
     wrappers = step_wrappers(ckpt.model)
 
     def fill(tmp: Path) -> None:
@@ -187,21 +190,35 @@ def main(argv: list[str] | None = None) -> int:
                          "\"vertical_fov_deg\", \"horizontal_fov_deg\", \"tilt_deg\" ranges and "
                          "\"camera_crop\": [true]): other sensor setups this model may run with "
                          "(default: only the one it was trained for)")
+    ap.add_argument("--sensor-limits-from", type=Path, action="append", default=[],
+                    metavar="DATASET",
+                    help="instead of --sensor-limits: the limits spanning the model's own setup "
+                         "and the sensor_setups a dataset's manifest.json records (repeatable); "
+                         "what only simulated datasets reach is marked simulated_only")
     a = ap.parse_args(argv)
     try:
         limits = None
         if a.sensor_limits is not None:
+            if a.sensor_limits_from:
+                raise ExportError("--sensor-limits and --sensor-limits-from both give the "
+                                  "sensor limits: give one")
             try:
                 limits = SensorLimits.from_dict(json.loads(a.sensor_limits.read_text()))
             except (OSError, json.JSONDecodeError) as e:
                 raise ExportError(f"{a.sensor_limits}: cannot read the sensor limits: {e}") from None
-        out = export_checkpoint(a.checkpoint, a.out, a.dataset, a.dt, not a.no_checkpoint, limits)
+        out = export_checkpoint(a.checkpoint, a.out, a.dataset, a.dt, not a.no_checkpoint, limits,
+                                a.sensor_limits_from)
     except (ExportError, ValueError) as e:
         print(f"ogm-export: error: {e}", file=sys.stderr)
         return 2
     md = ModelMetadata.from_dict(json.loads((out / MANIFEST).read_text())["metadata"])
     print(f"exported {md.model_kind}/{md.features} ({', '.join(g.file for g in md.graphs)}) "
           f"to {out}")
+    if md.sensor_limits is not None:
+        limits = md.sensor_limits.to_dict()
+        marked = limits.pop("simulated_only", [])
+        print(f"sensor limits: {json.dumps(limits)}"
+              + (f"; validated only in simulation: {', '.join(marked)}" if marked else ""))
     return 0
 
 

@@ -9,6 +9,7 @@ command line. An export without a recorded preprocessing is refused rather than 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ from ogm_infer.features import FarnebackParams
 from ogm_infer.formulation import Formulation
 from ogm_infer.geometry import GridSpec
 from ogm_infer.export_format import ExportFormatError, ModelMetadata
-from ogm_infer.scan_to_grid import PreprocessConfig, SensorLimits
+from ogm_infer.scan_to_grid import PreprocessConfig, SensorLimits, SensorSetup
 from ogm_models.checkpoint import Checkpoint
 
 from .wrappers import graph_specs
@@ -27,6 +28,9 @@ from .wrappers import graph_specs
 # KITTI's Velodyne turns at 10 Hz; used only when neither the checkpoint nor the dataset say.
 DEFAULT_DT = 0.1
 REQUIRED = ("grid_spec", "preprocess", "farneback")
+# A dataset manifest's source kind for simulated drives (ogm_datasets.sim.record.synthetic_source;
+# the export side reads manifests as JSON and does not import the data tooling).
+SIMULATED_SOURCE = "synthetic"
 
 
 class ExportError(InputError):
@@ -41,12 +45,40 @@ def _dataset_manifest(path: Path) -> dict[str, Any]:
         raise ExportError(f"{f}: cannot read the dataset manifest: {e}") from None
 
 
+def manifest_setups(path: Path) -> tuple[list[SensorSetup], bool]:
+    """The sensor setups a dataset's drives were built with (its manifest's ``sensor_setups``,
+    else the one of its preprocessing) and whether its drives are simulated."""
+    ds = _dataset_manifest(path)
+    try:
+        if ds.get("sensor_setups"):
+            setups = [SensorSetup.from_dict(v) for _, v in sorted(ds["sensor_setups"].items())]
+        else:
+            setups = [PreprocessConfig.from_dict(ds["preprocess"]).sensor_setup()]
+    except (KeyError, TypeError, ValueError) as e:
+        raise ExportError(f"{path}: the dataset manifest's sensor setups cannot be read: "
+                          f"{e}") from None
+    source = ds.get("source")
+    return setups, isinstance(source, dict) and source.get("kind") == SIMULATED_SOURCE
+
+
+def limits_spanning(own: SensorSetup, datasets: Sequence[Path]) -> SensorLimits:
+    """The limits spanning the model's own setup and every setup the ``datasets`` mix; what only
+    simulated datasets widen is marked ``simulated_only``."""
+    recorded, simulated = [own], []
+    for path in datasets:
+        setups, is_simulated = manifest_setups(path)
+        (simulated if is_simulated else recorded).extend(setups)
+    return SensorLimits.spanning(recorded, simulated)
+
+
 def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
-                   dt: float | None = None, sensor_limits: SensorLimits | None = None
-                   ) -> tuple[ModelMetadata, dict[str, Any]]:
+                   dt: float | None = None, sensor_limits: SensorLimits | None = None,
+                   limits_from: Sequence[Path] = ()) -> tuple[ModelMetadata, dict[str, Any]]:
     """The model's :class:`ModelMetadata` and a provenance record for the manifest.
     ``sensor_limits`` are the other sensor setups the exporting person vouches for; they must
-    contain the model's own setup."""
+    contain the model's own setup. ``limits_from`` (dataset folders or manifests, instead of
+    ``sensor_limits``): the limits spanning the setups those datasets mix
+    (:func:`limits_spanning`)."""
     meta = dict(ckpt.metadata)
     origin = {k: "checkpoint" for k in REQUIRED if k in meta}
     if dataset is not None:
@@ -85,7 +117,17 @@ def build_metadata(ckpt: Checkpoint, source: str, dataset: Path | None = None,
         origin["dt"] = "metadata" if "dt" in meta else f"default {DEFAULT_DT} s (KITTI 10 Hz)"
     else:
         origin["dt"] = "command line"
-    if sensor_limits is not None:
+    if limits_from:
+        if sensor_limits is not None:
+            raise ExportError(f"{source}: give the sensor limits or the datasets they span, "
+                              "not both")
+        sensor_limits = limits_spanning(preprocess.sensor_setup(), limits_from)
+        origin["sensor_limits"] = (
+            "spanning the model's own setup and the sensor_setups of "
+            + ", ".join(map(str, limits_from))
+            + (f"; validated only in simulation: {', '.join(sensor_limits.simulated_only)}"
+               if sensor_limits.simulated_only else ""))
+    elif sensor_limits is not None:
         if sensor_limits.outside(preprocess.sensor_setup()):
             raise ExportError(f"{source}: sensor limits {sensor_limits.to_dict()} do not contain "
                               f"the model's own setup {preprocess.sensor_setup().to_dict()}")

@@ -32,7 +32,9 @@ ogm.sensor_limits      ``SensorLimits.to_dict()`` (JSON): the sensor setups (mou
                        field of view) the model accepts besides its own ``preprocess`` one, or
                        empty: only its own (format 1.2); from format 1.5 also ranges of beams,
                        vertical and horizontal field of view, tilt and the camera crops accepted
-                       (each written only where stated)
+                       (each written only where stated), and ``simulated_only``, the limits
+                       validated beyond recorded drives only in simulation (written only where
+                       there are such)
 ogm.formulation        ``Formulation.to_dict()`` (JSON, :mod:`ogm_infer.formulation`): how the
                        state was carried in training (``segment`` | ``rolling`` + its lattice
                        and re-anchor rule), so which modes may run the model; empty:
@@ -74,9 +76,10 @@ refuses any setup but the model's own, which is the safe reading. The sensor fie
 of 1.5 extend the values of existing keys rather than adding keys; both are written only where
 they say more than 1.4 could, so a model of KITTI's setup loads on a 1.4 runtime, and any other
 fails there to load with an error naming the unknown field (``lidar``, ``beams``), never runs
-with KITTI's preprocessing. ``formulation`` (1.3) is
-listed: a runtime that cannot run the rolling formulation must not run such a model as a
-segment one.
+with KITTI's preprocessing. The limits' ``simulated_only`` (added within 1.5, written only where
+non-empty) is the same: a runtime that predates it refuses such an export naming the key.
+``formulation`` (1.3) is listed: a runtime that cannot run the rolling formulation must not run
+such a model as a segment one.
 
 This module imports only the configuration it describes (grid spec, preprocessing, Farneback
 parameters, calibration) and the error and config-dict helpers; the exported model and the

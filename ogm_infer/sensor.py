@@ -23,7 +23,7 @@ setups it accepts; :func:`check_setup` refuses the rest, naming the limit and th
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -168,6 +168,8 @@ class SensorSetup(DictConfig):
 
 # Limits added in export format 1.5; an export without one accepts only its own value of it.
 LATER_LIMITS = ("camera_crop", "beams", "vertical_fov_deg", "horizontal_fov_deg", "tilt_deg")
+# Every limit, by the name of the quantity it bounds (SensorSetup.quantities).
+LIMIT_NAMES = ("sensor_height", "fov_center_deg", "fov_width_deg", *LATER_LIMITS)
 # Compared with a tolerance: a value computed from the same angles may differ in the last bit.
 _SLACK = 1e-9
 
@@ -183,7 +185,12 @@ class SensorLimits(DictConfig):
     model on such setups, typically the setups it was trained on; a model without limits runs
     only with the setup it was trained for. The extrinsic's position and yaw, the azimuth step
     and the range are not limited: the derived preprocessing
-    (:mod:`ogm_infer.sensor_preprocess`) absorbs them."""
+    (:mod:`ogm_infer.sensor_preprocess`) absorbs them.
+
+    ``simulated_only`` names the limits whose range reaches beyond what was checked on recorded
+    drives (and the model's own setup): beyond it they were validated on simulated drives only
+    (:meth:`spanning`'s ``simulated`` setups). It changes nothing the runtime accepts; it says
+    how far to trust it."""
 
     sensor_height: tuple[float, float]
     fov_center_deg: tuple[float, float]
@@ -193,12 +200,12 @@ class SensorLimits(DictConfig):
     vertical_fov_deg: tuple[float, float] | None = None
     horizontal_fov_deg: tuple[float, float] | None = None
     tilt_deg: tuple[float, float] | None = None
+    simulated_only: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        for name in ("sensor_height", "fov_center_deg", "fov_width_deg", "beams",
-                     "vertical_fov_deg", "horizontal_fov_deg", "tilt_deg"):
+        for name in LIMIT_NAMES:
             r = getattr(self, name)
-            if r is None:
+            if r is None or name == "camera_crop":
                 continue
             low, high = r
             if not (math.isfinite(low) and math.isfinite(high) and low <= high):
@@ -206,6 +213,10 @@ class SensorLimits(DictConfig):
                                   f"got {(low, high)}")
         if self.camera_crop is not None and not self.camera_crop:
             raise ConfigError("SensorLimits.camera_crop lists the crops accepted: not empty")
+        unstated = [n for n in self.simulated_only if n not in LIMIT_NAMES or getattr(self, n) is None]
+        if unstated or len(set(self.simulated_only)) != len(self.simulated_only):
+            raise ConfigError(f"SensorLimits.simulated_only names each stated limit once (of "
+                              f"{', '.join(LIMIT_NAMES)}), got {list(self.simulated_only)}")
 
     def outside(self, setup: SensorSetup) -> dict[str, tuple[Any, Any]]:
         """The quantities of ``setup`` outside the limits this states (those left None are not
@@ -223,14 +234,26 @@ class SensorLimits(DictConfig):
 
     def to_dict(self) -> dict[str, Any]:
         # Limits left at None are not written: an export whose limits say no more than format
-        # 1.2's stays readable by a runtime of that format.
-        return {k: v for k, v in super().to_dict().items() if v is not None}
+        # 1.2's stays readable by a runtime of that format; so is an empty simulated_only.
+        return {k: v for k, v in super().to_dict().items()
+                if v is not None and not (k == "simulated_only" and not v)}
 
     @classmethod
-    def spanning(cls, setups: list[SensorSetup]) -> "SensorLimits":
-        """The smallest limits holding every setup of ``setups`` (a training set's mix)."""
+    def spanning(cls, setups: list[SensorSetup],
+                 simulated: list[SensorSetup] = ()) -> "SensorLimits":
+        """The smallest limits holding every setup of ``setups`` and ``simulated`` (a training
+        set's mix). ``setups`` are the model's own and those checked on recorded drives,
+        ``simulated`` those seen on simulated drives only: the limits these widen are marked
+        :attr:`simulated_only`."""
         if not setups:
-            raise ConfigError("SensorLimits.spanning needs at least one setup")
+            raise ConfigError("SensorLimits.spanning needs at least one setup besides the "
+                              "simulated ones (the model's own)")
+        recorded, every = cls._span(setups), cls._span([*setups, *simulated])
+        return replace(every, simulated_only=tuple(
+            n for n in LIMIT_NAMES if getattr(every, n) != getattr(recorded, n)))
+
+    @classmethod
+    def _span(cls, setups: list[SensorSetup]) -> "SensorLimits":
         q = [s.quantities() for s in setups]
 
         def span(name: str) -> tuple[Any, Any]:

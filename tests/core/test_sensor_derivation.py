@@ -116,6 +116,27 @@ def test_limits_spanning_a_training_mix():
     assert span.sensor_height == (1.4, 2.2) and span.beams == (16, 64)
     assert span.vertical_fov_deg == (30.0, 45.0) and span.tilt_deg[1] == pytest.approx(2.0)
     assert all(check_setup(s, mix[0], span) == () for s in mix)
+    assert span.simulated_only == () and "simulated_only" not in span.to_dict()
+
+
+def test_limits_widened_only_by_simulated_setups_are_marked_and_travel_with_the_limits():
+    recorded = [KITTI, _setup(VLP_16, 1.6)]
+    simulated = [_setup(OS1_64, 2.2), _setup(VLP_16, 1.5)]
+    span = SensorLimits.spanning(recorded, simulated)
+    assert span.sensor_height == (1.5, 2.2) and span.beams == (16, 64)
+    # Beams 16..64 were seen on recorded drives; heights and the 45-degree OS1 only simulated.
+    assert span.simulated_only == ("sensor_height", "vertical_fov_deg")
+    assert SensorLimits.from_dict(json.loads(json.dumps(span.to_dict()))) == span
+    assert span.to_dict()["simulated_only"] == ["sensor_height", "vertical_fov_deg"]
+    # The mark changes nothing the limits accept.
+    assert check_setup(_setup(OS1_64, 2.0), KITTI, span) == ()
+    assert dataclasses.replace(span, simulated_only=()).outside(_setup(OS1_64, 2.0)) == {}
+    with pytest.raises(ConfigError, match="besides the simulated ones"):
+        SensorLimits.spanning([], simulated)
+    with pytest.raises(ConfigError, match="names each stated limit once"):
+        dataclasses.replace(span, simulated_only=("range",))
+    with pytest.raises(ConfigError, match="names each stated limit once"):
+        dataclasses.replace(span, tilt_deg=None, simulated_only=("tilt_deg",))
 
 
 # --- derived preprocessing -----------------------------------------------------------------------
