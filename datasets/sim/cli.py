@@ -1,7 +1,7 @@
 """``ogm-prepare synth``: simulated drives in KITTI raw's layout.
 
     ogm-prepare synth --drives N --frames F --seed S --out ROOT [--workers W] [--config SIM.json]
-        [--motion real-like]
+        [--motion real-like|gentle-curves]
     ogm-prepare synth --demo --out ROOT              # 2 drives x 60 frames, about a minute
     ogm-prepare synth --preset train --out ROOT --segments DATASET   # 2400 segments
     ogm-prepare synth --drives N --frames F --sensors vlp16,os1-64 --heights 1.4:2.2 \
@@ -79,7 +79,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="SimConfig as JSON (as recorded in a drive's synth.json 'config')")
     p.add_argument("--motion", choices=sorted(MOTION_PROFILES), default="default",
                    help="ego-motion profile applied to the configuration: real-like drives "
-                        "10-15 m/s with gentle curves and stops (default %(default)s)")
+                        "10-15 m/s with gentle curves and stops; gentle-curves the same on "
+                        "roads of mostly long curves of 1-3 degrees a second "
+                        "(default %(default)s)")
     mix = p.add_argument_group("lidars and mounts (default: KITTI's HDL-64E at 1.73 m)")
     mix.add_argument("--sensors", metavar="P1,P2,...",
                      help="lidar presets to draw from per drive (hdl64e, hdl32e, vlp16, vlp32c, "

@@ -85,12 +85,26 @@ def real_like_motion(cfg: SimConfig) -> SimConfig:
     return replace(cfg, road=road, ego=ego)
 
 
+def gentle_curve_motion(cfg: SimConfig) -> SimConfig:
+    """``cfg`` with real-like motion (:func:`real_like_motion`) on roads that are mostly long,
+    gentle curves (radius 250-800 m, 20-60 degrees, about 1-3 degrees a second at 10-15 m/s)
+    joined by short straights: a rolling frame re-anchored at a fixed heading drift or age then
+    spends much of the drive one to a few degrees off the sensor's heading, which real streets
+    do and the other profiles seldom do."""
+    cfg = real_like_motion(cfg)
+    road = replace(cfg.road, straight_min=10.0, straight_max=30.0, curve_radius_min=250.0,
+                   curve_radius_max=800.0, curve_angle_min=20.0, curve_angle_max=60.0,
+                   p_curve=0.85, p_intersection=0.1)
+    return replace(cfg, road=road)
+
+
 # ``ogm-prepare synth --motion``: each profile rewrites a configuration's road layout and ego
 # motion; a drive's synth.json records the configuration it produced, so a drive of a profile
 # is the same as one made from that configuration with --config.
 MOTION_PROFILES: dict[str, Callable[[SimConfig], SimConfig]] = {
     "default": lambda cfg: cfg,
     "real-like": real_like_motion,
+    "gentle-curves": gentle_curve_motion,
 }
 
 
