@@ -27,7 +27,8 @@ import torch
 
 from ogm_infer.backends import SessionConfig, session_options
 from ogm_infer.export_format import CHECKPOINT, MANIFEST, GraphSpec, ModelMetadata, sha256_file
-from ogm_infer.formulation import Formulation
+from ogm_infer.errors import ConfigError
+from ogm_infer.formulation import ROLLING, Formulation
 from ogm_infer.scan_to_grid import SensorLimits
 from ogm_models.checkpoint import load_checkpoint
 
@@ -150,15 +151,44 @@ def relabel_formulation(src: str | Path, out: str | Path, formulation: Formulati
     return write_export_dir(out, md, fill, provenance, manifest.get("exporter", {}))
 
 
+def with_reanchor_deg(formulation: Formulation, reanchor_deg: float) -> Formulation:
+    """``formulation`` with the rolling frame re-anchored at ``reanchor_deg`` of heading drift.
+
+    The re-anchor threshold is the one part of the rolling formulation the runtime may lower
+    after training: a lower one re-anchors sooner, so the carried state is younger and its
+    frame nearer the sensor's heading, both within what training's streams held (their frames
+    started at 0 degrees and drifted up to the trained threshold, and their states started
+    from zero). The lattice, the lag and the age bound shape what a step is fed, so they stay
+    the trained ones."""
+    if formulation.kind != ROLLING:
+        raise ExportError(f"a re-anchor threshold needs the rolling formulation; this model was "
+                          f"trained in the {formulation.kind!r} one")
+    if reanchor_deg > formulation.rolling.reanchor_deg:
+        raise ExportError(f"re-anchor threshold {reanchor_deg} degrees is above the trained "
+                          f"{formulation.rolling.reanchor_deg}: the frames would drift further "
+                          f"than training's streams did")
+    try:
+        rolling = dataclasses.replace(formulation.rolling, reanchor_deg=float(reanchor_deg))
+    except ConfigError as e:
+        raise ExportError(str(e)) from None
+    return dataclasses.replace(formulation, rolling=rolling)
+
+
 def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | None = None,
                       dt: float | None = None, copy_checkpoint: bool = True,
                       sensor_limits: SensorLimits | None = None,
-                      limits_from: Sequence[Path] = ()) -> Path:
+                      limits_from: Sequence[Path] = (),
+                      reanchor_deg: float | None = None) -> Path:
     """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export);
-    ``limits_from``: datasets whose sensor setups the limits span (instead of ``sensor_limits``)."""
+    ``limits_from``: datasets whose sensor setups the limits span (instead of ``sensor_limits``);
+    ``reanchor_deg``: the rolling frame's re-anchor threshold in place of the trained one
+    (:func:`with_reanchor_deg`; the provenance keeps the trained formulation)."""
     checkpoint, out = Path(checkpoint), Path(out)
     ckpt = load_checkpoint(checkpoint)
     md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt, sensor_limits, limits_from)
+    if reanchor_deg is not None:
+        provenance["formulation_trained"] = md.formulation.to_dict()
+        md = dataclasses.replace(md, formulation=with_reanchor_deg(md.formulation, reanchor_deg))
     wrappers = step_wrappers(ckpt.model)
 
     def fill(tmp: Path) -> None:
@@ -195,6 +225,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="instead of --sensor-limits: the limits spanning the model's own setup "
                          "and the sensor_setups a dataset's manifest.json records (repeatable); "
                          "what only simulated datasets reach is marked simulated_only")
+    ap.add_argument("--reanchor-deg", type=float, metavar="DEG",
+                    help="rolling formulation: re-anchor the frame at this heading drift, in "
+                         "place of the threshold trained with (a lower one only; the provenance "
+                         "keeps the trained one; docs/TRAINING.md, the re-anchor threshold)")
     a = ap.parse_args(argv)
     try:
         limits = None
@@ -207,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
             except (OSError, json.JSONDecodeError) as e:
                 raise ExportError(f"{a.sensor_limits}: cannot read the sensor limits: {e}") from None
         out = export_checkpoint(a.checkpoint, a.out, a.dataset, a.dt, not a.no_checkpoint, limits,
-                                a.sensor_limits_from)
+                                a.sensor_limits_from, a.reanchor_deg)
     except (ExportError, ValueError) as e:
         print(f"ogm-export: error: {e}", file=sys.stderr)
         return 2

@@ -109,17 +109,21 @@ class DataPlan(DictConfig):
 @dataclass(frozen=True)
 class Ship(DictConfig):
     """``ship.toml``: the last stage's checkpoint calibrated on ``calibrate_on`` into
-    ``calibrated`` and exported to ``export_to``."""
+    ``calibrated`` and exported to ``export_to``, re-anchored at ``reanchor_deg`` when given
+    (``ogm-export --reanchor-deg``)."""
 
     checkpoint: str
     calibrate_on: str
     calibrated: str
     export_to: str
+    reanchor_deg: float | None = None
 
     def commands(self) -> list[list[str]]:
+        export = ["ogm-export", self.calibrated, "--out", self.export_to]
+        if self.reanchor_deg is not None:
+            export += ["--reanchor-deg", f"{self.reanchor_deg:g}"]
         return [["ogm-calibrate", self.checkpoint, "--data", self.calibrate_on,
-                 "--out", self.calibrated],
-                ["ogm-export", self.calibrated, "--out", self.export_to]]
+                 "--out", self.calibrated], export]
 
 
 @dataclass(frozen=True)

@@ -255,3 +255,25 @@ def test_a_compensation_prior_exports_and_matches_the_torch_rollout(tmp_path, tm
         dataclasses.replace(ExportedModel.load(tiny_export(tmp_path_factory, "ed", "none"),
                                                backend="onnxruntime").metadata,
                             compensation_prior="constant_velocity")
+
+
+def test_a_lower_reanchor_threshold_is_recorded_with_the_trained_one(tmp_path):
+    """ogm-export --reanchor-deg: the runtime's rolling frame re-anchors at the new threshold,
+    the provenance keeps the trained formulation, and a threshold above the trained one (or a
+    model that was not trained rolling) is refused."""
+    rolling = write_checkpoint(tmp_path / "rolling.pt", "diff2", "diff", formulation="rolling")
+    assert export_main([str(rolling), "--out", str(tmp_path / "r1"), "--reanchor-deg", "1",
+                        "--no-checkpoint"]) == 0
+    manifest = json.loads((tmp_path / "r1" / MANIFEST).read_text())
+    assert manifest["metadata"]["formulation"]["rolling"]["reanchor_deg"] == 1.0
+    assert manifest["provenance"]["formulation_trained"]["rolling"]["reanchor_deg"] == 6.0
+    model = ExportedModel.load(tmp_path / "r1", backend="onnxruntime")
+    assert model.metadata.formulation.rolling.reanchor_deg == 1.0
+    assert model.metadata.formulation.rolling.stride_cells == 4   # the rest stays the trained
+
+    assert export_main([str(rolling), "--out", str(tmp_path / "r9"), "--reanchor-deg", "9",
+                        "--no-checkpoint"]) == 2
+    segment = write_checkpoint(tmp_path / "segment.pt", "diff2", "diff")
+    assert export_main([str(segment), "--out", str(tmp_path / "s1"), "--reanchor-deg", "1",
+                        "--no-checkpoint"]) == 2
+    assert not (tmp_path / "r9").exists() and not (tmp_path / "s1").exists()
