@@ -211,3 +211,20 @@ def test_ogm_train_runs_a_recipe_stage_file(tmp_path, capsys):
     assert written.model.learner_skip and written.loss.l2_weight == 10.0 and written.lr == 0.002
     assert load_checkpoint(tmp_path / "run" / "latest.pt").metadata["train_config"] == \
         written.to_dict()
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_the_shipped_export_re_anchors_as_its_ship_file_says(model):
+    """ship.toml's reanchor_deg is the threshold the shipped export's runtime uses; the
+    export's provenance keeps the one its checkpoint was trained with."""
+    ship = read_recipe(REPO / "recipes" / model).ship
+    manifest = json.loads((REPO / "ogm_infer" / "shipped_models" / model / "manifest.json")
+                          .read_text())
+    trained = load_checkpoint(REPO / "ogm_infer" / "shipped_models" / model / "checkpoint.pt")
+    trained_deg = trained.metadata["formulation"]["rolling"]["reanchor_deg"]
+    runtime = manifest["metadata"]["formulation"]["rolling"]
+    assert runtime["reanchor_deg"] == (trained_deg if ship.reanchor_deg is None
+                                       else ship.reanchor_deg)
+    if ship.reanchor_deg is not None:
+        assert manifest["provenance"]["formulation_trained"]["rolling"]["reanchor_deg"] == \
+            trained_deg
