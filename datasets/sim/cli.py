@@ -77,8 +77,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="processes, one drive each")
     p.add_argument("--config", type=Path, metavar="JSON",
                    help="SimConfig as JSON (as recorded in a drive's synth.json 'config')")
-    p.add_argument("--motion", choices=sorted(MOTION_PROFILES), default="default",
-                   help="ego-motion profile applied to the configuration: real-like drives "
+    p.add_argument("--motion", default="default", metavar="PROFILE[,PROFILE...]",
+                   help=f"ego-motion profile ({', '.join(sorted(MOTION_PROFILES))}) applied to "
+                        "the configuration, or several, each drive drawing one: real-like drives "
                         "10-15 m/s with gentle curves and stops; gentle-curves the same on "
                         "roads of mostly long curves of 1-3 degrees a second "
                         "(default %(default)s)")
@@ -131,7 +132,16 @@ def resolve(args: argparse.Namespace) -> tuple[SimConfig, list[int]]:
             raise SynthArgumentError(f"{args.config}: configuration file missing") from None
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise SynthArgumentError(f"{args.config}: not a SimConfig ({e!r})") from None
-    cfg = MOTION_PROFILES[args.motion](SimConfig.from_dict({**base.to_dict(), "frames": frames}))
+    motions = [m.strip() for m in args.motion.split(",") if m.strip()]
+    unknown = [m for m in motions if m not in MOTION_PROFILES]
+    if not motions or unknown:
+        raise SynthArgumentError(f"--motion: unknown profile(s) {unknown or [args.motion]}; the "
+                                 f"profiles are {', '.join(sorted(MOTION_PROFILES))}")
+    cfg = SimConfig.from_dict({**base.to_dict(), "frames": frames})
+    if len(motions) == 1:
+        cfg = MOTION_PROFILES[motions[0]](cfg)
+    else:
+        cfg = replace(cfg, motions=tuple(motions))
     if args.sensors:
         try:
             low, high = parse_heights(args.heights)

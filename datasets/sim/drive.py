@@ -61,13 +61,30 @@ class SimConfig(DictConfig):
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
     sensors: SensorMix = field(default_factory=SensorMix)
+    # Motion profiles (MOTION_PROFILES) the drives mix: each drive draws one from a stream of
+    # its own and applies it to this configuration. Empty: the configuration as it is. A set of
+    # drives then keeps one configuration (a dataset's source records one) while its drives
+    # drive like streets, highways of gentle curves and crossings with sharp turns.
+    motions: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        unknown = [m for m in self.motions if m not in MOTION_PROFILES]
+        if unknown:
+            raise ValueError(f"SimConfig.motions: unknown profiles {unknown}; the profiles are "
+                             f"{sorted(MOTION_PROFILES)}")
         if not isinstance(self.frames, int) or self.frames < 1:
             raise ValueError(f"SimConfig.frames must be a positive integer, got {self.frames!r}")
         parts = self.date.split("_")
         if len(parts) != 3 or not all(p.isdigit() for p in parts) or [len(p) for p in parts] != [4, 2, 2]:
             raise ValueError(f"SimConfig.date must look like YYYY_MM_DD, got {self.date!r}")
+
+    def to_dict(self) -> dict:
+        # motions only when set: configurations recorded before it existed stay equal to
+        # today's, so their drives and datasets are still recognised as made with them.
+        d = super().to_dict()
+        if not self.motions:
+            d.pop("motions")
+        return d
 
 
 def real_like_motion(cfg: SimConfig) -> SimConfig:
@@ -133,6 +150,19 @@ def drive_rng(seed: int, drive: int, stream: int = 0) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(drive), int(stream)])
 
 
+# The drive's random stream that draws its motion profile from SimConfig.motions.
+MOTION_STREAM = 7
+
+
+def drive_config(cfg: SimConfig, seed: int, drive: int) -> tuple[SimConfig, str | None]:
+    """The configuration drive ``drive`` is simulated with, and the motion profile it drew
+    (None without a mix)."""
+    if not cfg.motions:
+        return cfg, None
+    motion = cfg.motions[int(drive_rng(seed, drive, MOTION_STREAM).integers(len(cfg.motions)))]
+    return MOTION_PROFILES[motion](replace(cfg, motions=())), motion
+
+
 # OpenCV splits cv2.remap (the ground surface's lookups) into stripes when it has more than one
 # thread and runs it whole with one, and the two differ in the last bits; so the drive of a seed
 # would depend on the thread count of the process that simulates it. Every drive is simulated
@@ -158,6 +188,8 @@ def _simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path 
     if not isinstance(drive, (int, np.integer)) or not 1 <= drive <= 9999:
         raise ValueError(f"drive must be an integer in 1..9999 (KITTI numbers drives with 4 digits), "
                          f"got {drive!r}")
+    mixed = cfg
+    cfg, motion = drive_config(cfg, seed, drive)
     rng = drive_rng(seed, drive)
     mount = draw_mount(cfg.sensors, drive_rng(seed, drive, 6))
     lidar_cfg = cfg.lidar if mount is None else mount.lidar_config(cfg.lidar)
@@ -244,8 +276,10 @@ def _simulate_drive(cfg: SimConfig, seed: int, drive: int, out_root: str | Path 
         writer.finish(start + frame_times, 0.5 * period, packets, records)
         if mount is not None:
             writer.own_calibration(T_velo_imu)
-        write_synth_record(writer.path, SIMULATOR_VERSION, seed, drive, cfg.to_dict(),
-                           sensor=None if mount is None else mount.record())
+        # The mix's configuration, so that every drive of a set records the same one; the
+        # profile the drive drew beside it.
+        write_synth_record(writer.path, SIMULATOR_VERSION, seed, drive, mixed.to_dict(),
+                           sensor=None if mount is None else mount.record(), motion=motion)
     return DriveTruth(writer.path if writer else None, start + frame_times, velo_k, imu_k, origin,
                       oxts_velo, net, terrain, surface, static, ego, agents, npts)
 

@@ -28,12 +28,16 @@ class SynthRecordError(InputError):
 
 
 def write_synth_record(drive_dir: Path, version: int, seed: int, drive: int,
-                       config: dict[str, Any], sensor: dict[str, Any] | None = None) -> None:
-    """``sensor``: the mount the drive drew (:mod:`.mount`), for a drive of a sensor mix."""
+                       config: dict[str, Any], sensor: dict[str, Any] | None = None,
+                       motion: str | None = None) -> None:
+    """``sensor``: the mount the drive drew (:mod:`.mount`), for a drive of a sensor mix;
+    ``motion``: the profile it drew, for a drive of a motion mix (``SimConfig.motions``)."""
     record = {"generator": GENERATOR, "simulator_version": version, "seed": int(seed),
               "drive": int(drive), "config": config}
     if sensor is not None:
         record["sensor"] = sensor
+    if motion is not None:
+        record["motion"] = motion
     (Path(drive_dir) / SYNTH_RECORD).write_text(json.dumps(record, indent=1))
 
 

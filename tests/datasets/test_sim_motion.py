@@ -8,7 +8,11 @@ import math
 import numpy as np
 
 from ogm_datasets.sim.cli import register, resolve
-from ogm_datasets.sim.drive import SimConfig, drive_rng, real_like_motion
+import pytest
+
+from ogm_datasets.sim.cli import SynthArgumentError
+from ogm_datasets.sim.drive import (SimConfig, drive_config, drive_rng, gentle_curve_motion,
+                                     real_like_motion)
 from ogm_datasets.sim.ego import max_distance, plan_ego
 from ogm_datasets.sim.kitti_writer import kitti_T_velo_imu
 from ogm_datasets.sim.roads import build_network
@@ -62,3 +66,32 @@ def test_real_like_motion_is_street_speed_with_gentle_turns_and_stops():
     fastest = max(np.abs(_motion(SimConfig(), seed)[1]).max() for seed in range(9000, 9006))
     assert fastest > 20.0
     assert math.isfinite(fastest)
+
+
+def test_gentle_curves_turn_one_to_three_degrees_a_second_most_of_the_time():
+    turning = []
+    for seed in range(9200, 9206):
+        v, w = _motion(gentle_curve_motion(SimConfig()), seed)
+        assert np.abs(w).max() < 8.0
+        moving = v[1:] > 5.0
+        turning.append(((np.abs(w) > 0.5) & (np.abs(w) < 4.0))[moving].mean())
+    # These mostly turn, slowly: measured 0.87-1.00 of the moving time at 0.5-4 deg/s over
+    # seeds 9200-9205, where real-like drives (curves between straights) give 0.32-0.91,
+    # median 0.41.
+    assert np.median(turning) > 0.8, turning
+
+
+def test_a_motion_mix_draws_one_profile_per_drive_from_its_own_stream():
+    cfg, _ = resolve(_args("--motion", "default,gentle-curves"))
+    assert cfg.motions == ("default", "gentle-curves") and cfg.road == SimConfig().road
+    drawn = {d: drive_config(cfg, 5, d) for d in range(1, 13)}
+    assert {m for _, m in drawn.values()} == {"default", "gentle-curves"}
+    for d, (drive_cfg, motion) in drawn.items():
+        single = SimConfig(frames=80) if motion == "default" else gentle_curve_motion(SimConfig(frames=80))
+        assert drive_cfg == single           # the drive is the one of its profile alone
+        assert drive_config(cfg, 5, d)[1] == motion   # and the draw is the drive's own
+    # Configurations without a mix record no motions key (drives made before it stay theirs).
+    assert "motions" not in SimConfig().to_dict()
+    assert SimConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(SynthArgumentError, match="no-such"):
+        resolve(_args("--motion", "default,no-such"))
