@@ -12,6 +12,7 @@ The tables and figures made from runs and reports are subcommands of their own:
     ogm-table results [--runs RUNS --out docs/results.md]   # the results page (ogm_models.results_page)
     ogm-table head-to-head EVAL/report.json                  # seeds side by side (ogm_models.head_to_head)
     ogm-table curves RUN [RUN ...] --out PNG                 # training curves (ogm_models.training_curves)
+    ogm-table setups NAME=EVAL_DIR ... [--out MD]            # one row per sensor setup (ogm_models.setups_table)
 """
 
 from __future__ import annotations
@@ -73,7 +74,8 @@ def finished(run: Path, steps: int) -> bool:
 
 
 # subcommand -> module of this package, loaded only when it runs
-TABLES = {"results": "results_page", "head-to-head": "head_to_head", "curves": "training_curves"}
+TABLES = {"results": "results_page", "head-to-head": "head_to_head", "curves": "training_curves",
+          "setups": "setups_table"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] and argv[0] in TABLES:
         return importlib.import_module(f".{TABLES[argv[0]]}", __package__).main(argv[1:])
     p = argparse.ArgumentParser(prog="ogm-table", description=__doc__.split("\n\n")[0],
-                                epilog="also: ogm-table {results,head-to-head,curves} --help")
+                                epilog="also: ogm-table {results,head-to-head,curves,setups} --help")
     p.add_argument("--data", required=True, help="training dataset (ogm-prepare)")
     p.add_argument("--val-data", help="validation dataset (other drives)")
     p.add_argument("--out", required=True, type=Path, help="folder of the twelve runs")
