@@ -4,7 +4,9 @@ A checkpoint is ``torch.save`` of a dict holding only tensors, numbers, strings,
 ``format`` (version), ``state_dict``, ``config`` (the :class:`ModelConfig` as a JSON string),
 ``optimizer`` (its state dict, or None), ``step``, ``metadata`` (a JSON string: the dataset
 manifest's ``grid_spec``, ``preprocess``, ``farneback``, the training configuration, best
-validation loss, ...). :func:`load_checkpoint` uses ``torch.load(weights_only=True)`` only.
+validation loss, ...) and, in a run's ``latest.pt``, ``train_state`` (where the loop is, for an
+exact resume: :mod:`ogm_models.train_state`; None elsewhere). :func:`load_checkpoint` uses
+``torch.load(weights_only=True)`` only.
 """
 
 from __future__ import annotations
@@ -37,10 +39,12 @@ class Checkpoint:
     step: int
     metadata: dict[str, Any] = field(default_factory=dict)
     optimizer_state: dict[str, Any] | None = None
+    train_state: dict[str, Any] | None = None
 
 
 def save_checkpoint(path: str | Path, model: OGMNet, optimizer: torch.optim.Optimizer | None = None,
-                    step: int = 0, metadata: dict[str, Any] | None = None) -> Path:
+                    step: int = 0, metadata: dict[str, Any] | None = None,
+                    train_state: dict[str, Any] | None = None) -> Path:
     """Write atomically (temp file + rename) so that an interrupted run never leaves a torn file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -55,6 +59,7 @@ def save_checkpoint(path: str | Path, model: OGMNet, optimizer: torch.optim.Opti
         "optimizer": None if optimizer is None else optimizer.state_dict(),
         "step": int(step),
         "metadata": meta,
+        "train_state": train_state,
     }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
@@ -87,4 +92,4 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     except (KeyError, RuntimeError) as e:
         raise CheckpointError(f"weights in {path} do not fit its config {config.name}: {e}") from e
     return Checkpoint(model=model, config=config, step=int(payload["step"]), metadata=metadata,
-                      optimizer_state=payload["optimizer"])
+                      optimizer_state=payload["optimizer"], train_state=payload.get("train_state"))

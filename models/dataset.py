@@ -109,7 +109,8 @@ def split_records(records: list[SegmentRecord], val_fraction: float,
 class SegmentDataset(Dataset):
     """Items are dicts of ``grids`` ``(T, H, W)`` float32 (``ogm``, the model input encoding),
     ``visible`` ``(T, H, W)`` float32 and ``index``. ``crop=(rows, cols)`` cuts one random
-    window per item (torch's RNG, so seeding and DataLoader workers behave as usual).
+    window per item, drawn from the generator :meth:`item` is given (torch's global one when
+    indexed; training draws each item from its own, ``ogm_models.train_order``).
     ``features`` (a motion-feature kind other than "none") adds ``features`` ``(tau_i, 2, H, W)``,
     the init-phase steps' motion features (:func:`ogm_models.rollout.observed_features`), so that
     DataLoader workers compute them while the model trains."""
@@ -130,6 +131,9 @@ class SegmentDataset(Dataset):
         return len(self.records)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.item(index)
+
+    def item(self, index: int, generator: torch.Generator | None = None) -> dict[str, Any]:
         path = self.root / self.records[index].file
         seg = read_segment(path)
         ogm, visible = seg["ogm"], seg["visible"]
@@ -138,8 +142,8 @@ class SegmentDataset(Dataset):
             cr, cc = self.crop
             if cr > rows or cc > cols:
                 raise DatasetError(f"{path}: crop {cr}x{cc} larger than the {rows}x{cols} grid")
-            r0 = int(torch.randint(0, rows - cr + 1, ()))
-            c0 = int(torch.randint(0, cols - cc + 1, ()))
+            r0 = int(torch.randint(0, rows - cr + 1, (), generator=generator))
+            c0 = int(torch.randint(0, cols - cc + 1, (), generator=generator))
             ogm = ogm[:, r0:r0 + cr, c0:c0 + cc]
             visible = visible[:, r0:r0 + cr, c0:c0 + cc]
         grids = np.ascontiguousarray(ogm, dtype=np.float32)
@@ -213,7 +217,8 @@ class StreamDataset(Dataset):
     cuts one random window (sides and corner multiples of the encoder's stride, so pooling stays
     aligned and every state shift stays whole cells) from every grid of a stream; ``drop_prob``
     drops runs of 1-3 scans (gaps of 2-4 periods) where the stream's frames allow it
-    (:func:`~ogm_models.streaming.droppable`), chosen with torch's RNG. ``far_edge_prob`` is the
+    (:func:`~ogm_models.streaming.droppable`), drawn like the crop from the generator
+    :meth:`item` is given (torch's global one when indexed). ``far_edge_prob`` is the
     chance that a crop starts at row 0, the far edge, where the rolling frame's new cells enter
     (otherwise the row is uniform like the column)."""
 
@@ -236,6 +241,9 @@ class StreamDataset(Dataset):
         return len(self.records)
 
     def __getitem__(self, index: int) -> StreamSample:
+        return self.item(index)
+
+    def item(self, index: int, generator: torch.Generator | None = None) -> StreamSample:
         s = read_stream(self.info.root / self.records[index].file, *self._args)
         ogm, visible = s.ogm, s.visible
         if self.crop is not None:
@@ -243,16 +251,18 @@ class StreamDataset(Dataset):
             cr, cc = self.crop
             if cr > rows or cc > cols:
                 raise DatasetError(f"crop {cr}x{cc} larger than the {rows}x{cols} grid")
-            r0 = DOWNSAMPLE * int(torch.randint(0, (rows - cr) // DOWNSAMPLE + 1, ()))
-            c0 = DOWNSAMPLE * int(torch.randint(0, (cols - cc) // DOWNSAMPLE + 1, ()))
-            if self.far_edge_prob > 0 and float(torch.rand(())) < self.far_edge_prob:
+            lattice = ((rows - cr) // DOWNSAMPLE + 1, (cols - cc) // DOWNSAMPLE + 1)
+            r0 = DOWNSAMPLE * int(torch.randint(0, lattice[0], (), generator=generator))
+            c0 = DOWNSAMPLE * int(torch.randint(0, lattice[1], (), generator=generator))
+            edge = self.far_edge_prob
+            if edge > 0 and float(torch.rand((), generator=generator)) < edge:
                 r0 = 0
             ogm, visible = ogm[:, r0:r0 + cr, c0:c0 + cc], visible[:, r0:r0 + cr, c0:c0 + cc]
         drops: set[int] = set()
         if self.drop_prob > 0:
             for j in range(s.plan.tau_i, len(s.plan.frames) - 4):
-                if float(torch.rand(())) < self.drop_prob:
-                    run = range(j, j + int(torch.randint(1, 4, ())))
+                if float(torch.rand((), generator=generator)) < self.drop_prob:
+                    run = range(j, j + int(torch.randint(1, 4, (), generator=generator)))
                     if all(droppable(s.plan, k) and k - 1 not in drops for k in run):
                         drops.update(run)
         return StreamSample(s.plan, s.index,

@@ -15,9 +15,10 @@ Training runs on random crops, validation on full grids of the validation split
 (``ogm_models.dataset``); ``<out>/latest.pt`` is written at every validation and at the end,
 ``<out>/best.pt`` whenever the validation loss improves, ``<out>/train_log.csv`` gets one row per
 logged step, ``<out>/train_config.json`` the resolved configuration, which every checkpoint
-records too. ``--resume`` continues from ``<out>/latest.pt`` (weights, optimizer, step; the data
-order restarts at that step's epoch). The model's grid size is taken from the dataset's
-``grid_spec``.
+records too. ``--resume`` continues from ``<out>/latest.pt`` exactly: weights, optimizer, step,
+best validation loss, and the loop's position in the data order with the generators
+(``ogm_models.train_state``), so that the run ends as it would have without the stop, bit for
+bit on one thread. The model's grid size is taken from the dataset's ``grid_spec``.
 
 A streams dataset (``ogm-prepare streams``) trains the ``rolling`` formulation
 (``ogm_infer.formulation``): each sample is a whole stream of at least 50 scans run from zero
@@ -31,10 +32,11 @@ the loss options apply to streams as to segments; ``loader_features`` belongs to
 rollout and raises ConfigError with a streams dataset, as do DDP and a model tau_i/tau_p other
 than the streams'.
 
-Distributed: under ``torchrun`` (``WORLD_SIZE > 1``) each process trains on its
-``DistributedSampler`` shard with DistributedDataParallel (gloo on CPU, nccl on CUDA); the
-batch size is per process, rank 0 writes the log and checkpoints, validation losses are
-averaged over all ranks.
+Distributed: under ``torchrun`` (``WORLD_SIZE > 1``) each process trains on its shard of the
+epoch's order (``ogm_models.train_order``) with DistributedDataParallel (gloo on CPU, nccl on
+CUDA); the batch size is per process, rank 0 writes the log and checkpoints (with every
+process's generator states), validation losses are averaged over all ranks. A resume needs
+as many processes as the run had.
 
 A run is three parts, each usable alone: its data (:func:`ogm_models.train_data.prepare_data`),
 where it starts (:func:`ogm_models.train_restore.restore`) and the loop
@@ -102,7 +104,9 @@ def _for_the_run(net: OGMNet, cfg: TrainConfig, dist_info: DistInfo) -> torch.nn
 def _train(cfg: TrainConfig, dist_info: DistInfo, resume: bool, progress: bool) -> dict[str, Any]:
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed + dist_info.rank)  # crops differ per rank; DDP syncs the weights
+    # Per rank, so that what a step might draw from it differs between ranks (crops come from
+    # each sample's own seed); DDP hands every rank rank 0's fresh weights.
+    torch.manual_seed(cfg.seed + dist_info.rank)
     data = prepare_data(cfg, dist_info)
     cfg = data.cfg
     start = restore(cfg, resume, dist_info.device)

@@ -120,6 +120,8 @@ class TrainConfig(DictConfig):
                               f"{self.lr}, {self.weight_decay}, {self.grad_clip}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.threads is not None and self.threads <= 0:
             raise ConfigError(f"threads must be positive, got {self.threads}")
         if not 0.0 <= self.far_edge_crop <= 1.0:

@@ -1,8 +1,10 @@
 """A run's data: its dataset (segments or streams), the training/validation split and the
 loaders, and the configuration with the model's grid taken from the dataset.
 
-Options of the segment rollout that the streaming rollout does not have are refused on a
-streams dataset, not ignored.
+The training loader draws its samples in :class:`~ogm_models.train_order.EpochSampler`'s order,
+each with its own generator, so that a run can stop and resume at any batch exactly. Options of
+the segment rollout that the streaming rollout does not have are refused on a streams dataset,
+not ignored.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
+from torch.utils.data import DataLoader, DistributedSampler
 
 from ogm_infer.errors import ConfigError
 
@@ -20,12 +22,15 @@ from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetI
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .distributed import DistInfo
 from .train_config import TrainConfig
+from .train_order import EpochSampler, Seeded
+from .train_state import DataOrder
 
 
 @dataclass
 class TrainData:
     """``cfg`` is the run's configuration with the model's grid set from the dataset;
-    ``train_sampler`` is the DistributedSampler under DDP (its epoch is set each epoch)."""
+    ``train_order`` is the training loader's sampler: the loop sets its position (epoch, batch)
+    before each pass."""
 
     cfg: TrainConfig
     info: DatasetInfo | StreamDatasetInfo
@@ -34,7 +39,12 @@ class TrainData:
     val_loader: DataLoader
     train_count: int
     val_count: int
-    train_sampler: DistributedSampler | None = None
+    train_order: EpochSampler
+
+    @property
+    def order(self) -> DataOrder:
+        o = self.train_order
+        return DataOrder(o.samples, o.batch_size, o.world, o.seed)
 
     def metadata(self) -> dict[str, Any]:
         """What a checkpoint records of the data: the manifest's grid spec, preprocessing and
@@ -49,14 +59,12 @@ def prepare_data(cfg: TrainConfig, dist_info: DistInfo = DistInfo()) -> TrainDat
     info = open_stream_dataset(cfg.data) if streams else open_dataset(cfg.data)
     rows, cols = info.grid_shape
     cfg = replace(cfg, model=replace(cfg.model, grid_rows=rows, grid_cols=cols))
-    gen = torch.Generator().manual_seed(cfg.seed)
     if streams:
-        return _stream_data(cfg, info, dist_info, gen)
-    return _segment_data(cfg, info, dist_info, gen)
+        return _stream_data(cfg, info, dist_info)
+    return _segment_data(cfg, info, dist_info)
 
 
-def _stream_data(cfg: TrainConfig, info: StreamDatasetInfo, dist_info: DistInfo,
-                 gen: torch.Generator) -> TrainData:
+def _stream_data(cfg: TrainConfig, info: StreamDatasetInfo, dist_info: DistInfo) -> TrainData:
     if dist_info.world > 1:
         raise ConfigError("streams train in one process (the rollout is not under DDP)")
     if cfg.loader_features:
@@ -68,12 +76,11 @@ def _stream_data(cfg: TrainConfig, info: StreamDatasetInfo, dist_info: DistInfo,
         raise ConfigError(f"{cfg.data}: streams planned for tau_i, tau_p = {m['tau_i']}, "
                           f"{m['tau_p']}; the model has {cfg.model.tau_i}, {cfg.model.tau_p}")
     train_ds, val_ds = _stream_datasets(cfg, info)
-    return TrainData(
-        cfg, info, True,
-        DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True, generator=gen,
-                   num_workers=cfg.workers, collate_fn=list),
-        DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=list),
-        len(train_ds.records), len(val_ds.records))
+    train_loader, order = _train_loader(train_ds, cfg, dist_info, collate_fn=list)
+    return TrainData(cfg, info, True, train_loader,
+                     DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=list,
+                                **_loader_options(cfg, workers=False)),
+                     len(train_ds.records), len(val_ds.records), order)
 
 
 def _stream_datasets(cfg: TrainConfig, info: StreamDatasetInfo
@@ -101,8 +108,7 @@ def _stream_datasets(cfg: TrainConfig, info: StreamDatasetInfo
             StreamDataset(val_of, val))
 
 
-def _segment_data(cfg: TrainConfig, info: DatasetInfo, dist_info: DistInfo,
-                  gen: torch.Generator) -> TrainData:
+def _segment_data(cfg: TrainConfig, info: DatasetInfo, dist_info: DistInfo) -> TrainData:
     if info.segment_length <= cfg.model.tau_i:
         raise ConfigError(f"segments of {info.segment_length} frames leave no target after "
                           f"tau_i = {cfg.model.tau_i}")
@@ -122,24 +128,31 @@ def _segment_data(cfg: TrainConfig, info: DatasetInfo, dist_info: DistInfo,
                               info.farneback)
     val_ds = SegmentDataset(val_root, val_recs, None, loader_features, cfg.model.tau_i,
                             info.farneback)
-    train_loader, train_sampler = _loader(train_ds, cfg, dist_info, True, gen)
-    val_loader, _ = _loader(val_ds, cfg, dist_info, False, gen)
+    train_loader, order = _train_loader(train_ds, cfg, dist_info)
+    val_sampler = (DistributedSampler(val_ds, num_replicas=dist_info.world, rank=dist_info.rank,
+                                      shuffle=False, drop_last=False)
+                   if dist_info.world > 1 else None)
+    val_loader = DataLoader(val_ds, batch_size=cfg.batch_size, sampler=val_sampler,
+                            **_loader_options(cfg))
     return TrainData(cfg, info, False, train_loader, val_loader, len(train_recs), len(val_recs),
-                     train_sampler)
+                     order)
 
 
-def _loader(ds: Dataset, cfg: TrainConfig, dist_info: DistInfo, shuffle: bool,
-            generator: torch.Generator) -> tuple[DataLoader, DistributedSampler | None]:
-    sampler: Any
-    if dist_info.world > 1:
-        sampler = DistributedSampler(ds, num_replicas=dist_info.world, rank=dist_info.rank,
-                                     shuffle=shuffle, seed=cfg.seed, drop_last=False)
-    else:
-        sampler = RandomSampler(ds, generator=generator) if shuffle else None
-    # Persistent workers with a deep prefetch queue: the step never waits for the next batch,
-    # not even at an epoch boundary.
-    extra: dict[str, Any] = ({"persistent_workers": True, "prefetch_factor": 4}
-                             if cfg.workers > 0 else {})
-    loader = DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers,
-                        drop_last=False, **extra)
-    return loader, sampler if isinstance(sampler, DistributedSampler) else None
+def _loader_options(cfg: TrainConfig, workers: bool = True) -> dict[str, Any]:
+    # A loader's own generator seeds only its workers (whose draws come from each item's own
+    # generator, or none): a loader that drew that seed from torch's global generator at every
+    # pass would move it by the passes made, which a resumed run makes otherwise.
+    out: dict[str, Any] = {"generator": torch.Generator().manual_seed(cfg.seed)}
+    if workers and cfg.workers > 0:
+        # Persistent workers with a deep prefetch queue: the step never waits for the next
+        # batch, not even at an epoch boundary.
+        out.update(num_workers=cfg.workers, persistent_workers=True, prefetch_factor=4)
+    return out
+
+
+def _train_loader(ds: SegmentDataset | StreamDataset, cfg: TrainConfig, dist_info: DistInfo,
+                  **collate: Any) -> tuple[DataLoader, EpochSampler]:
+    order = EpochSampler(len(ds), cfg.batch_size, cfg.seed, dist_info.rank, dist_info.world)
+    loader = DataLoader(Seeded(ds), batch_size=cfg.batch_size, sampler=order,
+                        **_loader_options(cfg), **collate)
+    return loader, order

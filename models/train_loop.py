@@ -2,7 +2,9 @@
 checkpoints every ``val_every`` steps and at the end, a log row every ``log_every``.
 
 ``<out>/latest.pt`` is written at every validation, ``<out>/best.pt`` whenever the validation
-loss improves; only the main process writes. Throughput counts training only.
+loss improves; only the main process writes. ``latest.pt`` holds the loop's position and
+generators (:mod:`ogm_models.train_state`), so a resumed run trains on what the run would have
+trained on had it not stopped. Throughput counts training only.
 """
 
 from __future__ import annotations
@@ -21,6 +23,16 @@ from .distributed import DistInfo
 from .train_data import TrainData
 from .train_log import LogWriter
 from .train_restore import Start
+from .train_state import capture
+
+
+def _position(data: TrainData, start: Start) -> tuple[int, int]:
+    """The epoch and batch the loop begins at: the resumed checkpoint's position (refused under
+    another data order), or for a checkpoint without one the start of its step's epoch."""
+    if start.state is None:
+        return start.step // data.train_order.batches, 0
+    start.state.check(data.order, start.resumed_from or "the checkpoint")
+    return start.state.epoch, start.state.batch
 
 
 def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: dict[str, Any],
@@ -33,10 +45,14 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
     cfg, net, optimizer = data.cfg, start.net, start.optimizer
     out = Path(cfg.out)
     step, best = start.step, start.best
+    epoch, batch_no = _position(data, start)
+    if start.state is not None:
+        start.state.restore_rng(dist_info)
     log = LogWriter(out / "train_log.csv", append=resume) if dist_info.is_main else None
 
     def checkpoint(val_loss: float) -> None:
         nonlocal best
+        state = capture(epoch, batch_no, data.order, dist_info)
         if not dist_info.is_main:
             return
         improved = val_loss < best
@@ -44,7 +60,7 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
             best = val_loss
         meta = dict(metadata, best_val_loss=None if math.isinf(best) else best,
                     val_loss=None if math.isnan(val_loss) else val_loss)
-        save_checkpoint(out / "latest.pt", net, optimizer, step, meta)
+        save_checkpoint(out / "latest.pt", net, optimizer, step, meta, state.to_payload())
         if improved:
             save_checkpoint(out / "best.pt", net, None, step, meta)
 
@@ -60,13 +76,12 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
     begin = time.perf_counter()
     window_t, window_n = time.perf_counter(), 0
     total_samples, val_time = 0, 0.0
-    epoch = step // max(1, len(data.train_loader))
     model.train()
     try:
         while step < cfg.steps:
-            if data.train_sampler is not None:
-                data.train_sampler.set_epoch(epoch)
+            data.train_order.set_position(epoch, batch_no)
             for batch in data.train_loader:
+                batch_epoch = epoch
                 lr = cfg.learning_rate(step)
                 for group in optimizer.param_groups:
                     group["lr"] = lr
@@ -84,6 +99,9 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                     torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
                 optimizer.step()
                 step += 1
+                batch_no += 1
+                if batch_no == data.train_order.batches:
+                    epoch, batch_no = epoch + 1, 0
                 window_n += n * dist_info.world
                 total_samples += n * dist_info.world
                 val_loss = math.nan
@@ -98,7 +116,7 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                     now = time.perf_counter()
                     samples_per_s = window_n / max(now - window_t, 1e-9)
                     window_t, window_n = now, 0
-                    row = {"step": step, "epoch": epoch, "lr": lr,
+                    row = {"step": step, "epoch": batch_epoch, "lr": lr,
                            "samples_per_s": round(samples_per_s, 3),
                            "val_loss": "" if math.isnan(val_loss) else val_loss,
                            "elapsed_s": round(now - begin, 2), **terms.as_floats()}
@@ -108,7 +126,6 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                 bar.update(1)
                 if done:
                     break
-            epoch += 1
     finally:
         bar.close()
         if log is not None:

@@ -1,5 +1,6 @@
 """Where a run starts: fresh weights, its own ``latest.pt`` (``--resume``: weights, optimizer,
-step, best validation loss), or another run's weights (``init_from``: the weights only)."""
+step, best validation loss and the loop's position and generators, :mod:`ogm_models.train_state`),
+or another run's weights (``init_from``: the weights only)."""
 
 from __future__ import annotations
 
@@ -12,23 +13,28 @@ import torch
 
 from ogm_infer.errors import ConfigError
 
-from .checkpoint import load_checkpoint
+from .checkpoint import Checkpoint, load_checkpoint
 from .config import ModelConfig
 from .nets import OGMNet, build_model, grows_skip, load_into_skip_learner
 from .train_config import TrainConfig
+from .train_state import TrainState
 
 
 @dataclass
 class Start:
     """The network and optimizer a run's loop begins with, at ``step`` with the best validation
     loss so far; ``init_from`` is what the checkpoint records of a warm start (checkpoint, step,
-    the layers left fresh), None otherwise."""
+    the layers left fresh), None otherwise. A resumed run has ``resumed_from``, the checkpoint
+    it goes on from, and ``state``, the loop's position there (None for a checkpoint written
+    before positions were kept: its epoch then restarts)."""
 
     net: OGMNet
     optimizer: torch.optim.Optimizer
     step: int = 0
     best: float = math.inf
     init_from: dict[str, Any] | None = None
+    resumed_from: Path | None = None
+    state: TrainState | None = None
 
 
 def _same_weights(a: ModelConfig, b: ModelConfig) -> bool:
@@ -38,24 +44,34 @@ def _same_weights(a: ModelConfig, b: ModelConfig) -> bool:
                    compensation_prior=b.compensation_prior) == b
 
 
+def _resumed(cfg: TrainConfig, resume: bool, device: torch.device | str
+             ) -> tuple[Path, Checkpoint] | None:
+    """The checkpoint the run goes on from: with ``resume`` its own ``latest.pt`` when there is
+    one."""
+    latest = Path(cfg.out) / "latest.pt"
+    return (latest, load_checkpoint(latest, map_location=device)) \
+        if resume and latest.is_file() else None
+
+
 def restore(cfg: TrainConfig, resume: bool, device: torch.device | str = "cpu") -> Start:
     """The start of the run ``cfg`` (its model's grid already set from the dataset). With
     ``resume`` and a ``<out>/latest.pt`` that run goes on; otherwise ``init_from``, when set,
     gives the weights; the optimizer is always Adam over the network's parameters."""
     net = build_model(cfg.model).to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    latest = Path(cfg.out) / "latest.pt"
-    if resume and latest.is_file():
-        ck = load_checkpoint(latest, map_location=device)
+    resumed = _resumed(cfg, resume, device)
+    if resumed is not None:
+        source, ck = resumed
         if ck.config != cfg.model:
-            raise ConfigError(f"{latest} holds {ck.config}, this run is {cfg.model}")
+            raise ConfigError(f"{source} holds {ck.config}, this run is {cfg.model}")
         net.load_state_dict(ck.model.state_dict())
         if ck.optimizer_state is not None:
             optimizer.load_state_dict(ck.optimizer_state)
         stored_best = ck.metadata.get("best_val_loss")
+        state = None if ck.train_state is None else TrainState.from_payload(ck.train_state)
         # A resumed warm start still records where its weights came from.
         return Start(net, optimizer, ck.step, math.inf if stored_best is None else float(stored_best),
-                     ck.metadata.get("init_from"))
+                     ck.metadata.get("init_from"), source, state)
     if cfg.init_from is None:
         return Start(net, optimizer)
     ck = load_checkpoint(cfg.init_from, map_location=device)
