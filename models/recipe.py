@@ -216,7 +216,8 @@ def plan(folder: str | Path) -> str:
         lines += ["", f"{k}. stage {s.name}: {_command(['ogm-train', '--config', str(s.path)])}",
                   f"   data: {cfg.data}, validation: {cfg.val_data or f'{cfg.val_fraction} of it'}"
                   f"; {cfg.steps} steps",
-                  f"   starts from: {cfg.init_from or 'fresh weights'}",
+                  f"   starts from: {cfg.init_from or 'fresh weights'}"
+                  + (f"; resumes from {cfg.resume_from}" if cfg.resume_from else ""),
                   f"   hands on: {s.kept}"
                   + (f" (step {s.stage.selected_step} when trained)"
                      if s.stage.selected_step is not None else "")]

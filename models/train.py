@@ -18,7 +18,10 @@ logged step, ``<out>/train_config.json`` the resolved configuration, which every
 records too. ``--resume`` continues from ``<out>/latest.pt`` exactly: weights, optimizer, step,
 best validation loss, and the loop's position in the data order with the generators
 (``ogm_models.train_state``), so that the run ends as it would have without the stop, bit for
-bit on one thread. The model's grid size is taken from the dataset's ``grid_spec``.
+bit on one thread. ``--resume-from FILE`` does the same from a copy of a ``latest.pt`` kept
+elsewhere (the run folder need not exist). ``--max-minutes M`` stops the run at the first
+step after ``M`` minutes of its loop, with a resumable ``latest.pt``, and exits 0 saying where
+it stopped. The model's grid size is taken from the dataset's ``grid_spec``.
 
 A streams dataset (``ogm-prepare streams``) trains the ``rolling`` formulation
 (``ogm_infer.formulation``): each sample is a whole stream of at least 50 scans run from zero
@@ -163,9 +166,15 @@ def _run(args: argparse.Namespace) -> int:
     if args.plan is not None:
         print(plan(args.plan), end="")
         return 0
-    summary = train(config_from_args(args), resume=args.resume, progress=not args.no_progress)
+    cfg = config_from_args(args)
+    summary = train(cfg, resume=args.resume, progress=not args.no_progress)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(summary))
+        if summary["stopped"]:
+            print(f"ogm-train: stopped at step {summary['steps']} of {cfg.steps} after "
+                  f"max_minutes {cfg.max_minutes:g}; {cfg.out}/latest.pt holds the run. Go on "
+                  f"with the same command and --resume, or on another machine from a copy of "
+                  f"that file with --resume-from COPY", file=sys.stderr)
     return 0
 
 

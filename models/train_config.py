@@ -99,6 +99,15 @@ class TrainConfig(DictConfig):
         0.0, metavar="P", group="data",
         help="streams: chance that a crop starts at row 0, the far edge, where the rolling "
              "frame's new cells enter with zero state (0: uniform crops)")
+    max_minutes: float | None = option(
+        None, metavar="MIN", group="runtime",
+        help="stop at the first step after this many minutes of the loop's wall time, writing "
+             "a resumable latest.pt (exit 0; go on with --resume, or resume_from a copy of it)")
+    resume_from: str | None = option(
+        None, metavar="CKPT", group="schedule",
+        help="go on from this copy of a run's latest.pt (one kept outside the run folder, e.g. "
+             "committed beside the recipe) exactly as --resume goes on from <out>/latest.pt; "
+             "the run folder need not exist")
     init_from: str | None = option(
         None, metavar="CKPT", group="schedule",
         help="start from this checkpoint's weights (same architecture, or the paper's learner "
@@ -120,6 +129,8 @@ class TrainConfig(DictConfig):
                               f"{self.lr}, {self.weight_decay}, {self.grad_clip}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ConfigError(f"max_minutes must be positive, got {self.max_minutes}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.threads is not None and self.threads <= 0:

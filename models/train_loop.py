@@ -4,7 +4,10 @@ checkpoints every ``val_every`` steps and at the end, a log row every ``log_ever
 ``<out>/latest.pt`` is written at every validation, ``<out>/best.pt`` whenever the validation
 loss improves; only the main process writes. ``latest.pt`` holds the loop's position and
 generators (:mod:`ogm_models.train_state`), so a resumed run trains on what the run would have
-trained on had it not stopped. Throughput counts training only.
+trained on had it not stopped. With ``max_minutes`` the loop stops at the first step after that
+much wall time and writes ``latest.pt`` there, without a validation (which would add a
+candidate for ``best.pt`` that the run made in one go does not have). Throughput counts
+training only.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from tqdm import tqdm
 
 from .batch_loss import rollout_loss, stream_loss, validate, validate_streams
@@ -35,19 +39,32 @@ def _position(data: TrainData, start: Start) -> tuple[int, int]:
     return start.state.epoch, start.state.batch
 
 
+def _past(deadline: float | None, dist_info: DistInfo) -> bool:
+    """Whether the wall-time limit has passed, on any process (so that all stop together)."""
+    if deadline is None:
+        return False
+    late = time.perf_counter() >= deadline
+    if dist_info.world > 1:
+        flag = torch.tensor([int(late)], device=dist_info.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        late = bool(flag.item())
+    return late
+
+
 def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: dict[str, Any],
              dist_info: DistInfo = DistInfo(), resume: bool = False,
              progress: bool = False) -> dict[str, Any]:
     """Train ``start.net`` (``model`` is it, or its DDP wrapper) on ``data`` under ``data.cfg``;
     every checkpoint records ``metadata`` with the best and the latest validation loss.
     Returns the summary: steps, best validation loss, training samples per second, the run
-    folder."""
+    folder, and ``stopped``: whether ``max_minutes`` stopped the run before ``cfg.steps``."""
     cfg, net, optimizer = data.cfg, start.net, start.optimizer
     out = Path(cfg.out)
     step, best = start.step, start.best
     epoch, batch_no = _position(data, start)
     if start.state is not None:
         start.state.restore_rng(dist_info)
+    resume = resume or start.resumed_from is not None
     log = LogWriter(out / "train_log.csv", append=resume) if dist_info.is_main else None
 
     def checkpoint(val_loss: float) -> None:
@@ -74,11 +91,13 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
     bar = tqdm(total=cfg.steps, initial=step, disable=not (progress and dist_info.is_main),
                desc=cfg.model.name, unit="step", dynamic_ncols=True)
     begin = time.perf_counter()
+    deadline = None if cfg.max_minutes is None else begin + 60.0 * cfg.max_minutes
     window_t, window_n = time.perf_counter(), 0
     total_samples, val_time = 0, 0.0
+    stopped = False
     model.train()
     try:
-        while step < cfg.steps:
+        while step < cfg.steps and not stopped:
             data.train_order.set_position(epoch, batch_no)
             for batch in data.train_loader:
                 batch_epoch = epoch
@@ -106,13 +125,16 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                 total_samples += n * dist_info.world
                 val_loss = math.nan
                 done = step >= cfg.steps
+                stopped = not done and _past(deadline, dist_info)
                 if step % cfg.val_every == 0 or done:
                     val_start = time.perf_counter()
                     val_loss = validation_loss()
                     checkpoint(val_loss)
                     window_t += time.perf_counter() - val_start
                     val_time += time.perf_counter() - val_start
-                if step % cfg.log_every == 0 or done or not math.isnan(val_loss):
+                elif stopped:
+                    checkpoint(math.nan)
+                if step % cfg.log_every == 0 or done or stopped or not math.isnan(val_loss):
                     now = time.perf_counter()
                     samples_per_s = window_n / max(now - window_t, 1e-9)
                     window_t, window_n = now, 0
@@ -124,7 +146,7 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                         log.write(row)
                     bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{samples_per_s:.2f}")
                 bar.update(1)
-                if done:
+                if done or stopped:
                     break
     finally:
         bar.close()
@@ -132,4 +154,5 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
             log.close()
     train_time = time.perf_counter() - begin - val_time
     return {"steps": step, "best_val_loss": None if math.isinf(best) else best,
-            "samples_per_s": total_samples / max(train_time, 1e-9), "out": str(out)}
+            "samples_per_s": total_samples / max(train_time, 1e-9), "out": str(out),
+            "stopped": stopped}

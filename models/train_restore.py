@@ -1,6 +1,7 @@
 """Where a run starts: fresh weights, its own ``latest.pt`` (``--resume``: weights, optimizer,
 step, best validation loss and the loop's position and generators, :mod:`ogm_models.train_state`),
-or another run's weights (``init_from``: the weights only)."""
+a copy of such a checkpoint kept elsewhere (``resume_from``: the same, for a run whose folder is
+not on this machine), or another run's weights (``init_from``: the weights only)."""
 
 from __future__ import annotations
 
@@ -46,17 +47,29 @@ def _same_weights(a: ModelConfig, b: ModelConfig) -> bool:
 
 def _resumed(cfg: TrainConfig, resume: bool, device: torch.device | str
              ) -> tuple[Path, Checkpoint] | None:
-    """The checkpoint the run goes on from: with ``resume`` its own ``latest.pt`` when there is
-    one."""
+    """The checkpoint the run goes on from: ``resume_from`` when set, else with ``resume`` its
+    own ``latest.pt`` when there is one. ConfigError when ``resume_from`` is behind the run
+    folder's own ``latest.pt``: going on from it would train those steps again."""
     latest = Path(cfg.out) / "latest.pt"
-    return (latest, load_checkpoint(latest, map_location=device)) \
-        if resume and latest.is_file() else None
+    if cfg.resume_from is None:
+        return (latest, load_checkpoint(latest, map_location=device)) \
+            if resume and latest.is_file() else None
+    source = Path(cfg.resume_from)
+    ck = load_checkpoint(source, map_location=device)
+    if latest.is_file() and latest.resolve() != source.resolve():
+        own = load_checkpoint(latest).step
+        if own > ck.step:
+            raise ConfigError(f"resume_from {source} is at step {ck.step}, behind the run "
+                              f"folder's {latest} at step {own}: resume that one (--resume "
+                              f"without resume_from), or give the run another out")
+    return source, ck
 
 
 def restore(cfg: TrainConfig, resume: bool, device: torch.device | str = "cpu") -> Start:
     """The start of the run ``cfg`` (its model's grid already set from the dataset). With
-    ``resume`` and a ``<out>/latest.pt`` that run goes on; otherwise ``init_from``, when set,
-    gives the weights; the optimizer is always Adam over the network's parameters."""
+    ``resume_from``, or ``resume`` and a ``<out>/latest.pt``, that run goes on; otherwise
+    ``init_from``, when set, gives the weights; the optimizer is always Adam over the network's
+    parameters."""
     net = build_model(cfg.model).to(device)
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     resumed = _resumed(cfg, resume, device)

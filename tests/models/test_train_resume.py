@@ -1,11 +1,15 @@
 """An exact resume: a run stopped and resumed trains on the same samples, with the same crops and
 dropped scans, at the same learning rates, and ends with the same weights bit for bit as the run
-made in one go (one thread); a resume under another data order is refused."""
+made in one go (one thread); a resume under another data order is refused. A run stops itself
+after max_minutes with a resumable checkpoint, and goes on from a copy of it kept elsewhere
+(resume_from)."""
 
 from __future__ import annotations
 
 import csv
+import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -104,6 +108,43 @@ def test_a_stream_run_resumed_ends_bit_for_bit_as_one_run(streams_root, tmp_path
     assert_same_run(one, two)
 
 
+def test_a_run_stopped_by_max_minutes_goes_on_from_a_copy_of_its_checkpoint(tmp_path, capsys):
+    """A cosine schedule over 6 steps, stopped after its first step by the time limit: the
+    checkpoint, copied away and the run folder deleted (a new machine), resumes to the run made
+    in one go."""
+    root = write_box_dataset(tmp_path / "ds", {"a": 4, "b": 4})
+    extra = ["--lr-schedule", "cosine", "--warmup-steps", "2", "--lr", "0.01"]
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(_cli_args(root, one, 6) + extra) == 0
+    capsys.readouterr()
+    assert main(_cli_args(root, two, 6) + extra + ["--max-minutes", "1e-6"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out.strip().splitlines()[-1])
+    assert summary["steps"] == 1 and summary["stopped"] is True
+    assert "stopped at step 1 of 6" in captured.err and "--resume" in captured.err
+    ck = load_checkpoint(two / "latest.pt")
+    assert ck.step == 1 and ck.optimizer_state is not None and ck.metadata["val_loss"] is None
+    assert (ck.train_state["epoch"], ck.train_state["batch"]) == (0, 1)
+    assert not (two / "best.pt").exists()      # no validation at a time stop
+    kept = tmp_path / "repo" / "recipes" / "resume" / "01-segment.pt"
+    kept.parent.mkdir(parents=True)
+    shutil.copy(two / "latest.pt", kept)
+    shutil.rmtree(two)
+    assert main(_cli_args(root, two, 6) + extra + ["--resume-from", str(kept)]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["stopped"] is False
+    assert_same_run(one, two)
+    assert [int(r["step"]) for r in csv.DictReader((two / "train_log.csv").open())] == \
+        [2, 3, 4, 5, 6]
+
+    # The run folder is now past the copy: going on from the copy would train steps again.
+    assert main(_cli_args(root, two, 8) + extra + ["--resume-from", str(kept)]) == 2
+    assert "behind the run folder" in capsys.readouterr().err
+    assert main(_cli_args(root, two, 8) + ["--resume-from", str(tmp_path / "nowhere.pt")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(_cli_args(root, two, 8) + ["--max-minutes", "0"]) == 2
+    assert "max_minutes must be positive" in capsys.readouterr().err
+
+
 def _torchrun(args: list[str]) -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
@@ -112,15 +153,18 @@ def _torchrun(args: list[str]) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
 
 
-def test_a_two_process_run_resumed_ends_bit_for_bit_as_one_run(tmp_path):
-    """torchrun, 2 gloo processes of one thread: each process's share of the epoch order, its
-    generator states and gloo's fixed reduction order make the resume exact here too."""
+def test_a_two_process_run_stopped_by_time_and_resumed_ends_bit_for_bit_as_one_run(tmp_path):
+    """torchrun, 2 gloo processes of one thread, stopped by max_minutes after the first step (both
+    processes stop together) and resumed from a copy of latest.pt: each process's share of the
+    epoch order, its generator states and gloo's fixed reduction order make it exact here too."""
     root = write_box_dataset(tmp_path / "ds", {"a": 5, "b": 4})
     extra = ["--val-every", "2", "--warmup-steps", "3"]
     one, two = tmp_path / "one", tmp_path / "two"
     _torchrun(_cli_args(root, one, 5) + extra)
-    _torchrun(_cli_args(root, two, 2) + extra)
-    state = load_checkpoint(two / "latest.pt").train_state
-    assert state["world"] == 2 and len(state["rng"]) == 2
-    _torchrun(_cli_args(root, two, 5) + extra + ["--resume"])
+    _torchrun(_cli_args(root, two, 5) + extra + ["--max-minutes", "1e-6"])
+    ck = load_checkpoint(two / "latest.pt")
+    assert ck.step == 1 and ck.train_state["world"] == 2 and len(ck.train_state["rng"]) == 2
+    kept = shutil.copy(two / "latest.pt", tmp_path / "kept.pt")
+    shutil.rmtree(two)
+    _torchrun(_cli_args(root, two, 5) + extra + ["--resume-from", str(kept)])
     assert_same_run(one, two)
