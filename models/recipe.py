@@ -1,7 +1,8 @@
 """A shipped model's recipe as files: ``recipes/<model>/``.
 
-* ``data.toml`` (:class:`DataPlan`): the simulated splits (seed, drives, scans, strides), the
-  grid scale and the streams' rolling formulation, printed as ``ogm-prepare`` commands;
+* ``data.toml`` (:class:`DataPlan`): the simulated splits (seed, drives, scans, strides, the
+  motion profile and the lidars and mounts the drives draw from), the grid scale and the
+  streams' rolling formulation, printed as ``ogm-prepare`` commands;
 * ``NN-<stage>.toml``, one per training stage in order: a run file (:mod:`ogm_models.run_file`)
   that ``ogm-train --config`` runs as it is, whose ``init_from`` is the checkpoint the stage
   before it hands on, and whose ``[stage]`` table (:class:`Stage`) says which checkpoint of its
@@ -21,6 +22,8 @@ import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
+from ogm_datasets.sim.drive import MOTION_PROFILES
+from ogm_datasets.sim.mount import SensorMix
 from ogm_infer.config_dict import DictConfig
 from ogm_infer.errors import ConfigError
 
@@ -50,7 +53,16 @@ class Stage(DictConfig):
 class Split(DictConfig):
     """One simulated split: ``drives`` drives of ``frames`` scans from ``seed``, cut into
     20-frame segments every ``stride`` frames and, with ``stream_stride``, into streams of the
-    plan's ``stream_length`` scans every ``stream_stride`` scans."""
+    plan's ``stream_length`` scans every ``stream_stride`` scans.
+
+    ``motion``: the ego-motion profile (``ogm-prepare synth --motion``, a name of
+    ``ogm_datasets.sim.drive.MOTION_PROFILES``). ``sensors``: lidar presets each drive draws
+    one of, with a mounting height in ``heights`` (low, high; m) and a roll and pitch within
+    ``tilt_deg`` (``--sensors``, ``--heights``, ``--tilt-deg``; ``ogm_datasets.sim.mount``).
+    The defaults are KITTI's HDL-64E at 1.73 m, level, on the default motion. Lidars and mounts
+    mix within a split, drive by drive; a motion profile is part of the simulator configuration,
+    which one dataset holds one of (``ogm-prepare`` refuses others), so profiles mix only
+    across splits."""
 
     name: str
     seed: int
@@ -58,6 +70,38 @@ class Split(DictConfig):
     frames: int
     stride: int
     stream_stride: int | None = None
+    motion: str = "default"
+    sensors: tuple[str, ...] = ()
+    heights: tuple[float, float] | None = None
+    tilt_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.motion not in MOTION_PROFILES:
+            raise ConfigError(f"split {self.name}: motion profile {self.motion!r} unknown; "
+                              f"known: {', '.join(sorted(MOTION_PROFILES))}")
+        if not self.sensors and (self.heights is not None or self.tilt_deg):
+            raise ConfigError(f"split {self.name}: heights and tilt_deg draw mounts for "
+                              f"sensors; give sensors too")
+        if self.sensors:
+            heights = {} if self.heights is None else {"height_min": self.heights[0],
+                                                        "height_max": self.heights[1]}
+            try:
+                SensorMix(self.sensors, tilt_max_deg=self.tilt_deg, **heights)
+            except (ConfigError, ValueError) as e:
+                raise ConfigError(f"split {self.name}: {e}") from None
+
+    def synth_options(self) -> list[str]:
+        """The ``ogm-prepare synth`` options of the split's motion and sensors (none at the
+        defaults)."""
+        out = [] if self.motion == "default" else ["--motion", self.motion]
+        if self.sensors:
+            out += ["--sensors", ",".join(self.sensors)]
+        if self.heights is not None:
+            low, high = self.heights
+            out += ["--heights", f"{low:g}" if low == high else f"{low:g}:{high:g}"]
+        if self.tilt_deg:
+            out += ["--tilt-deg", f"{self.tilt_deg:g}"]
+        return out
 
 
 @dataclass(frozen=True)
@@ -94,7 +138,7 @@ class DataPlan(DictConfig):
         for s in self.splits:
             raw = f"{self.root}/sim_raw/{s.name}"
             out.append(["ogm-prepare", "synth", "--out", raw, "--drives", str(s.drives),
-                        "--frames", str(s.frames), "--seed", str(s.seed),
+                        "--frames", str(s.frames), "--seed", str(s.seed), *s.synth_options(),
                         "--segments", self.segments(s), "--stride", str(s.stride), *grid,
                         "--keep-drives"])
             if s.stream_stride is not None:
