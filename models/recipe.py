@@ -55,14 +55,13 @@ class Split(DictConfig):
     20-frame segments every ``stride`` frames and, with ``stream_stride``, into streams of the
     plan's ``stream_length`` scans every ``stream_stride`` scans.
 
-    ``motion``: the ego-motion profile (``ogm-prepare synth --motion``, a name of
-    ``ogm_datasets.sim.drive.MOTION_PROFILES``). ``sensors``: lidar presets each drive draws
+    ``motion``: the ego-motion profiles (``ogm-prepare synth --motion``, names of
+    ``ogm_datasets.sim.drive.MOTION_PROFILES``); several make a mix, each drive drawing one
+    (``SimConfig.motions``), so one dataset holds them all. ``sensors``: lidar presets each drive draws
     one of, with a mounting height in ``heights`` (low, high; m) and a roll and pitch within
     ``tilt_deg`` (``--sensors``, ``--heights``, ``--tilt-deg``; ``ogm_datasets.sim.mount``).
     The defaults are KITTI's HDL-64E at 1.73 m, level, on the default motion. Lidars and mounts
-    mix within a split, drive by drive; a motion profile is part of the simulator configuration,
-    which one dataset holds one of (``ogm-prepare`` refuses others), so profiles mix only
-    across splits."""
+    mix within a split, drive by drive."""
 
     name: str
     seed: int
@@ -70,15 +69,19 @@ class Split(DictConfig):
     frames: int
     stride: int
     stream_stride: int | None = None
-    motion: str = "default"
+    motion: tuple[str, ...] | str = ("default",)   # a str "a,b" is read as ("a", "b")
     sensors: tuple[str, ...] = ()
     heights: tuple[float, float] | None = None
     tilt_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.motion not in MOTION_PROFILES:
-            raise ConfigError(f"split {self.name}: motion profile {self.motion!r} unknown; "
-                              f"known: {', '.join(sorted(MOTION_PROFILES))}")
+        if isinstance(self.motion, str):   # "a,b" as ogm-prepare synth --motion takes it
+            object.__setattr__(self, "motion", tuple(m.strip() for m in self.motion.split(",")
+                                                     if m.strip()))
+        unknown = [m for m in self.motion if m not in MOTION_PROFILES]
+        if not self.motion or unknown:
+            raise ConfigError(f"split {self.name}: motion profile(s) {unknown or '(none)'} "
+                              f"unknown; known: {', '.join(sorted(MOTION_PROFILES))}")
         if not self.sensors and (self.heights is not None or self.tilt_deg):
             raise ConfigError(f"split {self.name}: heights and tilt_deg draw mounts for "
                               f"sensors; give sensors too")
@@ -93,7 +96,7 @@ class Split(DictConfig):
     def synth_options(self) -> list[str]:
         """The ``ogm-prepare synth`` options of the split's motion and sensors (none at the
         defaults)."""
-        out = [] if self.motion == "default" else ["--motion", self.motion]
+        out = [] if self.motion == ("default",) else ["--motion", ",".join(self.motion)]
         if self.sensors:
             out += ["--sensors", ",".join(self.sensors)]
         if self.heights is not None:

@@ -48,7 +48,7 @@ def test_the_shipped_recipes_print_the_data_commands_they_printed_before(model, 
     recipe = read_recipe(REPO / "recipes" / model)
     assert [" ".join(c) for c in recipe.data.commands(Path("recipes") / model)] == \
         _before(rows, resolution)
-    assert all((s.motion, s.sensors, s.heights, s.tilt_deg) == ("default", (), None, 0.0)
+    assert all((s.motion, s.sensors, s.heights, s.tilt_deg) == (("default",), (), None, 0.0)
                for s in recipe.data.splits)
 
 
@@ -86,11 +86,15 @@ def test_a_split_refuses_what_the_simulator_does_not_know(kw, named):
     assert "split mix" in str(e.value)
 
 
-def test_any_motion_profile_the_simulator_has_is_accepted(monkeypatch):
-    with pytest.raises(ConfigError, match="gentle-curves"):
-        _split(motion="gentle-curves")
-    monkeypatch.setitem(MOTION_PROFILES, "gentle-curves", lambda cfg: cfg)
+def test_any_motion_profile_the_simulator_has_is_accepted_and_several_make_a_mix():
     assert _split(motion="gentle-curves").synth_options() == ["--motion", "gentle-curves"]
+    mixed = _split(motion="default,real-like,gentle-curves")
+    assert mixed.motion == ("default", "real-like", "gentle-curves")
+    assert mixed.synth_options() == ["--motion", "default,real-like,gentle-curves"]
+    assert _split(motion=["real-like", "gentle-curves"]).synth_options() == \
+        ["--motion", "real-like,gentle-curves"]
+    with pytest.raises(ConfigError, match="'wobbly'"):
+        _split(motion="default,wobbly")
 
 
 def test_ogm_train_plan_names_the_bad_split_of_a_recipe(tmp_path, capsys):
