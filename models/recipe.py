@@ -157,16 +157,20 @@ class DataPlan(DictConfig):
 class Ship(DictConfig):
     """``ship.toml``: the last stage's checkpoint calibrated on ``calibrate_on`` into
     ``calibrated`` and exported to ``export_to``, re-anchored at ``reanchor_deg`` when given
-    (``ogm-export --reanchor-deg``)."""
+    (``ogm-export --reanchor-deg``), with sensor limits spanning the setups of the datasets
+    ``sensor_limits_from`` (``ogm-export --sensor-limits-from``)."""
 
     checkpoint: str
     calibrate_on: str
     calibrated: str
     export_to: str
     reanchor_deg: float | None = None
+    sensor_limits_from: tuple[str, ...] = ()   # datasets whose sensor setups the limits span
 
     def commands(self) -> list[list[str]]:
         export = ["ogm-export", self.calibrated, "--out", self.export_to]
+        for dataset in self.sensor_limits_from:
+            export += ["--sensor-limits-from", dataset]
         if self.reanchor_deg is not None:
             export += ["--reanchor-deg", f"{self.reanchor_deg:g}"]
         return [["ogm-calibrate", self.checkpoint, "--data", self.calibrate_on,

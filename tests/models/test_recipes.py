@@ -228,3 +228,23 @@ def test_the_shipped_export_re_anchors_as_its_ship_file_says(model):
     if ship.reanchor_deg is not None:
         assert manifest["provenance"]["formulation_trained"]["rolling"]["reanchor_deg"] == \
             trained_deg
+
+
+@pytest.mark.parametrize("model", ("default", "realtime", "ed-base"))
+def test_the_second_editions_plan_reads_and_its_data_commands_parse(model):
+    """recipes/edition2: every stage file is a valid run, each starts from the one before, the
+    data commands are ones ogm-prepare takes, and the training drives mix every lidar preset
+    and the three motion profiles, planned with the runtime's re-anchor rule."""
+    folder = REPO / "recipes" / "edition2" / model
+    recipe = read_recipe(folder)
+    parser = prepare_parser()
+    for command in recipe.data.commands(folder):
+        assert command[0] == "ogm-prepare"
+        parser.parse_args(command[1:])
+    train = next(s for s in recipe.data.splits if s.name == "train")
+    assert set(train.motion) == {"default", "real-like", "gentle-curves"}
+    assert len(train.sensors) == 6 and train.heights == (1.0, 2.2)
+    rolling = RollingConfig.from_dict(json.loads((folder / recipe.data.rolling).read_text()))
+    assert rolling.reanchor_deg == 1.0 and rolling.max_age == 15
+    assert recipe.ship.reanchor_deg is None   # trained with the runtime's threshold
+    assert "Planned" in plan(folder)
