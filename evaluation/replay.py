@@ -90,7 +90,7 @@ from ogm_datasets.sim.record import made_with
 from .baselines import persistence
 from .forecast_bag import ForecastBagConfig, ForecastBagWriter
 from .forecast_images import ForecastPicture, write_forecast_images
-from .sensor_replay import replay_stream
+from .sensor_replay import drive_scans, replay_stream, summary
 from .metrics import (REGIONS, MetricsConfig, SegmentCounts, compensation_counts,
                       evaluate_predictions, measures, summarize, summarize_compensation)
 from .rolling_frame import FrameOffset, FrameOffsets, summarize_rolling_frame
@@ -669,11 +669,7 @@ def _run_realtime(config: PredictConfig, out_dir: Path, predictor: StreamingPred
                   drive: KittiDrive | BagDrive, source: str, num_frames: int) -> int:
     """The drive at its recorded rate (:func:`ogm_evaluation.sensor_replay.replay_stream`), its
     latency report in ``metrics.json``."""
-    poses, stamps = drive.poses(), drive.timestamps
-    # In memory first: a sensor delivers scans so, and reading files is no part of a latency.
-    scans = [(drive.scan(j), poses[j], float(stamps[j])) for j in
-             tqdm(range(num_frames), desc="reading scans", disable=not config.progress)]
-    rep = replay_stream(predictor, scans).report()
+    rep = replay_stream(predictor, drive_scans(drive, num_frames, config.progress)).report()
     model = predictor.model
     doc = {"drive": {"path": str(drive.path), "name": drive.name, "source": source,
                      "frames_replayed": num_frames},
@@ -684,16 +680,7 @@ def _run_realtime(config: PredictConfig, out_dir: Path, predictor: StreamingPred
                        "choice": model.backend_choice.to_dict()},
            "config": config.to_dict(), "mode": predictor.mode_name, "realtime": rep}
     (out_dir / "metrics.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
-    lat = rep["latency_ms"]
-
-    def ms(v: float | None) -> str:
-        return "-" if v is None else f"{v:.1f}"
-
-    print(f"{drive.name}: {rep['scans']} scans at the recorded rate, {rep['forecasts']} forecasts, "
-          f"{rep['superseded']} superseded, {rep['deadline_misses']} deadline misses; latency "
-          f"p50/p95/max {ms(lat['other']['p50'])}/{ms(lat['other']['p95'])}/"
-          f"{ms(lat['other']['max'])} ms, re-anchor scans {ms(lat['reanchor']['p50'])}/"
-          f"{ms(lat['reanchor']['p95'])}/{ms(lat['reanchor']['max'])} ms "
+    print(f"{drive.name}: {rep['scans']} scans at the recorded rate, {summary(rep)} "
           f"({model.backend.name} {model.backend.precision}) -> {out_dir / 'metrics.json'}")
     return 0
 

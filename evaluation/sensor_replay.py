@@ -13,11 +13,17 @@ the observe-only pushes before it and its own push) and whether it missed its de
 finished after the next scan arrived. A scan that never got a forecast (superseded) counts as
 missed too. The scans before the stream has seen ``tau_i`` (warming up: no forecast is due)
 are pushed like the others but neither timed nor counted. Scans during a re-anchor (from its
-trigger to its switch) are reported apart.
+trigger to its switch) are reported apart. A caller that wants forecasts at a lower rate than
+the sensor's (``forecast_wanted``) has the other scans observed only, neither timed nor missed.
 
-The loop is written against a :class:`Clock` and a :class:`Pusher`, so that a benchmark runs it
-on any drive and model (:func:`replay_stream`) and a test runs it on a fake clock with
-deterministic push durations.
+The scans arrive at their recorded times, at a fixed period (:func:`periodic_arrivals`), or
+back to back (:data:`BACK_TO_BACK`: each scan arrives when the runtime is free for it, so none
+is superseded or late and no idle time passes, as ``ogm-predict`` pushes a drive).
+
+The loop is written against a :class:`Clock` and a :class:`Pusher`, so that ``ogm-predict
+--realtime`` (:func:`replay_stream`) and ``ogm-bench stream`` run this one definition of the
+pacing, latest wins and deadline misses on any drive and model, and a test runs it on a fake
+clock with deterministic push durations.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from tqdm import tqdm
 
 from ogm_infer.errors import ConfigError
 from ogm_infer.geometry import Pose2D
@@ -81,6 +88,7 @@ class ScanOutcome:
     end: float | None = None     # when its forecast was ready (forecast scans)
     deadline: float | None = None  # the next scan's arrival (None for the last scan)
     warming_up: bool = False     # no forecast was due yet: neither timed nor counted
+    wanted: bool = True          # False: the caller wanted no forecast of it (observed only)
 
     @property
     def latency(self) -> float | None:
@@ -88,9 +96,9 @@ class ScanOutcome:
 
     @property
     def missed(self) -> bool:
-        """No forecast, or one finished after the next scan arrived."""
+        """A wanted forecast that was not made, or one finished after the next scan arrived."""
         late = self.deadline is not None and self.end is not None and self.end > self.deadline
-        return not self.forecast or late
+        return self.wanted and (not self.forecast or late)
 
 
 @dataclass
@@ -102,7 +110,8 @@ class SensorReplay:
         misses (forecasts after the next scan's arrival, and superseded scans)."""
         timed = [o for o in self.outcomes if not o.warming_up]
         forecast = [o for o in timed if o.forecast]
-        offered = [o for o in timed if o.deadline is not None]  # the last has no deadline
+        # The last scan has no deadline; a scan the caller wanted no forecast of cannot miss.
+        offered = [o for o in timed if o.deadline is not None and o.wanted]
 
         def stats(group: Sequence[ScanOutcome]) -> dict[str, float | int | None]:
             ms = np.array([1e3 * o.latency for o in group], dtype=np.float64)
@@ -116,41 +125,80 @@ class SensorReplay:
         missed = sum(o.missed for o in offered)
         ratio = (None if reanchor["p95"] is None or not other["p50"]
                  else reanchor["p95"] / other["p50"])
+        jitter = None if not other["p50"] else other["p95"] / other["p50"]
         return {
             "scans": len(self.outcomes), "warming_up": len(self.outcomes) - len(timed),
             "forecasts": len(forecast),
-            "superseded": sum(not o.forecast for o in timed),
+            "superseded": sum(o.wanted and not o.forecast for o in timed),
+            "observed_only": sum(not o.wanted for o in timed),
             "deadline_misses": missed,
             "deadline_miss_rate": missed / len(offered) if offered else None,
             "latency_ms": {"other": other, "reanchor": reanchor},
             "reanchor_p95_over_other_p50": ratio,
+            "other_p95_over_other_p50": jitter,
         }
 
 
-def replay_at_sensor_rate(arrivals: Sequence[float], pusher: Pusher,
-                          clock: Clock | None = None) -> SensorReplay:
+def summary(report: dict[str, Any]) -> str:
+    """One line of a :meth:`SensorReplay.report`: forecasts, misses and latencies, for the
+    command lines that print it."""
+    lat = report["latency_ms"]
+
+    def ms(group: dict[str, Any]) -> str:
+        return "/".join("-" if group[k] is None else f"{group[k]:.1f}" for k in ("p50", "p95", "max"))
+
+    return (f"{report['forecasts']} forecasts, {report['superseded']} superseded, "
+            f"{report['deadline_misses']} deadline misses; latency p50/p95/max "
+            f"{ms(lat['other'])} ms, re-anchor scans {ms(lat['reanchor'])} ms")
+
+
+# ``arrivals`` of a replay that pushes each scan as soon as the runtime is free for it.
+BACK_TO_BACK = None
+
+
+def periodic_arrivals(count: int, hz: float) -> list[float]:
+    """Arrivals of ``count`` scans at a fixed rate of ``hz`` (a sensor's nominal period instead
+    of its recorded times)."""
+    if not hz > 0:
+        raise ConfigError(f"a sensor rate must be positive, got {hz}")
+    return [i / hz for i in range(count)]
+
+
+def replay_at_sensor_rate(arrivals: Sequence[float] | None, pusher: Pusher,
+                          clock: Clock | None = None, count: int | None = None,
+                          forecast_wanted: Callable[[int], bool] | None = None) -> SensorReplay:
     """Push scan ``i`` no earlier than ``arrivals[i]`` seconds after the start (recorded times
-    from the first scan's), latest wins (see the module docstring)."""
+    from the first scan's), latest wins (see the module docstring). ``arrivals``
+    :data:`BACK_TO_BACK` pushes ``count`` scans back to back. ``forecast_wanted(i)`` False:
+    scan ``i`` is only observed (default: every scan wants a forecast)."""
     clock = clock or WallClock()
+    wanted = forecast_wanted or (lambda i: True)
     start = clock.now()
-    due = [start + a - arrivals[0] for a in arrivals]
+    paced = arrivals is not BACK_TO_BACK
+    n = len(arrivals) if paced else int(count or 0)
+    # Back to back, a scan is due when the push before it ended.
+    due = [start + a - arrivals[0] for a in arrivals] if paced else [start] + [0.0] * n
     out = SensorReplay()
-    n, i = len(due), 0
+    i = 0
     while i < n:
         clock.sleep_until(due[i])
         now = clock.now()
         newest = i
-        while newest + 1 < n and due[newest + 1] <= now:
+        while paced and newest + 1 < n and due[newest + 1] <= now:
             newest += 1
         for k in range(i, newest):   # arrived while the runtime was busy: observed only
             pushed = pusher.push(k, False)
             out.outcomes.append(ScanOutcome(k, due[k], False, pushed.reanchor,
-                                            deadline=due[k + 1], warming_up=pushed.warming_up))
-        pushed = pusher.push(newest, True)
+                                            deadline=due[k + 1], warming_up=pushed.warming_up,
+                                            wanted=wanted(k)))
+        want = wanted(newest)
+        pushed = pusher.push(newest, want)
         end = clock.now()
+        if not paced:
+            due[newest + 1] = end
         deadline = due[newest + 1] if newest + 1 < n else None
-        out.outcomes.append(ScanOutcome(newest, due[newest], True, pushed.reanchor, end, deadline,
-                                        pushed.warming_up))
+        out.outcomes.append(ScanOutcome(newest, due[newest], want, pushed.reanchor,
+                                        end if want else None, deadline, pushed.warming_up, want))
         if deadline is not None and clock.now() < deadline:
             pusher.idle(deadline)
         i = newest + 1
@@ -178,12 +226,28 @@ class PredictorPusher:
         self.predictor.run_idle(until, self.clock)
 
 
+def recorded_arrivals(timestamps: Sequence[float], rate: float = 1.0) -> list[float]:
+    """Arrivals at the recorded ``timestamps``, from the first one's; ``rate`` > 1 plays
+    faster."""
+    if not rate > 0:
+        raise ConfigError(f"rate must be positive, got {rate}")
+    return [(t - timestamps[0]) / rate for t in timestamps]
+
+
 def replay_stream(predictor: StreamingPredictor, scans: Sequence[tuple[np.ndarray, Pose2D, float]],
                   rate: float = 1.0) -> SensorReplay:
     """``scans`` (points, pose, timestamp) pushed into ``predictor`` at their recorded times
     (``rate`` > 1 plays faster), on the wall clock."""
-    if not rate > 0:
-        raise ConfigError(f"rate must be positive, got {rate}")
-    arrivals = [(s[2] - scans[0][2]) / rate for s in scans]
+    arrivals = recorded_arrivals([s[2] for s in scans], rate)
     clock = WallClock()
     return replay_at_sensor_rate(arrivals, PredictorPusher(predictor, scans, clock.now), clock)
+
+
+def drive_scans(drive: Any, count: int, progress: bool = False
+                ) -> list[tuple[np.ndarray, Pose2D, float]]:
+    """The first ``count`` scans of a drive (a ``KittiDrive`` or ``BagDrive``) as (points, pose,
+    timestamp), read into memory first: a sensor delivers them so, and reading files is no part
+    of a latency."""
+    poses, stamps = drive.poses(), drive.timestamps
+    return [(drive.scan(j), poses[j], float(stamps[j]))
+            for j in tqdm(range(count), desc="reading scans", disable=not progress)]

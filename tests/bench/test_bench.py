@@ -10,6 +10,9 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
+from conftest import KITTI_DRIVE
+from tiny_export import tiny_export
+
 from ogm_bench import cli
 from ogm_bench.graph_cost import conv_shapes, graph_cost
 
@@ -31,6 +34,32 @@ def test_each_subcommand_parses_its_own_options(name, capsys):
     assert exit_.value.code == 0
     assert capsys.readouterr().out.startswith(f"usage: ogm-bench {name}")
     assert callable(module.main)
+
+
+def test_stream_replays_a_kitti_layout_drive_at_its_recorded_rate(tmp_path_factory, kitti_root,
+                                                                 tmp_path, capsys):
+    """``ogm-bench stream`` on a drive named as ogm-predict takes it, through the replay loop of
+    ``ogm-predict --realtime``: its report counts every scan, re-anchor scans apart."""
+    import json
+
+    d = tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
+    out = tmp_path / "stream.json"
+    cli.main(["stream", "--model", str(d), "--kitti-root", str(kitti_root), "--drive",
+              KITTI_DRIVE, "--frames", "24", "--rate", "4", "--threads", "1", "--passes", "2",
+              "--json", str(out)])
+    printed = capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    rep = doc["report"]
+    assert (doc["scans"], doc["passes"], doc["reanchor"]) == (24, 2, "idle")
+    assert rep["scans"] == 48 and rep["warming_up"] == 18   # tau_i = 10, in each pass
+    assert rep["forecasts"] + rep["superseded"] == 30
+    assert f"{rep['forecasts']} forecasts, {rep['superseded']} superseded" in printed
+    assert "re-anchor scans" in printed and "recorded times x4" in printed
+    cli.main(["stream", "--model", str(d), "--kitti-root", str(kitti_root), "--drive",
+              KITTI_DRIVE, "--frames", "14", "--hz", "0", "--threads", "1", "--json", str(out)])
+    doc = json.loads(out.read_text())
+    assert doc["reanchor"] == "worker" and doc["pacing"] == "back to back"
+    assert (doc["report"]["forecasts"], doc["report"]["deadline_misses"]) == (5, 0)
 
 
 def _one_conv(path, cin=3, cout=8, k=3, hw=16):

@@ -11,8 +11,9 @@ from tiny_export import tiny_export
 from turning_drive import TurningDrive
 
 from ogm_evaluation.replay import main
-from ogm_evaluation.sensor_replay import (Pushed, SensorReplay, replay_at_sensor_rate,
-                                          replay_stream)
+from ogm_evaluation.sensor_replay import (BACK_TO_BACK, Pushed, SensorReplay,
+                                          periodic_arrivals, replay_at_sensor_rate,
+                                          replay_stream, summary)
 from ogm_infer import StreamingPredictor
 from ogm_infer.errors import ConfigError
 from ogm_infer.stream import StreamConfig
@@ -125,6 +126,37 @@ def test_a_stream_at_sensor_rate_reports_reanchor_scans_apart(tmp_path_factory):
 def test_a_rate_that_is_not_positive_is_a_config_error():
     with pytest.raises(ConfigError, match="rate"):
         replay_stream(None, [], rate=0.0)
+    with pytest.raises(ConfigError, match="rate"):
+        periodic_arrivals(3, 0.0)
+
+
+def test_back_to_back_each_scan_arrives_when_the_last_push_ended():
+    clock = FakeClock()
+    pusher = ScriptedPusher(clock, {0: 0.2, 1: 0.05, 2: 0.3})
+    run = replay_at_sensor_rate(BACK_TO_BACK, pusher, clock, count=3)
+    assert pusher.pushes == [(0, True), (1, True), (2, True)]
+    # No scan waits, none is superseded or late, and no idle time passes between them.
+    assert [o.latency for o in run.outcomes] == pytest.approx([0.2, 0.05, 0.3])
+    assert [o.arrival - 100.0 for o in run.outcomes] == pytest.approx([0.0, 0.2, 0.25])
+    rep = run.report()
+    assert (rep["superseded"], rep["deadline_misses"]) == (0, 0) and pusher.idles == []
+
+
+def test_scans_the_caller_wants_no_forecast_of_are_observed_and_never_missed():
+    clock = FakeClock()
+    # Every second scan wanted; the observe-only pushes take 0.01 s, the forecasts 0.07 s
+    # (late for a 0.05 s period: each overruns into the next, observed-only scan's slot).
+    pusher = ScriptedPusher(clock, {i: 0.07 for i in range(6)})
+    run = replay_at_sensor_rate(periodic_arrivals(6, 20.0), pusher, clock,
+                                forecast_wanted=lambda i: i % 2 == 0)
+    assert pusher.pushes == [(0, True), (1, False), (2, True), (3, False), (4, True), (5, False)]
+    rep = run.report()
+    assert (rep["forecasts"], rep["observed_only"], rep["superseded"]) == (3, 3, 0)
+    assert rep["deadline_misses"] == 3 and rep["deadline_miss_rate"] == pytest.approx(1.0)
+    assert not any(o.missed for o in run.outcomes if not o.wanted)
+    assert rep["latency_ms"]["other"]["p50"] == pytest.approx(70.0)
+    assert summary(rep).startswith("3 forecasts, 0 superseded, 3 deadline misses; latency "
+                                   "p50/p95/max 70.0/70.0/70.0 ms, re-anchor scans -/-/- ms")
 
 
 def test_ogm_predict_realtime_writes_the_latency_report(tmp_path_factory, kitti_root, tmp_path,
