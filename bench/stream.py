@@ -17,7 +17,8 @@ a forecast the runtime gets the time until the next scan (where ``--reanchor idl
 but back to back, runs the re-anchors). Printed: deadline misses, superseded scans, latency
 (arrival to forecast) p50 / p95 / max of the other scans and of the re-anchor scans apart, their
 ratios, and the process CPU time of the forecast pushes (the worker's share counts). The scans
-of each pass before the stream has seen ``tau_i`` are pushed but not counted. ``--forecast-every
+of each pass before the stream has seen ``tau_i`` are pushed but not counted; scans the stream
+refuses (a pose jump, a pose out of bounds) are counted by error type and the replay goes on. ``--forecast-every
 N`` asks for a forecast on every N-th scan and only observes the others (``push(...,
 forecast=False)``: one step instead of ``tau_p``), what a planner that needs forecasts at a lower
 rate than its sensor's does; those pushes get a line of their own, and the mean push over all
@@ -155,7 +156,7 @@ def main(argv: list[str] | None = None) -> None:
         wall += pusher.wall
     rep = run.report()
 
-    counted = [k for k, o in enumerate(run.outcomes) if not o.warming_up]
+    counted = [k for k, o in enumerate(run.outcomes) if not o.warming_up and o.refused is None]
     forecast_cpu = [cpu[k] for k in counted if run.outcomes[k].forecast]
     observed = [wall[k] for k in counted if not run.outcomes[k].wanted]
     pacing = ("back to back" if back_to_back else f"{args.hz:g} Hz" if args.hz is not None

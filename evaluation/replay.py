@@ -53,7 +53,8 @@ intervals (which treat forecasts as independent) are narrower than the truth.
 
 ``--realtime`` replays the drive at its recorded rate instead, latest wins, as a sensor would
 feed a busy runtime (:mod:`ogm_evaluation.sensor_replay`): ``metrics.json`` then holds per-scan
-latency and deadline misses, re-anchor scans apart, and nothing is scored or drawn.
+latency and deadline misses, re-anchor scans apart, the scans the stream refused by error type
+(the replay goes on past them), and nothing is scored or drawn.
 
 No torch: only the exported graphs run (``--backend auto``, the default: OpenVINO bf16 where
 the CPU has bf16 in hardware, onnxruntime fp32 elsewhere).

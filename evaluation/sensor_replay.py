@@ -15,6 +15,9 @@ missed too. The scans before the stream has seen ``tau_i`` (warming up: no forec
 are pushed like the others but neither timed nor counted. Scans during a re-anchor (from its
 trigger to its switch) are reported apart. A caller that wants forecasts at a lower rate than
 the sensor's (``forecast_wanted``) has the other scans observed only, neither timed nor missed.
+A scan the stream refuses (a :class:`~ogm_infer.errors.StreamError`: a pose jump, a pose out of
+bounds, a timestamp not after the last) leaves the stream as it was and the replay goes on; such
+scans are counted by error type, neither timed nor missed (bad input is not a latency).
 
 The scans arrive at their recorded times, at a fixed period (:func:`periodic_arrivals`), or
 back to back (:data:`BACK_TO_BACK`: each scan arrives when the runtime is free for it, so none
@@ -36,7 +39,7 @@ from typing import Any, Protocol
 import numpy as np
 from tqdm import tqdm
 
-from ogm_infer.errors import ConfigError
+from ogm_infer.errors import ConfigError, StreamError
 from ogm_infer.geometry import Pose2D
 from ogm_infer.stream import StreamingPredictor
 
@@ -62,11 +65,12 @@ class WallClock:
 @dataclass(frozen=True)
 class Pushed:
     """What one push told the replay: whether the scan fell in a re-anchor (its trigger, the
-    scans up to its switch, the switch), and whether the stream was still warming up (fewer
-    than tau_i scans: no forecast was due)."""
+    scans up to its switch, the switch), whether the stream was still warming up (fewer
+    than tau_i scans: no forecast was due), and the error type's name if it refused the scan."""
 
     reanchor: bool = False
     warming_up: bool = False
+    refused: str | None = None   # the error type of a scan the stream refused
 
 
 class Pusher(Protocol):
@@ -89,6 +93,7 @@ class ScanOutcome:
     deadline: float | None = None  # the next scan's arrival (None for the last scan)
     warming_up: bool = False     # no forecast was due yet: neither timed nor counted
     wanted: bool = True          # False: the caller wanted no forecast of it (observed only)
+    refused: str | None = None   # the stream refused the scan: this error type's name
 
     @property
     def latency(self) -> float | None:
@@ -98,7 +103,7 @@ class ScanOutcome:
     def missed(self) -> bool:
         """A wanted forecast that was not made, or one finished after the next scan arrived."""
         late = self.deadline is not None and self.end is not None and self.end > self.deadline
-        return self.wanted and (not self.forecast or late)
+        return self.wanted and self.refused is None and (not self.forecast or late)
 
 
 @dataclass
@@ -108,7 +113,8 @@ class SensorReplay:
     def report(self) -> dict[str, Any]:
         """Latency p50 / p95 / max in ms of forecast scans, re-anchor scans apart; deadline
         misses (forecasts after the next scan's arrival, and superseded scans)."""
-        timed = [o for o in self.outcomes if not o.warming_up]
+        refused = [o for o in self.outcomes if o.refused is not None]
+        timed = [o for o in self.outcomes if not o.warming_up and o.refused is None]
         forecast = [o for o in timed if o.forecast]
         # The last scan has no deadline; a scan the caller wanted no forecast of cannot miss.
         offered = [o for o in timed if o.deadline is not None and o.wanted]
@@ -126,8 +132,13 @@ class SensorReplay:
         ratio = (None if reanchor["p95"] is None or not other["p50"]
                  else reanchor["p95"] / other["p50"])
         jitter = None if not other["p50"] else other["p95"] / other["p50"]
+        by_error: dict[str, int] = {}
+        for o in refused:
+            by_error[o.refused] = by_error.get(o.refused, 0) + 1
         return {
-            "scans": len(self.outcomes), "warming_up": len(self.outcomes) - len(timed),
+            "scans": len(self.outcomes),
+            "warming_up": sum(o.warming_up and o.refused is None for o in self.outcomes),
+            "refused": len(refused), "refused_by_error": dict(sorted(by_error.items())),
             "forecasts": len(forecast),
             "superseded": sum(o.wanted and not o.forecast for o in timed),
             "observed_only": sum(not o.wanted for o in timed),
@@ -149,7 +160,9 @@ def summary(report: dict[str, Any]) -> str:
 
     return (f"{report['forecasts']} forecasts, {report['superseded']} superseded, "
             f"{report['deadline_misses']} deadline misses; latency p50/p95/max "
-            f"{ms(lat['other'])} ms, re-anchor scans {ms(lat['reanchor'])} ms")
+            f"{ms(lat['other'])} ms, re-anchor scans {ms(lat['reanchor'])} ms"
+            + ("" if not report["refused"] else "; refused: " + ", ".join(
+                f"{n} {name}" for name, n in report["refused_by_error"].items())))
 
 
 # ``arrivals`` of a replay that pushes each scan as soon as the runtime is free for it.
@@ -190,15 +203,17 @@ def replay_at_sensor_rate(arrivals: Sequence[float] | None, pusher: Pusher,
             pushed = pusher.push(k, False)
             out.outcomes.append(ScanOutcome(k, due[k], False, pushed.reanchor,
                                             deadline=due[k + 1], warming_up=pushed.warming_up,
-                                            wanted=wanted(k)))
+                                            wanted=wanted(k), refused=pushed.refused))
         want = wanted(newest)
         pushed = pusher.push(newest, want)
         end = clock.now()
         if not paced:
             due[newest + 1] = end
         deadline = due[newest + 1] if newest + 1 < n else None
-        out.outcomes.append(ScanOutcome(newest, due[newest], want, pushed.reanchor,
-                                        end if want else None, deadline, pushed.warming_up, want))
+        made = want and pushed.refused is None
+        out.outcomes.append(ScanOutcome(newest, due[newest], made, pushed.reanchor,
+                                        end if made else None, deadline, pushed.warming_up, want,
+                                        pushed.refused))
         if deadline is not None and clock.now() < deadline:
             pusher.idle(deadline)
         i = newest + 1
@@ -218,9 +233,12 @@ class PredictorPusher:
 
     def push(self, index: int, forecast: bool) -> Pushed:
         before = self.predictor.reanchoring
-        res = self.predictor.push(*self.scans[index], forecast=forecast)
-        return Pushed(before or self.predictor.reanchoring,
-                      res.frames_seen < self.predictor.model.metadata.tau_i)
+        tau_i = self.predictor.model.metadata.tau_i
+        try:
+            res = self.predictor.push(*self.scans[index], forecast=forecast)
+        except StreamError as e:   # bad input: the stream is as it was, the replay goes on
+            return Pushed(before, self.predictor.frames_seen < tau_i, type(e).__name__)
+        return Pushed(before or self.predictor.reanchoring, res.frames_seen < tau_i)
 
     def idle(self, until: float) -> None:
         self.predictor.run_idle(until, self.clock)

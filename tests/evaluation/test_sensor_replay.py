@@ -16,6 +16,7 @@ from ogm_evaluation.sensor_replay import (BACK_TO_BACK, Pushed, SensorReplay,
                                           replay_stream, summary)
 from ogm_infer import StreamingPredictor
 from ogm_infer.errors import ConfigError
+from ogm_infer.geometry import Pose2D
 from ogm_infer.stream import StreamConfig
 
 
@@ -35,16 +36,17 @@ class ScriptedPusher:
     idle time is recorded. Scans in ``reanchor`` say they fell in a re-anchor."""
 
     def __init__(self, clock: FakeClock, forecast_s: dict[int, float], observe_s: float = 0.01,
-                 reanchor: frozenset[int] = frozenset(), warm_up: int = 0) -> None:
+                 reanchor: frozenset[int] = frozenset(), warm_up: int = 0,
+                 refused: dict[int, str] | None = None) -> None:
         self.clock, self.forecast_s, self.observe_s = clock, forecast_s, observe_s
-        self.reanchor, self.warm_up = reanchor, warm_up
+        self.reanchor, self.warm_up, self.refused = reanchor, warm_up, refused or {}
         self.pushes: list[tuple[int, bool]] = []
         self.idles: list[tuple[float, float]] = []
 
     def push(self, index: int, forecast: bool) -> Pushed:
         self.pushes.append((index, forecast))
         self.clock.t += self.forecast_s.get(index, 0.03) if forecast else self.observe_s
-        return Pushed(index in self.reanchor, index < self.warm_up)
+        return Pushed(index in self.reanchor, index < self.warm_up, self.refused.get(index))
 
     def idle(self, until: float) -> None:
         self.idles.append((self.clock.t, until))
@@ -121,6 +123,41 @@ def test_a_stream_at_sensor_rate_reports_reanchor_scans_apart(tmp_path_factory):
     # Its heading drift starts several re-anchors in 44 scans.
     assert sum(o.reanchor for o in run.outcomes) >= 6
     assert rep["latency_ms"]["other"]["n"] > 0 and rep["latency_ms"]["reanchor"]["n"] > 0
+
+
+def test_refused_scans_are_counted_by_error_and_neither_timed_nor_missed():
+    clock = FakeClock()
+    # Scan 1 is refused as the newest; scan 3 as one observed while the runtime was busy.
+    pusher = ScriptedPusher(clock, {2: 0.25}, refused={1: "PoseJump", 3: "PoseOutOfBounds"})
+    run = replay_at_sensor_rate([0.1 * i for i in range(6)], pusher, clock)
+    assert [i for i, _ in pusher.pushes] == [0, 1, 2, 3, 4, 5]
+    rep = run.report()
+    assert rep["refused"] == 2
+    assert rep["refused_by_error"] == {"PoseJump": 1, "PoseOutOfBounds": 1}
+    # Scans 0, 2, 4, 5 forecast; 2 finished after scan 3 arrived (missed); nothing superseded.
+    assert (rep["forecasts"], rep["superseded"], rep["deadline_misses"]) == (4, 0, 1)
+    assert rep["deadline_miss_rate"] == pytest.approx(1 / 3)
+    assert not any(o.missed for o in run.outcomes if o.refused)
+    assert summary(rep).endswith("; refused: 1 PoseJump, 1 PoseOutOfBounds")
+
+
+def test_a_stream_at_sensor_rate_goes_on_past_the_scans_it_refuses(tmp_path_factory):
+    """A pose jump and a pose out of bounds in the drive: the stream refuses both scans, stays
+    as it was, and observes every other scan."""
+    d = tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
+    p = StreamingPredictor.from_export_dir(str(d), backend="onnxruntime",
+                                           config=StreamConfig(reanchor_idle=True))
+    drive = TurningDrive(30)
+    poses = drive.poses()
+    scans = [(drive.scan(i), poses[i], float(drive.timestamps[i])) for i in range(30)]
+    jump = poses[14]
+    scans[14] = (scans[14][0], Pose2D(jump.x + 100.0, jump.y, jump.yaw), scans[14][2])
+    scans[20] = (scans[20][0], Pose2D(1e8, 0.0, 0.0), scans[20][2])
+    run = replay_stream(p, scans, rate=4.0)
+    rep = run.report()
+    assert rep["refused_by_error"] == {"PoseJump": 1, "PoseOutOfBounds": 1}
+    assert p.frames_seen == 28 and [o.index for o in run.outcomes] == list(range(30))
+    assert rep["warming_up"] + rep["forecasts"] + rep["superseded"] + rep["refused"] == 30
 
 
 def test_a_rate_that_is_not_positive_is_a_config_error():
