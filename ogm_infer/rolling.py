@@ -167,6 +167,11 @@ class FrameSchedule:
         """The anchors a later scan can use: the answering one, then the pending one."""
         return tuple(a for a in (self.active, self.pending) if a is not None)
 
+    @property
+    def switches_next(self) -> bool:
+        """Whether the next scan makes the pending anchor the answering one."""
+        return self.pending is not None and self.count - self.pending.started >= self.config.reanchor_lag
+
     def _new(self, index: int, pose: Pose2D) -> ScheduledAnchor:
         return ScheduledAnchor(index, make_anchor(pose, self.spec, self.config), self.count)
 
@@ -175,7 +180,7 @@ class FrameSchedule:
         if active is None:
             active = self._new(0, pose)
             out = ScanFrames(active.index)
-        elif pending is not None and self.count - pending.started >= self.config.reanchor_lag:
+        elif self.switches_next:
             active, pending = pending, None
             out = ScanFrames(active.index, switch=True)
         else:

@@ -191,15 +191,20 @@ class StreamingPredictor:
     def run_idle(self, until: float | None = None,
                  clock: Callable[[], float] = time.perf_counter) -> int:
         """Run waiting re-anchor scans now, between scans: one at a time while the last one's
-        duration still fits before ``until`` (a ``clock()`` time; None: all of them). Returns
-        the network steps run. Call it after a push, when the next scan is not yet due: the
-        re-anchor then never shares the cores with a forecast."""
+        duration still fits before ``until`` (a ``clock()`` time; None: all of them). When the
+        next push switches to the re-anchor's frame, all of them run whatever ``until`` says:
+        that push would run them itself, after its scan arrived, so each one run here ends
+        sooner than it would there. Returns the network steps run. Call it after a push, when
+        the next scan is not yet due: the re-anchor then never shares the cores with a
+        forecast."""
         run = getattr(self.mode, "run_idle", None)
         if run is None:
             return 0
         steps = 0
         with self._lock:
-            while self.idle_work and (until is None or clock() + self._idle_cost < until):
+            due = self.mode.idle_work_due(self._state.carry) > 0
+            while self.idle_work and (until is None or due
+                                      or clock() + self._idle_cost < until):
                 began = clock()
                 carry, ran = run(self._state.carry, 1)
                 self._state = replace(self._state, carry=carry)

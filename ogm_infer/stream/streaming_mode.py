@@ -151,6 +151,14 @@ class StreamingMode:
         """The re-anchor scans waiting for :meth:`run_idle`."""
         return 0 if carry is None or carry.reanchor is None else carry.reanchor.queued
 
+    @staticmethod
+    def idle_work_due(carry: RollingCarry | None) -> int:
+        """The waiting re-anchor scans the next push would run itself: all of them when it
+        switches to the re-anchor's frame, else none."""
+        if carry is None or carry.reanchor is None or not carry.schedule.switches_next:
+            return 0
+        return carry.reanchor.queued
+
     def _forecast(self, history: tuple[AcceptedScan, ...], track: Track,
                   pred: PredictionPhase) -> Forecast:
         m, spec = self.model.metadata, self.model.spec

@@ -183,7 +183,11 @@ def test_a_reanchor_run_in_the_idle_time_between_scans_forecasts_what_the_worker
         idled.append((waiting, idle.run_idle()))
         assert idle.idle_work == 0
         rn.append(never.push(*scan))
-    assert never.run_idle(until=0.0) == 0          # a deadline already past runs nothing
+    # A deadline already past runs nothing but what the next push (a switch here) would run.
+    due = never.mode.idle_work_due(never.stream_state.carry)
+    left = never.idle_work
+    never.run_idle(until=0.0)
+    assert left and never.idle_work == (0 if due else left)
     # Each re-anchor's tau_i scans waited after its trigger, then one per scan up to its switch.
     assert sum(w for w, _ in idled) >= 3 * TAU_I and sum(reanchoring) >= 3 * ROLLING.reanchor_lag
     assert all(steps >= waiting for waiting, steps in idled)
@@ -195,6 +199,31 @@ def test_a_reanchor_run_in_the_idle_time_between_scans_forecasts_what_the_worker
             np.testing.assert_array_equal(x.forecast.raw_probs, y.forecast.raw_probs)
             np.testing.assert_array_equal(x.forecast.raw_probs, z.forecast.raw_probs)
             assert x.forecast.frame_pose == y.forecast.frame_pose == z.forecast.frame_pose
+
+
+def test_idle_time_before_a_switch_runs_all_that_the_switch_would_run(rolling_dir, drive):
+    """A deadline already past stops the idle work, except before the push that switches: that
+    push would run what is still waiting itself, so it all runs now."""
+    stream = StreamingPredictor.from_export_dir(rolling_dir, backend="onnxruntime",
+                                                config=StreamConfig(reanchor_idle=True))
+    never = stream.new_stream()     # never idles: pays the re-anchor at the switch
+    ran, switches = [], 0
+    for j in range(44):
+        scan = (drive.scan(j), drive.poses()[j], drive.timestamps[j])
+        r, n = stream.push(*scan), never.push(*scan)
+        np.testing.assert_array_equal(r.forecast.raw_probs if r.forecast else 0,
+                                      n.forecast.raw_probs if n.forecast else 0)
+        waiting, due = stream.idle_work, stream.mode.idle_work_due(stream.stream_state.carry)
+        assert due in (0, waiting)
+        steps = stream.run_idle(until=0.0)
+        ran.append((waiting, due, steps, stream.idle_work))
+        switches += r.steps > TAU_P
+    # Before a scan that does not switch nothing ran; before a switch everything did, so no
+    # push ran more than its own steps.
+    assert any(w and not d for w, d, _, _ in ran) and sum(1 for _, d, _, _ in ran if d) >= 3
+    assert all(s == 0 and left == w for w, d, s, left in ran if not d)
+    assert all(s >= w and left == 0 for w, d, s, left in ran if d)
+    assert switches == 0
 
 
 @pytest.mark.parametrize("periods", [2, 3, 4])
