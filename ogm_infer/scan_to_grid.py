@@ -106,8 +106,11 @@ def _cell_directions(xc: np.ndarray, yc: np.ndarray, config: "PreprocessConfig"
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Each cell centre's azimuth bin and whether it lies in the camera's field of view, from
     float64 coordinates in the sensor frame: bit-identical to computing them from
-    ``arctan2(yc, xc)``, which is computed only for cells near a bin edge or the field of view's
-    edge (the approximate phase decides the rest; in streaming mode this runs for every scan)."""
+    ``arctan2(yc, xc)`` for every cell in the field of view (the others' bins are never read:
+    no such cell is observable). The approximate phase decides the rest; ``arctan2`` is computed
+    only for the cells near the field of view's edge, where it decides whether they are in it,
+    and for the cells near a bin edge that may be in it (in streaming mode this runs for every
+    scan)."""
     bins = config.azimuth_bins
     scale = bins / (2.0 * math.pi)
     centre_deg, width_deg = config.observed_wedge()
@@ -118,13 +121,17 @@ def _cell_directions(xc: np.ndarray, yc: np.ndarray, config: "PreprocessConfig"
     off = approx - centre
     off -= (2.0 * math.pi) * np.rint(off / (2.0 * math.pi))        # about [-pi, pi]
     np.abs(off, out=off)
-    near = (np.abs(u - np.rint(u)) < _PHASE_MARGIN_RAD * scale) | \
-        (np.abs(off - half) < _PHASE_MARGIN_RAD)
+    edge = np.abs(off - half) < _PHASE_MARGIN_RAD
     cell_bin = _wrap_bins(u.astype(np.intp), bins)
     in_fov = off <= half
+    np.subtract(u, np.rint(u), out=u)
+    near = np.abs(u, out=u) < _PHASE_MARGIN_RAD * scale
+    near &= in_fov | edge
+    near |= edge
     az = np.arctan2(yc[near], xc[near])
     cell_bin[near] = _angle_bins(az, bins)
-    in_fov[near] = np.abs((az - centre + math.pi) % (2.0 * math.pi) - math.pi) <= half
+    az = az[edge[near]]
+    in_fov[edge] = np.abs((az - centre + math.pi) % (2.0 * math.pi) - math.pi) <= half
     return cell_bin, in_fov
 
 
@@ -322,7 +329,11 @@ def validate_scan(points: Any) -> np.ndarray:
     if points.dtype != np.float32:
         raise InvalidScan(f"a scan must be float32, got {points.dtype} "
                           "(use points.astype(np.float32))")
-    if not np.isfinite(points).all():
+    # Any NaN or inf makes the sum non-finite (and rarely an overflow of finite values does):
+    # only then is each value checked.
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = np.sum(points, dtype=np.float32)
+    if not np.isfinite(total) and not np.isfinite(points).all():
         bad = int((~np.isfinite(points)).any(axis=1).sum())
         raise InvalidScan(f"a scan must be finite: {bad} of {len(points)} points hold NaN or inf")
     return points
@@ -366,6 +377,28 @@ class PlacementGeometry:
     block_map: tuple[np.ndarray, np.ndarray]
 
 
+@dataclass(frozen=True, eq=False)
+class ScanPoints:
+    """One validated scan as :class:`GridBuilder` reads it, made once
+    (:meth:`GridBuilder.points`) for every grid built from it: the coordinates as contiguous
+    rows (in the vehicle's axes for a mounted sensor, from the sensor's position), and what does
+    not depend on where a grid lies: the returns within range, those that may bound a ray (in
+    range and inside the camera's wedge, :class:`_RayWedge`) and their range and azimuth bin.
+    Streaming mode builds several grids of one scan: its frame's and each re-anchor's."""
+
+    x: np.ndarray           # (N,) float32
+    y: np.ndarray
+    z: np.ndarray
+    in_range: np.ndarray    # (N,) bool: blind_radius <= range <= max_range
+    ray: np.ndarray         # (N,) bool: in range and in the wedge (all in range without one)
+    ray_range: np.ndarray   # (N,) float32 range from the sensor
+    ray_bin: np.ndarray     # (N,) intp azimuth bin where ``ray``, 0 elsewhere
+    reader: tuple[Any, ...]  # what read them: the configuration and the wedge
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+
 @dataclass(frozen=True)
 class _Mount:
     """A sensor that is not the grid's frame (an extrinsic other than the identity). Points are
@@ -406,7 +439,9 @@ class GridBuilder:
 
     ``builder(points)`` builds the grid in the sensor's frame with the geometry computed once
     here; ``builder.build(points, placement)`` builds it in another frame (a
-    :class:`GridPlacement`), computing that placement's geometry for the scan."""
+    :class:`GridPlacement`), computing that placement's geometry for the scan. Both take the
+    points as an ``(N, 4)`` array or as the :class:`ScanPoints` ``builder.points(points)`` made
+    of it, which a caller building several grids of one scan reads once."""
 
     def __init__(self, spec: GridSpec, config: PreprocessConfig | None = None,
                  rays_in_view_only: bool = True) -> None:
@@ -432,6 +467,7 @@ class GridBuilder:
             self._mount.placement(GridPlacement())
         self._identity = self.geometry(self._own_placement)
         self._wedge = _RayWedge.of(config) if rays_in_view_only else None
+        self._reader = (config, self._wedge)
 
     # --- per-placement geometry -----------------------------------------------------------------
     def geometry(self, placement: GridPlacement) -> PlacementGeometry:
@@ -449,7 +485,11 @@ class GridBuilder:
             xc, yc = xl, yl
         else:
             c, s = math.cos(p.yaw), math.sin(p.yaw)
-            xc, yc = c * xl - s * yl + p.x, s * xl + c * yl + p.y
+            xc, yc = c * xl, s * xl
+            xc -= s * yl
+            xc += p.x
+            yc += c * yl
+            yc += p.y
         # cv2.magnitude is 20x faster than np.hypot and differs from it by at most an ulp of
         # float64, which no float32 range kept here has shown (0 of 2e7 placed cells).
         cell_range = cv2.magnitude(xc, yc)
@@ -476,85 +516,110 @@ class GridBuilder:
                        observable, (nb0, nb1), block_of_cell, (map_v, map_u))
 
     # --- building -------------------------------------------------------------------------------
-    def __call__(self, points: np.ndarray) -> GridFrame:
-        if self._mount is not None:
-            return self.build(points, GridPlacement())
-        validate_scan(points)
-        # Contiguous coordinate rows: numpy runs several times faster on them than on columns.
-        x, y, z = np.ascontiguousarray(points[:, :3].T)
-        return self._rasterise(x, y, z, x, y, (0, 0), (0, 0), self._identity)
-
-    def build(self, points: np.ndarray, placement: GridPlacement) -> GridFrame:
-        """The grid of ``points`` (in the sensor frame) laid out as ``placement`` says. Its
-        per-cell polar geometry is computed for this scan (the sensor is no longer at the grid's
-        bottom middle, nor aligned with it)."""
+    def points(self, points: np.ndarray | ScanPoints) -> ScanPoints:
+        """The scan ``points`` (``(N, 4)`` float32 in the sensor frame, validated here) as every
+        grid of it reads them: made once, it serves any number of :meth:`build` calls."""
+        if isinstance(points, ScanPoints):
+            if points.reader is not self._reader and points.reader != self._reader:
+                raise ValueError("these ScanPoints were read by a builder of another "
+                                 "configuration")
+            return points
         validate_scan(points)
         if self._mount is not None:
-            points, placement = self._mount.level(points), self._mount.placement(placement)
-        elif placement == GridPlacement():
-            return self(points)
+            points = self._mount.level(points)
+        cfg = self.config
+        # Contiguous coordinate rows (a copy: the caller may reuse its buffer): numpy runs
+        # several times faster on them than on columns.
         x, y, z = np.ascontiguousarray(points[:, :3].T)
-        # Points in the lattice frame: p_lattice = T_lattice_sensor p_sensor (float32, as above).
-        inv = placement.lattice_in_sensor.inverse()
-        c, s = np.float32(math.cos(inv.yaw)), np.float32(math.sin(inv.yaw))
-        gx = c * x - s * y + np.float32(inv.x)
-        gy = s * x + c * y + np.float32(inv.y)
-        ro = placement.raster_offsets
-        return self._rasterise(x, y, z, gx, gy, ro,
-                               (placement.row_offset - ro[0], placement.col_offset - ro[1]),
-                               self._identity if placement == self._own_placement
-                               else self.geometry(placement))
-
-    def _rasterise(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, gx: np.ndarray,
-                   gy: np.ndarray, raster_offset: tuple[int, int], window: tuple[int, int],
-                   layout: PlacementGeometry) -> GridFrame:
-        """The pipeline of the module docstring. ``x, y``: the points in the sensor frame (range
-        and azimuth); ``gx, gy``: in the lattice frame, whose raster cell ``(i, j)`` is the
-        classification raster's cell ``(i, j) + raster_offset``; the grid is that raster's
-        window moved by ``window`` cells from the usual one."""
-        cfg, spec = self.config, self.spec
         # Huge finite coordinates (validate_scan lets them through) overflow to inf here and
         # fall out of range: no warning for them.
         with np.errstate(over="ignore"):
             r2 = x * x + y * y
         in_range = (r2 >= cfg.blind_radius ** 2) & (r2 <= cfg.max_range ** 2)
+        # Rays are cast only where the camera looks: returns outside its wedge end no ray that
+        # an observable cell lies on, and skipping them saves most of the azimuth work.
+        wedge = self._wedge
+        ray = in_range if wedge is None else in_range & wedge.contains(x, y, r2)
+        rays = np.flatnonzero(ray)
+        ray_bin = np.zeros(len(x), np.intp)
+        ray_bin[rays] = azimuth_bins(x[rays], y[rays], cfg.azimuth_bins)
+        return ScanPoints(x, y, z, in_range, ray, np.sqrt(r2), ray_bin, self._reader)
+
+    def __call__(self, points: np.ndarray | ScanPoints) -> GridFrame:
+        if self._mount is not None:
+            return self.build(points, GridPlacement())
+        pts = self.points(points)
+        return self._rasterise(pts, pts.x, pts.y, (0, 0), (0, 0), self._identity)
+
+    def build(self, points: np.ndarray | ScanPoints, placement: GridPlacement) -> GridFrame:
+        """The grid of ``points`` (in the sensor frame) laid out as ``placement`` says. Its
+        per-cell polar geometry is computed for this scan (the sensor is no longer at the grid's
+        bottom middle, nor aligned with it)."""
+        pts = self.points(points)
+        if self._mount is not None:
+            placement = self._mount.placement(placement)
+        elif placement == GridPlacement():
+            return self(pts)
+        x, y = pts.x, pts.y
+        # Points in the lattice frame: p_lattice = T_lattice_sensor p_sensor (float32, as above).
+        inv = placement.lattice_in_sensor.inverse()
+        c, s = np.float32(math.cos(inv.yaw)), np.float32(math.sin(inv.yaw))
+        gx, gy = c * x, s * x
+        gx -= s * y
+        gx += np.float32(inv.x)
+        gy += c * y
+        gy += np.float32(inv.y)
+        ro = placement.raster_offsets
+        return self._rasterise(pts, gx, gy, ro,
+                               (placement.row_offset - ro[0], placement.col_offset - ro[1]),
+                               self._identity if placement == self._own_placement
+                               else self.geometry(placement))
+
+    def _rasterise(self, pts: ScanPoints, gx: np.ndarray, gy: np.ndarray,
+                   raster_offset: tuple[int, int], window: tuple[int, int],
+                   layout: PlacementGeometry) -> GridFrame:
+        """The pipeline of the module docstring. ``pts``: the points in the sensor frame (range
+        and azimuth); ``gx, gy``: in the lattice frame, whose raster cell ``(i, j)`` is the
+        classification raster's cell ``(i, j) + raster_offset``; the grid is that raster's
+        window moved by ``window`` cells from the usual one."""
+        cfg, spec = self.config, self.spec
         inv_r = 1.0 / spec.resolution
         # Raster cells as integers first, cropped as integers: a whole-cell offset moves every
         # point by exactly that many cells, and no rounding can index past the raster. The
         # clip keeps the cast defined for far points (they stay outside the crop).
-        row = np.floor(np.clip((self._hi_x - gx) * inv_r, -_FAR_CELLS, _FAR_CELLS)
-                       ).astype(np.intp) + raster_offset[0]
-        col = np.floor(np.clip((self._hi_y - gy) * inv_r, -_FAR_CELLS, _FAR_CELLS)
-                       ).astype(np.intp) + raster_offset[1]
-        in_crop = (row >= 0) & (row < self._raster[0]) & (col >= 0) & (col < self._raster[1])
-        keep = in_crop & in_range
-        beyond = in_range & ~in_crop
-        xb, yb, r2b = x[beyond], y[beyond], r2[beyond]
-        x, y, z, r2 = x[keep], y[keep], z[keep], r2[keep]
-        cell = row[keep] * self._raster[1] + col[keep]
+        row = self._raster_index(self._hi_x, gx, inv_r, raster_offset[0])
+        col = self._raster_index(self._hi_y, gy, inv_r, raster_offset[1])
+        # Negative indices read as unsigned are past the raster too: one comparison per axis.
+        in_crop = row.view(np.uintp) < self._raster[0]
+        in_crop &= col.view(np.uintp) < self._raster[1]
+        kept = np.flatnonzero(in_crop & pts.in_range)
+        z = pts.z[kept]
+        cell = row[kept] * self._raster[1] + col[kept]
 
         above = z - self._ground_height(cell, z, layout)
         obstacle = (above >= cfg.height_min) & (above <= cfg.height_max)
         ground = above < cfg.height_min
 
         occupied = self._occupied_cells(cell[obstacle], layout, window)
-        # Rays are cast only where the camera looks: returns outside its wedge end no ray that an
-        # observable cell lies on, and skipping them saves most of the azimuth work.
-        wedge = self._wedge
-        if wedge is not None:
-            looked_at = wedge.contains(x, y, r2)
-            obstacle_ray, ground_ray = obstacle & looked_at, ground & looked_at
-            seen_beyond = wedge.contains(xb, yb, r2b)
-            xb, yb, r2b = xb[seen_beyond], yb[seen_beyond], r2b[seen_beyond]
-        else:
-            obstacle_ray, ground_ray = obstacle, ground
-        free_to = np.concatenate([x[ground_ray], xb]), np.concatenate([y[ground_ray], yb]), \
-            np.concatenate([r2[ground_ray], r2b])
-        reach = self._ray_reach(x[obstacle_ray], y[obstacle_ray], r2[obstacle_ray], *free_to)
+        # Returns past the crop bound rays too (ScanPoints.ray: in range and in the wedge).
+        ray = pts.ray[kept]
+        beyond = np.flatnonzero(pts.ray & ~in_crop)
+        reach = self._ray_reach(pts, kept[obstacle & ray],
+                                np.concatenate([kept[ground & ray], beyond]))
         visible = (layout.cell_range <= reach[layout.cell_bin]).reshape(spec.shape)
         visible &= layout.observable
         visible |= occupied
         return GridFrame(occupied, visible)
+
+    @staticmethod
+    def _raster_index(hi: float, g: np.ndarray, inv_r: float, offset: int) -> np.ndarray:
+        """``floor(clip((hi - g) / r)) + offset`` as integers, in place in one temporary."""
+        t = np.subtract(hi, g)
+        t *= inv_r
+        np.clip(t, -_FAR_CELLS, _FAR_CELLS, out=t)
+        index = np.floor(t, out=t).astype(np.intp)
+        index += offset
+        return index
 
     # --- ground -------------------------------------------------------------------------------
     def _ground_height(self, cell: np.ndarray, z: np.ndarray,
@@ -609,18 +674,18 @@ class GridBuilder:
         counts = counts[top:top + spec.rows, left:left + spec.cols]
         return (counts >= self.config.min_points_per_cell) & layout.observable
 
-    def _ray_reach(self, xo: np.ndarray, yo: np.ndarray, r2o: np.ndarray,
-                   xf: np.ndarray, yf: np.ndarray, r2f: np.ndarray) -> np.ndarray:
+    def _ray_reach(self, pts: ScanPoints, hits: np.ndarray, free: np.ndarray) -> np.ndarray:
         """Per azimuth bin, the range up to which cells are free: the first obstacle return
-        (``o``), or where there is none the farthest other return (``f``)."""
+        (indices ``hits`` of ``pts``), or where there is none the farthest other return
+        (``free``)."""
         n = self.config.azimuth_bins
         first_hit = np.full(n, np.inf, dtype=np.float32)
-        np.minimum.at(first_hit, azimuth_bins(xo, yo, n), np.sqrt(r2o))
+        np.minimum.at(first_hit, pts.ray_bin[hits], pts.ray_range[hits])
         blocked = first_hit.copy()
         for s in range(1, self.config.ray_dilation_bins + 1):
             blocked = np.minimum(blocked, np.minimum(np.roll(first_hit, s), np.roll(first_hit, -s)))
         farthest = np.zeros(n, dtype=np.float32)
-        np.maximum.at(farthest, azimuth_bins(xf, yf, n), np.sqrt(r2f))
+        np.maximum.at(farthest, pts.ray_bin[free], pts.ray_range[free])
         return np.where(np.isfinite(blocked), blocked, farthest)
 
 

@@ -15,19 +15,20 @@ import numpy as np
 from ..errors import InvalidGrid, InvalidPose, InvalidScan, InvalidTimestamp, PoseJump
 from ..pose_bounds import check_pose_bounds
 from ..geometry import GridSpec, Pose2D, wrap_angle
-from ..scan_to_grid import GridBuilder, GridFrame, validate_scan
+from ..scan_to_grid import GridBuilder, GridFrame, ScanPoints
 from .config import StreamConfig
 
 
 @dataclass(frozen=True)
 class AcceptedScan:
     """One accepted scan: its grid in its own sensor frame (exact mode, or a pushed
-    :class:`GridFrame`) and/or its points (streaming mode rasterises them itself)."""
+    :class:`GridFrame`) and/or its points (streaming mode rasterises them itself, in its frame
+    and in each re-anchor's)."""
 
     grid: GridFrame | None
     pose: Pose2D
     timestamp: float
-    points: np.ndarray | None = None
+    points: ScanPoints | None = None
 
 
 def check_pose(pose: Any) -> Pose2D:
@@ -67,15 +68,16 @@ def check_jump(config: StreamConfig, last: AcceptedScan, pose: Pose2D, gap: floa
 def accept_scan(data: np.ndarray | GridFrame, pose: Pose2D, timestamp: float, spec: GridSpec,
                 builder: GridBuilder, needs_grids: bool) -> AcceptedScan:
     """A pushed grid (copied) or scan, checked; a scan's grid is built here when the mode
-    needs grids, else its points are kept (a copy: the caller may reuse its buffer)."""
+    needs grids, else its points are kept, read once for every grid built of them
+    (:class:`ScanPoints`, a copy: the caller may reuse its buffer)."""
     if isinstance(data, GridFrame):
         if data.occupied.shape != spec.shape:
             raise InvalidGrid(f"grid shape {data.occupied.shape} does not match the model's "
                               f"grid spec {spec.shape}")
         return AcceptedScan(GridFrame(data.occupied.copy(), data.visible.copy()), pose, timestamp)
-    points = validate_scan(data)
+    points = builder.points(data)
     if len(points) == 0:
         raise InvalidScan("a scan must hold at least one point, got an empty array")
     if needs_grids:
         return AcceptedScan(builder(points), pose, timestamp)
-    return AcceptedScan(None, pose, timestamp, points.copy())
+    return AcceptedScan(None, pose, timestamp, points)
