@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .features import FarnebackParams, farneback_flow, two_channel_difference
+from .features import FarnebackParams, farneback_flow_hw2, two_channel_difference
 
 # What a prediction-phase (fed-back) step of a Diff Ext2 model takes as motion features:
 # ``input``, the two-channel difference of its fed-back inputs (the paper); ``advected``,
@@ -51,20 +51,21 @@ def advect(grid: np.ndarray, flow: np.ndarray, steps: float) -> np.ndarray:
     flow where a cell lands, and the Farneback flow of a sparse grid is zero a few cells ahead
     of a moving object, so a remapped object stops (and fades) once it has moved past the flow's
     support, typically after 4 to 6 frames."""
-    return _Splat(grid, flow).advect(steps)
+    return _Splat(grid, flow[0], flow[1]).advect(steps)
 
 
 class _Splat:
     """The occupied cells of one grid and their velocities, gathered once: a constant-velocity
     rollout advects the same grid by the same flow for every step of the prediction phase."""
 
-    def __init__(self, grid: np.ndarray, flow: np.ndarray) -> None:
+    def __init__(self, grid: np.ndarray, du: np.ndarray, dv: np.ndarray) -> None:
+        """``du``, ``dv``: the flow's ``(H, W)`` components along columns and rows."""
         self.shape = grid.shape
         rows, cols = np.nonzero(grid > 0)
         self.rows, self.cols = rows, cols
         self.value = grid[rows, cols].astype(np.float64)
-        self.du = flow[0, rows, cols].astype(np.float64)
-        self.dv = flow[1, rows, cols].astype(np.float64)
+        self.du = du[rows, cols].astype(np.float64)
+        self.dv = dv[rows, cols].astype(np.float64)
 
     def advect(self, steps: float) -> np.ndarray:
         if steps < 0:
@@ -75,14 +76,33 @@ class _Splat:
         u0, v0 = np.floor(tu), np.floor(tv)
         a, b = tu - u0, tv - v0
         u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
-        out = np.zeros(H * W)
-        for du, dv, weight in ((0, 0, (1 - a) * (1 - b)), (1, 0, a * (1 - b)),
-                               (0, 1, (1 - a) * b), (1, 1, a * b)):
-            uu, vv = u0 + du, v0 + dv
-            inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-            out += np.bincount(vv[inside] * W + uu[inside], weights=(self.value * weight)[inside],
-                               minlength=H * W)
-        return np.clip(out.reshape(H, W), 0.0, 1.0).astype(np.float32)
+        # The four cells around each destination, corner by corner (rows of (4, K) arrays).
+        uu, vv = u0 + _CORNER_DU, v0 + _CORNER_DV
+        weight = np.stack(((1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b))
+        weight *= self.value
+        # Negative indices read as unsigned are past the grid too.
+        inside = (uu.view(np.uint64) < W) & (vv.view(np.uint64) < H)
+        corner = np.nonzero(inside)[0]
+        flat = vv[inside] * W + uu[inside]
+        # Only the cells something lands on: a compact index for each, so that the sums run
+        # over them and not over the whole grid.
+        hit = np.zeros(H * W, bool)
+        hit[flat] = True
+        cells = np.flatnonzero(hit)
+        slot = np.empty(H * W, np.intp)
+        slot[cells] = np.arange(len(cells))
+        # Per cell, each corner's contributions summed in the cells' order, then the four
+        # corners added in order: the arithmetic of summing four whole-grid bincounts.
+        sums = np.bincount(corner * len(cells) + slot[flat], weights=weight[inside],
+                           minlength=4 * len(cells)).reshape(4, len(cells))
+        out = np.zeros(H * W, np.float32)
+        out[cells] = np.clip(((sums[0] + sums[1]) + sums[2]) + sums[3], 0.0, 1.0)
+        return out.reshape(H, W)
+
+
+# Column and row offsets of the four cells a splat lands on, in the order they are summed.
+_CORNER_DU = np.array([[0], [1], [0], [1]], dtype=np.int64)
+_CORNER_DV = np.array([[0], [0], [1], [1]], dtype=np.int64)
 
 
 class ConstantVelocity:
@@ -95,7 +115,8 @@ class ConstantVelocity:
     def __init__(self, last: np.ndarray, before: np.ndarray | None,
                  farneback: FarnebackParams = FarnebackParams()) -> None:
         self._last = np.asarray(last, dtype=np.float32)
-        self._flow = None if before is None else farneback_flow(
+        # (H, W, 2): read at the occupied cells only.
+        self._flow = None if before is None else farneback_flow_hw2(
             np.asarray(before, dtype=np.float32), self._last, farneback)
         self._grids: dict[int, np.ndarray] = {0: self._last}
         self._splat: _Splat | None = None
@@ -105,7 +126,8 @@ class ConstantVelocity:
             if self._flow is None:
                 self._grids[n] = self._last
             else:
-                self._splat = self._splat or _Splat(self._last, self._flow)
+                self._splat = self._splat or _Splat(self._last, self._flow[..., 0],
+                                                    self._flow[..., 1])
                 self._grids[n] = self._splat.advect(n)
         return self._grids[n]
 
@@ -132,9 +154,14 @@ def batch_constant_velocity(last: np.ndarray, before: np.ndarray | Sequence[np.n
 
 def batch_change(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
     """``(N, 2, H, W)``: :meth:`ConstantVelocity.change` of every sample."""
-    return np.stack([cv.change(n) for cv in cvs])
+    return _batch([cv.change(n) for cv in cvs])
 
 
 def batch_delta(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
     """``(N, H, W)``: :meth:`ConstantVelocity.delta` of every sample."""
-    return np.stack([cv.delta(n) for cv in cvs])
+    return _batch([cv.delta(n) for cv in cvs])
+
+
+def _batch(arrays: list[np.ndarray]) -> np.ndarray:
+    # Each is a new array: a stream's batch of one is that array, not a copy of it.
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)

@@ -63,11 +63,18 @@ def to_uint8(grid: np.ndarray) -> np.ndarray:
 def farneback_flow(prev: np.ndarray, curr: np.ndarray,
                    params: FarnebackParams = FarnebackParams()) -> np.ndarray:
     """Dense Farneback optical flow from ``prev`` to ``curr``, ``(2, H, W)`` cells per frame."""
+    return np.ascontiguousarray(farneback_flow_hw2(prev, curr, params).transpose(2, 0, 1))
+
+
+def farneback_flow_hw2(prev: np.ndarray, curr: np.ndarray,
+                       params: FarnebackParams = FarnebackParams()) -> np.ndarray:
+    """:func:`farneback_flow` in OpenCV's own layout, ``(H, W, 2)`` float32: for a caller that
+    reads the flow at a few cells only (constant velocity's occupied cells) and so needs no
+    channels-first copy of it."""
     _check_pair(prev, curr)
-    flow = cv2.calcOpticalFlowFarneback(
+    return cv2.calcOpticalFlowFarneback(
         to_uint8(prev), to_uint8(curr), None, params.pyr_scale, params.levels, params.winsize,
         params.iterations, params.poly_n, params.poly_sigma, params.flags)
-    return np.ascontiguousarray(flow.transpose(2, 0, 1), dtype=np.float32)
 
 
 def zero_features(shape: tuple[int, int]) -> np.ndarray:

@@ -108,8 +108,8 @@ def test_a_branch_reuses_the_observed_steps_flow(prior_export_dir, stream, monke
     sample = StreamSample(stream.plan, stream.index, torch.from_numpy(stream.ogm.astype(np.float32)),
                           torch.from_numpy(stream.visible.astype(np.float32)))
     flows = []
-    real = advection.farneback_flow
-    monkeypatch.setattr(advection, "farneback_flow", lambda *a, **k: flows.append(1) or real(*a, **k))
+    real = advection.farneback_flow_hw2
+    monkeypatch.setattr(advection, "farneback_flow_hw2", lambda *a, **k: flows.append(1) or real(*a, **k))
 
     def count(branch_at):
         flows.clear()
