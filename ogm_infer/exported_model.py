@@ -81,7 +81,8 @@ class StepOutput:
 def with_prior(compensation: np.ndarray, prior: np.ndarray) -> np.ndarray:
     """The classifier's compensation input: the learner's ``(N, 1, H, W)`` plus a prior
     ``(N, H, W)``, clipped to the learner's own range [-1, 1]."""
-    return np.clip(compensation + prior[:, None], -1.0, 1.0)
+    out = np.add(compensation, prior[:, None])
+    return np.clip(out, -1.0, 1.0, out=out)
 
 
 class ExportedModel:
@@ -97,6 +98,11 @@ class ExportedModel:
         self.metadata = metadata
         self.manifest = manifest
         self.backend = backend
+        # Read once: step() checks every state tensor against them, tau_p times a scan.
+        self._state_shapes = {f"{g.name}/{n}": s for g in metadata.graphs
+                              for n, s in zip(g.state_names, g.state_shapes)}
+        self._graph_states = tuple(tuple((f"{g.name}/{n}", n, f"new_{n}") for n in g.state_names)
+                                   for g in metadata.graphs)
         # What the backend request resolved to and why (metrics, metadata, the start log); a
         # backend handed over as an object was chosen by its caller.
         self.backend_choice = backend_choice or BackendChoice(
@@ -160,8 +166,7 @@ class ExportedModel:
                             override).preprocess
 
     def state_shapes(self) -> dict[str, tuple[int, int, int]]:
-        return {f"{g.name}/{n}": s for g in self.metadata.graphs
-                for n, s in zip(g.state_names, g.state_shapes)}
+        return dict(self._state_shapes)
 
     def zero_state(self, batch: int) -> dict[str, np.ndarray]:
         return {k: np.zeros((batch, *s), np.float32) for k, s in self.state_shapes().items()}
@@ -190,8 +195,8 @@ class ExportedModel:
                                     f"{'takes no' if m.features == 'none' else 'needs'} features")
         if features is not None:
             self._check("features", features, (n, 2, H, W))
-        shapes = self.state_shapes()
-        if set(state) != set(shapes):
+        shapes = self._state_shapes
+        if state.keys() != shapes.keys():
             raise InvalidModelInput(f"state keys {sorted(state)} differ from {sorted(shapes)}")
         for k, s in shapes.items():
             self._check(k, state[k], (n, *s))
@@ -215,9 +220,10 @@ class ExportedModel:
                   ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """Step graph ``index`` on ``feeds`` and its part of ``state``, unchecked (:meth:`step`
         checks them): its outputs, and its new state keyed as ``state`` is."""
-        g = self.metadata.graphs[index]
-        out = self.backend.run(g.name, {**feeds, **{n: state[f"{g.name}/{n}"] for n in g.state_names}})
-        return out, {f"{g.name}/{n}": out[f"new_{n}"] for n in g.state_names}
+        names = self._graph_states[index]
+        out = self.backend.run(self.metadata.graphs[index].name,
+                               {**feeds, **{n: state[key] for key, n, _ in names}})
+        return out, {key: out[new] for key, _, new in names}
 
     def warmup(self) -> None:
         """One step at batch 2 so first-call allocation and kernel selection happen at load."""

@@ -164,7 +164,9 @@ class StreamingMode:
         m, spec = self.model.metadata, self.model.spec
         scan = history[-1]
         raw, comp = pred.probs[0], None if pred.compensation is None else pred.compensation[0]
-        no_evidence = ~np.logical_or.reduce(track.visible)
+        seen = track.visible[0].copy()     # the cells any of the last tau_i grids saw
+        for v in track.visible[1:]:
+            np.logical_or(seen, v, out=seen)
         rolling_pose = track.anchor.frame_pose(track.cell)
         out_pose = rolling_pose
         if self.output_frame == "ego":
@@ -175,7 +177,8 @@ class StreamingMode:
                 # its warp is 10 grids of resampling per scan.
                 comp = functools.partial(warp_to_frame, comp, spec, rolling_pose, scan.pose,
                                          BILINEAR, 0.0)
-            no_evidence = ~warp_to_frame(~no_evidence, spec, rolling_pose, scan.pose, NEAREST)
+            seen = warp_to_frame(seen, spec, rolling_pose, scan.pose, NEAREST)
             out_pose = scan.pose
+        no_evidence = np.logical_not(seen, out=seen)
         return build_forecast(m, spec, history[-m.tau_i:], raw, comp, no_evidence,
                               self.output_frame, out_pose)
