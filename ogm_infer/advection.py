@@ -78,25 +78,29 @@ class _Splat:
         u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
         # The four cells around each destination, corner by corner (rows of (4, K) arrays).
         uu, vv = u0 + _CORNER_DU, v0 + _CORNER_DV
-        weight = np.stack(((1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b))
+        ia, ib = 1 - a, 1 - b
+        weight = np.empty((4, len(a)))
+        np.multiply(ia, ib, out=weight[0])
+        np.multiply(a, ib, out=weight[1])
+        np.multiply(ia, b, out=weight[2])
+        np.multiply(a, b, out=weight[3])
         weight *= self.value
         # Negative indices read as unsigned are past the grid too.
-        inside = (uu.view(np.uint64) < W) & (vv.view(np.uint64) < H)
-        corner = np.nonzero(inside)[0]
-        flat = vv[inside] * W + uu[inside]
-        # Only the cells something lands on: a compact index for each, so that the sums run
-        # over them and not over the whole grid.
-        hit = np.zeros(H * W, bool)
-        hit[flat] = True
-        cells = np.flatnonzero(hit)
-        slot = np.empty(H * W, np.intp)
-        slot[cells] = np.arange(len(cells))
-        # Per cell, each corner's contributions summed in the cells' order, then the four
-        # corners added in order: the arithmetic of summing four whole-grid bincounts.
-        sums = np.bincount(corner * len(cells) + slot[flat], weights=weight[inside],
-                           minlength=4 * len(cells)).reshape(4, len(cells))
-        out = np.zeros(H * W, np.float32)
-        out[cells] = np.clip(((sums[0] + sums[1]) + sums[2]) + sums[3], 0.0, 1.0)
+        inside = uu.view(np.uint64) < W
+        inside &= vv.view(np.uint64) < H
+        # One bincount over four grids, one per corner: per cell each corner's contributions
+        # summed in the points' order, then the corners added in order, the arithmetic of
+        # four bincounts added up, in a few whole-array passes instead of some eighty calls.
+        index = vv * W
+        index += uu
+        index += np.arange(0, 4 * H * W, H * W, dtype=np.int64)[:, None]
+        sums = np.bincount(index[inside], weights=weight[inside], minlength=4 * H * W)
+        # (Without a weight, as for an empty grid, bincount counts in integers.)
+        sums = sums.astype(np.float64, copy=False).reshape(4, H * W)
+        out = sums[0] + sums[1]
+        out += sums[2]
+        out += sums[3]
+        out = out.clip(0.0, 1.0, out=out).astype(np.float32)
         return out.reshape(H, W)
 
 
@@ -160,6 +164,18 @@ def batch_change(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
 def batch_delta(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
     """``(N, H, W)``: :meth:`ConstantVelocity.delta` of every sample."""
     return _batch([cv.delta(n) for cv in cvs])
+
+
+def batch_delta_change(cvs: Sequence[ConstantVelocity], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`batch_delta` and :func:`batch_change` of step ``n`` together: the change's two
+    channels are the delta's positive part and the magnitude of its negative part, so one
+    subtraction serves both (the same values as each alone)."""
+    delta = batch_delta(cvs, n)
+    change = np.empty((len(delta), 2, *delta.shape[1:]), np.float32)
+    np.maximum(delta, 0.0, out=change[:, 0])
+    np.negative(delta, out=change[:, 1])
+    np.maximum(change[:, 1], 0.0, out=change[:, 1])
+    return delta, change
 
 
 def _batch(arrays: list[np.ndarray]) -> np.ndarray:

@@ -14,12 +14,13 @@ step and of the ``tau_p - 1`` prediction steps after it.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .advection import batch_change, batch_constant_velocity, batch_delta
+from .advection import batch_change, batch_constant_velocity, batch_delta, batch_delta_change
 from .exported_model import ExportedModel, StepOutput
 from .features import batch_motion_features
 from .timing import StepInput, step_input
@@ -67,8 +68,15 @@ class PredictionPhase:
     """The forecast of a batch: outputs of the last observed step and the prediction steps."""
 
     probs: np.ndarray                   # (N, tau_p, H, W)
-    compensation: np.ndarray | None     # (N, tau_p, H, W) for Diff models
+    # Each step's (N, H, W) compensation for Diff models, stacked by :attr:`compensation`.
+    compensations: tuple[np.ndarray, ...] | None
     final_state: dict[str, np.ndarray]  # after the last prediction step
+
+    @functools.cached_property
+    def compensation(self) -> np.ndarray | None:
+        """``(N, tau_p, H, W)`` for Diff models, stacked on its first read: a stream that
+        never reads a forecast's compensation never copies it."""
+        return None if self.compensations is None else np.stack(self.compensations, axis=1)
 
 
 def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
@@ -92,15 +100,18 @@ def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
         fed_back = step_input(k, m.tau_i, m.feedback) is StepInput.FED_BACK
         x = np.ascontiguousarray(out.prob if fed_back else np.zeros_like(out.prob), dtype=np.float32)
         n = k - m.tau_i
-        feats = (batch_change(cvs, n) if cvs is not None and fed_back
-                 else batch_motion_features(m.features, prev, x, m.farneback))
-        prior = batch_delta(priors, n) if priors is not None and fed_back else None
+        if fed_back and cvs is not None and priors is not None:   # both from one subtraction
+            prior, feats = batch_delta_change(moved, n)
+        else:
+            feats = (batch_change(cvs, n) if cvs is not None and fed_back
+                     else batch_motion_features(m.features, prev, x, m.farneback))
+            prior = batch_delta(priors, n) if priors is not None and fed_back else None
         out = model.step(x, feats, out.state, prior)
         prev = x
         probs.append(out.prob)
         comps.append(out.compensation)
-    comp = None if comps[0] is None else np.stack(comps, axis=1)
-    return PredictionPhase(np.stack(probs, axis=1), comp, out.state)
+    return PredictionPhase(np.stack(probs, axis=1), None if comps[0] is None else tuple(comps),
+                           out.state)
 
 
 def rollout_exact(model: ExportedModel, grids: np.ndarray, trace: list[StepOutput] | None = None

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import ClassVar
@@ -27,6 +28,7 @@ import numpy as np
 
 from ..errors import ConfigMismatch
 from ..formulation import STREAMING
+from ..geometry import GridSpec, Pose2D
 from ..rolling import FrameSchedule
 from ..step_loop import PredictionPhase, predict
 from ..warp import BILINEAR, NEAREST, warp_to_frame
@@ -163,7 +165,10 @@ class StreamingMode:
                   pred: PredictionPhase) -> Forecast:
         m, spec = self.model.metadata, self.model.spec
         scan = history[-1]
-        raw, comp = pred.probs[0], None if pred.compensation is None else pred.compensation[0]
+        raw = pred.probs[0]
+        # The steps' compensations, stacked when first read (held alone, not the phase's state).
+        comp = None if pred.compensations is None else functools.partial(_stacked,
+                                                                         pred.compensations)
         seen = track.visible[0].copy()     # the cells any of the last tau_i grids saw
         for v in track.visible[1:]:
             np.logical_or(seen, v, out=seen)
@@ -173,12 +178,21 @@ class StreamingMode:
             # Into the ego frame at t0: once per returned grid, never inside the feedback loop.
             raw = warp_to_frame(raw, spec, rolling_pose, scan.pose, BILINEAR, 0.0)
             if comp is not None:
-                # Deferred to its first read: a planner or a ROS answer never reads it, and
-                # its warp is 10 grids of resampling per scan.
-                comp = functools.partial(warp_to_frame, comp, spec, rolling_pose, scan.pose,
-                                         BILINEAR, 0.0)
+                # Deferred to its first read, as its stacking: a planner or a ROS answer
+                # never reads it, and its warp is 10 grids of resampling per scan.
+                comp = functools.partial(_warped, comp, spec, rolling_pose, scan.pose)
             seen = warp_to_frame(seen, spec, rolling_pose, scan.pose, NEAREST)
             out_pose = scan.pose
         no_evidence = np.logical_not(seen, out=seen)
         return build_forecast(m, spec, history[-m.tau_i:], raw, comp, no_evidence,
                               self.output_frame, out_pose)
+
+
+def _stacked(compensations: tuple[np.ndarray, ...]) -> np.ndarray:
+    """``(tau_p, H, W)``: the steps' ``(1, H, W)`` compensations of a stream's forecast."""
+    return np.stack([c[0] for c in compensations])
+
+
+def _warped(compensation: Callable[[], np.ndarray], spec: GridSpec, src: Pose2D,
+            dst: Pose2D) -> np.ndarray:
+    return warp_to_frame(compensation(), spec, src, dst, BILINEAR, 0.0)
