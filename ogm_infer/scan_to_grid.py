@@ -477,18 +477,18 @@ class GridBuilder:
         r = spec.resolution
         # Cell centres from the lattice frame's integer cell indices, so that one lattice cell
         # gets bit-identical geometry at every offset.
-        rows, cols = np.meshgrid(np.arange(spec.rows) - placement.row_offset,
-                                 np.arange(spec.cols) - placement.col_offset, indexing="ij")
-        xl, yl = spec.cell_to_metric(rows, cols)
+        # x is a row's and y a column's: an (H, 1) and a (1, W) array, broadcast.
+        xl, yl = spec.cell_to_metric((np.arange(spec.rows) - placement.row_offset)[:, None],
+                                     (np.arange(spec.cols) - placement.col_offset)[None, :])
         p = placement.lattice_in_sensor
         if p == Pose2D(0.0, 0.0, 0.0):
-            xc, yc = xl, yl
+            xc, yc = np.broadcast_arrays(xl, yl)
+            xc, yc = xc.copy(), yc.copy()
         else:
             c, s = math.cos(p.yaw), math.sin(p.yaw)
-            xc, yc = c * xl, s * xl
-            xc -= s * yl
+            xc = c * xl - s * yl
             xc += p.x
-            yc += c * yl
+            yc = s * xl + c * yl
             yc += p.y
         # cv2.magnitude is 20x faster than np.hypot and differs from it by at most an ulp of
         # float64, which no float32 range kept here has shown (0 of 2e7 placed cells).
@@ -594,7 +594,9 @@ class GridBuilder:
         in_crop &= col.view(np.uintp) < self._raster[1]
         kept = np.flatnonzero(in_crop & pts.in_range)
         z = pts.z[kept]
-        cell = row[kept] * self._raster[1] + col[kept]
+        cell = row[kept]
+        cell *= self._raster[1]
+        cell += col[kept]
 
         above = z - self._ground_height(cell, z, layout)
         obstacle = (above >= cfg.height_min) & (above <= cfg.height_max)
