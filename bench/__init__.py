@@ -13,6 +13,7 @@ What callers use, by module:
 * :mod:`.rollout`: milliseconds per predicted frame of the exact rollout (Table 2's t/f);
 * :mod:`.stream`: per-push latency of one stream fed at a sensor's rate;
 * :mod:`.preprocess`: everything a scan costs outside the networks, on one core;
+* :mod:`.stages`: a streaming push outside the networks stage by stage (``preprocess --stages``);
 * :mod:`.precision`: what a precision costs in accuracy against fp32;
 * :mod:`.serve`: a bounded load test or soak of ``ogm-serve``;
 * :mod:`.memory`: where a stream's memory goes, under one allocator setting;
@@ -21,4 +22,4 @@ What callers use, by module:
 """
 
 __all__ = ["cli", "graph_cost", "memory", "precision", "preprocess", "profile", "rollout",
-           "roofline", "runtime", "serve", "stream", "train"]
+           "roofline", "runtime", "serve", "stages", "stream", "train"]

@@ -17,7 +17,8 @@ of the answer into the ego frame, calibration; not the compensation's warp, whic
 compensation is first read and is printed beside), once with re-anchors in slices on the pushing
 thread (all of it on one core) and once on their worker thread (the default: what the pushing
 thread pays). The goal: at most 10 ms per scan at 128 x 128 and 20 ms at 256 x 256.
-``--malloc-default`` leaves glibc's malloc as it is (``ogm_infer.allocator``). Threads are
+``--stages`` adds, per size, the streaming push stage by stage and a re-anchor scan's stages
+(:mod:`ogm_bench.stages`). ``--malloc-default`` leaves glibc's malloc as it is (``ogm_infer.allocator``). Threads are
 pinned to one before numpy and OpenCV load, so every figure is a single
 core's; CPU time is the thread's (other processes on a shared machine do not inflate it).
 """
@@ -48,6 +49,7 @@ from ogm_infer.geometry import GridSpec  # noqa: E402
 from ogm_infer import Forecast, StreamConfig, StreamingPredictor  # noqa: E402
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig  # noqa: E402
 from ogm_infer.warp import frames_to_common_frame  # noqa: E402
+from . import stages  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TAU = 10
@@ -121,6 +123,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed passes over the drive")
     ap.add_argument("--sizes", type=int, nargs="+", choices=(128, 256), default=[128, 256],
                     help="grid sizes to run (128: the real-time profile, 256: the paper's)")
+    ap.add_argument("--stages", action="store_true",
+                    help="also each stage of a streaming push, the re-anchor scans apart "
+                         "(ogm_bench.stages)")
     ap.add_argument("--malloc-default", action="store_true",
                     help="leave glibc's malloc as it is (ogm_infer.allocator not applied)")
     args = ap.parse_args(argv)
@@ -212,5 +217,7 @@ def main(argv: list[str] | None = None) -> None:
                 raise SystemExit(f"shipped model {shipped!r} is {model_spec}, not {spec}")
             print(f"  streaming ({shipped}), {where}: push minus networks {_fmt(w, c)}; "
                   f"+ {np.median(comp):.2f} ms CPU to read the compensation")
+        if args.stages:
+            print(stages.report(shipped, list(zip(scans, poses, timestamps)), args.repeats))
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 

@@ -62,6 +62,28 @@ def test_stream_replays_a_kitti_layout_drive_at_its_recorded_rate(tmp_path_facto
     assert (doc["report"]["forecasts"], doc["report"]["deadline_misses"]) == (5, 0)
 
 
+def test_stage_timers_count_each_stage_and_put_the_functions_back(tmp_path_factory):
+    from turning_drive import TurningDrive
+
+    from ogm_bench import stages
+    from ogm_infer.scan_to_grid import GridBuilder
+    from ogm_infer.stream import track
+
+    d = tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
+    drive = TurningDrive(44)
+    poses = drive.poses()
+    scans = [(drive.scan(i), poses[i], float(drive.timestamps[i])) for i in range(44)]
+    points, shift = GridBuilder.points, track.shift_state
+    pushes, idle, reanchor_scans = stages.measure(str(d), scans, 1)
+    assert GridBuilder.points is points and track.shift_state is shift
+    assert len(pushes[stages.NETWORK]) == 44 - 9            # the forecast pushes, tau_i = 10
+    for stage in ("scan: read points", "scan -> grid: rasterise", "step: checks and feeds",
+                  "output: warp into the ego frame"):
+        assert min(pushes[stage]) > 0, stage
+    # The drive turns: its re-anchors' scans ran in the idle time, rasterised there.
+    assert reanchor_scans > 0 and idle["scan -> grid: rasterise"] > 0
+
+
 def _one_conv(path, cin=3, cout=8, k=3, hw=16):
     w = numpy_helper.from_array(np.zeros((cout, cin, k, k), np.float32), "w")
     node = helper.make_node("Conv", ["x", "w"], ["y"], name="conv", pads=[1, 1, 1, 1])
