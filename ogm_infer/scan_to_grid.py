@@ -392,7 +392,7 @@ class ScanPoints:
     in_range: np.ndarray    # (N,) bool: blind_radius <= range <= max_range
     ray: np.ndarray         # (N,) bool: in range and in the wedge (all in range without one)
     ray_range: np.ndarray   # (N,) float32 range from the sensor
-    ray_bin: np.ndarray     # (N,) intp azimuth bin where ``ray``, 0 elsewhere
+    ray_bin: np.ndarray     # (N,) int32 azimuth bin where ``ray``, 0 elsewhere
     reader: tuple[Any, ...]  # what read them: the configuration and the wedge
 
     def __len__(self) -> int:
@@ -533,15 +533,15 @@ class GridBuilder:
         x, y, z = np.ascontiguousarray(points[:, :3].T)
         # Huge finite coordinates (validate_scan lets them through) overflow to inf here and
         # fall out of range: no warning for them.
-        with np.errstate(over="ignore"):
+        with np.errstate(over="ignore", invalid="ignore"):
             r2 = x * x + y * y
-        in_range = (r2 >= cfg.blind_radius ** 2) & (r2 <= cfg.max_range ** 2)
-        # Rays are cast only where the camera looks: returns outside its wedge end no ray that
-        # an observable cell lies on, and skipping them saves most of the azimuth work.
-        wedge = self._wedge
-        ray = in_range if wedge is None else in_range & wedge.contains(x, y, r2)
+            in_range = (r2 >= cfg.blind_radius ** 2) & (r2 <= cfg.max_range ** 2)
+            # Rays are cast only where the camera looks: returns outside its wedge end no ray
+            # that an observable cell lies on, and skipping them saves most of the azimuth work.
+            wedge = self._wedge
+            ray = in_range if wedge is None else in_range & wedge.contains(x, y, r2)
         rays = np.flatnonzero(ray)
-        ray_bin = np.zeros(len(x), np.intp)
+        ray_bin = np.zeros(len(x), np.int32)
         ray_bin[rays] = azimuth_bins(x[rays], y[rays], cfg.azimuth_bins)
         return ScanPoints(x, y, z, in_range, ray, np.sqrt(r2), ray_bin, self._reader)
 
