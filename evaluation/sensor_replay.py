@@ -13,11 +13,20 @@ the observe-only pushes before it and its own push) and whether it missed its de
 finished after the next scan arrived. A scan that never got a forecast (superseded) counts as
 missed too. The scans before the stream has seen ``tau_i`` (warming up: no forecast is due)
 are pushed like the others but neither timed nor counted. Scans during a re-anchor (from its
-trigger to its switch) are reported apart.
+trigger to its switch) are reported apart. A caller that wants forecasts at a lower rate than
+the sensor's (``forecast_wanted``) has the other scans observed only, neither timed nor missed.
+A scan the stream refuses (a :class:`~ogm_infer.errors.StreamError`: a pose jump, a pose out of
+bounds, a timestamp not after the last) leaves the stream as it was and the replay goes on; such
+scans are counted by error type, neither timed nor missed (bad input is not a latency).
 
-The loop is written against a :class:`Clock` and a :class:`Pusher`, so that a benchmark runs it
-on any drive and model (:func:`replay_stream`) and a test runs it on a fake clock with
-deterministic push durations.
+The scans arrive at their recorded times, at a fixed period (:func:`periodic_arrivals`), or
+back to back (:data:`BACK_TO_BACK`: each scan arrives when the runtime is free for it, so none
+is superseded or late and no idle time passes, as ``ogm-predict`` pushes a drive).
+
+The loop is written against a :class:`Clock` and a :class:`Pusher`, so that ``ogm-predict
+--realtime`` (:func:`replay_stream`) and ``ogm-bench stream`` run this one definition of the
+pacing, latest wins and deadline misses on any drive and model, and a test runs it on a fake
+clock with deterministic push durations.
 """
 
 from __future__ import annotations
@@ -28,8 +37,9 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from tqdm import tqdm
 
-from ogm_infer.errors import ConfigError
+from ogm_infer.errors import ConfigError, StreamError
 from ogm_infer.geometry import Pose2D
 from ogm_infer.stream import StreamingPredictor
 
@@ -55,11 +65,12 @@ class WallClock:
 @dataclass(frozen=True)
 class Pushed:
     """What one push told the replay: whether the scan fell in a re-anchor (its trigger, the
-    scans up to its switch, the switch), and whether the stream was still warming up (fewer
-    than tau_i scans: no forecast was due)."""
+    scans up to its switch, the switch), whether the stream was still warming up (fewer
+    than tau_i scans: no forecast was due), and the error type's name if it refused the scan."""
 
     reanchor: bool = False
     warming_up: bool = False
+    refused: str | None = None   # the error type of a scan the stream refused
 
 
 class Pusher(Protocol):
@@ -81,6 +92,8 @@ class ScanOutcome:
     end: float | None = None     # when its forecast was ready (forecast scans)
     deadline: float | None = None  # the next scan's arrival (None for the last scan)
     warming_up: bool = False     # no forecast was due yet: neither timed nor counted
+    wanted: bool = True          # False: the caller wanted no forecast of it (observed only)
+    refused: str | None = None   # the stream refused the scan: this error type's name
 
     @property
     def latency(self) -> float | None:
@@ -88,9 +101,9 @@ class ScanOutcome:
 
     @property
     def missed(self) -> bool:
-        """No forecast, or one finished after the next scan arrived."""
+        """A wanted forecast that was not made, or one finished after the next scan arrived."""
         late = self.deadline is not None and self.end is not None and self.end > self.deadline
-        return not self.forecast or late
+        return self.wanted and self.refused is None and (not self.forecast or late)
 
 
 @dataclass
@@ -100,9 +113,11 @@ class SensorReplay:
     def report(self) -> dict[str, Any]:
         """Latency p50 / p95 / max in ms of forecast scans, re-anchor scans apart; deadline
         misses (forecasts after the next scan's arrival, and superseded scans)."""
-        timed = [o for o in self.outcomes if not o.warming_up]
+        refused = [o for o in self.outcomes if o.refused is not None]
+        timed = [o for o in self.outcomes if not o.warming_up and o.refused is None]
         forecast = [o for o in timed if o.forecast]
-        offered = [o for o in timed if o.deadline is not None]  # the last has no deadline
+        # The last scan has no deadline; a scan the caller wanted no forecast of cannot miss.
+        offered = [o for o in timed if o.deadline is not None and o.wanted]
 
         def stats(group: Sequence[ScanOutcome]) -> dict[str, float | int | None]:
             ms = np.array([1e3 * o.latency for o in group], dtype=np.float64)
@@ -116,41 +131,89 @@ class SensorReplay:
         missed = sum(o.missed for o in offered)
         ratio = (None if reanchor["p95"] is None or not other["p50"]
                  else reanchor["p95"] / other["p50"])
+        jitter = None if not other["p50"] else other["p95"] / other["p50"]
+        by_error: dict[str, int] = {}
+        for o in refused:
+            by_error[o.refused] = by_error.get(o.refused, 0) + 1
         return {
-            "scans": len(self.outcomes), "warming_up": len(self.outcomes) - len(timed),
+            "scans": len(self.outcomes),
+            "warming_up": sum(o.warming_up and o.refused is None for o in self.outcomes),
+            "refused": len(refused), "refused_by_error": dict(sorted(by_error.items())),
             "forecasts": len(forecast),
-            "superseded": sum(not o.forecast for o in timed),
+            "superseded": sum(o.wanted and not o.forecast for o in timed),
+            "observed_only": sum(not o.wanted for o in timed),
             "deadline_misses": missed,
             "deadline_miss_rate": missed / len(offered) if offered else None,
             "latency_ms": {"other": other, "reanchor": reanchor},
             "reanchor_p95_over_other_p50": ratio,
+            "other_p95_over_other_p50": jitter,
         }
 
 
-def replay_at_sensor_rate(arrivals: Sequence[float], pusher: Pusher,
-                          clock: Clock | None = None) -> SensorReplay:
+def summary(report: dict[str, Any]) -> str:
+    """One line of a :meth:`SensorReplay.report`: forecasts, misses and latencies, for the
+    command lines that print it."""
+    lat = report["latency_ms"]
+
+    def ms(group: dict[str, Any]) -> str:
+        return "/".join("-" if group[k] is None else f"{group[k]:.1f}" for k in ("p50", "p95", "max"))
+
+    return (f"{report['forecasts']} forecasts, {report['superseded']} superseded, "
+            f"{report['deadline_misses']} deadline misses; latency p50/p95/max "
+            f"{ms(lat['other'])} ms, re-anchor scans {ms(lat['reanchor'])} ms"
+            + ("" if not report["refused"] else "; refused: " + ", ".join(
+                f"{n} {name}" for name, n in report["refused_by_error"].items())))
+
+
+# ``arrivals`` of a replay that pushes each scan as soon as the runtime is free for it.
+BACK_TO_BACK = None
+
+
+def periodic_arrivals(count: int, hz: float) -> list[float]:
+    """Arrivals of ``count`` scans at a fixed rate of ``hz`` (a sensor's nominal period instead
+    of its recorded times)."""
+    if not hz > 0:
+        raise ConfigError(f"a sensor rate must be positive, got {hz}")
+    return [i / hz for i in range(count)]
+
+
+def replay_at_sensor_rate(arrivals: Sequence[float] | None, pusher: Pusher,
+                          clock: Clock | None = None, count: int | None = None,
+                          forecast_wanted: Callable[[int], bool] | None = None) -> SensorReplay:
     """Push scan ``i`` no earlier than ``arrivals[i]`` seconds after the start (recorded times
-    from the first scan's), latest wins (see the module docstring)."""
+    from the first scan's), latest wins (see the module docstring). ``arrivals``
+    :data:`BACK_TO_BACK` pushes ``count`` scans back to back. ``forecast_wanted(i)`` False:
+    scan ``i`` is only observed (default: every scan wants a forecast)."""
     clock = clock or WallClock()
+    wanted = forecast_wanted or (lambda i: True)
     start = clock.now()
-    due = [start + a - arrivals[0] for a in arrivals]
+    paced = arrivals is not BACK_TO_BACK
+    n = len(arrivals) if paced else int(count or 0)
+    # Back to back, a scan is due when the push before it ended.
+    due = [start + a - arrivals[0] for a in arrivals] if paced else [start] + [0.0] * n
     out = SensorReplay()
-    n, i = len(due), 0
+    i = 0
     while i < n:
         clock.sleep_until(due[i])
         now = clock.now()
         newest = i
-        while newest + 1 < n and due[newest + 1] <= now:
+        while paced and newest + 1 < n and due[newest + 1] <= now:
             newest += 1
         for k in range(i, newest):   # arrived while the runtime was busy: observed only
             pushed = pusher.push(k, False)
             out.outcomes.append(ScanOutcome(k, due[k], False, pushed.reanchor,
-                                            deadline=due[k + 1], warming_up=pushed.warming_up))
-        pushed = pusher.push(newest, True)
+                                            deadline=due[k + 1], warming_up=pushed.warming_up,
+                                            wanted=wanted(k), refused=pushed.refused))
+        want = wanted(newest)
+        pushed = pusher.push(newest, want)
         end = clock.now()
+        if not paced:
+            due[newest + 1] = end
         deadline = due[newest + 1] if newest + 1 < n else None
-        out.outcomes.append(ScanOutcome(newest, due[newest], True, pushed.reanchor, end, deadline,
-                                        pushed.warming_up))
+        made = want and pushed.refused is None
+        out.outcomes.append(ScanOutcome(newest, due[newest], made, pushed.reanchor,
+                                        end if made else None, deadline, pushed.warming_up, want,
+                                        pushed.refused))
         if deadline is not None and clock.now() < deadline:
             pusher.idle(deadline)
         i = newest + 1
@@ -170,20 +233,39 @@ class PredictorPusher:
 
     def push(self, index: int, forecast: bool) -> Pushed:
         before = self.predictor.reanchoring
-        res = self.predictor.push(*self.scans[index], forecast=forecast)
-        return Pushed(before or self.predictor.reanchoring,
-                      res.frames_seen < self.predictor.model.metadata.tau_i)
+        tau_i = self.predictor.model.metadata.tau_i
+        try:
+            res = self.predictor.push(*self.scans[index], forecast=forecast)
+        except StreamError as e:   # bad input: the stream is as it was, the replay goes on
+            return Pushed(before, self.predictor.frames_seen < tau_i, type(e).__name__)
+        return Pushed(before or self.predictor.reanchoring, res.frames_seen < tau_i)
 
     def idle(self, until: float) -> None:
         self.predictor.run_idle(until, self.clock)
+
+
+def recorded_arrivals(timestamps: Sequence[float], rate: float = 1.0) -> list[float]:
+    """Arrivals at the recorded ``timestamps``, from the first one's; ``rate`` > 1 plays
+    faster."""
+    if not rate > 0:
+        raise ConfigError(f"rate must be positive, got {rate}")
+    return [(t - timestamps[0]) / rate for t in timestamps]
 
 
 def replay_stream(predictor: StreamingPredictor, scans: Sequence[tuple[np.ndarray, Pose2D, float]],
                   rate: float = 1.0) -> SensorReplay:
     """``scans`` (points, pose, timestamp) pushed into ``predictor`` at their recorded times
     (``rate`` > 1 plays faster), on the wall clock."""
-    if not rate > 0:
-        raise ConfigError(f"rate must be positive, got {rate}")
-    arrivals = [(s[2] - scans[0][2]) / rate for s in scans]
+    arrivals = recorded_arrivals([s[2] for s in scans], rate)
     clock = WallClock()
     return replay_at_sensor_rate(arrivals, PredictorPusher(predictor, scans, clock.now), clock)
+
+
+def drive_scans(drive: Any, count: int, progress: bool = False
+                ) -> list[tuple[np.ndarray, Pose2D, float]]:
+    """The first ``count`` scans of a drive (a ``KittiDrive`` or ``BagDrive``) as (points, pose,
+    timestamp), read into memory first: a sensor delivers them so, and reading files is no part
+    of a latency."""
+    poses, stamps = drive.poses(), drive.timestamps
+    return [(drive.scan(j), poses[j], float(stamps[j]))
+            for j in tqdm(range(count), desc="reading scans", disable=not progress)]

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .features import FarnebackParams, farneback_flow, two_channel_difference
+from .features import FarnebackParams, farneback_flow_hw2, two_channel_difference
 
 # What a prediction-phase (fed-back) step of a Diff Ext2 model takes as motion features:
 # ``input``, the two-channel difference of its fed-back inputs (the paper); ``advected``,
@@ -51,20 +51,21 @@ def advect(grid: np.ndarray, flow: np.ndarray, steps: float) -> np.ndarray:
     flow where a cell lands, and the Farneback flow of a sparse grid is zero a few cells ahead
     of a moving object, so a remapped object stops (and fades) once it has moved past the flow's
     support, typically after 4 to 6 frames."""
-    return _Splat(grid, flow).advect(steps)
+    return _Splat(grid, flow[0], flow[1]).advect(steps)
 
 
 class _Splat:
     """The occupied cells of one grid and their velocities, gathered once: a constant-velocity
     rollout advects the same grid by the same flow for every step of the prediction phase."""
 
-    def __init__(self, grid: np.ndarray, flow: np.ndarray) -> None:
+    def __init__(self, grid: np.ndarray, du: np.ndarray, dv: np.ndarray) -> None:
+        """``du``, ``dv``: the flow's ``(H, W)`` components along columns and rows."""
         self.shape = grid.shape
         rows, cols = np.nonzero(grid > 0)
         self.rows, self.cols = rows, cols
         self.value = grid[rows, cols].astype(np.float64)
-        self.du = flow[0, rows, cols].astype(np.float64)
-        self.dv = flow[1, rows, cols].astype(np.float64)
+        self.du = du[rows, cols].astype(np.float64)
+        self.dv = dv[rows, cols].astype(np.float64)
 
     def advect(self, steps: float) -> np.ndarray:
         if steps < 0:
@@ -75,14 +76,37 @@ class _Splat:
         u0, v0 = np.floor(tu), np.floor(tv)
         a, b = tu - u0, tv - v0
         u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
-        out = np.zeros(H * W)
-        for du, dv, weight in ((0, 0, (1 - a) * (1 - b)), (1, 0, a * (1 - b)),
-                               (0, 1, (1 - a) * b), (1, 1, a * b)):
-            uu, vv = u0 + du, v0 + dv
-            inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-            out += np.bincount(vv[inside] * W + uu[inside], weights=(self.value * weight)[inside],
-                               minlength=H * W)
-        return np.clip(out.reshape(H, W), 0.0, 1.0).astype(np.float32)
+        # The four cells around each destination, corner by corner (rows of (4, K) arrays).
+        uu, vv = u0 + _CORNER_DU, v0 + _CORNER_DV
+        ia, ib = 1 - a, 1 - b
+        weight = np.empty((4, len(a)))
+        np.multiply(ia, ib, out=weight[0])
+        np.multiply(a, ib, out=weight[1])
+        np.multiply(ia, b, out=weight[2])
+        np.multiply(a, b, out=weight[3])
+        weight *= self.value
+        # Negative indices read as unsigned are past the grid too.
+        inside = uu.view(np.uint64) < W
+        inside &= vv.view(np.uint64) < H
+        # One bincount over four grids, one per corner: per cell each corner's contributions
+        # summed in the points' order, then the corners added in order, the arithmetic of
+        # four bincounts added up, in a few whole-array passes instead of some eighty calls.
+        index = vv * W
+        index += uu
+        index += np.arange(0, 4 * H * W, H * W, dtype=np.int64)[:, None]
+        sums = np.bincount(index[inside], weights=weight[inside], minlength=4 * H * W)
+        # (Without a weight, as for an empty grid, bincount counts in integers.)
+        sums = sums.astype(np.float64, copy=False).reshape(4, H * W)
+        out = sums[0] + sums[1]
+        out += sums[2]
+        out += sums[3]
+        out = out.clip(0.0, 1.0, out=out).astype(np.float32)
+        return out.reshape(H, W)
+
+
+# Column and row offsets of the four cells a splat lands on, in the order they are summed.
+_CORNER_DU = np.array([[0], [1], [0], [1]], dtype=np.int64)
+_CORNER_DV = np.array([[0], [0], [1], [1]], dtype=np.int64)
 
 
 class ConstantVelocity:
@@ -95,7 +119,8 @@ class ConstantVelocity:
     def __init__(self, last: np.ndarray, before: np.ndarray | None,
                  farneback: FarnebackParams = FarnebackParams()) -> None:
         self._last = np.asarray(last, dtype=np.float32)
-        self._flow = None if before is None else farneback_flow(
+        # (H, W, 2): read at the occupied cells only.
+        self._flow = None if before is None else farneback_flow_hw2(
             np.asarray(before, dtype=np.float32), self._last, farneback)
         self._grids: dict[int, np.ndarray] = {0: self._last}
         self._splat: _Splat | None = None
@@ -105,7 +130,8 @@ class ConstantVelocity:
             if self._flow is None:
                 self._grids[n] = self._last
             else:
-                self._splat = self._splat or _Splat(self._last, self._flow)
+                self._splat = self._splat or _Splat(self._last, self._flow[..., 0],
+                                                    self._flow[..., 1])
                 self._grids[n] = self._splat.advect(n)
         return self._grids[n]
 
@@ -132,9 +158,26 @@ def batch_constant_velocity(last: np.ndarray, before: np.ndarray | Sequence[np.n
 
 def batch_change(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
     """``(N, 2, H, W)``: :meth:`ConstantVelocity.change` of every sample."""
-    return np.stack([cv.change(n) for cv in cvs])
+    return _batch([cv.change(n) for cv in cvs])
 
 
 def batch_delta(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
     """``(N, H, W)``: :meth:`ConstantVelocity.delta` of every sample."""
-    return np.stack([cv.delta(n) for cv in cvs])
+    return _batch([cv.delta(n) for cv in cvs])
+
+
+def batch_delta_change(cvs: Sequence[ConstantVelocity], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`batch_delta` and :func:`batch_change` of step ``n`` together: the change's two
+    channels are the delta's positive part and the magnitude of its negative part, so one
+    subtraction serves both (the same values as each alone)."""
+    delta = batch_delta(cvs, n)
+    change = np.empty((len(delta), 2, *delta.shape[1:]), np.float32)
+    np.maximum(delta, 0.0, out=change[:, 0])
+    np.negative(delta, out=change[:, 1])
+    np.maximum(change[:, 1], 0.0, out=change[:, 1])
+    return delta, change
+
+
+def _batch(arrays: list[np.ndarray]) -> np.ndarray:
+    # Each is a new array: a stream's batch of one is that array, not a copy of it.
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
