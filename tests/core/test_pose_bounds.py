@@ -44,7 +44,9 @@ def test_utm_coordinates_and_unwrapped_headings_are_within_the_bound():
 def test_forecasts_do_not_change_under_a_utm_sized_world_offset(tmp_path_factory, kitti_root,
                                                                  formulation):
     export = str(tiny_export(tmp_path_factory, "diff2", "diff", formulation=formulation))
-    local, utm = StreamingPredictor.from_export_dir(export), StreamingPredictor.from_export_dir(export)
+    # onnxruntime fp32, as the tests that compare numbers pin it (CI's CPU varies).
+    local, utm = (StreamingPredictor.from_export_dir(export, backend="onnxruntime")
+                  for _ in range(2))
     drive = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
     poses = drive.poses()
     compared = 0
@@ -70,7 +72,8 @@ def test_the_runtime_refuses_a_wild_pose_first_or_later_and_keeps_its_stream(tmp
     # (not accepted as warming up, to make every real scan after it a jump), and a wild later
     # pose leaves the stream as it was.
     export = str(tiny_export(tmp_path_factory, "diff2", "diff"))
-    stream, control = (StreamingPredictor.from_export_dir(export) for _ in range(2))
+    stream, control = (StreamingPredictor.from_export_dir(export, backend="onnxruntime")
+                       for _ in range(2))
     drive = KittiDrive.open(kitti_root, KITTI_DATE, KITTI_DRIVE)
     poses = drive.poses()
     pts0, ts0 = drive.scan(0)[::4].copy(), float(drive.timestamps[0])
