@@ -85,7 +85,12 @@ def test_a_segment_run_resumed_half_way_ends_bit_for_bit_as_one_run(tmp_path, ca
     assert main(_cli_args(root, two, 4) + extra) == 0
     state = load_checkpoint(two / "latest.pt").train_state
     assert (state["epoch"], state["batch"], state["samples"], state["batch_size"]) == (1, 1, 6, 2)
-    assert main(_cli_args(root, two, 8) + extra + ["--resume", "--workers", "1"]) == 0
+    # The DataLoader worker is a forked process: fork it from a fresh interpreter, not from the
+    # test process, where forking beside threads earlier tests left behind segfaulted.
+    resumed = subprocess.run([sys.executable, "-m", "ogm_models.train",
+                              *_cli_args(root, two, 8), *extra, "--resume", "--workers", "1"],
+                             capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
     assert_same_run(one, two)
     rows = list(csv.DictReader((two / "train_log.csv").open()))
     assert [int(r["step"]) for r in rows] == list(range(1, 9))
