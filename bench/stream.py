@@ -1,7 +1,7 @@
 """Per-scan latency of one stream fed at a sensor's rate, as a planner process would see it.
 
     ogm-bench stream --model realtime                                  # the real sample, recorded times
-    ogm-bench stream --model realtime --backend auto --drive SIM/2001_01_01/2001_01_01_drive_0001_sync
+    ogm-bench stream --model realtime --drive SIM/2001_01_01/2001_01_01_drive_0001_sync
     ogm-bench stream --model realtime --kitti-root ROOT --drive 0013 --hz 20 --passes 3
     ogm-bench stream --model realtime --hz 20 --forecast-every 2
     ogm-bench stream --model realtime --hz 0                           # back to back
@@ -23,7 +23,8 @@ N`` asks for a forecast on every N-th scan and only observes the others (``push(
 forecast=False)``: one step instead of ``tau_p``), what a planner that needs forecasts at a lower
 rate than its sensor's does; those pushes get a line of their own, and the mean push over all
 scans says whether the stream keeps up with the sensor on average. ``--json FILE`` writes the
-report. Run it on a quiet machine; load moves p95 more than anything measured here.
+report. The backend is ``auto``, as in every entry point of the product; ``--backend
+onnxruntime`` gives the fp32 path. Run it on a quiet machine; load moves p95 more than anything measured here.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from ogm_evaluation.sensor_replay import (BACK_TO_BACK, Pushed, PredictorPusher,
                                           recorded_arrivals, replay_at_sensor_rate, summary)
 from ogm_infer import StreamConfig, StreamingPredictor
 from ogm_infer.allocator import keep_freed_memory
-from ogm_infer.backends import SessionConfig
+from ogm_infer.backends import AUTO, PRECISIONS, SessionConfig
 from ogm_infer.cpu_features import CpuFeatures
 
 KITTI = Path(__file__).resolve().parents[2] / "shared/data/kitti_raw/2011_09_26/2011_09_26_drive_0013_sync"
@@ -97,7 +98,12 @@ def main(argv: list[str] | None = None) -> None:
                     help="play the recorded times this many times faster (default 1)")
     ap.add_argument("--passes", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--backend", default="onnxruntime")
+    ap.add_argument("--backend", default=AUTO,
+                    help="auto (default: OpenVINO bf16 where the CPU has bf16 in hardware, "
+                         "onnxruntime fp32 elsewhere), onnxruntime or openvino")
+    ap.add_argument("--precision", choices=PRECISIONS,
+                    help="run-time precision (default: auto with --backend auto, fp32 with a "
+                         "named backend)")
     ap.add_argument("--reanchor", choices=sorted(REANCHOR), default=None,
                     help="where a re-anchor runs: idle (between scans; the default), worker (a "
                          "second thread; the default back to back), slices (a share of each push)")
@@ -126,7 +132,8 @@ def main(argv: list[str] | None = None) -> None:
     back_to_back = args.hz == 0
     reanchor = args.reanchor or ("worker" if back_to_back else "idle")
     async_, idle = REANCHOR[reanchor]
-    session = SessionConfig(intra_op_threads=args.threads, allow_spinning=args.spin)
+    session = SessionConfig(intra_op_threads=args.threads, allow_spinning=args.spin,
+                            precision=args.precision)
     loaded = StreamingPredictor.from_export_dir(
         args.model, backend=args.backend, session=session,
         config=StreamConfig(reanchor_async=async_, reanchor_idle=idle))
@@ -187,7 +194,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.json is not None:
         doc = {"drive": str(drive.path), "scans": count, "passes": args.passes, "pacing": pacing,
                "model": args.model, "backend": stream.model.backend.name,
-               "precision": stream.model.backend.precision, "threads": args.threads,
+               "precision": stream.model.backend.precision,
+               "backend_choice": stream.model.backend_choice.to_dict(), "threads": args.threads,
                "reanchor": reanchor, "forecast_every": every,
                "load_average": os.getloadavg()[0], "cpu": CpuFeatures.detect().describe(),
                "report": rep}

@@ -46,10 +46,12 @@ def test_stream_replays_a_kitti_layout_drive_at_its_recorded_rate(tmp_path_facto
     out = tmp_path / "stream.json"
     cli.main(["stream", "--model", str(d), "--kitti-root", str(kitti_root), "--drive",
               KITTI_DRIVE, "--frames", "24", "--rate", "4", "--threads", "1", "--passes", "2",
+              "--backend", "onnxruntime",
               "--json", str(out)])
     printed = capsys.readouterr().out
     doc = json.loads(out.read_text())
     rep = doc["report"]
+    assert doc["backend"] == "onnxruntime" and doc["backend_choice"]["requested"] == "onnxruntime"
     assert (doc["scans"], doc["passes"], doc["reanchor"]) == (24, 2, "idle")
     assert rep["scans"] == 48 and rep["warming_up"] == 18   # tau_i = 10, in each pass
     assert rep["forecasts"] + rep["superseded"] == 30
@@ -58,6 +60,10 @@ def test_stream_replays_a_kitti_layout_drive_at_its_recorded_rate(tmp_path_facto
     cli.main(["stream", "--model", str(d), "--kitti-root", str(kitti_root), "--drive",
               KITTI_DRIVE, "--frames", "14", "--hz", "0", "--threads", "1", "--json", str(out)])
     doc = json.loads(out.read_text())
+    # The default backend is auto, as in every entry point; the report says what it chose.
+    choice = doc["backend_choice"]
+    assert choice["requested"] == "auto" and choice["reason"]
+    assert (doc["backend"], doc["precision"]) == (choice["backend"], choice["precision"])
     assert doc["reanchor"] == "worker" and doc["pacing"] == "back to back"
     assert (doc["report"]["forecasts"], doc["report"]["deadline_misses"]) == (5, 0)
 

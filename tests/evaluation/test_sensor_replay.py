@@ -106,15 +106,21 @@ def test_a_finish_exactly_at_the_next_arrival_is_on_time():
     assert not run.outcomes[0].missed and SensorReplay(run.outcomes).report()["superseded"] == 0
 
 
-def test_a_stream_at_sensor_rate_reports_reanchor_scans_apart(tmp_path_factory):
-    """A tiny rolling model on a turning drive at 4x its recorded rate, re-anchors in the idle
-    time: every scan is observed, each once, and the scans of its re-anchors are flagged."""
+def idle_reanchor_stream(tmp_path_factory, frames: int):
+    """A fresh stream of a tiny rolling model that re-anchors in the idle time, and a turning
+    drive's first ``frames`` scans as (points, pose, time)."""
     d = tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
     p = StreamingPredictor.from_export_dir(str(d), backend="onnxruntime",
                                            config=StreamConfig(reanchor_idle=True))
-    drive = TurningDrive(44)
+    drive = TurningDrive(frames)
     poses = drive.poses()
-    scans = [(drive.scan(i), poses[i], float(drive.timestamps[i])) for i in range(44)]
+    return p, [(drive.scan(i), poses[i], float(drive.timestamps[i])) for i in range(frames)]
+
+
+def test_a_stream_at_sensor_rate_reports_reanchor_scans_apart(tmp_path_factory):
+    """A tiny rolling model on a turning drive at 4x its recorded rate, re-anchors in the idle
+    time: every scan is observed, each once, and the scans of its re-anchors are flagged."""
+    p, scans = idle_reanchor_stream(tmp_path_factory, 44)
     run = replay_stream(p, scans, rate=4.0)
     assert [o.index for o in run.outcomes] == list(range(44)) and p.frames_seen == 44
     rep = run.report()
@@ -144,13 +150,8 @@ def test_refused_scans_are_counted_by_error_and_neither_timed_nor_missed():
 def test_a_stream_at_sensor_rate_goes_on_past_the_scans_it_refuses(tmp_path_factory):
     """A pose jump and a pose out of bounds in the drive: the stream refuses both scans, stays
     as it was, and observes every other scan."""
-    d = tiny_export(tmp_path_factory, "diff2", "diff", formulation="rolling")
-    p = StreamingPredictor.from_export_dir(str(d), backend="onnxruntime",
-                                           config=StreamConfig(reanchor_idle=True))
-    drive = TurningDrive(30)
-    poses = drive.poses()
-    scans = [(drive.scan(i), poses[i], float(drive.timestamps[i])) for i in range(30)]
-    jump = poses[14]
+    p, scans = idle_reanchor_stream(tmp_path_factory, 30)
+    jump = scans[14][1]
     scans[14] = (scans[14][0], Pose2D(jump.x + 100.0, jump.y, jump.yaw), scans[14][2])
     scans[20] = (scans[20][0], Pose2D(1e8, 0.0, 0.0), scans[20][2])
     run = replay_stream(p, scans, rate=4.0)
