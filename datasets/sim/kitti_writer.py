@@ -16,6 +16,7 @@ the unit measures them) and angular rates come from finite differences of the IM
 from __future__ import annotations
 
 import math
+import os
 from datetime import datetime, timezone
 from pathlib import Path
 from xml.sax.saxutils import escape
@@ -40,11 +41,19 @@ def kitti_T_velo_imu() -> np.ndarray:
 
 
 def write_calib(date_dir: Path) -> None:
+    """The date folder's three calibration files. Every drive's worker writes them, while the
+    parent may be reading them to segment a finished drive: each file is written whole under a
+    name of its own and renamed over the old one, so that a reader never sees it half written."""
     date_dir.mkdir(parents=True, exist_ok=True)
     for name, text in (("calib_cam_to_cam.txt", CALIB_CAM_TO_CAM),
                        ("calib_imu_to_velo.txt", CALIB_IMU_TO_VELO),
                        ("calib_velo_to_cam.txt", CALIB_VELO_TO_CAM)):
-        (date_dir / name).write_text(text)
+        path = date_dir / name
+        if path.is_file() and path.read_text() == text:
+            continue
+        part = date_dir / f".{name}.{os.getpid()}"
+        part.write_text(text)
+        os.replace(part, path)
 
 
 def format_timestamp(t: float) -> str:

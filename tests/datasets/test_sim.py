@@ -444,3 +444,21 @@ def test_synth_command_builds_segments_and_drops_the_scans(tmp_path):
     (tmp_path / "ds" / "manifest.json").write_text(json.dumps(old))
     assert main(argv + ["--drives", "2"]) == 2
     assert read_dataset_manifest(tmp_path / "ds")["segments"] == manifest["segments"]
+
+
+def test_calibration_files_are_replaced_whole_and_left_alone_when_current(tmp_path):
+    """Every drive's worker writes its date folder's calibration while the parent reads it to
+    segment finished drives: a stale file is replaced by a rename (no part file left behind) and
+    a current one is not rewritten, so a reader never meets a truncated file."""
+    from ogm_datasets.sim.kitti_calib import CALIB_CAM_TO_CAM
+    from ogm_datasets.sim.kitti_writer import write_calib
+
+    (tmp_path / "calib_cam_to_cam.txt").write_text("calib_time: stale\n")
+    write_calib(tmp_path)
+    path = tmp_path / "calib_cam_to_cam.txt"
+    assert path.read_text() == CALIB_CAM_TO_CAM
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "calib_cam_to_cam.txt", "calib_imu_to_velo.txt", "calib_velo_to_cam.txt"]
+    inode = path.stat().st_ino
+    write_calib(tmp_path)
+    assert path.stat().st_ino == inode
