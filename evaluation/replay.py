@@ -123,7 +123,10 @@ class PredictConfig(DictConfig):
     sim_frames: int = 60             # length of the simulated demo drive without --frames
     images: int = 3                  # forecast pictures, evenly spaced over the scored t0s
     gif: bool = False
-    threads: int = 1
+    # Intra-op threads of the one stream: 2, as ogm-bench stream. With one, realtime at 10 Hz
+    # missed 10 % of deadlines on a 600-scan drive on the 2-core Zen 5; with two, 0-0.5 %
+    # (docs/PERFORMANCE.md, "One stream at a sensor's rate").
+    threads: int = 2
     # "auto": OpenVINO bf16 where the CPU has bf16 in hardware, onnxruntime fp32 elsewhere.
     backend: str = AUTO
     precision: str | None = None     # None: fp32 on a named backend, auto with "auto"
