@@ -246,5 +246,7 @@ def test_the_second_editions_plan_reads_and_its_data_commands_parse(model):
     assert len(train.sensors) == 6 and train.heights == (1.0, 2.2)
     rolling = RollingConfig.from_dict(json.loads((folder / recipe.data.rolling).read_text()))
     assert rolling.reanchor_deg == 1.0 and rolling.max_age == 15
+    # The new frame answers 4 scans after its trigger: its init-phase fits in the idle time.
+    assert rolling.reanchor_lag == 4
     assert recipe.ship.reanchor_deg is None   # trained with the runtime's threshold
     assert "Planned" in plan(folder)
