@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import cv2
 import numpy as np
@@ -26,11 +25,6 @@ class FarnebackParams(DictConfig):
     The grids are converted with ``uint8(round(255 * p))`` first. The flow is returned in cells
     per frame, channel 0 along columns (+u, towards the right of the car), channel 1 along rows
     (+v, towards the car).
-
-    ``downscale`` > 1 computes the flow on grids shrunk by that factor (each cell the mean of its
-    block) and scales it back up bilinearly, in full-size cells: the flow is most of the
-    prior's cost at the paper's size, and a mover spans several cells. It is a field of the
-    model like the others, since the weights are trained with the flow they will be given.
     """
 
     pyr_scale: float = 0.5
@@ -40,19 +34,6 @@ class FarnebackParams(DictConfig):
     poly_n: int = 5
     poly_sigma: float = 1.2
     flags: int = 0
-    downscale: int = 1
-
-    def __post_init__(self) -> None:
-        if self.downscale < 1:
-            raise ValueError(f"downscale must be 1 or more, got {self.downscale}")
-
-    def to_dict(self) -> dict[str, Any]:
-        # At 1 the key is left out, so that every record written before the field existed
-        # (dataset manifests, checkpoints, shipped metadata) reads and compares as it did.
-        d = super().to_dict()
-        if self.downscale == 1:
-            del d["downscale"]
-        return d
 
 
 def _check_pair(prev: np.ndarray, curr: np.ndarray) -> None:
@@ -91,19 +72,9 @@ def farneback_flow_hw2(prev: np.ndarray, curr: np.ndarray,
     reads the flow at a few cells only (constant velocity's occupied cells) and so needs no
     channels-first copy of it."""
     _check_pair(prev, curr)
-    a, b = to_uint8(prev), to_uint8(curr)
-    s = params.downscale
-    if s > 1:
-        small = (max(1, curr.shape[1] // s), max(1, curr.shape[0] // s))
-        a = cv2.resize(a, small, interpolation=cv2.INTER_AREA)
-        b = cv2.resize(b, small, interpolation=cv2.INTER_AREA)
-    flow = cv2.calcOpticalFlowFarneback(a, b, None, params.pyr_scale, params.levels,
-                                        params.winsize, params.iterations, params.poly_n,
-                                        params.poly_sigma, params.flags)
-    if s > 1:
-        flow = cv2.resize(flow, (curr.shape[1], curr.shape[0]), interpolation=cv2.INTER_LINEAR)
-        flow *= float(s)
-    return flow
+    return cv2.calcOpticalFlowFarneback(
+        to_uint8(prev), to_uint8(curr), None, params.pyr_scale, params.levels, params.winsize,
+        params.iterations, params.poly_n, params.poly_sigma, params.flags)
 
 
 def zero_features(shape: tuple[int, int]) -> np.ndarray:

@@ -4,8 +4,6 @@ point the way the square moves (in the geometry's pixel axes)."""
 import numpy as np
 import pytest
 
-from ogm_infer.errors import ConfigError
-
 from ogm_infer.features import (FarnebackParams, farneback_flow, motion_features,
                                 two_channel_difference, zero_features)
 
@@ -58,24 +56,3 @@ def test_first_step_and_kinds():
 def test_farneback_params_round_trip():
     p = FarnebackParams(winsize=9, levels=2)
     assert FarnebackParams.from_dict(p.to_dict()) == p
-
-
-@pytest.mark.parametrize("drow, dcol", [(0, 4), (-4, 0), (2, -2)])
-def test_half_size_flow_is_in_full_size_cells(drow, dcol):
-    # Computed on 32 x 32 grids and scaled back: the square's displacement in full-size cells,
-    # channels as at full size.
-    prev, curr = square(24, 24, side=12), square(24 + drow, 24 + dcol, side=12)
-    flow = farneback_flow(prev, curr, FarnebackParams(downscale=2))
-    assert flow.shape == (2, 64, 64) and flow.dtype == np.float32
-    inside = curr > 0
-    assert abs(flow[0][inside].mean() - dcol) < 1.0 and abs(flow[1][inside].mean() - drow) < 1.0
-
-
-def test_flow_downscale_is_recorded_only_when_used():
-    # Records written before the field existed (no key) read as downscale 1 and compare equal.
-    assert "downscale" not in FarnebackParams().to_dict()
-    assert FarnebackParams.from_dict(FarnebackParams().to_dict()) == FarnebackParams()
-    half = FarnebackParams(downscale=2)
-    assert half.to_dict()["downscale"] == 2 and FarnebackParams.from_dict(half.to_dict()) == half
-    with pytest.raises(ConfigError, match="downscale"):
-        FarnebackParams.from_dict({"downscale": 0})
