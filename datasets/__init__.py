@@ -21,8 +21,9 @@ What callers use, by module:
 * :mod:`.sim`: the drive simulator (``ogm-prepare synth``);
 * :mod:`.images`: grids and forecasts as pictures;
 * :mod:`.prepare`, :mod:`.render`: the ``ogm-prepare`` and ``ogm-render`` commands (``main``);
-  :mod:`.prepare_args`, what ``ogm-prepare``'s subcommands share.
+  :mod:`.prepare_args`, what ``ogm-prepare``'s subcommands share; :mod:`.files`,
+  ``write_text_whole`` (manifests and calibration files written whole).
 """
 
-__all__ = ["bags", "drive_setup", "images", "kitti", "kitti2bag", "prepare", "prepare_args",
-           "render", "segments", "sim", "streams", "thin", "tracklets"]
+__all__ = ["bags", "drive_setup", "files", "images", "kitti", "kitti2bag", "prepare",
+           "prepare_args", "render", "segments", "sim", "streams", "thin", "tracklets"]

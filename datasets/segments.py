@@ -50,6 +50,7 @@ from ogm_infer.sensor import Extrinsic
 from ogm_infer.sensor_preprocess import preprocess_for_setup
 from ogm_infer.warp import NEAREST, frames_to_common_frame, warp_to_frame
 from .drive_setup import drive_sensor_setup
+from .files import write_text_whole
 from .kitti import KittiDrive, SensorGeometry
 from .tracklets import Box, Tracklet, boxes_to_mask
 
@@ -295,9 +296,8 @@ def write_manifest(out_dir: Path, header: dict[str, Any], records: Iterable[Segm
     """Write ``manifest.json`` (segments sorted by file, one entry per file) atomically."""
     unique = {r.file: r for r in records}
     manifest = dict(header, segments=[unique[f].to_dict() for f in sorted(unique)])
-    tmp = out_dir / f".{MANIFEST_NAME}.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=False) + "\n")
-    os.replace(tmp, out_dir / MANIFEST_NAME)
+    write_text_whole(out_dir / MANIFEST_NAME,
+                     json.dumps(manifest, indent=1, sort_keys=False) + "\n")
     return manifest
 
 

@@ -30,7 +30,6 @@ drive is rasterised for its own setup, in the vehicle frame under an extrinsic).
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +46,7 @@ from ogm_infer.rolling import StreamPlan, plan_stream
 from ogm_infer.scan_to_grid import GridBuilder, PreprocessConfig
 from ogm_infer.sensor_preprocess import preprocess_for_setup
 from .drive_setup import drive_sensor_setup
+from .files import write_text_whole
 from .kitti import KittiDrive
 from .prepare_args import (add_grid_arguments, drives_source, grid_from_args, read_json,
                            select_kitti_drives)
@@ -207,9 +207,7 @@ def build_streams(drive_dirs: list[Path], out_dir: str | Path, spec: GridSpec,
     if any(s != own.to_dict() for s in setups.values()):
         header["sensor_setups"] = dict(sorted(setups.items()))
     manifest = dict(header, streams=[unique[f].to_dict() for f in sorted(unique)])
-    tmp = out_dir / f".{MANIFEST_NAME}.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
-    os.replace(tmp, out_dir / MANIFEST_NAME)
+    write_text_whole(out_dir / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
     return manifest
 
 

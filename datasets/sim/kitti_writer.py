@@ -16,13 +16,13 @@ the unit measures them) and angular rates come from finite differences of the IM
 from __future__ import annotations
 
 import math
-import os
 from datetime import datetime, timezone
 from pathlib import Path
 from xml.sax.saxutils import escape
 
 import numpy as np
 
+from ..files import write_text_whole
 from ..kitti import EARTH_RADIUS_M
 from ..tracklets import Tracklet
 from .ego import rpy_from_matrix
@@ -43,17 +43,15 @@ def kitti_T_velo_imu() -> np.ndarray:
 def write_calib(date_dir: Path) -> None:
     """The date folder's three calibration files. Every drive's worker writes them, while the
     parent may be reading them to segment a finished drive: each file is written whole under a
-    name of its own and renamed over the old one, so that a reader never sees it half written."""
+    name of its own and renamed over the old one (:func:`~ogm_datasets.files.write_text_whole`),
+    and left alone when it is current."""
     date_dir.mkdir(parents=True, exist_ok=True)
     for name, text in (("calib_cam_to_cam.txt", CALIB_CAM_TO_CAM),
                        ("calib_imu_to_velo.txt", CALIB_IMU_TO_VELO),
                        ("calib_velo_to_cam.txt", CALIB_VELO_TO_CAM)):
         path = date_dir / name
-        if path.is_file() and path.read_text() == text:
-            continue
-        part = date_dir / f".{name}.{os.getpid()}"
-        part.write_text(text)
-        os.replace(part, path)
+        if not (path.is_file() and path.read_text() == text):
+            write_text_whole(path, text)
 
 
 def format_timestamp(t: float) -> str:
