@@ -124,7 +124,7 @@ class PredictConfig(DictConfig):
     images: int = 3                  # forecast pictures, evenly spaced over the scored t0s
     gif: bool = False
     # Intra-op threads of the one stream: 2, as ogm-bench stream. With one, realtime at 10 Hz
-    # missed 10 % of deadlines on a 600-scan drive on the 2-core Zen 5; with two, 0-0.5 %
+    # missed 10 % of deadlines on a 600-scan drive on the 2-core Zen 5; with two, 0-0.8 %
     # (docs/PERFORMANCE.md, "One stream at a sensor's rate").
     threads: int = 2
     # "auto": OpenVINO bf16 where the CPU has bf16 in hardware, onnxruntime fp32 elsewhere.

@@ -21,8 +21,8 @@ What callers use, by module:
   :mod:`.run_file`, :mod:`.recipe`: run files (TOML / JSON) and the recipes under ``recipes/``;
   :mod:`.train_data`, :mod:`.train_restore`, :mod:`.train_loop`: a run's data, its restore and
   its loop; :mod:`.train_order`, :mod:`.train_state`: the epoch order and the position and
-  generator states an exact resume goes on from; :mod:`.train_log`, :mod:`.batch_loss`, :mod:`.distributed`, :mod:`.retired`,
-  :mod:`.cli_errors`: what they share;
+  generator states an exact resume goes on from; :mod:`.train_log`, :mod:`.batch_loss`,
+  :mod:`.distributed`, :mod:`.retired`, :mod:`.cli_errors`: what they share;
 * :mod:`.figures`: evaluation figures.
 """
 
