@@ -366,9 +366,10 @@ def bootstrap_mean(values: Sequence[float], config: MetricsConfig = MetricsConfi
     return bootstrap(per_segment, lambda s: s[:, :1] / s[:, 1:], config)[0]
 
 
-def summarize(segments: Sequence[SegmentCounts], config: MetricsConfig = MetricsConfig()) -> dict[str, Any]:
-    """Pooled measures with bootstrap intervals for every region and horizon, reliability bins and
-    per-frame pooled values (JSON-ready)."""
+def _pooling(segments: Sequence[SegmentCounts]) -> tuple[tuple[str, ...], np.ndarray, int]:
+    """The horizons of ``segments``, one row of additive statistics per segment (for each
+    horizon, every region's counts then its reliability bins) and the width of one horizon's
+    block of that row."""
     if not segments:
         raise MetricsInputError("summarize needs at least one segment")
     first = segments[0]
@@ -376,27 +377,40 @@ def summarize(segments: Sequence[SegmentCounts], config: MetricsConfig = Metrics
         if not np.array_equal(s.frames, first.frames) or s.t0_frame != first.t0_frame:
             raise MetricsInputError("all segments must cover the same target frames with the same t0")
     horizons = first.horizons()
-    R, K = len(REGIONS), len(FIELDS)
-    B = first.reliability.shape[-2]
-    # One row per segment: for each horizon, every region's counts then its reliability bins.
     blocks = []
     for h in horizons:
         blocks.append(np.stack([s.counts[s.horizon_frames(h)].sum(axis=0).ravel() for s in segments]))
         blocks.append(np.stack([s.reliability[s.horizon_frames(h)].sum(axis=0).ravel() for s in segments]))
-    per_segment = np.concatenate(blocks, axis=1)
-    width = R * K + R * B * 3
+    B = first.reliability.shape[-2]
+    return horizons, np.concatenate(blocks, axis=1), len(REGIONS) * len(FIELDS) + len(REGIONS) * B * 3
+
+
+def _pooled_measures(pooled: np.ndarray, horizons: tuple[str, ...], width: int, bins: int
+                     ) -> np.ndarray:
+    """``(N, M)`` from ``(N, D)`` pooled rows of :func:`_pooling`: every horizon's
+    :data:`MEASURES` per region, then every horizon's :data:`DERIVED`."""
+    R, K = len(REGIONS), len(FIELDS)
+    cols, derived = [], []
+    for hi in range(len(horizons)):
+        base = hi * width
+        c = pooled[:, base:base + R * K].reshape(-1, R, K)
+        rel = pooled[:, base + R * K:base + width].reshape(-1, R, bins, 3)
+        m = measures(c, rel)
+        cols.append(np.stack([m[name] for name in MEASURES], axis=-1).reshape(len(pooled), -1))
+        derived.append(_derived(m))
+    return np.concatenate(cols + derived, axis=1)
+
+
+def summarize(segments: Sequence[SegmentCounts], config: MetricsConfig = MetricsConfig()) -> dict[str, Any]:
+    """Pooled measures with bootstrap intervals for every region and horizon, reliability bins and
+    per-frame pooled values (JSON-ready)."""
+    horizons, per_segment, width = _pooling(segments)
+    first = segments[0]
+    R, K = len(REGIONS), len(FIELDS)
+    B = first.reliability.shape[-2]
 
     def statistic(pooled: np.ndarray) -> np.ndarray:
-        cols, derived = [], []
-        for hi in range(len(horizons)):
-            base = hi * width
-            c = pooled[:, base:base + R * K].reshape(-1, R, K)
-            rel = pooled[:, base + R * K:base + width].reshape(-1, R, B, 3)
-            m = measures(c, rel)
-            cols.append(np.stack([m[name] for name in MEASURES], axis=-1).reshape(len(pooled), -1))
-            derived.append(_derived(m))
-        # The derived measures come after every horizon's MEASURES.
-        return np.concatenate(cols + derived, axis=1)
+        return _pooled_measures(pooled, horizons, width, B)
 
     estimates = bootstrap(per_segment, statistic, config)
     n_base = len(horizons) * R * len(MEASURES)
@@ -446,6 +460,33 @@ def _derived(m: dict[str, np.ndarray]) -> np.ndarray:
     return np.stack([m["tp"][:, a] + m["tn"][:, a] + m["s100"][:, a],
                      0.5 * (m["tp"][:, d] + m["tn"][:, d])], axis=1)
 
+
+
+def paired_derived(segments: Sequence[SegmentCounts], reference: Sequence[SegmentCounts],
+                   config: MetricsConfig = MetricsConfig()) -> dict[str, dict[str, dict]]:
+    """Per horizon, each of :data:`DERIVED` of ``segments`` minus that of ``reference`` (two
+    predictors scored on the same segments, in the same order), with a paired percentile
+    bootstrap: each resample draws the same segments for both, so what the segments share
+    (scene, traffic) cancels and the interval is that of the difference itself."""
+    horizons, mine, width = _pooling(segments)
+    ref_horizons, theirs, _ = _pooling(reference)
+    if ref_horizons != horizons or len(mine) != len(theirs):
+        raise MetricsInputError(f"paired measures need the same segments: {len(mine)} against "
+                                f"{len(theirs)}, horizons {horizons} against {ref_horizons}")
+    if not all(np.array_equal(a.frames, b.frames) for a, b in zip(segments, reference)):
+        raise MetricsInputError("paired measures need the same target frames in both")
+    B = segments[0].reliability.shape[-2]
+    D = mine.shape[1]
+    skip = len(horizons) * len(REGIONS) * len(MEASURES)
+
+    def difference(pooled: np.ndarray) -> np.ndarray:
+        return (_pooled_measures(pooled[:, :D], horizons, width, B)[:, skip:]
+                - _pooled_measures(pooled[:, D:], horizons, width, B)[:, skip:])
+
+    estimates = bootstrap(np.concatenate([mine, theirs], axis=1), difference, config)
+    return {h: {name: estimates[hi * len(DERIVED) + di].to_dict()
+                for di, name in enumerate(DERIVED)}
+            for hi, h in enumerate(horizons)}
 
 # --- the compensation measure ---------------------------------------------------------------
 

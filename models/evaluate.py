@@ -10,6 +10,10 @@ intervals are defined in :mod:`ogm_evaluation.metrics`. Outputs in ``--out``:
 
 * ``report.json``: configuration, dataset, and per predictor the full summary (every region,
   horizon and measure with its interval, reliability bins, per-frame values) and ``t/f``;
+  with ``--baselines``, each model row's ``paired_vs_baselines``: per baseline and horizon the
+  model's whole-grid TP + TN + S100 and dynamic-cell balanced accuracy minus the baseline's,
+  with a paired bootstrap interval over the same segments
+  (:func:`ogm_evaluation.metrics.paired_derived`);
 * ``table.md``: the paper's Table 2 layout (whole OGM / objects only, or dynamic cells when no
   segment has ``objects`` masks; whole / prediction sequence; %TP, %TN, S100; t/f; Ord.), the
   same with 95% intervals, calibration (NLL, Brier, ECE) and, for Diff models, the compensation
@@ -67,8 +71,8 @@ from ogm_infer.scan_to_grid import PreprocessConfig
 from ogm_infer.sensor import (EvaluationOverride, SensorLimits, SensorSetup, SetupOutsideLimits,
                               check_setup)
 from ogm_evaluation.metrics import (FIELDS, HORIZONS, REGIONS, Estimate, MetricsConfig, SegmentCounts,
-                               bootstrap_mean, compensation_counts, evaluate_predictions, summarize,
-                               summarize_compensation)
+                               bootstrap_mean, compensation_counts, evaluate_predictions,
+                               paired_derived, summarize, summarize_compensation)
 from ogm_datasets.segments import DatasetError, SegmentRecord, read_segment
 
 from .checkpoint import Checkpoint, load_checkpoint
@@ -563,6 +567,12 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
                                       if comp[p.name] else None),
                      "learned_compensation": (summarize_compensation(learned[p.name], cfg.metrics)
                                               if learned[p.name] else None)})
+    baselines = [p for p in predictors if p.kind == "baseline"]
+    for p, row in zip(predictors, rows):
+        if p.kind == "model" and baselines:
+            row["paired_vs_baselines"] = {b.name: paired_derived(counts[p.name], counts[b.name],
+                                                                 cfg.metrics)
+                                          for b in baselines}
     second = "objects" if with_objects else "dynamic"
     for row, rank in zip(rows, order(rows, second)):
         row["order"] = rank

@@ -7,7 +7,8 @@ persistence and constant velocity.
 Each ``NAME=DIR`` is a folder ``ogm-eval --baselines`` wrote (its ``report.json``), usually one
 dataset of one lidar preset or one ring count. The figures are the paper's protocol on the
 prediction frames, raw output at 0.5: the whole grid's TP + TN + S100 and the dynamic cells'
-balanced accuracy ((TP + TN) / 2), each with the report's 95 % interval over segments. The
+balanced accuracy ((TP + TN) / 2), each with the report's 95 % interval over segments, and the
+model's margin over constant velocity with its paired interval (reports that have one). The
 setups column says which lidars and mounting heights the dataset's drives used, and a report
 made with ``--outside-limits`` says so in the last column.
 """
@@ -51,6 +52,16 @@ def _setups(report: dict[str, Any]) -> str:
     return f"{', '.join(lidars)}; {min(heights):.2f}-{max(heights):.2f} m"
 
 
+def _margin(model: dict[str, Any], cv: dict[str, Any], unpaired: float) -> str:
+    """The model's dynamic-cell lead over constant velocity, with its paired interval over the
+    segments when the report has one."""
+    paired = (model.get("paired_vs_baselines") or {}).get(cv["name"])
+    if paired is None:
+        return f"{unpaired:+.1f}"
+    m = paired[PHASE]["dynamic_balanced"]
+    return f"{m['value']:+.1f} [{m['low']:+.1f}, {m['high']:+.1f}]"
+
+
 def setup_row(name: str, report: dict[str, Any]) -> list[str]:
     """The table's row for one report."""
     model = _predictor(report, "model", "")
@@ -64,7 +75,7 @@ def setup_row(name: str, report: dict[str, Any]) -> list[str]:
             f"{_value(persistence, 'sum_all')['value']:.1f}",
             f"{dyn['value']:.1f} [{dyn['low']:.1f}, {dyn['high']:.1f}]",
             f"{cv_dyn['value']:.1f} [{cv_dyn['low']:.1f}, {cv_dyn['high']:.1f}]",
-            f"{dyn['value'] - cv_dyn['value']:+.1f}",
+            _margin(model, cv, dyn["value"] - cv_dyn["value"]),
             "yes: " + outside["reason"] if outside else "no"]
 
 

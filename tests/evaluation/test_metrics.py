@@ -9,7 +9,8 @@ import pytest
 
 from ogm_evaluation.metrics import (FIELDS, REGIONS, MetricsConfig, MetricsInputError, bootstrap,
                                bootstrap_mean, confusion_counts, dynamic_mask, evaluate_predictions,
-                               log_loss, measures, reliability_counts, ssim_map, summarize)
+                               log_loss, measures, paired_derived, reliability_counts, ssim_map,
+                               summarize)
 
 C1 = 0.01 ** 2
 C2 = 0.03 ** 2
@@ -245,6 +246,55 @@ def test_summary_pools_counts_rather_than_averaging_rates():
         bal = s["derived"][h]["dynamic_balanced"]
         if d["tp"]["value"] is not None and d["tn"]["value"] is not None:
             assert bal["value"] == pytest.approx((d["tp"]["value"] + d["tn"]["value"]) / 2)
+
+
+
+def _scene(cells: int) -> dict:
+    """A segment whose occupied block, of ``cells`` x ``cells``, moves one cell a frame."""
+    ogm = np.zeros((6, 16, 16), np.uint8)
+    for t in range(6):
+        ogm[t, 2:2 + cells, 1 + t:1 + t + cells] = 1
+    return _segment(ogm, t0_index=2)
+
+
+def test_paired_derived_is_the_difference_with_a_paired_interval():
+    """Two predictors on the same segments: the point is the difference of their pooled
+    measures, and the interval is of the difference itself, each resample drawing the same
+    segments for both (so the two orders give mirrored intervals)."""
+    segs = [_scene(c) for c in (1, 2, 3, 4, 5, 6)]
+    cfg = MetricsConfig(bootstrap_resamples=300)
+    truth = [evaluate_predictions(s["ogm"][1:].astype(np.float64), s) for s in segs]   # perfect
+    stale = [evaluate_predictions(np.repeat(s["ogm"][2:3], 5, axis=0).astype(np.float64), s)
+             for s in segs]                                                            # persistence
+    paired = paired_derived(truth, stale, cfg)
+    a, b = summarize(truth, cfg)["derived"], summarize(stale, cfg)["derived"]
+    for h in ("whole", "prediction"):
+        for name in ("sum_all", "dynamic_balanced"):
+            d = paired[h][name]
+            assert d["value"] == pytest.approx(a[h][name]["value"] - b[h][name]["value"])
+            assert d["low"] <= d["value"] <= d["high"]
+            assert d["low"] > 0    # the perfect prediction is ahead on every resample
+    back = paired_derived(stale, truth, cfg)["prediction"]["sum_all"]
+    ahead = paired["prediction"]["sum_all"]
+    assert (back["value"], back["low"], back["high"]) == pytest.approx(
+        (-ahead["value"], -ahead["high"], -ahead["low"]))
+    # One frame better than persistence on every segment: each one's own interval overlaps the
+    # other's (the segments differ far more than the two predictors do), the paired one does
+    # not reach 0.
+    better = []
+    for s in segs:
+        probs = np.repeat(s["ogm"][2:3], 5, axis=0).astype(np.float64)
+        probs[1] = s["ogm"][2]
+        probs[2] = s["ogm"][3]
+        better.append(evaluate_predictions(probs, s))
+    own_a = summarize(better, cfg)["derived"]["prediction"]["sum_all"]
+    own_b = b["prediction"]["sum_all"]
+    assert own_a["low"] < own_b["high"] and own_a["value"] > own_b["value"]
+    assert paired_derived(better, stale, cfg)["prediction"]["sum_all"]["low"] > 0
+    same = paired_derived(stale, stale, cfg)["prediction"]["sum_all"]
+    assert (same["value"], same["low"], same["high"]) == (0.0, 0.0, 0.0)
+    with pytest.raises(MetricsInputError, match="same segments"):
+        paired_derived(truth, stale[:-1], cfg)
 
 
 def test_config_round_trip_and_validation():

@@ -81,6 +81,16 @@ def test_ogm_eval_scores_checkpoints_on_objects_masks(tmp_path):
                 assert s["cells"] > 0
                 # SSIM lies in [-1, 1]: an untrained model's grid can score below zero
                 assert 0.0 <= s["tn"]["value"] <= 100.0 and -100.0 <= s["s100"]["value"] <= 100.0
+    # Each model row leads each baseline by the difference of their rows, on the same segments.
+    rows = {r["name"]: r for r in report["predictors"]}
+    for model in ("Diff.2 Ext2", "ED Base"):
+        for baseline in ("Persistence", "Constant velocity"):
+            lead = rows[model]["paired_vs_baselines"][baseline]["prediction"]["sum_all"]
+            mine = rows[model]["summary"]["derived"]["prediction"]["sum_all"]["value"]
+            theirs = rows[baseline]["summary"]["derived"]["prediction"]["sum_all"]["value"]
+            assert lead["value"] == pytest.approx(mine - theirs)
+            assert lead["low"] <= lead["value"] <= lead["high"]
+    assert "paired_vs_baselines" not in rows["Persistence"]
     # The compensation measure covers the init-phase steps 1..10 (input frames 1..10, targets
     # 2..11) of every segment: its changed cells are the data's, whatever the model.
     changed = 0

@@ -33,6 +33,11 @@ def test_a_row_takes_the_raw_model_and_both_baselines():
                    "55.0 [52.0, 58.0]", "49.0 [46.0, 52.0]", "+6.0", "yes: baseline"]
     assert setup_row("kitti", _report())[2:3] == ["the dataset's own (one setup)"]
     assert setup_row("kitti", _report())[-1] == "no"
+    # A report with the paired interval gives it beside the margin.
+    report = _report()
+    report["predictors"][0]["paired_vs_baselines"] = {"Constant velocity": {"prediction": {
+        "dynamic_balanced": {"value": 6.0, "low": 1.5, "high": 10.25}}}}
+    assert setup_row("kitti", report)[7] == "+6.0 [+1.5, +10.2]"
 
 
 def test_a_report_without_baselines_or_a_bad_argument_is_refused(tmp_path, capsys):
