@@ -2,15 +2,16 @@
 mode, paired on the same scans, on simulated drives and the real sample.
 
     ogm-eval modes --model-dir ROLLING_EXPORT [--model-dir SEGMENT_EXPORT ...]
-        [--sim-root ROOT | --sim-seeds 1 2 ...] [--frames 64] [--kitti-root ROOT]
+        [--sim-root ROOT ... | --sim-seeds 1 2 ...] [--frames 64] [--kitti-root ROOT]
         [--long-run ROOT_OF_ONE_LONG_DRIVE] [--out DIR]
 
 Each model runs every mode its formulation allows (``ogm_infer.formulation``): a rolling model
 ``streaming`` and ``exact``, a segment model ``exact``. Every scan of a drive is pushed into all of a model's streams, so the
 modes see the same scans; each forecast whose future lies in the drive is scored like
 ``ogm-predict`` (prediction frames 11..20 against the later observed grids, model input encoding,
-raw output at 0.5). Per mode, pooled over forecasts: %TP, %TN, S100 over the whole grid, the
-dynamic-cell balanced accuracy (TP + TN) / 2, NLL, and the mean and max |p - p_exact| of the
+raw output at 0.5). Per mode, pooled over forecasts: %TP, %TN, S100 over the whole grid and
+over the objects (drives with object masks: the simulated ones), the dynamic-cell balanced
+accuracy (TP + TN) / 2, NLL, and the mean and max |p - p_exact| of the
 raw output; and the paired difference to exact with a paired percentile bootstrap over drives
 (1000 resamples of whole drives, both modes' counts pooled per resample). The target:
 every simulated-drive interval within +-1 point. Every later ``--model-dir``'s modes are also
@@ -56,7 +57,9 @@ from ogm_evaluation.replay import demo_drive
 from ogm_infer import StreamConfig, StreamingPredictor
 
 REPO = Path(__file__).resolve().parents[1]
-MEASURES = ("tp", "tn", "s100", "dyn_bal", "nll")
+# The prediction frames' share of Table 2 (the whole grid's and, on drives with object masks,
+# the objects' %TP, %TN and S100), the dynamic cells' balanced accuracy and the NLL.
+MEASURES = ("tp", "tn", "s100", "obj_tp", "obj_tn", "obj_s100", "dyn_bal", "nll")
 CV = "constant velocity"   # the baseline's row, beside the modes' (``--baseline``)
 _F = {n: i for i, n in enumerate(FIELDS)}
 
@@ -90,8 +93,9 @@ def _measures(pooled: np.ndarray, shape: tuple[int, int], rel_shape: tuple[int, 
     c = pooled[:, :n].reshape(-1, *shape)
     rel = pooled[:, n:].reshape(-1, *rel_shape)
     m = measures(c, rel)
-    a, d = REGIONS.index("all"), REGIONS.index("dynamic")
+    a, o, d = REGIONS.index("all"), REGIONS.index("objects"), REGIONS.index("dynamic")
     return np.stack([m["tp"][:, a], m["tn"][:, a], m["s100"][:, a],
+                     m["tp"][:, o], m["tn"][:, o], m["s100"][:, o],
                      0.5 * (m["tp"][:, d] + m["tn"][:, d]), m["nll"][:, a]], axis=1)
 
 
@@ -173,7 +177,9 @@ def pooled_row(runs: list[ModeRun], shape, rel_shape) -> dict:
     """Every measure over ``runs`` (drives of one mode) pooled, with |p - p_ref|, the share of
     cells crossing 0.5 against the reference, and the number of forecasts."""
     pooled = np.sum([r.pooled() for r in runs], axis=0)[None]
-    row = dict(zip(MEASURES, _measures(pooled, shape, rel_shape)[0].tolist()))
+    # None where a measure has no cells (objects on a drive without masks).
+    row = {m: (float(v) if np.isfinite(v) else None)
+           for m, v in zip(MEASURES, _measures(pooled, shape, rel_shape)[0])}
     row["dp_mean"] = float(np.mean([np.mean(r.dp_mean) for r in runs]))
     row["dp_max"] = float(np.max([np.max(r.dp_max) for r in runs]))
     row["crossed_0.5"] = float(np.mean([np.mean(r.flips) for r in runs]))
@@ -206,7 +212,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model-dir", action="append", required=True,
                     help="an export directory; repeat for several models")
     ap.add_argument("--kitti-root", type=Path, default=REPO.parent / "shared" / "data" / "kitti_raw")
-    ap.add_argument("--sim-root", type=Path, help="simulated drives (ogm-prepare synth) to use")
+    ap.add_argument("--sim-root", type=Path, action="append", default=[],
+                    help="simulated drives (ogm-prepare synth) to use; repeat to pool several "
+                         "roots (one per lidar preset, say) into one paired comparison")
     ap.add_argument("--sim-seeds", type=int, nargs="*", default=[],
                     help="or: demo drives of these seeds (simulated here)")
     ap.add_argument("--frames", type=int, default=64, help="scans per drive")
@@ -220,11 +228,13 @@ def main(argv: list[str] | None = None) -> int:
     metrics = MetricsConfig()
     report: dict = {"models": {}}
     with tempfile.TemporaryDirectory() as tmp:
-        sim = find_drives(a.sim_root) if a.sim_root else []
-        sim += [demo_drive(Path(tmp), s, a.frames, False) for s in a.sim_seeds]
-        drives = [(f"sim {p.name.split('_drive_')[-1][:4]}", KittiDrive(p)) for p in sim]
+        sim = [(root.name, p) for root in a.sim_root for p in find_drives(root)]
+        sim += [("demo", demo_drive(Path(tmp), s, a.frames, False)) for s in a.sim_seeds]
+        drives = [(f"sim {root} {p.name.split('_drive_')[-1][:4]}", KittiDrive(p))
+                  for root, p in sim]
         kitti = a.kitti_root / "2011_09_26" / "2011_09_26_drive_0013_sync"
         real = KittiDrive(kitti) if kitti.is_dir() else None
+        report["drives"] = [label for label, _ in drives] + (["real 0013"] if real else [])
         reference = None   # the first model's exact mode, per drive
         # With neither drives nor the real sample (a --long-run alone) only the long run runs.
         for model_dir in a.model_dir if drives or real is not None else []:
@@ -290,7 +300,8 @@ def _summarise(names, per_drive, real_runs, metrics) -> dict:
 
 
 def _print(entry: dict) -> None:
-    print(f"  {'mode':16s} {'data':5s} {'TP':>6s} {'TN':>6s} {'S100':>6s} {'dynBA':>6s} "
+    print(f"  {'mode':16s} {'data':5s} {'TP':>6s} {'TN':>6s} {'S100':>6s} {'oTP':>6s} "
+          f"{'oTN':>6s} {'oS100':>6s} {'dynBA':>6s} "
           f"{'NLL':>6s} {'mean|dp|':>9s} {'max|dp|':>8s} {'steps mean/max':>15s} {'bg max':>6s}")
     for n, e in entry["modes"].items():
         for data in ("sim", "real"):
@@ -300,7 +311,8 @@ def _print(entry: dict) -> None:
             st = e.get("steps", {}) if data == "sim" else {}
             steps = f"{st['mean']:.1f}/{st['max']}" if st else ""
             bgm = str(st.get("background_max", "")) if st else ""
-            print(f"  {n:16s} {data:5s} " + " ".join(f"{v[m]:6.2f}" for m in MEASURES)
+            print(f"  {n:16s} {data:5s} " + " ".join("   n/a" if v[m] is None else f"{v[m]:6.2f}"
+                                                      for m in MEASURES)
                   + f" {v['dp_mean']:9.4f} {v['dp_max']:8.3f} {steps:>15s} {bgm:>6s}")
         for key, other in (("paired_vs_exact", "exact"), ("paired_vs_baseline", CV)):
             if key in e:
