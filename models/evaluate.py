@@ -52,6 +52,7 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -324,12 +325,19 @@ def baseline_predictors(farneback: FarnebackParams) -> list[Predictor]:
 
 
 def _unique_names(predictors: list[Predictor]) -> None:
-    seen: dict[str, int] = {}
-    for p in predictors:
-        seen[p.name] = seen.get(p.name, 0) + 1
-    for p in predictors:
-        if seen[p.name] > 1 and p.source is not None:
-            p.name = f"{p.name} ({Path(p.source).parent.name}/{Path(p.source).stem})"
+    """Every row is keyed by its name: rows of one name get their checkpoint's folder and stem,
+    or where those are shared too (two ``default/checkpoint.pt``) its whole path."""
+    seen = Counter(p.name for p in predictors)
+    for label in (lambda src: f"{src.parent.name}/{src.stem}", str):
+        names = [f"{p.name} ({label(Path(p.source))})" if seen[p.name] > 1 and p.source else p.name
+                 for p in predictors]
+        if len(set(names)) == len(names):
+            break
+    else:
+        twice = sorted(n for n, k in Counter(names).items() if k > 1)
+        raise EvaluationError(f"a checkpoint given twice: {twice}")
+    for p, name in zip(predictors, names):
+        p.name = name
 
 
 # --- scoring ----------------------------------------------------------------------------------

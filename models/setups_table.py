@@ -34,7 +34,8 @@ COLUMNS = ("setup", "segments", "lidars, heights", "model TP+TN+S100", "persiste
 def _predictor(report: dict[str, Any], kind: str, name_starts: str) -> dict[str, Any]:
     for p in report["predictors"]:
         # The first (raw) model row, not its calibrated twin: the protocol scores raw output.
-        if p["kind"] == kind and p["name"].startswith(name_starts) and "calibrated" not in p["name"]:
+        if (p["kind"] == kind and p["name"].startswith(name_starts)
+                and "calibration" not in (p.get("config") or {})):
             return p
     raise ConfigError(f"the report has no {kind} {name_starts!r} row (run ogm-eval --baselines)")
 

@@ -122,6 +122,25 @@ def test_ogm_eval_refuses_mismatched_preprocessing_and_empty_runs(tmp_path, caps
     assert "manifest" in capsys.readouterr().err
 
 
+
+def test_two_checkpoints_of_one_name_and_folder_get_rows_of_their_own(tmp_path, capsys):
+    """Rows are keyed by name: two ``default/checkpoint.pt`` (a model and the one it replaces)
+    are told apart by their paths, and one checkpoint given twice is refused rather than
+    pooled into one row."""
+    data = write_toy_dataset(tmp_path / "data", with_objects=False)
+    new = toy_checkpoint(tmp_path / "new" / "default" / "checkpoint.pt", "diff2", "diff", toy_metadata())
+    old = toy_checkpoint(tmp_path / "old" / "default" / "checkpoint.pt", "diff2", "diff", toy_metadata())
+    out = tmp_path / "eval"
+    assert main(["--data", str(data), "--checkpoint", str(new), str(old), "--out", str(out),
+                 "--bootstrap", "10", "--threads", "1", "--no-progress"]) == 0
+    rows = json.loads((out / "report.json").read_text())["predictors"]
+    assert [r["name"] for r in rows] == [f"Diff.2 Ext2 ({new})", f"Diff.2 Ext2 ({old})"]
+    segments = json.loads((out / "report.json").read_text())["dataset"]["segments"]
+    assert all(r["summary"]["n_segments"] == segments for r in rows)
+    assert main(["--data", str(data), "--checkpoint", str(new), str(new), "--out", str(out),
+                 "--no-progress"]) == 2
+    assert "given twice" in capsys.readouterr().err
+
 def test_eval_config_round_trip_and_validation():
     cfg = EvalConfig(data="d", out="o", checkpoints=("a.pt", "b.pt"), baselines=True, figures=2,
                      threads=1, val_fraction=0.2, metrics=MetricsConfig(bootstrap_resamples=10))
