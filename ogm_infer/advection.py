@@ -51,7 +51,7 @@ def advect(grid: np.ndarray, flow: np.ndarray, steps: float) -> np.ndarray:
     flow where a cell lands, and the Farneback flow of a sparse grid is zero a few cells ahead
     of a moving object, so a remapped object stops (and fades) once it has moved past the flow's
     support, typically after 4 to 6 frames."""
-    return _Splat(grid, flow[0], flow[1]).advect(steps)
+    return _Splat(grid, flow[0], flow[1]).advect((steps,))[0]
 
 
 class _Splat:
@@ -67,46 +67,61 @@ class _Splat:
         self.du = du[rows, cols].astype(np.float64)
         self.dv = dv[rows, cols].astype(np.float64)
 
-    def advect(self, steps: float) -> np.ndarray:
-        if steps < 0:
-            raise ValueError(f"advect needs a non-negative number of steps, got {steps}")
+    def advect(self, steps: Sequence[float]) -> np.ndarray:
+        """``(len(steps), H, W)`` float32: the grid moved by each number of ``steps``, all in
+        one pass over the occupied cells."""
+        if min(steps) < 0:
+            raise ValueError(f"advect needs a non-negative number of steps, got {min(steps)}")
         H, W = self.shape
-        tu = self.cols + steps * self.du
-        tv = self.rows + steps * self.dv
+        S, K = len(steps), len(self.value)
+        n = np.asarray(steps, dtype=np.float64)[:, None]
+        tu = n * self.du
+        tu += self.cols
+        tv = n * self.dv
+        tv += self.rows
         u0, v0 = np.floor(tu), np.floor(tv)
         a, b = tu - u0, tv - v0
         u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
-        # The four cells around each destination, corner by corner (rows of (4, K) arrays).
-        uu, vv = u0 + _CORNER_DU, v0 + _CORNER_DV
+        # The four cells around each destination, corner by corner ((S, 4, K) arrays).
+        uu, vv = u0[:, None] + _CORNER_DU, v0[:, None] + _CORNER_DV
         ia, ib = 1 - a, 1 - b
-        weight = np.empty((4, len(a)))
-        np.multiply(ia, ib, out=weight[0])
-        np.multiply(a, ib, out=weight[1])
-        np.multiply(ia, b, out=weight[2])
-        np.multiply(a, b, out=weight[3])
+        weight = np.empty((S, 4, K))
+        np.multiply(ia, ib, out=weight[:, 0])
+        np.multiply(a, ib, out=weight[:, 1])
+        np.multiply(ia, b, out=weight[:, 2])
+        np.multiply(a, b, out=weight[:, 3])
         weight *= self.value
         # Negative indices read as unsigned are past the grid too.
         inside = uu.view(np.uint64) < W
         inside &= vv.view(np.uint64) < H
-        # One bincount over four grids, one per corner: per cell each corner's contributions
-        # summed in the points' order, then the corners added in order, the arithmetic of
-        # four bincounts added up, in a few whole-array passes instead of some eighty calls.
-        index = vv * W
-        index += uu
-        index += np.arange(0, 4 * H * W, H * W, dtype=np.int64)[:, None]
-        sums = np.bincount(index[inside], weights=weight[inside], minlength=4 * H * W)
-        # (Without a weight, as for an empty grid, bincount counts in integers.)
-        sums = sums.astype(np.float64, copy=False).reshape(4, H * W)
-        out = sums[0] + sums[1]
-        out += sums[2]
-        out += sums[3]
-        out = out.clip(0.0, 1.0, out=out).astype(np.float32)
-        return out.reshape(H, W)
+        cell = vv * W
+        cell += uu
+        cell += np.arange(0, S * H * W, H * W, dtype=np.int64)[:, None, None]
+        corner = np.broadcast_to(_CORNERS, cell.shape)[inside]
+        cell, weight = cell[inside], weight[inside]
+        out = np.zeros(S * H * W, dtype=np.float32)
+        if len(cell):
+            # Per cell each corner's contributions summed in the points' order, then the
+            # corners added in order: the arithmetic of one bincount per corner and step added
+            # up, in one bincount over the cells landed on only. They are numbered without a
+            # sort: each takes the position of whichever of its splats a scatter into a table
+            # of all cells leaves there.
+            slot = np.empty(S * H * W, dtype=np.intp)
+            slot[cell] = np.arange(len(cell))
+            number = slot[cell]
+            sums = np.bincount(corner * len(cell) + number, weights=weight,
+                               minlength=4 * len(cell)).reshape(4, len(cell))
+            total = sums[0] + sums[1]
+            total += sums[2]
+            total += sums[3]
+            out[cell] = total.clip(0.0, 1.0, out=total).astype(np.float32)[number]
+        return out.reshape(S, H, W)
 
 
 # Column and row offsets of the four cells a splat lands on, in the order they are summed.
 _CORNER_DU = np.array([[0], [1], [0], [1]], dtype=np.int64)
 _CORNER_DV = np.array([[0], [0], [1], [1]], dtype=np.int64)
+_CORNERS = np.arange(4, dtype=np.intp)[:, None]
 
 
 class ConstantVelocity:
@@ -114,7 +129,7 @@ class ConstantVelocity:
     ``(H, W)``) moved ``n`` frames by the flow from ``before`` (the input of the step before it;
     None: no motion, i.e. persistence). ``grid(n)`` is constant velocity's grid ``n`` frames
     after ``last``, the baseline's prediction-phase grid. The flow is computed once, each grid
-    once and only when asked."""
+    once and only when asked (:meth:`extend` asks for several at once)."""
 
     def __init__(self, last: np.ndarray, before: np.ndarray | None,
                  farneback: FarnebackParams = FarnebackParams()) -> None:
@@ -127,13 +142,23 @@ class ConstantVelocity:
 
     def grid(self, n: int) -> np.ndarray:
         if n not in self._grids:
-            if self._flow is None:
-                self._grids[n] = self._last
-            else:
-                self._splat = self._splat or _Splat(self._last, self._flow[..., 0],
-                                                    self._flow[..., 1])
-                self._grids[n] = self._splat.advect(n)
+            self._advect((n,))
         return self._grids[n]
+
+    def extend(self, last: int) -> None:
+        """Compute ``grid(1)`` to ``grid(last)`` now, those not computed yet in one splat: for
+        a caller that reads them all (a prediction phase), one pass over the occupied cells
+        instead of one per step, the same grids."""
+        self._advect(tuple(n for n in range(1, last + 1) if n not in self._grids))
+
+    def _advect(self, steps: tuple[int, ...]) -> None:
+        if not steps:
+            return
+        if self._flow is None:
+            self._grids.update(dict.fromkeys(steps, self._last))
+            return
+        self._splat = self._splat or _Splat(self._last, self._flow[..., 0], self._flow[..., 1])
+        self._grids.update(zip(steps, self._splat.advect(steps)))
 
     def delta(self, n: int) -> np.ndarray:
         """The signed change ``grid(n + 1) - grid(n)`` (``(H, W)``)."""

@@ -96,6 +96,12 @@ def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
                                         m.farneback)
     cvs = moved if m.fed_back_features == "advected" else None
     priors = moved if m.compensation_prior == "constant_velocity" else None
+    fed_back_steps = [k - m.tau_i for k in range(m.tau_i + 1, m.tau_i + m.tau_p)
+                      if step_input(k, m.tau_i, m.feedback) is StepInput.FED_BACK]
+    if moved is not None and fed_back_steps:
+        # Every fed-back step reads the grids before and after it: all of them in one splat.
+        for cv in moved:
+            cv.extend(fed_back_steps[-1] + 1)
     for k in range(m.tau_i + 1, m.tau_i + m.tau_p):
         fed_back = step_input(k, m.tau_i, m.feedback) is StepInput.FED_BACK
         x = np.ascontiguousarray(out.prob if fed_back else np.zeros_like(out.prob), dtype=np.float32)
