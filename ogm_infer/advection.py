@@ -191,15 +191,23 @@ def batch_delta(cvs: Sequence[ConstantVelocity], n: int) -> np.ndarray:
     return _batch([cv.delta(n) for cv in cvs])
 
 
-def batch_delta_change(cvs: Sequence[ConstantVelocity], n: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`batch_delta` and :func:`batch_change` of step ``n`` together: the change's two
+def batch_delta_change(cvs: Sequence[ConstantVelocity], steps: range
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`batch_delta` and :func:`batch_change` of every step of ``steps`` (consecutive)
+    together, ``(len(steps), N, H, W)`` and ``(len(steps), N, 2, H, W)``: the change's two
     channels are the delta's positive part and the magnitude of its negative part, so one
-    subtraction serves both (the same values as each alone)."""
-    delta = batch_delta(cvs, n)
-    change = np.empty((len(delta), 2, *delta.shape[1:]), np.float32)
-    np.maximum(delta, 0.0, out=change[:, 0])
-    np.negative(delta, out=change[:, 1])
-    np.maximum(change[:, 1], 0.0, out=change[:, 1])
+    subtraction serves both (the same values as each alone), and one pass over all the steps
+    serves each: a prediction phase computes them before its first network step, instead of a
+    few passes per step over grids the network has pushed out of the caches."""
+    if steps.step != 1:
+        raise ValueError(f"batch_delta_change needs consecutive steps, got {steps}")
+    grids = np.stack([cv.grid(n) for n in range(steps.start, steps.stop + 1) for cv in cvs])
+    grids = grids.reshape(len(steps) + 1, len(cvs), *grids.shape[1:])
+    delta = np.subtract(grids[1:], grids[:-1])
+    change = np.empty((*delta.shape[:2], 2, *delta.shape[2:]), np.float32)
+    np.maximum(delta, 0.0, out=change[:, :, 0])
+    np.negative(delta, out=change[:, :, 1])
+    np.maximum(change[:, :, 1], 0.0, out=change[:, :, 1])
     return delta, change
 
 

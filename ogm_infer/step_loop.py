@@ -96,18 +96,22 @@ def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
                                         m.farneback)
     cvs = moved if m.fed_back_features == "advected" else None
     priors = moved if m.compensation_prior == "constant_velocity" else None
-    fed_back_steps = [k - m.tau_i for k in range(m.tau_i + 1, m.tau_i + m.tau_p)
-                      if step_input(k, m.tau_i, m.feedback) is StepInput.FED_BACK]
+    # The prediction phase's steps are all fed back or all blank (timing.step_input).
+    fed_back_steps = (range(1, m.tau_p) if step_input(m.tau_i + 1, m.tau_i, m.feedback)
+                      is StepInput.FED_BACK else range(0))
+    priors_features = None
     if moved is not None and fed_back_steps:
         # Every fed-back step reads the grids before and after it: all of them in one splat.
         for cv in moved:
             cv.extend(fed_back_steps[-1] + 1)
+        if cvs is not None and priors is not None:   # both from one subtraction
+            priors_features = batch_delta_change(moved, fed_back_steps)
     for k in range(m.tau_i + 1, m.tau_i + m.tau_p):
         fed_back = step_input(k, m.tau_i, m.feedback) is StepInput.FED_BACK
         x = np.ascontiguousarray(out.prob if fed_back else np.zeros_like(out.prob), dtype=np.float32)
         n = k - m.tau_i
-        if fed_back and cvs is not None and priors is not None:   # both from one subtraction
-            prior, feats = batch_delta_change(moved, n)
+        if fed_back and priors_features is not None:
+            prior, feats = (a[n - fed_back_steps.start] for a in priors_features)
         else:
             feats = (batch_change(cvs, n) if cvs is not None and fed_back
                      else batch_motion_features(m.features, prev, x, m.farneback))
