@@ -205,18 +205,27 @@ class ExportedModel:
             raise InvalidModelInput(f"state keys {sorted(state)} differ from {sorted(shapes)}")
         for k, s in shapes.items():
             self._check(k, state[k], (n, *s))
+        if prior is not None:
+            if not m.is_diff:
+                raise InvalidModelInput("an ED model has no compensation to add a prior to")
+            self._check("prior", prior, (n, H, W))
+        return self.run_step(grid, features, state, prior)
+
+    def run_step(self, grid: np.ndarray, features: np.ndarray | None,
+                 state: dict[str, np.ndarray], prior: np.ndarray | None = None) -> StepOutput:
+        """:meth:`step` without its input checks, for a loop whose inputs are of the shapes and
+        dtypes a checked step already had: that step's outputs and arrays made like its inputs
+        (the prediction phase after its first step)."""
+        m = self.metadata
         g4 = grid[:, None]
         feeds = {"grid": g4}
         if features is not None:
             feeds["features"] = features
         out, new_state = self._run_graph(0, feeds, state)
         if not m.is_diff:
-            if prior is not None:
-                raise InvalidModelInput("an ED model has no compensation to add a prior to")
             return StepOutput(out["prob"][:, 0], None, new_state)
         comp = out["compensation"]
         if prior is not None:
-            self._check("prior", prior, (n, H, W))
             comp = with_prior(comp, prior)
         out2, classifier_state = self._run_graph(1, {"grid": g4, "compensation": comp}, state)
         return StepOutput(out2["prob"][:, 0], comp[:, 0], {**new_state, **classifier_state})

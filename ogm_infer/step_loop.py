@@ -116,7 +116,8 @@ def predict(model: ExportedModel, last: StepOutput, last_input: np.ndarray,
             feats = (batch_change(cvs, n) if cvs is not None and fed_back
                      else batch_motion_features(m.features, prev, x, m.farneback))
             prior = batch_delta(priors, n) if priors is not None and fed_back else None
-        out = model.step(x, feats, out.state, prior)
+        # The first step checks the inputs; the others' are made alike.
+        out = (model.step if k == m.tau_i + 1 else model.run_step)(x, feats, out.state, prior)
         prev = x
         probs.append(out.prob)
         comps.append(out.compensation)
