@@ -40,6 +40,7 @@ STAGES: tuple[tuple[str, Any, str], ...] = (
     ("step: motion features", step_loop, "batch_motion_features"),
     ("step: prior added to the compensation", exported_model, "with_prior"),
     ("step: checks and feeds", exported_model.ExportedModel, "step"),
+    ("step: checks and feeds", exported_model.ExportedModel, "run_step"),
     ("prediction phase: loop", streaming_mode, "predict"),
     ("output: warp into the ego frame", streaming_mode, "warp_to_frame"),
     ("output: calibration", calibration.Calibration, "apply"),
