@@ -249,4 +249,8 @@ def test_the_second_editions_plan_reads_and_its_data_commands_parse(model):
     # The new frame answers 4 scans after its trigger: its init-phase fits in the idle time.
     assert rolling.reanchor_lag == 4
     assert recipe.ship.reanchor_deg is None   # trained with the runtime's threshold
-    assert "Planned" in plan(folder)
+    # Every stage says where it stands: trained, in training (and where it goes on from), or
+    # planned.
+    for stage in recipe.stages:
+        assert any(word in stage.stage.rule for word in ("Trained 20", "In training", "Planned")), stage.name
+    assert plan(folder)
