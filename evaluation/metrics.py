@@ -371,7 +371,7 @@ def _pooling(segments: Sequence[SegmentCounts]) -> tuple[tuple[str, ...], np.nda
     horizon, every region's counts then its reliability bins) and the width of one horizon's
     block of that row."""
     if not segments:
-        raise MetricsInputError("summarize needs at least one segment")
+        raise MetricsInputError("the measures need at least one segment")
     first = segments[0]
     for s in segments[1:]:
         if not np.array_equal(s.frames, first.frames) or s.t0_frame != first.t0_frame:

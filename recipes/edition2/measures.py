@@ -61,14 +61,30 @@ def _table(title: str, header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows]) + "\n"
 
 
+def _simulated_setups(presets: list[str]) -> list[tuple[str, str]]:
+    """(label, run folder) of the simulated test sets: each preset's drives, the mixed ones."""
+    return [(p, p) for p in presets] + [("mixed presets", "mixed")]
+
+
 def _setups(presets: list[str]) -> list[tuple[str, str]]:
-    """(label, run folder) of every setup scored per model: presets, the mixed drives, rings."""
-    return ([(p, p) for p in presets] + [("mixed presets", "mixed")]
-            + [(f"real sample, {r} rings", f"kitti{r}") for r in RINGS])
+    """(label, run folder) of every setup scored per model: the simulated ones, then rings."""
+    return _simulated_setups(presets) + [(f"real sample, {r} rings", f"kitti{r}") for r in RINGS]
 
 
 def _folder(setup: str, model: str) -> str:
     return setup if model == "default" else f"{setup}_128"
+
+
+def _scored(runs: Path, presets: list[str]):
+    """(model, setup label, its report or None when not scored) for each model and setup, the
+    real-time profile's on its own grid."""
+    for model in MODELS:
+        for label, setup in _setups(presets):
+            yield model, label, _report(runs, _folder(setup, model))
+
+
+def _met(ok: bool) -> str:
+    return "yes" if ok else "**no**"
 
 
 def streaming_against_exact(runs: Path) -> str:
@@ -84,15 +100,16 @@ def streaming_against_exact(runs: Path) -> str:
             e = paired[m]
             ok = e["low"] is not None and e["low"] >= -STREAMING_TOLERANCE
             rows.append([model, f"simulated test drives ({entry['drives']})", m, _fmt(e, 2),
-                         "yes" if ok else "**no**"])
+                         _met(ok)])
         for r in RINGS:
-            path = runs / (f"modes_{model}" if r == 64 else f"modes_{model}_{r}") / "compare_modes.json"
+            name = f"modes_{model}" if r == 64 else f"modes_{model}_{r}"
+            path = runs / name / "compare_modes.json"
             if not path.is_file():
                 continue
             [e] = json.loads(path.read_text())["models"].values()
             gap = e["modes"]["streaming"]["real"]["tp"] - e["modes"]["exact"]["real"]["tp"]
             rows.append([model, f"real sample, {r} rings", "tp", f"{gap:+.2f}",
-                         "yes" if abs(gap) <= STREAMING_TOLERANCE else "**no**"])
+                         _met(abs(gap) <= STREAMING_TOLERANCE)])
     return _table("Streaming against exact (streaming minus exact; target: lower bound >= -1 "
                   "point on the simulated drives, within 1 point of %TP on the sample)",
                   ["model", "drives", "measure", "streaming - exact", "met"], rows)
@@ -100,19 +117,16 @@ def streaming_against_exact(runs: Path) -> str:
 
 def leads(runs: Path, presets: list[str], ck: dict[str, str]) -> str:
     rows = []
-    for model in MODELS:
-        for label, setup in _setups(presets):
-            report = _report(runs, _folder(setup, model))
-            if report is None:
-                rows.append([model, label, "not scored", "", "", ""])
-                continue
-            paired = _row(report, ck[model])["paired_vs_baselines"]
-            moving = paired["Constant velocity"]["prediction"]["dynamic_balanced"]
-            whole = paired["Persistence"]["prediction"]["sum_all"]
-            moving_ok = moving["low"] is not None and moving["low"] > 0
-            whole_ok = whole["value"] >= WHOLE_GRID_LEAD
-            rows.append([model, label, _fmt(moving), "yes" if moving_ok else "**no**",
-                         _fmt(whole), "yes" if whole_ok else "**no**"])
+    for model, label, report in _scored(runs, presets):
+        if report is None:
+            rows.append([model, label, "not scored", "", "", ""])
+            continue
+        paired = _row(report, ck[model])["paired_vs_baselines"]
+        moving = paired["Constant velocity"]["prediction"]["dynamic_balanced"]
+        whole = paired["Persistence"]["prediction"]["sum_all"]
+        moving_ok = moving["low"] is not None and moving["low"] > 0
+        rows.append([model, label, _fmt(moving), _met(moving_ok),
+                     _fmt(whole), _met(whole["value"] >= WHOLE_GRID_LEAD)])
     return _table(f"Leads over the baselines, paired over segments (moving cells: lower bound "
                   f"above 0, aimed at +{MOVING_TARGET:.0f}; whole grid: at least "
                   f"+{WHOLE_GRID_LEAD:.0f})",
@@ -133,7 +147,7 @@ def no_regression(runs: Path, ck: dict[str, str]) -> str:
                 a = new["summary"]["regions"][region][horizon][m]["value"]
                 b = old["summary"]["regions"][region][horizon][m]["value"]
                 rows.append([f"{region}, {horizon}", m, f"{a:.2f}", f"{b:.2f}", f"{a - b:+.2f}",
-                             "yes" if a - b >= -NO_REGRESSION else "**no**"])
+                             _met(a - b >= -NO_REGRESSION)])
     return _table(f"No regression on the real sample at 64 rings (default; at most "
                   f"{NO_REGRESSION} below the first edition)",
                   ["region, frames", "measure", "second edition", "first edition", "change",
@@ -142,7 +156,7 @@ def no_regression(runs: Path, ck: dict[str, str]) -> str:
 
 def paper_comparison(runs: Path, presets: list[str], ck: dict[str, str]) -> str:
     rows = []
-    for label, setup in _setups(presets)[:len(presets) + 1]:
+    for label, setup in _simulated_setups(presets):
         report = _report(runs, setup)
         if report is None:
             rows.append([label, "not scored", "", "", ""])
@@ -150,26 +164,22 @@ def paper_comparison(runs: Path, presets: list[str], ck: dict[str, str]) -> str:
         second = report["second_region"]
         diff = table_sum(_row(report, ck["default"]), second)
         ed = table_sum(_row(report, ck["ed-base"]), second)
-        rows.append([label, f"{diff:.1f}", f"{ed:.1f}", f"{diff - ed:+.1f}",
-                     "yes" if diff > ed else "**no**"])
+        rows.append([label, f"{diff:.1f}", f"{ed:.1f}", f"{diff - ed:+.1f}", _met(diff > ed)])
     return _table("The paper's comparison: the sum of the twelve Table 2 values (Ord.), raw "
                   "output", ["setup", "Diff.2 Ext2", "ED Base", "difference", "met"], rows)
 
 
 def calibration(runs: Path, presets: list[str], ck: dict[str, str]) -> str:
     rows = []
-    for model in MODELS:
-        for label, setup in _setups(presets):
-            report = _report(runs, _folder(setup, model))
-            if report is None:
-                continue
-            row = _row(report, ck[model], calibrated=True)
-            summary = row["summary"]
-            ece = [e for f, e in zip(summary["frames"], summary["per_frame"]["all"]["ece"])
-                   if f > summary["t0_frame"]]
-            worst = max(e for e in ece if e is not None)
-            rows.append([model, label, " ".join(f"{e:.3f}" for e in ece), f"{worst:.3f}",
-                         "yes" if worst <= ECE_BOUND else "**no**"])
+    for model, label, report in _scored(runs, presets):
+        if report is None:
+            continue
+        summary = _row(report, ck[model], calibrated=True)["summary"]
+        ece = [e for f, e in zip(summary["frames"], summary["per_frame"]["all"]["ece"])
+               if f > summary["t0_frame"]]
+        worst = max(e for e in ece if e is not None)
+        rows.append([model, label, " ".join(f"{e:.3f}" for e in ece), f"{worst:.3f}",
+                     _met(worst <= ECE_BOUND)])
     return _table(f"Calibration: ECE per horizon, calibrated rows (at most {ECE_BOUND})",
                   ["model", "setup", "horizons 1..10", "worst", "met"], rows)
 
