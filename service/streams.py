@@ -27,6 +27,10 @@ from .state import ServiceState
 # The front's routing key (deploy/nginx/ogm.conf hashes on it where the path has no stream id).
 ROUTE_HEADER = "ogm-stream"
 
+# Loop iterations from a close arriving at the socket to the request seeing it: asyncio reads the
+# end of stream in one iteration and runs the protocol's connection_lost in the next.
+_CLOSE_REPORTED_AFTER = 2
+
 
 def stream_info(state: ServiceState, s: Stream) -> StreamInfo:
     return StreamInfo(stream_id=s.id, model=s.model, mode=s.mode, frame_id=s.frame_id,
@@ -153,7 +157,13 @@ async def run_scan(state: ServiceState, s: Stream, scan: Scan) -> Outcome:
 
 async def keep_if_client_waits(state: ServiceState, request: Request, s: Stream) -> None:
     """Close ``s``, which this request opened, if its client has gone away meanwhile: it never
-    learns of the stream, which would otherwise hold a slot of its quota until the idle TTL."""
+    learns of the stream, which would otherwise hold a slot of its quota until the idle TTL.
+
+    The loop is let run twice first: a close that reached the socket in the iteration that woke
+    this request is read in that iteration and only reported to the request in the next, so a
+    check made at once would miss it and answer a client that has already gone."""
+    for _ in range(_CLOSE_REPORTED_AFTER):
+        await asyncio.sleep(0)
     if await request.is_disconnected():
         close_stream(state, s)
         raise ClientAborted()
