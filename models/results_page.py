@@ -1,16 +1,17 @@
-"""``ogm-table results``: assemble docs/results.md from the outputs of recipes/evaluate_results.sh:
-the shipped models.
+"""``ogm-table results``: assemble docs/results.md from a recipe folder's training runs and what
+its ``evaluate.sh`` wrote: the shipped models.
 
-    ogm-table results --runs /work/ogm_runs --out docs/results.md --img docs/img/results
+    recipes/edition2/evaluate.sh score && recipes/edition2/evaluate.sh summary
+    ogm-table results --recipes recipes/edition2 --runs ogm_runs2/test
 
-Copies the Table 2 layouts, intervals, calibration and compensation tables that ``ogm-eval``
-wrote for the shipped models on the paper's grid (``eval_shipped_<set>``: default, ED Base
-trained the same way, the real-time profile upsampled, the baselines) and for the real-time
-profile on its own grid (``eval_realtime_<set>``). Adds each row's whole-grid sum over the
-prediction frames and its dynamic-cell balanced accuracy (TP + TN) / 2, with their bootstrap
-intervals from ``report.json``, each training stage's steps and wall time, and the figures.
-Discussion text is kept in ``docs/results_discussion.md`` and appended as it is. The first
-models' results (simulator version 1) are archived in ``docs/results_v1.md``.
+The page has each model's training stages (steps, wall time, best validation loss, read from
+the logs in the run folders the recipe's stages name), the measures against their targets
+(``RUNS/summary.md``, which ``evaluate.sh summary`` writes), then per setup the Table 2 layout
+``ogm-eval`` wrote with each row's whole-grid sum over the prediction frames and its dynamic-cell
+balanced accuracy, their bootstrap intervals beside them. The mixed-preset drives and the real
+sample at 64 rings get the full detail (intervals of every value, dynamic cells, compensation,
+calibration, figures). Discussion text is kept in ``docs/results_discussion.md`` and appended as
+it is.
 """
 
 from __future__ import annotations
@@ -21,13 +22,27 @@ import re
 import shutil
 from pathlib import Path
 
+from ogm_models.recipe import read_recipe
 from ogm_models.train_log import read_train_log
 
-SETS = (("test256", "Simulated test drives"), ("kitti256", "Real KITTI sample"))
-OWN_SETS = (("test128", "Simulated test drives"), ("kitti128", "Real KITTI sample"))
+PRESETS = ("hdl64e", "hdl32e", "vlp16", "vlp32c", "os1-64", "os1-128")
+RINGS = (64, 32, 16)
+# Each model of the recipe folder, in the page's order, with what it is.
+MODELS = (("default", "`default` (Diff.2 Ext2, 256 x 256 cells of 0.2 m)"),
+          ("realtime", "`realtime` (Diff.2 Ext2, 128 x 128 cells of 0.4 m)"),
+          ("ed-base", "ED Base at paper size, the segment budget only (not shipped)"))
+# The setups given every detail; the others give their Table 2 and its leads.
+DETAILED = ("mixed", "kitti64")
 # A model's stages are joined into one line with this, which kept_summary reads back.
 STAGE_SEPARATOR = "; then "
 LOG_NOT_KEPT = "its log was not kept (the model card has its command and figures)"
+
+
+def setups(presets: tuple[str, ...] | list[str]) -> list[tuple[str, str]]:
+    """(run folder, title) of every setup ``evaluate.sh score`` scores, in its order."""
+    return ([(p, f"Simulated test drives, {p}") for p in presets]
+            + [("mixed", "Simulated test drives, the presets mixed")]
+            + [(f"kitti{r}", f"Real KITTI sample, {r} rings") for r in RINGS])
 
 
 def section(md: str, title: str) -> str | None:
@@ -40,14 +55,14 @@ def section(md: str, title: str) -> str | None:
     return md[start:end if end >= 0 else None].split("\n", 1)[1].strip()
 
 
-def stage_summary(run: Path) -> str:
+def stage_summary(run: Path, label: str) -> str:
     log = read_train_log(run / "train_log.csv")
     cfg = json.loads((run / "train_config.json").read_text())
     vals = [(int(r["step"]), float(r["val_loss"])) for r in log.rows if r["val_loss"]]
     best = min(vals, key=lambda v: v[1]) if vals else None
     # The log can run past the last checkpoint (an attempt stopped between validations), so
     # the step of the checkpoint the model was taken from is said beside it.
-    text = (f"`{run.name}`: {log.rows[-1]['step']} steps logged on `{Path(cfg['data']).name}`, "
+    text = (f"`{label}`: {log.rows[-1]['step']} steps logged on `{Path(cfg['data']).name}`, "
             f"{log.wall_s / 60:.0f} min")
     if log.attempts > 1:
         text += f" over {log.attempts} attempts"
@@ -66,6 +81,20 @@ def kept_summary(previous: str, name: str) -> str:
     return f"`{name}`: {LOG_NOT_KEPT}"
 
 
+def training_lines(recipes: Path, previous: str) -> list[str]:
+    out = []
+    for model, label in MODELS:
+        if not (recipes / model).is_dir():
+            continue
+        stages = []
+        for stage in read_recipe(recipes / model).stages:
+            run, name = Path(stage.config.out), f"{model}/{stage.name}"
+            stages.append(stage_summary(run, name) if (run / "train_log.csv").is_file()
+                          else kept_summary(previous, name))
+        out.append(f"- {label}: " + STAGE_SEPARATOR.join(stages) + ".")
+    return out
+
+
 def _ci(e: dict) -> str:
     return f"{e['value']:.1f} [{e['low']:.1f}, {e['high']:.1f}]"
 
@@ -81,14 +110,17 @@ def derived_table(report: dict) -> list[str]:
     return lines
 
 
-def eval_block(d: Path, title: str, prefix: str, img: Path) -> list[str]:
+def eval_block(d: Path, title: str, prefix: str, img: Path, detailed: bool) -> list[str]:
     md = (d / "table.md").read_text()
     report = json.loads((d / "report.json").read_text())
     out = [f"### {title} ({report['dataset']['segments']} segments)", "", md.split("\n")[2], "",
            section(md, "Accuracy (Table 2 layout)") or "", "",
            "Prediction frames 11..20, with 95 % bootstrap intervals over segments:", "",
-           *derived_table(report), "", "95 % bootstrap intervals of the Table 2 values:", "",
-           section(md, "95% bootstrap intervals") or "", ""]
+           *derived_table(report), ""]
+    if not detailed:
+        return out
+    out += ["95 % bootstrap intervals of the Table 2 values:", "",
+            section(md, "95% bootstrap intervals") or "", ""]
     for name in ("Dynamic cells", "Compensation measure", "Calibration over visible cells"):
         body = section(md, name)   # titles go on after these words, e.g. "Dynamic cells (...)"
         if body:
@@ -100,53 +132,49 @@ def eval_block(d: Path, title: str, prefix: str, img: Path) -> list[str]:
     return out + [""]
 
 
+def page(recipes: Path, runs: Path, presets: list[str], img: Path, previous: str,
+         discussion: Path | None) -> str:
+    out = ["# Results: the shipped models", "",
+           f"Generated by `ogm-table results` from the training runs of `{recipes}/` and the "
+           f"outputs of `{recipes}/evaluate.sh` (`score`, then `summary`); every figure below is "
+           "measured, on the 2-core CPU development machine. The real KITTI sample is one drive on "
+           "one street, so its intervals are wide. Measures, pooling and "
+           "intervals: `evaluation/metrics.py` and `docs/EVALUATION.md`.", "",
+           "## Training", "", "Each model's stages, in order (the recipe's stage files have their "
+           "data, budget and selection rule; the model cards in `docs/models/` their commands):",
+           "", *training_lines(recipes, previous), ""]
+    summary = runs / "summary.md"
+    if summary.is_file():
+        out += ["## The measures against their targets", "", summary.read_text().strip(), ""]
+    for heading, suffix, prefix in (
+            ("The models on the paper's grid (256 x 256 cells of 0.2 m)", "", "paper"),
+            ("The real-time profile on its own grid (128 x 128 cells of 0.4 m)", "_128", "own")):
+        blocks = []
+        for name, title in setups(presets):
+            d = runs / f"{name}{suffix}"
+            if (d / "table.md").is_file():
+                blocks += eval_block(d, title, f"{prefix}_{name}", img, name in DETAILED)
+        if blocks:
+            out += [f"## {heading}", "", *blocks]
+    if discussion is not None and discussion.is_file():
+        out += [discussion.read_text().strip(), ""]
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ogm-table results", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", type=Path, default=Path("/work/ogm_runs"))
+    ap.add_argument("--recipes", type=Path, default=Path("recipes/edition2"),
+                    help="the recipe folder of the shipped models (one folder per model)")
+    ap.add_argument("--runs", type=Path, default=Path("ogm_runs2/test"),
+                    help="what its evaluate.sh wrote (RUNS)")
+    ap.add_argument("--presets", nargs="+", default=list(PRESETS))
     ap.add_argument("--out", type=Path, default=Path("docs/results.md"))
     ap.add_argument("--img", type=Path, default=Path("docs/img/results"))
     ap.add_argument("--discussion", type=Path, default=Path("docs/results_discussion.md"))
-    ap.add_argument("--default-runs", nargs="+",
-                    default=["p256_skip2400", "p256_skip2400_dyn03", "U_stream_cvprior", "X1_adv"])
-    ap.add_argument("--ed-runs", nargs="+", default=["p256_edbase2400", "p256_edbase2400_rl"])
-    ap.add_argument("--realtime-runs", nargs="+", default=["sk_d2_diff1_s0", "rt_skip_dyn03",
-                                                           "Urt_stream_cvprior128", "Wa_rt_advected"])
     args = ap.parse_args(argv)
-    runs = args.runs
     args.img.mkdir(parents=True, exist_ok=True)
     previous = args.out.read_text() if args.out.is_file() else ""
-    out = ["# Results: the shipped models", "",
-           "Generated by `ogm-table results` from the outputs of "
-           "`recipes/prepare_training_data.sh`, the training runs and "
-           "`recipes/evaluate_results.sh`; every figure below is measured, on the 2-core CPU "
-           "development machine. Measures, pooling and intervals: `evaluation/metrics.py` "
-           "and the README. The first models' results (simulator version 1, the twelve at reduced "
-           "scale) are archived in `docs/results_v1.md`.", "",
-           "## Training", "", "Each model's stages, in order (the model cards in `docs/models/` "
-           "have the commands):", ""]
-    for label, names in (
-            ("`default` (Diff.2 Ext2, skip learner, 256 x 256, the paper's widths)", args.default_runs),
-            ("ED Base at the same size and budget (not shipped)", args.ed_runs),
-            ("`realtime` (Diff.2 Ext2, skip learner, 128 x 128, narrower)", args.realtime_runs)):
-        stages = [stage_summary(runs / n) if (runs / n / "train_log.csv").is_file() else
-                  kept_summary(previous, Path(n).name) for n in names]
-        out.append(f"- {label}: " + STAGE_SEPARATOR.join(stages) + ".")
-    out += ["", "## The shipped models on the paper's grid (256 x 256 cells of 0.2 m)", "",
-            "`realtime` runs on the same scans gridded at 128 x 128 of 0.4 m (`test128`, "
-            "`kitti128`: the same segments) and each of its cells' probabilities is given to the "
-            "four cells it covers (`ogm-eval --coarse`), so all rows are scored on one grid. Its "
-            "compensation is on its own grid and is scored in the next section.", ""]
-    for dataset, title in SETS:
-        d = runs / f"eval_shipped_{dataset}"
-        if (d / "table.md").is_file():
-            out += eval_block(d, title, f"shipped_{dataset}", args.img)
-    out += ["## The real-time profile on its own grid (128 x 128 cells of 0.4 m)", ""]
-    for dataset, title in OWN_SETS:
-        d = runs / f"eval_realtime_{dataset}"
-        if (d / "table.md").is_file():
-            out += eval_block(d, title, f"realtime_{dataset}", args.img)
-    if args.discussion.is_file():
-        out += [args.discussion.read_text().strip(), ""]
-    args.out.write_text("\n".join(out))
+    args.out.write_text(page(args.recipes, args.runs, args.presets, args.img, previous,
+                             args.discussion))
     print(f"wrote {args.out}")
     return 0

@@ -5,6 +5,7 @@
 #   recipes/edition2/evaluate.sh prepare     # test drives and the real sample's segments (~25 min)
 #   recipes/edition2/evaluate.sh score       # ogm-eval, ogm-eval modes, ogm-bench (~90 min, 2 cores)
 #   recipes/edition2/evaluate.sh summary     # the measures against their targets
+#   ogm-table results                        # docs/results.md from the runs and the above
 #
 # Run from the repository root. The test drives are new seeds, scored after every decision:
 # six lidar presets x 2 drives x 120 scans (seed 3300, the first edition's per-setup table's
@@ -119,10 +120,10 @@ score() {
         --configs "$configs" --scans 20 > "$RUNS/latency.txt"
 }
 
-summary() {
+summary() {   # printed, and kept in RUNS/summary.md for ogm-table results
     python3 recipes/edition2/measures.py --runs "$RUNS" --presets "${PRESETS[@]}" --checkpoint \
         "default=$DEFAULT" "realtime=$REALTIME" "ed-base=$ED_BASE" \
-        "edition1=$EDITION1/default/checkpoint.pt"
+        "edition1=$EDITION1/default/checkpoint.pt" | tee "$RUNS/summary.md"
 }
 
 case ${1:-} in
