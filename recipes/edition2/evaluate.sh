@@ -54,7 +54,10 @@ prepare() {
     [[ -f $DATA/mixed128/manifest.json ]] || ogm-prepare kitti --root "$DATA/raw/mixed" \
         --out "$DATA/mixed128" --stride 20 $(grid 128)
     for r in 32 16; do
-        [[ -d $DATA/thin$r ]] || ogm-prepare thin --root "$KITTI" --rings "$r" --out "$DATA/thin$r"
+        # A thinned drive is whole once its thin.json is written (the last file); a copy cut
+        # short is made again.
+        compgen -G "$DATA/thin$r/*/*/thin.json" > /dev/null || { rm -rf "$DATA/thin$r"
+            ogm-prepare thin --root "$KITTI" --rings "$r" --out "$DATA/thin$r"; }
     done
     for r in "${RINGS[@]}"; do
         root=$KITTI; [[ $r == 64 ]] || root=$DATA/thin$r
