@@ -40,14 +40,16 @@ grid() {   # ROWS -> the ogm-prepare grid arguments of that scale
 
 prepare() {
     mkdir -p "$DATA"
+    # synth goes on from the drives it finished (its dataset's manifest grows drive by drive,
+    # so that file says nothing of a run cut short); the other steps write theirs last.
     for p in "${PRESETS[@]}"; do
-        [[ -f $DATA/${p}256/manifest.json ]] || ogm-prepare synth --drives 2 --frames "$FRAMES" \
+        ogm-prepare synth --drives 2 --frames "$FRAMES" \
             --seed 3300 --sensors "$p" --heights 1.4:2.2 --tilt-deg 2 --keep-drives --workers 2 \
             --out "$DATA/raw/$p" --segments "$DATA/${p}256" --stride 20 $(grid 256)
         [[ -f $DATA/${p}128/manifest.json ]] || ogm-prepare kitti --root "$DATA/raw/$p" \
             --out "$DATA/${p}128" --stride 20 $(grid 128)
     done
-    [[ -f $DATA/mixed256/manifest.json ]] || ogm-prepare synth --drives 6 --frames "$FRAMES" \
+    ogm-prepare synth --drives 6 --frames "$FRAMES" \
         --seed 4303 --motion default,real-like,gentle-curves \
         --sensors "$(IFS=,; echo "${PRESETS[*]}")" --heights 1:2.2 --tilt-deg 3 --keep-drives \
         --workers 2 --out "$DATA/raw/mixed" --segments "$DATA/mixed256" --stride 20 $(grid 256)
