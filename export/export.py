@@ -30,7 +30,7 @@ from ogm_infer.export_format import CHECKPOINT, MANIFEST, GraphSpec, ModelMetada
 from ogm_infer.errors import ConfigError
 from ogm_infer.formulation import ROLLING, Formulation
 from ogm_infer.scan_to_grid import SensorLimits
-from ogm_models.checkpoint import load_checkpoint
+from ogm_models.checkpoint import load_checkpoint, save_checkpoint
 
 from .metadata import ExportError, build_metadata
 from .wrappers import step_wrappers
@@ -194,8 +194,14 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | N
     def fill(tmp: Path) -> None:
         for g in md.graphs:
             export_graph(wrappers[g.name], g, md, tmp / g.file)
-        if copy_checkpoint:
+        if copy_checkpoint and md.sensor_limits is None:
             shutil.copyfile(checkpoint, tmp / CHECKPOINT)
+        elif copy_checkpoint:
+            # ogm-eval reads a checkpoint's limits from its metadata: the copy beside the graphs
+            # carries the ones they record, so that it accepts the setups the runtime accepts.
+            save_checkpoint(tmp / CHECKPOINT, ckpt.model, step=ckpt.step,
+                            metadata={**ckpt.metadata,
+                                      "sensor_limits": md.sensor_limits.to_dict()})
 
     exporter = {"torch": torch.__version__, "onnx": onnx.__version__,
                 "onnxruntime": ort.__version__, "opset": OPSET, "dynamo": True,

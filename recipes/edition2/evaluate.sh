@@ -20,10 +20,11 @@ DATA=${DATA:-ogm_data2/test}
 RUNS=${RUNS:-ogm_runs2/test}
 KITTI=${OGM_KITTI_ROOT:-../shared/data/kitti_raw}
 EDITION1_COMMIT=${EDITION1_COMMIT:-68c7d8c}
-DEFAULT=${DEFAULT:-ogm_runs2/default/02-stream/calibrated.pt}
-REALTIME=${REALTIME:-ogm_runs2/realtime/02-stream/calibrated.pt}
-ED_BASE=${ED_BASE:-ogm_runs2/ed-base/01-segment/calibrated.pt}
 EXPORTS=${EXPORTS:-ogm_infer/shipped_models}
+# The exports' checkpoints: calibrated, and carrying the sensor limits their graphs record.
+DEFAULT=${DEFAULT:-$EXPORTS/default/checkpoint.pt}
+REALTIME=${REALTIME:-$EXPORTS/realtime/checkpoint.pt}
+ED_BASE=${ED_BASE:-ogm_runs2/ed-base/export/checkpoint.pt}
 EDITION1=$RUNS/edition1
 read -r -a PRESETS <<< "${PRESETS:-hdl64e hdl32e vlp16 vlp32c os1-64 os1-128}"
 # Scans per test drive (a shorter run only checks the recipe end to end).

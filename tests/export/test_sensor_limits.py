@@ -7,8 +7,10 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
+import torch
 from tiny_export import write_checkpoint
 
 from ogm_export.export import main as export_main
@@ -19,6 +21,7 @@ from ogm_infer.lidar_presets import OS1_64, OS1_128, VLP_16, VLP_32C
 from ogm_infer.scan_to_grid import PreprocessConfig, SensorLimits, SensorSetup
 from ogm_infer.sensor import SetupOutsideLimits, check_setup
 from ogm_models.checkpoint import load_checkpoint
+from ogm_models.evaluate import EvaluationError, setups_outside_limits
 
 
 def test_limits_go_into_the_metadata_and_must_contain_the_models_own_setup(tmp_path):
@@ -98,6 +101,19 @@ def test_ogm_export_records_limits_from_a_manifest_and_the_runtime_applies_them(
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["metadata"]["sensor_limits"]["simulated_only"] == [
         "sensor_height", "beams", "vertical_fov_deg"]
+    # The checkpoint shipped beside the graphs accepts what they accept (ogm-eval reads it).
+    shipped = load_checkpoint(out / "checkpoint.pt")
+    assert SensorLimits.from_dict(shipped.metadata["sensor_limits"]) == \
+        model.metadata.sensor_limits
+    original = load_checkpoint(ckpt)
+    assert all(torch.equal(a, b) for a, b in zip(shipped.model.state_dict().values(),
+                                                 original.model.state_dict().values()))
+    assert {k: v for k, v in shipped.metadata.items() if k != "sensor_limits"} == \
+        original.metadata
+    sim_info = SimpleNamespace(root=sim, manifest=json.loads((sim / "manifest.json").read_text()))
+    assert setups_outside_limits(shipped, "checkpoint.pt", sim_info, None) == {}
+    with pytest.raises(EvaluationError, match="--outside-limits"):
+        setups_outside_limits(original, "m.pt", sim_info, None)
     between = dataclasses.replace(KITTI, lidar=VLP_32C, sensor_height=1.8)
     assert StreamingPredictor(model, sensor=between).preprocess.lidar == VLP_32C
     with pytest.raises(SetupOutsideLimits, match="beams 128 outside"):
