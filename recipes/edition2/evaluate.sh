@@ -2,7 +2,7 @@
 # The second edition's measures, after its ship steps (ogm-train --plan recipes/edition2/<model>,
 # last step): the test data, then every score the models are shipped on, then the summary.
 #
-#   recipes/edition2/evaluate.sh prepare     # test drives and the real sample's segments (~25 min)
+#   recipes/edition2/evaluate.sh prepare     # test drives and the real sample's segments (~8 min)
 #   recipes/edition2/evaluate.sh score       # ogm-eval, ogm-eval modes, ogm-bench (~90 min, 2 cores)
 #   recipes/edition2/evaluate.sh summary     # the measures against their targets
 #   ogm-table results                        # docs/results.md from the runs and the above
