@@ -127,9 +127,12 @@ score() {
 }
 
 summary() {   # printed, and kept in RUNS/summary.md for ogm-table results
+    # Kept only when whole: a run that fails part-way leaves no summary for the page to copy.
     python3 recipes/edition2/measures.py --runs "$RUNS" --presets "${PRESETS[@]}" --checkpoint \
         "default=$DEFAULT" "realtime=$REALTIME" "ed-base=$ED_BASE" \
-        "edition1=$EDITION1/default/checkpoint.pt" | tee "$RUNS/summary.md"
+        "edition1=$EDITION1/default/checkpoint.pt" > "$RUNS/summary.md.tmp"
+    mv "$RUNS/summary.md.tmp" "$RUNS/summary.md"
+    cat "$RUNS/summary.md"
 }
 
 case ${1:-} in
