@@ -23,6 +23,12 @@ segment's last two observed grids, the model's Farneback settings) on exactly th
 the modes are scored on, and pairs every mode with it: the model in its own mode against
 constant velocity, like for like, where ``ogm-eval`` compares exact-mode rollouts only.
 
+Each drive is rasterised for the sensor setup it records (a simulated drive's mount, a thinned
+drive's lidar; :mod:`ogm_datasets.drive_setup`), in both modes and for the scored futures, as
+``ogm-prepare`` built the model's training data; a setup outside the model's sensor limits is
+refused (``SetupOutsideLimits``, naming each limit) unless ``--outside-limits REASON`` scores it
+anyway, and ``compare_modes.json`` records every drive's setup (``drive_setups``).
+
 ``--long-run`` drives one long simulated route (600+ scans) in streaming and exact mode and
 reports the streaming-minus-exact gap over the first and the last 100 forecasts (paired, same
 scans, bootstrap over forecasts), the carried state's RMS over time, and plots both
@@ -41,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ogm_datasets.drive_setup import drive_sensor_setup
 from ogm_datasets.kitti import KittiDrive, find_drives
 from ogm_datasets.segments import DriveGrids, build_segment
 from ogm_evaluation.metrics import (
@@ -55,6 +62,7 @@ from ogm_evaluation.metrics import (
 from ogm_evaluation.baselines import constant_velocity
 from ogm_evaluation.replay import demo_drive
 from ogm_infer import StreamConfig, StreamingPredictor
+from ogm_infer.sensor import EvaluationOverride
 
 REPO = Path(__file__).resolve().parents[1]
 # The prediction frames' share of Table 2 (the whole grid's and, on drives with object masks,
@@ -113,7 +121,9 @@ def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames:
     any_stream = next(iter(streams.values()))
     md = any_stream.model.metadata
     tau_i, tau_p = md.tau_i, md.tau_p
-    grids = DriveGrids(drive, any_stream.spec, any_stream.model.preprocess)
+    # The streams' own preprocessing (the drive's setup), so that exact mode's grids, the
+    # scored futures and streaming's rasters are the same setup's.
+    grids = DriveGrids(drive, any_stream.spec, any_stream.preprocess)
     runs = {name: ModeRun() for name in [*streams, *([CV] if baseline else [])]}
     pending: dict[int, dict[str, np.ndarray]] = {}
     n = min(frames, drive.num_frames)
@@ -194,11 +204,26 @@ def paired_with(runs: list[ModeRun], reference: list[ModeRun], metrics: MetricsC
                                      ref.counts[0].shape, ref.reliability[0].shape, metrics)))
 
 
-def streams_for(base: StreamingPredictor) -> dict[str, StreamingPredictor]:
-    out = {"exact": base.new_stream(StreamConfig(mode="exact"))}
-    if "streaming" in base.model.metadata.formulation.modes:
-        out["streaming"] = base.new_stream(StreamConfig(mode="streaming"))
-    return out
+def streams_for(base: StreamingPredictor, drive: KittiDrive | None = None,
+                override: EvaluationOverride | None = None) -> dict[str, StreamingPredictor]:
+    """Every mode's stream over ``base``'s model, building grids for ``drive``'s recorded
+    setup (the model's own for a drive that records none)."""
+    own = base.model.preprocess.sensor_setup()
+    setup = own if drive is None else drive_sensor_setup(drive.path, own)
+    sensor = None if setup == own else setup
+    modes = ["exact"] + (["streaming"] if "streaming" in base.model.metadata.formulation.modes
+                         else [])
+    return {m: base.new_stream(StreamConfig(mode=m), sensor=sensor, override=override)
+            for m in modes}
+
+
+def setup_entry(stream: StreamingPredictor) -> dict:
+    """What ``compare_modes.json`` records of a drive's setup."""
+    report = stream.setup_report()
+    setup = report["setup"]
+    return {"lidar": setup["lidar"]["name"], "beams": stream.preprocess.sensor_setup().lidar.beams.count,
+            "sensor_height": setup["sensor_height"], "extrinsic": setup["extrinsic"],
+            "outside_limits": report["outside_limits"], "override": report["override"]}
 
 
 def interval_text(e: dict) -> str:
@@ -221,9 +246,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", action="store_true",
                     help="also score constant velocity on the same forecasts, paired with each mode")
     ap.add_argument("--long-run", type=Path, help="root holding one long simulated drive")
+    ap.add_argument("--outside-limits", metavar="REASON",
+                    help="score drives whose setup lies outside the model's sensor limits anyway "
+                         "(evaluation only; the reason and what was outside go into the report)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=Path("compare_modes_out"))
     a = ap.parse_args(argv)
+    override = EvaluationOverride(a.outside_limits) if a.outside_limits else None
     a.out.mkdir(parents=True, exist_ok=True)
     metrics = MetricsConfig()
     report: dict = {"models": {}}
@@ -245,16 +274,22 @@ def main(argv: list[str] | None = None) -> int:
                   f"{md.grid_spec.cols}, formulation {md.formulation.kind}; modes {names}")
             per_drive: dict[str, list[ModeRun]] = {n: [] for n in names}
             real_runs = None
+            setups = {}
             for label, drive in drives:
-                runs = run_drive(drive, streams_for(base), a.frames, metrics,
-                                 baseline=a.baseline)
+                streams = streams_for(base, drive, override)
+                setups[label] = setup_entry(streams["exact"])
+                runs = run_drive(drive, streams, a.frames, metrics, baseline=a.baseline)
                 for n in names:
                     per_drive[n].append(runs[n])
-                print(f"  {label}: {len(runs['exact'].t0s)} forecasts scored")
+                print(f"  {label}: {setups[label]['lidar']} at {setups[label]['sensor_height']:.2f} m,"
+                      f" {len(runs['exact'].t0s)} forecasts scored")
             if real is not None:
-                real_runs = run_drive(real, streams_for(base), real.num_frames, metrics,
+                streams = streams_for(base, real, override)
+                setups["real 0013"] = setup_entry(streams["exact"])
+                real_runs = run_drive(real, streams, real.num_frames, metrics,
                                       baseline=a.baseline)
             entry = _summarise(names, per_drive, real_runs, metrics)
+            entry["drive_setups"] = setups
             if reference is None:
                 reference = (str(model_dir), per_drive["exact"])
             elif reference[1]:
@@ -269,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{entry['paired_vs_reference']['reference']}, 95% CI: "
                           + "; ".join(f"{m} {interval_text(p[m])}" for m in MEASURES))
         if a.long_run is not None:
-            report["long_run"] = _long_run(a, metrics)
+            report["long_run"] = _long_run(a, metrics, override)
     (a.out / "compare_modes.json").write_text(json.dumps(report, indent=1) + "\n")
     return 0
 
@@ -321,7 +356,7 @@ def _print(entry: dict) -> None:
                       + "; ".join(f"{m} {interval_text(p[m])}" for m in MEASURES))
 
 
-def _long_run(a, metrics: MetricsConfig) -> dict:
+def _long_run(a, metrics: MetricsConfig, override: EvaluationOverride | None) -> dict:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -333,8 +368,7 @@ def _long_run(a, metrics: MetricsConfig) -> dict:
         base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
         if "streaming" not in base.model.metadata.formulation.modes:
             continue
-        streams = {"exact": base.new_stream(StreamConfig(mode="exact")),
-                   "streaming": base.new_stream(StreamConfig(mode="streaming"))}
+        streams = streams_for(base, drive, override)
         runs = run_drive(drive, streams, drive.num_frames, metrics, track_state=True)
         s, x = runs["streaming"], runs["exact"]
         shape, rel_shape = s.counts[0].shape, s.reliability[0].shape

@@ -112,6 +112,7 @@ score() {
         for m in default realtime; do
             [[ -f $RUNS/modes_${m}_$r/compare_modes.json ]] || ogm-eval modes \
                 --model-dir "$EXPORTS/$m" --kitti-root "$DATA/thin$r" --baseline \
+                --outside-limits "$THINNED_REASON" \
                 --out "$RUNS/modes_${m}_$r" > "$RUNS/modes_${m}_$r.log" &
         done
         wait
