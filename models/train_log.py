@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr",
-              "samples_per_s", "val_loss", "elapsed_s", "dynamic")
+              "samples_per_s", "val_loss", "elapsed_s", "dynamic", "segment_loss",
+              "segment_val_loss")
 
 
 class LogWriter:
