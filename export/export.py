@@ -151,24 +151,40 @@ def relabel_formulation(src: str | Path, out: str | Path, formulation: Formulati
     return write_export_dir(out, md, fill, provenance, manifest.get("exporter", {}))
 
 
-def with_reanchor_deg(formulation: Formulation, reanchor_deg: float) -> Formulation:
-    """``formulation`` with the rolling frame re-anchored at ``reanchor_deg`` of heading drift.
+def with_rolling(formulation: Formulation, reanchor_deg: float | None = None,
+                 max_age: int | None = None, reanchor_lag: int | None = None) -> Formulation:
+    """``formulation`` with its rolling frame re-anchored sooner: at ``reanchor_deg`` of heading
+    drift, after ``max_age`` scans, the new frame answering ``reanchor_lag`` scans after its
+    trigger (None: the trained value).
 
-    The re-anchor threshold is the one part of the rolling formulation the runtime may lower
-    after training: a lower one re-anchors sooner, so the carried state is younger and its
-    frame nearer the sensor's heading, both within what training's streams held (their frames
-    started at 0 degrees and drifted up to the trained threshold, and their states started
-    from zero). The lattice, the lag and the age bound shape what a step is fed, so they stay
-    the trained ones."""
+    Each may only be lowered after training. A lower one re-anchors sooner or switches sooner, so
+    the answering state has observed fewer scans and its frame lies nearer the sensor's heading,
+    all within what training's streams held: each stream's first frame starts from zero state
+    and answers from ``tau_i`` observed scans, and frames drifted up to the trained threshold. The
+    model's output depends on how many scans its state has observed (docs/EXPERIMENTS.md, "the
+    state's length"), so a shorter-lived frame brings streaming nearer exact mode, at a
+    re-anchor's ``tau_i + reanchor_lag`` steps more often. The lattice stays the trained one:
+    it decides what a step is fed."""
     if formulation.kind != ROLLING:
-        raise ExportError(f"a re-anchor threshold needs the rolling formulation; this model was "
+        raise ExportError(f"a re-anchor rule needs the rolling formulation; this model was "
                           f"trained in the {formulation.kind!r} one")
-    if reanchor_deg > formulation.rolling.reanchor_deg:
+    trained = formulation.rolling
+    if reanchor_deg is not None and reanchor_deg > trained.reanchor_deg:
         raise ExportError(f"re-anchor threshold {reanchor_deg} degrees is above the trained "
-                          f"{formulation.rolling.reanchor_deg}: the frames would drift further "
-                          f"than training's streams did")
+                          f"{trained.reanchor_deg}: the frames would drift further than "
+                          f"training's streams did")
+    if max_age is not None and trained.max_age is not None and max_age > trained.max_age:
+        raise ExportError(f"max_age {max_age} is above the trained {trained.max_age}: the state "
+                          f"would run longer than training's did")
+    if reanchor_lag is not None and reanchor_lag > trained.reanchor_lag:
+        raise ExportError(f"reanchor_lag {reanchor_lag} is above the trained "
+                          f"{trained.reanchor_lag}: a new frame would observe more scans before "
+                          f"it answers than training's did")
+    changes = {k: v for k, v in (("reanchor_deg", None if reanchor_deg is None else float(reanchor_deg)),
+                                 ("max_age", max_age), ("reanchor_lag", reanchor_lag))
+               if v is not None}
     try:
-        rolling = dataclasses.replace(formulation.rolling, reanchor_deg=float(reanchor_deg))
+        rolling = dataclasses.replace(trained, **changes)
     except ConfigError as e:
         raise ExportError(str(e)) from None
     return dataclasses.replace(formulation, rolling=rolling)
@@ -178,17 +194,20 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | N
                       dt: float | None = None, copy_checkpoint: bool = True,
                       sensor_limits: SensorLimits | None = None,
                       limits_from: Sequence[Path] = (),
-                      reanchor_deg: float | None = None) -> Path:
+                      reanchor_deg: float | None = None, max_age: int | None = None,
+                      reanchor_lag: int | None = None) -> Path:
     """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export);
     ``limits_from``: datasets whose sensor setups the limits span (instead of ``sensor_limits``);
-    ``reanchor_deg``: the rolling frame's re-anchor threshold in place of the trained one
-    (:func:`with_reanchor_deg`; the provenance keeps the trained formulation)."""
+    ``reanchor_deg``, ``max_age``, ``reanchor_lag``: the rolling frame's re-anchor rule in place
+    of the trained one, each lower only (:func:`with_rolling`; the provenance keeps the trained
+    formulation)."""
     checkpoint, out = Path(checkpoint), Path(out)
     ckpt = load_checkpoint(checkpoint)
     md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt, sensor_limits, limits_from)
-    if reanchor_deg is not None:
+    if (reanchor_deg, max_age, reanchor_lag) != (None, None, None):
         provenance["formulation_trained"] = md.formulation.to_dict()
-        md = dataclasses.replace(md, formulation=with_reanchor_deg(md.formulation, reanchor_deg))
+        md = dataclasses.replace(md, formulation=with_rolling(md.formulation, reanchor_deg,
+                                                              max_age, reanchor_lag))
     wrappers = step_wrappers(ckpt.model)
 
     def fill(tmp: Path) -> None:
@@ -235,6 +254,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="rolling formulation: re-anchor the frame at this heading drift, in "
                          "place of the threshold trained with (a lower one only; the provenance "
                          "keeps the trained one; docs/TRAINING.md, the re-anchor threshold)")
+    ap.add_argument("--max-age", type=int, metavar="SCANS",
+                    help="rolling formulation: re-anchor after this many scans, at most the "
+                         "trained age bound (a shorter-lived state answers nearer exact mode)")
+    ap.add_argument("--reanchor-lag", type=int, metavar="SCANS",
+                    help="rolling formulation: the new frame answers this many scans after its "
+                         "trigger, at most the trained lag (the re-anchor then has less idle "
+                         "time to run in)")
     a = ap.parse_args(argv)
     try:
         limits = None
@@ -247,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
             except (OSError, json.JSONDecodeError) as e:
                 raise ExportError(f"{a.sensor_limits}: cannot read the sensor limits: {e}") from None
         out = export_checkpoint(a.checkpoint, a.out, a.dataset, a.dt, not a.no_checkpoint, limits,
-                                a.sensor_limits_from, a.reanchor_deg)
+                                a.sensor_limits_from, a.reanchor_deg, a.max_age, a.reanchor_lag)
     except (ExportError, ValueError) as e:
         print(f"ogm-export: error: {e}", file=sys.stderr)
         return 2

@@ -156,15 +156,19 @@ class DataPlan(DictConfig):
 @dataclass(frozen=True)
 class Ship(DictConfig):
     """``ship.toml``: the last stage's checkpoint calibrated on ``calibrate_on`` into
-    ``calibrated`` and exported to ``export_to``, re-anchored at ``reanchor_deg`` when given
-    (``ogm-export --reanchor-deg``), with sensor limits spanning the setups of the datasets
-    ``sensor_limits_from`` (``ogm-export --sensor-limits-from``)."""
+    ``calibrated`` and exported to ``export_to``, re-anchored at ``reanchor_deg``, after
+    ``max_age`` scans and answering ``reanchor_lag`` scans after the trigger when given
+    (``ogm-export --reanchor-deg / --max-age / --reanchor-lag``, each lower than the trained),
+    with sensor limits spanning the setups of the datasets ``sensor_limits_from``
+    (``ogm-export --sensor-limits-from``)."""
 
     checkpoint: str
     calibrate_on: str
     calibrated: str
     export_to: str
     reanchor_deg: float | None = None
+    max_age: int | None = None
+    reanchor_lag: int | None = None
     sensor_limits_from: tuple[str, ...] = ()   # datasets whose sensor setups the limits span
 
     def commands(self) -> list[list[str]]:
@@ -173,6 +177,10 @@ class Ship(DictConfig):
             export += ["--sensor-limits-from", dataset]
         if self.reanchor_deg is not None:
             export += ["--reanchor-deg", f"{self.reanchor_deg:g}"]
+        if self.max_age is not None:
+            export += ["--max-age", str(self.max_age)]
+        if self.reanchor_lag is not None:
+            export += ["--reanchor-lag", str(self.reanchor_lag)]
         return [["ogm-calibrate", self.checkpoint, "--data", self.calibrate_on,
                  "--out", self.calibrated], export]
 

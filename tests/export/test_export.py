@@ -18,8 +18,10 @@ from ogm_export.metadata import ExportError
 from ogm_export.parity import ATOL, TOLERANCE, parity
 from ogm_datasets.kitti import KittiDrive
 from ogm_infer.errors import ConfigMismatch
+from ogm_infer.features import FarnebackParams
 from ogm_infer.export_format import MANIFEST, ExportFormatError, ModelMetadata
 from ogm_infer.exported_model import ExportedModel, InvalidModelInput
+from ogm_infer.formulation import Formulation
 from ogm_infer.scan_to_grid import PreprocessConfig
 from ogm_datasets.segments import DriveGrids, build_segment
 
@@ -277,3 +279,35 @@ def test_a_lower_reanchor_threshold_is_recorded_with_the_trained_one(tmp_path):
     assert export_main([str(segment), "--out", str(tmp_path / "s1"), "--reanchor-deg", "1",
                         "--no-checkpoint"]) == 2
     assert not (tmp_path / "r9").exists() and not (tmp_path / "s1").exists()
+
+
+def test_a_shorter_lived_frame_is_recorded_with_the_trained_one(tmp_path, capsys):
+    """ogm-export --max-age / --reanchor-lag: the frame re-anchors after fewer scans and answers
+    sooner after its trigger; values above the trained ones, or an age bound the lag does not
+    leave room in, are refused naming what is wrong."""
+    rolling = write_checkpoint(tmp_path / "rolling.pt", "diff2", "diff", formulation="rolling")
+    assert export_main([str(rolling), "--out", str(tmp_path / "a"), "--max-age", "5",
+                        "--reanchor-lag", "1", "--no-checkpoint"]) == 0
+    manifest = json.loads((tmp_path / "a" / MANIFEST).read_text())
+    assert manifest["metadata"]["formulation"]["rolling"]["max_age"] == 5
+    assert manifest["metadata"]["formulation"]["rolling"]["reanchor_lag"] == 1
+    trained = manifest["provenance"]["formulation_trained"]["rolling"]
+    assert trained["reanchor_lag"] == 2 and "max_age" not in trained
+    rule = ExportedModel.load(tmp_path / "a", backend="onnxruntime").metadata.formulation.rolling
+    assert (rule.max_age, rule.reanchor_lag, rule.reanchor_deg) == (5, 1, 6.0)
+    capsys.readouterr()
+    assert export_main([str(rolling), "--out", str(tmp_path / "b"), "--reanchor-lag", "3",
+                        "--no-checkpoint"]) == 2
+    assert "above the trained 2" in capsys.readouterr().err
+    assert export_main([str(rolling), "--out", str(tmp_path / "c"), "--max-age", "2",
+                        "--no-checkpoint"]) == 2
+    assert "max_age must exceed reanchor_lag" in capsys.readouterr().err
+    aged = write_checkpoint(tmp_path / "aged.pt", "diff2", "diff", metadata={
+        "grid_spec": SPEC.to_dict(), "preprocess": PreprocessConfig().to_dict(),
+        "farneback": FarnebackParams().to_dict(), "dt": 0.1,
+        "formulation": Formulation.make_rolling(stride_cells=4, reanchor_deg=6.0, reanchor_lag=2,
+                                                max_age=6).to_dict()})
+    assert export_main([str(aged), "--out", str(tmp_path / "d"), "--max-age", "8",
+                        "--no-checkpoint"]) == 2
+    assert "max_age 8 is above the trained 6" in capsys.readouterr().err
+    assert not any((tmp_path / n).exists() for n in "bcd")

@@ -215,19 +215,22 @@ def test_ogm_train_runs_a_recipe_stage_file(tmp_path, capsys):
 
 @pytest.mark.parametrize("model", MODELS)
 def test_the_shipped_export_re_anchors_as_its_ship_file_says(model):
-    """ship.toml's reanchor_deg is the threshold the shipped export's runtime uses; the
-    export's provenance keeps the one its checkpoint was trained with."""
+    """ship.toml's reanchor_deg, max_age and reanchor_lag are the re-anchor rule the shipped
+    export's runtime uses; the export's provenance keeps the one its checkpoint was trained
+    with."""
     ship = read_recipe(REPO / "recipes" / model).ship
     manifest = json.loads((REPO / "ogm_infer" / "shipped_models" / model / "manifest.json")
                           .read_text())
     trained = load_checkpoint(REPO / "ogm_infer" / "shipped_models" / model / "checkpoint.pt")
-    trained_deg = trained.metadata["formulation"]["rolling"]["reanchor_deg"]
+    trained_rule = trained.metadata["formulation"]["rolling"]
     runtime = manifest["metadata"]["formulation"]["rolling"]
-    assert runtime["reanchor_deg"] == (trained_deg if ship.reanchor_deg is None
-                                       else ship.reanchor_deg)
-    if ship.reanchor_deg is not None:
-        assert manifest["provenance"]["formulation_trained"]["rolling"]["reanchor_deg"] == \
-            trained_deg
+    changed = False
+    for field in ("reanchor_deg", "max_age", "reanchor_lag"):
+        given = getattr(ship, field)
+        assert runtime.get(field) == (trained_rule.get(field) if given is None else given)
+        changed |= given is not None
+    if changed:
+        assert manifest["provenance"]["formulation_trained"]["rolling"] == trained_rule
 
 
 @pytest.mark.parametrize("model", ("default", "realtime", "ed-base"))
