@@ -221,7 +221,8 @@ def setup_entry(stream: StreamingPredictor) -> dict:
     """What ``compare_modes.json`` records of a drive's setup."""
     report = stream.setup_report()
     setup = report["setup"]
-    return {"lidar": setup["lidar"]["name"], "beams": stream.preprocess.sensor_setup().lidar.beams.count,
+    return {"lidar": setup["lidar"]["name"],
+            "beams": stream.preprocess.sensor_setup().lidar.beams.count,
             "sensor_height": setup["sensor_height"], "extrinsic": setup["extrinsic"],
             "outside_limits": report["outside_limits"], "override": report["override"]}
 
@@ -281,8 +282,9 @@ def main(argv: list[str] | None = None) -> int:
                 runs = run_drive(drive, streams, a.frames, metrics, baseline=a.baseline)
                 for n in names:
                     per_drive[n].append(runs[n])
-                print(f"  {label}: {setups[label]['lidar']} at {setups[label]['sensor_height']:.2f} m,"
-                      f" {len(runs['exact'].t0s)} forecasts scored")
+                setup = setups[label]
+                print(f"  {label}: {setup['lidar']} at {setup['sensor_height']:.2f} m, "
+                      f"{len(runs['exact'].t0s)} forecasts scored")
             if real is not None:
                 streams = streams_for(base, real, override)
                 setups["real 0013"] = setup_entry(streams["exact"])

@@ -180,9 +180,10 @@ def with_rolling(formulation: Formulation, reanchor_deg: float | None = None,
         raise ExportError(f"reanchor_lag {reanchor_lag} is above the trained "
                           f"{trained.reanchor_lag}: a new frame would observe more scans before "
                           f"it answers than training's did")
-    changes = {k: v for k, v in (("reanchor_deg", None if reanchor_deg is None else float(reanchor_deg)),
-                                 ("max_age", max_age), ("reanchor_lag", reanchor_lag))
-               if v is not None}
+    changes = {k: v for k, v in (("reanchor_deg", reanchor_deg), ("max_age", max_age),
+                                 ("reanchor_lag", reanchor_lag)) if v is not None}
+    if reanchor_deg is not None:
+        changes["reanchor_deg"] = float(reanchor_deg)
     try:
         rolling = dataclasses.replace(trained, **changes)
     except ConfigError as e:

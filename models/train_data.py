@@ -39,14 +39,22 @@ _SEGMENTS_BESIDE = 2
 @dataclass
 class SegmentsBeside:
     """The segments a streams run trains beside its streams: :meth:`batch` is step ``step``'s
-    batch; ``val_loader`` (None without ``segment_val_data``) the validation segments."""
+    batch; ``val_loader`` (None without ``segment_val_data``) the validation segments of
+    ``val_info``."""
 
     info: DatasetInfo
     loader: DataLoader
     order: EpochSampler
-    count: int
-    val_loader: DataLoader | None
-    val_count: int
+    val_info: DatasetInfo | None = None
+    val_loader: DataLoader | None = None
+
+    @property
+    def count(self) -> int:
+        return len(self.info.records)
+
+    @property
+    def val_count(self) -> int:
+        return 0 if self.val_info is None else len(self.val_info.records)
 
     def batch(self, step: int) -> dict[str, torch.Tensor]:
         self.order.set_position(*divmod(step, self.order.batches))
@@ -121,10 +129,8 @@ def _segments_beside(cfg: TrainConfig, streams: StreamDatasetInfo) -> SegmentsBe
     """The segments of ``segment_data`` (and ``segment_val_data``), refused unless they hold the
     streams' grids: the same grid, preprocessing and Farneback settings, the model's tau_i."""
     want = {k: v for k, v in streams.preprocessing().items() if k != "formulation"}
-    infos = []
-    for path in (cfg.segment_data, cfg.segment_val_data):
-        if path is None:
-            continue
+
+    def fitting(path: str) -> DatasetInfo:
         if is_stream_dataset(path):
             raise ConfigError(f"segment_data {path} is a streams dataset; it takes segments")
         seg = open_dataset(path)
@@ -134,21 +140,22 @@ def _segments_beside(cfg: TrainConfig, streams: StreamDatasetInfo) -> SegmentsBe
         if seg.segment_length <= cfg.model.tau_i:
             raise ConfigError(f"{path}: segments of {seg.segment_length} frames leave no target "
                               f"after tau_i = {cfg.model.tau_i}")
-        infos.append(seg)
-    features = cfg.model.features
-    train = SegmentDataset(infos[0].root, infos[0].records, cfg.crop, features, cfg.model.tau_i,
-                           infos[0].farneback)
+        return seg
+
+    features, tau_i = cfg.model.features, cfg.model.tau_i
+    info = fitting(cfg.segment_data)
+    train = SegmentDataset(info.root, info.records, cfg.crop, features, tau_i, info.farneback)
     order = EpochSampler(len(train), cfg.batch_size, derived_seed(cfg.seed, _SEGMENTS_BESIDE))
     loader = DataLoader(Seeded(train), batch_size=cfg.batch_size, sampler=order,
                         **_loader_options(cfg, workers=False))
-    val_loader, val_count = None, 0
-    if len(infos) > 1:
-        val = SegmentDataset(infos[1].root, infos[1].records, None, features, cfg.model.tau_i,
-                             infos[1].farneback)
-        val_loader = DataLoader(val, batch_size=cfg.batch_size,
-                                **_loader_options(cfg, workers=False))
-        val_count = len(infos[1].records)
-    return SegmentsBeside(infos[0], loader, order, len(infos[0].records), val_loader, val_count)
+    if cfg.segment_val_data is None:
+        return SegmentsBeside(info, loader, order)
+    val_info = fitting(cfg.segment_val_data)
+    val = SegmentDataset(val_info.root, val_info.records, None, features, tau_i,
+                         val_info.farneback)
+    return SegmentsBeside(info, loader, order, val_info,
+                          DataLoader(val, batch_size=cfg.batch_size,
+                                     **_loader_options(cfg, workers=False)))
 
 
 def _stream_datasets(cfg: TrainConfig, info: StreamDatasetInfo
