@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -114,10 +115,13 @@ def _flat_state(s: StreamingPredictor) -> np.ndarray | None:
 
 def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames: int,
               metrics: MetricsConfig, track_state: bool = False,
-              reference: str = "exact", baseline: bool = False) -> dict[str, ModeRun]:
+              reference: str = "exact", baseline: bool = False,
+              visit: Callable[[dict, dict[str, np.ndarray]], None] | None = None
+              ) -> dict[str, ModeRun]:
     """Push every scan of ``drive`` into each stream (``streams[reference]`` the reference) and
     score every forecast whose ``tau_p`` future scans are in the drive; with ``baseline``, also
-    constant velocity's forecast from the same observed grids (``runs[CV]``)."""
+    constant velocity's forecast from the same observed grids (``runs[CV]``). ``visit(segment,
+    forecasts)`` is called with each scored forecast's segment and every stream's output."""
     any_stream = next(iter(streams.values()))
     md = any_stream.model.metadata
     tau_i, tau_p = md.tau_i, md.tau_p
@@ -157,6 +161,8 @@ def run_drive(drive: KittiDrive, streams: dict[str, StreamingPredictor], frames:
             if baseline:
                 observed = segment["ogm"][:tau_i].astype(np.float32)
                 fc[CV] = constant_velocity(observed, tau_p, md.farneback)[-tau_p:]
+            if visit is not None:
+                visit(segment, fc)
             for name, probs in fc.items():
                 c: SegmentCounts = evaluate_predictions(probs, segment, metrics)
                 sel = c.horizon_frames("prediction")

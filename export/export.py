@@ -27,7 +27,7 @@ import torch
 
 from ogm_infer.backends import SessionConfig, session_options
 from ogm_infer.export_format import CHECKPOINT, MANIFEST, GraphSpec, ModelMetadata, sha256_file
-from ogm_infer.errors import ConfigError
+from ogm_infer.errors import ConfigError, FormatError
 from ogm_infer.formulation import ROLLING, Formulation
 from ogm_infer.scan_to_grid import SensorLimits
 from ogm_models.checkpoint import load_checkpoint, save_checkpoint
@@ -191,17 +191,34 @@ def with_rolling(formulation: Formulation, reanchor_deg: float | None = None,
     return dataclasses.replace(formulation, rolling=rolling)
 
 
+def with_streaming_offset(md: ModelMetadata, fit: dict) -> ModelMetadata:
+    """``md`` with the streaming offset of an ``ogm-calibrate streaming`` report ``fit``."""
+    if md.formulation.kind != ROLLING:
+        raise ExportError(f"a streaming offset needs the rolling formulation; this model was "
+                          f"trained in the {md.formulation.kind!r} one")
+    try:
+        rolling = dataclasses.replace(md.formulation.rolling, streaming_offset=fit["offset"])
+        return dataclasses.replace(md, formulation=dataclasses.replace(md.formulation,
+                                                                       rolling=rolling))
+    except (KeyError, TypeError) as e:
+        raise ExportError(f"not an ogm-calibrate streaming report: {e!r}") from None
+    except (ConfigError, FormatError) as e:
+        raise ExportError(str(e)) from None
+
+
 def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | None = None,
                       dt: float | None = None, copy_checkpoint: bool = True,
                       sensor_limits: SensorLimits | None = None,
                       limits_from: Sequence[Path] = (),
                       reanchor_deg: float | None = None, max_age: int | None = None,
-                      reanchor_lag: int | None = None) -> Path:
+                      reanchor_lag: int | None = None,
+                      streaming_offset: dict | None = None) -> Path:
     """Export ``checkpoint`` into the directory ``out`` (replaced if it is an earlier export);
     ``limits_from``: datasets whose sensor setups the limits span (instead of ``sensor_limits``);
     ``reanchor_deg``, ``max_age``, ``reanchor_lag``: the rolling frame's re-anchor rule in place
     of the trained one, each lower only (:func:`with_rolling`; the provenance keeps the trained
-    formulation)."""
+    formulation); ``streaming_offset``: an ``ogm-calibrate streaming`` report, whose offsets
+    streaming adds to its output (kept in the provenance)."""
     checkpoint, out = Path(checkpoint), Path(out)
     ckpt = load_checkpoint(checkpoint)
     md, provenance = build_metadata(ckpt, str(checkpoint), dataset, dt, sensor_limits, limits_from)
@@ -209,6 +226,9 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, dataset: Path | N
         provenance["formulation_trained"] = md.formulation.to_dict()
         md = dataclasses.replace(md, formulation=with_rolling(md.formulation, reanchor_deg,
                                                               max_age, reanchor_lag))
+    if streaming_offset is not None:
+        md = with_streaming_offset(md, streaming_offset)
+        provenance["streaming_offset_fit"] = streaming_offset
     wrappers = step_wrappers(ckpt.model)
 
     def fill(tmp: Path) -> None:
@@ -262,9 +282,20 @@ def main(argv: list[str] | None = None) -> int:
                     help="rolling formulation: the new frame answers this many scans after its "
                          "trigger, at most the trained lag (the re-anchor then has less idle "
                          "time to run in)")
+    ap.add_argument("--streaming-offset", type=Path, metavar="JSON",
+                    help="rolling formulation: the offsets ogm-calibrate streaming fitted on "
+                         "validation drives, which streaming adds to its output so that its "
+                         "decision is exact mode's operating point")
     a = ap.parse_args(argv)
     try:
         limits = None
+        offset = None
+        if a.streaming_offset is not None:
+            try:
+                offset = json.loads(a.streaming_offset.read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                raise ExportError(f"{a.streaming_offset}: cannot read the streaming offset: "
+                                  f"{e}") from None
         if a.sensor_limits is not None:
             if a.sensor_limits_from:
                 raise ExportError("--sensor-limits and --sensor-limits-from both give the "
@@ -274,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
             except (OSError, json.JSONDecodeError) as e:
                 raise ExportError(f"{a.sensor_limits}: cannot read the sensor limits: {e}") from None
         out = export_checkpoint(a.checkpoint, a.out, a.dataset, a.dt, not a.no_checkpoint, limits,
-                                a.sensor_limits_from, a.reanchor_deg, a.max_age, a.reanchor_lag)
+                                a.sensor_limits_from, a.reanchor_deg, a.max_age, a.reanchor_lag,
+                                offset)
     except (ExportError, ValueError) as e:
         print(f"ogm-export: error: {e}", file=sys.stderr)
         return 2

@@ -14,6 +14,7 @@ What callers use, by module:
 * :mod:`.losses`: ``LossConfig``, ``ogm_loss``;
 * :mod:`.train`, :mod:`.table`, :mod:`.evaluate`, :mod:`.calibrate`: the ``ogm-train``,
   ``ogm-table``, ``ogm-eval`` and ``ogm-calibrate`` commands (``main``), with ``EvalConfig``;
+  :mod:`.streaming_offset`: ``ogm-calibrate streaming``, a rolling export's streaming offset;
   :mod:`.results_page`, :mod:`.head_to_head`, :mod:`.training_curves`, :mod:`.setups_table`:
   ``ogm-table results``, ``ogm-table head-to-head``, ``ogm-table curves`` and ``ogm-table
   setups`` (``main``);
@@ -29,5 +30,5 @@ What callers use, by module:
 __all__ = ["batch_loss", "calibrate", "checkpoint", "cli_errors", "config", "dataset",
            "distributed", "evaluate", "figures", "head_to_head", "layers", "losses", "nets",
            "options", "recipe", "results_page", "retired", "rollout", "run_file", "setups_table",
-           "streaming", "table", "train", "train_config", "train_data", "train_log", "train_loop",
+           "streaming", "streaming_offset", "table", "train", "train_config", "train_data", "train_log", "train_loop",
            "train_order", "train_restore", "train_state", "training_curves"]

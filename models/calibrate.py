@@ -1,6 +1,7 @@
 """``ogm-calibrate``: fit a checkpoint's probability calibration on validation drives.
 
     ogm-calibrate CKPT --data /work/data/val256 --out runs/default/calibrated.pt
+    ogm-calibrate streaming EXPORT --sim-root VAL_DRIVES --out streaming_offset.json
 
 Runs the model over every segment of ``--data`` exactly as ``ogm-eval`` does (full grids,
 ``tau_i = t0_index + 1``), fits the per-step Platt scaling of :mod:`ogm_infer.calibration` on the
@@ -8,6 +9,10 @@ visible cells of the prediction frames, and writes a copy of the checkpoint whos
 carries it (``calibration``). ``ogm-export`` puts it into the graphs' metadata, the runtime
 applies it to the probabilities it returns, and ``ogm-eval`` scores the checkpoint twice: raw
 (the paper's decision) and calibrated. Fit on validation drives, never on the test drives.
+
+``ogm-calibrate streaming`` fits the other output map, a rolling export's streaming offset, on
+validation drives run through the runtime (:mod:`ogm_models.streaming_offset`), for
+``ogm-export --streaming-offset``.
 """
 
 from __future__ import annotations
@@ -54,7 +59,13 @@ def calibrate(checkpoint: str, data: str, out: str, threads: int | None = None,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="ogm-calibrate", description=__doc__.split("\n\n")[0])
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["streaming"]:
+        from . import streaming_offset
+        return streaming_offset.main(argv[1:])
+    p = argparse.ArgumentParser(prog="ogm-calibrate", description=__doc__.split("\n\n")[0],
+                                epilog="ogm-calibrate streaming --help: a rolling export's "
+                                       "streaming offset, fitted on validation drives")
     p.add_argument("checkpoint", help="checkpoint written by ogm-train")
     p.add_argument("--data", required=True, help="validation dataset (ogm-prepare), not the test drives")
     p.add_argument("--out", required=True, help="calibrated checkpoint to write")

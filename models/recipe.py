@@ -160,7 +160,10 @@ class Ship(DictConfig):
     ``max_age`` scans and answering ``reanchor_lag`` scans after the trigger when given
     (``ogm-export --reanchor-deg / --max-age / --reanchor-lag``, each lower than the trained),
     with sensor limits spanning the setups of the datasets ``sensor_limits_from``
-    (``ogm-export --sensor-limits-from``)."""
+    (``ogm-export --sensor-limits-from``). With ``streaming_offset_on`` (validation drives), a
+    rolling model's streaming offset is then fitted on that export into ``streaming_offset``
+    (``ogm-calibrate streaming``) and the export written again with it
+    (``ogm-export --streaming-offset``)."""
 
     checkpoint: str
     calibrate_on: str
@@ -170,6 +173,13 @@ class Ship(DictConfig):
     max_age: int | None = None
     reanchor_lag: int | None = None
     sensor_limits_from: tuple[str, ...] = ()   # datasets whose sensor setups the limits span
+    streaming_offset_on: tuple[str, ...] = ()  # validation drives (ogm-prepare --keep-drives)
+    streaming_offset: str | None = None        # the fit's JSON
+
+    def __post_init__(self) -> None:
+        if bool(self.streaming_offset_on) != (self.streaming_offset is not None):
+            raise ConfigError("ship: streaming_offset_on (the drives) and streaming_offset (the "
+                              "JSON it writes) go together")
 
     def commands(self) -> list[list[str]]:
         export = ["ogm-export", self.calibrated, "--out", self.export_to]
@@ -181,8 +191,14 @@ class Ship(DictConfig):
             export += ["--max-age", str(self.max_age)]
         if self.reanchor_lag is not None:
             export += ["--reanchor-lag", str(self.reanchor_lag)]
-        return [["ogm-calibrate", self.checkpoint, "--data", self.calibrate_on,
-                 "--out", self.calibrated], export]
+        steps = [["ogm-calibrate", self.checkpoint, "--data", self.calibrate_on,
+                  "--out", self.calibrated], export]
+        if self.streaming_offset is not None:
+            fit = ["ogm-calibrate", "streaming", self.export_to, "--out", self.streaming_offset]
+            for root in self.streaming_offset_on:
+                fit += ["--sim-root", root]
+            steps += [fit, [*export, "--streaming-offset", self.streaming_offset]]
+        return steps
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,18 @@ def sigmoid(z: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * z))  # no overflow for large |z|
 
 
+def shift_logits(p: np.ndarray, offset: tuple[float, ...]) -> np.ndarray:
+    """``p`` ``(steps, H, W)`` with ``offset[k]`` added to step k's logit, as float32.
+
+    sigmoid(logit(p) + b) is p / (p + (1 - p) e^-b): no log or exp a cell, exactly 0 and 1 at
+    p = 0 and p = 1, and never above 1 in rounding (the divisor is at least p)."""
+    p = np.asarray(p, dtype=np.float32)
+    if len(offset) != p.shape[0]:
+        raise CalibrationError(f"{len(offset)} offsets for {p.shape[0]} steps")
+    c = np.exp(-np.asarray(offset, dtype=np.float64)).astype(np.float32)[:, None, None]
+    return p / (p + (1.0 - p) * c)
+
+
 @dataclass(frozen=True)
 class Calibration:
     """Per-step Platt scaling (see the module docstring). ``source`` says what it was fitted on."""

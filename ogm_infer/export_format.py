@@ -79,7 +79,9 @@ fails there to load with an error naming the unknown field (``lidar``, ``beams``
 with KITTI's preprocessing. The limits' ``simulated_only`` (added within 1.5, written only where
 non-empty) is the same: a runtime that predates it refuses such an export naming the key.
 ``formulation`` (1.3) is listed: a runtime that cannot run the rolling formulation must not run
-such a model as a segment one.
+such a model as a segment one. Its rolling settings' ``max_age`` and ``streaming_offset`` (added
+within 1.5) are written only where set, so a runtime that predates one refuses, naming the key,
+only an export that needs it.
 
 This module imports only the configuration it describes (grid spec, preprocessing, Farneback
 parameters, calibration) and the error and config-dict helpers; the exported model and the
@@ -220,6 +222,11 @@ class ModelMetadata(DictConfig):
         if self.calibration is not None and self.calibration.steps != self.tau_p:
             raise ExportFormatError(f"the calibration has {self.calibration.steps} steps, the model "
                                     f"predicts {self.tau_p}")
+        rolling = self.formulation.rolling
+        if rolling is not None and rolling.streaming_offset is not None \
+                and len(rolling.streaming_offset) != self.tau_p:
+            raise ExportFormatError(f"the streaming offset has {len(rolling.streaming_offset)} "
+                                    f"steps, the model predicts {self.tau_p}")
         expected = ("diff_learner", "classifier") if self.is_diff else ("net",)
         if tuple(g.name for g in self.graphs) != expected:
             raise ExportFormatError(f"a {self.model_kind} model has graphs {expected}, "

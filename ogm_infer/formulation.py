@@ -20,6 +20,7 @@ not list; with no mode asked for, a stream runs the formulation's native mode.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +37,9 @@ MODES = (EXACT, STREAMING)
 MODES_OF = {SEGMENT: (EXACT,), ROLLING: (STREAMING, EXACT)}
 
 
+OPTIONAL_ROLLING = ("max_age", "streaming_offset")   # written only when set
+
+
 @dataclass(frozen=True)
 class RollingConfig(DictConfig):
     """The rolling frame's lattice and re-anchoring: training and the runtime must use the same."""
@@ -47,6 +51,12 @@ class RollingConfig(DictConfig):
     # carried state is then never older than max_age + reanchor_lag scans: a long stop or a
     # straight road no longer carries one state past the stream lengths it was trained on.
     max_age: int | None = None
+    # Per forecast step, a logit offset streaming adds to the output it returns (None: none),
+    # fitted after training on validation drives (ogm-calibrate streaming). Streaming's
+    # answering state has observed more scans than exact mode's tau_i, and the longer a state
+    # has observed the more conservatively it answers; the offset moves its decision at 0.5 to
+    # the share of occupied cells exact mode's decision finds on the same scans. Never fed back.
+    streaming_offset: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.stride_cells < 1:
@@ -58,12 +68,20 @@ class RollingConfig(DictConfig):
         if self.max_age is not None and self.max_age <= self.reanchor_lag:
             raise ConfigError(f"max_age must exceed reanchor_lag ({self.reanchor_lag}), got "
                               f"{self.max_age}")
+        if self.streaming_offset is not None:
+            offset = tuple(float(v) for v in self.streaming_offset)
+            if not offset or not all(math.isfinite(v) for v in offset):
+                raise ConfigError(f"streaming_offset must be finite logits, one per forecast "
+                                  f"step, got {self.streaming_offset}")
+            object.__setattr__(self, "streaming_offset", offset)
 
     def to_dict(self) -> dict[str, Any]:
-        # max_age only when set: records written before it existed stay equal to today's, and
-        # a runtime that does not know it refuses (unknown key) only a model that needs it.
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if not (f.name == "max_age" and self.max_age is None)}
+        # max_age and streaming_offset only when set: records written before they existed stay
+        # equal to today's, and a runtime that does not know one refuses (unknown key) only a
+        # model that needs it.
+        return {f.name: (list(v) if isinstance(v, tuple) else v)
+                for f in dataclasses.fields(self)
+                if (v := getattr(self, f.name)) is not None or f.name not in OPTIONAL_ROLLING}
 
 
 @dataclass(frozen=True)

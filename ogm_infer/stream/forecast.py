@@ -20,9 +20,11 @@ class Forecast:
 
     ``probs[k]`` is the occupancy probability at ``timestamps[k] = t0_timestamp + (k + 1) dt``
     with ``dt`` the measured scan period: calibrated on validation drives when the model carries
-    a calibration (``calibrated``), else the model's output. ``raw_probs`` is always the model's
+    a calibration (``calibrated``), else the model's output. ``raw_probs`` is the model's
     output, trained class-balanced as in the paper: thresholded at 0.5 it is the paper's decision
-    (its %TP/%TN), but it over-states occupancy as a probability. ``no_evidence`` marks cells
+    (its %TP/%TN), but it over-states occupancy as a probability. In streaming mode it is shifted
+    by the export's streaming offset, where it has one (``RollingConfig.streaming_offset``), so
+    that its decision at 0.5 is exact mode's operating point; the network's feedback is not. ``no_evidence`` marks cells
     never visible in any of the observed grids (outside the field of view, occluded throughout,
     beyond range): their probabilities are the model's prior, not a measurement (ROS -1).
 

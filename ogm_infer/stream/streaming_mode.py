@@ -26,6 +26,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..calibration import shift_logits
 from ..errors import ConfigMismatch
 from ..formulation import STREAMING
 from ..geometry import GridSpec, Pose2D
@@ -184,6 +185,9 @@ class StreamingMode:
             seen = warp_to_frame(seen, spec, rolling_pose, scan.pose, NEAREST)
             out_pose = scan.pose
         no_evidence = np.logical_not(seen, out=seen)
+        offset = m.formulation.rolling.streaming_offset
+        if offset is not None:   # after the feedback: the network saw its own output
+            raw = shift_logits(raw, offset)
         return build_forecast(m, spec, history[-m.tau_i:], raw, comp, no_evidence,
                               self.output_frame, out_pose)
 

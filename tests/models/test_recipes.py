@@ -30,9 +30,10 @@ from conftest import REPO
 
 from ogm_datasets.prepare import build_parser as prepare_parser
 from ogm_datasets.segments import SEGMENT_LENGTH
+from ogm_infer.errors import ConfigError
 from ogm_infer.formulation import RollingConfig
 from ogm_models.checkpoint import load_checkpoint
-from ogm_models.recipe import plan, read_recipe
+from ogm_models.recipe import Ship, plan, read_recipe
 from ogm_models.train import _parser, config_from_args, main
 from ogm_models.train_config import TrainConfig
 
@@ -257,3 +258,16 @@ def test_the_second_editions_plan_reads_and_its_data_commands_parse(model):
     for stage in recipe.stages:
         assert any(word in stage.stage.rule for word in ("Trained 20", "In training", "Planned")), stage.name
     assert plan(folder)
+
+
+def test_a_ship_with_a_streaming_offset_fits_it_through_the_export_and_exports_again():
+    ship = read_recipe(REPO / "recipes" / "edition2" / "realtime").ship
+    calibrate, export, fit, again = ship.commands()
+    assert fit[:3] == ["ogm-calibrate", "streaming", ship.export_to]
+    assert fit[fit.index("--out") + 1] == ship.streaming_offset
+    assert [fit[i + 1] for i, a in enumerate(fit) if a == "--sim-root"] == \
+        list(ship.streaming_offset_on)
+    assert again == [*export, "--streaming-offset", ship.streaming_offset]
+    with pytest.raises(ConfigError, match="go together"):
+        Ship(checkpoint="a", calibrate_on="b", calibrated="c", export_to="d",
+             streaming_offset_on=("e",))
