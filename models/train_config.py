@@ -25,7 +25,8 @@ from .retired import without_retired
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
 LR_SCHEDULES = ("constant", "cosine")
 # Removed options that recorded configurations may still carry, at their inert value.
-RETIRED = {"teacher_forcing": 0.0, "teacher_forcing_steps": 0}
+RETIRED = {"teacher_forcing": 0.0, "teacher_forcing_steps": 0, "segment_data": None,
+           "segment_val_data": None}
 
 
 def crop_from_cli(values: list[int]) -> tuple[int, int] | None:
@@ -95,17 +96,6 @@ class TrainConfig(DictConfig):
                                group="rollout")
     drop_prob: float = option(0.03, help="streams: chance per scan that a run of 1-3 scans "
                                          "is dropped", group="data")
-    segment_data: str | None = option(
-        None, group="data",
-        help="streams: a segments dataset (ogm-prepare kitti, with the streams' grid, "
-             "preprocessing and Farneback settings) of which one batch of batch_size trains "
-             "beside each batch of streams, its rollout's loss added to theirs: the state of "
-             "tau_i scans observed from zero (exact mode's) is then trained with the streams' "
-             "longer ones")
-    segment_val_data: str | None = option(
-        None, group="data",
-        help="streams with segment_data: validation segments; the validation loss is then the "
-             "streams' plus these segments' mean loss")
     far_edge_crop: float = option(
         0.0, metavar="P", group="data",
         help="streams: chance that a crop starts at row 0, the far edge, where the rolling "
@@ -153,9 +143,6 @@ class TrainConfig(DictConfig):
         if self.tbptt <= 0 or self.branch_every <= 0 or not 0.0 <= self.drop_prob < 1.0:
             raise ConfigError(f"need tbptt > 0, branch_every > 0, 0 <= drop_prob < 1; got "
                               f"{self.tbptt}, {self.branch_every}, {self.drop_prob}")
-        if self.segment_val_data is not None and self.segment_data is None:
-            raise ConfigError("segment_val_data validates the segments that segment_data trains "
-                              "beside the streams; give segment_data too")
         if self.detach_compensation and not self.model.is_diff:
             raise ConfigError(f"detach_compensation: {self.model.name} has no compensation matrix")
         if self.warmup_steps < 0 or not 0.0 <= self.min_lr_fraction <= 1.0:

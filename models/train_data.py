@@ -5,12 +5,6 @@ The training loader draws its samples in :class:`~ogm_models.train_order.EpochSa
 each with its own generator, so that a run can stop and resume at any batch exactly. Options of
 the segment rollout that the streaming rollout does not have are refused on a streams dataset,
 not ignored.
-
-A streams run may train segments beside its streams (``segment_data``, :class:`SegmentsBeside`):
-one batch of them per step, drawn from their own :class:`EpochSampler` (seeded apart from the
-streams'), at the position the step alone decides, ``divmod(step, batches)``; so a resumed run
-draws the same segments as the run made in one go without the checkpoint holding a second
-position.
 """
 
 from __future__ import annotations
@@ -28,44 +22,15 @@ from .dataset import (DatasetInfo, SegmentDataset, StreamDataset, StreamDatasetI
                       is_stream_dataset, open_dataset, open_stream_dataset, split_records)
 from .distributed import DistInfo
 from .train_config import TrainConfig
-from .train_order import EpochSampler, Seeded, derived_seed
+from .train_order import EpochSampler, Seeded
 from .train_state import DataOrder
-
-
-# The purpose word of the segments' order seed beside a streams run's own.
-_SEGMENTS_BESIDE = 2
-
-
-@dataclass
-class SegmentsBeside:
-    """The segments a streams run trains beside its streams: :meth:`batch` is step ``step``'s
-    batch; ``val_loader`` (None without ``segment_val_data``) the validation segments of
-    ``val_info``."""
-
-    info: DatasetInfo
-    loader: DataLoader
-    order: EpochSampler
-    val_info: DatasetInfo | None = None
-    val_loader: DataLoader | None = None
-
-    @property
-    def count(self) -> int:
-        return len(self.info.records)
-
-    @property
-    def val_count(self) -> int:
-        return 0 if self.val_info is None else len(self.val_info.records)
-
-    def batch(self, step: int) -> dict[str, torch.Tensor]:
-        self.order.set_position(*divmod(step, self.order.batches))
-        return next(iter(self.loader))
 
 
 @dataclass
 class TrainData:
     """``cfg`` is the run's configuration with the model's grid set from the dataset;
     ``train_order`` is the training loader's sampler: the loop sets its position (epoch, batch)
-    before each pass; ``segments``: the segments a streams run trains beside its streams."""
+    before each pass."""
 
     cfg: TrainConfig
     info: DatasetInfo | StreamDatasetInfo
@@ -75,7 +40,6 @@ class TrainData:
     train_count: int
     val_count: int
     train_order: EpochSampler
-    segments: SegmentsBeside | None = None
 
     @property
     def order(self) -> DataOrder:
@@ -85,13 +49,8 @@ class TrainData:
     def metadata(self) -> dict[str, Any]:
         """What a checkpoint records of the data: the manifest's grid spec, preprocessing and
         Farneback settings (and formulation for streams), the dataset and the split's sizes."""
-        out = {**self.info.preprocessing(), "dataset": str(self.info.root),
-               "train_segments": self.train_count, "val_segments": self.val_count}
-        if self.segments is not None:
-            out.update(segment_dataset=str(self.segments.info.root),
-                       segments_beside=self.segments.count,
-                       val_segments_beside=self.segments.val_count)
-        return out
+        return {**self.info.preprocessing(), "dataset": str(self.info.root),
+                "train_segments": self.train_count, "val_segments": self.val_count}
 
 
 def prepare_data(cfg: TrainConfig, dist_info: DistInfo = DistInfo()) -> TrainData:
@@ -121,41 +80,7 @@ def _stream_data(cfg: TrainConfig, info: StreamDatasetInfo, dist_info: DistInfo)
     return TrainData(cfg, info, True, train_loader,
                      DataLoader(val_ds, batch_size=cfg.batch_size, collate_fn=list,
                                 **_loader_options(cfg, workers=False)),
-                     len(train_ds.records), len(val_ds.records), order,
-                     None if cfg.segment_data is None else _segments_beside(cfg, info))
-
-
-def _segments_beside(cfg: TrainConfig, streams: StreamDatasetInfo) -> SegmentsBeside:
-    """The segments of ``segment_data`` (and ``segment_val_data``), refused unless they hold the
-    streams' grids: the same grid, preprocessing and Farneback settings, the model's tau_i."""
-    want = {k: v for k, v in streams.preprocessing().items() if k != "formulation"}
-
-    def fitting(path: str) -> DatasetInfo:
-        if is_stream_dataset(path):
-            raise ConfigError(f"segment_data {path} is a streams dataset; it takes segments")
-        seg = open_dataset(path)
-        if seg.preprocessing() != want:
-            raise ConfigError(f"{path} was prepared with other grid/preprocessing settings than "
-                              f"the streams of {cfg.data}")
-        if seg.segment_length <= cfg.model.tau_i:
-            raise ConfigError(f"{path}: segments of {seg.segment_length} frames leave no target "
-                              f"after tau_i = {cfg.model.tau_i}")
-        return seg
-
-    features, tau_i = cfg.model.features, cfg.model.tau_i
-    info = fitting(cfg.segment_data)
-    train = SegmentDataset(info.root, info.records, cfg.crop, features, tau_i, info.farneback)
-    order = EpochSampler(len(train), cfg.batch_size, derived_seed(cfg.seed, _SEGMENTS_BESIDE))
-    loader = DataLoader(Seeded(train), batch_size=cfg.batch_size, sampler=order,
-                        **_loader_options(cfg, workers=False))
-    if cfg.segment_val_data is None:
-        return SegmentsBeside(info, loader, order)
-    val_info = fitting(cfg.segment_val_data)
-    val = SegmentDataset(val_info.root, val_info.records, None, features, tau_i,
-                         val_info.farneback)
-    return SegmentsBeside(info, loader, order, val_info,
-                          DataLoader(val, batch_size=cfg.batch_size,
-                                     **_loader_options(cfg, workers=False)))
+                     len(train_ds.records), len(val_ds.records), order)
 
 
 def _stream_datasets(cfg: TrainConfig, info: StreamDatasetInfo
@@ -184,9 +109,6 @@ def _stream_datasets(cfg: TrainConfig, info: StreamDatasetInfo
 
 
 def _segment_data(cfg: TrainConfig, info: DatasetInfo, dist_info: DistInfo) -> TrainData:
-    if cfg.segment_data is not None:
-        raise ConfigError(f"segment_data trains segments beside streams; {cfg.data} holds "
-                          "segments already")
     if info.segment_length <= cfg.model.tau_i:
         raise ConfigError(f"segments of {info.segment_length} frames leave no target after "
                           f"tau_i = {cfg.model.tau_i}")

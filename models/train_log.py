@@ -9,8 +9,7 @@ from pathlib import Path
 from typing import Any
 
 LOG_FIELDS = ("step", "epoch", "loss", "ce", "l2", "msssim", "difference", "lr",
-              "samples_per_s", "val_loss", "elapsed_s", "dynamic", "segment_loss",
-              "segment_val_loss")
+              "samples_per_s", "val_loss", "elapsed_s", "dynamic")
 
 
 class LogWriter:

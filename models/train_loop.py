@@ -81,18 +81,12 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
         if improved:
             save_checkpoint(out / "best.pt", net, None, step, meta)
 
-    def validation_loss() -> tuple[float, float]:
-        """The validation loss, and the share of it from the segments beside the streams."""
+    def validation_loss() -> float:
         if not data.val_count:
-            return math.nan, math.nan
-        if not data.streams:
-            return validate(net, data.val_loader, cfg, data.info, dist_info), math.nan
-        loss = validate_streams(net, data.val_loader, cfg, data.info, dist_info.device)
-        beside = data.segments
-        if beside is None or beside.val_loader is None:
-            return loss, math.nan
-        segments = validate(net, beside.val_loader, cfg, beside.info, dist_info)
-        return loss + segments, segments
+            return math.nan
+        if data.streams:
+            return validate_streams(net, data.val_loader, cfg, data.info, dist_info.device)
+        return validate(net, data.val_loader, cfg, data.info, dist_info)
 
     bar = tqdm(total=cfg.steps, initial=step, disable=not (progress and dist_info.is_main),
                desc=cfg.model.name, unit="step", dynamic_ncols=True)
@@ -111,16 +105,10 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                 for group in optimizer.param_groups:
                     group["lr"] = lr
                 optimizer.zero_grad(set_to_none=True)
-                segment_loss = math.nan
                 if data.streams:   # the rollout accumulates each truncated chunk's gradient
                     terms = stream_loss(net, batch, cfg, data.info, dist_info.device, True,
                                         cfg.precision)
                     n = len(batch)
-                    if data.segments is not None:
-                        beside = rollout_loss(net, data.segments.batch(step), cfg,
-                                              data.segments.info, dist_info.device, cfg.precision)
-                        beside.total.backward()
-                        segment_loss = float(beside.total.detach())
                 else:
                     terms = rollout_loss(model, batch, cfg, data.info, dist_info.device,
                                          cfg.precision)
@@ -135,12 +123,12 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                     epoch, batch_no = epoch + 1, 0
                 window_n += n * dist_info.world
                 total_samples += n * dist_info.world
-                val_loss = segment_val_loss = math.nan
+                val_loss = math.nan
                 done = step >= cfg.steps
                 stopped = not done and _past(deadline, dist_info)
                 if step % cfg.val_every == 0 or done:
                     val_start = time.perf_counter()
-                    val_loss, segment_val_loss = validation_loss()
+                    val_loss = validation_loss()
                     checkpoint(val_loss)
                     window_t += time.perf_counter() - val_start
                     val_time += time.perf_counter() - val_start
@@ -154,10 +142,6 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                            "samples_per_s": round(samples_per_s, 3),
                            "val_loss": "" if math.isnan(val_loss) else val_loss,
                            "elapsed_s": round(now - begin, 2), **terms.as_floats()}
-                    if data.segments is not None:
-                        row["segment_loss"] = segment_loss
-                        row["segment_val_loss"] = ("" if math.isnan(segment_val_loss)
-                                                   else segment_val_loss)
                     if log is not None:
                         log.write(row)
                     bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{samples_per_s:.2f}")

@@ -159,6 +159,8 @@ def test_a_json_run_file_still_reads(tmp_path):
     (LossConfig, "loss", "msssim_observed_only", False, True),
     (TrainConfig, None, "teacher_forcing", 0.0, 0.5),
     (TrainConfig, None, "teacher_forcing_steps", 0, 40),
+    (TrainConfig, None, "segment_data", None, "ogm_data2/train128"),
+    (TrainConfig, None, "segment_val_data", None, "ogm_data2/val128"),
 ])
 def test_a_removed_key_loads_at_its_inert_value_and_is_refused_at_any_other(cls, where, key,
                                                                             inert, live):
