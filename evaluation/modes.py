@@ -271,6 +271,12 @@ def main(argv: list[str] | None = None) -> int:
         kitti = a.kitti_root / "2011_09_26" / "2011_09_26_drive_0013_sync"
         real = KittiDrive(kitti) if kitti.is_dir() else None
         report["drives"] = [label for label, _ in drives] + (["real 0013"] if real else [])
+        # Every model takes every drive's setup, or nothing runs: a refusal names its drive
+        # before the first is scored, not after an hour of them.
+        for model_dir in a.model_dir:
+            base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
+            for drive in [d for _, d in drives] + ([real] if real is not None else []):
+                streams_for(base, drive, override)
         reference = None   # the first model's exact mode, per drive
         # With neither drives nor the real sample (a --long-run alone) only the long run runs.
         for model_dir in a.model_dir if drives or real is not None else []:

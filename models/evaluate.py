@@ -663,7 +663,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["modes"]:
         from ogm_evaluation import modes
-        return modes.main(argv[1:])
+        return report_errors("ogm-eval modes", lambda: modes.main(argv[1:]))
     args = _parser().parse_args(argv)
     return report_errors("ogm-eval", lambda: _run(args))
 

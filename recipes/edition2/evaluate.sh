@@ -33,6 +33,9 @@ RINGS=(64 32 16)
 # The real sample's setup lies inside the models' limits at 64 rings; thinned it is a lidar no
 # drive was simulated with, which ogm-eval refuses without a reason.
 THINNED_REASON="the real sample thinned by ring: a sparser lidar on real data, for evaluation"
+# The mixed drives draw mounts over the training drives' 1.0-2.2 m, and some land above the
+# highest training drive's (the limits span the drives, not the range they were drawn from).
+MIXED_REASON="a mixed test drive's mount beyond the training drives' own, inside the range they were drawn from"
 
 grid() {   # ROWS -> the ogm-prepare grid arguments of that scale
     if [[ $1 == 256 ]]; then echo "--rows 256 --cols 256 --resolution 0.2"
@@ -92,7 +95,8 @@ score() {
     }
     local jobs=0
     for p in "${PRESETS[@]}" mixed; do
-        evaluate "$p" "$p" "" & (( ++jobs % 2 )) || wait
+        local reason=""; [[ $p == mixed ]] && reason=$MIXED_REASON
+        evaluate "$p" "$p" "$reason" & (( ++jobs % 2 )) || wait
     done
     evaluate kitti64 kitti64_ "" "$EDITION1/default/checkpoint.pt" &
     evaluate kitti32 kitti32_ "$THINNED_REASON" &
@@ -104,7 +108,8 @@ score() {
     local sims=(); for p in "${PRESETS[@]}" mixed; do sims+=(--sim-root "$DATA/raw/$p"); done
     for m in default realtime; do
         [[ -f $RUNS/modes_$m/compare_modes.json ]] || ogm-eval modes --model-dir "$EXPORTS/$m" \
-            "${sims[@]}" --frames "$FRAMES" --kitti-root "$KITTI" --baseline --out "$RUNS/modes_$m" \
+            "${sims[@]}" --frames "$FRAMES" --kitti-root "$KITTI" --baseline \
+            --outside-limits "$MIXED_REASON" --out "$RUNS/modes_$m" \
             > "$RUNS/modes_$m.log" &
     done
     wait

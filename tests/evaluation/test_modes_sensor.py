@@ -97,6 +97,23 @@ def test_a_drive_outside_the_limits_is_refused_unless_an_override_scores_it(roll
     assert setup["override"] == "a sparser lidar, to see how far the model carries"
 
 
+def test_a_refused_drive_stops_the_run_before_any_drive_is_scored(rolling_export, vlp16_root,
+                                                                  tmp_path, monkeypatch, capsys):
+    from ogm_models.evaluate import main as ogm_eval
+    inside = tmp_path / "kitti_setup"
+    simulate_drive(SimConfig(frames=FRAMES), 4, 1, inside)
+    scored = []
+    monkeypatch.setattr(modes, "run_drive", lambda *a, **k: scored.append(a[0]))
+    # The drive the model takes comes first; the one it refuses still stops the run up front,
+    # as one line and exit code 2 from ogm-eval modes.
+    assert ogm_eval(["modes", "--model-dir", str(rolling_export), "--sim-root", str(inside),
+                     "--sim-root", str(vlp16_root), "--frames", str(FRAMES), "--kitti-root",
+                     str(tmp_path / "none"), "--out", str(tmp_path / "out")]) == 2
+    assert scored == []
+    err = capsys.readouterr().err
+    assert err.startswith("ogm-eval modes: ") and "lidar" in err and "Traceback" not in err
+
+
 def test_a_drive_inside_the_limits_runs_without_an_override(limited_export, vlp16_root, tmp_path):
     assert modes.main(["--model-dir", str(limited_export), "--sim-root", str(vlp16_root),
                        "--frames", str(FRAMES), "--kitti-root", str(tmp_path / "none"),
