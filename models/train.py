@@ -175,6 +175,10 @@ def _run(args: argparse.Namespace) -> int:
                   f"max_minutes {cfg.max_minutes:g}; {cfg.out}/latest.pt holds the run. Go on "
                   f"with the same command and --resume, or on another machine from a copy of "
                   f"that file with --resume-from COPY", file=sys.stderr)
+        if summary["patience_stop"]:
+            print(f"ogm-train: ended at step {summary['steps']} of {cfg.steps}: {cfg.patience} "
+                  f"validations in a row without a lower loss than the best "
+                  f"({summary['best_val_loss']:.4g}, {cfg.out}/best.pt)", file=sys.stderr)
     return 0
 
 

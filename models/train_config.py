@@ -100,6 +100,10 @@ class TrainConfig(DictConfig):
         0.0, metavar="P", group="data",
         help="streams: chance that a crop starts at row 0, the far edge, where the rolling "
              "frame's new cells enter with zero state (0: uniform crops)")
+    patience: int | None = option(
+        None, metavar="N", group="schedule",
+        help="stop once N validations in a row have not lowered the best validation loss "
+             "(None: run to steps); the stop writes latest.pt as the end does")
     max_minutes: float | None = option(
         None, metavar="MIN", group="runtime",
         help="stop at the first step after this many minutes of the loop's wall time, writing "
@@ -130,6 +134,8 @@ class TrainConfig(DictConfig):
                               f"{self.lr}, {self.weight_decay}, {self.grad_clip}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.patience is not None and self.patience < 1:
+            raise ConfigError(f"patience must be at least 1 validation, got {self.patience}")
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise ConfigError(f"max_minutes must be positive, got {self.max_minutes}")
         if self.seed < 0:

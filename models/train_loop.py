@@ -6,8 +6,9 @@ loss improves; only the main process writes. ``latest.pt`` holds the loop's posi
 generators (:mod:`ogm_models.train_state`), so a resumed run trains on what the run would have
 trained on had it not stopped. With ``max_minutes`` the loop stops at the first step after that
 much wall time and writes ``latest.pt`` there, without a validation (which would add a
-candidate for ``best.pt`` that the run made in one go does not have). Throughput counts
-training only.
+candidate for ``best.pt`` that the run made in one go does not have). With ``patience`` it
+ends at the validation that makes ``patience`` in a row without a lower loss than the best's
+(counted in steps from the best's, so a resumed run counts on). Throughput counts training only.
 """
 
 from __future__ import annotations
@@ -57,10 +58,11 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
     """Train ``start.net`` (``model`` is it, or its DDP wrapper) on ``data`` under ``data.cfg``;
     every checkpoint records ``metadata`` with the best and the latest validation loss.
     Returns the summary: steps, best validation loss, training samples per second, the run
-    folder, and ``stopped``: whether ``max_minutes`` stopped the run before ``cfg.steps``."""
+    folder, ``stopped``: whether ``max_minutes`` stopped the run before ``cfg.steps``, and
+    ``patience_stop``: whether ``patience`` validations without a new best ended it there."""
     cfg, net, optimizer = data.cfg, start.net, start.optimizer
     out = Path(cfg.out)
-    step, best = start.step, start.best
+    step, best, best_step = start.step, start.best, start.best_step
     epoch, batch_no = _position(data, start)
     if start.state is not None:
         start.state.restore_rng(dist_info)
@@ -68,18 +70,25 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
     log = LogWriter(out / "train_log.csv", append=resume) if dist_info.is_main else None
 
     def checkpoint(val_loss: float) -> None:
-        nonlocal best
+        nonlocal best, best_step
         state = capture(epoch, batch_no, data.order, dist_info)
-        if not dist_info.is_main:
-            return
+        # Every process keeps the best (the validation loss is the same on all), so that all
+        # take the same patience decision.
         improved = val_loss < best
         if improved:
-            best = val_loss
+            best, best_step = val_loss, step
+        if not dist_info.is_main:
+            return
         meta = dict(metadata, best_val_loss=None if math.isinf(best) else best,
-                    val_loss=None if math.isnan(val_loss) else val_loss)
+                    best_step=best_step, val_loss=None if math.isnan(val_loss) else val_loss)
         save_checkpoint(out / "latest.pt", net, optimizer, step, meta, state.to_payload())
         if improved:
             save_checkpoint(out / "best.pt", net, None, step, meta)
+
+    def out_of_patience() -> bool:
+        """``patience`` validations in a row since the best one lowered nothing."""
+        return (cfg.patience is not None and best_step is not None
+                and step - best_step >= cfg.patience * cfg.val_every)
 
     def validation_loss() -> float:
         if not data.val_count:
@@ -95,9 +104,10 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
     window_t, window_n = time.perf_counter(), 0
     total_samples, val_time = 0, 0.0
     stopped = False
+    patience_stop = out_of_patience()   # a resumed run that had already stopped on it
     model.train()
     try:
-        while step < cfg.steps and not stopped:
+        while step < cfg.steps and not stopped and not patience_stop:
             data.train_order.set_position(epoch, batch_no)
             for batch in data.train_loader:
                 batch_epoch = epoch
@@ -130,6 +140,9 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
                     val_start = time.perf_counter()
                     val_loss = validation_loss()
                     checkpoint(val_loss)
+                    if not done and out_of_patience():
+                        done = patience_stop = True
+                        stopped = False
                     window_t += time.perf_counter() - val_start
                     val_time += time.perf_counter() - val_start
                 elif stopped:
@@ -155,4 +168,4 @@ def run_loop(data: TrainData, start: Start, model: torch.nn.Module, metadata: di
     train_time = time.perf_counter() - begin - val_time
     return {"steps": step, "best_val_loss": None if math.isinf(best) else best,
             "samples_per_s": total_samples / max(train_time, 1e-9), "out": str(out),
-            "stopped": stopped}
+            "stopped": stopped, "patience_stop": patience_stop}

@@ -33,6 +33,7 @@ class Start:
     optimizer: torch.optim.Optimizer
     step: int = 0
     best: float = math.inf
+    best_step: int | None = None      # the step of the best validation loss so far
     init_from: dict[str, Any] | None = None
     resumed_from: Path | None = None
     state: TrainState | None = None
@@ -65,6 +66,15 @@ def _resumed(cfg: TrainConfig, resume: bool, device: torch.device | str
     return source, ck
 
 
+def _best_step(cfg: TrainConfig, metadata: dict[str, Any]) -> int | None:
+    """The step of a resumed run's best validation loss: recorded in its checkpoints, or for
+    one written before they recorded it, the step of the run folder's ``best.pt``."""
+    if metadata.get("best_step") is not None:
+        return int(metadata["best_step"])
+    best = Path(cfg.out) / "best.pt"
+    return load_checkpoint(best).step if best.is_file() else None
+
+
 def restore(cfg: TrainConfig, resume: bool, device: torch.device | str = "cpu") -> Start:
     """The start of the run ``cfg`` (its model's grid already set from the dataset). With
     ``resume_from``, or ``resume`` and a ``<out>/latest.pt``, that run goes on; otherwise
@@ -84,7 +94,7 @@ def restore(cfg: TrainConfig, resume: bool, device: torch.device | str = "cpu") 
         state = None if ck.train_state is None else TrainState.from_payload(ck.train_state)
         # A resumed warm start still records where its weights came from.
         return Start(net, optimizer, ck.step, math.inf if stored_best is None else float(stored_best),
-                     ck.metadata.get("init_from"), source, state)
+                     _best_step(cfg, ck.metadata), ck.metadata.get("init_from"), source, state)
     if cfg.init_from is None:
         return Start(net, optimizer)
     ck = load_checkpoint(cfg.init_from, map_location=device)

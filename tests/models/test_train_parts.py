@@ -151,3 +151,44 @@ def test_a_resumed_log_keeps_the_columns_it_was_begun_with(tmp_path):
     assert list(rows[1]) == old and rows[1]["step"] == "2" and rows[1]["loss"] == "0.5"
     LogWriter(path, append=False).close()
     assert path.read_text().strip() == ",".join(LOG_FIELDS)
+
+
+def test_patience_ends_a_run_at_the_validation_that_exhausts_it_and_a_resume_counts_on(
+        tmp_path, monkeypatch):
+    """Validation losses scripted per step: the best at step 2, then none lower; with patience 2
+    and a validation every step the run ends at step 4 of 10, latest.pt there, best.pt at 2.
+    Resumed with more patience it counts from step 2's best, not from its own start."""
+    import ogm_models.train_loop as loop
+    losses = {1: 1.0, 2: 0.9, 3: 0.95, 4: 0.91, 5: 0.92, 6: 0.89}
+    data = prepare_data(run_config(tmp_path, steps=10, val_every=1, patience=2))
+    start = restore(data.cfg, resume=False)
+    steps = [0]   # optimizer steps taken: the step a validation follows
+    real_step = torch.optim.Adam.step
+
+    def counting_step(self, *a, **k):
+        steps[0] += 1
+        return real_step(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", counting_step)
+    monkeypatch.setattr(loop, "validate", lambda *a, **k: losses[steps[0]])
+    summary = run_loop(data, start, start.net, {})
+    assert (summary["steps"], summary["patience_stop"], summary["stopped"]) == (4, True, False)
+    latest = load_checkpoint(f"{data.cfg.out}/latest.pt")
+    assert latest.step == 4 and latest.metadata["best_step"] == 2
+    assert load_checkpoint(f"{data.cfg.out}/best.pt").step == 2
+    # The same rule resumed: already out of patience, it trains no further step.
+    again = restore(data.cfg, resume=True)
+    assert again.best_step == 2
+    assert run_loop(data, again, again.net, {}, resume=True)["steps"] == 4
+    # With patience 4 it goes on from step 4: step 6's loss is a new best, and four more
+    # validations without one end it at step 10, its last.
+    more = replace(data, cfg=replace(data.cfg, patience=4))
+    losses.update({7: 0.95, 8: 0.95, 9: 0.95, 10: 0.95})
+    back = restore(more.cfg, resume=True)
+    assert run_loop(more, back, back.net, {}, resume=True)["steps"] == 10
+    assert load_checkpoint(f"{data.cfg.out}/best.pt").step == 6
+
+
+def test_patience_must_count_at_least_one_validation(tmp_path):
+    with pytest.raises(ConfigError, match="patience"):
+        run_config(tmp_path, patience=0)
