@@ -273,14 +273,15 @@ def main(argv: list[str] | None = None) -> int:
         report["drives"] = [label for label, _ in drives] + (["real 0013"] if real else [])
         # Every model takes every drive's setup, or nothing runs: a refusal names its drive
         # before the first is scored, not after an hour of them.
-        for model_dir in a.model_dir:
-            base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
+        bases = {m: StreamingPredictor.from_export_dir(m, threads=a.threads)
+                 for m in a.model_dir}
+        for base in bases.values():
             for drive in [d for _, d in drives] + ([real] if real is not None else []):
                 streams_for(base, drive, override)
         reference = None   # the first model's exact mode, per drive
         # With neither drives nor the real sample (a --long-run alone) only the long run runs.
         for model_dir in a.model_dir if drives or real is not None else []:
-            base = StreamingPredictor.from_export_dir(model_dir, threads=a.threads)
+            base = bases[model_dir]
             md = base.model.metadata
             names = list(streams_for(base)) + ([CV] if a.baseline else [])
             print(f"\nmodel {model_dir}: {md.model_kind}/{md.features} {md.grid_spec.rows}x"

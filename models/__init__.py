@@ -30,5 +30,6 @@ What callers use, by module:
 __all__ = ["batch_loss", "calibrate", "checkpoint", "cli_errors", "config", "dataset",
            "distributed", "evaluate", "figures", "head_to_head", "layers", "losses", "nets",
            "options", "recipe", "results_page", "retired", "rollout", "run_file", "setups_table",
-           "streaming", "streaming_offset", "table", "train", "train_config", "train_data", "train_log", "train_loop",
-           "train_order", "train_restore", "train_state", "training_curves"]
+           "streaming", "streaming_offset", "table", "train", "train_config", "train_data",
+           "train_log", "train_loop", "train_order", "train_restore", "train_state",
+           "training_curves"]

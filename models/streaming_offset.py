@@ -102,8 +102,9 @@ class StreamingOffsetFit:
 
 def fit_streaming_offset(export: Path, drives: Sequence[Path], frames: int, threads: int = 1,
                          override: EvaluationOverride | None = None,
-                         progress: bool = True) -> tuple[tuple[float, ...], dict]:
-    """The offsets over ``drives`` (added to the export's own, if any) and a report."""
+                         progress: bool = True) -> dict:
+    """The fit over ``drives``: its ``offset`` (added to the export's own, if any) with what it
+    was fitted on and streaming's share found before and after."""
     base = StreamingPredictor.from_export_dir(export, threads=threads)
     md = base.model.metadata
     if md.formulation.kind != ROLLING:
@@ -124,13 +125,11 @@ def fit_streaming_offset(export: Path, drives: Sequence[Path], frames: int, thre
                         visit=visit)
     delta = fit.fit()
     own = md.formulation.rolling.streaming_offset or (0.0,) * md.tau_p
-    offset = tuple(round(a + b, 4) for a, b in zip(own, delta))
-    report = {"export": str(export), "drives": [str(p) for p in drives], "frames": frames,
-              "forecasts": fit.forecasts, "exact_tp": fit.exact_tp().round(4).tolist(),
-              "streaming_tp_before": fit.streaming_tp().round(4).tolist(),
-              "streaming_tp_after": fit.streaming_tp(delta).round(4).tolist(),
-              "offset_was": list(own), "offset": list(offset)}
-    return offset, report
+    return {"export": str(export), "drives": [str(p) for p in drives], "frames": frames,
+            "forecasts": fit.forecasts, "exact_tp": fit.exact_tp().round(4).tolist(),
+            "streaming_tp_before": fit.streaming_tp().round(4).tolist(),
+            "streaming_tp_after": fit.streaming_tp(delta).round(4).tolist(),
+            "offset_was": list(own), "offset": [round(a + b, 4) for a, b in zip(own, delta)]}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -150,8 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         drives = [p for root in a.sim_root for p in find_drives(root)]
         override = EvaluationOverride(a.outside_limits) if a.outside_limits else None
-        _, report = fit_streaming_offset(a.export, drives, a.frames, a.threads, override,
-                                         progress=not a.no_progress)
+        report = fit_streaming_offset(a.export, drives, a.frames, a.threads, override,
+                                      progress=not a.no_progress)
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(report, indent=1) + "\n")
     except (ConfigError, FormatError, InputError, OSError) as e:
