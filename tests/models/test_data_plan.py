@@ -28,7 +28,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _before(rows: int, resolution: float) -> list[str]:
-    """The data commands the shipped recipes printed before splits had motion and sensors."""
+    """The data commands the first edition's recipes printed before splits had motion and
+    sensors."""
     grid = f"--rows {rows} --cols {rows} --resolution {resolution}"
     rolling = "--rolling recipes/rolling_age15.json"
     return [
@@ -42,12 +43,10 @@ def _before(rows: int, resolution: float) -> list[str]:
         f"--length 60 --stride 30 {grid} {rolling}"]
 
 
-@pytest.mark.parametrize("model, rows, resolution", [("default", 256, 0.2),
-                                                     ("realtime", 128, 0.4)])
-def test_the_shipped_recipes_print_the_data_commands_they_printed_before(model, rows, resolution):
-    recipe = read_recipe(REPO / "recipes" / model)
-    assert [" ".join(c) for c in recipe.data.commands(Path("recipes") / model)] == \
-        _before(rows, resolution)
+def test_the_first_editions_recipe_prints_the_data_commands_it_printed_before():
+    recipe = read_recipe(REPO / "recipes" / "default")
+    assert [" ".join(c) for c in recipe.data.commands(Path("recipes") / "default")] == \
+        _before(256, 0.2)
     assert all((s.motion, s.sensors, s.heights, s.tilt_deg) == (("default",), (), None, 0.0)
                for s in recipe.data.splits)
 
@@ -99,9 +98,12 @@ def test_any_motion_profile_the_simulator_has_is_accepted_and_several_make_a_mix
 
 def test_ogm_train_plan_names_the_bad_split_of_a_recipe(tmp_path, capsys):
     folder = tmp_path / "recipe"
-    shutil.copytree(REPO / "recipes" / "realtime", folder)
+    shutil.copytree(REPO / "recipes" / "edition2" / "realtime", folder)
+    shutil.copy(REPO / "recipes" / "edition2" / "rolling.json", tmp_path)
     data = folder / "data.toml"
-    data.write_text(data.read_text().replace('name = "val"\n', 'name = "val"\nmotion = "wobbly"\n'))
+    text = data.read_text()
+    val = text.index('name = "val"\n')
+    data.write_text(text[:val] + text[val:].replace('motion = "default,', 'motion = "wobbly,', 1))
     assert train_main(["--plan", str(folder)]) == 2
     err = capsys.readouterr().err
     assert "data.toml" in err and "split val" in err and "'wobbly'" in err
@@ -109,15 +111,15 @@ def test_ogm_train_plan_names_the_bad_split_of_a_recipe(tmp_path, capsys):
 
 def test_the_plan_prints_a_stage_that_resumes_from_a_kept_checkpoint(tmp_path):
     folder = tmp_path / "recipe"
-    shutil.copytree(REPO / "recipes" / "realtime", folder)
-    (tmp_path / "rolling_age15.json").write_text((REPO / "recipes" / "rolling_age15.json").read_text())
+    shutil.copytree(REPO / "recipes" / "edition2" / "realtime", folder)
+    shutil.copy(REPO / "recipes" / "edition2" / "rolling.json", tmp_path)
     stage = folder / "02-stream.toml"
     stage.write_text(stage.read_text().replace(
-        'init_from = "ogm_runs/realtime/01-segment/best.pt"\n',
-        'init_from = "ogm_runs/realtime/01-segment/best.pt"\n'
-        'resume_from = "recipes/realtime/resume/02-stream.pt"\n'))
-    assert ("   starts from: ogm_runs/realtime/01-segment/best.pt; resumes from "
-            "recipes/realtime/resume/02-stream.pt\n") in plan(folder)
+        'init_from = "ogm_runs2/realtime/01-segment/best.pt"\n',
+        'init_from = "ogm_runs2/realtime/01-segment/best.pt"\n'
+        'resume_from = "recipes/edition2/checkpoints/realtime-02-stream-latest.pt"\n'))
+    assert ("   starts from: ogm_runs2/realtime/01-segment/best.pt; resumes from "
+            "recipes/edition2/checkpoints/realtime-02-stream-latest.pt\n") in plan(folder)
 
 
 # Streams need 50 scans or more; seed 4 draws a VLP-16 for drive 1 and an OS1-64 for drive 2.

@@ -1,17 +1,22 @@
-"""The shipped models' recipes (recipes/<model>/) against what their checkpoints recorded.
+"""The shipped models' recipes against what their checkpoints recorded.
 
-Which record each stage file is checked against:
+``default`` ships from its first-edition recipe, recipes/default/; ``realtime`` from the second
+edition's, recipes/edition2/realtime/. Which record each stage file is checked against:
 
-* the last stage (04-features) of each recipe: the ``train_config`` recorded in the shipped
+* the last stage of each shipped recipe: the ``train_config`` recorded in the shipped
   checkpoint, ogm_infer/shipped_models/<model>/checkpoint.pt;
-* 02-stream and 03-prior: the ``train_config`` recorded in the checkpoints shipped at the
-  commits that shipped those stages (tests/fixtures/recipes/recorded_train_configs.json holds
-  them, read out of the git history; a test checks them against it where the history is there);
-* 01-segment: its checkpoints were never shipped and are gone, so the model cards' commands
-  (tests/fixtures/recipes/model_card_commands.json, the cards' text before they pointed here).
+* default's 02-stream and 03-prior: the ``train_config`` recorded in the checkpoints shipped at
+  the commits that shipped those stages (tests/fixtures/recipes/recorded_train_configs.json
+  holds them, read out of the git history; a test checks them against it where the history is
+  there);
+* default's 01-segment: its checkpoints were never shipped and are gone, so the model card's
+  command (tests/fixtures/recipes/model_card_commands.json, the card's text before it pointed
+  here).
 
-Locations differ by design (the runs wrote to /work/ogm_runs/..., the recipes to ogm_runs/...):
-datasets are compared by folder name, and each stage's start by the step its source held.
+Locations differ by design (the first edition's runs wrote to /work/ogm_runs/..., its recipe to
+ogm_runs/...): datasets are compared by folder name, and each stage's start by the step its
+source held. How a run was carried out (its block length, the checkpoint a block resumed from)
+is not what it trained, so it is not compared either.
 """
 
 from __future__ import annotations
@@ -37,7 +42,8 @@ from ogm_models.recipe import Ship, plan, read_recipe
 from ogm_models.train import _parser, config_from_args, main
 from ogm_models.train_config import TrainConfig
 
-MODELS = ("default", "realtime")
+RECIPES = {"default": REPO / "recipes" / "default",
+           "realtime": REPO / "recipes" / "edition2" / "realtime"}
 FIXTURES = REPO / "tests" / "fixtures" / "recipes"
 RECORDED = json.loads((FIXTURES / "recorded_train_configs.json").read_text())
 CARDS = json.loads((FIXTURES / "model_card_commands.json").read_text())
@@ -55,7 +61,8 @@ def assert_same_run(stage: TrainConfig, recorded: TrainConfig) -> None:
     and the start checkpoint not at all (the callers check the start by its step)."""
     assert Path(stage.data).name == Path(recorded.data).name
     assert Path(stage.val_data).name == Path(recorded.val_data).name
-    where = {"data": "", "val_data": "", "out": "", "init_from": None}
+    where = {"data": "", "val_data": "", "out": "", "init_from": None, "max_minutes": None,
+             "resume_from": None}
     assert replace(stage, **where) == replace(recorded, **where)
 
 
@@ -63,9 +70,9 @@ def shipped(model: str):
     return load_checkpoint(REPO / "ogm_infer" / "shipped_models" / model / "checkpoint.pt")
 
 
-@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("model", sorted(RECIPES))
 def test_the_last_stage_is_the_shipped_checkpoints_recorded_run(model):
-    recipe = read_recipe(REPO / "recipes" / model)
+    recipe = read_recipe(RECIPES[model])
     last, before = recipe.stages[-1], recipe.stages[-2]
     ck = shipped(model)
     assert_same_run(resolved(last.path), TrainConfig.from_dict(ck.metadata["train_config"]))
@@ -94,7 +101,7 @@ def test_the_last_stage_is_the_shipped_checkpoints_recorded_run(model):
 def test_the_middle_stages_are_the_runs_their_shipped_checkpoints_recorded(stage):
     rec = RECORDED[stage]
     model, name = stage.split("/")
-    recipe = read_recipe(REPO / "recipes" / model)
+    recipe = read_recipe(RECIPES[model])
     index = [s.path.name for s in recipe.stages].index(name)
     here = recipe.stages[index]
     assert_same_run(resolved(here.path), TrainConfig.from_dict(rec["train_config"]))
@@ -106,7 +113,7 @@ def test_the_middle_stages_are_the_runs_their_shipped_checkpoints_recorded(stage
 def test_the_first_stages_are_the_model_cards_commands(stage):
     card = CARDS[stage]
     model, name = stage.split("/")
-    here = read_recipe(REPO / "recipes" / model).stages[0]
+    here = read_recipe(RECIPES[model]).stages[0]
     assert here.path.name == name and here.config.init_from is None
     from_card = config_from_args(_parser().parse_args(card["argv"] + card["continued_with"]))
     rows, cols = card["grid"]   # the run takes the grid from its dataset
@@ -138,9 +145,9 @@ def test_the_fixtures_are_what_the_git_history_holds():
         assert " ".join(card["continued_with"]) in flat, stage
 
 
-@pytest.mark.parametrize("model", MODELS)
-def test_every_stage_trains_on_the_data_plan_and_hands_on_to_the_next(model):
-    recipe = read_recipe(REPO / "recipes" / model)
+def test_every_stage_of_the_first_edition_trains_on_its_data_plan_and_hands_on_to_the_next():
+    model = "default"
+    recipe = read_recipe(RECIPES[model])
     made = recipe.data.datasets()
     for s in recipe.stages:
         assert {s.config.data, s.config.val_data} <= made, s.name
@@ -177,11 +184,11 @@ def test_the_plan_prints_data_then_each_stage_with_its_start_and_rule(capsys):
 def test_a_broken_chain_or_a_stray_file_is_refused(tmp_path, capsys):
     from ogm_infer.errors import ConfigError
     folder = tmp_path / "recipe"
-    shutil.copytree(REPO / "recipes" / "realtime", folder)
+    shutil.copytree(REPO / "recipes" / "default", folder)
     (tmp_path / "rolling_age15.json").write_text((REPO / "recipes" / "rolling_age15.json").read_text())
     read_recipe(folder)
     stage = folder / "03-prior.toml"
-    stage.write_text(stage.read_text().replace('init_from = "ogm_runs/realtime/02-stream/best.pt"',
+    stage.write_text(stage.read_text().replace('init_from = "ogm_runs/default/02-stream/best.pt"',
                                                'init_from = "elsewhere.pt"'))
     with pytest.raises(ConfigError, match="02-stream hands on"):
         read_recipe(folder)
@@ -199,7 +206,7 @@ def test_ogm_train_runs_a_recipe_stage_file(tmp_path, capsys):
     from test_train import write_box_dataset
 
     root = write_box_dataset(tmp_path / "ds", {"a": 3, "v": 1})
-    stage = REPO / "recipes" / "realtime" / "01-segment.toml"
+    stage = RECIPES["realtime"] / "01-segment.toml"
     flags = ["--data", str(root), "--val-data", str(root), "--out", str(tmp_path / "run"),
              "--tau-i", "4", "--crop", "16", "--encoder-channels", "4", "8", "--core-channels", "8",
              "--classifier-channels", "4", "--steps", "2", "--workers", "0", "--no-progress"]
@@ -214,12 +221,12 @@ def test_ogm_train_runs_a_recipe_stage_file(tmp_path, capsys):
         written.to_dict()
 
 
-@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("model", sorted(RECIPES))
 def test_the_shipped_export_re_anchors_as_its_ship_file_says(model):
     """ship.toml's reanchor_deg, max_age and reanchor_lag are the re-anchor rule the shipped
     export's runtime uses; the export's provenance keeps the one its checkpoint was trained
     with."""
-    ship = read_recipe(REPO / "recipes" / model).ship
+    ship = read_recipe(RECIPES[model]).ship
     manifest = json.loads((REPO / "ogm_infer" / "shipped_models" / model / "manifest.json")
                           .read_text())
     trained = load_checkpoint(REPO / "ogm_infer" / "shipped_models" / model / "checkpoint.pt")

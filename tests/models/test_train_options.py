@@ -176,9 +176,8 @@ def test_a_removed_key_loads_at_its_inert_value_and_is_refused_at_any_other(cls,
         cls.from_dict(own)
 
 
-@pytest.mark.parametrize("model", ["default", "realtime"])
-def test_the_shipped_checkpoints_carry_a_removed_key_and_still_load(model):
-    path = REPO / "ogm_infer" / "shipped_models" / model / "checkpoint.pt"
+def test_the_first_editions_checkpoint_carries_a_removed_key_and_still_loads():
+    path = REPO / "ogm_infer" / "shipped_models" / "default" / "checkpoint.pt"
     payload = torch.load(path, weights_only=True)
     assert json.loads(payload["config"])["fed_back_input"] == "probability"
     recorded = json.loads(payload["metadata"])["train_config"]
