@@ -75,10 +75,12 @@ def ort_profile(model_dir: Path, graph: str, f: dict, threads: int, reps: int) -
     return out
 
 
-def ov_profile(model_dir: Path, graph: str, f: dict, threads: int, reps: int) -> dict[str, float]:
+def ov_profile(model_dir: Path, graph: str, f: dict, threads: int, reps: int,
+               precision: str = "fp32") -> dict[str, float]:
     be = make_backend("openvino", model_dir, [graph],
-                      SessionConfig(intra_op_threads=threads, precision="fp32", profile=True))
+                      SessionConfig(intra_op_threads=threads, precision=precision, profile=True))
     req = be.request(graph, 1)
+    f = be.device_feeds(graph, f)
     for _ in range(3):
         req.infer(f)
     per_run: dict[str, list[float]] = defaultdict(list)
@@ -100,7 +102,8 @@ def ov_profile(model_dir: Path, graph: str, f: dict, threads: int, reps: int) ->
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ogm-bench profile", description=__doc__.splitlines()[0])
     ap.add_argument("export_dir", nargs="?", type=Path)
-    ap.add_argument("--backends", default="onnxruntime,openvino")
+    ap.add_argument("--backends", default="onnxruntime,openvino",
+                    help="comma-separated; openvino:bf16 profiles OpenVINO's bf16 inference")
     ap.add_argument("--graphs", default=None, help="comma-separated (default: all)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=10)
@@ -119,7 +122,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"   graph {op:14s} {fl / 1e6:9.1f} MFLOP {by / 1e6:7.1f} MB")
         f = feeds(model, g, rng)
         for backend in a.backends.split(","):
-            prof = (ort_profile if backend == "onnxruntime" else ov_profile)(d, g, f, a.threads, a.reps)
+            name, _, precision = backend.partition(":")
+            if name == "onnxruntime" and precision in ("", "fp32"):
+                prof = ort_profile(d, g, f, a.threads, a.reps)
+            elif name == "openvino":
+                prof = ov_profile(d, g, f, a.threads, a.reps, precision or "fp32")
+            else:
+                raise SystemExit(f"ogm-bench profile: no profile for {backend!r} "
+                                 "(onnxruntime, openvino, openvino:bf16)")
             whole = prof.pop("(whole run)")
             kernels = sum(prof.values())
             print(f"  {backend}: {whole:.1f} ms per run (kernels {kernels:.1f} ms), median of "

@@ -12,6 +12,11 @@ metadata is read from them as for every backend.
 * Shapes: each graph is compiled for a static batch size on first use (batch 1 at load; a new
   batch size costs one compile, about a second at paper size). With the dynamic batch axis as
   exported, OpenVINO took 20-30 % more CPU per paper-size graph than with static shapes.
+* Graph forms: each graph is compiled in the forms of :mod:`ogm_infer.openvino_graph_forms`,
+  one convolution per ConvLSTM gate and channels-last state tensors, the same arithmetic.
+  :meth:`OpenVinoBackend.run` takes and returns the state as every backend does, ``(N, C, h, w)``;
+  what it returns is a transposed view of OpenVINO's channels-last output, which goes back in
+  the next step without a copy.
 * Threads: ``intra_op_threads`` is ``INFERENCE_NUM_THREADS``, one stream, no core pinning (the
   runtime shares the cores with its host process). A compiled model is shared by all threads;
   infer requests are not thread-safe, so each calling thread gets its own.
@@ -30,11 +35,18 @@ from .errors import BackendUnavailable
 
 try:
     import openvino as ov
+
+    from .openvino_graph_forms import channels_last_state, split_gate_convolutions
 except ImportError:  # the extra is not installed: the backend says so when it is asked for
     ov = None
 
 DEVICE = "CPU"
 _OV_PRECISION = {"fp32": "f32", "bf16": "bf16"}
+# Gates narrower than this keep their one convolution: in bf16 four 16-channel convolutions
+# took twice the time of the one 64-channel convolution they replace (paper-size classifier,
+# 4 x 1.0 ms against 2.0 ms, AMD EPYC Zen 5 with avx512_bf16, 2026-12-25), more than the
+# reorder they save.
+_MIN_GATE_CHANNELS = {"fp32": 1, "bf16": 32}
 
 
 class OpenVinoBackend:
@@ -55,7 +67,16 @@ class OpenVinoBackend:
             "ENABLE_CPU_PINNING": False,
             "PERF_COUNT": cfg.profile,
         }
-        self.models = {g: self.core.read_model(str(export_dir / f"{g}.onnx")) for g in graphs}
+        self.models, self.channels_last = {}, {}
+        for g in graphs:
+            model = self.core.read_model(str(export_dir / f"{g}.onnx"))
+            _, planar_splits = split_gate_convolutions(model, _MIN_GATE_CHANNELS[self.precision])
+            self.models[g] = model
+            # Channels-last state pays only where the gate arithmetic runs channels-last, that
+            # is where no Split is left to reorder the gates to planar.
+            self.channels_last[g] = [] if planar_splits else \
+                [n for n in self.props[g].get("ogm.state_names", "").split(",") if n]
+        self._new_states = {g: {f"new_{n}" for n in names} for g, names in self.channels_last.items()}
         self._compiled: dict[tuple[str, int], "ov.CompiledModel"] = {}
         self._compile_lock = threading.Lock()
         self._local = threading.local()
@@ -82,6 +103,8 @@ class OpenVinoBackend:
                 model = self.models[graph].clone()
                 model.reshape({i.get_any_name(): [batch, *i.get_partial_shape()[1:]]
                                for i in model.inputs})
+                if self.channels_last[graph]:
+                    model = channels_last_state(model, self.channels_last[graph])
                 self._compiled[key] = self.core.compile_model(model, DEVICE, self.config)
             return self._compiled[key]
 
@@ -99,5 +122,14 @@ class OpenVinoBackend:
         batch = next(iter(feeds.values())).shape[0]
         req = self.request(graph, batch)
         # share_outputs=False: the request reuses its output buffers on the next call.
-        res = req.infer(feeds, share_inputs=True, share_outputs=False)
-        return {n: res[n] for n in self.io[graph][1]}
+        res = req.infer(self.device_feeds(graph, feeds), share_inputs=True, share_outputs=False)
+        new_states = self._new_states[graph]
+        return {n: res[n].transpose(0, 3, 1, 2) if n in new_states else res[n]
+                for n in self.io[graph][1]}
+
+    def device_feeds(self, graph: str, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """``feeds`` as the compiled ``graph`` takes them: its state tensors channels-last. A
+        state that came out of this backend is a view of channels-last memory: no copy."""
+        states = self.channels_last[graph]
+        return {n: np.ascontiguousarray(a.transpose(0, 2, 3, 1)) if n in states else a
+                for n, a in feeds.items()}
