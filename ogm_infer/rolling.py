@@ -97,7 +97,8 @@ def cell_shift(src: Cell, dst: Cell, stride_cells: int) -> tuple[int, int]:
 def shift_cells(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
     """``out[..., r, c] = a[..., r - rows, c - cols]``, 0 where that lies outside ``a``."""
     if rows == 0 and cols == 0:
-        return a.copy()
+        # In a's own memory order: a backend's channels-last state stays channels-last.
+        return a.copy(order="K")
     h, w = a.shape[-2:]
     if abs(rows) >= h or abs(cols) >= w:
         return np.zeros_like(a)
