@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from ogm_infer.export_format import GraphSpec
+from ogm_infer.export_format import GraphSpec, state_output
 from ogm_models.checkpoint import load_checkpoint
 from ogm_models.nets import OGMNet, StepModule
 
@@ -79,7 +79,7 @@ def graph_specs(model: OGMNet) -> tuple[GraphSpec, ...]:
             inputs = step.input_names()
             head = "compensation" if name == "diff_learner" else "prob"
         specs.append(GraphSpec(name=name, inputs=tuple(inputs),
-                               outputs=(head,) + tuple(f"new_{s}" for s in states),
+                               outputs=(head,) + tuple(state_output(s) for s in states),
                                state_names=tuple(states),
                                state_shapes=tuple(step.state_shapes(cfg.grid_rows, cfg.grid_cols))))
     return tuple(specs)

@@ -415,6 +415,17 @@ def _split(s: str) -> tuple[str, ...]:
     return tuple(x for x in s.split(",") if x)
 
 
+def state_output(name: str) -> str:
+    """The output that carries state input ``name`` to the next step."""
+    return f"new_{name}"
+
+
+def graph_state_names(props: dict[str, str]) -> tuple[str, ...]:
+    """The state inputs one graph's ``metadata_props`` name (none for a graph without ``ogm.*``
+    metadata)."""
+    return _split(props.get(PREFIX + "state_names", ""))
+
+
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

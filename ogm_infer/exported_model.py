@@ -16,7 +16,8 @@ import numpy as np
 from .backends import AUTO, Backend, BackendChoice, SessionConfig, open_backend
 from .cpu_features import CpuFeatures
 from .errors import ConfigMismatch, InputError
-from .export_format import MANIFEST, ExportFormatError, ModelMetadata, read_export_manifest
+from .export_format import (MANIFEST, ExportFormatError, ModelMetadata, read_export_manifest,
+                            state_output)
 from .features import FarnebackParams
 from .geometry import GridSpec
 from .scan_to_grid import PreprocessConfig
@@ -101,7 +102,7 @@ class ExportedModel:
         # Read once: step() checks every state tensor against them, tau_p times a scan.
         self._state_shapes = {f"{g.name}/{n}": s for g in metadata.graphs
                               for n, s in zip(g.state_names, g.state_shapes)}
-        self._graph_states = tuple(tuple((f"{g.name}/{n}", n, f"new_{n}") for n in g.state_names)
+        self._graph_states = tuple(tuple((f"{g.name}/{n}", n, state_output(n)) for n in g.state_names)
                                    for g in metadata.graphs)
         # What the backend request resolved to and why (metrics, metadata, the start log); a
         # backend handed over as an object was chosen by its caller.

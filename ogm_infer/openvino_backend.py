@@ -32,6 +32,7 @@ import numpy as np
 from .backends import SessionConfig, describe_graphs
 from .cpu_features import CpuFeatures
 from .errors import BackendUnavailable
+from .export_format import graph_state_names, state_output
 
 try:
     import openvino as ov
@@ -74,9 +75,9 @@ class OpenVinoBackend:
             self.models[g] = model
             # Channels-last state pays only where the gate arithmetic runs channels-last, that
             # is where no Split is left to reorder the gates to planar.
-            self.channels_last[g] = [] if planar_splits else \
-                [n for n in self.props[g].get("ogm.state_names", "").split(",") if n]
-        self._new_states = {g: {f"new_{n}" for n in names} for g, names in self.channels_last.items()}
+            self.channels_last[g] = () if planar_splits else graph_state_names(self.props[g])
+        self._new_states = {g: {state_output(n) for n in names}
+                            for g, names in self.channels_last.items()}
         self._compiled: dict[tuple[str, int], "ov.CompiledModel"] = {}
         self._compile_lock = threading.Lock()
         self._local = threading.local()

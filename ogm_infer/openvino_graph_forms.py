@@ -22,11 +22,15 @@ a test checks a cell to 1e-6); in bf16 they move a real drive's scores by hundre
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import openvino as ov
 import openvino.opset13 as ops
 from openvino import passes
 from openvino.preprocess import PrePostProcessor
+
+from .export_format import state_output
 
 
 def _i64(*values: int) -> "ov.Node":
@@ -74,15 +78,14 @@ def split_gate_convolutions(model: "ov.Model", min_channels: int = 1) -> tuple[i
     return rewritten, left
 
 
-def channels_last_state(model: "ov.Model", state_names: list[str]) -> "ov.Model":
-    """``model`` with its state inputs ``state_names`` and their outputs ``new_<name>`` taken
-    and given as ``(N, h, w, C)`` tensors."""
+def channels_last_state(model: "ov.Model", state_names: Sequence[str]) -> "ov.Model":
+    """``model`` with its state inputs ``state_names`` and their outputs
+    (:func:`~ogm_infer.export_format.state_output`) taken and given as ``(N, h, w, C)``
+    tensors."""
     ppp = PrePostProcessor(model)
-    outputs = {o.get_any_name() for o in model.outputs}
     for name in state_names:
         ppp.input(name).tensor().set_layout(ov.Layout("NHWC"))
         ppp.input(name).model().set_layout(ov.Layout("NCHW"))
-        if f"new_{name}" in outputs:
-            ppp.output(f"new_{name}").tensor().set_layout(ov.Layout("NHWC"))
-            ppp.output(f"new_{name}").model().set_layout(ov.Layout("NCHW"))
+        ppp.output(state_output(name)).tensor().set_layout(ov.Layout("NHWC"))
+        ppp.output(state_output(name)).model().set_layout(ov.Layout("NCHW"))
     return ppp.build()
